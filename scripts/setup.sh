@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# Installs the system packages hbl needs to build and test on Debian 12:
+# FFmpeg's dev libraries (ffmpeg-next links them), clang/libclang (bindgen),
+# pkg-config, the ffmpeg CLI (ffprobe is a test client) and pyarrow (test client).
+# Idempotent and quiet when everything is present.
+set -euo pipefail
+
+apt_pkgs=(pkg-config clang libclang-dev libavcodec-dev libavformat-dev libavutil-dev
+          libswscale-dev libswresample-dev ffmpeg python3 python3-pip)
+py_mods=(pyarrow)
+
+missing=()
+for p in "${apt_pkgs[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+# python3 may come from pyenv rather than Debian: accept any python3 on PATH.
+if command -v python3 >/dev/null 2>&1; then
+  missing=("${missing[@]/python3}")
+  missing=("${missing[@]/python3-pip}")
+fi
+filtered=()
+for p in "${missing[@]}"; do [ -n "$p" ] && filtered+=("$p"); done
+
+if [ ${#filtered[@]} -gt 0 ]; then
+  echo "setup: installing ${filtered[*]}" >&2
+  sudo_cmd=""
+  [ "$(id -u)" -ne 0 ] && sudo_cmd="sudo"
+  export DEBIAN_FRONTEND=noninteractive
+  $sudo_cmd apt-get update -qq >/dev/null
+  $sudo_cmd apt-get install -y -qq --no-install-recommends "${filtered[@]}" >/dev/null
+fi
+
+for m in "${py_mods[@]}"; do
+  if ! python3 -c "import $m" >/dev/null 2>&1; then
+    echo "setup: installing python module $m" >&2
+    python3 -m pip install -q --disable-pip-version-check "$m" >/dev/null
+  fi
+done
+
+if ! command -v cargo >/dev/null 2>&1; then
+  echo "setup: cargo not found; install Rust 1.95 (rustup) first" >&2
+  exit 2
+fi

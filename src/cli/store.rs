@@ -1,0 +1,205 @@
+//! `hbl store`: info, verify and stats of a dataset directory.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Subcommand;
+use serde_json::json;
+
+use super::Outcome;
+use crate::store::{self, Dataset};
+
+#[derive(Debug, Subcommand)]
+pub(crate) enum Command {
+    /// Summarise a dataset: environment, cameras, episodes, reward versions.
+    Info {
+        /// The dataset directory.
+        dir: PathBuf,
+        /// Print JSON (the manifest, totals and the episode table) instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Re-hash every file, check schemas and frame counts; exit 1 naming each damaged file.
+    Verify {
+        /// The dataset directory.
+        dir: PathBuf,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Per-feature statistics (count, mean, std, min, max) over all episodes.
+    Stats {
+        /// The dataset directory.
+        dir: PathBuf,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub(crate) fn run(cmd: Command) -> anyhow::Result<Outcome> {
+    match cmd {
+        Command::Info { dir, json } => info(&dir, json),
+        Command::Verify { dir, json } => verify(&dir, json),
+        Command::Stats { dir, json } => stats(&dir, json),
+    }
+}
+
+fn open(dir: &std::path::Path) -> anyhow::Result<Dataset> {
+    Dataset::open(dir).with_context(|| format!("cannot open dataset {}", dir.display()))
+}
+
+/// Per reward version: episodes holding it, mean return.
+fn reward_summary(ds: &Dataset) -> Vec<serde_json::Value> {
+    ds.manifest()
+        .reward_versions
+        .iter()
+        .map(|v| {
+            let returns: Vec<f64> = ds.episodes().iter().filter_map(|e| e.returns.get(&v.name).copied()).collect();
+            let mean = if returns.is_empty() { None } else { Some(returns.iter().sum::<f64>() / returns.len() as f64) };
+            let success = ds.episodes().iter().filter(|e| e.returns.contains_key(&v.name) && e.success).count();
+            json!({
+                "name": v.name,
+                "function": v.function,
+                "params": v.params,
+                "params_sha256": v.params_sha256,
+                "episodes": returns.len(),
+                "mean_return": mean,
+                "success_rate": if returns.is_empty() { None } else { Some(success as f64 / returns.len() as f64) },
+            })
+        })
+        .collect()
+}
+
+fn info(dir: &std::path::Path, as_json: bool) -> anyhow::Result<Outcome> {
+    let ds = open(dir)?;
+    let m = ds.manifest();
+    let episodes = ds.episodes();
+    let bytes: u64 = episodes.iter().flat_map(|e| e.files.iter()).map(|f| f.size_bytes).sum();
+    let steps = ds.total_steps();
+    let successes = episodes.iter().filter(|e| e.success).count();
+    if as_json {
+        let out = json!({
+            "dir": dir,
+            "manifest": m,
+            "episodes": episodes.len(),
+            "steps": steps,
+            "bytes": bytes,
+            "bytes_per_step": if steps == 0 { None } else { Some(bytes as f64 / steps as f64) },
+            "success_rate": if episodes.is_empty() { None } else { Some(successes as f64 / episodes.len() as f64) },
+            "reward_versions": reward_summary(&ds),
+            "damaged": ds.damaged().iter().map(|(p, msg)| json!({"path": p, "message": msg})).collect::<Vec<_>>(),
+            "episode_table": episodes,
+        });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(Outcome::Ok);
+    }
+    let env = &m.env;
+    println!("dataset      {}", dir.display());
+    println!("id           {} (format v{})", m.dataset_id, m.format_version);
+    println!("environment  {} v{}", env.name, env.version);
+    println!(
+        "spaces       state {} floats; action {} ({} discrete); {} sim-state fields",
+        env.state_dim,
+        env.action.dims.iter().map(|d| format!("{}[{}]", d.name, d.bins)).collect::<Vec<_>>().join(" x "),
+        env.action.n_actions(),
+        env.sim_state_fields.len()
+    );
+    println!(
+        "control      {:.3} ms per step, at most {} steps",
+        env.control_period_ns as f64 / 1e6,
+        env.max_steps
+    );
+    for c in &m.cameras {
+        println!(
+            "camera       {} {:?} {}x{} {}",
+            c.spec.name,
+            c.spec.kind,
+            c.spec.width_px,
+            c.spec.height_px,
+            c.profile.summary()
+        );
+    }
+    if m.shard.count > 1 {
+        println!("shard        {}/{}", m.shard.index, m.shard.count);
+    }
+    println!(
+        "episodes     {} ({} steps, {} bytes, {:.1} bytes/step, success {:.1}%)",
+        episodes.len(),
+        steps,
+        bytes,
+        if steps == 0 { 0.0 } else { bytes as f64 / steps as f64 },
+        if episodes.is_empty() { 0.0 } else { 100.0 * successes as f64 / episodes.len() as f64 }
+    );
+    for r in reward_summary(&ds) {
+        println!(
+            "reward       {} ({}) in {} episodes, mean return {}",
+            r["name"].as_str().unwrap_or(""),
+            r["function"].as_str().unwrap_or(""),
+            r["episodes"],
+            r["mean_return"].as_f64().map_or("-".to_string(), |v| format!("{v:.4}"))
+        );
+    }
+    for (p, msg) in ds.damaged() {
+        println!("damaged      {}: {msg}", p.display());
+    }
+    if let Some(p) = m.provenance.last() {
+        println!("last change  hbl {} at unix {}: {}", p.hbl_version, p.time_unix_s, p.command_line.join(" "));
+    }
+    Ok(Outcome::Ok)
+}
+
+fn verify(dir: &std::path::Path, as_json: bool) -> anyhow::Result<Outcome> {
+    let report = store::verify(dir).with_context(|| format!("cannot verify dataset {}", dir.display()))?;
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        for p in &report.problems {
+            println!("damaged: {}: {}", p.path.display(), p.message);
+        }
+        println!(
+            "{}: {} of {} episodes intact, {} files ({} bytes) verified, {} problems",
+            if report.is_ok() { "ok" } else { "FAILED" },
+            report.episodes_ok,
+            report.episodes_checked,
+            report.files_checked,
+            report.bytes_checked,
+            report.problems.len()
+        );
+        if report.staging_leftovers > 0 {
+            tracing::info!(
+                count = report.staging_leftovers,
+                "uncommitted episodes of an interrupted writer are in .staging/ (not part of the dataset; the next writer removes them)"
+            );
+        }
+    }
+    Ok(if report.is_ok() { Outcome::Ok } else { Outcome::ProblemsFound })
+}
+
+fn stats(dir: &std::path::Path, as_json: bool) -> anyhow::Result<Outcome> {
+    let ds = open(dir)?;
+    let stats = ds.stats();
+    if as_json {
+        let out: serde_json::Map<String, serde_json::Value> = stats
+            .iter()
+            .map(|(k, s)| {
+                (k.clone(), json!({"count": s.count, "mean": s.mean, "std": s.std(), "min": s.min, "max": s.max}))
+            })
+            .collect();
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(Outcome::Ok);
+    }
+    let width = stats.keys().map(|k| k.len()).max().unwrap_or(7).max(7);
+    println!("{:<width$} {:>10} {:>12} {:>12} {:>12} {:>12}", "feature", "count", "mean", "std", "min", "max");
+    for (k, s) in &stats {
+        println!(
+            "{k:<width$} {:>10} {:>12.5} {:>12.5} {:>12.5} {:>12.5}",
+            s.count,
+            s.mean,
+            s.std(),
+            s.min,
+            s.max
+        );
+    }
+    Ok(Outcome::Ok)
+}

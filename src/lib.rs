@@ -1,0 +1,10 @@
+//! hbl: lean reinforcement learning for surgical robotics, centred on an episode store.
+//!
+//! The crate is one package whose modules are drawn as if they were crates; who may use whom
+//! is written in `ARCHITECTURE.md` and enforced by `tests/it/architecture.rs`.
+
+pub mod cli;
+pub mod env;
+pub mod sim;
+pub mod spec;
+pub mod store;

@@ -1,0 +1,399 @@
+//! Reading a dataset: open it, list its episodes, read an episode's steps (as Arrow record
+//! batches, as columns, as typed rows, or only the observations), its reward versions, its
+//! transitions, and its camera frames sequentially or by frame number.
+//!
+//! Readers take no lock and see only committed episodes. Every Parquet file is read whole
+//! into memory (one episode's worth), checked against the SHA-256 in its commit record, and
+//! decoded from there, so a flipped bit is an error, never silently different data. Memory is
+//! bounded by one episode, whatever the dataset's length.
+
+use std::collections::BTreeSet;
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use arrow_array::RecordBatch;
+use bytes::Bytes;
+
+use super::error::{Result, StoreError};
+use super::manifest::{self, COMMIT_FILE, CameraConfig, CommitRecord, Manifest};
+use super::stats::{StatsMap, merge_maps};
+use super::tables::{self, StepColumns, col};
+use super::video::{FrameIndexEntry, VideoReader};
+
+/// An open dataset.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    dir: PathBuf,
+    manifest: Manifest,
+    episodes: Vec<CommitRecord>,
+    damaged: Vec<(PathBuf, String)>,
+}
+
+/// One step-table row, typed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepRow {
+    pub step_index: u32,
+    pub time_ns: i64,
+    pub is_first: bool,
+    pub is_last: bool,
+    pub terminated: bool,
+    pub truncated: bool,
+    /// The action taken from this observation; `None` on the last row.
+    pub action_index: Option<u32>,
+    pub action: Option<Vec<f64>>,
+    pub observation: Vec<f32>,
+    pub sim_state: Vec<f64>,
+}
+
+/// One transition `(s, a, r, s', terminated, truncated)` of an episode, borrowed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Transition<'a> {
+    pub episode_id: u64,
+    pub step_index: u32,
+    pub observation: &'a [f32],
+    pub action_index: u32,
+    pub action: &'a [f64],
+    pub reward: f64,
+    pub next_observation: &'a [f32],
+    /// The episode ended in a terminal state here (bootstrap masked).
+    pub terminated: bool,
+    /// The episode was cut here (time limit): bootstrap from `next_observation`.
+    pub truncated: bool,
+    pub sim_state: &'a [f64],
+    pub next_sim_state: &'a [f64],
+}
+
+/// An episode's steps and one reward version, loaded.
+#[derive(Debug, Clone)]
+pub struct EpisodeData {
+    pub state_dim: usize,
+    pub action_dim: usize,
+    pub sim_state_len: usize,
+    pub steps: StepColumns,
+    pub rewards: Vec<f64>,
+}
+
+impl EpisodeData {
+    /// Number of transitions.
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+
+    /// The transitions in step order.
+    pub fn transitions(&self) -> impl Iterator<Item = Transition<'_>> + '_ {
+        let (s, a, w) = (self.state_dim, self.action_dim, self.sim_state_len);
+        let t = self.len();
+        (0..t).map(move |k| Transition {
+            episode_id: self.steps.episode_id,
+            step_index: k as u32,
+            observation: &self.steps.observation[k * s..(k + 1) * s],
+            action_index: self.steps.action_index[k].unwrap_or(0),
+            action: &self.steps.action[k * a..(k + 1) * a],
+            reward: self.rewards[k],
+            next_observation: &self.steps.observation[(k + 1) * s..(k + 2) * s],
+            terminated: k + 1 == t && self.steps.terminated,
+            truncated: k + 1 == t && self.steps.truncated,
+            sim_state: &self.steps.sim_state[k * w..(k + 1) * w],
+            next_sim_state: &self.steps.sim_state[(k + 1) * w..(k + 2) * w],
+        })
+    }
+}
+
+impl Dataset {
+    /// Opens a dataset directory. Episodes whose commit record cannot be read are listed in
+    /// `damaged()` (and reported by `verify`) rather than failing the whole dataset.
+    pub fn open(dir: &Path) -> Result<Self> {
+        let manifest = manifest::read_manifest(dir)?;
+        let deleted = super::writer::tombstones(dir)?;
+        let episodes_dir = manifest::episodes_dir(dir);
+        let mut names: Vec<(u64, PathBuf)> = Vec::new();
+        let mut damaged = Vec::new();
+        let entries = match fs::read_dir(&episodes_dir) {
+            Ok(e) => e,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                return Ok(Dataset { dir: dir.to_path_buf(), manifest, episodes: vec![], damaged: vec![] });
+            }
+            Err(e) => return Err(StoreError::io("listing episodes", &episodes_dir, e)),
+        };
+        for entry in entries {
+            let entry = entry.map_err(|e| StoreError::io("listing episodes", &episodes_dir, e))?;
+            let name = entry.file_name().to_string_lossy().into_owned();
+            match manifest::parse_episode_dir_name(&name) {
+                Some(id) if deleted.contains(&id) => {}
+                Some(id) => names.push((id, entry.path())),
+                None => damaged.push((entry.path(), "not an episode directory (expected ep-NNNNNNNNNNNN)".to_string())),
+            }
+        }
+        names.sort();
+        let mut episodes = Vec::with_capacity(names.len());
+        for (id, path) in names {
+            match manifest::read_commit(&path.join(COMMIT_FILE)) {
+                Ok(r) if r.episode_id == id => episodes.push(r),
+                Ok(r) => damaged.push((path, format!("commit record says episode {}, directory says {id}", r.episode_id))),
+                Err(e) => {
+                    tracing::warn!(episode = id, error = %e, "skipping an episode whose commit record cannot be read");
+                    damaged.push((path.join(COMMIT_FILE), e.to_string()));
+                }
+            }
+        }
+        Ok(Dataset { dir: dir.to_path_buf(), manifest, episodes, damaged })
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    /// The episode table, sorted by id.
+    pub fn episodes(&self) -> &[CommitRecord] {
+        &self.episodes
+    }
+
+    /// Episodes found on disk whose commit record is unreadable, with the reason.
+    pub fn damaged(&self) -> &[(PathBuf, String)] {
+        &self.damaged
+    }
+
+    /// Total number of transitions over all episodes.
+    pub fn total_steps(&self) -> u64 {
+        self.episodes.iter().map(|e| u64::from(e.length)).sum()
+    }
+
+    pub fn episode(&self, id: u64) -> Result<&CommitRecord> {
+        self.episodes
+            .binary_search_by_key(&id, |e| e.episode_id)
+            .map(|i| &self.episodes[i])
+            .map_err(|_| StoreError::NoSuchEpisode { path: self.dir.clone(), episode: id })
+    }
+
+    pub fn episode_dir(&self, id: u64) -> PathBuf {
+        manifest::episodes_dir(&self.dir).join(manifest::episode_dir_name(id))
+    }
+
+    fn checked_bytes(&self, id: u64, name: &str) -> Result<(PathBuf, Bytes)> {
+        let record = self.episode(id)?;
+        let path = self.episode_dir(id).join(name);
+        let entry = record.file(name).ok_or_else(|| StoreError::BadEpisode {
+            episode: id,
+            message: format!("commit record lists no file {name}"),
+        })?;
+        let bytes = manifest::read_checked(&path, entry)?;
+        Ok((path, Bytes::from(bytes)))
+    }
+
+    /// The episode's step table as Arrow record batches.
+    pub fn read_steps(&self, id: u64) -> Result<Vec<RecordBatch>> {
+        let (path, bytes) = self.checked_bytes(id, manifest::steps_file())?;
+        let schema = tables::steps_schema(&self.manifest.env);
+        tables::read_batches(bytes, &schema, None).map_err(|e| schema_or_parquet(&path, e))
+    }
+
+    /// The episode's step table as columns.
+    pub fn read_step_columns(&self, id: u64) -> Result<StepColumns> {
+        let (path, bytes) = self.checked_bytes(id, manifest::steps_file())?;
+        let schema = tables::steps_schema(&self.manifest.env);
+        let batches = tables::read_batches(bytes, &schema, None).map_err(|e| schema_or_parquet(&path, e))?;
+        let cols = tables::decode_steps(&self.manifest.env, &batches).map_err(|e| StoreError::parquet(&path, e))?;
+        let record = self.episode(id)?;
+        if cols.rows() != record.length as usize + 1 || cols.episode_id != id {
+            return Err(StoreError::BadEpisode {
+                episode: id,
+                message: format!(
+                    "step table has {} rows of episode {}, the commit record says {} rows of episode {id}",
+                    cols.rows(),
+                    cols.episode_id,
+                    record.length + 1
+                ),
+            });
+        }
+        Ok(cols)
+    }
+
+    /// The episode's step table as typed rows.
+    pub fn read_step_rows(&self, id: u64) -> Result<Vec<StepRow>> {
+        let c = self.read_step_columns(id)?;
+        let env = &self.manifest.env;
+        let (s, a, w) = (env.state_dim as usize, env.action.dim(), env.sim_state_len());
+        let n = c.rows();
+        Ok((0..n)
+            .map(|k| StepRow {
+                step_index: k as u32,
+                time_ns: c.time_ns[k],
+                is_first: k == 0,
+                is_last: k + 1 == n,
+                terminated: k + 1 == n && c.terminated,
+                truncated: k + 1 == n && c.truncated,
+                action_index: c.action_index[k],
+                action: c.action_index[k].map(|_| c.action[k * a..(k + 1) * a].to_vec()),
+                observation: c.observation[k * s..(k + 1) * s].to_vec(),
+                sim_state: c.sim_state[k * w..(k + 1) * w].to_vec(),
+            })
+            .collect())
+    }
+
+    /// Appends the episode's observations (`(length + 1) × state_dim` floats) to `out`,
+    /// reading only that column.
+    pub fn read_observations(&self, id: u64, out: &mut Vec<f32>) -> Result<()> {
+        let (path, bytes) = self.checked_bytes(id, manifest::steps_file())?;
+        let schema = tables::steps_schema(&self.manifest.env);
+        let batches = tables::read_batches(bytes, &schema, Some(&[col::OBSERVATION])).map_err(|e| schema_or_parquet(&path, e))?;
+        tables::decode_observations(&self.manifest.env, &batches, out).map_err(|e| StoreError::parquet(&path, e))
+    }
+
+    /// The rewards of one version for each of the episode's transitions.
+    pub fn read_rewards(&self, id: u64, version: &str) -> Result<Vec<f64>> {
+        let record = self.episode(id)?;
+        let name = manifest::reward_file(version);
+        if record.file(&name).is_none() {
+            return Err(StoreError::NoSuchReward {
+                episode: id,
+                name: version.into(),
+                known: record.returns.keys().cloned().collect::<Vec<_>>().join(", "),
+            });
+        }
+        let (path, bytes) = self.checked_bytes(id, &name)?;
+        let batches = tables::read_batches(bytes, &tables::reward_schema(), None).map_err(|e| schema_or_parquet(&path, e))?;
+        tables::decode_rewards(&batches, record.length as usize + 1).map_err(|e| StoreError::parquet(&path, e))
+    }
+
+    /// An episode's steps with one reward version, ready to iterate as transitions.
+    pub fn load_episode(&self, id: u64, reward_version: &str) -> Result<EpisodeData> {
+        let env = &self.manifest.env;
+        Ok(EpisodeData {
+            state_dim: env.state_dim as usize,
+            action_dim: env.action.dim(),
+            sim_state_len: env.sim_state_len(),
+            steps: self.read_step_columns(id)?,
+            rewards: self.read_rewards(id, reward_version)?,
+        })
+    }
+
+    /// The camera's configuration, or an error listing the cameras there are.
+    pub fn camera(&self, name: &str) -> Result<&CameraConfig> {
+        self.manifest.cameras.iter().find(|c| c.spec.name == name).ok_or_else(|| StoreError::NoSuchCamera {
+            name: name.into(),
+            known: self.manifest.cameras.iter().map(|c| c.spec.name.as_str()).collect::<Vec<_>>().join(", "),
+        })
+    }
+
+    /// The per-frame index of one camera of one episode.
+    pub fn frame_index(&self, id: u64, camera: &str) -> Result<Vec<FrameIndexEntry>> {
+        self.camera(camera)?;
+        let (path, bytes) = self.checked_bytes(id, &manifest::frame_index_file(camera))?;
+        let batches = tables::read_batches(bytes, &tables::frame_index_schema(), None).map_err(|e| schema_or_parquet(&path, e))?;
+        let index = tables::decode_frame_index(&batches).map_err(|e| StoreError::parquet(&path, e))?;
+        let record = self.episode(id)?;
+        if index.len() != record.length as usize + 1 {
+            return Err(StoreError::BadEpisode {
+                episode: id,
+                message: format!("camera {camera} has {} frames for {} steps", index.len(), record.length + 1),
+            });
+        }
+        Ok(index)
+    }
+
+    /// Opens one camera of one episode for decoding, after checking its video's checksum.
+    pub fn frames(&self, id: u64, camera: &str) -> Result<FrameReader> {
+        let cam = self.camera(camera)?.clone();
+        let index = self.frame_index(id, camera)?;
+        let name = manifest::video_file(camera, cam.profile.file_extension());
+        let record = self.episode(id)?;
+        let entry = record.file(&name).ok_or_else(|| StoreError::BadEpisode {
+            episode: id,
+            message: format!("commit record lists no file {name}"),
+        })?;
+        let path = self.episode_dir(id).join(&name);
+        manifest::check_file(&path, entry)?;
+        let reader = VideoReader::open(&path, &cam.spec)?;
+        Ok(FrameReader { reader, index, camera: cam, next: 0 })
+    }
+
+    /// Statistics of every feature over all episodes, merged in id order.
+    pub fn stats(&self) -> StatsMap {
+        let mut out = StatsMap::new();
+        for e in &self.episodes {
+            merge_maps(&mut out, &e.stats);
+        }
+        out
+    }
+
+    /// Reward versions present in every episode.
+    pub fn common_reward_versions(&self) -> BTreeSet<String> {
+        let mut it = self.episodes.iter();
+        let Some(first) = it.next() else { return BTreeSet::new() };
+        let mut set: BTreeSet<String> = first.returns.keys().cloned().collect();
+        for e in it {
+            set.retain(|k| e.returns.contains_key(k));
+        }
+        set
+    }
+}
+
+fn schema_or_parquet(path: &Path, e: tables::TableError) -> StoreError {
+    if e.0.contains("column") || e.0.contains("expected") {
+        StoreError::Schema { path: path.to_path_buf(), message: e.0 }
+    } else {
+        StoreError::parquet(path, e)
+    }
+}
+
+/// Decodes one camera of one episode: sequentially (the playback path) or frame `k` directly.
+pub struct FrameReader {
+    reader: VideoReader,
+    index: Vec<FrameIndexEntry>,
+    camera: CameraConfig,
+    next: u32,
+}
+
+impl FrameReader {
+    pub fn len(&self) -> usize {
+        self.index.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.index.is_empty()
+    }
+
+    pub fn camera(&self) -> &CameraConfig {
+        &self.camera
+    }
+
+    pub fn index(&self) -> &[FrameIndexEntry] {
+        &self.index
+    }
+
+    /// Decodes the next frame as RGB24 into `out`; false after the last frame.
+    pub fn next_rgb(&mut self, out: &mut [u8]) -> Result<bool> {
+        let got = self.reader.next_rgb(out)?;
+        if got {
+            self.next += 1;
+        }
+        Ok(got)
+    }
+
+    /// Decodes the next depth frame (millimetres) into `out`; false after the last frame.
+    pub fn next_depth(&mut self, out: &mut [f32]) -> Result<bool> {
+        let got = self.reader.next_depth(out)?;
+        if got {
+            self.next += 1;
+        }
+        Ok(got)
+    }
+
+    /// Decodes frame `k` as RGB24 into `out`.
+    pub fn read_rgb(&mut self, k: u32, out: &mut [u8]) -> Result<()> {
+        Ok(self.reader.read_frame_rgb(&self.index, k, out)?)
+    }
+
+    /// Decodes depth frame `k` (millimetres) into `out`.
+    pub fn read_depth(&mut self, k: u32, out: &mut [f32]) -> Result<()> {
+        Ok(self.reader.read_frame_depth(&self.index, k, out)?)
+    }
+}
