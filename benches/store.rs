@@ -10,7 +10,10 @@ use std::time::Instant;
 
 use hbl::spec::{ActionDim, ActionSpec, CameraSpec, DType, EnvSpec, FieldSpec};
 use hbl::store::video::CodecProfile;
-use hbl::store::{CameraConfig, Dataset, DatasetConfig, DatasetWriter, EpisodeMeta, Frame, RewardVersion, Shard, StepInput};
+use hbl::store::{
+    CameraConfig, Dataset, DatasetConfig, DatasetWriter, EpisodeMeta, Frame, RewardVersion, Shard,
+    StepInput,
+};
 use rand::{Rng, SeedableRng};
 use tiny_skia::{Color, FillRule, Paint, PathBuilder, Pixmap, Stroke, Transform};
 
@@ -23,7 +26,14 @@ fn spec() -> EnvSpec {
         version: 1,
         state_dim: 6,
         state_names: vec![],
-        action: ActionSpec { dims: vec![ActionDim { name: "steer".into(), bins: 51, low: -1.0, high: 1.0 }] },
+        action: ActionSpec {
+            dims: vec![ActionDim {
+                name: "steer".into(),
+                bins: 51,
+                low: -1.0,
+                high: 1.0,
+            }],
+        },
         control_period_ns: 200_000_000,
         max_steps: 150,
         sim_state_fields: vec![
@@ -41,14 +51,34 @@ fn render(pix: &mut Pixmap, trail: &[(f32, f32)], heading: f32, out: &mut Vec<u8
     pix.fill(Color::from_rgba8(99, 153, 174, 255));
     let mut paint = Paint::default();
     paint.anti_alias = false;
-    let rect = |x: f32, y: f32, w: f32, h: f32| PathBuilder::from_rect(tiny_skia::Rect::from_xywh(x, y, w, h).expect("rect"));
+    let rect = |x: f32, y: f32, w: f32, h: f32| {
+        PathBuilder::from_rect(tiny_skia::Rect::from_xywh(x, y, w, h).expect("rect"))
+    };
     for gx in [80.0f32, 130.0] {
         paint.set_color_rgba8(251, 216, 114, 255);
-        pix.fill_path(&rect(gx, 90.0, 15.0, 45.0), &paint, FillRule::Winding, Transform::identity(), None);
+        pix.fill_path(
+            &rect(gx, 90.0, 15.0, 45.0),
+            &paint,
+            FillRule::Winding,
+            Transform::identity(),
+            None,
+        );
         paint.set_color_rgba8(255, 50, 12, 255);
-        pix.fill_path(&rect(gx, 86.0, 15.0, 4.0), &paint, FillRule::Winding, Transform::identity(), None);
+        pix.fill_path(
+            &rect(gx, 86.0, 15.0, 4.0),
+            &paint,
+            FillRule::Winding,
+            Transform::identity(),
+            None,
+        );
         paint.set_color_rgba8(255, 12, 150, 255);
-        pix.fill_path(&rect(gx, 135.0, 15.0, 4.0), &paint, FillRule::Winding, Transform::identity(), None);
+        pix.fill_path(
+            &rect(gx, 135.0, 15.0, 4.0),
+            &paint,
+            FillRule::Winding,
+            Transform::identity(),
+            None,
+        );
     }
     if trail.len() > 1 {
         let mut pb = PathBuilder::new();
@@ -58,7 +88,10 @@ fn render(pix: &mut Pixmap, trail: &[(f32, f32)], heading: f32, out: &mut Vec<u8
         }
         if let Some(path) = pb.finish() {
             paint.set_color_rgba8(167, 188, 214, 255);
-            let stroke = Stroke { width: 1.5, ..Stroke::default() };
+            let stroke = Stroke {
+                width: 1.5,
+                ..Stroke::default()
+            };
             pix.stroke_path(&path, &paint, &stroke, Transform::identity(), None);
         }
     }
@@ -71,7 +104,13 @@ fn render(pix: &mut Pixmap, trail: &[(f32, f32)], heading: f32, out: &mut Vec<u8
     pb.close();
     if let Some(path) = pb.finish() {
         paint.set_color_rgba8(0, 0, 0, 255);
-        pix.fill_path(&path, &paint, FillRule::Winding, Transform::identity(), None);
+        pix.fill_path(
+            &path,
+            &paint,
+            FillRule::Winding,
+            Transform::identity(),
+            None,
+        );
     }
     out.clear();
     for px in pix.data().chunks_exact(4) {
@@ -82,7 +121,11 @@ fn render(pix: &mut Pixmap, trail: &[(f32, f32)], heading: f32, out: &mut Vec<u8
 fn peak_rss_kib() -> u64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse().ok()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
+        })
         .unwrap_or(0)
 }
 
@@ -95,13 +138,23 @@ fn write_steps(w: &DatasetWriter, steps: usize, rng: &mut rand_chacha::ChaCha8Rn
     let mut written = 0;
     while written < steps {
         let len = EPISODE_STEPS.min(steps - written);
-        let mut ep = w.begin_episode(EpisodeMeta { seed: rng.random(), policy: "bench".into() }, None).expect("begin");
+        let mut ep = w
+            .begin_episode(
+                EpisodeMeta {
+                    seed: rng.random(),
+                    policy: "bench".into(),
+                },
+                None,
+            )
+            .expect("begin");
         let (mut x, mut y, mut h) = (10.0f32, 20.0f32, 0.0f32);
         let mut trail = vec![(x, y)];
         let state = |x: f32, y: f32, h: f32| [x / 224.0, y / 224.0, h, 0.4, 0.5, 0.0];
-        let sim = |x: f32, y: f32, h: f32| [f64::from(x), f64::from(y), f64::from(h), 0.0, 0.0, 0.0];
+        let sim =
+            |x: f32, y: f32, h: f32| [f64::from(x), f64::from(y), f64::from(h), 0.0, 0.0, 0.0];
         render(&mut pix, &trail, h, &mut frame);
-        ep.reset(&state(x, y, h), &sim(x, y, h), &[Frame::Rgb(&frame)]).expect("reset");
+        ep.reset(&state(x, y, h), &sim(x, y, h), &[Frame::Rgb(&frame)])
+            .expect("reset");
         for k in 0..len {
             let a: u32 = rng.random_range(20..31);
             let dw = spec.action.values(a).expect("action")[0] as f32 * 0.3;
@@ -125,19 +178,29 @@ fn write_steps(w: &DatasetWriter, steps: usize, rng: &mut rand_chacha::ChaCha8Rn
         }
         let t = Instant::now();
         ep.commit(false).expect("commit");
-        COMMIT_NS.fetch_add(t.elapsed().as_nanos() as u64, std::sync::atomic::Ordering::Relaxed);
+        COMMIT_NS.fetch_add(
+            t.elapsed().as_nanos() as u64,
+            std::sync::atomic::Ordering::Relaxed,
+        );
         written += len;
     }
     written
 }
 
 fn main() {
-    let steps: usize = std::env::var("HBL_BENCH_STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(10_000);
+    let steps: usize = std::env::var("HBL_BENCH_STEPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(10_000);
     let tmp = tempfile::tempdir().expect("tempdir");
     let dir = tmp.path().join("bench");
     let config = DatasetConfig {
         env: spec(),
-        cameras: vec![CameraConfig { spec: CameraSpec::rgb("rgb", SIZE, SIZE), profile: CodecProfile::h264().with_tune(std::env::var("HBL_BENCH_TUNE").ok().as_deref()) }],
+        cameras: vec![CameraConfig {
+            spec: CameraSpec::rgb("rgb", SIZE, SIZE),
+            profile: CodecProfile::h264()
+                .with_tune(std::env::var("HBL_BENCH_TUNE").ok().as_deref()),
+        }],
         fps: (5, 1),
         shard: Shard::default(),
         live_reward: RewardVersion::new("v1", "bench/v1", serde_json::json!({})),
@@ -150,7 +213,12 @@ fn main() {
     let mut frame = Vec::new();
     let t = Instant::now();
     for i in 0..2000 {
-        render(&mut pix, &[(10.0, 20.0), (12.0 + i as f32 * 0.01, 22.0)], 0.3, &mut frame);
+        render(
+            &mut pix,
+            &[(10.0, 20.0), (12.0 + i as f32 * 0.01, 22.0)],
+            0.3,
+            &mut frame,
+        );
     }
     let render_s = t.elapsed().as_secs_f64() / 2000.0;
 
@@ -158,12 +226,24 @@ fn main() {
     let written = write_steps(&w, steps, &mut rng);
     let write_s = t.elapsed().as_secs_f64();
     let write_rate = written as f64 / write_s;
-    let write_rate_no_render = written as f64 / (write_s - render_s * (written + written / EPISODE_STEPS) as f64);
+    let write_rate_no_render =
+        written as f64 / (write_s - render_s * (written + written / EPISODE_STEPS) as f64);
     let peak_after_write = peak_rss_kib();
 
     let ds = Dataset::open(&dir).expect("open");
-    let bytes: u64 = ds.episodes().iter().flat_map(|e| e.files.iter()).map(|f| f.size_bytes).sum();
-    let video_bytes: u64 = ds.episodes().iter().flat_map(|e| e.files.iter()).filter(|f| f.name.ends_with(".mp4")).map(|f| f.size_bytes).sum();
+    let bytes: u64 = ds
+        .episodes()
+        .iter()
+        .flat_map(|e| e.files.iter())
+        .map(|f| f.size_bytes)
+        .sum();
+    let video_bytes: u64 = ds
+        .episodes()
+        .iter()
+        .flat_map(|e| e.files.iter())
+        .filter(|f| f.name.ends_with(".mp4"))
+        .map(|f| f.size_bytes)
+        .sum();
     let steps_total = ds.total_steps();
 
     // Sequential decode (the playback path).
@@ -225,13 +305,15 @@ fn main() {
         }
         rounds += 1;
     }
-    let state_rate = (steps_total + ids.len() as u64) as f64 * rounds as f64 / t.elapsed().as_secs_f64();
+    let state_rate =
+        (steps_total + ids.len() as u64) as f64 * rounds as f64 / t.elapsed().as_secs_f64();
     let peak_after_read = peak_rss_kib();
     let t = Instant::now();
     let mut hashed = 0u64;
     for e in ds.episodes() {
         let f = e.file("steps.parquet").expect("steps");
-        let bytes = std::fs::read(ds.episode_dir(e.episode_id).join("steps.parquet")).expect("read");
+        let bytes =
+            std::fs::read(ds.episode_dir(e.episode_id).join("steps.parquet")).expect("read");
         hashed += hbl::store::manifest::sha256_hex(&bytes).len() as u64;
         assert_eq!(bytes.len() as u64, f.size_bytes);
     }
@@ -242,9 +324,18 @@ fn main() {
     write_steps(&w, 2 * steps, &mut rng);
     let peak_after_3x = peak_rss_kib();
 
-    println!("store benchmark: {steps_total} steps in {} episodes, 224x224 RGB h264 (libx264 veryfast crf 23 gop 10), 6-float state", ids.len());
-    println!("  write:              {write_rate:>10.0} steps/s ({write_rate_no_render:.0} steps/s without the {:.0} us/frame rendering)", render_s * 1e6);
-    println!("  of which commit (encoder flush, index, tables, fsync): {:.2} s of {write_s:.2} s", COMMIT_NS.load(std::sync::atomic::Ordering::Relaxed) as f64 / 1e9);
+    println!(
+        "store benchmark: {steps_total} steps in {} episodes, 224x224 RGB h264 (libx264 veryfast crf 23 gop 10), 6-float state",
+        ids.len()
+    );
+    println!(
+        "  write:              {write_rate:>10.0} steps/s ({write_rate_no_render:.0} steps/s without the {:.0} us/frame rendering)",
+        render_s * 1e6
+    );
+    println!(
+        "  of which commit (encoder flush, index, tables, fsync): {:.2} s of {write_s:.2} s",
+        COMMIT_NS.load(std::sync::atomic::Ordering::Relaxed) as f64 / 1e9
+    );
     println!("  sequential decode:  {decode_rate:>10.0} frames/s");
     println!(
         "  random frame (4 open readers): p50 {:.2} ms, p99 {:.2} ms; (fresh reader incl. checksum): p50 {:.2} ms, p99 {:.2} ms",
@@ -253,7 +344,17 @@ fn main() {
         pct(&mut lat_cold, 0.5),
         pct(&mut lat_cold, 0.99)
     );
-    println!("  state-only read:    {state_rate:>10.0} steps/s (SHA-256 checked; reading + hashing alone {read_hash_us:.0} us per episode file)");
-    println!("  bytes per step:     {:>10.1} (video {:.1}, tables and records {:.1})", bytes as f64 / steps_total as f64, video_bytes as f64 / steps_total as f64, (bytes - video_bytes) as f64 / steps_total as f64);
-    println!("  peak memory:        {:>10} KiB after writing, {} KiB after reading, {} KiB after writing 3x the steps", peak_after_write, peak_after_read, peak_after_3x);
+    println!(
+        "  state-only read:    {state_rate:>10.0} steps/s (SHA-256 checked; reading + hashing alone {read_hash_us:.0} us per episode file)"
+    );
+    println!(
+        "  bytes per step:     {:>10.1} (video {:.1}, tables and records {:.1})",
+        bytes as f64 / steps_total as f64,
+        video_bytes as f64 / steps_total as f64,
+        (bytes - video_bytes) as f64 / steps_total as f64
+    );
+    println!(
+        "  peak memory:        {:>10} KiB after writing, {} KiB after reading, {} KiB after writing 3x the steps",
+        peak_after_write, peak_after_read, peak_after_3x
+    );
 }

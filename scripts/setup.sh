@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
 # Installs the system packages hbl needs to build and test on Debian 12:
 # FFmpeg's dev libraries (ffmpeg-next links them), clang/libclang (bindgen),
-# pkg-config, the ffmpeg CLI (ffprobe is a test client) and pyarrow (test client).
+# pkg-config, the ffmpeg CLI (ffprobe is a test client) and the Python test clients:
+# pyarrow, mcap (MCAP reader) and mcap-protobuf-support (decodes foxglove.CompressedVideo).
+# LeRobot itself is not installed: it needs torch, whose PyPI wheels pull ~3 GB of CUDA packages.
 # Idempotent and quiet when everything is present.
 set -euo pipefail
 
 apt_pkgs=(pkg-config clang libclang-dev libavcodec-dev libavformat-dev libavutil-dev
           libswscale-dev libswresample-dev ffmpeg python3 python3-pip)
-py_mods=(pyarrow)
+# module=package where the import name differs from the PyPI name.
+py_mods=(pyarrow mcap mcap_protobuf=mcap-protobuf-support)
 
 missing=()
 for p in "${apt_pkgs[@]}"; do
@@ -30,10 +33,12 @@ if [ ${#filtered[@]} -gt 0 ]; then
   $sudo_cmd apt-get install -y -qq --no-install-recommends "${filtered[@]}" >/dev/null
 fi
 
-for m in "${py_mods[@]}"; do
+for entry in "${py_mods[@]}"; do
+  m="${entry%%=*}"
+  pkg="${entry#*=}"
   if ! python3 -c "import $m" >/dev/null 2>&1; then
-    echo "setup: installing python module $m" >&2
-    python3 -m pip install -q --disable-pip-version-check "$m" >/dev/null
+    echo "setup: installing python module $m ($pkg)" >&2
+    python3 -m pip install -q --disable-pip-version-check "$pkg" >/dev/null
   fi
 done
 

@@ -5,6 +5,10 @@
 
 pub mod cli;
 pub mod env;
+pub mod export;
+pub mod hybrid;
+pub mod record;
+pub mod rl;
 pub mod sim;
 pub mod spec;
 pub mod store;

@@ -52,17 +52,28 @@ impl EnvSpec {
                 self.state_dim
             ));
         }
-        self.action.validate().map_err(|e| format!("environment {}: {e}", self.name))?;
+        self.action
+            .validate()
+            .map_err(|e| format!("environment {}: {e}", self.name))?;
         let mut seen = std::collections::BTreeSet::new();
         for f in &self.sim_state_fields {
             if f.len == 0 {
-                return Err(format!("environment {}: sim-state field {} has length 0", self.name, f.name));
+                return Err(format!(
+                    "environment {}: sim-state field {} has length 0",
+                    self.name, f.name
+                ));
             }
             if !is_identifier(&f.name) {
-                return Err(format!("environment {}: sim-state field name {:?} is not [a-z0-9_]+", self.name, f.name));
+                return Err(format!(
+                    "environment {}: sim-state field name {:?} is not [a-z0-9_]+",
+                    self.name, f.name
+                ));
             }
             if !seen.insert(f.name.as_str()) {
-                return Err(format!("environment {}: sim-state field {} appears twice", self.name, f.name));
+                return Err(format!(
+                    "environment {}: sim-state field {} appears twice",
+                    self.name, f.name
+                ));
             }
         }
         Ok(())
@@ -70,7 +81,9 @@ impl EnvSpec {
 }
 
 fn is_identifier(s: &str) -> bool {
-    !s.is_empty() && s.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_')
+    !s.is_empty()
+        && s.bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_')
 }
 
 /// A discrete action space over continuous representatives in `[low, high]` per dimension.
@@ -151,7 +164,12 @@ impl ActionSpec {
     /// The executed action vector of a flat index, or `None` when out of range.
     pub fn values(&self, index: u32) -> Option<Vec<f64>> {
         let bins = self.unflatten(index)?;
-        Some(bins.iter().zip(&self.dims).map(|(&k, d)| d.value(k)).collect())
+        Some(
+            bins.iter()
+                .zip(&self.dims)
+                .map(|(&k, d)| d.value(k))
+                .collect(),
+        )
     }
 
     fn validate(&self) -> Result<(), String> {
@@ -163,10 +181,18 @@ impl ActionSpec {
                 return Err(format!("action dimension {} has 0 bins", d.name));
             }
             if !(d.low.is_finite() && d.high.is_finite() && d.low <= d.high) {
-                return Err(format!("action dimension {} has range [{}, {}]", d.name, d.low, d.high));
+                return Err(format!(
+                    "action dimension {} has range [{}, {}]",
+                    d.name, d.low, d.high
+                ));
             }
         }
-        if self.dims.iter().try_fold(1u64, |acc, d| acc.checked_mul(u64::from(d.bins))).is_none_or(|n| n > u64::from(u32::MAX)) {
+        if self
+            .dims
+            .iter()
+            .try_fold(1u64, |acc, d| acc.checked_mul(u64::from(d.bins)))
+            .is_none_or(|n| n > u64::from(u32::MAX))
+        {
             return Err("action space has too many actions".into());
         }
         Ok(())
@@ -185,7 +211,11 @@ pub struct FieldSpec {
 
 impl FieldSpec {
     pub fn new(name: &str, dtype: DType, len: u32) -> Self {
-        Self { name: name.to_string(), dtype, len }
+        Self {
+            name: name.to_string(),
+            dtype,
+            len,
+        }
     }
 }
 
@@ -234,7 +264,12 @@ pub struct CameraSpec {
 
 impl CameraSpec {
     pub fn rgb(name: &str, width_px: u32, height_px: u32) -> Self {
-        Self { name: name.into(), kind: CameraKind::Rgb, width_px, height_px }
+        Self {
+            name: name.into(),
+            kind: CameraKind::Rgb,
+            width_px,
+            height_px,
+        }
     }
 
     /// Bytes of one raw frame in memory (RGB: 3 per pixel; depth: 4 per pixel).
@@ -250,11 +285,21 @@ impl CameraSpec {
         if !is_identifier(&self.name) {
             return Err(format!("camera name {:?} is not [a-z0-9_]+", self.name));
         }
-        if self.width_px < 16 || self.height_px < 16 || self.width_px > 8192 || self.height_px > 8192 {
-            return Err(format!("camera {}: size {}x{} is outside 16..8192", self.name, self.width_px, self.height_px));
+        if self.width_px < 16
+            || self.height_px < 16
+            || self.width_px > 8192
+            || self.height_px > 8192
+        {
+            return Err(format!(
+                "camera {}: size {}x{} is outside 16..8192",
+                self.name, self.width_px, self.height_px
+            ));
         }
         if self.width_px % 2 != 0 || self.height_px % 2 != 0 {
-            return Err(format!("camera {}: size {}x{} must be even (4:2:0 video)", self.name, self.width_px, self.height_px));
+            return Err(format!(
+                "camera {}: size {}x{} must be even (4:2:0 video)",
+                self.name, self.width_px, self.height_px
+            ));
         }
         Ok(())
     }
@@ -266,7 +311,15 @@ mod tests {
 
     fn space() -> ActionSpec {
         ActionSpec {
-            dims: ["x", "y", "z"].iter().map(|n| ActionDim { name: n.to_string(), bins: 3, low: -1.0, high: 1.0 }).collect(),
+            dims: ["x", "y", "z"]
+                .iter()
+                .map(|n| ActionDim {
+                    name: n.to_string(),
+                    bins: 3,
+                    low: -1.0,
+                    high: 1.0,
+                })
+                .collect(),
         }
     }
 
@@ -285,7 +338,12 @@ mod tests {
 
     #[test]
     fn nearest_bin_rounds_and_clamps() {
-        let d = ActionDim { name: "steer".into(), bins: 51, low: -1.0, high: 1.0 };
+        let d = ActionDim {
+            name: "steer".into(),
+            bins: 51,
+            low: -1.0,
+            high: 1.0,
+        };
         assert_eq!(d.nearest_bin(0.0), 25);
         assert_eq!(d.nearest_bin(0.039), 26);
         assert_eq!(d.nearest_bin(0.019), 25);

@@ -7,7 +7,14 @@
 
 mod demo;
 mod env;
+mod export;
+mod import;
+mod plot;
+mod progress;
+mod record;
+mod reshape;
 mod store;
+mod train;
 
 use std::process::ExitCode;
 
@@ -31,18 +38,32 @@ struct Cli {
 enum Command {
     /// Write a small dataset with a built-in environment, then verify and summarise it.
     Demo(demo::Args),
+    /// Run a simulator with a policy and store every episode.
+    Record(record::Args),
+    /// Recompute rewards from stored simulator state as a new reward version.
+    Reshape(reshape::Args),
     /// Inspect and run the built-in environments.
     #[command(subcommand)]
     Env(env::Command),
-    /// Inspect, verify and summarise datasets.
+    /// Export a dataset as LeRobot v3.0 or MCAP.
+    Export(export::Args),
+    /// Import a LeRobot v3.0 dataset as a new hbl dataset.
+    Import(import::Args),
+    /// Inspect, verify, summarise and merge datasets.
     #[command(subcommand)]
     Store(store::Command),
+    /// Train the paper's DDQN on live environments (state, image or mixed observations).
+    Train(train::Args),
+    /// Draw learning curves of one or several training runs into a PNG.
+    Plot(plot::Args),
 }
 
 /// What a verb reports besides success: a check that found problems exits 1.
 pub(crate) enum Outcome {
     Ok,
     ProblemsFound,
+    /// Stopped by SIGINT/SIGTERM after keeping what was finished.
+    Interrupted,
 }
 
 /// Entry point of the binary.
@@ -56,15 +77,23 @@ pub fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
+    QUIET.store(cli.quiet, std::sync::atomic::Ordering::Relaxed);
     init_logging(cli.quiet, cli.verbose);
     let result = match cli.command {
         Command::Demo(args) => demo::run(args),
         Command::Env(cmd) => env::run(cmd),
+        Command::Record(args) => record::run(args),
+        Command::Reshape(args) => reshape::run(args),
         Command::Store(cmd) => store::run(cmd),
+        Command::Train(args) => train::run(args),
+        Command::Plot(args) => plot::run(args),
+        Command::Export(args) => export::run(args),
+        Command::Import(args) => import::run(args),
     };
     match result {
         Ok(Outcome::Ok) => ExitCode::SUCCESS,
         Ok(Outcome::ProblemsFound) => ExitCode::from(1),
+        Ok(Outcome::Interrupted) => ExitCode::from(130),
         Err(e) => {
             eprintln!("error: {}", format_chain(&e));
             ExitCode::from(2)
@@ -96,6 +125,7 @@ fn init_logging(quiet: bool, verbose: u8) {
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(stderr_is_tty())
         .with_target(false)
         .without_time()
         .try_init();
@@ -105,4 +135,30 @@ fn init_logging(quiet: bool, verbose: u8) {
 pub(crate) fn stderr_is_tty() -> bool {
     use std::io::IsTerminal;
     std::io::stderr().is_terminal()
+}
+
+static QUIET: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Whether `-q` was given.
+pub(crate) fn quiet() -> bool {
+    QUIET.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// A flag that becomes true on SIGINT or SIGTERM (installed once per process), so long
+/// commands stop cleanly: finished work kept, work in flight discarded, exit code 130.
+pub(crate) fn stop_flag() -> anyhow::Result<&'static std::sync::atomic::AtomicBool> {
+    static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+    static INSTALLED: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
+    let installed = INSTALLED.get_or_init(|| {
+        ctrlc::set_handler(|| {
+            STOP.store(true, std::sync::atomic::Ordering::Relaxed);
+        })
+        .map_err(|e| e.to_string())
+    });
+    match installed {
+        Ok(()) => Ok(&STOP),
+        Err(e) => Err(anyhow::anyhow!(
+            "cannot install the SIGINT/SIGTERM handler: {e}"
+        )),
+    }
 }

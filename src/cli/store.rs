@@ -27,6 +27,26 @@ pub(crate) enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Join datasets or shards of the same spec into a new dataset (ids kept, never renumbered).
+    Merge {
+        /// Input datasets, then the output directory last.
+        #[arg(required = true, num_args = 2..)]
+        dirs: Vec<PathBuf>,
+    },
+    /// Pack a verified dataset into one .tar (manifest, card and committed episodes only).
+    Pack {
+        /// The dataset directory.
+        dir: PathBuf,
+        /// The new archive file.
+        out: PathBuf,
+    },
+    /// Unpack a .tar made by `pack` into a new directory, checking every file's checksum.
+    Unpack {
+        /// The archive.
+        archive: PathBuf,
+        /// The new (or empty) dataset directory.
+        dir: PathBuf,
+    },
     /// Per-feature statistics (count, mean, std, min, max) over all episodes.
     Stats {
         /// The dataset directory.
@@ -42,6 +62,44 @@ pub(crate) fn run(cmd: Command) -> anyhow::Result<Outcome> {
         Command::Info { dir, json } => info(&dir, json),
         Command::Verify { dir, json } => verify(&dir, json),
         Command::Stats { dir, json } => stats(&dir, json),
+        Command::Pack { dir, out } => {
+            let s = crate::export::pack(&dir, &out)
+                .with_context(|| format!("cannot pack {} into {}", dir.display(), out.display()))?;
+            println!(
+                "packed {} episodes: {} files, {} bytes into {}",
+                s.episodes,
+                s.files,
+                s.bytes,
+                out.display()
+            );
+            Ok(Outcome::Ok)
+        }
+        Command::Unpack { archive, dir } => {
+            let s = crate::export::unpack(&archive, &dir).with_context(|| {
+                format!("cannot unpack {} into {}", archive.display(), dir.display())
+            })?;
+            println!(
+                "unpacked {} episodes: {} files, {} bytes into {}, every checksum verified",
+                s.episodes,
+                s.files,
+                s.bytes,
+                dir.display()
+            );
+            Ok(Outcome::Ok)
+        }
+        Command::Merge { mut dirs } => {
+            let out = dirs.pop().context("merge needs inputs and an output")?;
+            let summary = store::merge(&dirs, &out)
+                .with_context(|| format!("cannot merge into {}", out.display()))?;
+            println!(
+                "merged {} datasets: {} episodes, {} steps into {}",
+                summary.inputs,
+                summary.episodes,
+                summary.steps,
+                out.display()
+            );
+            Ok(Outcome::Ok)
+        }
     }
 }
 
@@ -75,7 +133,11 @@ fn info(dir: &std::path::Path, as_json: bool) -> anyhow::Result<Outcome> {
     let ds = open(dir)?;
     let m = ds.manifest();
     let episodes = ds.episodes();
-    let bytes: u64 = episodes.iter().flat_map(|e| e.files.iter()).map(|f| f.size_bytes).sum();
+    let bytes: u64 = episodes
+        .iter()
+        .flat_map(|e| e.files.iter())
+        .map(|f| f.size_bytes)
+        .sum();
     let steps = ds.total_steps();
     let successes = episodes.iter().filter(|e| e.success).count();
     if as_json {
@@ -96,12 +158,20 @@ fn info(dir: &std::path::Path, as_json: bool) -> anyhow::Result<Outcome> {
     }
     let env = &m.env;
     println!("dataset      {}", dir.display());
-    println!("id           {} (format v{})", m.dataset_id, m.format_version);
+    println!(
+        "id           {} (format v{})",
+        m.dataset_id, m.format_version
+    );
     println!("environment  {} v{}", env.name, env.version);
     println!(
         "spaces       state {} floats; action {} ({} discrete); {} sim-state fields",
         env.state_dim,
-        env.action.dims.iter().map(|d| format!("{}[{}]", d.name, d.bins)).collect::<Vec<_>>().join(" x "),
+        env.action
+            .dims
+            .iter()
+            .map(|d| format!("{}[{}]", d.name, d.bins))
+            .collect::<Vec<_>>()
+            .join(" x "),
         env.action.n_actions(),
         env.sim_state_fields.len()
     );
@@ -128,29 +198,48 @@ fn info(dir: &std::path::Path, as_json: bool) -> anyhow::Result<Outcome> {
         episodes.len(),
         steps,
         bytes,
-        if steps == 0 { 0.0 } else { bytes as f64 / steps as f64 },
-        if episodes.is_empty() { 0.0 } else { 100.0 * successes as f64 / episodes.len() as f64 }
+        if steps == 0 {
+            0.0
+        } else {
+            bytes as f64 / steps as f64
+        },
+        if episodes.is_empty() {
+            0.0
+        } else {
+            100.0 * successes as f64 / episodes.len() as f64
+        }
     );
     for r in reward_summary(&ds) {
         println!(
-            "reward       {} ({}) in {} episodes, mean return {}",
+            "reward       {} ({}) in {} episodes, mean return {}, success {}",
             r["name"].as_str().unwrap_or(""),
             r["function"].as_str().unwrap_or(""),
             r["episodes"],
-            r["mean_return"].as_f64().map_or("-".to_string(), |v| format!("{v:.4}"))
+            r["mean_return"]
+                .as_f64()
+                .map_or("-".to_string(), |v| format!("{v:.4}")),
+            r["success_rate"]
+                .as_f64()
+                .map_or("-".to_string(), |v| format!("{:.1}%", 100.0 * v))
         );
     }
     for (p, msg) in ds.damaged() {
         println!("damaged      {}: {msg}", p.display());
     }
     if let Some(p) = m.provenance.last() {
-        println!("last change  hbl {} at unix {}: {}", p.hbl_version, p.time_unix_s, p.command_line.join(" "));
+        println!(
+            "last change  hbl {} at unix {}: {}",
+            p.hbl_version,
+            p.time_unix_s,
+            p.command_line.join(" ")
+        );
     }
     Ok(Outcome::Ok)
 }
 
 fn verify(dir: &std::path::Path, as_json: bool) -> anyhow::Result<Outcome> {
-    let report = store::verify(dir).with_context(|| format!("cannot verify dataset {}", dir.display()))?;
+    let report =
+        store::verify(dir).with_context(|| format!("cannot verify dataset {}", dir.display()))?;
     if as_json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
@@ -166,14 +255,18 @@ fn verify(dir: &std::path::Path, as_json: bool) -> anyhow::Result<Outcome> {
             report.bytes_checked,
             report.problems.len()
         );
-        if report.staging_leftovers > 0 {
+        if report.leftovers > 0 {
             tracing::info!(
-                count = report.staging_leftovers,
-                "uncommitted episodes of an interrupted writer are in .staging/ (not part of the dataset; the next writer removes them)"
+                count = report.leftovers,
+                "files of an interrupted writer are present (not part of the dataset; removed or replaced when it runs again)"
             );
         }
     }
-    Ok(if report.is_ok() { Outcome::Ok } else { Outcome::ProblemsFound })
+    Ok(if report.is_ok() {
+        Outcome::Ok
+    } else {
+        Outcome::ProblemsFound
+    })
 }
 
 fn stats(dir: &std::path::Path, as_json: bool) -> anyhow::Result<Outcome> {
@@ -190,7 +283,10 @@ fn stats(dir: &std::path::Path, as_json: bool) -> anyhow::Result<Outcome> {
         return Ok(Outcome::Ok);
     }
     let width = stats.keys().map(|k| k.len()).max().unwrap_or(7).max(7);
-    println!("{:<width$} {:>10} {:>12} {:>12} {:>12} {:>12}", "feature", "count", "mean", "std", "min", "max");
+    println!(
+        "{:<width$} {:>10} {:>12} {:>12} {:>12} {:>12}",
+        "feature", "count", "mean", "std", "min", "max"
+    );
     for (k, s) in &stats {
         println!(
             "{k:<width$} {:>10} {:>12.5} {:>12.5} {:>12.5} {:>12.5}",

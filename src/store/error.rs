@@ -17,30 +17,55 @@ pub enum StoreError {
     },
     #[error("no dataset here: {path} has no manifest.json")]
     NotADataset { path: PathBuf },
-    #[error("a dataset already exists at {path}; hint: pass --append to add to it or choose another directory")]
+    #[error(
+        "a dataset already exists at {path}; hint: pass --append to add to it or choose another directory"
+    )]
     AlreadyExists { path: PathBuf },
     #[error("malformed manifest: {message} ({path})")]
     BadManifest { path: PathBuf, message: String },
     #[error(
         "dataset format version {found} is newer than this hbl reads (up to {supported}) ({path}); hint: upgrade hbl"
     )]
-    NewerFormat { path: PathBuf, found: u32, supported: u32 },
-    #[error("dataset is being written by another process{holder} ({path}); hint: record into a separate shard (--shard K/N) and merge later")]
+    NewerFormat {
+        path: PathBuf,
+        found: u32,
+        supported: u32,
+    },
+    #[error(
+        "dataset is being written by another process{holder} ({path}); hint: record into a separate shard (--shard K/N) and merge later"
+    )]
     Locked { path: PathBuf, holder: String },
     #[error("episode {episode}: {message}")]
     BadEpisode { episode: u64, message: String },
     #[error("episode {episode}, step {step}: {field} {message}")]
-    BadStep { episode: u64, step: u64, field: String, message: String },
+    BadStep {
+        episode: u64,
+        step: u64,
+        field: String,
+        message: String,
+    },
     #[error("episode {episode} not found in {path}")]
     NoSuchEpisode { path: PathBuf, episode: u64 },
     #[error("reward version {name:?} not found for episode {episode}; known: {known}")]
-    NoSuchReward { episode: u64, name: String, known: String },
+    NoSuchReward {
+        episode: u64,
+        name: String,
+        known: String,
+    },
     #[error("camera {name:?} not in this dataset; known: {known}")]
     NoSuchCamera { name: String, known: String },
     #[error("checksum mismatch: {path} has sha256 {actual}, the commit record says {expected}")]
-    Checksum { path: PathBuf, expected: String, actual: String },
+    Checksum {
+        path: PathBuf,
+        expected: String,
+        actual: String,
+    },
     #[error("size mismatch: {path} is {actual} bytes, the commit record says {expected}")]
-    Size { path: PathBuf, expected: u64, actual: u64 },
+    Size {
+        path: PathBuf,
+        expected: u64,
+        actual: u64,
+    },
     #[error("parquet: {message} ({path})")]
     Parquet { path: PathBuf, message: String },
     #[error("schema mismatch: {message} ({path})")]
@@ -52,12 +77,23 @@ pub enum StoreError {
 }
 
 impl StoreError {
-    pub(crate) fn io(context: impl Into<String>, path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        StoreError::Io { context: context.into(), path: path.into(), source }
+    pub(crate) fn io(
+        context: impl Into<String>,
+        path: impl Into<PathBuf>,
+        source: std::io::Error,
+    ) -> Self {
+        StoreError::Io {
+            context: context.into(),
+            path: path.into(),
+            source,
+        }
     }
 
     pub(crate) fn parquet(path: impl Into<PathBuf>, e: impl std::fmt::Display) -> Self {
-        StoreError::Parquet { path: path.into(), message: e.to_string() }
+        StoreError::Parquet {
+            path: path.into(),
+            message: e.to_string(),
+        }
     }
 }
 

@@ -93,7 +93,12 @@ pub struct RewardVersion {
 impl RewardVersion {
     pub fn new(name: &str, function: &str, params: serde_json::Value) -> Self {
         let digest = sha256_hex(format!("{function}\n{params}").as_bytes());
-        RewardVersion { name: name.into(), function: function.into(), params, params_sha256: digest }
+        RewardVersion {
+            name: name.into(),
+            function: function.into(),
+            params,
+            params_sha256: digest,
+        }
     }
 }
 
@@ -192,12 +197,16 @@ pub fn frame_index_file(camera: &str) -> String {
 pub fn validate_reward_name(name: &str) -> Result<()> {
     let ok = !name.is_empty()
         && name.len() <= 64
-        && name.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_' || b == b'.')
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_' || b == b'.')
         && !name.starts_with('.');
     if ok {
         Ok(())
     } else {
-        Err(StoreError::Config(format!("reward version name {name:?} must be 1-64 of [A-Za-z0-9._-], not starting with '.'")))
+        Err(StoreError::Config(format!(
+            "reward version name {name:?} must be 1-64 of [A-Za-z0-9._-], not starting with '.'"
+        )))
     }
 }
 
@@ -206,31 +215,60 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest> {
     let bytes = match fs::read(&path) {
         Ok(b) => b,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(StoreError::NotADataset { path: dir.to_path_buf() });
+            return Err(StoreError::NotADataset {
+                path: dir.to_path_buf(),
+            });
         }
         Err(e) => return Err(StoreError::io("reading the manifest", &path, e)),
     };
     // Check the version before the full schema, so a newer format says so instead of
     // failing on a field it added.
-    let value: serde_json::Value = serde_json::from_slice(&bytes)
-        .map_err(|e| StoreError::BadManifest { path: path.clone(), message: e.to_string() })?;
-    let found = value.get("format_version").and_then(|v| v.as_u64()).ok_or_else(|| StoreError::BadManifest {
-        path: path.clone(),
-        message: "no integer format_version".into(),
-    })?;
+    let value: serde_json::Value =
+        serde_json::from_slice(&bytes).map_err(|e| StoreError::BadManifest {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+    let found = value
+        .get("format_version")
+        .and_then(|v| v.as_u64())
+        .ok_or_else(|| StoreError::BadManifest {
+            path: path.clone(),
+            message: "no integer format_version".into(),
+        })?;
     if found > u64::from(FORMAT_VERSION) {
-        return Err(StoreError::NewerFormat { path, found: found as u32, supported: FORMAT_VERSION });
+        return Err(StoreError::NewerFormat {
+            path,
+            found: found as u32,
+            supported: FORMAT_VERSION,
+        });
     }
-    let manifest: Manifest = serde_json::from_value(value)
-        .map_err(|e| StoreError::BadManifest { path: path.clone(), message: e.to_string() })?;
-    manifest.env.validate().map_err(|message| StoreError::BadManifest { path: path.clone(), message })?;
+    let manifest: Manifest =
+        serde_json::from_value(value).map_err(|e| StoreError::BadManifest {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+    manifest
+        .env
+        .validate()
+        .map_err(|message| StoreError::BadManifest {
+            path: path.clone(),
+            message,
+        })?;
     for c in &manifest.cameras {
-        c.spec.validate().map_err(|message| StoreError::BadManifest { path: path.clone(), message })?;
+        c.spec
+            .validate()
+            .map_err(|message| StoreError::BadManifest {
+                path: path.clone(),
+                message,
+            })?;
     }
     if manifest.shard.count == 0 || manifest.shard.index >= manifest.shard.count {
         return Err(StoreError::BadManifest {
             path,
-            message: format!("shard {}/{} is not a valid K/N", manifest.shard.index, manifest.shard.count),
+            message: format!(
+                "shard {}/{} is not a valid K/N",
+                manifest.shard.index, manifest.shard.count
+            ),
         });
     }
     Ok(manifest)
@@ -238,15 +276,20 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest> {
 
 pub fn write_manifest(dir: &Path, manifest: &Manifest) -> Result<()> {
     let path = dir.join(MANIFEST_FILE);
-    let json = serde_json::to_vec_pretty(manifest)
-        .map_err(|e| StoreError::BadManifest { path: path.clone(), message: e.to_string() })?;
+    let json = serde_json::to_vec_pretty(manifest).map_err(|e| StoreError::BadManifest {
+        path: path.clone(),
+        message: e.to_string(),
+    })?;
     write_atomic(&path, &json)
 }
 
 pub fn read_commit(path: &Path) -> Result<CommitRecord> {
     let bytes = fs::read(path).map_err(|e| StoreError::io("reading a commit record", path, e))?;
-    let record: CommitRecord = serde_json::from_slice(&bytes)
-        .map_err(|e| StoreError::BadManifest { path: path.to_path_buf(), message: e.to_string() })?;
+    let record: CommitRecord =
+        serde_json::from_slice(&bytes).map_err(|e| StoreError::BadManifest {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
     if record.format_version > FORMAT_VERSION {
         return Err(StoreError::NewerFormat {
             path: path.to_path_buf(),
@@ -260,12 +303,18 @@ pub fn read_commit(path: &Path) -> Result<CommitRecord> {
 /// Writes `bytes` to `path` so that a crash leaves either the old file or the new one.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let parent = path.parent().unwrap_or(Path::new("."));
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
     {
-        let mut f = fs::File::create(&tmp).map_err(|e| StoreError::io("creating a temporary file", &tmp, e))?;
-        f.write_all(bytes).map_err(|e| StoreError::io("writing a temporary file", &tmp, e))?;
-        f.sync_all().map_err(|e| StoreError::io("syncing a temporary file", &tmp, e))?;
+        let mut f = fs::File::create(&tmp)
+            .map_err(|e| StoreError::io("creating a temporary file", &tmp, e))?;
+        f.write_all(bytes)
+            .map_err(|e| StoreError::io("writing a temporary file", &tmp, e))?;
+        f.sync_all()
+            .map_err(|e| StoreError::io("syncing a temporary file", &tmp, e))?;
     }
     fs::rename(&tmp, path).map_err(|e| StoreError::io("renaming into place", path, e))?;
     sync_dir(parent)
@@ -274,13 +323,17 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 /// Writes a new file and fsyncs it (for files inside a staging directory).
 pub fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
     let mut f = fs::File::create(path).map_err(|e| StoreError::io("creating a file", path, e))?;
-    f.write_all(bytes).map_err(|e| StoreError::io("writing a file", path, e))?;
-    f.sync_all().map_err(|e| StoreError::io("syncing a file", path, e))
+    f.write_all(bytes)
+        .map_err(|e| StoreError::io("writing a file", path, e))?;
+    f.sync_all()
+        .map_err(|e| StoreError::io("syncing a file", path, e))
 }
 
 pub fn sync_dir(dir: &Path) -> Result<()> {
-    let f = fs::File::open(dir).map_err(|e| StoreError::io("opening a directory to sync it", dir, e))?;
-    f.sync_all().map_err(|e| StoreError::io("syncing a directory", dir, e))
+    let f = fs::File::open(dir)
+        .map_err(|e| StoreError::io("opening a directory to sync it", dir, e))?;
+    f.sync_all()
+        .map_err(|e| StoreError::io("syncing a directory", dir, e))
 }
 
 pub fn sha256_hex(bytes: &[u8]) -> String {
@@ -295,12 +348,15 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 /// Size and SHA-256 of a file, streamed so memory stays bounded.
 pub fn hash_file(path: &Path) -> Result<(u64, String)> {
     use std::io::Read;
-    let mut f = fs::File::open(path).map_err(|e| StoreError::io("opening a file to hash it", path, e))?;
+    let mut f =
+        fs::File::open(path).map_err(|e| StoreError::io("opening a file to hash it", path, e))?;
     let mut hasher = Sha256::new();
     let mut buf = vec![0u8; 1 << 16];
     let mut size = 0u64;
     loop {
-        let n = f.read(&mut buf).map_err(|e| StoreError::io("reading a file to hash it", path, e))?;
+        let n = f
+            .read(&mut buf)
+            .map_err(|e| StoreError::io("reading a file to hash it", path, e))?;
         if n == 0 {
             break;
         }
@@ -324,11 +380,19 @@ pub fn read_checked(path: &Path, entry: &FileEntry) -> Result<Vec<u8>> {
 
 pub fn check_bytes(path: &Path, entry: &FileEntry, bytes: &[u8]) -> Result<()> {
     if bytes.len() as u64 != entry.size_bytes {
-        return Err(StoreError::Size { path: path.to_path_buf(), expected: entry.size_bytes, actual: bytes.len() as u64 });
+        return Err(StoreError::Size {
+            path: path.to_path_buf(),
+            expected: entry.size_bytes,
+            actual: bytes.len() as u64,
+        });
     }
     let actual = sha256_hex(bytes);
     if actual != entry.sha256 {
-        return Err(StoreError::Checksum { path: path.to_path_buf(), expected: entry.sha256.clone(), actual });
+        return Err(StoreError::Checksum {
+            path: path.to_path_buf(),
+            expected: entry.sha256.clone(),
+            actual,
+        });
     }
     Ok(())
 }
@@ -337,10 +401,18 @@ pub fn check_bytes(path: &Path, entry: &FileEntry, bytes: &[u8]) -> Result<()> {
 pub fn check_file(path: &Path, entry: &FileEntry) -> Result<()> {
     let (size, sha) = hash_file(path)?;
     if size != entry.size_bytes {
-        return Err(StoreError::Size { path: path.to_path_buf(), expected: entry.size_bytes, actual: size });
+        return Err(StoreError::Size {
+            path: path.to_path_buf(),
+            expected: entry.size_bytes,
+            actual: size,
+        });
     }
     if sha != entry.sha256 {
-        return Err(StoreError::Checksum { path: path.to_path_buf(), expected: entry.sha256.clone(), actual: sha });
+        return Err(StoreError::Checksum {
+            path: path.to_path_buf(),
+            expected: entry.sha256.clone(),
+            actual: sha,
+        });
     }
     Ok(())
 }

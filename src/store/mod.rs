@@ -7,8 +7,10 @@
 //! through `crate::spec` and never uses `sim`, `rl` or `cli`. The format is described in
 //! `schemas/README.md`; its version is `manifest::FORMAT_VERSION`.
 
+mod card;
 mod error;
 pub mod manifest;
+mod merge;
 mod reader;
 pub mod stats;
 pub mod tables;
@@ -16,10 +18,17 @@ mod verify;
 pub mod video;
 mod writer;
 
+pub use card::{CARD_FILE, write_card};
 pub use error::{Result, StoreError};
-pub use manifest::{CameraConfig, CommitRecord, FORMAT_VERSION, FileEntry, Manifest, Provenance, RewardVersion, Shard};
+pub use manifest::{
+    CameraConfig, CommitRecord, FORMAT_VERSION, FileEntry, Manifest, Provenance, RewardVersion,
+    Shard,
+};
+pub use merge::{MergeSummary, merge};
 pub use reader::{Dataset, EpisodeData, FrameReader, StepRow, Transition};
 pub use stats::{FeatureStats, StatsMap};
 pub use tables::StepColumns;
 pub use verify::{Problem, VerifyReport, verify};
-pub use writer::{DatasetConfig, DatasetWriter, EpisodeMeta, EpisodeWriter, Frame, StepInput};
+pub use writer::{
+    BatchOutcome, DatasetConfig, DatasetWriter, EpisodeMeta, EpisodeWriter, Frame, StepInput,
+};

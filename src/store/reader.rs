@@ -115,7 +115,12 @@ impl Dataset {
         let entries = match fs::read_dir(&episodes_dir) {
             Ok(e) => e,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                return Ok(Dataset { dir: dir.to_path_buf(), manifest, episodes: vec![], damaged: vec![] });
+                return Ok(Dataset {
+                    dir: dir.to_path_buf(),
+                    manifest,
+                    episodes: vec![],
+                    damaged: vec![],
+                });
             }
             Err(e) => return Err(StoreError::io("listing episodes", &episodes_dir, e)),
         };
@@ -125,7 +130,10 @@ impl Dataset {
             match manifest::parse_episode_dir_name(&name) {
                 Some(id) if deleted.contains(&id) => {}
                 Some(id) => names.push((id, entry.path())),
-                None => damaged.push((entry.path(), "not an episode directory (expected ep-NNNNNNNNNNNN)".to_string())),
+                None => damaged.push((
+                    entry.path(),
+                    "not an episode directory (expected ep-NNNNNNNNNNNN)".to_string(),
+                )),
             }
         }
         names.sort();
@@ -133,14 +141,25 @@ impl Dataset {
         for (id, path) in names {
             match manifest::read_commit(&path.join(COMMIT_FILE)) {
                 Ok(r) if r.episode_id == id => episodes.push(r),
-                Ok(r) => damaged.push((path, format!("commit record says episode {}, directory says {id}", r.episode_id))),
+                Ok(r) => damaged.push((
+                    path,
+                    format!(
+                        "commit record says episode {}, directory says {id}",
+                        r.episode_id
+                    ),
+                )),
                 Err(e) => {
                     tracing::warn!(episode = id, error = %e, "skipping an episode whose commit record cannot be read");
                     damaged.push((path.join(COMMIT_FILE), e.to_string()));
                 }
             }
         }
-        Ok(Dataset { dir: dir.to_path_buf(), manifest, episodes, damaged })
+        Ok(Dataset {
+            dir: dir.to_path_buf(),
+            manifest,
+            episodes,
+            damaged,
+        })
     }
 
     pub fn dir(&self) -> &Path {
@@ -170,7 +189,10 @@ impl Dataset {
         self.episodes
             .binary_search_by_key(&id, |e| e.episode_id)
             .map(|i| &self.episodes[i])
-            .map_err(|_| StoreError::NoSuchEpisode { path: self.dir.clone(), episode: id })
+            .map_err(|_| StoreError::NoSuchEpisode {
+                path: self.dir.clone(),
+                episode: id,
+            })
     }
 
     pub fn episode_dir(&self, id: u64) -> PathBuf {
@@ -199,8 +221,10 @@ impl Dataset {
     pub fn read_step_columns(&self, id: u64) -> Result<StepColumns> {
         let (path, bytes) = self.checked_bytes(id, manifest::steps_file())?;
         let schema = tables::steps_schema(&self.manifest.env);
-        let batches = tables::read_batches(bytes, &schema, None).map_err(|e| schema_or_parquet(&path, e))?;
-        let cols = tables::decode_steps(&self.manifest.env, &batches).map_err(|e| StoreError::parquet(&path, e))?;
+        let batches =
+            tables::read_batches(bytes, &schema, None).map_err(|e| schema_or_parquet(&path, e))?;
+        let cols = tables::decode_steps(&self.manifest.env, &batches)
+            .map_err(|e| StoreError::parquet(&path, e))?;
         let record = self.episode(id)?;
         if cols.rows() != record.length as usize + 1 || cols.episode_id != id {
             return Err(StoreError::BadEpisode {
@@ -220,7 +244,11 @@ impl Dataset {
     pub fn read_step_rows(&self, id: u64) -> Result<Vec<StepRow>> {
         let c = self.read_step_columns(id)?;
         let env = &self.manifest.env;
-        let (s, a, w) = (env.state_dim as usize, env.action.dim(), env.sim_state_len());
+        let (s, a, w) = (
+            env.state_dim as usize,
+            env.action.dim(),
+            env.sim_state_len(),
+        );
         let n = c.rows();
         Ok((0..n)
             .map(|k| StepRow {
@@ -243,8 +271,10 @@ impl Dataset {
     pub fn read_observations(&self, id: u64, out: &mut Vec<f32>) -> Result<()> {
         let (path, bytes) = self.checked_bytes(id, manifest::steps_file())?;
         let schema = tables::steps_schema(&self.manifest.env);
-        let batches = tables::read_batches(bytes, &schema, Some(&[col::OBSERVATION])).map_err(|e| schema_or_parquet(&path, e))?;
-        tables::decode_observations(&self.manifest.env, &batches, out).map_err(|e| StoreError::parquet(&path, e))
+        let batches = tables::read_batches(bytes, &schema, Some(&[col::OBSERVATION]))
+            .map_err(|e| schema_or_parquet(&path, e))?;
+        tables::decode_observations(&self.manifest.env, &batches, out)
+            .map_err(|e| StoreError::parquet(&path, e))
     }
 
     /// The rewards of one version for each of the episode's transitions.
@@ -255,12 +285,19 @@ impl Dataset {
             return Err(StoreError::NoSuchReward {
                 episode: id,
                 name: version.into(),
-                known: record.returns.keys().cloned().collect::<Vec<_>>().join(", "),
+                known: record
+                    .returns
+                    .keys()
+                    .cloned()
+                    .collect::<Vec<_>>()
+                    .join(", "),
             });
         }
         let (path, bytes) = self.checked_bytes(id, &name)?;
-        let batches = tables::read_batches(bytes, &tables::reward_schema(), None).map_err(|e| schema_or_parquet(&path, e))?;
-        tables::decode_rewards(&batches, record.length as usize + 1).map_err(|e| StoreError::parquet(&path, e))
+        let batches = tables::read_batches(bytes, &tables::reward_schema(), None)
+            .map_err(|e| schema_or_parquet(&path, e))?;
+        tables::decode_rewards(&batches, record.length as usize + 1)
+            .map_err(|e| StoreError::parquet(&path, e))
     }
 
     /// An episode's steps with one reward version, ready to iterate as transitions.
@@ -277,23 +314,39 @@ impl Dataset {
 
     /// The camera's configuration, or an error listing the cameras there are.
     pub fn camera(&self, name: &str) -> Result<&CameraConfig> {
-        self.manifest.cameras.iter().find(|c| c.spec.name == name).ok_or_else(|| StoreError::NoSuchCamera {
-            name: name.into(),
-            known: self.manifest.cameras.iter().map(|c| c.spec.name.as_str()).collect::<Vec<_>>().join(", "),
-        })
+        self.manifest
+            .cameras
+            .iter()
+            .find(|c| c.spec.name == name)
+            .ok_or_else(|| StoreError::NoSuchCamera {
+                name: name.into(),
+                known: self
+                    .manifest
+                    .cameras
+                    .iter()
+                    .map(|c| c.spec.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+            })
     }
 
     /// The per-frame index of one camera of one episode.
     pub fn frame_index(&self, id: u64, camera: &str) -> Result<Vec<FrameIndexEntry>> {
         self.camera(camera)?;
         let (path, bytes) = self.checked_bytes(id, &manifest::frame_index_file(camera))?;
-        let batches = tables::read_batches(bytes, &tables::frame_index_schema(), None).map_err(|e| schema_or_parquet(&path, e))?;
-        let index = tables::decode_frame_index(&batches).map_err(|e| StoreError::parquet(&path, e))?;
+        let batches = tables::read_batches(bytes, &tables::frame_index_schema(), None)
+            .map_err(|e| schema_or_parquet(&path, e))?;
+        let index =
+            tables::decode_frame_index(&batches).map_err(|e| StoreError::parquet(&path, e))?;
         let record = self.episode(id)?;
         if index.len() != record.length as usize + 1 {
             return Err(StoreError::BadEpisode {
                 episode: id,
-                message: format!("camera {camera} has {} frames for {} steps", index.len(), record.length + 1),
+                message: format!(
+                    "camera {camera} has {} frames for {} steps",
+                    index.len(),
+                    record.length + 1
+                ),
             });
         }
         Ok(index)
@@ -312,7 +365,12 @@ impl Dataset {
         let path = self.episode_dir(id).join(&name);
         manifest::check_file(&path, entry)?;
         let reader = VideoReader::open(&path, &cam.spec)?;
-        Ok(FrameReader { reader, index, camera: cam, next: 0 })
+        Ok(FrameReader {
+            reader,
+            index,
+            camera: cam,
+            next: 0,
+        })
     }
 
     /// Statistics of every feature over all episodes, merged in id order.
@@ -327,7 +385,9 @@ impl Dataset {
     /// Reward versions present in every episode.
     pub fn common_reward_versions(&self) -> BTreeSet<String> {
         let mut it = self.episodes.iter();
-        let Some(first) = it.next() else { return BTreeSet::new() };
+        let Some(first) = it.next() else {
+            return BTreeSet::new();
+        };
         let mut set: BTreeSet<String> = first.returns.keys().cloned().collect();
         for e in it {
             set.retain(|k| e.returns.contains_key(k));
@@ -338,7 +398,10 @@ impl Dataset {
 
 fn schema_or_parquet(path: &Path, e: tables::TableError) -> StoreError {
     if e.0.contains("column") || e.0.contains("expected") {
-        StoreError::Schema { path: path.to_path_buf(), message: e.0 }
+        StoreError::Schema {
+            path: path.to_path_buf(),
+            message: e.0,
+        }
     } else {
         StoreError::parquet(path, e)
     }

@@ -12,14 +12,14 @@ use std::sync::Arc;
 
 use arrow_array::builder::{BooleanBuilder, Float64Builder, UInt32Builder};
 use arrow_array::{
-    Array, ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int32Array, Int64Array,
-    RecordBatch, StructArray, UInt32Array, UInt64Array,
+    Array, ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int32Array,
+    Int64Array, RecordBatch, StructArray, UInt32Array, UInt64Array,
 };
 use arrow_schema::{DataType, Field, FieldRef, Fields, Schema, SchemaRef};
 use bytes::Bytes;
 use parquet::arrow::ArrowWriter;
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ProjectionMask;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::properties::WriterProperties;
 
@@ -77,7 +77,11 @@ fn sim_field(f: &FieldSpec) -> Field {
     if f.len == 1 {
         Field::new(&f.name, dt, false)
     } else {
-        Field::new(&f.name, DataType::FixedSizeList(item(dt), f.len as i32), false)
+        Field::new(
+            &f.name,
+            DataType::FixedSizeList(item(dt), f.len as i32),
+            false,
+        )
     }
 }
 
@@ -98,8 +102,16 @@ pub fn steps_schema(env: &EnvSpec) -> SchemaRef {
         Field::new(col::TERMINATED, DataType::Boolean, false),
         Field::new(col::TRUNCATED, DataType::Boolean, false),
         Field::new(col::ACTION_INDEX, DataType::UInt32, true),
-        Field::new(col::ACTION, DataType::FixedSizeList(item(DataType::Float64), a), true),
-        Field::new(col::OBSERVATION, DataType::FixedSizeList(item(DataType::Float32), s), false),
+        Field::new(
+            col::ACTION,
+            DataType::FixedSizeList(item(DataType::Float64), a),
+            true,
+        ),
+        Field::new(
+            col::OBSERVATION,
+            DataType::FixedSizeList(item(DataType::Float32), s),
+            false,
+        ),
         Field::new(col::SIM_STATE, DataType::Struct(sim_fields(env)), false),
     ]))
 }
@@ -163,7 +175,10 @@ fn to_parquet(batch: &RecordBatch, metadata: &[(&str, String)]) -> TResult<Vec<u
     let mut buf = Vec::with_capacity(4096);
     let mut w = ArrowWriter::try_new(&mut buf, batch.schema(), Some(props(3)?))?;
     for (k, v) in metadata {
-        w.append_key_value_metadata(parquet::file::metadata::KeyValue::new(k.to_string(), v.clone()));
+        w.append_key_value_metadata(parquet::file::metadata::KeyValue::new(
+            k.to_string(),
+            v.clone(),
+        ));
     }
     w.write(batch)?;
     w.close()?;
@@ -177,7 +192,9 @@ pub fn encode_steps(env: &EnvSpec, c: &StepColumns) -> TResult<Vec<u8>> {
     let a = env.action.dim();
     let s = env.state_dim as usize;
     let last = rows.saturating_sub(1);
-    let flag = |f: &dyn Fn(usize) -> bool| -> ArrayRef { Arc::new(BooleanArray::from((0..rows).map(f).collect::<Vec<_>>())) };
+    let flag = |f: &dyn Fn(usize) -> bool| -> ArrayRef {
+        Arc::new(BooleanArray::from((0..rows).map(f).collect::<Vec<_>>()))
+    };
     let action_valid: Vec<bool> = c.action_index.iter().map(|x| x.is_some()).collect();
     let action_values: ArrayRef = Arc::new(Float64Array::from(c.action.clone()));
     let action = FixedSizeListArray::try_new(
@@ -207,7 +224,10 @@ pub fn encode_steps(env: &EnvSpec, c: &StepColumns) -> TResult<Vec<u8>> {
         Arc::new(sim),
     ];
     let batch = RecordBatch::try_new(schema, columns)?;
-    to_parquet(&batch, &[("hbl.table", "steps".into()), ("hbl.env", env.name.clone())])
+    to_parquet(
+        &batch,
+        &[("hbl.table", "steps".into()), ("hbl.env", env.name.clone())],
+    )
 }
 
 fn arrow_buffer_nulls(valid: &[bool]) -> arrow_buffer::NullBuffer {
@@ -217,23 +237,37 @@ fn arrow_buffer_nulls(valid: &[bool]) -> arrow_buffer::NullBuffer {
 fn encode_sim_state(env: &EnvSpec, flat: &[f64], rows: usize) -> TResult<StructArray> {
     let width = env.sim_state_len();
     if flat.len() != width * rows {
-        return Err(TableError(format!("sim_state has {} values for {rows} rows of {width}", flat.len())));
+        return Err(TableError(format!(
+            "sim_state has {} values for {rows} rows of {width}",
+            flat.len()
+        )));
     }
     let mut offset = 0usize;
     let mut arrays: Vec<ArrayRef> = Vec::with_capacity(env.sim_state_fields.len());
     for f in &env.sim_state_fields {
         let len = f.len as usize;
-        let values = (0..rows).flat_map(|r| flat[r * width + offset..r * width + offset + len].iter().copied());
+        let values = (0..rows).flat_map(|r| {
+            flat[r * width + offset..r * width + offset + len]
+                .iter()
+                .copied()
+        });
         let scalar: ArrayRef = match f.dtype {
             DType::F64 => Arc::new(Float64Array::from_iter_values(values)),
             DType::F32 => Arc::new(Float32Array::from_iter_values(values.map(|v| v as f32))),
             DType::I32 => Arc::new(Int32Array::from_iter_values(values.map(|v| v as i32))),
-            DType::Bool => Arc::new(BooleanArray::from(values.map(|v| v != 0.0).collect::<Vec<_>>())),
+            DType::Bool => Arc::new(BooleanArray::from(
+                values.map(|v| v != 0.0).collect::<Vec<_>>(),
+            )),
         };
         let array: ArrayRef = if f.len == 1 {
             scalar
         } else {
-            Arc::new(FixedSizeListArray::try_new(item(scalar_type(f.dtype)), f.len as i32, scalar, None)?)
+            Arc::new(FixedSizeListArray::try_new(
+                item(scalar_type(f.dtype)),
+                f.len as i32,
+                scalar,
+                None,
+            )?)
         };
         arrays.push(array);
         offset += len;
@@ -248,11 +282,19 @@ pub fn check_schema(found: &Schema, expected: &Schema) -> TResult<()> {
             "{} columns, expected {} ({})",
             found.fields().len(),
             expected.fields().len(),
-            expected.fields().iter().map(|f| f.name().as_str()).collect::<Vec<_>>().join(", ")
+            expected
+                .fields()
+                .iter()
+                .map(|f| f.name().as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
         )));
     }
     for (f, e) in found.fields().iter().zip(expected.fields()) {
-        if f.name() != e.name() || f.data_type() != e.data_type() || f.is_nullable() != e.is_nullable() {
+        if f.name() != e.name()
+            || f.data_type() != e.data_type()
+            || f.is_nullable() != e.is_nullable()
+        {
             return Err(TableError(format!(
                 "column {:?} is {:?}{}, expected {:?} {:?}{}",
                 f.name(),
@@ -269,7 +311,11 @@ pub fn check_schema(found: &Schema, expected: &Schema) -> TResult<()> {
 
 /// Reads every batch of a Parquet file held in memory, checking its schema; with `columns`,
 /// reads only those top-level columns (a projection, in the file's order).
-pub fn read_batches(bytes: Bytes, expected: &Schema, columns: Option<&[&str]>) -> TResult<Vec<RecordBatch>> {
+pub fn read_batches(
+    bytes: Bytes,
+    expected: &Schema,
+    columns: Option<&[&str]>,
+) -> TResult<Vec<RecordBatch>> {
     let builder = ParquetRecordBatchReaderBuilder::try_new(bytes)?;
     check_schema(builder.schema(), expected)?;
     let builder = match columns {
@@ -299,7 +345,10 @@ fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str) -> TResult<&'a T> 
 }
 
 fn list_values<'a, T: 'static>(list: &'a FixedSizeListArray, name: &str) -> TResult<&'a T> {
-    list.values().as_any().downcast_ref::<T>().ok_or_else(|| TableError(format!("column {name:?} has the wrong item type")))
+    list.values()
+        .as_any()
+        .downcast_ref::<T>()
+        .ok_or_else(|| TableError(format!("column {name:?} has the wrong item type")))
 }
 
 /// Decodes step-table batches (all of one episode) back into columns, checking the
@@ -330,32 +379,55 @@ pub fn decode_steps(env: &EnvSpec, batches: &[RecordBatch]) -> TResult<StepColum
             let global = row as usize;
             let is_last_row = global + 1 == total;
             if step.value(i) != row {
-                return Err(TableError(format!("row {global}: step_index {} out of order", step.value(i))));
+                return Err(TableError(format!(
+                    "row {global}: step_index {} out of order",
+                    step.value(i)
+                )));
             }
             if global == 0 {
                 c.episode_id = ep.value(i);
             } else if ep.value(i) != c.episode_id {
-                return Err(TableError(format!("row {global}: episode_id {} differs from {}", ep.value(i), c.episode_id)));
+                return Err(TableError(format!(
+                    "row {global}: episode_id {} differs from {}",
+                    ep.value(i),
+                    c.episode_id
+                )));
             }
             if first.value(i) != (global == 0) || last.value(i) != is_last_row {
-                return Err(TableError(format!("row {global}: is_first/is_last flags are wrong")));
+                return Err(TableError(format!(
+                    "row {global}: is_first/is_last flags are wrong"
+                )));
             }
             if !is_last_row && (term.value(i) || trunc.value(i)) {
-                return Err(TableError(format!("row {global}: terminated/truncated set before the last row")));
+                return Err(TableError(format!(
+                    "row {global}: terminated/truncated set before the last row"
+                )));
             }
             if is_last_row {
                 c.terminated = term.value(i);
                 c.truncated = trunc.value(i);
             }
             if aidx.is_null(i) != is_last_row || action.is_null(i) != is_last_row {
-                return Err(TableError(format!("row {global}: action must be null exactly on the last row")));
+                return Err(TableError(format!(
+                    "row {global}: action must be null exactly on the last row"
+                )));
             }
-            c.action_index.push(if aidx.is_null(i) { None } else { Some(aidx.value(i)) });
+            c.action_index.push(if aidx.is_null(i) {
+                None
+            } else {
+                Some(aidx.value(i))
+            });
             c.time_ns.push(time.value(i));
             row += 1;
         }
-        c.action.extend_from_slice(&action_values.values()[action.value_offset_at(0)..][..batch.num_rows() * env.action.dim()]);
-        c.observation.extend_from_slice(&obs_values.values()[obs.value_offset_at(0)..][..batch.num_rows() * env.state_dim as usize]);
+        c.action.extend_from_slice(
+            &action_values.values()[action.value_offset_at(0)..]
+                [..batch.num_rows() * env.action.dim()],
+        );
+        c.observation.extend_from_slice(
+            &obs_values.values()[obs.value_offset_at(0)..]
+                [..batch.num_rows() * env.state_dim as usize],
+        );
         decode_sim_state(env, sim, &mut c.sim_state, width)?;
     }
     // Last row's action values are placeholders; normalise them so round trips compare equal.
@@ -367,7 +439,12 @@ pub fn decode_steps(env: &EnvSpec, batches: &[RecordBatch]) -> TResult<StepColum
     Ok(c)
 }
 
-fn decode_sim_state(env: &EnvSpec, sim: &StructArray, out: &mut Vec<f64>, width: usize) -> TResult<()> {
+fn decode_sim_state(
+    env: &EnvSpec,
+    sim: &StructArray,
+    out: &mut Vec<f64>,
+    width: usize,
+) -> TResult<()> {
     let rows = sim.len();
     let start = out.len();
     out.resize(start + rows * width, 0.0);
@@ -412,15 +489,23 @@ fn decode_sim_state(env: &EnvSpec, sim: &StructArray, out: &mut Vec<f64>, width:
 }
 
 fn downcast<'a, T: 'static>(a: &'a ArrayRef, name: &str) -> TResult<&'a T> {
-    a.as_any().downcast_ref::<T>().ok_or_else(|| TableError(format!("sim_state field {name:?} has the wrong type")))
+    a.as_any()
+        .downcast_ref::<T>()
+        .ok_or_else(|| TableError(format!("sim_state field {name:?} has the wrong type")))
 }
 
 /// Reads only the observation column into a flat vector (the state-only fast path).
-pub fn decode_observations(env: &EnvSpec, batches: &[RecordBatch], out: &mut Vec<f32>) -> TResult<()> {
+pub fn decode_observations(
+    env: &EnvSpec,
+    batches: &[RecordBatch],
+    out: &mut Vec<f32>,
+) -> TResult<()> {
     for batch in batches {
         let obs = column::<FixedSizeListArray>(batch, col::OBSERVATION)?;
         let values = list_values::<Float32Array>(obs, col::OBSERVATION)?;
-        out.extend_from_slice(&values.values()[obs.value_offset_at(0)..][..batch.num_rows() * env.state_dim as usize]);
+        out.extend_from_slice(
+            &values.values()[obs.value_offset_at(0)..][..batch.num_rows() * env.state_dim as usize],
+        );
     }
     Ok(())
 }
@@ -436,10 +521,17 @@ pub fn encode_rewards(rewards: &[f64], name: &str, params_sha256: &str) -> TResu
     }
     step.append_value(rewards.len() as u32);
     r.append_null();
-    let batch = RecordBatch::try_new(reward_schema(), vec![Arc::new(step.finish()), Arc::new(r.finish())])?;
+    let batch = RecordBatch::try_new(
+        reward_schema(),
+        vec![Arc::new(step.finish()), Arc::new(r.finish())],
+    )?;
     to_parquet(
         &batch,
-        &[("hbl.table", "reward".into()), ("hbl.reward.name", name.into()), ("hbl.reward.params_sha256", params_sha256.into())],
+        &[
+            ("hbl.table", "reward".into()),
+            ("hbl.reward.name", name.into()),
+            ("hbl.reward.params_sha256", params_sha256.into()),
+        ],
     )
 }
 
@@ -452,11 +544,16 @@ pub fn decode_rewards(batches: &[RecordBatch], rows: usize) -> TResult<Vec<f64>>
         let r = column::<Float64Array>(batch, "reward")?;
         for i in 0..batch.num_rows() {
             if step.value(i) as usize != seen {
-                return Err(TableError(format!("reward row {seen}: step_index {} out of order", step.value(i))));
+                return Err(TableError(format!(
+                    "reward row {seen}: step_index {} out of order",
+                    step.value(i)
+                )));
             }
             let last = seen + 1 == rows;
             if r.is_null(i) != last {
-                return Err(TableError(format!("reward row {seen}: reward must be null exactly on the last row")));
+                return Err(TableError(format!(
+                    "reward row {seen}: reward must be null exactly on the last row"
+                )));
             }
             if !last {
                 out.push(r.value(i));
@@ -483,8 +580,12 @@ pub fn encode_frame_index(index: &[FrameIndexEntry]) -> TResult<Vec<u8>> {
             Arc::new(Int64Array::from_iter_values(index.iter().map(|e| e.pts))),
             Arc::new(Int64Array::from_iter_values(index.iter().map(|e| e.dts))),
             Arc::new(key.finish()),
-            Arc::new(UInt64Array::from_iter_values(index.iter().map(|e| e.byte_offset))),
-            Arc::new(UInt32Array::from_iter_values(index.iter().map(|e| e.size_bytes))),
+            Arc::new(UInt64Array::from_iter_values(
+                index.iter().map(|e| e.byte_offset),
+            )),
+            Arc::new(UInt32Array::from_iter_values(
+                index.iter().map(|e| e.size_bytes),
+            )),
         ],
     )?;
     to_parquet(&batch, &[("hbl.table", "frame_index".into())])
@@ -502,7 +603,11 @@ pub fn decode_frame_index(batches: &[RecordBatch]) -> TResult<Vec<FrameIndexEntr
         let size = column::<UInt32Array>(batch, "size_bytes")?;
         for i in 0..batch.num_rows() {
             if frame.value(i) as usize != out.len() {
-                return Err(TableError(format!("frame index row {}: frame {} out of order", out.len(), frame.value(i))));
+                return Err(TableError(format!(
+                    "frame index row {}: frame {} out of order",
+                    out.len(),
+                    frame.value(i)
+                )));
             }
             out.push(FrameIndexEntry {
                 frame: frame.value(i),

@@ -27,9 +27,10 @@ pub struct VerifyReport {
     pub episodes_ok: usize,
     pub files_checked: usize,
     pub bytes_checked: u64,
-    /// Uncommitted episodes left in staging by an interrupted writer (harmless: the next
-    /// writer removes them).
-    pub staging_leftovers: usize,
+    /// Uncommitted episodes left in staging, and reward tables not yet listed by their commit
+    /// record, by an interrupted writer: not part of the dataset, harmless, and removed or
+    /// replaced when the writer runs again.
+    pub leftovers: usize,
     pub problems: Vec<Problem>,
 }
 
@@ -45,12 +46,15 @@ pub fn verify(dir: &Path) -> Result<VerifyReport> {
     let ds = Dataset::open(dir)?;
     let mut report = VerifyReport::default();
     for (path, message) in ds.damaged() {
-        report.problems.push(Problem { path: path.clone(), message: message.clone() });
+        report.problems.push(Problem {
+            path: path.clone(),
+            message: message.clone(),
+        });
         report.episodes_checked += 1;
     }
     let staging = dir.join(manifest::STAGING_DIR);
     if let Ok(entries) = fs::read_dir(&staging) {
-        report.staging_leftovers = entries.count();
+        report.leftovers += entries.count();
     }
     for record in ds.episodes() {
         report.episodes_checked += 1;
@@ -66,11 +70,13 @@ pub fn verify(dir: &Path) -> Result<VerifyReport> {
 fn verify_episode(ds: &Dataset, record: &CommitRecord, report: &mut VerifyReport) {
     let id = record.episode_id;
     let ep_dir = ds.episode_dir(id);
-    let mut problem = |path: PathBuf, message: String| report.problems.push(Problem { path, message });
+    let mut problem =
+        |path: PathBuf, message: String| report.problems.push(Problem { path, message });
     let manifest = ds.manifest();
     // 1. Every listed file is there with its size and hash; nothing else is there.
     let mut hashed_ok = BTreeSet::new();
     let mut files_checked = 0;
+    let mut leftovers = 0;
     let mut bytes_checked = 0;
     for entry in &record.files {
         let path = ep_dir.join(&entry.name);
@@ -86,20 +92,37 @@ fn verify_episode(ds: &Dataset, record: &CommitRecord, report: &mut VerifyReport
     if let Ok(entries) = fs::read_dir(&ep_dir) {
         for entry in entries.flatten() {
             let name = entry.file_name().to_string_lossy().into_owned();
-            if name != COMMIT_FILE && !name.starts_with('.') && record.file(&name).is_none() {
-                problem(entry.path(), "file is not listed in the commit record".into());
+            if name == COMMIT_FILE || name.starts_with('.') || record.file(&name).is_some() {
+                continue;
+            }
+            if name.starts_with("reward-") && name.ends_with(".parquet") {
+                leftovers += 1;
+            } else {
+                problem(
+                    entry.path(),
+                    "file is not listed in the commit record".into(),
+                );
             }
         }
     }
     // 2. The files an episode must have.
-    let mut required = vec![manifest::steps_file().to_string(), manifest::reward_file(&manifest.live_reward)];
+    let mut required = vec![
+        manifest::steps_file().to_string(),
+        manifest::reward_file(&manifest.live_reward),
+    ];
     for c in &manifest.cameras {
-        required.push(manifest::video_file(&c.spec.name, c.profile.file_extension()));
+        required.push(manifest::video_file(
+            &c.spec.name,
+            c.profile.file_extension(),
+        ));
         required.push(manifest::frame_index_file(&c.spec.name));
     }
     for name in &required {
         if record.file(name).is_none() {
-            problem(ep_dir.join(name), "required file is not listed in the commit record".into());
+            problem(
+                ep_dir.join(name),
+                "required file is not listed in the commit record".into(),
+            );
         }
     }
     // 3. Tables decode, match the schema and agree with the commit record.
@@ -115,7 +138,13 @@ fn verify_episode(ds: &Dataset, record: &CommitRecord, report: &mut VerifyReport
                 Ok(r) => {
                     let sum: f64 = r.iter().sum();
                     if sum.to_bits() != record.returns[version].to_bits() {
-                        problem(ep_dir.join(&name), format!("rewards sum to {sum}, the commit record says {}", record.returns[version]));
+                        problem(
+                            ep_dir.join(&name),
+                            format!(
+                                "rewards sum to {sum}, the commit record says {}",
+                                record.returns[version]
+                            ),
+                        );
                     }
                 }
                 Err(e) => problem(ep_dir.join(&name), e.to_string()),
@@ -135,14 +164,24 @@ fn verify_episode(ds: &Dataset, record: &CommitRecord, report: &mut VerifyReport
             let path = ep_dir.join(&video_name);
             match video::count_frames(&path) {
                 Ok(n) if n == u64::from(record.length) + 1 => {}
-                Ok(n) => problem(path, format!("video holds {n} frames for {} steps", record.length + 1)),
+                Ok(n) => problem(
+                    path,
+                    format!("video holds {n} frames for {} steps", record.length + 1),
+                ),
                 Err(e) => problem(path, e.to_string()),
             }
         }
         if record.frames.get(&c.spec.name).copied() != Some(record.length + 1) {
-            problem(ep_dir.join(COMMIT_FILE), format!("frame count of camera {} does not match the step count", c.spec.name));
+            problem(
+                ep_dir.join(COMMIT_FILE),
+                format!(
+                    "frame count of camera {} does not match the step count",
+                    c.spec.name
+                ),
+            );
         }
     }
     report.files_checked += files_checked;
+    report.leftovers += leftovers;
     report.bytes_checked += bytes_checked;
 }

@@ -18,8 +18,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use super::error::{Result, StoreError};
 use super::manifest::{
-    self, COMMIT_FILE, CameraConfig, CommitRecord, DELETED_DIR, EPISODES_DIR, FORMAT_VERSION, FileEntry, LOCK_FILE,
-    Manifest, Provenance, RewardVersion, STAGING_DIR, Shard,
+    self, COMMIT_FILE, CameraConfig, CommitRecord, DELETED_DIR, EPISODES_DIR, FORMAT_VERSION,
+    FileEntry, LOCK_FILE, Manifest, Provenance, RewardVersion, STAGING_DIR, Shard,
 };
 use super::stats::{FeatureStats, StatsMap};
 use super::tables::{self, StepColumns};
@@ -98,7 +98,10 @@ impl DatasetWriter {
         for c in &config.cameras {
             c.spec.validate().map_err(StoreError::Config)?;
             if !names.insert(c.spec.name.clone()) {
-                return Err(StoreError::Config(format!("camera {} appears twice", c.spec.name)));
+                return Err(StoreError::Config(format!(
+                    "camera {} appears twice",
+                    c.spec.name
+                )));
             }
         }
         if config.shard.count == 0 || config.shard.index >= config.shard.count {
@@ -108,11 +111,16 @@ impl DatasetWriter {
             )));
         }
         if config.fps.0 == 0 || config.fps.1 == 0 {
-            return Err(StoreError::Config(format!("frame rate {}/{} is not positive", config.fps.0, config.fps.1)));
+            return Err(StoreError::Config(format!(
+                "frame rate {}/{} is not positive",
+                config.fps.0, config.fps.1
+            )));
         }
         manifest::validate_reward_name(&config.live_reward.name)?;
         if dir.join(manifest::MANIFEST_FILE).exists() {
-            return Err(StoreError::AlreadyExists { path: dir.to_path_buf() });
+            return Err(StoreError::AlreadyExists {
+                path: dir.to_path_buf(),
+            });
         }
         if let Ok(mut entries) = fs::read_dir(dir)
             && entries.next().is_some()
@@ -122,11 +130,13 @@ impl DatasetWriter {
                 dir.display()
             )));
         }
-        fs::create_dir_all(dir).map_err(|e| StoreError::io("creating the dataset directory", dir, e))?;
+        fs::create_dir_all(dir)
+            .map_err(|e| StoreError::io("creating the dataset directory", dir, e))?;
         let lock = acquire_lock(dir)?;
         for sub in [EPISODES_DIR, STAGING_DIR, DELETED_DIR] {
             let p = dir.join(sub);
-            fs::create_dir_all(&p).map_err(|e| StoreError::io("creating a dataset subdirectory", &p, e))?;
+            fs::create_dir_all(&p)
+                .map_err(|e| StoreError::io("creating a dataset subdirectory", &p, e))?;
         }
         let manifest = Manifest {
             format_version: FORMAT_VERSION,
@@ -141,7 +151,10 @@ impl DatasetWriter {
         };
         manifest::write_manifest(dir, &manifest)?;
         manifest::sync_dir(dir)?;
-        let ids = Ids { next: u64::from(manifest.shard.index), ..Ids::default() };
+        let ids = Ids {
+            next: u64::from(manifest.shard.index),
+            ..Ids::default()
+        };
         tracing::debug!(dir = %dir.display(), id = %manifest.dataset_id, "created dataset");
         Ok(DatasetWriter {
             dir: dir.to_path_buf(),
@@ -153,32 +166,40 @@ impl DatasetWriter {
     }
 
     /// Opens an existing dataset for appending: takes the lock, clears staging debris of
-    /// crashed writers, finishes interrupted deletes, and records this command's provenance.
+    /// crashed writers and finishes interrupted deletes. Call `note_provenance` once the
+    /// command is about to change something.
     pub fn open(dir: &Path) -> Result<Self> {
         // Read first: a directory that is no dataset must not gain a lock file.
         manifest::read_manifest(dir)?;
         let lock = acquire_lock(dir)?;
-        let mut manifest = manifest::read_manifest(dir)?;
+        let manifest = manifest::read_manifest(dir)?;
         let staging = dir.join(STAGING_DIR);
         if staging.exists() {
-            for entry in fs::read_dir(&staging).map_err(|e| StoreError::io("listing staging", &staging, e))? {
+            for entry in fs::read_dir(&staging)
+                .map_err(|e| StoreError::io("listing staging", &staging, e))?
+            {
                 let entry = entry.map_err(|e| StoreError::io("listing staging", &staging, e))?;
                 tracing::info!(path = %entry.path().display(), "removing an uncommitted episode left by a crashed writer");
                 fs::remove_dir_all(entry.path())
                     .map_err(|e| StoreError::io("removing staging debris", entry.path(), e))?;
             }
         } else {
-            fs::create_dir_all(&staging).map_err(|e| StoreError::io("creating staging", &staging, e))?;
+            fs::create_dir_all(&staging)
+                .map_err(|e| StoreError::io("creating staging", &staging, e))?;
         }
         let deleted = read_tombstones(dir)?;
         let episodes = manifest::episodes_dir(dir);
         let mut used: BTreeSet<u64> = deleted.clone();
-        for entry in fs::read_dir(&episodes).map_err(|e| StoreError::io("listing episodes", &episodes, e))? {
+        for entry in
+            fs::read_dir(&episodes).map_err(|e| StoreError::io("listing episodes", &episodes, e))?
+        {
             let entry = entry.map_err(|e| StoreError::io("listing episodes", &episodes, e))?;
-            if let Some(id) = manifest::parse_episode_dir_name(&entry.file_name().to_string_lossy()) {
+            if let Some(id) = manifest::parse_episode_dir_name(&entry.file_name().to_string_lossy())
+            {
                 if deleted.contains(&id) {
-                    fs::remove_dir_all(entry.path())
-                        .map_err(|e| StoreError::io("finishing an interrupted delete", entry.path(), e))?;
+                    fs::remove_dir_all(entry.path()).map_err(|e| {
+                        StoreError::io("finishing an interrupted delete", entry.path(), e)
+                    })?;
                     continue;
                 }
                 used.insert(id);
@@ -186,12 +207,14 @@ impl DatasetWriter {
         }
         let shard = manifest.shard;
         let next = next_in_shard(used.iter().next_back().map_or(0, |&m| m + 1), shard);
-        manifest.provenance.push(Provenance::current());
-        manifest::write_manifest(dir, &manifest)?;
         Ok(DatasetWriter {
             dir: dir.to_path_buf(),
             manifest: Mutex::new(manifest),
-            ids: Mutex::new(Ids { used, in_flight: BTreeSet::new(), next }),
+            ids: Mutex::new(Ids {
+                used,
+                in_flight: BTreeSet::new(),
+                next,
+            }),
             staging_counter: AtomicU64::new(0),
             _lock: lock,
         })
@@ -220,12 +243,18 @@ impl DatasetWriter {
                             episode: id,
                             message: format!(
                                 "id does not belong to shard {}/{} (ids of this shard are {} mod {})",
-                                manifest.shard.index, manifest.shard.count, manifest.shard.index, manifest.shard.count
+                                manifest.shard.index,
+                                manifest.shard.count,
+                                manifest.shard.index,
+                                manifest.shard.count
                             ),
                         });
                     }
                     if ids.used.contains(&id) || ids.in_flight.contains(&id) {
-                        return Err(StoreError::BadEpisode { episode: id, message: "id is already taken".into() });
+                        return Err(StoreError::BadEpisode {
+                            episode: id,
+                            message: "id is already taken".into(),
+                        });
                     }
                     id
                 }
@@ -244,13 +273,22 @@ impl DatasetWriter {
             id
         };
         let n = self.staging_counter.fetch_add(1, Ordering::Relaxed);
-        let staging = self.dir.join(STAGING_DIR).join(format!("{}-{}-{n}", manifest::episode_dir_name(id), std::process::id()));
+        let staging = self.dir.join(STAGING_DIR).join(format!(
+            "{}-{}-{n}",
+            manifest::episode_dir_name(id),
+            std::process::id()
+        ));
         let result = (|| {
-            fs::create_dir_all(&staging).map_err(|e| StoreError::io("creating an episode's staging directory", &staging, e))?;
+            fs::create_dir_all(&staging).map_err(|e| {
+                StoreError::io("creating an episode's staging directory", &staging, e)
+            })?;
             let ext_fps = manifest.fps;
             let mut videos = Vec::with_capacity(manifest.cameras.len());
             for c in &manifest.cameras {
-                let path = staging.join(manifest::video_file(&c.spec.name, c.profile.file_extension()));
+                let path = staging.join(manifest::video_file(
+                    &c.spec.name,
+                    c.profile.file_extension(),
+                ));
                 videos.push(VideoWriter::create(&path, &c.spec, &c.profile, ext_fps)?);
             }
             Ok(videos)
@@ -269,7 +307,10 @@ impl DatasetWriter {
             id,
             meta,
             staging,
-            cols: StepColumns { episode_id: id, ..StepColumns::default() },
+            cols: StepColumns {
+                episode_id: id,
+                ..StepColumns::default()
+            },
             rewards: Vec::new(),
             videos,
             ended: false,
@@ -282,72 +323,244 @@ impl DatasetWriter {
     pub fn delete_episode(&self, id: u64) -> Result<()> {
         let ep_dir = manifest::episodes_dir(&self.dir).join(manifest::episode_dir_name(id));
         if !ep_dir.join(COMMIT_FILE).exists() {
-            return Err(StoreError::NoSuchEpisode { path: self.dir.clone(), episode: id });
+            return Err(StoreError::NoSuchEpisode {
+                path: self.dir.clone(),
+                episode: id,
+            });
         }
         let deleted = self.dir.join(DELETED_DIR);
-        fs::create_dir_all(&deleted).map_err(|e| StoreError::io("creating deleted/", &deleted, e))?;
+        fs::create_dir_all(&deleted)
+            .map_err(|e| StoreError::io("creating deleted/", &deleted, e))?;
         manifest::write_synced(&deleted.join(id.to_string()), b"")?;
         manifest::sync_dir(&deleted)?;
-        fs::remove_dir_all(&ep_dir).map_err(|e| StoreError::io("removing a deleted episode", &ep_dir, e))?;
+        fs::remove_dir_all(&ep_dir)
+            .map_err(|e| StoreError::io("removing a deleted episode", &ep_dir, e))?;
         lock(&self.ids).used.insert(id);
         Ok(())
     }
 
-    /// Stores a reward version for one committed episode beside its steps: writes the reward
-    /// table, then atomically replaces the commit record with one that lists it. Writing the
-    /// same rewards again changes nothing; different rewards under an existing name need
-    /// `force`.
-    pub fn write_rewards(&self, id: u64, version: &RewardVersion, rewards: &[f64], force: bool) -> Result<bool> {
+    /// Stores a reward version for one committed episode beside its steps; see
+    /// `write_rewards_batch`. Returns whether anything changed.
+    pub fn write_rewards(
+        &self,
+        id: u64,
+        version: &RewardVersion,
+        rewards: &[f64],
+        force: bool,
+    ) -> Result<bool> {
+        Ok(self
+            .write_rewards_batch(version, &[(id, rewards.to_vec())], force)?
+            .written
+            == 1)
+    }
+
+    /// Stores a reward version for many committed episodes beside their steps. Per episode:
+    /// the reward table is written under a hidden temporary name, then renamed into place, then
+    /// the commit record is atomically replaced by one that lists it. Durability is batched
+    /// (one `syncfs` per phase instead of an fsync per file), and the phases are ordered so a
+    /// crash leaves each episode with either its old commit record or the new one and a
+    /// complete table. Rewards equal to those already stored change nothing; different rewards
+    /// under an existing name are refused (before anything is written) unless `force`.
+    pub fn write_rewards_batch(
+        &self,
+        version: &RewardVersion,
+        items: &[(u64, Vec<f64>)],
+        force: bool,
+    ) -> Result<BatchOutcome> {
         manifest::validate_reward_name(&version.name)?;
-        let ep_dir = manifest::episodes_dir(&self.dir).join(manifest::episode_dir_name(id));
-        let commit_path = ep_dir.join(COMMIT_FILE);
-        let mut record = manifest::read_commit(&commit_path)?;
-        if rewards.len() != record.length as usize {
-            return Err(StoreError::BadEpisode {
-                episode: id,
-                message: format!("{} rewards for an episode of {} steps", rewards.len(), record.length),
-            });
-        }
-        if let Some((k, r)) = rewards.iter().enumerate().find(|(_, r)| !r.is_finite()) {
-            return Err(StoreError::BadStep { episode: id, step: k as u64, field: format!("reward {}", version.name), message: format!("is {r}") });
-        }
         let name = manifest::reward_file(&version.name);
-        let bytes = tables::encode_rewards(rewards, &version.name, &version.params_sha256)
-            .map_err(|e| StoreError::parquet(ep_dir.join(&name), e))?;
-        let sha = manifest::sha256_hex(&bytes);
-        if let Some(existing) = record.file(&name) {
-            if existing.sha256 == sha {
-                return Ok(false);
-            }
-            if !force {
+        // Phase 0: check and encode everything; nothing is written if any episode refuses.
+        let mut prepared = Vec::with_capacity(items.len());
+        let mut unchanged = 0;
+        for (id, rewards) in items {
+            let id = *id;
+            let ep_dir = manifest::episodes_dir(&self.dir).join(manifest::episode_dir_name(id));
+            let commit_path = ep_dir.join(COMMIT_FILE);
+            let record = manifest::read_commit(&commit_path)?;
+            if rewards.len() != record.length as usize {
                 return Err(StoreError::BadEpisode {
                     episode: id,
-                    message: format!("reward version {:?} already holds different rewards; hint: pass --force to replace it", version.name),
+                    message: format!(
+                        "{} rewards for an episode of {} steps",
+                        rewards.len(),
+                        record.length
+                    ),
                 });
             }
+            if let Some((k, r)) = rewards.iter().enumerate().find(|(_, r)| !r.is_finite()) {
+                return Err(StoreError::BadStep {
+                    episode: id,
+                    step: k as u64,
+                    field: format!("reward {}", version.name),
+                    message: format!("is {r}"),
+                });
+            }
+            let bytes = tables::encode_rewards(rewards, &version.name, &version.params_sha256)
+                .map_err(|e| StoreError::parquet(ep_dir.join(&name), e))?;
+            let sha = manifest::sha256_hex(&bytes);
+            if let Some(existing) = record.file(&name) {
+                if existing.sha256 == sha {
+                    unchanged += 1;
+                    continue;
+                }
+                if !force {
+                    return Err(StoreError::BadEpisode {
+                        episode: id,
+                        message: format!(
+                            "reward version {:?} already holds different rewards; hint: pass --force to replace it, or --name to store it under another name",
+                            version.name
+                        ),
+                    });
+                }
+            }
+            prepared.push((ep_dir, commit_path, record, rewards, bytes, sha));
         }
-        // Write under a temporary name first so the listed file is never half-written.
-        let tmp = ep_dir.join(format!(".{name}.tmp-{}", std::process::id()));
-        manifest::write_synced(&tmp, &bytes)?;
-        let final_path = ep_dir.join(&name);
-        fs::rename(&tmp, &final_path).map_err(|e| StoreError::io("renaming a reward table into place", &final_path, e))?;
-        record.files.retain(|f| f.name != name);
-        record.files.push(FileEntry { name, size_bytes: bytes.len() as u64, sha256: sha });
-        record.returns.insert(version.name.clone(), rewards.iter().sum());
-        let mut stats = FeatureStats::default();
-        for &r in rewards {
-            stats.push(r);
+        if prepared.is_empty() {
+            return Ok(BatchOutcome {
+                written: 0,
+                unchanged,
+            });
         }
-        record.stats.insert(format!("reward.{}", version.name), stats);
-        write_commit(&commit_path, &record)?;
-        Ok(true)
+        let tmp_name = format!(".{name}.tmp-{}", std::process::id());
+        // Phase 1: every table under its temporary name, then one sync.
+        for (ep_dir, _, _, _, bytes, _) in &prepared {
+            let tmp = ep_dir.join(&tmp_name);
+            fs::write(&tmp, bytes)
+                .map_err(|e| StoreError::io("writing a reward table", &tmp, e))?;
+        }
+        sync_filesystem(&self.dir)?;
+        // Phase 2: tables into place and new commit records under temporary names, one sync.
+        let commit_tmp = format!(".{COMMIT_FILE}.tmp-{}", std::process::id());
+        for (ep_dir, _, record, rewards, bytes, sha) in &mut prepared {
+            let final_path = ep_dir.join(&name);
+            fs::rename(ep_dir.join(&tmp_name), &final_path).map_err(|e| {
+                StoreError::io("renaming a reward table into place", &final_path, e)
+            })?;
+            record.files.retain(|f| f.name != name);
+            record.files.push(FileEntry {
+                name: name.clone(),
+                size_bytes: bytes.len() as u64,
+                sha256: sha.clone(),
+            });
+            record.files.sort_by(|a, b| a.name.cmp(&b.name));
+            record
+                .returns
+                .insert(version.name.clone(), rewards.iter().sum());
+            let mut stats = FeatureStats::default();
+            for &r in rewards.iter() {
+                stats.push(r);
+            }
+            record
+                .stats
+                .insert(format!("reward.{}", version.name), stats);
+            let json =
+                serde_json::to_vec_pretty(&*record).map_err(|e| StoreError::BadManifest {
+                    path: ep_dir.join(COMMIT_FILE),
+                    message: e.to_string(),
+                })?;
+            let tmp = ep_dir.join(&commit_tmp);
+            fs::write(&tmp, json)
+                .map_err(|e| StoreError::io("writing a commit record", &tmp, e))?;
+        }
+        sync_filesystem(&self.dir)?;
+        // Phase 3: the commit points, then one sync.
+        for (ep_dir, commit_path, ..) in &prepared {
+            fs::rename(ep_dir.join(&commit_tmp), commit_path)
+                .map_err(|e| StoreError::io("replacing a commit record", commit_path, e))?;
+        }
+        sync_filesystem(&self.dir)?;
+        Ok(BatchOutcome {
+            written: prepared.len(),
+            unchanged,
+        })
+    }
+
+    /// Copies a committed episode of another dataset into this one under the same id, with the
+    /// same commit protocol as a fresh episode (staging, fsync, rename). Every file is checked
+    /// against its SHA-256 while it is copied.
+    pub fn import_episode(&self, src_episode_dir: &Path, record: &CommitRecord) -> Result<()> {
+        let id = record.episode_id;
+        {
+            let mut ids = lock(&self.ids);
+            let shard = lock(&self.manifest).shard;
+            if !shard.owns(id) {
+                return Err(StoreError::BadEpisode {
+                    episode: id,
+                    message: format!(
+                        "id does not belong to shard {}/{}",
+                        shard.index, shard.count
+                    ),
+                });
+            }
+            if ids.used.contains(&id) || ids.in_flight.contains(&id) {
+                return Err(StoreError::BadEpisode {
+                    episode: id,
+                    message: "id is already taken in the output".into(),
+                });
+            }
+            ids.in_flight.insert(id);
+        }
+        let n = self.staging_counter.fetch_add(1, Ordering::Relaxed);
+        let staging = self.dir.join(STAGING_DIR).join(format!(
+            "{}-{}-{n}",
+            manifest::episode_dir_name(id),
+            std::process::id()
+        ));
+        let result = (|| {
+            fs::create_dir_all(&staging)
+                .map_err(|e| StoreError::io("creating a staging directory", &staging, e))?;
+            for entry in &record.files {
+                let src = src_episode_dir.join(&entry.name);
+                let bytes = manifest::read_checked(&src, entry)?;
+                manifest::write_synced(&staging.join(&entry.name), &bytes)?;
+            }
+            let json = serde_json::to_vec_pretty(record).map_err(|e| StoreError::BadManifest {
+                path: staging.join(COMMIT_FILE),
+                message: e.to_string(),
+            })?;
+            manifest::write_synced(&staging.join(COMMIT_FILE), &json)?;
+            manifest::sync_dir(&staging)?;
+            let episodes = manifest::episodes_dir(&self.dir);
+            let target = episodes.join(manifest::episode_dir_name(id));
+            fs::rename(&staging, &target)
+                .map_err(|e| StoreError::io("committing an episode", &target, e))?;
+            manifest::sync_dir(&episodes)
+        })();
+        let mut ids = lock(&self.ids);
+        ids.in_flight.remove(&id);
+        match result {
+            Ok(()) => {
+                ids.used.insert(id);
+                Ok(())
+            }
+            Err(e) => {
+                let _ = fs::remove_dir_all(&staging);
+                Err(e)
+            }
+        }
+    }
+
+    /// Records the running command in the manifest's provenance.
+    pub fn note_provenance(&self) -> Result<()> {
+        self.add_provenance(&[Provenance::current()])
+    }
+
+    /// Appends provenance entries (for merges, which carry their inputs' history).
+    pub fn add_provenance(&self, entries: &[Provenance]) -> Result<()> {
+        let mut m = lock(&self.manifest);
+        m.provenance.extend_from_slice(entries);
+        manifest::write_manifest(&self.dir, &m)
     }
 
     /// Registers a reward version in the manifest (after its tables are written), replacing
     /// an entry of the same name. Returns whether the manifest changed.
     pub fn register_reward_version(&self, version: RewardVersion) -> Result<bool> {
         let mut m = lock(&self.manifest);
-        if let Some(existing) = m.reward_versions.iter_mut().find(|v| v.name == version.name) {
+        if let Some(existing) = m
+            .reward_versions
+            .iter_mut()
+            .find(|v| v.name == version.name)
+        {
             if *existing == version {
                 return Ok(false);
             }
@@ -360,10 +573,18 @@ impl DatasetWriter {
     }
 }
 
-fn write_commit(path: &Path, record: &CommitRecord) -> Result<()> {
-    let json = serde_json::to_vec_pretty(record)
-        .map_err(|e| StoreError::BadManifest { path: path.to_path_buf(), message: e.to_string() })?;
-    manifest::write_atomic(path, &json)
+/// What a batch of reward writes did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct BatchOutcome {
+    pub written: usize,
+    pub unchanged: usize,
+}
+
+/// Flushes everything written to the file system holding `dir` (one `syncfs`).
+fn sync_filesystem(dir: &Path) -> Result<()> {
+    let f = fs::File::open(dir)
+        .map_err(|e| StoreError::io("opening the dataset to sync it", dir, e))?;
+    rustix::fs::syncfs(&f).map_err(|e| StoreError::io("syncing the file system", dir, e.into()))
 }
 
 /// One episode being written. Dropping it without `commit` discards it.
@@ -397,9 +618,17 @@ impl EpisodeWriter<'_> {
     }
 
     /// Writes the first row: the observation and simulator state after `reset`.
-    pub fn reset(&mut self, observation: &[f32], sim_state: &[f64], frames: &[Frame<'_>]) -> Result<()> {
+    pub fn reset(
+        &mut self,
+        observation: &[f32],
+        sim_state: &[f64],
+        frames: &[Frame<'_>],
+    ) -> Result<()> {
         if self.cols.rows() != 0 {
-            return Err(StoreError::BadEpisode { episode: self.id, message: "reset written twice".into() });
+            return Err(StoreError::BadEpisode {
+                episode: self.id,
+                message: "reset written twice".into(),
+            });
         }
         self.check_row(0, observation, sim_state, frames)?;
         self.push_row(observation, sim_state, frames)
@@ -409,7 +638,10 @@ impl EpisodeWriter<'_> {
     pub fn step(&mut self, s: StepInput<'_>) -> Result<()> {
         let step = self.cols.rows() as u64;
         if step == 0 {
-            return Err(StoreError::BadEpisode { episode: self.id, message: "step written before reset".into() });
+            return Err(StoreError::BadEpisode {
+                episode: self.id,
+                message: "step written before reset".into(),
+            });
         }
         if self.ended {
             return Err(StoreError::BadStep {
@@ -420,12 +652,31 @@ impl EpisodeWriter<'_> {
             });
         }
         let spec = &self.manifest.env;
-        let bad = |field: String, message: String| StoreError::BadStep { episode: self.id, step, field, message };
+        let bad = |field: String, message: String| StoreError::BadStep {
+            episode: self.id,
+            step,
+            field,
+            message,
+        };
         if s.action_index >= spec.action.n_actions() {
-            return Err(bad("action_index".into(), format!("{} is out of range 0..{}", s.action_index, spec.action.n_actions())));
+            return Err(bad(
+                "action_index".into(),
+                format!(
+                    "{} is out of range 0..{}",
+                    s.action_index,
+                    spec.action.n_actions()
+                ),
+            ));
         }
         if s.action.len() != spec.action.dim() {
-            return Err(bad("action".into(), format!("has {} values, the action space has {} dimensions", s.action.len(), spec.action.dim())));
+            return Err(bad(
+                "action".into(),
+                format!(
+                    "has {} values, the action space has {} dimensions",
+                    s.action.len(),
+                    spec.action.dim()
+                ),
+            ));
         }
         if let Some((i, v)) = s.action.iter().enumerate().find(|(_, v)| !v.is_finite()) {
             return Err(bad(format!("action[{i}]"), format!("is {v}")));
@@ -449,31 +700,76 @@ impl EpisodeWriter<'_> {
         Ok(())
     }
 
-    fn check_row(&self, step: u64, observation: &[f32], sim_state: &[f64], frames: &[Frame<'_>]) -> Result<()> {
+    fn check_row(
+        &self,
+        step: u64,
+        observation: &[f32],
+        sim_state: &[f64],
+        frames: &[Frame<'_>],
+    ) -> Result<()> {
         let spec = &self.manifest.env;
-        let bad = |field: String, message: String| StoreError::BadStep { episode: self.id, step, field, message };
+        let bad = |field: String, message: String| StoreError::BadStep {
+            episode: self.id,
+            step,
+            field,
+            message,
+        };
         if observation.len() != spec.state_dim as usize {
-            return Err(bad("observation".into(), format!("has {} values, state_dim is {}", observation.len(), spec.state_dim)));
+            return Err(bad(
+                "observation".into(),
+                format!(
+                    "has {} values, state_dim is {}",
+                    observation.len(),
+                    spec.state_dim
+                ),
+            ));
         }
         if let Some((i, v)) = observation.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-            let name = spec.state_names.get(i).map_or(String::new(), |n| format!(" ({n})"));
+            let name = spec
+                .state_names
+                .get(i)
+                .map_or(String::new(), |n| format!(" ({n})"));
             return Err(bad(format!("observation[{i}]{name}"), format!("is {v}")));
         }
         if sim_state.len() != spec.sim_state_len() {
-            return Err(bad("sim_state".into(), format!("has {} values, the record has {}", sim_state.len(), spec.sim_state_len())));
+            return Err(bad(
+                "sim_state".into(),
+                format!(
+                    "has {} values, the record has {}",
+                    sim_state.len(),
+                    spec.sim_state_len()
+                ),
+            ));
         }
         let mut offset = 0;
         for f in &spec.sim_state_fields {
-            for (j, &v) in sim_state[offset..offset + f.len as usize].iter().enumerate() {
+            for (j, &v) in sim_state[offset..offset + f.len as usize]
+                .iter()
+                .enumerate()
+            {
                 if !v.is_finite() || !f.dtype.holds(v) {
-                    let field = if f.len == 1 { format!("sim_state.{}", f.name) } else { format!("sim_state.{}[{j}]", f.name) };
-                    return Err(bad(field, format!("value {v} is not a finite {:?}", f.dtype)));
+                    let field = if f.len == 1 {
+                        format!("sim_state.{}", f.name)
+                    } else {
+                        format!("sim_state.{}[{j}]", f.name)
+                    };
+                    return Err(bad(
+                        field,
+                        format!("value {v} is not a finite {:?}", f.dtype),
+                    ));
                 }
             }
             offset += f.len as usize;
         }
         if frames.len() != self.manifest.cameras.len() {
-            return Err(bad("frames".into(), format!("{} frames for {} cameras", frames.len(), self.manifest.cameras.len())));
+            return Err(bad(
+                "frames".into(),
+                format!(
+                    "{} frames for {} cameras",
+                    frames.len(),
+                    self.manifest.cameras.len()
+                ),
+            ));
         }
         for (frame, cam) in frames.iter().zip(&self.manifest.cameras) {
             let px = cam.spec.width_px as usize * cam.spec.height_px as usize;
@@ -486,24 +782,39 @@ impl EpisodeWriter<'_> {
             if !ok {
                 return Err(bad(
                     format!("frame of camera {}", cam.spec.name),
-                    format!("has {got} values, expected a {:?} frame of {}x{}", cam.spec.kind, cam.spec.width_px, cam.spec.height_px),
+                    format!(
+                        "has {got} values, expected a {:?} frame of {}x{}",
+                        cam.spec.kind, cam.spec.width_px, cam.spec.height_px
+                    ),
                 ));
             }
         }
         if let Some(p) = &self.poisoned {
-            return Err(StoreError::BadEpisode { episode: self.id, message: format!("cannot continue after an earlier failure: {p}") });
+            return Err(StoreError::BadEpisode {
+                episode: self.id,
+                message: format!("cannot continue after an earlier failure: {p}"),
+            });
         }
         Ok(())
     }
 
-    fn push_row(&mut self, observation: &[f32], sim_state: &[f64], frames: &[Frame<'_>]) -> Result<()> {
+    fn push_row(
+        &mut self,
+        observation: &[f32],
+        sim_state: &[f64],
+        frames: &[Frame<'_>],
+    ) -> Result<()> {
         let spec = &self.manifest.env;
         let row = self.cols.rows() as i64;
-        self.cols.time_ns.push(row.saturating_mul(spec.control_period_ns as i64));
+        self.cols
+            .time_ns
+            .push(row.saturating_mul(spec.control_period_ns as i64));
         self.cols.observation.extend_from_slice(observation);
         self.cols.sim_state.extend_from_slice(sim_state);
         self.cols.action_index.push(None);
-        self.cols.action.extend(std::iter::repeat_n(0.0, spec.action.dim()));
+        self.cols
+            .action
+            .extend(std::iter::repeat_n(0.0, spec.action.dim()));
         for (video, frame) in self.videos.iter_mut().zip(frames) {
             let r = match frame {
                 Frame::Rgb(b) => video.push_rgb(b),
@@ -521,12 +832,18 @@ impl EpisodeWriter<'_> {
     pub fn commit(mut self, success: bool) -> Result<CommitRecord> {
         let id = self.id;
         if let Some(p) = &self.poisoned {
-            return Err(StoreError::BadEpisode { episode: id, message: format!("cannot commit after an earlier failure: {p}") });
+            return Err(StoreError::BadEpisode {
+                episode: id,
+                message: format!("cannot commit after an earlier failure: {p}"),
+            });
         }
         if !self.ended {
             return Err(StoreError::BadEpisode {
                 episode: id,
-                message: format!("committed after {} steps without terminating or truncating", self.rewards.len()),
+                message: format!(
+                    "committed after {} steps without terminating or truncating",
+                    self.rewards.len()
+                ),
             });
         }
         let rows = self.cols.rows();
@@ -540,18 +857,28 @@ impl EpisodeWriter<'_> {
             if index.len() != rows {
                 return Err(StoreError::BadEpisode {
                     episode: id,
-                    message: format!("camera {} has {} frames for {rows} steps", cam.spec.name, index.len()),
+                    message: format!(
+                        "camera {} has {} frames for {rows} steps",
+                        cam.spec.name,
+                        index.len()
+                    ),
                 });
             }
             let video_path = self.staging.join(&video_name);
             let (size_bytes, sha256) = manifest::hash_file(&video_path)?;
-            files.push(FileEntry { name: video_name, size_bytes, sha256 });
+            files.push(FileEntry {
+                name: video_name,
+                size_bytes,
+                sha256,
+            });
             let index_name = manifest::frame_index_file(&cam.spec.name);
-            let bytes = tables::encode_frame_index(&index).map_err(|e| StoreError::parquet(self.staging.join(&index_name), e))?;
+            let bytes = tables::encode_frame_index(&index)
+                .map_err(|e| StoreError::parquet(self.staging.join(&index_name), e))?;
             files.push(self.write_file(&index_name, &bytes)?);
             frames.insert(cam.spec.name.clone(), rows as u32);
         }
-        let steps = tables::encode_steps(&spec, &self.cols).map_err(|e| StoreError::parquet(self.staging.join(manifest::steps_file()), e))?;
+        let steps = tables::encode_steps(&spec, &self.cols)
+            .map_err(|e| StoreError::parquet(self.staging.join(manifest::steps_file()), e))?;
         files.push(self.write_file(manifest::steps_file(), &steps)?);
         let live = self
             .manifest
@@ -559,7 +886,12 @@ impl EpisodeWriter<'_> {
             .iter()
             .find(|v| v.name == self.manifest.live_reward)
             .cloned()
-            .ok_or_else(|| StoreError::Config(format!("live reward {} is not registered", self.manifest.live_reward)))?;
+            .ok_or_else(|| {
+                StoreError::Config(format!(
+                    "live reward {} is not registered",
+                    self.manifest.live_reward
+                ))
+            })?;
         let reward_name = manifest::reward_file(&live.name);
         let rewards = tables::encode_rewards(&self.rewards, &live.name, &live.params_sha256)
             .map_err(|e| StoreError::parquet(self.staging.join(&reward_name), e))?;
@@ -580,13 +912,16 @@ impl EpisodeWriter<'_> {
             files,
             stats: episode_stats(&spec, &self.cols, &live.name, &self.rewards),
         };
-        let json = serde_json::to_vec_pretty(&record)
-            .map_err(|e| StoreError::BadManifest { path: self.staging.join(COMMIT_FILE), message: e.to_string() })?;
+        let json = serde_json::to_vec_pretty(&record).map_err(|e| StoreError::BadManifest {
+            path: self.staging.join(COMMIT_FILE),
+            message: e.to_string(),
+        })?;
         manifest::write_synced(&self.staging.join(COMMIT_FILE), &json)?;
         manifest::sync_dir(&self.staging)?;
         let episodes = manifest::episodes_dir(&self.ds.dir);
         let target = episodes.join(manifest::episode_dir_name(id));
-        fs::rename(&self.staging, &target).map_err(|e| StoreError::io("committing an episode", &target, e))?;
+        fs::rename(&self.staging, &target)
+            .map_err(|e| StoreError::io("committing an episode", &target, e))?;
         self.done = true;
         manifest::sync_dir(&episodes)?;
         {
@@ -600,7 +935,11 @@ impl EpisodeWriter<'_> {
 
     fn write_file(&self, name: &str, bytes: &[u8]) -> Result<FileEntry> {
         manifest::write_synced(&self.staging.join(name), bytes)?;
-        Ok(FileEntry { name: name.to_string(), size_bytes: bytes.len() as u64, sha256: manifest::sha256_hex(bytes) })
+        Ok(FileEntry {
+            name: name.to_string(),
+            size_bytes: bytes.len() as u64,
+            sha256: manifest::sha256_hex(bytes),
+        })
     }
 }
 
@@ -622,7 +961,10 @@ fn episode_stats(spec: &EnvSpec, c: &StepColumns, reward: &str, rewards: &[f64])
     let mut out = StatsMap::new();
     let s = spec.state_dim as usize;
     for i in 0..s {
-        let name = spec.state_names.get(i).map_or_else(|| format!("observation[{i}]"), |n| format!("observation.{n}"));
+        let name = spec.state_names.get(i).map_or_else(
+            || format!("observation[{i}]"),
+            |n| format!("observation.{n}"),
+        );
         let st = out.entry(name).or_default();
         for row in c.observation.chunks_exact(s) {
             st.push(f64::from(row[i]));
@@ -641,7 +983,11 @@ fn episode_stats(spec: &EnvSpec, c: &StepColumns, reward: &str, rewards: &[f64])
     let mut offset = 0;
     for f in &spec.sim_state_fields {
         for j in 0..f.len as usize {
-            let name = if f.len == 1 { format!("sim_state.{}", f.name) } else { format!("sim_state.{}[{j}]", f.name) };
+            let name = if f.len == 1 {
+                format!("sim_state.{}", f.name)
+            } else {
+                format!("sim_state.{}[{j}]", f.name)
+            };
             let st = out.entry(name).or_default();
             for row in c.sim_state.chunks_exact(width.max(1)) {
                 st.push(row[offset + j]);
@@ -669,7 +1015,9 @@ fn read_tombstones(dir: &Path) -> Result<BTreeSet<u64>> {
     if !deleted.exists() {
         return Ok(out);
     }
-    for entry in fs::read_dir(&deleted).map_err(|e| StoreError::io("listing deleted/", &deleted, e))? {
+    for entry in
+        fs::read_dir(&deleted).map_err(|e| StoreError::io("listing deleted/", &deleted, e))?
+    {
         let entry = entry.map_err(|e| StoreError::io("listing deleted/", &deleted, e))?;
         if let Ok(id) = entry.file_name().to_string_lossy().parse::<u64>() {
             out.insert(id);
@@ -698,10 +1046,19 @@ fn acquire_lock(dir: &Path) -> Result<fs::File> {
             let mut holder = String::new();
             let _ = f.read_to_string(&mut holder);
             let holder = holder.trim();
-            let holder = if holder.is_empty() { String::new() } else { format!(" ({holder})") };
-            return Err(StoreError::Locked { path: dir.to_path_buf(), holder });
+            let holder = if holder.is_empty() {
+                String::new()
+            } else {
+                format!(" ({holder})")
+            };
+            return Err(StoreError::Locked {
+                path: dir.to_path_buf(),
+                holder,
+            });
         }
-        Err(fs::TryLockError::Error(e)) => return Err(StoreError::io("locking the dataset", &path, e)),
+        Err(fs::TryLockError::Error(e)) => {
+            return Err(StoreError::io("locking the dataset", &path, e));
+        }
     }
     let _ = f.set_len(0);
     let _ = f.seek(std::io::SeekFrom::Start(0));

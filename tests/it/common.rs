@@ -7,7 +7,9 @@ use std::path::Path;
 
 use hbl::spec::{ActionDim, ActionSpec, CameraSpec, DType, EnvSpec, FieldSpec};
 use hbl::store::video::CodecProfile;
-use hbl::store::{CameraConfig, DatasetConfig, DatasetWriter, EpisodeMeta, Frame, RewardVersion, Shard, StepInput};
+use hbl::store::{
+    CameraConfig, DatasetConfig, DatasetWriter, EpisodeMeta, Frame, RewardVersion, Shard, StepInput,
+};
 
 /// A spec with two action dimensions and every sim-state dtype, scalar and list.
 pub fn synthetic_spec() -> EnvSpec {
@@ -18,8 +20,18 @@ pub fn synthetic_spec() -> EnvSpec {
         state_names: vec![],
         action: ActionSpec {
             dims: vec![
-                ActionDim { name: "steer".into(), bins: 5, low: -1.0, high: 1.0 },
-                ActionDim { name: "push".into(), bins: 3, low: 0.0, high: 2.0 },
+                ActionDim {
+                    name: "steer".into(),
+                    bins: 5,
+                    low: -1.0,
+                    high: 1.0,
+                },
+                ActionDim {
+                    name: "push".into(),
+                    bins: 3,
+                    low: 0.0,
+                    high: 2.0,
+                },
             ],
         },
         control_period_ns: 200_000_000,
@@ -48,7 +60,10 @@ pub fn config(cameras: Vec<CameraConfig>) -> DatasetConfig {
 }
 
 pub fn rgb_camera(profile: CodecProfile) -> CameraConfig {
-    CameraConfig { spec: CameraSpec::rgb("rgb", CAM_PX, CAM_PX), profile }
+    CameraConfig {
+        spec: CameraSpec::rgb("rgb", CAM_PX, CAM_PX),
+        profile,
+    }
 }
 
 /// A deterministic frame that changes with the step: a flat background and a moving square.
@@ -58,7 +73,11 @@ pub fn frame(step: usize) -> Vec<u8> {
     for y in 0..n {
         for x in 0..n {
             let inside = (x + step) % n < 8 && y >= 8 && y < 20;
-            let px = if inside { [250, 216, 114] } else { [99, 153, 174] };
+            let px = if inside {
+                [250, 216, 114]
+            } else {
+                [99, 153, 174]
+            };
             f[(y * n + x) * 3..(y * n + x) * 3 + 3].copy_from_slice(&px);
         }
     }
@@ -67,21 +86,49 @@ pub fn frame(step: usize) -> Vec<u8> {
 
 /// Deterministic step values of episode `ep` at row `k`.
 pub fn obs(ep: u64, k: usize) -> Vec<f32> {
-    (0..6).map(|i| (ep as f32) * 0.5 + k as f32 * 0.25 - i as f32).collect()
+    (0..6)
+        .map(|i| (ep as f32) * 0.5 + k as f32 * 0.25 - i as f32)
+        .collect()
 }
 
 pub fn sim(ep: u64, k: usize) -> Vec<f64> {
-    vec![ep as f64 + k as f64 * 0.1, 0.5 * k as f64, (k % 3) as f64, 0.0, 1.0, 2.0, -1.0, (k % 2) as f64, 1.0, 2.0, 3.0]
+    vec![
+        ep as f64 + k as f64 * 0.1,
+        0.5 * k as f64,
+        (k % 3) as f64,
+        0.0,
+        1.0,
+        2.0,
+        -1.0,
+        (k % 2) as f64,
+        1.0,
+        2.0,
+        3.0,
+    ]
 }
 
 /// Writes one episode of `len` steps (terminated if `terminated`, else truncated).
-pub fn write_episode(w: &DatasetWriter, id: Option<u64>, len: usize, terminated: bool) -> hbl::store::CommitRecord {
-    let mut ep = w.begin_episode(EpisodeMeta { seed: 7, policy: "test".into() }, id).expect("begin");
+pub fn write_episode(
+    w: &DatasetWriter,
+    id: Option<u64>,
+    len: usize,
+    terminated: bool,
+) -> hbl::store::CommitRecord {
+    let mut ep = w
+        .begin_episode(
+            EpisodeMeta {
+                seed: 7,
+                policy: "test".into(),
+            },
+            id,
+        )
+        .expect("begin");
     let eid = ep.id();
     let cams = w.manifest().cameras.len();
     let f0 = frame(0);
     let frames: Vec<Frame> = (0..cams).map(|_| Frame::Rgb(&f0)).collect();
-    ep.reset(&obs(eid, 0), &sim(eid, 0), &frames).expect("reset");
+    ep.reset(&obs(eid, 0), &sim(eid, 0), &frames)
+        .expect("reset");
     for k in 1..=len {
         let fk = frame(k);
         let frames: Vec<Frame> = (0..cams).map(|_| Frame::Rgb(&fk)).collect();
@@ -113,7 +160,10 @@ pub fn hbl_bin() -> &'static str {
 
 /// Runs `hbl` with arguments; returns (exit code, stdout, stderr).
 pub fn hbl(args: &[&str]) -> (i32, String, String) {
-    let out = std::process::Command::new(hbl_bin()).args(args).output().expect("run hbl");
+    let out = std::process::Command::new(hbl_bin())
+        .args(args)
+        .output()
+        .expect("run hbl");
     (
         out.status.code().unwrap_or(-1),
         String::from_utf8_lossy(&out.stdout).into_owned(),

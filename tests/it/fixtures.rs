@@ -29,8 +29,11 @@ fn parquet_schema_text(path: &Path) -> String {
     String::from_utf8(out).unwrap()
 }
 
-const TABLES: [(&str, &str); 3] =
-    [("steps.parquet", "steps.schema.txt"), ("reward-v1.parquet", "reward.schema.txt"), ("cam-rgb.index.parquet", "frame_index.schema.txt")];
+const TABLES: [(&str, &str); 3] = [
+    ("steps.parquet", "steps.schema.txt"),
+    ("reward-v1.parquet", "reward.schema.txt"),
+    ("cam-rgb.index.parquet", "frame_index.schema.txt"),
+];
 
 #[test]
 #[ignore = "writes the fixture store and golden schemas; run with HBL_BLESS=1"]
@@ -62,7 +65,10 @@ fn written_tables_match_the_golden_schemas() {
     for (file, golden) in TABLES {
         let want = fs::read_to_string(schema_dir().join(golden)).expect("golden schema file");
         let got = parquet_schema_text(&dir.join("episodes/ep-000000000000").join(file));
-        assert_eq!(got, want, "{file} no longer matches schemas/v1/{golden}: a format change needs a new format version");
+        assert_eq!(
+            got, want,
+            "{file} no longer matches schemas/v1/{golden}: a format change needs a new format version"
+        );
     }
 }
 

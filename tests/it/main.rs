@@ -2,9 +2,13 @@
 
 mod architecture;
 mod common;
+mod env_cli;
+mod export;
 mod fixtures;
+mod hybrid;
+mod needle;
+mod record;
 mod store;
 mod store_cli;
 mod store_crash;
-mod needle;
-mod env_cli;
+mod surgery;

@@ -23,7 +23,14 @@ fn random_episode() -> impl Strategy<Value = RandomEpisode> {
     (1usize..40, any::<bool>()).prop_flat_map(|(len, terminated)| {
         let row = (
             proptest::collection::vec(-1e6f32..1e6, 6),
-            (-1e9f64..1e9, -1e3f32..1e3, -5i32..5, proptest::collection::vec(-3i32..3, 4), any::<bool>(), proptest::collection::vec(proptest::num::f64::NORMAL, 3)),
+            (
+                -1e9f64..1e9,
+                -1e3f32..1e3,
+                -5i32..5,
+                proptest::collection::vec(-3i32..3, 4),
+                any::<bool>(),
+                proptest::collection::vec(proptest::num::f64::NORMAL, 3),
+            ),
         )
             .prop_map(|(o, (x, h, g, gs, t, pose))| {
                 let mut s = vec![x, f64::from(h), f64::from(g)];
@@ -38,13 +45,26 @@ fn random_episode() -> impl Strategy<Value = RandomEpisode> {
             proptest::collection::vec(proptest::num::f64::NORMAL, len),
             Just(terminated),
         )
-            .prop_map(|(rows, actions, rewards, terminated)| RandomEpisode { rows, actions, rewards, terminated })
+            .prop_map(|(rows, actions, rewards, terminated)| RandomEpisode {
+                rows,
+                actions,
+                rewards,
+                terminated,
+            })
     })
 }
 
 fn write_random(w: &DatasetWriter, e: &RandomEpisode) -> u64 {
     let spec = synthetic_spec();
-    let mut ep = w.begin_episode(EpisodeMeta { seed: 1, policy: "random".into() }, None).unwrap();
+    let mut ep = w
+        .begin_episode(
+            EpisodeMeta {
+                seed: 1,
+                policy: "random".into(),
+            },
+            None,
+        )
+        .unwrap();
     ep.reset(&e.rows[0].0, &e.rows[0].1, &[]).unwrap();
     let len = e.actions.len();
     for k in 0..len {
@@ -164,7 +184,10 @@ fn h264_frames_stay_close_and_frame_k_matches_sequential_decode() {
     let ds = Dataset::open(&dir).unwrap();
     let index = ds.frame_index(rec.episode_id, "rgb").unwrap();
     assert_eq!(index.len(), 31);
-    assert!(index[0].keyframe && index[10].keyframe && !index[5].keyframe, "keyframes every 10 frames");
+    assert!(
+        index[0].keyframe && index[10].keyframe && !index[5].keyframe,
+        "keyframes every 10 frames"
+    );
     let mut fr = ds.frames(rec.episode_id, "rgb").unwrap();
     let n = (CAM_PX * CAM_PX * 3) as usize;
     let mut seq = Vec::new();
@@ -174,12 +197,20 @@ fn h264_frames_stay_close_and_frame_k_matches_sequential_decode() {
     }
     assert_eq!(seq.len(), 31);
     for (k, f) in seq.iter().enumerate() {
-        let err: f64 = f.iter().zip(frame(k)).map(|(&a, b)| (f64::from(a) - f64::from(b)).abs()).sum::<f64>() / n as f64;
+        let err: f64 = f
+            .iter()
+            .zip(frame(k))
+            .map(|(&a, b)| (f64::from(a) - f64::from(b)).abs())
+            .sum::<f64>()
+            / n as f64;
         assert!(err < 6.0, "frame {k}: mean abs error {err}");
     }
     for k in [29u32, 4, 30, 12] {
         fr.read_rgb(k, &mut buf).unwrap();
-        assert_eq!(buf, seq[k as usize], "frame {k} by index equals frame {k} decoded in sequence");
+        assert_eq!(
+            buf, seq[k as usize],
+            "frame {k} by index equals frame {k} decoded in sequence"
+        );
     }
 }
 
@@ -196,20 +227,44 @@ fn bad_input_is_refused_with_the_field_named_and_nothing_changes() {
     let w = create(&dir, vec![rgb_camera(CodecProfile::h264())]);
     let committed = write_episode(&w, None, 5, true);
     let spec = synthetic_spec();
-    let mut ep = w.begin_episode(EpisodeMeta { seed: 0, policy: "x".into() }, None).unwrap();
+    let mut ep = w
+        .begin_episode(
+            EpisodeMeta {
+                seed: 0,
+                policy: "x".into(),
+            },
+            None,
+        )
+        .unwrap();
     let f = frame(0);
     let fr = [Frame::Rgb(&f)];
     let mut nan_obs = obs(0, 0);
     nan_obs[3] = f32::NAN;
-    expect_bad_step(ep.reset(&nan_obs, &sim(0, 0), &fr).unwrap_err(), "observation[3]");
-    expect_bad_step(ep.reset(&obs(0, 0)[..5], &sim(0, 0), &fr).unwrap_err(), "observation");
+    expect_bad_step(
+        ep.reset(&nan_obs, &sim(0, 0), &fr).unwrap_err(),
+        "observation[3]",
+    );
+    expect_bad_step(
+        ep.reset(&obs(0, 0)[..5], &sim(0, 0), &fr).unwrap_err(),
+        "observation",
+    );
     let mut bad_sim = sim(0, 0);
     bad_sim[2] = 1.5; // next_gate is i32
-    expect_bad_step(ep.reset(&obs(0, 0), &bad_sim, &fr).unwrap_err(), "sim_state.next_gate");
+    expect_bad_step(
+        ep.reset(&obs(0, 0), &bad_sim, &fr).unwrap_err(),
+        "sim_state.next_gate",
+    );
     let mut inf_sim = sim(0, 0);
     inf_sim[0] = f64::INFINITY;
-    expect_bad_step(ep.reset(&obs(0, 0), &inf_sim, &fr).unwrap_err(), "sim_state.tip_x_px");
-    expect_bad_step(ep.reset(&obs(0, 0), &sim(0, 0), &[Frame::Rgb(&f[..100])]).unwrap_err(), "frame of camera rgb");
+    expect_bad_step(
+        ep.reset(&obs(0, 0), &inf_sim, &fr).unwrap_err(),
+        "sim_state.tip_x_px",
+    );
+    expect_bad_step(
+        ep.reset(&obs(0, 0), &sim(0, 0), &[Frame::Rgb(&f[..100])])
+            .unwrap_err(),
+        "frame of camera rgb",
+    );
     expect_bad_step(ep.reset(&obs(0, 0), &sim(0, 0), &[]).unwrap_err(), "frames");
     // After refused input the episode is still usable.
     ep.reset(&obs(0, 0), &sim(0, 0), &fr).unwrap();
@@ -224,12 +279,36 @@ fn bad_input_is_refused_with_the_field_named_and_nothing_changes() {
         terminated: false,
         truncated: false,
     };
-    expect_bad_step(ep.step(StepInput { action_index: 15, ..good }).unwrap_err(), "action_index");
-    expect_bad_step(ep.step(StepInput { reward: f64::NAN, ..good }).unwrap_err(), "reward");
-    expect_bad_step(ep.step(StepInput { action: &[0.0], ..good }).unwrap_err(), "action");
+    expect_bad_step(
+        ep.step(StepInput {
+            action_index: 15,
+            ..good
+        })
+        .unwrap_err(),
+        "action_index",
+    );
+    expect_bad_step(
+        ep.step(StepInput {
+            reward: f64::NAN,
+            ..good
+        })
+        .unwrap_err(),
+        "reward",
+    );
+    expect_bad_step(
+        ep.step(StepInput {
+            action: &[0.0],
+            ..good
+        })
+        .unwrap_err(),
+        "action",
+    );
     ep.step(good).unwrap();
     let e = ep.commit(false).unwrap_err();
-    assert!(e.to_string().contains("without terminating or truncating"), "{e}");
+    assert!(
+        e.to_string().contains("without terminating or truncating"),
+        "{e}"
+    );
     // The refused episode left nothing behind; the committed one is untouched.
     assert_eq!(fs::read_dir(dir.join(".staging")).unwrap().count(), 0);
     let ds = Dataset::open(&dir).unwrap();
@@ -247,7 +326,10 @@ fn ids_are_stable_deletes_never_renumber_and_ids_are_never_reused() {
         write_episode(&w, None, 3, true);
     }
     w.delete_episode(1).unwrap();
-    assert!(matches!(w.delete_episode(1), Err(StoreError::NoSuchEpisode { .. })));
+    assert!(matches!(
+        w.delete_episode(1),
+        Err(StoreError::NoSuchEpisode { .. })
+    ));
     drop(w);
     let ds = Dataset::open(&dir).unwrap();
     let ids: Vec<u64> = ds.episodes().iter().map(|e| e.episode_id).collect();
@@ -256,8 +338,28 @@ fn ids_are_stable_deletes_never_renumber_and_ids_are_never_reused() {
     let w = DatasetWriter::open(&dir).unwrap();
     let next = write_episode(&w, None, 3, true);
     assert_eq!(next.episode_id, 4);
-    assert!(w.begin_episode(EpisodeMeta { seed: 0, policy: "x".into() }, Some(1)).is_err(), "a deleted id is not reused");
-    assert!(w.begin_episode(EpisodeMeta { seed: 0, policy: "x".into() }, Some(2)).is_err(), "a committed id is not reused");
+    assert!(
+        w.begin_episode(
+            EpisodeMeta {
+                seed: 0,
+                policy: "x".into()
+            },
+            Some(1)
+        )
+        .is_err(),
+        "a deleted id is not reused"
+    );
+    assert!(
+        w.begin_episode(
+            EpisodeMeta {
+                seed: 0,
+                policy: "x".into()
+            },
+            Some(2)
+        )
+        .is_err(),
+        "a committed id is not reused"
+    );
     let explicit = write_episode(&w, Some(10), 2, true);
     assert_eq!(explicit.episode_id, 10);
     drop(w);
@@ -271,7 +373,10 @@ fn a_second_writer_is_refused_while_the_first_holds_the_dataset() {
     let w = create(&dir, vec![]);
     let e = DatasetWriter::open(&dir).unwrap_err();
     assert!(matches!(e, StoreError::Locked { .. }), "{e}");
-    assert!(e.to_string().contains("--shard"), "the error hints at shards: {e}");
+    assert!(
+        e.to_string().contains("--shard"),
+        "the error hints at shards: {e}"
+    );
     drop(w);
     DatasetWriter::open(&dir).expect("free again once the first writer is gone");
 }
@@ -290,7 +395,16 @@ fn shards_use_disjoint_ids() {
             assert_eq!(id % 3, u64::from(k));
             assert!(seen.insert(id));
         }
-        assert!(w.begin_episode(EpisodeMeta { seed: 0, policy: "x".into() }, Some(u64::from(k) + 1)).is_err());
+        assert!(
+            w.begin_episode(
+                EpisodeMeta {
+                    seed: 0,
+                    policy: "x".into()
+                },
+                Some(u64::from(k) + 1)
+            )
+            .is_err()
+        );
     }
 }
 
@@ -316,7 +430,12 @@ fn threads_write_episodes_concurrently_through_one_writer() {
     assert!(report.is_ok(), "{:?}", report.problems);
     for e in ds.episodes() {
         let c = ds.read_step_columns(e.episode_id).unwrap();
-        assert_eq!(c.observation[..6], obs(e.episode_id, 0)[..], "episode {} holds its own data", e.episode_id);
+        assert_eq!(
+            c.observation[..6],
+            obs(e.episode_id, 0)[..],
+            "episode {} holds its own data",
+            e.episode_id
+        );
     }
 }
 
@@ -345,13 +464,26 @@ fn remove(path: &std::path::Path) {
 
 #[test]
 fn corruption_of_each_file_kind_is_named_by_verify() {
-    for name in ["steps.parquet", "reward-v1.parquet", "cam-rgb.index.parquet", "cam-rgb.mp4"] {
-        for (how_name, how) in [("bit flip", flip_bit as fn(&std::path::Path)), ("truncation", truncate), ("removal", remove)] {
+    for name in [
+        "steps.parquet",
+        "reward-v1.parquet",
+        "cam-rgb.index.parquet",
+        "cam-rgb.mp4",
+    ] {
+        for (how_name, how) in [
+            ("bit flip", flip_bit as fn(&std::path::Path)),
+            ("truncation", truncate),
+            ("removal", remove),
+        ] {
             let (tmp, path) = damaged(name, how);
             let dir = tmp.path().join("ds");
             let report = verify(&dir).unwrap();
             assert!(!report.is_ok(), "{how_name} of {name} went unnoticed");
-            assert!(report.problems.iter().all(|p| p.path == path), "{how_name} of {name}: {:?}", report.problems);
+            assert!(
+                report.problems.iter().all(|p| p.path == path),
+                "{how_name} of {name}: {:?}",
+                report.problems
+            );
             assert_eq!(report.episodes_ok, 1, "the other episode is intact");
             let ds = Dataset::open(&dir).unwrap();
             let read = match name {
@@ -360,8 +492,12 @@ fn corruption_of_each_file_kind_is_named_by_verify() {
                 _ => ds.frames(0, "rgb").map(|_| ()),
             };
             let e = read.expect_err("reading a damaged file fails");
-            assert!(e.to_string().contains(name), "{how_name} of {name}: error {e} names the file");
-            ds.read_step_columns(1).expect("the other episode still reads");
+            assert!(
+                e.to_string().contains(name),
+                "{how_name} of {name}: error {e} names the file"
+            );
+            ds.read_step_columns(1)
+                .expect("the other episode still reads");
         }
     }
 }
@@ -380,12 +516,21 @@ fn damaged_commit_record_and_manifest_are_reported() {
 
     fs::write(dir.join("manifest.json"), b"{ not json").unwrap();
     let e = Dataset::open(&dir).unwrap_err();
-    assert!(matches!(e, StoreError::BadManifest { .. }) && e.to_string().contains("manifest.json"), "{e}");
+    assert!(
+        matches!(e, StoreError::BadManifest { .. }) && e.to_string().contains("manifest.json"),
+        "{e}"
+    );
 
     fs::write(dir.join("manifest.json"), br#"{"format_version": 99}"#).unwrap();
     let e = Dataset::open(&dir).unwrap_err();
-    assert!(matches!(e, StoreError::NewerFormat { found: 99, .. }), "{e}");
-    assert!(DatasetWriter::open(&dir).is_err(), "a writer refuses a newer format too");
+    assert!(
+        matches!(e, StoreError::NewerFormat { found: 99, .. }),
+        "{e}"
+    );
+    assert!(
+        DatasetWriter::open(&dir).is_err(),
+        "a writer refuses a newer format too"
+    );
 
     let e = Dataset::open(tmp.path()).unwrap_err();
     assert!(matches!(e, StoreError::NotADataset { .. }), "{e}");
@@ -406,7 +551,10 @@ fn a_schema_that_does_not_match_is_named() {
     let ds = Dataset::open(&dir).unwrap();
     let e = ds.read_step_columns(0).unwrap_err();
     assert!(matches!(e, StoreError::Schema { .. }), "{e}");
-    assert!(e.to_string().contains("observation") && e.to_string().contains("steps.parquet"), "{e}");
+    assert!(
+        e.to_string().contains("observation") && e.to_string().contains("steps.parquet"),
+        "{e}"
+    );
     assert!(!verify(&dir).unwrap().is_ok());
 }
 
@@ -420,9 +568,18 @@ fn reward_versions_are_added_beside_the_steps_without_rewriting_them() {
     let v2 = hbl::store::RewardVersion::new("v2", "test/v2", serde_json::json!({"alpha": 2.0}));
     let r2 = vec![1.0, 2.0, 3.0, 4.0, 5.5];
     assert!(w.write_rewards(0, &v2, &r2, false).unwrap());
-    assert!(!w.write_rewards(0, &v2, &r2, false).unwrap(), "the same rewards again change nothing");
-    assert!(w.write_rewards(0, &v2, &[0.0; 5], false).is_err(), "different rewards under a name need force");
-    assert!(w.write_rewards(0, &v2, &[0.0; 4], true).is_err(), "length must match");
+    assert!(
+        !w.write_rewards(0, &v2, &r2, false).unwrap(),
+        "the same rewards again change nothing"
+    );
+    assert!(
+        w.write_rewards(0, &v2, &[0.0; 5], false).is_err(),
+        "different rewards under a name need force"
+    );
+    assert!(
+        w.write_rewards(0, &v2, &[0.0; 4], true).is_err(),
+        "length must match"
+    );
     w.register_reward_version(v2).unwrap();
     drop(w);
     let ds = Dataset::open(&dir).unwrap();
@@ -465,8 +622,17 @@ i = pq.read_table(ep + "/cam-rgb.index.parquet")
 assert i.num_rows == 10 and i.column("keyframe").to_pylist()[0] is True
 print("pyarrow ok", t.num_rows)
 "#;
-    let out = std::process::Command::new("python3").arg("-c").arg(script).arg(&ep).output().expect("python3 runs");
-    assert!(out.status.success(), "pyarrow: {}", String::from_utf8_lossy(&out.stderr));
+    let out = std::process::Command::new("python3")
+        .arg("-c")
+        .arg(script)
+        .arg(&ep)
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "pyarrow: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(String::from_utf8_lossy(&out.stdout).contains("pyarrow ok 10"));
 }
 
@@ -480,12 +646,30 @@ fn ffprobe_counts_the_frames() {
     drop(w);
     let video = dir.join("episodes/ep-000000000000/cam-rgb.mp4");
     let out = std::process::Command::new("ffprobe")
-        .args(["-v", "error", "-count_frames", "-select_streams", "v:0", "-show_entries", "stream=nb_read_frames,codec_name,has_b_frames", "-of", "csv=p=0"])
+        .args([
+            "-v",
+            "error",
+            "-count_frames",
+            "-select_streams",
+            "v:0",
+            "-show_entries",
+            "stream=nb_read_frames,codec_name,has_b_frames",
+            "-of",
+            "csv=p=0",
+        ])
         .arg(&video)
         .output()
         .expect("ffprobe runs");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let s = String::from_utf8_lossy(&out.stdout);
     let fields: Vec<&str> = s.trim().split(',').collect();
-    assert_eq!(fields, vec!["h264", "0", "18"], "codec, B-frames, frames: {s}");
+    assert_eq!(
+        fields,
+        vec!["h264", "0", "18"],
+        "codec, B-frames, frames: {s}"
+    );
 }

@@ -33,7 +33,10 @@ fn a_missing_dataset_is_one_clear_error() {
     assert_eq!(code, 2);
     assert!(out.is_empty());
     assert_eq!(err.matches("error:").count(), 1, "printed once: {err}");
-    assert!(err.contains("nope") && err.contains("manifest.json"), "{err}");
+    assert!(
+        err.contains("nope") && err.contains("manifest.json"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -74,7 +77,10 @@ fn info_verify_stats_on_a_good_and_a_damaged_dataset() {
     flip_bit(&bad);
     let (code, out, _) = hbl(&["store", "verify", d]);
     assert_eq!(code, 1, "a check that finds problems exits 1");
-    assert!(out.contains(&format!("damaged: {}", bad.display())), "{out}");
+    assert!(
+        out.contains(&format!("damaged: {}", bad.display())),
+        "{out}"
+    );
     assert!(out.contains("FAILED: 1 of 2 episodes intact"), "{out}");
     let (code, out, _) = hbl(&["store", "verify", d, "--json"]);
     assert_eq!(code, 1);

@@ -18,7 +18,9 @@ use crate::common::*;
 #[test]
 #[ignore = "run only as the child of kill9_at_random_points_loses_only_the_episode_in_flight"]
 fn crash_child_writes_forever() {
-    let Ok(dir) = std::env::var("HBL_CRASH_DIR") else { return };
+    let Ok(dir) = std::env::var("HBL_CRASH_DIR") else {
+        return;
+    };
     let dir = std::path::PathBuf::from(dir);
     let w = if dir.join("manifest.json").exists() {
         DatasetWriter::open(&dir).expect("open")
@@ -40,7 +42,14 @@ fn kill9_at_random_points_loses_only_the_episode_in_flight() {
     let mut committed: BTreeSet<u64> = BTreeSet::new();
     for round in 0..6 {
         let mut child = Command::new(std::env::current_exe().unwrap())
-            .args(["--exact", "store_crash::crash_child_writes_forever", "--ignored", "--nocapture", "--test-threads", "1"])
+            .args([
+                "--exact",
+                "store_crash::crash_child_writes_forever",
+                "--ignored",
+                "--nocapture",
+                "--test-threads",
+                "1",
+            ])
             .env("HBL_CRASH_DIR", &dir)
             .stdout(Stdio::piped())
             .stderr(Stdio::null())
@@ -58,7 +67,9 @@ fn kill9_at_random_points_loses_only_the_episode_in_flight() {
         // Wait until the child holds the dataset, then check that a second writer is refused.
         let deadline = Instant::now() + Duration::from_secs(60);
         loop {
-            let line = rx.recv_timeout(Duration::from_secs(60)).expect("child output");
+            let line = rx
+                .recv_timeout(Duration::from_secs(60))
+                .expect("child output");
             // libtest prints the test's name on the same line before the test's own output.
             if line.ends_with("ready") {
                 break;
@@ -67,13 +78,18 @@ fn kill9_at_random_points_loses_only_the_episode_in_flight() {
         }
         match DatasetWriter::open(&dir) {
             Err(StoreError::Locked { .. }) => {}
-            other => panic!("a second process must be refused while the child writes, got {:?}", other.map(|_| ())),
+            other => panic!(
+                "a second process must be refused while the child writes, got {:?}",
+                other.map(|_| ())
+            ),
         }
         // Let it commit a random number of episodes, then kill it at a random moment.
         let wait_commits = rng.random_range(1..6);
         let mut seen_in_round = 0;
         while seen_in_round < wait_commits {
-            let line = rx.recv_timeout(Duration::from_secs(60)).expect("child commits");
+            let line = rx
+                .recv_timeout(Duration::from_secs(60))
+                .expect("child commits");
             if let Some(id) = committed_id(&line) {
                 committed.insert(id);
                 seen_in_round += 1;
@@ -91,14 +107,21 @@ fn kill9_at_random_points_loses_only_the_episode_in_flight() {
         let ds = Dataset::open(&dir).expect("the dataset opens after SIGKILL");
         let on_disk: BTreeSet<u64> = ds.episodes().iter().map(|e| e.episode_id).collect();
         // Every reported commit is there; at most one more (committed but not yet printed).
-        assert!(committed.is_subset(&on_disk), "round {round}: lost committed episodes");
+        assert!(
+            committed.is_subset(&on_disk),
+            "round {round}: lost committed episodes"
+        );
         let extra: Vec<_> = on_disk.difference(&committed).collect();
-        assert!(extra.len() <= 1, "round {round}: unexpected episodes {extra:?}");
+        assert!(
+            extra.len() <= 1,
+            "round {round}: unexpected episodes {extra:?}"
+        );
         committed = on_disk;
         let report = verify(&dir).unwrap();
         assert!(report.is_ok(), "round {round}: {:?}", report.problems);
         for e in ds.episodes() {
-            ds.read_step_columns(e.episode_id).expect("every committed episode reads");
+            ds.read_step_columns(e.episode_id)
+                .expect("every committed episode reads");
         }
     }
     // A new writer clears the staging debris and continues with fresh ids.

@@ -1,0 +1,150 @@
+//! `hbl export`: a dataset as LeRobot v3.0 (a directory) or MCAP (one file), for the tools
+//! others already use.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use super::Outcome;
+use crate::export::{self, LeRobotOptions, McapOptions};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum Format {
+    /// LeRobot v3.0 dataset directory (Parquet + MP4 + meta/).
+    Lerobot,
+    /// One MCAP file (Foxglove CompressedVideo + JSON state/action/reward channels).
+    Mcap,
+}
+
+#[derive(Debug, clap::Args)]
+pub(crate) struct Args {
+    /// Output format.
+    #[arg(long)]
+    format: Format,
+    /// The hbl dataset directory.
+    dir: PathBuf,
+    /// The output: a new or empty directory (lerobot) or a new file (mcap).
+    out: PathBuf,
+    /// Reward version(s) to export: lerobot takes one (default: the live version); mcap takes a
+    /// comma-separated list (default: every version all episodes hold).
+    #[arg(long)]
+    reward: Option<String>,
+    /// Only these episode ids, e.g. `0,3,5-9`.
+    #[arg(long)]
+    episodes: Option<String>,
+    /// lerobot: the task string of every episode (default: the environment name).
+    #[arg(long)]
+    task: Option<String>,
+    /// lerobot: re-encode every camera to H.264 instead of copying packets.
+    #[arg(long)]
+    reencode: bool,
+    /// lerobot: size cap of one data file in MiB (a new file starts past it).
+    #[arg(long, default_value_t = 100)]
+    data_file_mb: u64,
+    /// lerobot: size cap of one video file in MiB.
+    #[arg(long, default_value_t = 200)]
+    video_file_mb: u64,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
+    let episodes = args
+        .episodes
+        .as_deref()
+        .map(export::parse_episode_list)
+        .transpose()?;
+    match args.format {
+        Format::Lerobot => {
+            let opts = LeRobotOptions {
+                reward_version: args.reward.clone(),
+                episodes,
+                task: args.task.clone(),
+                data_file_bytes: args.data_file_mb.max(1) << 20,
+                video_file_bytes: args.video_file_mb.max(1) << 20,
+                force_reencode: args.reencode,
+            };
+            let s = export::export_lerobot(&args.dir, &args.out, &opts).with_context(|| {
+                format!(
+                    "cannot export {} to LeRobot at {}",
+                    args.dir.display(),
+                    args.out.display()
+                )
+            })?;
+            if args.json {
+                println!("{}", serde_json::to_string_pretty(&s)?);
+                return Ok(Outcome::Ok);
+            }
+            println!(
+                "exported {} episodes ({} steps, {} LeRobot frames at {} fps, reward {}) to {} in {:.2} s ({:.0} steps/s), {} data files, {} bytes",
+                s.episodes,
+                s.steps,
+                s.frames,
+                s.fps,
+                s.reward_version,
+                s.out.display(),
+                s.elapsed_s,
+                s.steps as f64 / s.elapsed_s.max(1e-9),
+                s.data_files,
+                s.bytes
+            );
+            for c in &s.cameras {
+                println!(
+                    "camera   {}: {} -> {} ({} files): {}",
+                    c.camera, c.mode, c.key, c.files, c.reason
+                );
+            }
+            for n in &s.unmapped {
+                println!("no place in LeRobot: {} -> {}", n.field, n.placement);
+            }
+        }
+        Format::Mcap => {
+            let opts = McapOptions {
+                episodes,
+                reward_versions: args.reward.as_deref().map(|r| {
+                    r.split(',')
+                        .map(|x| x.trim().to_string())
+                        .filter(|x| !x.is_empty())
+                        .collect()
+                }),
+            };
+            let s = export::export_mcap(&args.dir, &args.out, &opts).with_context(|| {
+                format!(
+                    "cannot export {} to MCAP at {}",
+                    args.dir.display(),
+                    args.out.display()
+                )
+            })?;
+            if args.json {
+                println!("{}", serde_json::to_string_pretty(&s)?);
+                return Ok(Outcome::Ok);
+            }
+            println!(
+                "exported {} episodes ({} steps) to {} in {:.2} s ({:.0} steps/s): {} bytes, {:.2}x the episodes' {} bytes",
+                s.episodes,
+                s.steps,
+                s.out.display(),
+                s.elapsed_s,
+                s.steps as f64 / s.elapsed_s.max(1e-9),
+                s.bytes,
+                s.bytes as f64 / s.dataset_bytes.max(1) as f64,
+                s.dataset_bytes
+            );
+            for c in &s.cameras {
+                println!(
+                    "camera   {} -> {} ({}, {})",
+                    c.camera, c.topic, c.mode, c.format
+                );
+            }
+            for (topic, n) in &s.messages {
+                println!("channel  {topic}: {n} messages");
+            }
+            println!(
+                "metadata {} records (hbl.dataset, one hbl.episode per episode)",
+                s.metadata_records
+            );
+        }
+    }
+    Ok(Outcome::Ok)
+}

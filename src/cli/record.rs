@@ -1,0 +1,107 @@
+//! `hbl record`: runs simulators with a policy and commits every episode to a dataset.
+
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+
+use anyhow::Context;
+
+use super::{Outcome, progress};
+use crate::record::{self, CameraChoice, RecordPlan};
+use crate::store::video::VideoCodec;
+
+#[derive(Debug, clap::Args)]
+pub(crate) struct Args {
+    /// Environment: needle:two-gates, needle:random, needle:file=PATH (see `hbl env list`).
+    #[arg(long)]
+    env: String,
+    /// Behaviour policy: random, straight, expert, ou[:BASE][:theta=T,sigma=S], constant=K.
+    #[arg(long, default_value = "ou:expert")]
+    policy: String,
+    /// Number of episodes to record (with --shard: of the whole run, this shard takes its part).
+    #[arg(long, default_value_t = 100)]
+    episodes: u64,
+    /// Output dataset directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Environments run in parallel.
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
+    /// Run seed: episode `id` is reset with a seed derived from (seed, id).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Camera streams to store: any of mono, stereo, depth (comma-separated), or none.
+    #[arg(long, default_value = "mono")]
+    cameras: String,
+    /// Camera side in pixels (square).
+    #[arg(long, default_value_t = 224)]
+    size: u32,
+    /// Video codec of RGB cameras: h264 (default), av1 or ffv1 (lossless).
+    #[arg(long, default_value = "h264")]
+    codec: VideoCodec,
+    /// Record shard K of N (0-based): ids ≡ K mod N, to be joined by `hbl store merge`.
+    #[arg(long)]
+    shard: Option<String>,
+    /// Add to an existing dataset (its spec and cameras must match).
+    #[arg(long)]
+    append: bool,
+}
+
+pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
+    let plan = RecordPlan {
+        env: args.env,
+        size_px: args.size,
+        policy: args.policy,
+        episodes: args.episodes,
+        workers: args.workers,
+        seed: args.seed,
+        cameras: CameraChoice::parse(&args.cameras)?,
+        codec: args.codec,
+        shard: match &args.shard {
+            Some(s) => record::parse_shard(s)?,
+            None => Default::default(),
+        },
+        append: args.append,
+        out: args.out,
+    };
+    let stop: &'static AtomicBool = super::stop_flag()?;
+    let expected = (plan.episodes / u64::from(plan.shard.count)).max(1);
+    let bar = progress::bar(expected, "episodes");
+    let summary = record::record(&plan, stop, &|episodes, steps| {
+        bar.set_position(episodes);
+        let elapsed = bar.elapsed().as_secs_f64().max(1e-9);
+        bar.set_message(format!(
+            "{steps} steps, {:.0} steps/s",
+            steps as f64 / elapsed
+        ));
+    })
+    .with_context(|| format!("cannot record into {}", plan.out.display()))?;
+    bar.finish_and_clear();
+    let rate = summary.steps as f64 / summary.elapsed_s.max(1e-9);
+    println!(
+        "recorded {} episodes, {} steps ({:.0} steps/s), success {:.1}%, mean return {:.4}, {} bytes ({:.1} bytes/step) into {}",
+        summary.episodes,
+        summary.steps,
+        rate,
+        if summary.episodes == 0 {
+            0.0
+        } else {
+            100.0 * summary.successes as f64 / summary.episodes as f64
+        },
+        summary.mean_return,
+        summary.bytes_written,
+        if summary.steps == 0 {
+            0.0
+        } else {
+            summary.bytes_written as f64 / summary.steps as f64
+        },
+        plan.out.display()
+    );
+    if summary.interrupted {
+        tracing::warn!(
+            "interrupted: the {} committed episodes are kept, episodes in flight were discarded",
+            summary.episodes
+        );
+        return Ok(Outcome::Interrupted);
+    }
+    Ok(Outcome::Ok)
+}

@@ -1,0 +1,68 @@
+//! `hbl reshape`: recomputes rewards from stored simulator state as a new reward version.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use super::{Outcome, progress};
+use crate::record::reshape::{self, ReshapePlan};
+
+#[derive(Debug, clap::Args)]
+pub(crate) struct Args {
+    /// Reward version of the dataset's task: v1 (the live/paper reward), v2 (potential-based shaping).
+    #[arg(long)]
+    reward: String,
+    /// The dataset directory.
+    dir: PathBuf,
+    /// TOML file of named parameters overriding the reward's constants.
+    #[arg(long)]
+    params: Option<PathBuf>,
+    /// Name to store the version under (default: the version, or VERSION-HASH with --params).
+    #[arg(long)]
+    name: Option<String>,
+    /// Replace an existing version of the same name made with other parameters.
+    #[arg(long)]
+    force: bool,
+}
+
+pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
+    let params = match &args.params {
+        None => None,
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read --params {}", path.display()))?;
+            let table: toml::Table = toml::from_str(&text)
+                .with_context(|| format!("--params {} is not valid TOML", path.display()))?;
+            Some(
+                serde_json::to_value(table)
+                    .with_context(|| format!("--params {}", path.display()))?,
+            )
+        }
+    };
+    let plan = ReshapePlan {
+        dir: args.dir,
+        version: args.reward,
+        params,
+        name: args.name,
+        force: args.force,
+    };
+    let bar = progress::bar(0, "episodes");
+    let summary = reshape::reshape(&plan, &|episodes, _steps| bar.set_position(episodes))
+        .with_context(|| format!("cannot reshape {}", plan.dir.display()))?;
+    bar.finish_and_clear();
+    println!(
+        "reward {} ({} {}, params sha256 {}): {} episodes, {} steps in {:.3} s ({:.0} steps/s), {} written, {} unchanged, mean return {:.4}",
+        summary.name,
+        summary.function,
+        summary.params,
+        &summary.params_sha256[..12],
+        summary.episodes,
+        summary.steps,
+        summary.elapsed_s,
+        summary.steps as f64 / summary.elapsed_s.max(1e-9),
+        summary.written,
+        summary.unchanged,
+        summary.mean_return
+    );
+    Ok(Outcome::Ok)
+}

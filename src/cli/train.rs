@@ -1,0 +1,198 @@
+//! `hbl train`: online DDQN training on W live environments (α = 0 in HBL terms), with
+//! evaluation, metrics, checkpoints, `--resume`, and learning curves drawn at the end.
+
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+
+use anyhow::{Context, bail};
+
+use super::{Outcome, progress};
+use crate::env::{Env, ObsMode};
+use crate::rl::{self, DdqnConfig, RunInfo, TrainPlan};
+use crate::sim::{self, EnvOptions};
+
+#[derive(Debug, clap::Args)]
+pub(crate) struct Args {
+    /// Environment: needle:two-gates, needle:random, needle:file=PATH (see `hbl env list`).
+    #[arg(long)]
+    env: Option<String>,
+    /// What the networks read: state, image or mixed.
+    #[arg(long, default_value = "state")]
+    mode: ObsMode,
+    /// Camera side in pixels (square) in image and mixed modes (the paper: 224).
+    #[arg(long, default_value_t = 64)]
+    size: u32,
+    /// Total environment steps of the run (summed over the training environments).
+    #[arg(long)]
+    steps: u64,
+    /// New run directory (config.json, run.json, metrics.csv, checkpoint/, curves.png).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// JSON file of hyperparameters (any subset of config.json's fields).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Run seed: weights, exploration, episode seeds and minibatches all derive from it.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Training environments stepped in parallel.
+    #[arg(long, default_value_t = 4)]
+    workers: usize,
+    /// Evaluation environments (default: as many as the config's eval_episodes, at most workers).
+    #[arg(long)]
+    eval_workers: Option<usize>,
+    /// Continue the run in this directory from its last checkpoint, up to --steps.
+    #[arg(long, conflicts_with_all = ["out", "config"])]
+    resume: Option<PathBuf>,
+}
+
+fn build_envs(info: &RunInfo, n: usize) -> anyhow::Result<Vec<Box<dyn Env>>> {
+    let options = EnvOptions {
+        mode: info.mode,
+        image_size_px: info.image_size_px,
+        ..EnvOptions::default()
+    };
+    (0..n)
+        .map(|_| {
+            sim::make_env_with(&info.env, &options)
+                .with_context(|| format!("cannot build environment {}", info.env))
+        })
+        .collect()
+}
+
+pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
+    let (plan, resumed) = match &args.resume {
+        Some(dir) => {
+            let (info, config) = rl::train::load_run(dir)
+                .with_context(|| format!("cannot resume {}", dir.display()))?;
+            if let Some(env) = &args.env
+                && env != &info.env
+            {
+                bail!("--env {env} differs from the run's {}", info.env);
+            }
+            (
+                TrainPlan {
+                    config,
+                    info,
+                    run_dir: dir.clone(),
+                    steps: args.steps,
+                    resume: true,
+                },
+                true,
+            )
+        }
+        None => {
+            let Some(env) = args.env.clone() else {
+                bail!("--env is required (unless --resume)")
+            };
+            let Some(out) = args.out.clone() else {
+                bail!("--out is required (unless --resume)")
+            };
+            if args.workers == 0 {
+                bail!("--workers must be at least 1");
+            }
+            let config = match &args.config {
+                Some(p) => DdqnConfig::from_file(p)
+                    .with_context(|| format!("cannot read config {}", p.display()))?,
+                None => DdqnConfig::default(),
+            };
+            let probe = sim::make_env_with(
+                &env,
+                &EnvOptions {
+                    mode: args.mode,
+                    image_size_px: args.size,
+                    ..EnvOptions::default()
+                },
+            )
+            .with_context(|| format!("cannot build environment {env}"))?;
+            let info = RunInfo {
+                format_version: rl::train::RUN_FORMAT_VERSION,
+                env,
+                mode: args.mode,
+                image_size_px: args.size,
+                seed: args.seed,
+                workers: args.workers,
+                spec: probe.spec().clone(),
+            };
+            (
+                TrainPlan {
+                    config,
+                    info,
+                    run_dir: out,
+                    steps: args.steps,
+                    resume: false,
+                },
+                false,
+            )
+        }
+    };
+    let workers = plan.info.workers;
+    let eval_workers = args
+        .eval_workers
+        .unwrap_or(plan.config.eval_episodes.clamp(1, workers.max(1)));
+    let envs = build_envs(&plan.info, workers)?;
+    let eval_envs = build_envs(&plan.info, eval_workers)?;
+    tracing::info!(
+        "{} {} on {} in {} mode: {} training and {} evaluation environments, up to {} env steps",
+        if resumed { "resuming" } else { "training" },
+        plan.run_dir.display(),
+        plan.info.env,
+        plan.info.mode,
+        workers,
+        eval_workers,
+        plan.steps
+    );
+    let stop: &'static AtomicBool = super::stop_flag()?;
+    let bar = progress::bar(plan.steps, "steps");
+    let summary = rl::train(&plan, envs, eval_envs, stop, &mut |p| {
+        bar.set_position(p.env_steps);
+        if let Some(row) = &p.last {
+            bar.set_message(format!(
+                "{} updates, eval success {:.0}%, return {:.2}",
+                p.updates,
+                100.0 * row.eval_success_rate,
+                row.eval_return_mean
+            ));
+        }
+    })
+    .with_context(|| format!("training {} failed", plan.run_dir.display()))?;
+    bar.finish_and_clear();
+    let rows = rl::metrics::read(&plan.run_dir.join(rl::metrics::FILE_NAME))?;
+    let label = plan
+        .run_dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let curves = plan.run_dir.join("curves.png");
+    if let Err(e) = rl::plot::plot_runs(&[(label, rows)], &curves, 1200, 900) {
+        tracing::warn!("cannot draw {}: {e}", curves.display());
+    }
+    let rate = summary.env_steps as f64 / summary.wall_s.max(1e-9);
+    let last = summary.last.clone().unwrap_or_default();
+    println!(
+        "trained {} to {} env steps ({} episodes, {} updates) in {:.1} s; last evaluation: success {:.0}%, return {:.3}; {}",
+        plan.run_dir.display(),
+        summary.env_steps,
+        summary.episodes,
+        summary.updates,
+        summary.wall_s,
+        100.0 * last.eval_success_rate,
+        last.eval_return_mean,
+        match &summary.first_success_90 {
+            Some(r) => format!(
+                "≥90% greedy success first at {} env steps ({:.1} s of training)",
+                r.env_steps, r.wall_s
+            ),
+            None => "greedy success never reached 90%".into(),
+        }
+    );
+    tracing::debug!("{rate:.0} env steps/s in this invocation");
+    if summary.interrupted {
+        tracing::warn!(
+            "interrupted: checkpoint written; continue with hbl train --resume {} --steps {}",
+            plan.run_dir.display(),
+            plan.steps
+        );
+        return Ok(Outcome::Interrupted);
+    }
+    Ok(Outcome::Ok)
+}

@@ -1,0 +1,216 @@
+//! Dataset sharing: turning an hbl dataset into formats other tools open, and back.
+//!
+//! `lerobot` writes and reads LeRobot v3.0 datasets (Parquet frames with many episodes per
+//! file, one concatenated MP4 per camera and file, the `meta/` tables); `mcap` writes one MCAP
+//! file with each camera as `foxglove.CompressedVideo` (H.264 Annex B, remuxed, never
+//! re-encoded when the stored stream allows) and state, action and reward channels; `pack`
+//! packs a dataset into one `.tar` and unpacks it with every checksum checked. This module uses
+//! only `spec` and `store`; it prints nothing (the CLI reports the summaries it returns).
+
+mod bitstream;
+pub mod lerobot;
+pub mod mcap;
+pub mod pack;
+mod protobuf;
+mod remux;
+
+use std::path::{Path, PathBuf};
+
+use crate::store::StoreError;
+use crate::store::video::VideoError;
+
+pub use lerobot::{
+    ImportOptions, ImportSummary, LeRobotOptions, LeRobotSummary, export_lerobot, import_lerobot,
+};
+pub use mcap::{McapOptions, McapSummary, export_mcap};
+pub use pack::{PackSummary, pack, unpack};
+
+/// Anything that can go wrong exporting, importing, packing or unpacking.
+#[derive(Debug, thiserror::Error)]
+pub enum ExportError {
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error(transparent)]
+    Video(#[from] VideoError),
+    #[error("{context}: {source} ({path})")]
+    Io {
+        context: String,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The input is not what it claims to be (a malformed LeRobot dataset, a bad tarball).
+    #[error("{message} ({path})")]
+    BadInput { path: PathBuf, message: String },
+    /// A request that cannot be carried out (unknown reward version, output not empty, ...).
+    #[error("{0}")]
+    Plan(String),
+    #[error("ffmpeg: {context}: {message} ({path})")]
+    Ffmpeg {
+        path: PathBuf,
+        context: String,
+        message: String,
+    },
+    #[error("parquet: {message} ({path})")]
+    Parquet { path: PathBuf, message: String },
+    #[error("mcap: {message} ({path})")]
+    Mcap { path: PathBuf, message: String },
+}
+
+pub type Result<T, E = ExportError> = std::result::Result<T, E>;
+
+impl ExportError {
+    pub(crate) fn io(
+        context: impl Into<String>,
+        path: impl Into<PathBuf>,
+        source: std::io::Error,
+    ) -> Self {
+        ExportError::Io {
+            context: context.into(),
+            path: path.into(),
+            source,
+        }
+    }
+
+    pub(crate) fn bad(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
+        ExportError::BadInput {
+            path: path.into(),
+            message: message.into(),
+        }
+    }
+
+    pub(crate) fn parquet(path: impl Into<PathBuf>, e: impl std::fmt::Display) -> Self {
+        ExportError::Parquet {
+            path: path.into(),
+            message: e.to_string(),
+        }
+    }
+
+    pub(crate) fn ffmpeg(
+        path: impl Into<PathBuf>,
+        context: impl Into<String>,
+        e: impl std::fmt::Display,
+    ) -> Self {
+        ExportError::Ffmpeg {
+            path: path.into(),
+            context: context.into(),
+            message: e.to_string(),
+        }
+    }
+}
+
+/// Where an hbl field went in a format that has no place for it.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct FieldNote {
+    /// The hbl field (`sim_state`, `truncated`, `final observation`, ...).
+    pub field: String,
+    /// Where it is in the output.
+    pub placement: String,
+}
+
+/// Refuses to export a dataset that fails verification, naming the first problem.
+pub(crate) fn require_verified(dir: &Path) -> Result<()> {
+    let report = crate::store::verify(dir)?;
+    if let Some(p) = report.problems.first() {
+        return Err(ExportError::Plan(format!(
+            "{} fails verification ({} problems, first: {}: {}); hint: run hbl store verify on it",
+            dir.display(),
+            report.problems.len(),
+            p.path.display(),
+            p.message
+        )));
+    }
+    Ok(())
+}
+
+/// Creates `dir` for output: it must not exist or be empty. Returns whether it was created (so
+/// a failed run removes only what it made).
+pub(crate) fn create_output_dir(dir: &Path) -> Result<bool> {
+    match std::fs::read_dir(dir) {
+        Ok(mut entries) => {
+            if entries.next().is_some() {
+                return Err(ExportError::Plan(format!(
+                    "{} exists and is not empty; hint: choose a new directory",
+                    dir.display()
+                )));
+            }
+            Ok(false)
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            std::fs::create_dir_all(dir)
+                .map_err(|e| ExportError::io("creating the output directory", dir, e))?;
+            Ok(true)
+        }
+        Err(e) => Err(ExportError::io("opening the output directory", dir, e)),
+    }
+}
+
+/// Removes what a failed run wrote into `dir` (all of it: the directory was empty before).
+pub(crate) fn clean_output_dir(dir: &Path, created: bool) {
+    let result = if created {
+        std::fs::remove_dir_all(dir)
+    } else {
+        std::fs::read_dir(dir).and_then(|entries| {
+            for entry in entries.flatten() {
+                let p = entry.path();
+                if p.is_dir() {
+                    std::fs::remove_dir_all(&p)?
+                } else {
+                    std::fs::remove_file(&p)?
+                }
+            }
+            Ok(())
+        })
+    };
+    if let Err(e) = result {
+        tracing::warn!(path = %dir.display(), error = %e, "could not remove the output of a failed run");
+    }
+}
+
+/// Parses an episode list such as `0,3,5-9`.
+pub fn parse_episode_list(text: &str) -> Result<Vec<u64>> {
+    let mut out = Vec::new();
+    for part in text.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        let bad = || ExportError::Plan(format!("--episodes: {part:?} is not an id or a range A-B"));
+        match part.split_once('-') {
+            Some((a, b)) => {
+                let (a, b): (u64, u64) = (
+                    a.trim().parse().map_err(|_| bad())?,
+                    b.trim().parse().map_err(|_| bad())?,
+                );
+                if b < a {
+                    return Err(bad());
+                }
+                out.extend(a..=b);
+            }
+            None => out.push(part.parse().map_err(|_| bad())?),
+        }
+    }
+    out.sort_unstable();
+    out.dedup();
+    Ok(out)
+}
+
+/// The episodes to export: all, or the listed ones (each must exist).
+pub(crate) fn select_episodes(
+    ds: &crate::store::Dataset,
+    only: Option<&[u64]>,
+) -> Result<Vec<crate::store::CommitRecord>> {
+    match only {
+        None => Ok(ds.episodes().to_vec()),
+        Some(ids) => ids.iter().map(|&id| Ok(ds.episode(id)?.clone())).collect(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn episode_lists_parse() {
+        assert_eq!(parse_episode_list("0,3,5-7").unwrap(), vec![0, 3, 5, 6, 7]);
+        assert_eq!(parse_episode_list("2,2").unwrap(), vec![2]);
+        assert!(parse_episode_list("7-5").is_err());
+        assert!(parse_episode_list("x").is_err());
+    }
+}

@@ -1,0 +1,361 @@
+//! The playback environment: an `Env` over a stored dataset. `reset` picks an episode (from
+//! any worker's recordings — episodes are not tied to the env that recorded them), `step`
+//! ignores the agent's action and returns the recorded next observation, the reward of the
+//! chosen reward version, the recorded `terminated`/`truncated` and, as `executed_action` /
+//! `action_index`, the action that was actually taken, so the learner trains on what happened.
+//!
+//! In image or mixed mode the observation's image is the stored camera frame, decoded
+//! sequentially (the playback path) and resized to the requested size when it differs — this
+//! is how state-recorded data trains image networks (curriculum HBL). Memory holds one episode.
+//! Errors while loading an episode cannot be returned by `reset_into` (the trait's reset is
+//! infallible); they are kept and returned by the next `step_into`.
+
+use std::sync::Arc;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::env::{Env, EnvError, Frame, ObsMode, Observation, Step, StepInfo};
+use crate::spec::{CameraKind, CameraSpec, EnvSpec};
+use crate::store::{Dataset, EpisodeData, FrameReader, StoreError};
+
+/// How a playback environment is set up.
+#[derive(Debug, Clone)]
+pub struct PlaybackOptions {
+    /// Reward version read for `Step::reward`.
+    pub reward_version: String,
+    pub mode: ObsMode,
+    /// Side of the image observation in px (frames are resized to it when they differ).
+    pub image_size_px: u32,
+    /// Episodes to draw from (`None`: every episode of the dataset).
+    pub episodes: Option<Vec<u64>>,
+}
+
+/// Replays stored episodes as an environment.
+pub struct PlaybackEnv {
+    dataset: Arc<Dataset>,
+    spec: EnvSpec,
+    cameras: Vec<CameraSpec>,
+    options: PlaybackOptions,
+    ids: Vec<u64>,
+    /// Camera of the image observations (the dataset's first RGB camera).
+    camera: Option<CameraSpec>,
+    episode: Option<EpisodeData>,
+    success: bool,
+    frames: Option<FrameReader>,
+    frame_buf: Vec<u8>,
+    /// Row of the step table the environment is at.
+    row: usize,
+    error: Option<StoreError>,
+    /// Steps where the agent asked for another action than the recorded one.
+    divergent_steps: u64,
+}
+
+impl PlaybackEnv {
+    /// A playback environment over `dataset`. Fails if the dataset is empty, lacks the reward
+    /// version, or has no RGB camera while an image mode is asked for.
+    pub fn new(dataset: Arc<Dataset>, options: PlaybackOptions) -> Result<Self, EnvError> {
+        let invalid = |m: String| EnvError::InvalidOption(m);
+        let ids: Vec<u64> = match &options.episodes {
+            Some(ids) => {
+                for &id in ids {
+                    dataset.episode(id).map_err(|e| invalid(e.to_string()))?;
+                }
+                ids.clone()
+            }
+            None => dataset.episodes().iter().map(|e| e.episode_id).collect(),
+        };
+        if ids.is_empty() {
+            return Err(invalid(format!(
+                "dataset {} has no episodes to play back",
+                dataset.dir().display()
+            )));
+        }
+        for &id in &ids {
+            let e = dataset.episode(id).map_err(|e| invalid(e.to_string()))?;
+            if !e.returns.contains_key(&options.reward_version) {
+                return Err(invalid(format!(
+                    "episode {id} of {} has no reward version {:?} (it has: {}); hint: hbl reshape --reward {} {}",
+                    dataset.dir().display(),
+                    options.reward_version,
+                    e.returns.keys().cloned().collect::<Vec<_>>().join(", "),
+                    options.reward_version,
+                    dataset.dir().display()
+                )));
+            }
+        }
+        let camera = dataset
+            .manifest()
+            .cameras
+            .iter()
+            .find(|c| c.spec.kind == CameraKind::Rgb)
+            .map(|c| c.spec.clone());
+        if options.mode.has_image() && camera.is_none() {
+            return Err(invalid(format!(
+                "{} mode needs camera frames, and {} stores none; hint: record with --cameras mono",
+                options.mode,
+                dataset.dir().display()
+            )));
+        }
+        let observed = CameraSpec::rgb("rgb", options.image_size_px, options.image_size_px);
+        observed.validate().map_err(invalid)?;
+        Ok(PlaybackEnv {
+            spec: dataset.manifest().env.clone(),
+            cameras: dataset
+                .manifest()
+                .cameras
+                .iter()
+                .map(|c| c.spec.clone())
+                .collect(),
+            dataset,
+            options,
+            ids,
+            camera,
+            episode: None,
+            success: false,
+            frames: None,
+            frame_buf: Vec::new(),
+            row: 0,
+            error: None,
+            divergent_steps: 0,
+        })
+    }
+
+    /// The episode being played, if any.
+    pub fn episode_id(&self) -> Option<u64> {
+        self.episode.as_ref().map(|e| e.steps.episode_id)
+    }
+
+    /// How often the agent's action differed from the recorded one.
+    pub fn divergent_steps(&self) -> u64 {
+        self.divergent_steps
+    }
+
+    fn load(&mut self, id: u64) -> Result<(), StoreError> {
+        let data = self
+            .dataset
+            .load_episode(id, &self.options.reward_version)?;
+        self.success = self.dataset.episode(id)?.success;
+        self.frames = match (&self.camera, self.options.mode.has_image()) {
+            (Some(cam), true) => {
+                let reader = self.dataset.frames(id, &cam.name)?;
+                self.frame_buf = vec![0; cam.frame_bytes()];
+                Some(reader)
+            }
+            _ => None,
+        };
+        self.episode = Some(data);
+        self.row = 0;
+        Ok(())
+    }
+
+    /// Fills `observation` with row `self.row`: the state, and the next decoded frame.
+    fn observe(&mut self, observation: &mut Observation) -> Result<(), StoreError> {
+        let Some(ep) = &self.episode else {
+            return Ok(());
+        };
+        let s = ep.state_dim;
+        observation.state.clear();
+        observation
+            .state
+            .extend_from_slice(&ep.steps.observation[self.row * s..(self.row + 1) * s]);
+        match (&mut self.frames, &self.camera) {
+            (Some(reader), Some(cam)) => {
+                if !reader.next_rgb(&mut self.frame_buf)? {
+                    return Err(StoreError::BadEpisode {
+                        episode: ep.steps.episode_id,
+                        message: format!("camera {} ended before step {}", cam.name, self.row),
+                    });
+                }
+                let size = self.options.image_size_px;
+                let frame = observation.image.get_or_insert_with(Frame::default);
+                frame.width_px = size;
+                frame.height_px = size;
+                resize_rgb(
+                    &self.frame_buf,
+                    cam.width_px,
+                    cam.height_px,
+                    size,
+                    size,
+                    &mut frame.rgb,
+                );
+            }
+            _ => observation.image = None,
+        }
+        Ok(())
+    }
+}
+
+/// Resizes RGB24 `src` (w×h) into `out` (W×H): copied when the sizes agree, else area-averaged
+/// (box filter) when shrinking and nearest-neighbour when growing.
+pub fn resize_rgb(src: &[u8], w: u32, h: u32, out_w: u32, out_h: u32, out: &mut Vec<u8>) {
+    out.clear();
+    if (w, h) == (out_w, out_h) {
+        out.extend_from_slice(src);
+        return;
+    }
+    let (w, h, ow, oh) = (w as usize, h as usize, out_w as usize, out_h as usize);
+    out.resize(ow * oh * 3, 0);
+    for oy in 0..oh {
+        let y0 = oy * h / oh;
+        let y1 = ((oy + 1) * h / oh).max(y0 + 1).min(h);
+        for ox in 0..ow {
+            let x0 = ox * w / ow;
+            let x1 = ((ox + 1) * w / ow).max(x0 + 1).min(w);
+            let mut acc = [0u32; 3];
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    let p = (y * w + x) * 3;
+                    for c in 0..3 {
+                        acc[c] += u32::from(src[p + c]);
+                    }
+                }
+            }
+            let n = ((y1 - y0) * (x1 - x0)) as u32;
+            let q = (oy * ow + ox) * 3;
+            for c in 0..3 {
+                out[q + c] = ((acc[c] + n / 2) / n) as u8;
+            }
+        }
+    }
+}
+
+impl Env for PlaybackEnv {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn cameras(&self) -> &[CameraSpec] {
+        &self.cameras
+    }
+
+    fn mode(&self) -> ObsMode {
+        self.options.mode
+    }
+
+    fn reward_version(&self) -> &str {
+        &self.options.reward_version
+    }
+
+    fn reset_into(&mut self, seed: u64, observation: &mut Observation) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let id = self.ids[rng.random_range(0..self.ids.len())];
+        self.error = self.load(id).and_then(|()| self.observe(observation)).err();
+        if let Some(e) = &self.error {
+            tracing::error!(episode = id, error = %e, "playback episode cannot be read");
+            self.episode = None;
+        }
+    }
+
+    fn step_into(&mut self, action_index: u32, out: &mut Step) -> Result<(), EnvError> {
+        if let Some(e) = self.error.take() {
+            return Err(EnvError::Sim(Box::new(e)));
+        }
+        let n_actions = self.spec.action.n_actions();
+        if action_index >= n_actions {
+            return Err(EnvError::ActionOutOfRange {
+                index: action_index,
+                n_actions,
+            });
+        }
+        let Some(ep) = &self.episode else {
+            return Err(EnvError::NeedsReset);
+        };
+        let t = ep.len();
+        if self.row >= t {
+            return Err(EnvError::NeedsReset);
+        }
+        let k = self.row;
+        let a = ep.action_dim;
+        let recorded = ep.steps.action_index[k].unwrap_or(0);
+        if recorded != action_index {
+            self.divergent_steps += 1;
+        }
+        out.action_index = recorded;
+        out.executed_action.clear();
+        out.executed_action
+            .extend_from_slice(&ep.steps.action[k * a..(k + 1) * a]);
+        out.reward = ep.rewards[k];
+        let last = k + 1 == t;
+        out.terminated = last && ep.steps.terminated;
+        out.truncated = last && ep.steps.truncated;
+        out.info = StepInfo {
+            success: last && self.success,
+            step_index: (k + 1) as u32,
+        };
+        self.row += 1;
+        let mut obs = std::mem::take(&mut out.observation);
+        let r = self.observe(&mut obs);
+        out.observation = obs;
+        r.map_err(|e| EnvError::Sim(Box::new(e)))?;
+        if last {
+            self.frames = None;
+        }
+        Ok(())
+    }
+
+    fn sim_state(&self, out: &mut Vec<f64>) {
+        out.clear();
+        if let Some(ep) = &self.episode {
+            let w = ep.sim_state_len;
+            out.extend_from_slice(&ep.steps.sim_state[self.row * w..(self.row + 1) * w]);
+        }
+    }
+
+    fn render(&mut self, camera: &str, out: &mut [u8]) -> Result<(), EnvError> {
+        let known = || {
+            self.cameras
+                .iter()
+                .map(|c| c.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        let Some(cam) = self.cameras.iter().find(|c| c.name == camera).cloned() else {
+            return Err(EnvError::UnknownCamera {
+                name: camera.into(),
+                known: known(),
+            });
+        };
+        if out.len() != cam.frame_bytes() {
+            return Err(EnvError::FrameSize {
+                camera: camera.into(),
+                got: out.len(),
+                want: cam.frame_bytes(),
+            });
+        }
+        let Some(ep) = &self.episode else {
+            return Err(EnvError::NeedsReset);
+        };
+        // Random access by frame number: rendering is rare on the playback path.
+        let mut reader = self
+            .dataset
+            .frames(ep.steps.episode_id, camera)
+            .map_err(|e| EnvError::Sim(Box::new(e)))?;
+        reader
+            .read_rgb(self.row as u32, out)
+            .map_err(|e| EnvError::Sim(Box::new(e)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resize_copies_averages_and_repeats() {
+        let src: Vec<u8> = (0..4 * 4 * 3).map(|i| (i * 5) as u8).collect();
+        let mut out = Vec::new();
+        resize_rgb(&src, 4, 4, 4, 4, &mut out);
+        assert_eq!(out, src);
+        resize_rgb(&src, 4, 4, 2, 2, &mut out);
+        assert_eq!(out.len(), 12);
+        // Top-left output pixel, red: mean of src pixels (0,0),(1,0),(0,1),(1,1).
+        let mean =
+            (u32::from(src[0]) + u32::from(src[3]) + u32::from(src[12]) + u32::from(src[15]) + 2)
+                / 4;
+        assert_eq!(u32::from(out[0]), mean);
+        resize_rgb(&src, 4, 4, 8, 8, &mut out);
+        assert_eq!(&out[0..3], &src[0..3]);
+        assert_eq!(&out[3..6], &src[0..3]);
+    }
+}

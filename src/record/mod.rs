@@ -1,0 +1,535 @@
+//! Filling the store from the simulators (`record`) and re-deriving rewards from stored
+//! simulator state (`reshape`).
+//!
+//! Recording runs W environments in parallel (rayon) with a behaviour policy and commits every
+//! finished episode. Episode `id` is always reset with `episode_seed(seed, id)` and its policy
+//! with `policy_seed` of that, so a run's episodes — and their step tables, byte for byte — are
+//! the same whatever the worker count, and shard K/N of a run holds exactly the ids `≡ K mod N`
+//! of the unsharded run. Camera frames are rendered and stored whatever the policy observes.
+//! This module glues `sim`, `env` and `store`; it prints nothing (progress goes through a
+//! callback) and knows nothing of the command line.
+
+pub mod reshape;
+
+use std::path::PathBuf;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::Instant;
+
+use rayon::prelude::*;
+
+use crate::env::{Env, EnvError, Observation, Policy, Step, episode_seed, policy_seed};
+use crate::sim::{self, EnvOptions};
+use crate::spec::{CameraKind, CameraSpec};
+use crate::store::video::{CodecProfile, VideoCodec};
+use crate::store::{
+    self, CameraConfig, DatasetConfig, DatasetWriter, EpisodeMeta, Frame, RewardVersion, Shard,
+    StepInput, StoreError,
+};
+
+/// Which camera streams to store.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct CameraChoice {
+    pub mono: bool,
+    pub stereo: bool,
+    pub depth: bool,
+}
+
+impl CameraChoice {
+    /// Parses `mono,stereo,depth` (any subset) or `none`.
+    pub fn parse(text: &str) -> Result<Self, RecordError> {
+        let mut c = CameraChoice::default();
+        if text.trim() == "none" {
+            return Ok(c);
+        }
+        for part in text.split(',').map(str::trim) {
+            match part {
+                "mono" => c.mono = true,
+                "stereo" => c.stereo = true,
+                "depth" => c.depth = true,
+                other => {
+                    return Err(RecordError::Plan(format!(
+                        "--cameras: {other:?} is not one of mono, stereo, depth (or none)"
+                    )));
+                }
+            }
+        }
+        Ok(c)
+    }
+}
+
+/// Everything `record` needs, validated by `RecordPlan::check`.
+#[derive(Debug, Clone)]
+pub struct RecordPlan {
+    pub env: String,
+    /// Camera side in px (square), also the image observation size.
+    pub size_px: u32,
+    pub policy: String,
+    pub episodes: u64,
+    pub workers: usize,
+    pub seed: u64,
+    pub cameras: CameraChoice,
+    pub codec: VideoCodec,
+    pub shard: Shard,
+    pub append: bool,
+    pub out: PathBuf,
+}
+
+/// What a recording run did.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct RecordSummary {
+    pub episodes: u64,
+    pub steps: u64,
+    pub successes: u64,
+    pub mean_return: f64,
+    pub bytes_written: u64,
+    pub elapsed_s: f64,
+    /// Stopped by a signal before every episode was recorded.
+    pub interrupted: bool,
+    /// Ids recorded by this run, in order.
+    pub episode_ids: Vec<u64>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    #[error("{0}")]
+    Plan(String),
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    #[error(transparent)]
+    Store(#[from] StoreError),
+}
+
+/// Progress reported after each committed episode: (episodes done, steps done).
+pub type ProgressFn<'a> = &'a (dyn Fn(u64, u64) + Sync);
+
+fn env_options(plan: &RecordPlan) -> EnvOptions {
+    EnvOptions {
+        image_size_px: plan.size_px,
+        ..EnvOptions::default()
+    }
+}
+
+/// The camera streams of the plan, checked against what the environment renders.
+fn camera_configs(plan: &RecordPlan, env: &dyn Env) -> Result<Vec<CameraConfig>, RecordError> {
+    let available = env.cameras();
+    let find = |kind: CameraKind, names: &[&str]| -> Vec<CameraSpec> {
+        available
+            .iter()
+            .filter(|c| c.kind == kind && names.contains(&c.name.as_str()))
+            .cloned()
+            .collect()
+    };
+    let mut out = Vec::new();
+    let missing = |what: &str| {
+        RecordError::Plan(format!(
+            "--cameras {what}: {} has no {what} camera (it renders: {})",
+            plan.env,
+            available
+                .iter()
+                .map(|c| c.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ))
+    };
+    if plan.cameras.mono {
+        let mono: Vec<CameraSpec> = available
+            .iter()
+            .filter(|c| c.kind == CameraKind::Rgb)
+            .take(1)
+            .cloned()
+            .collect();
+        if mono.is_empty() {
+            return Err(missing("mono"));
+        }
+        out.extend(mono);
+    }
+    if plan.cameras.stereo {
+        let stereo = find(CameraKind::Rgb, &["left", "right"]);
+        if stereo.len() != 2 {
+            return Err(missing("stereo"));
+        }
+        out.extend(
+            stereo
+                .into_iter()
+                .filter(|c| !out.iter().any(|o: &CameraSpec| o.name == c.name))
+                .collect::<Vec<_>>(),
+        );
+    }
+    if plan.cameras.depth {
+        let depth: Vec<CameraSpec> = available
+            .iter()
+            .filter(|c| c.kind == CameraKind::Depth)
+            .take(1)
+            .cloned()
+            .collect();
+        if depth.is_empty() {
+            return Err(missing("depth"));
+        }
+        out.extend(depth);
+    }
+    out.into_iter()
+        .map(|spec| {
+            let profile = CodecProfile::for_camera(spec.kind, plan.codec);
+            profile
+                .probe()
+                .map_err(|e| RecordError::Plan(format!("--codec {}: {e}", plan.codec)))?;
+            Ok(CameraConfig { spec, profile })
+        })
+        .collect()
+}
+
+/// Opens (with `--append`) or creates the output dataset, refusing anything that would
+/// change or mix what is already there.
+fn open_output(plan: &RecordPlan, config: DatasetConfig) -> Result<DatasetWriter, RecordError> {
+    let out = &plan.out;
+    let has_manifest = out.join(store::manifest::MANIFEST_FILE).exists();
+    if has_manifest {
+        if !plan.append {
+            return Err(StoreError::AlreadyExists { path: out.clone() }.into());
+        }
+        let writer = DatasetWriter::open(out)?;
+        let m = writer.manifest();
+        let mismatch = |what: &str| {
+            RecordError::Plan(format!(
+                "--append: the {what} differs from the dataset's at {}; hint: record into a new directory",
+                out.display()
+            ))
+        };
+        if m.env != config.env {
+            return Err(mismatch(&format!(
+                "environment spec ({} v{} here, {} v{} there)",
+                config.env.name, config.env.version, m.env.name, m.env.version
+            )));
+        }
+        if m.cameras != config.cameras {
+            return Err(mismatch("camera set or codec"));
+        }
+        if m.shard != config.shard {
+            return Err(mismatch(&format!(
+                "shard ({}/{} there)",
+                m.shard.index, m.shard.count
+            )));
+        }
+        if m.live_reward != config.live_reward.name {
+            return Err(mismatch("live reward version"));
+        }
+        return Ok(writer);
+    }
+    if out.exists()
+        && std::fs::read_dir(out)
+            .map(|mut d| d.next().is_some())
+            .unwrap_or(true)
+    {
+        return Err(RecordError::Plan(format!(
+            "{} holds something that is not a dataset; hint: choose a new or empty directory",
+            out.display()
+        )));
+    }
+    Ok(DatasetWriter::create(out, config)?)
+}
+
+/// Ids this run records: `base + j` for `j in 0..episodes`, those of this shard only.
+fn run_ids(base: u64, episodes: u64, shard: Shard) -> Vec<u64> {
+    (base..base + episodes)
+        .filter(|id| shard.owns(*id))
+        .collect()
+}
+
+/// Records `plan.episodes` episodes. Stops early, cleanly, when `stop` becomes true: committed
+/// episodes stay, in-flight ones are discarded, and the summary says `interrupted`.
+pub fn record(
+    plan: &RecordPlan,
+    stop: &AtomicBool,
+    progress: ProgressFn<'_>,
+) -> Result<RecordSummary, RecordError> {
+    if plan.episodes == 0 {
+        return Err(RecordError::Plan("--episodes must be at least 1".into()));
+    }
+    if plan.workers == 0 {
+        return Err(RecordError::Plan("--workers must be at least 1".into()));
+    }
+    // Everything that can be refused is checked before the output is touched.
+    let probe_env = sim::make_env_with(&plan.env, &env_options(plan))?;
+    let spec = probe_env.spec().clone();
+    let probe_policy = sim::make_policy(&plan.policy, &plan.env, &spec)?;
+    let cameras = camera_configs(plan, probe_env.as_ref())?;
+    let reward = probe_env.reward_version().to_string();
+    let fps_num = u32::try_from(1_000_000_000 / spec.control_period_ns.max(1))
+        .unwrap_or(1)
+        .max(1);
+    let config = DatasetConfig {
+        env: spec.clone(),
+        cameras: cameras.clone(),
+        fps: (fps_num, 1),
+        shard: plan.shard,
+        live_reward: {
+            // Recorded exactly as `reshape` resolves it, so reshaping the live version again is
+            // recognised as the same function with the same parameters.
+            let resolved = sim::resolve_reward(&plan.env, &reward, None)?;
+            RewardVersion::new(&reward, &resolved.function, resolved.params)
+        },
+    };
+    drop(probe_policy);
+    let writer = open_output(plan, config)?;
+    let base = if plan.append {
+        first_free_id(&writer)?
+    } else {
+        0
+    };
+    let ids = run_ids(base, plan.episodes, plan.shard);
+    if ids.is_empty() {
+        return Err(RecordError::Plan(format!(
+            "shard {}/{} gets none of the {} episodes; hint: record more episodes than shards",
+            plan.shard.index, plan.shard.count, plan.episodes
+        )));
+    }
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(plan.workers)
+        .thread_name(|i| format!("hbl-record-{i}"))
+        .build()
+        .map_err(|e| RecordError::Plan(format!("cannot start {} workers: {e}", plan.workers)))?;
+    let started = Instant::now();
+    let done_episodes = AtomicU64::new(0);
+    let done_steps = AtomicU64::new(0);
+    let first_error: Mutex<Option<RecordError>> = Mutex::new(None);
+    let results: Mutex<Vec<(u64, u64, bool, f64, u64)>> = Mutex::new(Vec::new());
+    let halt = AtomicBool::new(false);
+    pool.install(|| {
+        ids.par_iter().with_max_len(1).for_each_init(
+            || Worker::new(plan, &cameras),
+            |worker, &id| {
+                if stop.load(Ordering::Relaxed) || halt.load(Ordering::Relaxed) {
+                    return;
+                }
+                let worker = match worker {
+                    Ok(w) => w,
+                    Err(e) => {
+                        set_error(&first_error, &halt, RecordError::Plan(e.to_string()));
+                        return;
+                    }
+                };
+                match worker.episode(&writer, plan.seed, id, stop, &halt) {
+                    Ok(Some(outcome)) => {
+                        lock(&results).push((
+                            id,
+                            outcome.steps,
+                            outcome.success,
+                            outcome.ret,
+                            outcome.bytes,
+                        ));
+                        let e = done_episodes.fetch_add(1, Ordering::Relaxed) + 1;
+                        let s =
+                            done_steps.fetch_add(outcome.steps, Ordering::Relaxed) + outcome.steps;
+                        progress(e, s);
+                    }
+                    Ok(None) => {}
+                    Err(e) => set_error(&first_error, &halt, e),
+                }
+            },
+        );
+    });
+    if let Some(e) = lock(&first_error).take() {
+        return Err(e);
+    }
+    // The dataset card follows the data (also after an interrupted run: it lists what is there).
+    store::write_card(&plan.out)?;
+    let mut results = std::mem::take(&mut *lock(&results));
+    results.sort_by_key(|r| r.0);
+    let n = results.len() as u64;
+    Ok(RecordSummary {
+        episodes: n,
+        steps: results.iter().map(|r| r.1).sum(),
+        successes: results.iter().filter(|r| r.2).count() as u64,
+        mean_return: if n == 0 {
+            0.0
+        } else {
+            results.iter().map(|r| r.3).sum::<f64>() / n as f64
+        },
+        bytes_written: results.iter().map(|r| r.4).sum(),
+        elapsed_s: started.elapsed().as_secs_f64(),
+        interrupted: n < ids.len() as u64,
+        episode_ids: results.iter().map(|r| r.0).collect(),
+    })
+}
+
+fn first_free_id(writer: &DatasetWriter) -> Result<u64, RecordError> {
+    let ds = store::Dataset::open(writer.dir())?;
+    let tomb = ds.episodes().iter().map(|e| e.episode_id).max();
+    let deleted = std::fs::read_dir(writer.dir().join(store::manifest::DELETED_DIR))
+        .map(|d| {
+            d.flatten()
+                .filter_map(|e| e.file_name().to_string_lossy().parse::<u64>().ok())
+                .max()
+        })
+        .unwrap_or(None);
+    let max = tomb.max(deleted);
+    let n = u64::from(writer.manifest().shard.count);
+    // Start at the next multiple of N so that shard K/N of an appended run still owns `≡ K`.
+    Ok(max.map_or(0, |m| (m + 1).div_ceil(n) * n))
+}
+
+fn set_error(slot: &Mutex<Option<RecordError>>, halt: &AtomicBool, e: RecordError) {
+    halt.store(true, Ordering::Relaxed);
+    let mut g = lock(slot);
+    if g.is_none() {
+        *g = Some(e);
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+struct EpisodeOutcome {
+    steps: u64,
+    success: bool,
+    ret: f64,
+    bytes: u64,
+}
+
+/// One worker thread's environment, policy and buffers, reused across its episodes.
+struct Worker {
+    env: Box<dyn Env>,
+    policy: Box<dyn Policy>,
+    cameras: Vec<CameraSpec>,
+    frames: Vec<Vec<u8>>,
+    sim_state: Vec<f64>,
+    observation: Observation,
+    step: Step,
+}
+
+impl Worker {
+    fn new(plan: &RecordPlan, cameras: &[CameraConfig]) -> Result<Worker, RecordError> {
+        let env = sim::make_env_with(&plan.env, &env_options(plan))?;
+        let policy = sim::make_policy(&plan.policy, &plan.env, env.spec())?;
+        Ok(Worker {
+            env,
+            policy,
+            cameras: cameras.iter().map(|c| c.spec.clone()).collect(),
+            frames: cameras
+                .iter()
+                .map(|c| vec![0u8; c.spec.frame_bytes()])
+                .collect(),
+            sim_state: Vec::new(),
+            observation: Observation::default(),
+            step: Step::default(),
+        })
+    }
+
+    fn render(&mut self) -> Result<(), RecordError> {
+        for (cam, buf) in self.cameras.iter().zip(self.frames.iter_mut()) {
+            self.env.render(&cam.name, buf)?;
+        }
+        Ok(())
+    }
+
+    fn frame_refs(&self) -> Vec<Frame<'_>> {
+        self.frames.iter().map(|f| Frame::Rgb(f)).collect()
+    }
+
+    fn episode(
+        &mut self,
+        writer: &DatasetWriter,
+        run_seed: u64,
+        id: u64,
+        stop: &AtomicBool,
+        halt: &AtomicBool,
+    ) -> Result<Option<EpisodeOutcome>, RecordError> {
+        let seed = episode_seed(run_seed, id);
+        self.env.reset_into(seed, &mut self.observation);
+        self.policy.reset(policy_seed(seed));
+        let mut ep = writer.begin_episode(
+            EpisodeMeta {
+                seed,
+                policy: self.policy.name(),
+            },
+            Some(id),
+        )?;
+        self.sim_state.clear();
+        self.env.sim_state(&mut self.sim_state);
+        self.render()?;
+        ep.reset(&self.observation.state, &self.sim_state, &self.frame_refs())?;
+        let mut ret = 0.0;
+        loop {
+            if stop.load(Ordering::Relaxed) || halt.load(Ordering::Relaxed) {
+                // Dropping `ep` discards the episode in flight.
+                return Ok(None);
+            }
+            let action = self.policy.act(&self.observation);
+            self.env.step_into(action, &mut self.step)?;
+            self.sim_state.clear();
+            self.env.sim_state(&mut self.sim_state);
+            self.render()?;
+            ret += self.step.reward;
+            let frames: Vec<Frame<'_>> = self.frames.iter().map(|f| Frame::Rgb(f)).collect();
+            ep.step(StepInput {
+                action_index: self.step.action_index,
+                action: &self.step.executed_action,
+                reward: self.step.reward,
+                observation: &self.step.observation.state,
+                sim_state: &self.sim_state,
+                frames: &frames,
+                terminated: self.step.terminated,
+                truncated: self.step.truncated,
+            })?;
+            if self.step.done() {
+                break;
+            }
+            std::mem::swap(&mut self.observation, &mut self.step.observation);
+        }
+        let record = ep.commit(self.step.info.success)?;
+        Ok(Some(EpisodeOutcome {
+            steps: u64::from(record.length),
+            success: record.success,
+            ret,
+            bytes: record.files.iter().map(|f| f.size_bytes).sum(),
+        }))
+    }
+}
+
+/// Parses `K/N` (0-based K < N).
+pub fn parse_shard(text: &str) -> Result<Shard, RecordError> {
+    let bad = || {
+        RecordError::Plan(format!(
+            "--shard {text:?} is not K/N with 0 <= K < N (e.g. 0/4)"
+        ))
+    };
+    let (k, n) = text.split_once('/').ok_or_else(bad)?;
+    let index: u32 = k.trim().parse().map_err(|_| bad())?;
+    let count: u32 = n.trim().parse().map_err(|_| bad())?;
+    if count == 0 || index >= count {
+        return Err(bad());
+    }
+    Ok(Shard { index, count })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_parse_and_partition_ids() {
+        assert_eq!(parse_shard("1/4").unwrap(), Shard { index: 1, count: 4 });
+        assert!(parse_shard("3/2").is_err());
+        assert!(parse_shard("0/0").is_err());
+        assert!(parse_shard("x").is_err());
+        let all: Vec<u64> = (0..3)
+            .flat_map(|k| run_ids(0, 10, Shard { index: k, count: 3 }))
+            .collect();
+        let mut sorted = all.clone();
+        sorted.sort_unstable();
+        assert_eq!(sorted, (0..10).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn camera_choice_parses() {
+        assert_eq!(
+            CameraChoice::parse("none").unwrap(),
+            CameraChoice::default()
+        );
+        let c = CameraChoice::parse("mono,depth").unwrap();
+        assert!(c.mono && c.depth && !c.stereo);
+        assert!(CameraChoice::parse("thermal").is_err());
+    }
+}

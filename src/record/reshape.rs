@@ -1,0 +1,162 @@
+//! `reshape`: recomputes rewards from the stored simulator-state records with a reward
+//! function from the task's registry, and stores them as a new reward version beside the steps.
+//!
+//! Step tables are never rewritten. The version's name, function, parameters and their hash
+//! are recorded in the manifest; reshaping again with the same function and parameters changes
+//! nothing, and a different parameter set under an existing name is refused unless `force`.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use rayon::prelude::*;
+
+use super::RecordError;
+use crate::sim;
+use crate::store::{self, Dataset, DatasetWriter, RewardVersion};
+
+/// Episodes reshaped (read, recomputed, written) per batch: bounds memory and amortises the
+/// store's per-batch syncs.
+const BATCH_EPISODES: usize = 512;
+
+/// What `reshape` needs.
+#[derive(Debug, Clone)]
+pub struct ReshapePlan {
+    pub dir: PathBuf,
+    /// Registry version of the task's reward (`v1`, `v2`).
+    pub version: String,
+    /// Parameters overriding the function's defaults (parsed from a TOML file by the caller).
+    pub params: Option<serde_json::Value>,
+    /// Name to store the version under; defaults to `version`, or `version-HASH8` with params.
+    pub name: Option<String>,
+    pub force: bool,
+}
+
+/// What a reshape did.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct ReshapeSummary {
+    pub name: String,
+    pub function: String,
+    pub params: serde_json::Value,
+    pub params_sha256: String,
+    pub episodes: usize,
+    pub steps: u64,
+    /// Episodes whose reward table was written (0 when everything was already there).
+    pub written: usize,
+    pub unchanged: usize,
+    pub mean_return: f64,
+    pub elapsed_s: f64,
+}
+
+/// Recomputes the rewards of every episode of `plan.dir`.
+pub fn reshape(
+    plan: &ReshapePlan,
+    progress: super::ProgressFn<'_>,
+) -> Result<ReshapeSummary, RecordError> {
+    let started = Instant::now();
+    let ds = Dataset::open(&plan.dir)?;
+    if let Some((path, why)) = ds.damaged().first() {
+        return Err(RecordError::Plan(format!(
+            "{} has damaged episodes ({}: {why}); hint: run hbl store verify",
+            plan.dir.display(),
+            path.display()
+        )));
+    }
+    let env_name = ds.manifest().env.name.clone();
+    let resolved = sim::resolve_reward(&env_name, &plan.version, plan.params.as_ref())?;
+    let name = match (&plan.name, &plan.params) {
+        (Some(n), _) => n.clone(),
+        (None, None) => plan.version.clone(),
+        (None, Some(_)) => {
+            let v = RewardVersion::new(&plan.version, &resolved.function, resolved.params.clone());
+            format!("{}-{}", plan.version, &v.params_sha256[..8])
+        }
+    };
+    store::manifest::validate_reward_name(&name)
+        .map_err(|e| RecordError::Plan(format!("--name: {e}")))?;
+    let version = RewardVersion::new(&name, &resolved.function, resolved.params.clone());
+    if let Some(existing) = ds
+        .manifest()
+        .reward_versions
+        .iter()
+        .find(|v| v.name == name)
+        && existing.params_sha256 != version.params_sha256
+        && !plan.force
+    {
+        return Err(RecordError::Plan(format!(
+            "reward version {name:?} already exists with other parameters ({} {}, here {} {}); hint: pass --force to replace it or --name to keep both",
+            existing.function, existing.params, version.function, version.params
+        )));
+    }
+    if name == ds.manifest().live_reward && existing_differs(&ds, &version) {
+        return Err(RecordError::Plan(format!(
+            "{name:?} is the live reward recorded with the episodes and cannot be replaced; hint: choose another --name"
+        )));
+    }
+    let writer = DatasetWriter::open(&plan.dir)?;
+    let ids: Vec<u64> = ds.episodes().iter().map(|e| e.episode_id).collect();
+    let mut summary = ReshapeSummary {
+        name: name.clone(),
+        function: version.function.clone(),
+        params: version.params.clone(),
+        params_sha256: version.params_sha256.clone(),
+        episodes: ids.len(),
+        ..ReshapeSummary::default()
+    };
+    let mut total_return = 0.0;
+    let mut done = 0u64;
+    for chunk in ids.chunks(BATCH_EPISODES) {
+        let computed: Vec<Result<(u64, Vec<f64>), RecordError>> = chunk
+            .par_iter()
+            .map(|&id| {
+                let cols = ds.read_step_columns(id)?;
+                let width = ds.manifest().env.sim_state_len();
+                let a = ds.manifest().env.action.dim();
+                let t = cols.rows() - 1;
+                let mut rewards = Vec::with_capacity(t);
+                for k in 0..t {
+                    let prev = &cols.sim_state[k * width..(k + 1) * width];
+                    let next = &cols.sim_state[(k + 1) * width..(k + 2) * width];
+                    let action = &cols.action[k * a..(k + 1) * a];
+                    let r = (resolved.reward)(prev, next, action).map_err(|e| {
+                        RecordError::Plan(format!(
+                            "episode {id}, step {k}: cannot compute reward {name}: {e}"
+                        ))
+                    })?;
+                    rewards.push(r);
+                }
+                Ok((id, rewards))
+            })
+            .collect();
+        let items: Vec<(u64, Vec<f64>)> = computed.into_iter().collect::<Result<_, _>>()?;
+        for (_, r) in &items {
+            summary.steps += r.len() as u64;
+            total_return += r.iter().sum::<f64>();
+        }
+        let outcome = writer.write_rewards_batch(&version, &items, plan.force)?;
+        summary.written += outcome.written;
+        summary.unchanged += outcome.unchanged;
+        done += items.len() as u64;
+        progress(done, summary.steps);
+    }
+    let manifest_changed = writer.register_reward_version(version)?;
+    if summary.written > 0 || manifest_changed {
+        writer.note_provenance()?;
+    }
+    store::write_card(&plan.dir)?;
+    summary.mean_return = if ids.is_empty() {
+        0.0
+    } else {
+        total_return / ids.len() as f64
+    };
+    summary.elapsed_s = started.elapsed().as_secs_f64();
+    Ok(summary)
+}
+
+/// Whether `version` differs from what the dataset holds under its name.
+fn existing_differs(ds: &Dataset, version: &RewardVersion) -> bool {
+    ds.manifest()
+        .reward_versions
+        .iter()
+        .find(|v| v.name == version.name)
+        .is_some_and(|v| v.params_sha256 != version.params_sha256)
+}

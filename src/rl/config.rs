@@ -1,0 +1,359 @@
+//! Every hyperparameter of the learner in one burn `Config`, `DdqnConfig`, saved as
+//! `config.json` in a run directory and read back from `--config FILE`.
+//!
+//! A config file may hold any subset of the fields: missing ones take the defaults here
+//! (`DdqnConfig::from_json_str` merges the file over `DdqnConfig::default()`), unknown ones are
+//! refused. The defaults are tuned for CPU runs of Needle Master; `DdqnConfig::paper()` gives
+//! the values of the paper and its reference code (Adam 5e-5, batch 32, τ = 0.001, one
+//! minibatch per network every 100 env steps, a CNN widening to 2048).
+
+use burn::config::Config;
+use serde::{Deserialize, Serialize};
+
+use super::RlError;
+
+/// Normalisation after each hidden layer (Linear/Conv → ReLU → norm, as the reference).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NormKind {
+    /// BatchNorm (the paper); batch statistics in training forwards, running statistics in
+    /// acting and target forwards.
+    Batch,
+    /// LayerNorm on fully connected layers, GroupNorm with one group (LayerNorm over C×H×W) on
+    /// convolutions.
+    Layer,
+    /// No normalisation.
+    None,
+}
+
+/// How the bootstrap value of s′ is formed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TargetKind {
+    /// van Hasselt's double-Q target: `Q̄_i(s′, argmax_a Q_i(s′, a))`, online network `i`
+    /// choosing and its own target network valuing (the paper's DDQN).
+    VanHasselt,
+    /// The reference code's clipped double-Q: `max_a min(Q̄_0(s′, a), Q̄_1(s′, a))`.
+    ClippedMin,
+}
+
+/// Regression loss on the TD error.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LossKind {
+    Mse,
+    /// Huber with threshold `huber_delta`.
+    Huber,
+}
+
+/// Optimiser of each online network (each has its own state).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OptimizerKind {
+    Adam,
+    /// Plain SGD, no momentum, no weight decay (the paper's suture runs: SGD 1e-3).
+    Sgd,
+}
+
+/// Exploration of the training environments (evaluation is always greedy).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ExplorationKind {
+    /// Quantized Ornstein–Uhlenbeck noise around the greedy action (the paper).
+    Ou,
+    /// Uniform random action with probability ε, decayed linearly.
+    EpsilonGreedy,
+    /// No exploration.
+    Greedy,
+}
+
+/// Shape of the Q-networks.
+#[derive(Config, Debug, PartialEq)]
+pub struct NetConfig {
+    /// Hidden widths of the fully connected layers before the output layer (the reference's
+    /// state net is s → 100 → 50 → |A|: three layers).
+    #[config(default = "vec![256, 256]")]
+    pub hidden: Vec<usize>,
+    /// Channels of the first of the 8 convolutions; each next layer doubles them up to
+    /// `cnn_max_width`.
+    #[config(default = 16)]
+    pub cnn_base_width: usize,
+    /// Widest convolution (the paper: 2048).
+    #[config(default = 64)]
+    pub cnn_max_width: usize,
+    /// Strides of the 8 convolutions (3×3, padding 1); five halvings take 224 px to 7 and 64 px
+    /// to 2.
+    #[config(default = "vec![2, 1, 2, 1, 2, 1, 2, 2]")]
+    pub cnn_strides: Vec<usize>,
+    /// Width of the image branch and of the state branch before they are joined (mixed mode).
+    #[config(default = 64)]
+    pub branch_width: usize,
+    #[config(default = "NormKind::Batch")]
+    pub norm: NormKind,
+    /// Weight of the auxiliary L2 state-prediction loss added to the Q loss (image and mixed
+    /// modes; 0 removes the head).
+    #[config(default = 1.0)]
+    pub aux_weight: f64,
+}
+
+/// All hyperparameters of DDQN training.
+#[derive(Config, Debug, PartialEq)]
+pub struct DdqnConfig {
+    #[config(default = "NetConfig::new()")]
+    pub net: NetConfig,
+    #[config(default = "TargetKind::VanHasselt")]
+    pub target: TargetKind,
+    #[config(default = "LossKind::Huber")]
+    pub loss: LossKind,
+    #[config(default = 1.0)]
+    pub huber_delta: f64,
+    #[config(default = "OptimizerKind::Adam")]
+    pub optimizer: OptimizerKind,
+    #[config(default = 5e-4)]
+    pub learning_rate: f64,
+    /// Clip each network's gradient to this L2 norm (0: no clipping).
+    #[config(default = 10.0)]
+    pub grad_clip_norm: f64,
+    #[config(default = 0.99)]
+    pub gamma: f64,
+    /// Minibatch size of each network's update.
+    #[config(default = 64)]
+    pub batch_size: usize,
+    /// Environment steps (summed over all training environments) between two training calls.
+    #[config(default = 4)]
+    pub train_freq: u64,
+    /// Minibatch updates of *each* network per training call.
+    #[config(default = 1)]
+    pub updates_per_train: usize,
+    /// Observations the replay ring holds (each frame once).
+    #[config(default = 100000)]
+    pub replay_capacity: usize,
+    /// n of n-step returns (1: one-step TD).
+    #[config(default = 1)]
+    pub n_step: usize,
+    /// Environment steps before the first update.
+    #[config(default = 2000)]
+    pub learning_starts: u64,
+    /// Soft target update rate per update: `θ̄ ← (1−τ)θ̄ + τθ` (parameters and BatchNorm
+    /// running statistics). Used when `hard_update_period` is 0.
+    #[config(default = 0.005)]
+    pub tau: f64,
+    /// Copy the online networks into the targets every this many updates of each network
+    /// (0: soft updates with `tau`).
+    #[config(default = 0)]
+    pub hard_update_period: u64,
+    #[config(default = "ExplorationKind::Ou")]
+    pub exploration: ExplorationKind,
+    #[config(default = 0.15)]
+    pub ou_theta: f64,
+    #[config(default = 0.5)]
+    pub ou_sigma: f64,
+    #[config(default = 1.0)]
+    pub epsilon_start: f64,
+    #[config(default = 0.05)]
+    pub epsilon_end: f64,
+    #[config(default = 50000)]
+    pub epsilon_decay_steps: u64,
+    /// Evaluate (greedy episodes on live environments) every this many environment steps.
+    #[config(default = 5000)]
+    pub eval_every: u64,
+    /// Greedy episodes per evaluation, spread over the evaluation environments.
+    #[config(default = 4)]
+    pub eval_episodes: usize,
+    /// Write a checkpoint at every this many evaluations (0: only at the end of the run).
+    #[config(default = 1)]
+    pub checkpoint_every_evals: u64,
+    /// Save the replay ring in checkpoints, which an exact `--resume` needs.
+    #[config(default = true)]
+    pub checkpoint_replay: bool,
+    /// Finished training episodes the train return/success columns average over.
+    #[config(default = 100)]
+    pub train_stats_window: usize,
+}
+
+impl Default for DdqnConfig {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl DdqnConfig {
+    /// The paper and its reference code (`bluddy/lean_rl`, reach task): Adam 5e-5, MSE, batch
+    /// 32, τ = 0.001, one minibatch per network every 100 env steps, capacity 50 000, OU θ 0.15
+    /// σ 0.5, state net s → 100 → 50 → |A|, CNN widening to 2048.
+    pub fn paper() -> Self {
+        let mut c = Self::new();
+        c.net.hidden = vec![100, 50];
+        c.net.cnn_max_width = 2048;
+        c.net.branch_width = 50;
+        c.loss = LossKind::Mse;
+        c.learning_rate = 5e-5;
+        c.grad_clip_norm = 0.0;
+        c.batch_size = 32;
+        c.train_freq = 100;
+        c.replay_capacity = 50_000;
+        c.learning_starts = 0;
+        c.tau = 0.001;
+        c.eval_every = 2000;
+        c
+    }
+
+    /// Reads a (possibly partial) JSON config over the defaults; unknown fields are errors.
+    pub fn from_json_str(text: &str) -> Result<Self, RlError> {
+        let overrides: serde_json::Value =
+            serde_json::from_str(text).map_err(|e| RlError::Config(format!("not JSON: {e}")))?;
+        let mut merged =
+            serde_json::to_value(Self::default()).map_err(|e| RlError::Config(e.to_string()))?;
+        merge_known(&mut merged, &overrides, "")?;
+        let config: Self =
+            serde_json::from_value(merged).map_err(|e| RlError::Config(e.to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Reads a config file (see `from_json_str`).
+    pub fn from_file(path: &std::path::Path) -> Result<Self, RlError> {
+        let text = std::fs::read_to_string(path).map_err(|e| RlError::io(path, e))?;
+        Self::from_json_str(&text).map_err(|e| RlError::Format {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })
+    }
+
+    /// The config as pretty JSON (what `config.json` holds).
+    pub fn to_json(&self) -> String {
+        burn::config::config_to_json(self)
+    }
+
+    /// Checks ranges; the message names the field.
+    pub fn validate(&self) -> Result<(), RlError> {
+        let bad = |m: String| Err(RlError::Config(m));
+        if !(self.gamma.is_finite() && (0.0..=1.0).contains(&self.gamma)) {
+            return bad(format!("gamma {} is outside [0, 1]", self.gamma));
+        }
+        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
+            return bad(format!(
+                "learning_rate {} is not positive",
+                self.learning_rate
+            ));
+        }
+        if !(self.tau.is_finite() && self.tau > 0.0 && self.tau <= 1.0) {
+            return bad(format!("tau {} is outside (0, 1]", self.tau));
+        }
+        if !(self.huber_delta.is_finite() && self.huber_delta > 0.0) {
+            return bad(format!("huber_delta {} is not positive", self.huber_delta));
+        }
+        if !(self.grad_clip_norm.is_finite() && self.grad_clip_norm >= 0.0) {
+            return bad(format!(
+                "grad_clip_norm {} is negative",
+                self.grad_clip_norm
+            ));
+        }
+        if self.batch_size == 0 {
+            return bad("batch_size is 0".into());
+        }
+        if self.train_freq == 0 {
+            return bad("train_freq is 0".into());
+        }
+        if self.n_step == 0 || self.n_step > 64 {
+            return bad(format!("n_step {} is outside 1..=64", self.n_step));
+        }
+        if self.replay_capacity < 2 {
+            return bad(format!(
+                "replay_capacity {} is below 2",
+                self.replay_capacity
+            ));
+        }
+        if self.eval_every == 0 {
+            return bad("eval_every is 0".into());
+        }
+        if !(self.ou_theta.is_finite() && (0.0..=1.0).contains(&self.ou_theta)) {
+            return bad(format!("ou_theta {} is outside [0, 1]", self.ou_theta));
+        }
+        if !(self.ou_sigma.is_finite() && self.ou_sigma >= 0.0) {
+            return bad(format!("ou_sigma {} is negative", self.ou_sigma));
+        }
+        for (name, v) in [
+            ("epsilon_start", self.epsilon_start),
+            ("epsilon_end", self.epsilon_end),
+        ] {
+            if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
+                return bad(format!("{name} {v} is outside [0, 1]"));
+            }
+        }
+        let net = &self.net;
+        if net.hidden.contains(&0) {
+            return bad("net.hidden has a zero width".into());
+        }
+        if net.cnn_strides.len() != 8 || net.cnn_strides.iter().any(|&s| s == 0 || s > 4) {
+            return bad(format!(
+                "net.cnn_strides {:?} must be 8 strides in 1..=4",
+                net.cnn_strides
+            ));
+        }
+        if net.cnn_base_width == 0 || net.cnn_max_width < net.cnn_base_width {
+            return bad(format!(
+                "net.cnn_base_width {} and net.cnn_max_width {} must satisfy 0 < base <= max",
+                net.cnn_base_width, net.cnn_max_width
+            ));
+        }
+        if net.branch_width == 0 {
+            return bad("net.branch_width is 0".into());
+        }
+        if !(net.aux_weight.is_finite() && net.aux_weight >= 0.0) {
+            return bad(format!("net.aux_weight {} is negative", net.aux_weight));
+        }
+        Ok(())
+    }
+}
+
+/// Overwrites `base` with `over`, refusing keys `base` does not have.
+fn merge_known(
+    base: &mut serde_json::Value,
+    over: &serde_json::Value,
+    path: &str,
+) -> Result<(), RlError> {
+    match (base, over) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(o)) => {
+            for (k, v) in o {
+                let here = if path.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{path}.{k}")
+                };
+                match b.get_mut(k) {
+                    Some(slot) if slot.is_object() && v.is_object() => merge_known(slot, v, &here)?,
+                    Some(slot) => *slot = v.clone(),
+                    None => return Err(RlError::Config(format!("unknown field {here:?}"))),
+                }
+            }
+            Ok(())
+        }
+        (b, o) => {
+            *b = o.clone();
+            Ok(())
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn partial_config_merges_over_defaults_and_unknown_fields_fail() {
+        let c = DdqnConfig::from_json_str(
+            r#"{"gamma": 0.9, "net": {"norm": "layer"}, "target": "clipped_min"}"#,
+        )
+        .expect("valid");
+        assert_eq!(c.gamma, 0.9);
+        assert_eq!(c.net.norm, NormKind::Layer);
+        assert_eq!(c.target, TargetKind::ClippedMin);
+        assert_eq!(c.batch_size, DdqnConfig::default().batch_size);
+        assert!(DdqnConfig::from_json_str(r#"{"gama": 0.9}"#).is_err());
+        assert!(DdqnConfig::from_json_str(r#"{"net": {"widths": [1]}}"#).is_err());
+        assert!(DdqnConfig::from_json_str(r#"{"gamma": 1.5}"#).is_err());
+        let round = DdqnConfig::from_json_str(&DdqnConfig::paper().to_json()).expect("round trip");
+        assert_eq!(round, DdqnConfig::paper());
+    }
+}

@@ -1,0 +1,744 @@
+//! The paper's DDQN: two online Q-networks, each with its own target network and optimiser,
+//! each trained only on the transitions assigned to it.
+//!
+//! - Assignment rule (`assign_net`): every transition of episode `id` goes to network
+//!   `id mod 2`, where `id` counts episodes in the order they start (the driver's counter), so
+//!   each network sees whole episodes and half of them whatever the number of environments.
+//! - Targets: `y = R + bootstrap · V(s′)` with `bootstrap = γ^k` (0 at termination), `V` the
+//!   van Hasselt double-Q value `Q̄_i(s′, argmax Q_i(s′, ·))` by default or the reference's
+//!   clipped `max_a min(Q̄_0, Q̄_1)(s′, a)`; both computed by `double_q_targets`.
+//! - Loss MSE or Huber on `Q_i(s, a) − y`, plus `aux_weight ·` mean squared error of the
+//!   auxiliary state head, summed into one backward pass (the paper, not the reference's two
+//!   steps).
+//! - Target update after each update of network `i`: soft (`θ̄ ← (1−τ)θ̄ + τθ`, on parameters
+//!   *and* BatchNorm running statistics) or hard every `hard_update_period` updates.
+//!
+//! BatchNorm: online networks live on the autodiff device and normalise with batch statistics
+//! only in their training forward. Acting (`act`, network 0 as the reference) and target
+//! forwards run on `.valid()` copies on the inference device, which use running statistics; a
+//! target network is built by `.valid()`, which gives it running statistics of its own, so
+//! training an online network never moves them (tested).
+
+use std::borrow::Borrow;
+use std::path::Path;
+
+use burn::grad_clipping::GradientClippingConfig;
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer, SgdConfig};
+use burn::store::ModuleRecord;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::RlError;
+use super::backend;
+use super::config::{DdqnConfig, LossKind, OptimizerKind, TargetKind};
+use super::explore::RngState;
+use super::nets::{ImageShape, NetInput, NetKind, QNet, observation_input};
+use super::replay::{Batch, ReplayBuffer};
+use crate::env::{Observation, derive_seed};
+use crate::spec::EnvSpec;
+
+/// The network (0 or 1) that trains on the transitions of episode `episode_id`.
+pub fn assign_net(episode_id: u64) -> usize {
+    (episode_id % 2) as usize
+}
+
+/// Means over the updates of one `update` call (both networks).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct UpdateStats {
+    /// Gradient steps taken (0 when no network had data).
+    pub updates: u64,
+    /// Q loss (MSE or Huber), before the auxiliary term.
+    pub loss: f64,
+    /// Auxiliary state loss (0 without the head).
+    pub aux_loss: f64,
+    /// Mean and max of Q(s, a) over the sampled batches.
+    pub q_mean: f64,
+    pub q_max: f64,
+}
+
+/// Bootstrap targets `y_b = r_b + bootstrap_b · V_b` from Q-values of s′ (`[B × A]`, row-major).
+///
+/// `VanHasselt`: `V_b = target_i[b, argmax online_i[b, ·]]` (first maximum on ties), with
+/// `q_online` the online network's and `q_target0` its own target's values.
+/// `ClippedMin`: `V_b = max_a min(q_target0[b, a], q_target1[b, a])`.
+pub fn double_q_targets(
+    kind: TargetKind,
+    rewards: &[f32],
+    bootstraps: &[f32],
+    q_online: &[f32],
+    q_target0: &[f32],
+    q_target1: &[f32],
+    n_actions: usize,
+) -> Vec<f32> {
+    rewards
+        .iter()
+        .zip(bootstraps)
+        .enumerate()
+        .map(|(b, (&r, &g))| {
+            let row = b * n_actions..(b + 1) * n_actions;
+            let v = match kind {
+                TargetKind::VanHasselt => {
+                    let on = &q_online[row.clone()];
+                    let best = on
+                        .iter()
+                        .enumerate()
+                        .fold(0, |best, (a, &q)| if q > on[best] { a } else { best });
+                    q_target0[row.start + best]
+                }
+                TargetKind::ClippedMin => q_target0[row.clone()]
+                    .iter()
+                    .zip(&q_target1[row])
+                    .map(|(&a, &b)| a.min(b))
+                    .fold(f32::NEG_INFINITY, f32::max),
+            };
+            r + g * v
+        })
+        .collect()
+}
+
+/// Index of the largest value of each row of `q` (`[B × A]`), first on ties.
+pub fn argmax_rows(q: &[f32], n_actions: usize) -> Vec<u32> {
+    q.chunks_exact(n_actions.max(1))
+        .map(|row| {
+            row.iter()
+                .enumerate()
+                .fold(0usize, |best, (a, &v)| if v > row[best] { a } else { best })
+                as u32
+        })
+        .collect()
+}
+
+/// All float tensors of a module (parameters and running statistics), flattened, in visit order.
+pub fn module_values<M: Module>(module: &M) -> Vec<f32> {
+    struct Collect(Vec<f32>);
+    impl ModuleVisitor for Collect {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Ok(v) = param.val().into_data().try_into_vec::<f32>() {
+                self.0.extend(v);
+            }
+        }
+    }
+    let mut c = Collect(Vec::new());
+    module.visit(&mut c);
+    c.0
+}
+
+/// `target ← (1 − tau)·target + tau·source` on every float tensor, running statistics included.
+/// Both modules must have the same structure; `source` is read in visit order.
+pub fn polyak_update<M: Module>(target: M, source: &M, tau: f64) -> M {
+    struct Collect(Vec<Tensor<1>>);
+    impl ModuleVisitor for Collect {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let t = param.val();
+            let n = t.shape().num_elements();
+            self.0.push(t.reshape([n]));
+        }
+    }
+    struct Mix {
+        source: std::vec::IntoIter<Tensor<1>>,
+        tau: f64,
+    }
+    impl ModuleMapper for Mix {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let Some(src) = self.source.next() else {
+                return param;
+            };
+            let tau = self.tau;
+            param.map(|t| {
+                let dims = t.dims();
+                let src = src.to_device(&t.device()).reshape(dims);
+                t.mul_scalar(1.0 - tau).add(src.mul_scalar(tau))
+            })
+        }
+    }
+    let mut c = Collect(Vec::new());
+    source.visit(&mut c);
+    target.map(&mut Mix {
+        source: c.0.into_iter(),
+        tau,
+    })
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct LearnerState {
+    updates: [u64; 2],
+    rng: RngState,
+    kind: NetKind,
+    state_dim: usize,
+    n_actions: usize,
+    image: Option<ImageShape>,
+}
+
+/// Two online Q-networks, two targets, two optimisers and the replay ring.
+pub struct Ddqn {
+    config: DdqnConfig,
+    kind: NetKind,
+    n_actions: usize,
+    state_dim: usize,
+    image: Option<ImageShape>,
+    train_device: Device,
+    infer_device: Device,
+    online: Vec<QNet>,
+    /// `online[i].valid()` as of the last change of `online[i]`.
+    online_valid: Vec<QNet>,
+    target: Vec<QNet>,
+    optim: Vec<ModuleOptimizer>,
+    replay: ReplayBuffer,
+    rng: ChaCha8Rng,
+    updates: [u64; 2],
+    batch: Batch,
+    scratch: Vec<f32>,
+}
+
+fn optimizer(config: &DdqnConfig) -> ModuleOptimizer {
+    let clip = (config.grad_clip_norm > 0.0)
+        .then(|| GradientClippingConfig::Norm(config.grad_clip_norm as f32));
+    match config.optimizer {
+        OptimizerKind::Adam => AdamConfig::new().with_grad_clipping(clip).init(),
+        OptimizerKind::Sgd => SgdConfig::new().with_gradient_clipping(clip).init(),
+    }
+}
+
+impl Ddqn {
+    /// A learner for environments of `spec` observed in `kind`; `image_hw` is the (height,
+    /// width) of image observations (RGB), needed by image kinds. `seed` fixes the initial
+    /// weights and the minibatch sampling.
+    pub fn new(
+        config: &DdqnConfig,
+        spec: &EnvSpec,
+        kind: NetKind,
+        image_hw: Option<(usize, usize)>,
+        seed: u64,
+    ) -> Result<Self, RlError> {
+        config.validate()?;
+        let n_actions = spec.action.n_actions() as usize;
+        let state_dim = spec.state_dim as usize;
+        let image = match (kind.has_image(), image_hw) {
+            (false, _) => None,
+            (true, Some((h, w))) => Some(ImageShape {
+                channels: 3,
+                height_px: h,
+                width_px: w,
+            }),
+            (true, None) => {
+                return Err(RlError::Config(format!(
+                    "a {kind:?} learner needs the image size"
+                )));
+            }
+        };
+        let train_device = backend::train_device();
+        let infer_device = backend::inference_device();
+        let mut init = ChaCha8Rng::seed_from_u64(derive_seed(seed, 0x11));
+        let mut online = Vec::new();
+        for _ in 0..2 {
+            online.push(QNet::new(
+                kind,
+                &config.net,
+                state_dim,
+                n_actions,
+                image,
+                &mut init,
+                &train_device,
+            )?);
+        }
+        let online_valid: Vec<QNet> = online.iter().map(Module::valid).collect();
+        let target: Vec<QNet> = online.iter().map(Module::valid).collect();
+        let replay = ReplayBuffer::new(
+            config.replay_capacity,
+            state_dim,
+            image.map(|s| (s.height_px, s.width_px)),
+            config.gamma,
+            config.n_step,
+        )?;
+        Ok(Self {
+            config: config.clone(),
+            kind,
+            n_actions,
+            state_dim,
+            image,
+            train_device,
+            infer_device,
+            online,
+            online_valid,
+            target,
+            optim: vec![optimizer(config), optimizer(config)],
+            replay,
+            rng: ChaCha8Rng::seed_from_u64(derive_seed(seed, 0x12)),
+            updates: [0, 0],
+            batch: Batch::default(),
+            scratch: Vec::new(),
+        })
+    }
+
+    pub fn config(&self) -> &DdqnConfig {
+        &self.config
+    }
+
+    pub fn kind(&self) -> NetKind {
+        self.kind
+    }
+
+    pub fn n_actions(&self) -> usize {
+        self.n_actions
+    }
+
+    pub fn replay(&self) -> &ReplayBuffer {
+        &self.replay
+    }
+
+    pub fn replay_mut(&mut self) -> &mut ReplayBuffer {
+        &mut self.replay
+    }
+
+    /// Gradient steps taken by each network.
+    pub fn updates(&self) -> [u64; 2] {
+        self.updates
+    }
+
+    /// Online network `i` (autodiff device).
+    pub fn online(&self, i: usize) -> &QNet {
+        &self.online[i]
+    }
+
+    /// Target network `i` (inference device).
+    pub fn target(&self, i: usize) -> &QNet {
+        &self.target[i]
+    }
+
+    fn input(&self, states: &[f32], frames: &[f32], b: usize, device: &Device) -> NetInput {
+        NetInput {
+            state: self.kind.has_state_input().then(|| {
+                Tensor::from_data(
+                    TensorData::new(states.to_vec(), [b, self.state_dim]),
+                    device,
+                )
+            }),
+            image: self.image.map(|s| {
+                Tensor::from_data(
+                    TensorData::new(frames.to_vec(), [b, s.channels, s.height_px, s.width_px]),
+                    device,
+                )
+            }),
+        }
+    }
+
+    /// Network input of observations, on the inference device.
+    pub fn observation_input<O: Borrow<Observation>>(
+        &mut self,
+        obs: &[O],
+    ) -> Result<NetInput, RlError> {
+        observation_input(
+            self.kind,
+            self.state_dim,
+            self.image,
+            obs,
+            &self.infer_device,
+            &mut self.scratch,
+        )
+    }
+
+    /// Q-values of online network 0 (inference mode), `[B × A]` row-major.
+    pub fn q_values<O: Borrow<Observation>>(&mut self, obs: &[O]) -> Result<Vec<f32>, RlError> {
+        if obs.is_empty() {
+            return Ok(Vec::new());
+        }
+        let input = self.observation_input(obs)?;
+        let (q, _) = self.online_valid[0].forward(input)?;
+        q.into_data()
+            .try_into_vec::<f32>()
+            .map_err(|e| RlError::Observation(format!("{e:?}")))
+    }
+
+    /// Greedy actions of online network 0 for a batch of observations, in one forward pass.
+    pub fn act<O: Borrow<Observation>>(&mut self, obs: &[O]) -> Result<Vec<u32>, RlError> {
+        let q = self.q_values(obs)?;
+        Ok(argmax_rows(&q, self.n_actions))
+    }
+
+    /// Stores a transition of `stream` (one per environment) from episode `episode_id`, for the
+    /// network `assign_net(episode_id)`. `action` must be the executed action the environment
+    /// reported (`Step::action_index`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn add_transition(
+        &mut self,
+        stream: usize,
+        episode_id: u64,
+        obs: &Observation,
+        action: u32,
+        reward: f64,
+        next_obs: &Observation,
+        terminated: bool,
+        truncated: bool,
+    ) -> Result<(), RlError> {
+        if action as usize >= self.n_actions {
+            return Err(RlError::Observation(format!(
+                "action {action} is outside 0..{}",
+                self.n_actions
+            )));
+        }
+        self.replay.add_transition(
+            stream,
+            assign_net(episode_id),
+            obs,
+            action,
+            reward,
+            next_obs,
+            terminated,
+            truncated,
+        )
+    }
+
+    fn tensor_values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().try_into_vec::<f32>().unwrap_or_default()
+    }
+
+    /// Targets of the batch in `self.batch` for network `net`.
+    fn targets(&self, net: usize) -> Result<Vec<f32>, RlError> {
+        let b = self.batch.len;
+        let next = self.input(
+            &self.batch.next_states,
+            &self.batch.next_frames,
+            b,
+            &self.infer_device,
+        );
+        let (q_online, q_t0, q_t1) = match self.config.target {
+            TargetKind::VanHasselt => {
+                let (on, _) = self.online_valid[net].forward(next.clone())?;
+                let (tg, _) = self.target[net].forward(next)?;
+                (Self::tensor_values(on), Self::tensor_values(tg), Vec::new())
+            }
+            TargetKind::ClippedMin => {
+                let (t0, _) = self.target[0].forward(next.clone())?;
+                let (t1, _) = self.target[1].forward(next)?;
+                (Vec::new(), Self::tensor_values(t0), Self::tensor_values(t1))
+            }
+        };
+        Ok(double_q_targets(
+            self.config.target,
+            &self.batch.rewards,
+            &self.batch.bootstraps,
+            &q_online,
+            &q_t0,
+            &q_t1,
+            self.n_actions,
+        ))
+    }
+
+    /// One gradient step of network `net` on a fresh minibatch of its own transitions; `None`
+    /// when it has none yet.
+    pub fn update_net(&mut self, net: usize) -> Result<Option<UpdateStats>, RlError> {
+        let Some(ts) = self
+            .replay
+            .sample(net, self.config.batch_size, &mut self.rng)
+        else {
+            return Ok(None);
+        };
+        let mut batch = std::mem::take(&mut self.batch);
+        self.replay.fill_batch(&ts, &mut batch);
+        self.batch = batch;
+        let y = self.targets(net)?;
+        let b = self.batch.len;
+        let device = self.train_device.clone();
+        let model = self.online[net].clone();
+        let input = self.input(&self.batch.states, &self.batch.frames, b, &device);
+        let (q, aux) = model.forward(input)?;
+        let actions: Vec<i64> = self.batch.actions.iter().map(|&a| i64::from(a)).collect();
+        let actions = Tensor::<2, Int>::from_data(TensorData::new(actions, [b, 1]), &device);
+        let q_sa = q.gather(1, actions).reshape([b]);
+        let y = Tensor::<1>::from_data(TensorData::new(y, [b]), &device);
+        let td = q_sa.clone().sub(y);
+        let q_loss = match self.config.loss {
+            LossKind::Mse => td.square().mean(),
+            LossKind::Huber => {
+                let delta = self.config.huber_delta;
+                let a = td.abs();
+                let c = a.clone().clamp_max(delta);
+                c.clone()
+                    .square()
+                    .mul_scalar(0.5)
+                    .add(a.sub(c).mul_scalar(delta))
+                    .mean()
+            }
+        };
+        let (loss, aux_loss) = match aux {
+            Some(pred) => {
+                let truth = Tensor::<2>::from_data(
+                    TensorData::new(self.batch.states.clone(), [b, self.state_dim]),
+                    &device,
+                );
+                let l = pred.sub(truth).square().mean();
+                (
+                    q_loss
+                        .clone()
+                        .add(l.clone().mul_scalar(self.config.net.aux_weight)),
+                    Some(l),
+                )
+            }
+            None => (q_loss.clone(), None),
+        };
+        let q_values = Self::tensor_values(q_sa.inner());
+        let stats = UpdateStats {
+            updates: 1,
+            loss: f64::from(
+                Self::tensor_values(q_loss.inner())
+                    .first()
+                    .copied()
+                    .unwrap_or(f32::NAN),
+            ),
+            aux_loss: aux_loss.map_or(0.0, |l| {
+                f64::from(
+                    Self::tensor_values(l.inner())
+                        .first()
+                        .copied()
+                        .unwrap_or(f32::NAN),
+                )
+            }),
+            q_mean: q_values.iter().map(|&v| f64::from(v)).sum::<f64>() / b.max(1) as f64,
+            q_max: q_values
+                .iter()
+                .copied()
+                .fold(f32::NEG_INFINITY, f32::max)
+                .into(),
+        };
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let model = self.optim[net].step(self.config.learning_rate, model, grads);
+        self.online_valid[net] = model.valid();
+        self.online[net] = model;
+        self.updates[net] += 1;
+        if self.config.hard_update_period > 0 {
+            if self.updates[net] % self.config.hard_update_period == 0 {
+                self.target[net] = self.online[net].valid();
+            }
+        } else {
+            let target = self.target[net].clone();
+            self.target[net] = polyak_update(target, &self.online_valid[net], self.config.tau);
+        }
+        Ok(Some(stats))
+    }
+
+    /// `updates_per_train` gradient steps of each network (those with data), averaged.
+    pub fn update(&mut self) -> Result<UpdateStats, RlError> {
+        let mut sum = UpdateStats {
+            q_max: f64::NEG_INFINITY,
+            ..UpdateStats::default()
+        };
+        for _ in 0..self.config.updates_per_train {
+            for net in 0..2 {
+                if let Some(s) = self.update_net(net)? {
+                    sum.updates += 1;
+                    sum.loss += s.loss;
+                    sum.aux_loss += s.aux_loss;
+                    sum.q_mean += s.q_mean;
+                    sum.q_max = sum.q_max.max(s.q_max);
+                }
+            }
+        }
+        if sum.updates == 0 {
+            return Ok(UpdateStats::default());
+        }
+        let n = sum.updates as f64;
+        Ok(UpdateStats {
+            loss: sum.loss / n,
+            aux_loss: sum.aux_loss / n,
+            q_mean: sum.q_mean / n,
+            ..sum
+        })
+    }
+
+    /// Writes networks, targets, optimiser states, the sampling stream and (when the config
+    /// says so) the replay ring into `dir`.
+    pub fn save(&self, dir: &Path) -> Result<(), RlError> {
+        std::fs::create_dir_all(dir).map_err(|e| RlError::io(dir, e))?;
+        let rec = |path: &Path, e: burn::store::RecordError| RlError::Record {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        };
+        for i in 0..2 {
+            let p = dir.join(format!("q{i}.bpk"));
+            self.online[i]
+                .valid()
+                .into_record()
+                .save(&p)
+                .map_err(|e| rec(&p, e))?;
+            let p = dir.join(format!("target{i}.bpk"));
+            self.target[i]
+                .clone()
+                .into_record()
+                .save(&p)
+                .map_err(|e| rec(&p, e))?;
+            let p = dir.join(format!("optim{i}.bpk"));
+            self.optim[i].save(&p).map_err(|e| rec(&p, e))?;
+        }
+        if self.config.checkpoint_replay {
+            self.replay.save(&dir.join("replay.bin"))?;
+        }
+        let state = LearnerState {
+            updates: self.updates,
+            rng: RngState::of(&self.rng),
+            kind: self.kind,
+            state_dim: self.state_dim,
+            n_actions: self.n_actions,
+            image: self.image,
+        };
+        let p = dir.join("learner.json");
+        let json = serde_json::to_string_pretty(&state).map_err(|e| RlError::Format {
+            path: p.clone(),
+            message: e.to_string(),
+        })?;
+        std::fs::write(&p, json).map_err(|e| RlError::io(&p, e))
+    }
+
+    /// A learner restored from `dir` (written by `save`) with the same config and spec.
+    pub fn load(
+        dir: &Path,
+        config: &DdqnConfig,
+        spec: &EnvSpec,
+        kind: NetKind,
+        image_hw: Option<(usize, usize)>,
+    ) -> Result<Self, RlError> {
+        let p = dir.join("learner.json");
+        let text = std::fs::read_to_string(&p).map_err(|e| RlError::io(&p, e))?;
+        let state: LearnerState = serde_json::from_str(&text).map_err(|e| RlError::Format {
+            path: p.clone(),
+            message: e.to_string(),
+        })?;
+        let mut me = Self::new(config, spec, kind, image_hw, 0)?;
+        if state.kind != kind
+            || state.state_dim != me.state_dim
+            || state.n_actions != me.n_actions
+            || state.image != me.image
+        {
+            return Err(RlError::Format {
+                path: p,
+                message: format!(
+                    "checkpoint is a {:?} network for {} states, {} actions, images {:?}; asked for {kind:?}, {}, {}, {:?}",
+                    state.kind,
+                    state.state_dim,
+                    state.n_actions,
+                    state.image,
+                    me.state_dim,
+                    me.n_actions,
+                    me.image
+                ),
+            });
+        }
+        let rec = |path: &Path, e: burn::store::RecordError| RlError::Record {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        };
+        for i in 0..2 {
+            let p = dir.join(format!("q{i}.bpk"));
+            let record = ModuleRecord::load(&p).map_err(|e| rec(&p, e))?;
+            me.online[i] = me.online[i]
+                .clone()
+                .try_load_record(record)
+                .map_err(|e| rec(&p, e))?;
+            me.online_valid[i] = me.online[i].valid();
+            let p = dir.join(format!("target{i}.bpk"));
+            let record = ModuleRecord::load(&p).map_err(|e| rec(&p, e))?;
+            me.target[i] = me.target[i]
+                .clone()
+                .try_load_record(record)
+                .map_err(|e| rec(&p, e))?;
+            let p = dir.join(format!("optim{i}.bpk"));
+            me.optim[i] = optimizer(config).load(&p).map_err(|e| rec(&p, e))?;
+        }
+        let rp = dir.join("replay.bin");
+        if config.checkpoint_replay && rp.exists() {
+            me.replay = ReplayBuffer::load(&rp)?;
+        }
+        me.rng = state.rng.restore().ok_or_else(|| RlError::Format {
+            path: p.clone(),
+            message: "bad RNG state".into(),
+        })?;
+        me.updates = state.updates;
+        Ok(me)
+    }
+}
+
+/// Loads only online network 0 of a checkpoint directory, on the inference device (for
+/// acting), building its structure from `config` and the spec.
+pub fn load_acting_net(
+    dir: &Path,
+    config: &DdqnConfig,
+    spec: &EnvSpec,
+    kind: NetKind,
+    image_hw: Option<(usize, usize)>,
+) -> Result<QNet, RlError> {
+    let image = image_hw.map(|(h, w)| ImageShape {
+        channels: 3,
+        height_px: h,
+        width_px: w,
+    });
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let device = backend::inference_device();
+    let net = QNet::new(
+        kind,
+        &config.net,
+        spec.state_dim as usize,
+        spec.action.n_actions() as usize,
+        image,
+        &mut rng,
+        &device,
+    )?;
+    let p = dir.join("q0.bpk");
+    let record = ModuleRecord::load(&p).map_err(|e| RlError::Record {
+        path: p.clone(),
+        message: e.to_string(),
+    })?;
+    net.try_load_record(record).map_err(|e| RlError::Record {
+        path: p,
+        message: e.to_string(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn double_q_targets_match_hand_computation() {
+        // Two samples, three actions.
+        let rewards = [1.0, -0.5];
+        let bootstraps = [0.9, 0.0];
+        let online = [0.1, 0.7, 0.3, /**/ 2.0, 1.0, 2.0];
+        let t0 = [5.0, -1.0, 4.0, /**/ 3.0, 9.0, 1.0];
+        let t1 = [4.0, 6.0, 4.5, /**/ 3.0, 8.0, 2.0];
+        // van Hasselt: sample 0 picks action 1 (online), valued -1 by target 0: 1 + 0.9·(−1).
+        // Sample 1 is terminal: just its reward.
+        let y = double_q_targets(
+            TargetKind::VanHasselt,
+            &rewards,
+            &bootstraps,
+            &online,
+            &t0,
+            &t1,
+            3,
+        );
+        assert_eq!(y, vec![1.0 + 0.9 * -1.0, -0.5]);
+        // Clipped: min per action (4, −1, 4) → max 4: 1 + 0.9·4.
+        let y = double_q_targets(
+            TargetKind::ClippedMin,
+            &rewards,
+            &[0.9, 0.5],
+            &online,
+            &t0,
+            &t1,
+            3,
+        );
+        assert_eq!(y, vec![1.0 + 0.9 * 4.0, -0.5 + 0.5 * 8.0]);
+        // Ties go to the first maximum.
+        assert_eq!(argmax_rows(&[1.0, 3.0, 3.0, 0.0, 0.0, 0.0], 3), vec![1, 0]);
+    }
+
+    #[test]
+    fn episodes_alternate_between_networks() {
+        assert_eq!(
+            (0..6).map(assign_net).collect::<Vec<_>>(),
+            vec![0, 1, 0, 1, 0, 1]
+        );
+    }
+}

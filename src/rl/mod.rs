@@ -1,0 +1,99 @@
+//! The learner: the paper's DDQN variant on burn, from state, images or both.
+//!
+//! Parts, each usable alone so that the Hybrid Batch Learning loop can put playback
+//! environments where live ones stand:
+//! - `config`: every hyperparameter in one burn `Config` (`DdqnConfig`), saved as
+//!   `config.json` in a run directory;
+//! - `nets`: the Q-networks (`QNet`): a state MLP, an 8-layer CNN with a width cap, and the
+//!   mixed image + state network, with BatchNorm (default) or LayerNorm and an auxiliary head
+//!   that regresses the true state;
+//! - `replay`: a ring that keeps each observation once (frames as `u8`, no copy for s′), with
+//!   n-step returns and one transition queue per Q-network;
+//! - `explore`: quantized Ornstein–Uhlenbeck noise with nearest-bin snapping, ε-greedy, greedy;
+//! - `ddqn`: two online Q-networks, their two targets and optimisers (`Ddqn`): `act` (one
+//!   batched greedy forward), `add_transition`, `update`, checkpoints;
+//! - `train`: the `hbl train` driver over any `Vec<Box<dyn Env>>` (evaluation, metrics,
+//!   checkpoints, exact resume);
+//! - `metrics`, `plot`: the metrics table (`metrics.csv`) and PNG learning curves;
+//! - `policy`: a checkpoint as an `env::Policy` (`CheckpointPolicy::load(run_dir, &spec)`).
+//!
+//! The module uses `spec` and `env` only; environments come in as `Box<dyn Env>`. The compute
+//! backend is chosen in one place, [`backend`].
+
+pub mod config;
+pub mod ddqn;
+pub mod explore;
+pub mod metrics;
+pub mod nets;
+pub mod plot;
+pub mod policy;
+pub mod replay;
+pub mod train;
+
+pub use config::{
+    DdqnConfig, ExplorationKind, LossKind, NetConfig, NormKind, OptimizerKind, TargetKind,
+};
+pub use ddqn::{Ddqn, UpdateStats, assign_net};
+pub use explore::{Explorer, OuNoise};
+pub use metrics::MetricsRow;
+pub use nets::{NetKind, QNet};
+pub use policy::CheckpointPolicy;
+pub use replay::ReplayBuffer;
+pub use train::{RunInfo, TrainPlan, TrainProgress, TrainSummary, train};
+
+/// The compute backend, chosen by measurement (see `benches/learner.rs`): burn's Flex CPU
+/// backend. Changing backend is a change to these two functions only.
+pub mod backend {
+    use burn::tensor::Device;
+
+    /// Device for inference forwards (acting, targets): no autodiff, BatchNorm in inference mode.
+    pub fn inference_device() -> Device {
+        Device::flex()
+    }
+
+    /// Device the online networks train on (autodiff over `inference_device`).
+    pub fn train_device() -> Device {
+        Device::flex().autodiff()
+    }
+}
+
+/// Errors of the learner; messages name the file, field or value at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum RlError {
+    #[error("invalid learner configuration: {0}")]
+    Config(String),
+    #[error("observation does not fit the network: {0}")]
+    Observation(String),
+    #[error("{path}: {source}")]
+    Io {
+        path: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Format {
+        path: std::path::PathBuf,
+        message: String,
+    },
+    #[error("{path}: cannot save or load burn record: {message}")]
+    Record {
+        path: std::path::PathBuf,
+        message: String,
+    },
+    #[error("run directory {path}: {message}")]
+    Run {
+        path: std::path::PathBuf,
+        message: String,
+    },
+    #[error(transparent)]
+    Env(#[from] crate::env::EnvError),
+}
+
+impl RlError {
+    pub(crate) fn io(path: &std::path::Path, source: std::io::Error) -> Self {
+        RlError::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+}

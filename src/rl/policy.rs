@@ -1,0 +1,156 @@
+//! A trained checkpoint as a behaviour policy (`env::Policy`), for `hbl record --policy
+//! checkpoint:RUN` and anything else that drives environments with a `Policy`.
+//!
+//! `CheckpointPolicy::load(run_dir, &spec)` reads the run's `config.json` and `run.json` and
+//! online network 0 of its checkpoint (the network the learner acts with), and refuses a spec
+//! with other states or actions. It acts greedily (BatchNorm in inference mode), or with the
+//! paper's quantized OU noise around the greedy action (`with_ou`). The observations it is given
+//! must be of the run's mode and image size (`mode()`, `image_size_px()` say which).
+
+use std::path::{Path, PathBuf};
+
+use burn::tensor::Device;
+
+use super::RlError;
+use super::backend;
+use super::ddqn::{argmax_rows, load_acting_net};
+use super::explore::OuNoise;
+use super::nets::{ImageShape, NetKind, QNet, observation_input};
+use super::train::{RunInfo, checkpoint_dir, load_run};
+use crate::env::{ObsMode, Observation, OuConfig, Policy};
+use crate::spec::{ActionSpec, EnvSpec};
+
+/// Greedy (or OU-noised) actions of a trained Q-network.
+pub struct CheckpointPolicy {
+    net: QNet,
+    info: RunInfo,
+    run_dir: PathBuf,
+    action: ActionSpec,
+    image: Option<ImageShape>,
+    device: Device,
+    noise: Option<(OuConfig, OuNoise)>,
+    scratch: Vec<f32>,
+    warned: bool,
+}
+
+impl CheckpointPolicy {
+    /// Loads the policy of the run in `run_dir` for environments of `spec`.
+    pub fn load(run_dir: &Path, spec: &EnvSpec) -> Result<Self, RlError> {
+        let (info, config) = load_run(run_dir)?;
+        if info.spec.state_dim != spec.state_dim || info.spec.action != spec.action {
+            return Err(RlError::Run {
+                path: run_dir.to_path_buf(),
+                message: format!(
+                    "trained on {} ({} states, {} actions), cannot act in {} ({} states, {} actions)",
+                    info.spec.name,
+                    info.spec.state_dim,
+                    info.spec.action.n_actions(),
+                    spec.name,
+                    spec.state_dim,
+                    spec.action.n_actions()
+                ),
+            });
+        }
+        let kind = NetKind::from_mode(info.mode);
+        let px = info.image_size_px as usize;
+        let hw = kind.has_image().then_some((px, px));
+        let net = load_acting_net(&checkpoint_dir(run_dir), &config, spec, kind, hw)?;
+        Ok(Self {
+            net,
+            image: hw.map(|(h, w)| ImageShape {
+                channels: 3,
+                height_px: h,
+                width_px: w,
+            }),
+            info,
+            run_dir: run_dir.to_path_buf(),
+            action: spec.action.clone(),
+            device: backend::inference_device(),
+            noise: None,
+            scratch: Vec::new(),
+            warned: false,
+        })
+    }
+
+    /// Adds quantized OU noise (θ, σ) around the greedy action, reset at each episode.
+    pub fn with_ou(mut self, config: OuConfig) -> Result<Self, RlError> {
+        config.validate()?;
+        self.noise = Some((
+            config,
+            OuNoise::new(&self.action, config.theta, config.sigma),
+        ));
+        Ok(self)
+    }
+
+    /// The observation mode the network reads.
+    pub fn mode(&self) -> ObsMode {
+        self.info.mode
+    }
+
+    /// Side of the square images the network reads (image and mixed modes).
+    pub fn image_size_px(&self) -> Option<u32> {
+        self.info
+            .mode
+            .has_image()
+            .then_some(self.info.image_size_px)
+    }
+
+    /// How the run was made.
+    pub fn run_info(&self) -> &RunInfo {
+        &self.info
+    }
+
+    /// Greedy actions for a batch of observations (one forward pass, no noise).
+    pub fn act_greedy(&mut self, obs: &[&Observation]) -> Result<Vec<u32>, RlError> {
+        let input = observation_input(
+            self.net.kind(),
+            self.info.spec.state_dim as usize,
+            self.image,
+            obs,
+            &self.device,
+            &mut self.scratch,
+        )?;
+        let (q, _) = self.net.forward(input)?;
+        let q = q
+            .into_data()
+            .try_into_vec::<f32>()
+            .map_err(|e| RlError::Observation(format!("{e:?}")))?;
+        Ok(argmax_rows(&q, self.action.n_actions() as usize))
+    }
+}
+
+impl Policy for CheckpointPolicy {
+    fn name(&self) -> String {
+        let base = format!("checkpoint:{}", self.run_dir.display());
+        match &self.noise {
+            Some((c, _)) => format!("ou(theta={},sigma={}):{base}", c.theta, c.sigma),
+            None => base,
+        }
+    }
+
+    fn reset(&mut self, seed: u64) {
+        if let Some((_, ou)) = &mut self.noise {
+            ou.reset(seed);
+        }
+    }
+
+    fn act(&mut self, observation: &Observation) -> u32 {
+        let greedy = match self.act_greedy(&[observation]) {
+            Ok(a) => a.first().copied().unwrap_or(0),
+            Err(e) => {
+                if !self.warned {
+                    tracing::warn!(
+                        "checkpoint policy {}: {e}; acting with action 0",
+                        self.run_dir.display()
+                    );
+                    self.warned = true;
+                }
+                0
+            }
+        };
+        match &mut self.noise {
+            Some((_, ou)) => ou.apply(&self.action, greedy),
+            None => greedy,
+        }
+    }
+}

@@ -1,0 +1,783 @@
+//! The replay ring: every observation is stored once (state `f32`s and frame `u8`s in two flat
+//! rings), and a transition is a pair of observation sequence numbers, so s′ costs no copy and
+//! the memory is the raw frame bytes plus a few dozen bytes per observation.
+//!
+//! Observations come in per *stream* (one per environment slot): `add_transition` recognises
+//! that a transition starts from the stream's previous s′ (same state and frame) and reuses
+//! it. n-step returns are formed per stream as steps arrive: a transition holds
+//! `R = Σ γ^j r_j` over up to n steps and `bootstrap = γ^k` (0 when the episode terminated;
+//! truncation bootstraps). Each transition goes to the queue of the Q-network it is assigned
+//! to (`net` 0 or 1, the caller's rule: see `ddqn::assign_net`), and network `i` samples only
+//! its own queue, uniformly with replacement, from the caller's seeded RNG. When the ring wraps,
+//! the oldest observations are overwritten and transitions that refer to them are dropped.
+
+use std::collections::VecDeque;
+use std::io::{BufReader, BufWriter, Read, Write};
+use std::path::Path;
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::RlError;
+use super::nets::frames_to_chw;
+use crate::env::Observation;
+
+/// A stored transition: observation sequence numbers and what happened between them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Transition {
+    /// Sequence number of s.
+    pub obs: u64,
+    /// Sequence number of s′ (n steps later, or the episode's last observation).
+    pub next_obs: u64,
+    /// The action index taken in s (as the environment reported it).
+    pub action: u32,
+    /// Discounted sum of the rewards between s and s′.
+    pub reward: f32,
+    /// Factor of the bootstrap value of s′: γ^k, or 0 when the episode terminated.
+    pub bootstrap: f32,
+}
+
+const TRANSITION_BYTES: usize = 28;
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+struct Pending {
+    obs: u64,
+    action: u32,
+    reward: f64,
+    net: usize,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+struct Stream {
+    /// s′ of the stream's last step, when its episode goes on.
+    last: Option<u64>,
+    pending: VecDeque<Pending>,
+}
+
+/// A sampled minibatch, flattened for the networks.
+#[derive(Debug, Clone, Default)]
+pub struct Batch {
+    pub len: usize,
+    /// `[B, state_dim]` states of s (also the auxiliary targets).
+    pub states: Vec<f32>,
+    pub next_states: Vec<f32>,
+    /// `[B, 3, H, W]` frames of s in [0, 1] (empty without frames).
+    pub frames: Vec<f32>,
+    pub next_frames: Vec<f32>,
+    pub actions: Vec<u32>,
+    pub rewards: Vec<f32>,
+    pub bootstraps: Vec<f32>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct Header {
+    state_dim: usize,
+    frame_height_px: usize,
+    frame_width_px: usize,
+    capacity: usize,
+    gamma: f64,
+    n_step: usize,
+    written: u64,
+    states_len: usize,
+    frames_len: usize,
+    queue_lens: [usize; 2],
+    streams: Vec<Stream>,
+}
+
+const MAGIC: &[u8; 8] = b"HBLRPL01";
+
+/// The replay ring of observations and the two transition queues.
+#[derive(Debug, Clone)]
+pub struct ReplayBuffer {
+    state_dim: usize,
+    frame_hw: (usize, usize),
+    frame_bytes: usize,
+    capacity: usize,
+    gamma: f64,
+    n_step: usize,
+    written: u64,
+    states: Vec<f32>,
+    frames: Vec<u8>,
+    queues: [VecDeque<Transition>; 2],
+    streams: Vec<Stream>,
+}
+
+/// Grows `v` to hold `need` more items, by at most a sixteenth beyond what it holds (so the
+/// allocation stays within ~1.06× of the data), never past `total`.
+fn reserve_bounded<T>(v: &mut Vec<T>, need: usize, total: usize) {
+    if v.len() + need > v.capacity() {
+        let extra = (v.len() / 16)
+            .max(need * 64)
+            .min(total.saturating_sub(v.len()))
+            .max(need);
+        v.reserve_exact(extra);
+    }
+}
+
+impl ReplayBuffer {
+    /// A ring of `capacity` observations with `state_dim` states and, when `frame_hw` is
+    /// `Some((height, width))`, RGB frames of that size.
+    pub fn new(
+        capacity: usize,
+        state_dim: usize,
+        frame_hw: Option<(usize, usize)>,
+        gamma: f64,
+        n_step: usize,
+    ) -> Result<Self, RlError> {
+        if capacity < 2 || n_step == 0 {
+            return Err(RlError::Config(format!(
+                "replay capacity {capacity} and n_step {n_step} must be ≥ 2 and ≥ 1"
+            )));
+        }
+        let (h, w) = frame_hw.unwrap_or((0, 0));
+        Ok(Self {
+            state_dim,
+            frame_hw: (h, w),
+            frame_bytes: h * w * 3,
+            capacity,
+            gamma,
+            n_step,
+            written: 0,
+            states: Vec::new(),
+            frames: Vec::new(),
+            queues: [VecDeque::new(), VecDeque::new()],
+            streams: Vec::new(),
+        })
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// Observations currently held.
+    pub fn observations(&self) -> usize {
+        (self.written.min(self.capacity as u64)) as usize
+    }
+
+    /// Observations ever written.
+    pub fn written(&self) -> u64 {
+        self.written
+    }
+
+    /// Transitions queued for network `net` (a few at the front may have lost their s).
+    pub fn len(&self, net: usize) -> usize {
+        self.queues.get(net).map_or(0, VecDeque::len)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.queues.iter().all(VecDeque::is_empty)
+    }
+
+    /// Raw bytes of the frames held.
+    pub fn frame_bytes_held(&self) -> usize {
+        self.observations() * self.frame_bytes
+    }
+
+    /// Bytes allocated: rings, queues and stream state.
+    pub fn memory_bytes(&self) -> usize {
+        self.states.capacity() * 4
+            + self.frames.capacity()
+            + self
+                .queues
+                .iter()
+                .map(|q| q.capacity() * std::mem::size_of::<Transition>())
+                .sum::<usize>()
+            + self
+                .streams
+                .iter()
+                .map(|s| {
+                    std::mem::size_of::<Stream>()
+                        + s.pending.capacity() * std::mem::size_of::<Pending>()
+                })
+                .sum::<usize>()
+    }
+
+    fn alive(&self, seq: u64) -> bool {
+        seq < self.written && seq + self.capacity as u64 >= self.written
+    }
+
+    fn slot(&self, seq: u64) -> usize {
+        (seq % self.capacity as u64) as usize
+    }
+
+    fn check(&self, obs: &Observation) -> Result<(), RlError> {
+        if obs.state.len() != self.state_dim {
+            return Err(RlError::Observation(format!(
+                "state has {} values, the replay holds {}",
+                obs.state.len(),
+                self.state_dim
+            )));
+        }
+        if self.frame_bytes > 0 {
+            match &obs.image {
+                Some(f)
+                    if f.rgb.len() == self.frame_bytes
+                        && f.height_px as usize == self.frame_hw.0 => {}
+                Some(f) => {
+                    return Err(RlError::Observation(format!(
+                        "frame {}×{} px, the replay holds {}×{}",
+                        f.width_px, f.height_px, self.frame_hw.1, self.frame_hw.0
+                    )));
+                }
+                None => {
+                    return Err(RlError::Observation(
+                        "observation has no image; the replay holds frames".into(),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn same_obs(&self, seq: u64, obs: &Observation) -> bool {
+        if !self.alive(seq) {
+            return false;
+        }
+        let i = self.slot(seq);
+        let sd = self.state_dim;
+        if self.states[i * sd..(i + 1) * sd] != obs.state[..] {
+            return false;
+        }
+        match &obs.image {
+            Some(f) if self.frame_bytes > 0 => {
+                self.frames[i * self.frame_bytes..(i + 1) * self.frame_bytes] == f.rgb[..]
+            }
+            _ => self.frame_bytes == 0,
+        }
+    }
+
+    fn push_obs(&mut self, obs: &Observation) -> u64 {
+        let seq = self.written;
+        let i = self.slot(seq);
+        let sd = self.state_dim;
+        if self.states.len() < (i + 1) * sd {
+            reserve_bounded(&mut self.states, sd, self.capacity * sd);
+            self.states.extend_from_slice(&obs.state);
+        } else {
+            self.states[i * sd..(i + 1) * sd].copy_from_slice(&obs.state);
+        }
+        if let (Some(f), true) = (&obs.image, self.frame_bytes > 0) {
+            let fb = self.frame_bytes;
+            if self.frames.len() < (i + 1) * fb {
+                reserve_bounded(&mut self.frames, fb, self.capacity * fb);
+                self.frames.extend_from_slice(&f.rgb);
+            } else {
+                self.frames[i * fb..(i + 1) * fb].copy_from_slice(&f.rgb);
+            }
+        }
+        self.written += 1;
+        seq
+    }
+
+    fn emit(&mut self, stream: usize, next_obs: u64, terminated: bool, all: bool) {
+        let gamma = self.gamma;
+        loop {
+            let pending = &self.streams[stream].pending;
+            let Some(first) = pending.front().copied() else {
+                break;
+            };
+            if !all && pending.len() < self.n_step {
+                break;
+            }
+            let mut reward = 0.0;
+            let mut discount = 1.0;
+            for p in pending {
+                reward += discount * p.reward;
+                discount *= gamma;
+            }
+            let bootstrap = if terminated { 0.0 } else { discount };
+            let queue = &mut self.queues[first.net.min(1)];
+            queue.push_back(Transition {
+                obs: first.obs,
+                next_obs,
+                action: first.action,
+                reward: reward as f32,
+                bootstrap: bootstrap as f32,
+            });
+            while queue.len() > self.capacity {
+                queue.pop_front();
+            }
+            self.streams[stream].pending.pop_front();
+            if !all {
+                break;
+            }
+        }
+    }
+
+    /// Stores the step `obs --action--> next_obs` of `stream`, for network `net` (0 or 1).
+    ///
+    /// `obs` is stored only when it is not the stream's previous `next_obs`; `action` must be
+    /// the action the environment executed (`Step::action_index`). An episode ends at
+    /// `terminated` (no bootstrap) or `truncated` (bootstrap); a stream that jumps to an
+    /// observation that does not continue it closes its open steps as truncated.
+    #[allow(clippy::too_many_arguments)]
+    pub fn add_transition(
+        &mut self,
+        stream: usize,
+        net: usize,
+        obs: &Observation,
+        action: u32,
+        reward: f64,
+        next_obs: &Observation,
+        terminated: bool,
+        truncated: bool,
+    ) -> Result<(), RlError> {
+        if net > 1 {
+            return Err(RlError::Config(format!(
+                "network {net} does not exist (0 or 1)"
+            )));
+        }
+        if !reward.is_finite() {
+            return Err(RlError::Observation(format!(
+                "reward {reward} is not finite"
+            )));
+        }
+        self.check(obs)?;
+        self.check(next_obs)?;
+        if self.streams.len() <= stream {
+            self.streams.resize_with(stream + 1, Stream::default);
+        }
+        let continues = self.streams[stream].last.filter(|&q| self.same_obs(q, obs));
+        let s = match continues {
+            Some(q) => q,
+            None => {
+                if let Some(last) = self.streams[stream].last.take() {
+                    self.emit(stream, last, false, true);
+                }
+                self.streams[stream].pending.clear();
+                self.push_obs(obs)
+            }
+        };
+        let s_next = self.push_obs(next_obs);
+        self.streams[stream].pending.push_back(Pending {
+            obs: s,
+            action,
+            reward,
+            net,
+        });
+        if terminated || truncated {
+            self.emit(stream, s_next, terminated, true);
+            self.streams[stream].last = None;
+        } else {
+            self.emit(stream, s_next, false, false);
+            self.streams[stream].last = Some(s_next);
+        }
+        Ok(())
+    }
+
+    /// Draws `batch` transitions of network `net` uniformly with replacement, or `None` when
+    /// it has none.
+    pub fn sample(
+        &mut self,
+        net: usize,
+        batch: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Option<Vec<Transition>> {
+        let written = self.written;
+        let capacity = self.capacity as u64;
+        let alive =
+            |t: &Transition| t.obs < written && t.obs + capacity >= written && t.next_obs < written;
+        let queue = self.queues.get_mut(net)?;
+        while queue.front().is_some_and(|t| !alive(t)) {
+            queue.pop_front();
+        }
+        let n = queue.len();
+        let newest = *queue.back()?;
+        let mut out = Vec::with_capacity(batch);
+        for _ in 0..batch {
+            let mut pick = newest;
+            for _ in 0..32 {
+                let t = queue[rng.random_range(0..n)];
+                if alive(&t) {
+                    pick = t;
+                    break;
+                }
+            }
+            out.push(pick);
+        }
+        Some(out)
+    }
+
+    /// Fills `out` with the states, frames and scalars of `transitions`.
+    pub fn fill_batch(&self, transitions: &[Transition], out: &mut Batch) {
+        let sd = self.state_dim;
+        out.len = transitions.len();
+        out.states.clear();
+        out.next_states.clear();
+        for t in transitions {
+            let (a, b) = (self.slot(t.obs), self.slot(t.next_obs));
+            out.states
+                .extend_from_slice(&self.states[a * sd..(a + 1) * sd]);
+            out.next_states
+                .extend_from_slice(&self.states[b * sd..(b + 1) * sd]);
+        }
+        out.actions = transitions.iter().map(|t| t.action).collect();
+        out.rewards = transitions.iter().map(|t| t.reward).collect();
+        out.bootstraps = transitions.iter().map(|t| t.bootstrap).collect();
+        if self.frame_bytes > 0 {
+            let fb = self.frame_bytes;
+            let frame = |seq: u64| {
+                let i = self.slot(seq);
+                &self.frames[i * fb..(i + 1) * fb]
+            };
+            let s: Vec<&[u8]> = transitions.iter().map(|t| frame(t.obs)).collect();
+            let n: Vec<&[u8]> = transitions.iter().map(|t| frame(t.next_obs)).collect();
+            frames_to_chw(&s, self.frame_hw.0, self.frame_hw.1, &mut out.frames);
+            frames_to_chw(&n, self.frame_hw.0, self.frame_hw.1, &mut out.next_frames);
+        } else {
+            out.frames.clear();
+            out.next_frames.clear();
+        }
+    }
+
+    /// The state vector of a held observation.
+    pub fn state_of(&self, seq: u64) -> Option<&[f32]> {
+        self.alive(seq).then(|| {
+            let i = self.slot(seq);
+            &self.states[i * self.state_dim..(i + 1) * self.state_dim]
+        })
+    }
+
+    /// Writes the whole buffer (rings, queues, open n-step steps) to `path`.
+    pub fn save(&self, path: &Path) -> Result<(), RlError> {
+        let io = |e| RlError::io(path, e);
+        let file = std::fs::File::create(path).map_err(io)?;
+        let mut w = BufWriter::new(file);
+        let header = Header {
+            state_dim: self.state_dim,
+            frame_height_px: self.frame_hw.0,
+            frame_width_px: self.frame_hw.1,
+            capacity: self.capacity,
+            gamma: self.gamma,
+            n_step: self.n_step,
+            written: self.written,
+            states_len: self.states.len(),
+            frames_len: self.frames.len(),
+            queue_lens: [self.queues[0].len(), self.queues[1].len()],
+            streams: self.streams.clone(),
+        };
+        let json = serde_json::to_vec(&header).map_err(|e| RlError::Format {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        w.write_all(MAGIC).map_err(io)?;
+        w.write_all(&(json.len() as u64).to_le_bytes())
+            .map_err(io)?;
+        w.write_all(&json).map_err(io)?;
+        for chunk in self.states.chunks(4096) {
+            let bytes: Vec<u8> = chunk.iter().flat_map(|v| v.to_le_bytes()).collect();
+            w.write_all(&bytes).map_err(io)?;
+        }
+        w.write_all(&self.frames).map_err(io)?;
+        for q in &self.queues {
+            for t in q {
+                let mut rec = [0u8; TRANSITION_BYTES];
+                rec[0..8].copy_from_slice(&t.obs.to_le_bytes());
+                rec[8..16].copy_from_slice(&t.next_obs.to_le_bytes());
+                rec[16..20].copy_from_slice(&t.action.to_le_bytes());
+                rec[20..24].copy_from_slice(&t.reward.to_le_bytes());
+                rec[24..28].copy_from_slice(&t.bootstrap.to_le_bytes());
+                w.write_all(&rec).map_err(io)?;
+            }
+        }
+        w.flush().map_err(io)?;
+        w.into_inner()
+            .map_err(|e| io(e.into_error()))?
+            .sync_all()
+            .map_err(io)
+    }
+
+    /// Reads a buffer written by `save`.
+    pub fn load(path: &Path) -> Result<Self, RlError> {
+        let io = |e| RlError::io(path, e);
+        let bad = |m: String| RlError::Format {
+            path: path.to_path_buf(),
+            message: m,
+        };
+        let mut r = BufReader::new(std::fs::File::open(path).map_err(io)?);
+        let mut magic = [0u8; 8];
+        r.read_exact(&mut magic).map_err(io)?;
+        if &magic != MAGIC {
+            return Err(bad("not an hbl replay file".into()));
+        }
+        let mut len = [0u8; 8];
+        r.read_exact(&mut len).map_err(io)?;
+        let len = u64::from_le_bytes(len) as usize;
+        if len > 1 << 30 {
+            return Err(bad(format!("header of {len} bytes")));
+        }
+        let mut json = vec![0u8; len];
+        r.read_exact(&mut json).map_err(io)?;
+        let h: Header = serde_json::from_slice(&json).map_err(|e| bad(e.to_string()))?;
+        let frame_bytes = h.frame_height_px * h.frame_width_px * 3;
+        if h.capacity < 2
+            || h.states_len > h.capacity * h.state_dim
+            || h.frames_len > h.capacity * frame_bytes
+        {
+            return Err(bad("inconsistent header".into()));
+        }
+        let mut raw = vec![0u8; h.states_len * 4];
+        r.read_exact(&mut raw).map_err(io)?;
+        let states: Vec<f32> = raw
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        let mut frames = Vec::new();
+        frames.reserve_exact(h.frames_len);
+        frames.resize(h.frames_len, 0);
+        r.read_exact(&mut frames).map_err(io)?;
+        let mut queues = [VecDeque::new(), VecDeque::new()];
+        for (q, &n) in queues.iter_mut().zip(&h.queue_lens) {
+            let mut rec = [0u8; TRANSITION_BYTES];
+            for _ in 0..n {
+                r.read_exact(&mut rec).map_err(io)?;
+                let u64_at = |i: usize| {
+                    u64::from_le_bytes([
+                        rec[i],
+                        rec[i + 1],
+                        rec[i + 2],
+                        rec[i + 3],
+                        rec[i + 4],
+                        rec[i + 5],
+                        rec[i + 6],
+                        rec[i + 7],
+                    ])
+                };
+                let b4 = |i: usize| [rec[i], rec[i + 1], rec[i + 2], rec[i + 3]];
+                q.push_back(Transition {
+                    obs: u64_at(0),
+                    next_obs: u64_at(8),
+                    action: u32::from_le_bytes(b4(16)),
+                    reward: f32::from_le_bytes(b4(20)),
+                    bootstrap: f32::from_le_bytes(b4(24)),
+                });
+            }
+        }
+        Ok(Self {
+            state_dim: h.state_dim,
+            frame_hw: (h.frame_height_px, h.frame_width_px),
+            frame_bytes,
+            capacity: h.capacity,
+            gamma: h.gamma,
+            n_step: h.n_step,
+            written: h.written,
+            states,
+            frames,
+            queues,
+            streams: h.streams,
+        })
+    }
+
+    /// Whether two buffers hold the same data (for resume tests).
+    pub fn same_contents(&self, other: &Self) -> bool {
+        self.state_dim == other.state_dim
+            && self.frame_hw == other.frame_hw
+            && self.capacity == other.capacity
+            && self.written == other.written
+            && self.states == other.states
+            && self.frames == other.frames
+            && self.queues == other.queues
+            && self.streams == other.streams
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::Frame;
+    use rand::SeedableRng;
+
+    fn obs(v: f32, px: Option<usize>) -> Observation {
+        Observation {
+            state: vec![v, -v],
+            image: px.map(|n| Frame {
+                width_px: n as u32,
+                height_px: n as u32,
+                rgb: vec![(v as i64 % 251) as u8; n * n * 3],
+            }),
+        }
+    }
+
+    #[test]
+    fn consecutive_steps_share_observations_and_episodes_add_one() {
+        let mut rb = ReplayBuffer::new(100, 2, None, 0.9, 1).expect("rb");
+        for t in 0..5 {
+            rb.add_transition(
+                0,
+                0,
+                &obs(t as f32, None),
+                t,
+                1.0,
+                &obs(t as f32 + 1.0, None),
+                false,
+                t == 4,
+            )
+            .expect("add");
+        }
+        // 5 steps → 6 observations, not 10.
+        assert_eq!(rb.observations(), 6);
+        assert_eq!(rb.len(0), 5);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let batch = rb.sample(0, 64, &mut rng).expect("sample");
+        let mut b = Batch::default();
+        rb.fill_batch(&batch, &mut b);
+        for i in 0..b.len {
+            assert_eq!(b.next_states[2 * i], b.states[2 * i] + 1.0);
+            assert_eq!(b.actions[i] as f32, b.states[2 * i]);
+        }
+        assert!(rb.sample(1, 4, &mut rng).is_none(), "net 1 has no data");
+    }
+
+    #[test]
+    fn n_step_returns_and_terminal_masks() {
+        let mut rb = ReplayBuffer::new(100, 2, None, 0.5, 3).expect("rb");
+        // Rewards 1, 2, 4, 8, terminating on the 4th step.
+        for (t, r) in [1.0, 2.0, 4.0, 8.0].iter().enumerate() {
+            rb.add_transition(
+                0,
+                1,
+                &obs(t as f32, None),
+                t as u32,
+                *r,
+                &obs(t as f32 + 1.0, None),
+                t == 3,
+                false,
+            )
+            .expect("add");
+        }
+        let q: Vec<Transition> = rb.queues[1].iter().copied().collect();
+        assert_eq!(q.len(), 4);
+        // First: 3 steps, bootstrapped γ³ from obs 3.
+        assert_eq!(
+            (
+                q[0].reward,
+                q[0].bootstrap,
+                rb.state_of(q[0].next_obs).map(|s| s[0])
+            ),
+            (1.0 + 1.0 + 1.0, 0.125, Some(3.0))
+        );
+        // Then the terminal flush: 2+2+2, 4+4, 8, none bootstrapped.
+        assert_eq!(
+            (q[1].reward, q[1].bootstrap),
+            (2.0 + 0.5 * 4.0 + 0.25 * 8.0, 0.0)
+        );
+        assert_eq!((q[2].reward, q[2].bootstrap), (4.0 + 0.5 * 8.0, 0.0));
+        assert_eq!((q[3].reward, q[3].bootstrap), (8.0, 0.0));
+        // A truncated episode bootstraps its tail.
+        let mut rb = ReplayBuffer::new(100, 2, None, 0.5, 1).expect("rb");
+        rb.add_transition(0, 0, &obs(0.0, None), 0, 1.0, &obs(1.0, None), false, true)
+            .expect("add");
+        assert_eq!(rb.queues[0][0].bootstrap, 0.5);
+    }
+
+    #[test]
+    fn ring_wraps_drops_stale_transitions_and_stays_within_memory_bound() {
+        let px = 32;
+        let cap = 500;
+        let mut rb = ReplayBuffer::new(cap, 2, Some((px, px)), 0.99, 1).expect("rb");
+        for ep in 0..40u32 {
+            for t in 0..30u32 {
+                let v = (ep * 100 + t) as f32;
+                rb.add_transition(
+                    (ep % 3) as usize,
+                    (ep % 2) as usize,
+                    &obs(v, Some(px)),
+                    t,
+                    0.0,
+                    &obs(v + 1.0, Some(px)),
+                    false,
+                    t == 29,
+                )
+                .expect("add");
+            }
+        }
+        assert_eq!(rb.observations(), cap);
+        let raw = rb.frame_bytes_held();
+        assert!(
+            rb.memory_bytes() as f64 <= 1.1 * raw as f64,
+            "{} bytes for {raw} frame bytes",
+            rb.memory_bytes()
+        );
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for net in 0..2 {
+            let batch = rb.sample(net, 256, &mut rng).expect("sample");
+            let mut b = Batch::default();
+            rb.fill_batch(&batch, &mut b);
+            for i in 0..b.len {
+                assert_eq!(b.next_states[2 * i], b.states[2 * i] + 1.0, "s′ follows s");
+                assert_eq!(b.frames.len(), b.len * 3 * px * px);
+            }
+        }
+    }
+
+    #[test]
+    fn sampling_is_seeded_and_save_load_round_trips() {
+        let mut rb = ReplayBuffer::new(64, 2, Some((16, 16)), 0.9, 2).expect("rb");
+        for t in 0..100u32 {
+            rb.add_transition(
+                t as usize % 2,
+                t as usize % 2,
+                &obs(t as f32, Some(16)),
+                t,
+                0.5,
+                &obs(t as f32 + 0.5, Some(16)),
+                t % 7 == 0,
+                false,
+            )
+            .expect("add");
+        }
+        let dir = tempfile::tempdir().expect("tmp");
+        let path = dir.path().join("replay.bin");
+        rb.save(&path).expect("save");
+        let mut back = ReplayBuffer::load(&path).expect("load");
+        assert!(back.same_contents(&rb));
+        let mut r1 = ChaCha8Rng::seed_from_u64(1);
+        let mut r2 = ChaCha8Rng::seed_from_u64(1);
+        assert_eq!(rb.sample(0, 32, &mut r1), back.sample(0, 32, &mut r2));
+    }
+
+    #[test]
+    fn wrong_shapes_are_refused() {
+        let mut rb = ReplayBuffer::new(10, 2, Some((16, 16)), 0.9, 1).expect("rb");
+        assert!(
+            rb.add_transition(
+                0,
+                0,
+                &obs(0.0, None),
+                0,
+                0.0,
+                &obs(1.0, Some(16)),
+                false,
+                false
+            )
+            .is_err()
+        );
+        assert!(
+            rb.add_transition(
+                0,
+                0,
+                &obs(0.0, Some(8)),
+                0,
+                0.0,
+                &obs(1.0, Some(16)),
+                false,
+                false
+            )
+            .is_err()
+        );
+        assert!(
+            rb.add_transition(
+                0,
+                2,
+                &obs(0.0, Some(16)),
+                0,
+                0.0,
+                &obs(1.0, Some(16)),
+                false,
+                false
+            )
+            .is_err()
+        );
+    }
+}

@@ -1,0 +1,135 @@
+//! `merge`: joins datasets and shards of the same spec into one new dataset. Episode ids are
+//! kept as they are (shards own disjoint ids by construction), so nothing is renumbered; ids
+//! that collide, specs that differ, and inputs that fail verification are refused before the
+//! output is created.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use super::error::{Result, StoreError};
+use super::manifest::{RewardVersion, Shard};
+use super::reader::Dataset;
+use super::verify::verify;
+use super::writer::{DatasetConfig, DatasetWriter};
+
+/// What a merge did.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct MergeSummary {
+    pub inputs: usize,
+    pub episodes: usize,
+    pub steps: u64,
+}
+
+/// Merges `inputs` into a new dataset at `out`.
+pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<MergeSummary> {
+    if inputs.is_empty() {
+        return Err(StoreError::Config(
+            "merge needs at least one input dataset".into(),
+        ));
+    }
+    let mut datasets = Vec::with_capacity(inputs.len());
+    for dir in inputs {
+        let report = verify(dir)?;
+        if let Some(p) = report.problems.first() {
+            return Err(StoreError::Config(format!(
+                "input {} fails verification ({} problems, first: {}: {}); hint: run hbl store verify on it",
+                dir.display(),
+                report.problems.len(),
+                p.path.display(),
+                p.message
+            )));
+        }
+        datasets.push(Dataset::open(dir)?);
+    }
+    let first = datasets[0].manifest().clone();
+    let mut owner: BTreeMap<u64, &Path> = BTreeMap::new();
+    let mut rewards: BTreeMap<String, RewardVersion> = BTreeMap::new();
+    for (ds, dir) in datasets.iter().zip(inputs) {
+        let m = ds.manifest();
+        let differs = |what: &str| {
+            StoreError::Config(format!(
+                "{} has a different {what} than {}; only datasets of the same spec merge",
+                dir.display(),
+                inputs[0].display()
+            ))
+        };
+        if m.env != first.env {
+            return Err(differs("environment spec"));
+        }
+        if m.cameras != first.cameras {
+            return Err(differs("camera set or codec"));
+        }
+        if m.fps != first.fps {
+            return Err(differs("frame rate"));
+        }
+        if m.live_reward != first.live_reward {
+            return Err(differs("live reward version"));
+        }
+        for v in &m.reward_versions {
+            if let Some(existing) = rewards.get(&v.name) {
+                if existing.params_sha256 != v.params_sha256 {
+                    return Err(StoreError::Config(format!(
+                        "reward version {:?} of {} was made with other parameters than in another input",
+                        v.name,
+                        dir.display()
+                    )));
+                }
+            } else {
+                rewards.insert(v.name.clone(), v.clone());
+            }
+        }
+        for e in ds.episodes() {
+            if let Some(other) = owner.insert(e.episode_id, dir) {
+                return Err(StoreError::Config(format!(
+                    "episode {} is in both {} and {}; hint: record shards with --shard K/N so their ids differ",
+                    e.episode_id,
+                    other.display(),
+                    dir.display()
+                )));
+            }
+        }
+    }
+    let live = rewards.get(&first.live_reward).cloned().ok_or_else(|| {
+        StoreError::Config(format!(
+            "live reward {} is not registered",
+            first.live_reward
+        ))
+    })?;
+    let writer = DatasetWriter::create(
+        out,
+        DatasetConfig {
+            env: first.env.clone(),
+            cameras: first.cameras.clone(),
+            fps: first.fps,
+            shard: Shard::default(),
+            live_reward: live,
+        },
+    )?;
+    let mut summary = MergeSummary {
+        inputs: inputs.len(),
+        ..MergeSummary::default()
+    };
+    let result = (|| {
+        for ds in &datasets {
+            for e in ds.episodes() {
+                writer.import_episode(&ds.episode_dir(e.episode_id), e)?;
+                summary.episodes += 1;
+                summary.steps += u64::from(e.length);
+            }
+            writer.add_provenance(&ds.manifest().provenance)?;
+        }
+        for v in rewards.into_values() {
+            writer.register_reward_version(v)?;
+        }
+        Ok(())
+    })();
+    if let Err(e) = result {
+        // The output is new and incomplete: leave nothing half-merged behind.
+        drop(writer);
+        let _ = std::fs::remove_dir_all(out);
+        return Err(e);
+    }
+    drop(writer);
+    super::card::write_card(out)?;
+    Ok(summary)
+}

@@ -1,0 +1,457 @@
+//! `hbl record`, `hbl reshape` and `hbl store merge` end to end, through the binary.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use hbl::store::{Dataset, verify};
+
+use crate::common::hbl;
+
+fn record(out: &Path, extra: &[&str]) -> (i32, String, String) {
+    let mut args = vec![
+        "record",
+        "--env",
+        "needle:two-gates",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    hbl(&args)
+}
+
+/// Episode id → SHA-256 of its step table.
+fn step_hashes(dir: &Path) -> BTreeMap<u64, String> {
+    Dataset::open(dir)
+        .unwrap()
+        .episodes()
+        .iter()
+        .map(|e| {
+            (
+                e.episode_id,
+                e.file("steps.parquet").unwrap().sha256.clone(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn record_verify_reshape_v1_exactly_then_v2_and_info_lists_both() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("nm");
+    let (code, stdout, err) = record(
+        &out,
+        &[
+            "--policy",
+            "ou:expert",
+            "--episodes",
+            "12",
+            "--size",
+            "64",
+            "--seed",
+            "3",
+        ],
+    );
+    assert_eq!(code, 0, "{err}");
+    assert!(stdout.starts_with("recorded 12 episodes"), "{stdout}");
+    let report = verify(&out).unwrap();
+    assert!(report.is_ok(), "{:?}", report.problems);
+    let ds = Dataset::open(&out).unwrap();
+    assert_eq!(ds.episodes().len(), 12);
+    assert_eq!(
+        ds.manifest().cameras.len(),
+        1,
+        "a state-mode run stores camera frames too"
+    );
+    for e in ds.episodes() {
+        assert_eq!(e.frames["rgb"], e.length + 1);
+        assert_eq!(e.policy, ds.episodes()[0].policy);
+    }
+    let live: Vec<Vec<f64>> = ds
+        .episodes()
+        .iter()
+        .map(|e| ds.read_rewards(e.episode_id, "v1").unwrap())
+        .collect();
+
+    // v1 recomputed from the stored sim-state records equals the live rewards, bit for bit:
+    // the store finds the recomputed tables identical and writes nothing.
+    let (code, stdout, err) = hbl(&["reshape", "--reward", "v1", out.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    assert!(stdout.contains("0 written, 12 unchanged"), "{stdout}");
+    let resolved = hbl::sim::resolve_reward("needle:two-gates", "v1", None).unwrap();
+    for (e, live) in ds.episodes().iter().zip(&live) {
+        let c = ds.read_step_columns(e.episode_id).unwrap();
+        let w = ds.manifest().env.sim_state_len();
+        for (k, r) in live.iter().enumerate() {
+            let again = (resolved.reward)(
+                &c.sim_state[k * w..(k + 1) * w],
+                &c.sim_state[(k + 1) * w..(k + 2) * w],
+                &c.action[k..k + 1],
+            )
+            .unwrap();
+            assert_eq!(
+                again.to_bits(),
+                r.to_bits(),
+                "episode {} step {k}",
+                e.episode_id
+            );
+        }
+    }
+
+    let (code, stdout, err) = hbl(&["reshape", "--reward", "v2", out.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    assert!(stdout.contains("12 written"), "{stdout}");
+    let before = std::fs::read(out.join("manifest.json")).unwrap();
+    let (code, stdout, _) = hbl(&["reshape", "--reward", "v2", out.to_str().unwrap()]);
+    assert_eq!(code, 0);
+    assert!(
+        stdout.contains("0 written, 12 unchanged"),
+        "reshaping twice changes nothing: {stdout}"
+    );
+    assert_eq!(
+        std::fs::read(out.join("manifest.json")).unwrap(),
+        before,
+        "not even the manifest"
+    );
+
+    // A different parameter set under an existing name is refused unless --force.
+    let params = tmp.path().join("w.toml");
+    std::fs::write(&params, "gate_pass = 50.0\n").unwrap();
+    let (code, _, err) = hbl(&[
+        "reshape",
+        "--reward",
+        "v2",
+        "--params",
+        params.to_str().unwrap(),
+        "--name",
+        "v2",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 2);
+    assert!(err.contains("--force"), "{err}");
+    let (code, stdout, err) = hbl(&[
+        "reshape",
+        "--reward",
+        "v2",
+        "--params",
+        params.to_str().unwrap(),
+        "--name",
+        "v2-half",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(stdout.contains("12 written"), "{stdout}");
+
+    let (code, stdout, _) = hbl(&["store", "info", out.to_str().unwrap()]);
+    assert_eq!(code, 0);
+    for v in [
+        "reward       v1 (needle/v1)",
+        "reward       v2 (needle/v2)",
+        "reward       v2-half (needle/v2)",
+    ] {
+        assert!(stdout.contains(v), "info lists {v}: {stdout}");
+    }
+    assert!(
+        stdout.contains("mean return") && stdout.contains("success"),
+        "{stdout}"
+    );
+    assert!(verify(&out).unwrap().is_ok());
+    // Step tables were never rewritten.
+    let ds2 = Dataset::open(&out).unwrap();
+    for (a, b) in ds.episodes().iter().zip(ds2.episodes()) {
+        assert_eq!(a.file("steps.parquet"), b.file("steps.parquet"));
+    }
+}
+
+#[test]
+fn step_tables_are_byte_identical_whatever_the_worker_count() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut hashes = Vec::new();
+    for workers in ["1", "2", "3"] {
+        let out = tmp.path().join(format!("w{workers}"));
+        let (code, _, err) = record(
+            &out,
+            &[
+                "--policy",
+                "ou:random",
+                "--episodes",
+                "9",
+                "--workers",
+                workers,
+                "--cameras",
+                "none",
+                "--seed",
+                "11",
+            ],
+        );
+        assert_eq!(code, 0, "{err}");
+        hashes.push(step_hashes(&out));
+    }
+    assert_eq!(hashes[0].len(), 9);
+    assert_eq!(hashes[0], hashes[1]);
+    assert_eq!(hashes[0], hashes[2]);
+}
+
+#[test]
+fn shards_merge_into_the_unsharded_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let whole = tmp.path().join("whole");
+    let common = [
+        "--policy",
+        "ou:expert",
+        "--episodes",
+        "7",
+        "--size",
+        "32",
+        "--seed",
+        "5",
+    ];
+    assert_eq!(record(&whole, &common).0, 0);
+    let mut shards = Vec::new();
+    for k in 0..3 {
+        let dir = tmp.path().join(format!("shard{k}"));
+        let shard = format!("{k}/3");
+        let mut args = common.to_vec();
+        args.extend_from_slice(&["--shard", &shard]);
+        let (code, _, err) = record(&dir, &args);
+        assert_eq!(code, 0, "{err}");
+        shards.push(dir);
+    }
+    let merged = tmp.path().join("merged");
+    let mut args = vec!["store", "merge"];
+    args.extend(shards.iter().map(|p| p.to_str().unwrap()));
+    args.push(merged.to_str().unwrap());
+    let (code, stdout, err) = hbl(&args);
+    assert_eq!(code, 0, "{err}");
+    assert!(stdout.contains("7 episodes"), "{stdout}");
+    assert_eq!(
+        step_hashes(&merged),
+        step_hashes(&whole),
+        "same ids, same bytes"
+    );
+    assert!(verify(&merged).unwrap().is_ok());
+    // Merging a dataset with itself would duplicate ids: refused, nothing written.
+    let again = tmp.path().join("again");
+    let (code, _, err) = hbl(&[
+        "store",
+        "merge",
+        shards[0].to_str().unwrap(),
+        shards[0].to_str().unwrap(),
+        again.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 2);
+    assert!(err.contains("is in both"), "{err}");
+    assert!(!again.exists());
+    // Different specs do not merge.
+    let other = tmp.path().join("other");
+    assert_eq!(
+        hbl(&[
+            "record",
+            "--env",
+            "needle:random",
+            "--episodes",
+            "1",
+            "--size",
+            "32",
+            "--out",
+            other.to_str().unwrap()
+        ])
+        .0,
+        0
+    );
+    let (code, _, err) = hbl(&[
+        "store",
+        "merge",
+        whole.to_str().unwrap(),
+        other.to_str().unwrap(),
+        again.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 2);
+    assert!(err.contains("different environment spec"), "{err}");
+    assert!(!again.exists());
+}
+
+#[test]
+fn append_adds_episodes_and_refuses_another_spec() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("nm");
+    assert_eq!(record(&out, &["--episodes", "3", "--cameras", "none"]).0, 0);
+    let (code, _, err) = record(&out, &["--episodes", "3", "--cameras", "none"]);
+    assert_eq!(code, 2, "an existing dataset needs --append");
+    assert!(err.contains("--append"), "{err}");
+    assert_eq!(
+        record(&out, &["--episodes", "2", "--cameras", "none", "--append"]).0,
+        0
+    );
+    let ids: Vec<u64> = Dataset::open(&out)
+        .unwrap()
+        .episodes()
+        .iter()
+        .map(|e| e.episode_id)
+        .collect();
+    assert_eq!(ids, vec![0, 1, 2, 3, 4]);
+    let before = step_hashes(&out);
+    let (code, _, err) = record(&out, &["--episodes", "2", "--cameras", "mono", "--append"]);
+    assert_eq!(code, 2);
+    assert!(err.contains("camera"), "{err}");
+    assert_eq!(step_hashes(&out), before, "nothing changed");
+}
+
+#[test]
+fn bad_input_exits_2_and_writes_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (vec!["--env", "needle:nowhere"], "unknown environment"),
+        (
+            vec!["--env", "needle:two-gates", "--policy", "genius"],
+            "unknown policy",
+        ),
+        (
+            vec!["--env", "needle:two-gates", "--shard", "3/2"],
+            "--shard",
+        ),
+        (
+            vec!["--env", "needle:two-gates", "--cameras", "stereo"],
+            "stereo",
+        ),
+        (
+            vec!["--env", "needle:two-gates", "--cameras", "thermal"],
+            "thermal",
+        ),
+        (vec!["--env", "needle:two-gates", "--size", "33"], "33"),
+    ];
+    for (i, (args, needle)) in cases.iter().enumerate() {
+        let out = tmp.path().join(format!("case{i}"));
+        let mut full = vec!["record", "--episodes", "2", "--out", out.to_str().unwrap()];
+        full.extend_from_slice(args);
+        let (code, _, err) = hbl(&full);
+        assert_eq!(code, 2, "{args:?}: {err}");
+        assert!(
+            err.contains(needle),
+            "{args:?}: error {err:?} should mention {needle:?}"
+        );
+        assert_eq!(err.matches("error:").count(), 1, "{err}");
+        assert!(!out.exists(), "{args:?} wrote {}", out.display());
+    }
+    // An output directory holding something that is not a dataset.
+    let junk = tmp.path().join("junk");
+    std::fs::create_dir_all(&junk).unwrap();
+    std::fs::write(junk.join("notes.txt"), "mine").unwrap();
+    let (code, _, err) = record(&junk, &["--episodes", "1"]);
+    assert_eq!(code, 2);
+    assert!(err.contains("not a dataset"), "{err}");
+    assert_eq!(std::fs::read_dir(&junk).unwrap().count(), 1);
+    // A reward version of another task, or none at all.
+    let out = tmp.path().join("nm");
+    assert_eq!(record(&out, &["--episodes", "1", "--cameras", "none"]).0, 0);
+    let before = std::fs::read(out.join("manifest.json")).unwrap();
+    for bad in ["v9", "reach/v1"] {
+        let (code, _, err) = hbl(&["reshape", "--reward", bad, out.to_str().unwrap()]);
+        assert_eq!(code, 2, "{bad}: {err}");
+        assert!(
+            err.contains("unknown reward version") || err.contains("reward"),
+            "{err}"
+        );
+    }
+    assert_eq!(std::fs::read(out.join("manifest.json")).unwrap(), before);
+}
+
+/// Waits until the dataset at `dir` holds at least `n` committed episodes.
+fn wait_for_episodes(dir: &Path, n: usize) {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        if let Ok(ds) = Dataset::open(dir)
+            && ds.episodes().len() >= n
+        {
+            return;
+        }
+        assert!(Instant::now() < deadline, "no {n} episodes in time");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn spawn_record(out: &Path) -> std::process::Child {
+    Command::new(crate::common::hbl_bin())
+        .args([
+            "record",
+            "--env",
+            "needle:two-gates",
+            "--policy",
+            "ou:random",
+            "--episodes",
+            "100000",
+            "--size",
+            "64",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+#[test]
+fn kill9_during_record_keeps_committed_episodes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("nm");
+    let mut child = spawn_record(&out);
+    wait_for_episodes(&out, 5);
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let before = Dataset::open(&out).unwrap().episodes().len();
+    assert!(before >= 5);
+    let report = verify(&out).unwrap();
+    assert!(report.is_ok(), "{:?}", report.problems);
+    // Appending continues after the crash.
+    assert_eq!(
+        record(
+            &out,
+            &[
+                "--policy",
+                "ou:random",
+                "--episodes",
+                "2",
+                "--size",
+                "64",
+                "--append"
+            ]
+        )
+        .0,
+        0
+    );
+    assert_eq!(Dataset::open(&out).unwrap().episodes().len(), before + 2);
+}
+
+#[test]
+fn sigint_stops_cleanly_with_exit_130() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("nm");
+    let child = spawn_record(&out);
+    wait_for_episodes(&out, 3);
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let output = child.wait_with_output().unwrap();
+    assert_eq!(
+        output.status.code(),
+        Some(130),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        stdout.starts_with("recorded "),
+        "the summary is printed: {stdout}"
+    );
+    let report = verify(&out).unwrap();
+    assert!(report.is_ok(), "{:?}", report.problems);
+    assert_eq!(
+        report.leftovers, 0,
+        "in-flight episodes were discarded, not left behind"
+    );
+    assert!(Dataset::open(&out).unwrap().episodes().len() >= 3);
+}
