@@ -41,6 +41,9 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
     let plan = RecordPlan {
         env: "needle:two-gates".into(),
         size_px: 224,
+        step_size_mm: 1.0,
+        sim_latency_ms: 0,
+        reset_latency_ms: 0,
         policy: "ou:expert".into(),
         episodes: args.episodes,
         workers: args.workers,

@@ -41,6 +41,15 @@ pub(crate) struct Args {
     /// Record shard K of N (0-based): ids ≡ K mod N, to be joined by `hbl store merge`.
     #[arg(long)]
     shard: Option<String>,
+    /// Surgery: translation per unit action in mm.
+    #[arg(long, default_value_t = 1.0)]
+    step_mm: f64,
+    /// Injected wall-clock latency per live step in ms (emulates a slow simulator).
+    #[arg(long, default_value_t = 0)]
+    sim_latency_ms: u64,
+    /// Injected wall-clock latency per reset in ms.
+    #[arg(long, default_value_t = 0)]
+    reset_latency_ms: u64,
     /// Add to an existing dataset (its spec and cameras must match).
     #[arg(long)]
     append: bool,
@@ -50,6 +59,9 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
     let plan = RecordPlan {
         env: args.env,
         size_px: args.size,
+        step_size_mm: args.step_mm,
+        sim_latency_ms: args.sim_latency_ms,
+        reset_latency_ms: args.reset_latency_ms,
         policy: args.policy,
         episodes: args.episodes,
         workers: args.workers,

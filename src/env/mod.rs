@@ -6,6 +6,7 @@
 //! `crate::sim`, which builds on this module, together with the name registry `make_env`), no
 //! reward function and no storage: it never uses `crate::store`, `crate::sim` or `crate::cli`.
 
+pub mod latency;
 pub mod policy;
 pub mod vec_env;
 
@@ -14,6 +15,7 @@ use std::str::FromStr;
 
 use crate::spec::{CameraSpec, EnvSpec};
 
+pub use latency::Latency;
 pub use policy::{ConstantPolicy, OuConfig, OuNoisePolicy, Policy, UniformRandomPolicy};
 pub use vec_env::{VecEnv, VecStep};
 

@@ -64,6 +64,12 @@ pub struct RecordPlan {
     pub env: String,
     /// Camera side in px (square), also the image observation size.
     pub size_px: u32,
+    /// Surgery: translation per unit action in mm (needle ignores it).
+    pub step_size_mm: f64,
+    /// Injected wall-clock latency per live step and per reset in ms, to emulate a slow
+    /// simulator (the paper's took 600 ms and 1,500 ms).
+    pub sim_latency_ms: u64,
+    pub reset_latency_ms: u64,
     pub policy: String,
     pub episodes: u64,
     pub workers: usize,
@@ -393,7 +399,10 @@ struct Worker {
     env: Box<dyn Env>,
     policy: Box<dyn Policy>,
     cameras: Vec<CameraSpec>,
+    /// Rendered bytes per camera: RGB24, or little-endian f32 millimetres for depth.
     frames: Vec<Vec<u8>>,
+    /// Depth cameras' frames as millimetres (empty for RGB cameras).
+    depth_mm: Vec<Vec<f32>>,
     sim_state: Vec<f64>,
     observation: Observation,
     step: Step,
@@ -411,6 +420,13 @@ impl Worker {
                 .iter()
                 .map(|c| vec![0u8; c.spec.frame_bytes()])
                 .collect(),
+            depth_mm: cameras
+                .iter()
+                .map(|c| match c.spec.kind {
+                    CameraKind::Depth => vec![0.0; c.spec.frame_bytes() / 4],
+                    CameraKind::Rgb => Vec::new(),
+                })
+                .collect(),
             sim_state: Vec::new(),
             observation: Observation::default(),
             step: Step::default(),
@@ -418,14 +434,32 @@ impl Worker {
     }
 
     fn render(&mut self) -> Result<(), RecordError> {
-        for (cam, buf) in self.cameras.iter().zip(self.frames.iter_mut()) {
+        for ((cam, buf), depth) in self
+            .cameras
+            .iter()
+            .zip(self.frames.iter_mut())
+            .zip(self.depth_mm.iter_mut())
+        {
             self.env.render(&cam.name, buf)?;
+            if cam.kind == CameraKind::Depth {
+                for (d, b) in depth.iter_mut().zip(buf.chunks_exact(4)) {
+                    *d = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                }
+            }
         }
         Ok(())
     }
 
     fn frame_refs(&self) -> Vec<Frame<'_>> {
-        self.frames.iter().map(|f| Frame::Rgb(f)).collect()
+        self.frames
+            .iter()
+            .zip(&self.depth_mm)
+            .zip(&self.cameras)
+            .map(|((f, d), c)| match c.kind {
+                CameraKind::Rgb => Frame::Rgb(f),
+                CameraKind::Depth => Frame::Depth(d),
+            })
+            .collect()
     }
 
     fn episode(
@@ -462,7 +496,7 @@ impl Worker {
             self.env.sim_state(&mut self.sim_state);
             self.render()?;
             ret += self.step.reward;
-            let frames: Vec<Frame<'_>> = self.frames.iter().map(|f| Frame::Rgb(f)).collect();
+            let frames = self.frame_refs();
             ep.step(StepInput {
                 action_index: self.step.action_index,
                 action: &self.step.executed_action,

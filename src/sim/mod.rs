@@ -165,7 +165,17 @@ pub fn make_env_with(name: &str, options: &EnvOptions) -> Result<Box<dyn Env>, E
         image_size_px: options.image_size_px,
         reward_version: options.reward_version.clone(),
     };
-    Ok(Box::new(NeedleEnv::new(name, source, &needle_options)?))
+    let env: Box<dyn Env> = Box::new(NeedleEnv::new(name, source, &needle_options)?);
+    // Needle is fast; the latency options make it as slow as a real simulator for HBL
+    // experiments (surgery sleeps inside its own step).
+    if options.sim_latency_ms > 0 || options.reset_latency_ms > 0 {
+        return Ok(Box::new(crate::env::Latency::new(
+            env,
+            options.sim_latency_ms,
+            options.reset_latency_ms,
+        )));
+    }
+    Ok(env)
 }
 
 /// The surgery options of registry options (the rest at their defaults).

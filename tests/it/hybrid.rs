@@ -14,6 +14,9 @@ fn record_needle(out: &Path, episodes: u64, size: u32) {
     let plan = RecordPlan {
         env: "needle:two-gates".into(),
         size_px: size,
+        step_size_mm: 1.0,
+        sim_latency_ms: 0,
+        reset_latency_ms: 0,
         policy: "ou:expert".into(),
         episodes,
         workers: 2,
@@ -129,6 +132,9 @@ fn playback_refuses_missing_reward_versions_and_frames() {
     let plan = RecordPlan {
         env: "needle:two-gates".into(),
         size_px: 64,
+        step_size_mm: 1.0,
+        sim_latency_ms: 0,
+        reset_latency_ms: 0,
         policy: "expert".into(),
         episodes: 1,
         workers: 1,

@@ -6,6 +6,7 @@ mod env_cli;
 mod export;
 mod fixtures;
 mod hybrid;
+mod learner;
 mod needle;
 mod record;
 mod store;

@@ -455,3 +455,52 @@ fn sigint_stops_cleanly_with_exit_130() {
     );
     assert!(Dataset::open(&out).unwrap().episodes().len() >= 3);
 }
+
+#[test]
+fn surgery_tasks_record_with_stereo_and_depth_and_reshape_v1_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    for task in ["surgery:reach", "surgery:suture"] {
+        let out = tmp.path().join(task.replace(':', "-"));
+        let (code, _, err) = hbl(&[
+            "record",
+            "--env",
+            task,
+            "--policy",
+            "ou:expert",
+            "--episodes",
+            "3",
+            "--cameras",
+            "mono,stereo,depth",
+            "--size",
+            "32",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert_eq!(code, 0, "{task}: {err}");
+        let report = verify(&out).unwrap();
+        assert!(report.is_ok(), "{task}: {:?}", report.problems);
+        let ds = Dataset::open(&out).unwrap();
+        let names: Vec<&str> = ds
+            .manifest()
+            .cameras
+            .iter()
+            .map(|c| c.spec.name.as_str())
+            .collect();
+        assert_eq!(names, vec!["rgb", "left", "right", "depth"], "{task}");
+        // Depth went through the lossless path and decodes to millimetres.
+        let e = &ds.episodes()[0];
+        let mut fr = ds.frames(e.episode_id, "depth").unwrap();
+        let mut depth = vec![0f32; 32 * 32];
+        assert!(fr.next_depth(&mut depth).unwrap());
+        assert!(
+            depth.iter().all(|d| d.is_finite() && *d > 0.0),
+            "{task}: depth in mm"
+        );
+        let (code, stdout, err) = hbl(&["reshape", "--reward", "v1", out.to_str().unwrap()]);
+        assert_eq!(code, 0, "{task}: {err}");
+        assert!(
+            stdout.contains("0 written, 3 unchanged"),
+            "{task}: v1 from stored state equals the live rewards: {stdout}"
+        );
+    }
+}

@@ -224,12 +224,12 @@ mod tests {
         let l = Camera::endoscope(Eye::Left, 224, 224);
         let r = Camera::endoscope(Eye::Right, 224, 224);
         let p = DVec3::new(3.0, 2.0, 1.0);
-        let (xl, yl, _) = l.project_camera(l.to_camera(p)).unwrap();
-        let (xr, yr, _) = r.project_camera(r.to_camera(p)).unwrap();
+        let (xl, yl, _) = l.project_camera(l.to_camera(p)).expect("in front");
+        let (xr, yr, _) = r.project_camera(r.to_camera(p)).expect("in front");
         assert!(xl > xr && (yl - yr).abs() < 1e-9);
         let c = Camera::endoscope(Eye::Centre, 224, 224);
         assert!(c.sees(DVec3::new(20.0, -20.0, 0.0)) && c.sees(DVec3::new(-20.0, 20.0, 0.0)));
-        let d = c.depth_to_plane(112.0, 112.0, 0.0).unwrap();
+        let d = c.depth_to_plane(112.0, 112.0, 0.0).expect("hits");
         assert!((d - (70f64.hypot(90.0))).abs() < 1e-9);
     }
 }

@@ -151,8 +151,10 @@ pub struct Scene {
 impl Scene {
     /// A fresh world with the needle held at `command`.
     pub fn new(params: PhysicsParams, command: Command) -> Scene {
-        let mut world = PhysicsWorld::default();
-        world.gravity = Vec3::new(0.0, 0.0, -(params.gravity_mm_s2 as f32));
+        let mut world = PhysicsWorld {
+            gravity: Vec3::new(0.0, 0.0, -(params.gravity_mm_s2 as f32)),
+            ..PhysicsWorld::default()
+        };
         world.integration_parameters.dt =
             (params.control_period_s / f64::from(params.substeps.max(1))) as f32;
 
@@ -354,27 +356,23 @@ impl Scene {
                 out.fault = true;
                 return out;
             }
-            if let Some(handle) = self.grasp {
-                if let Some(j) = self.world.impulse_joints.get(handle) {
-                    let i = j.impulses;
-                    let force = (f64::from(i[0]).powi(2)
-                        + f64::from(i[1]).powi(2)
-                        + f64::from(i[2]).powi(2))
-                    .sqrt()
+            if let Some(j) = self.grasp.and_then(|h| self.world.impulse_joints.get(h)) {
+                let i = j.impulses;
+                let force =
+                    (f64::from(i[0]).powi(2) + f64::from(i[1]).powi(2) + f64::from(i[2]).powi(2))
+                        .sqrt()
                         / sub_dt;
-                    let torque = (f64::from(i[3]).powi(2)
-                        + f64::from(i[4]).powi(2)
-                        + f64::from(i[5]).powi(2))
-                    .sqrt()
+                let torque =
+                    (f64::from(i[3]).powi(2) + f64::from(i[4]).powi(2) + f64::from(i[5]).powi(2))
+                        .sqrt()
                         / sub_dt;
-                    out.max_grip_force_mn = out.max_grip_force_mn.max(force);
-                    out.max_grip_torque_mn_mm = out.max_grip_torque_mn_mm.max(torque);
-                    if force > self.params.grip_force_limit_mn
-                        || torque > self.params.grip_torque_limit_mn_mm
-                    {
-                        self.release();
-                        out.dropped = true;
-                    }
+                out.max_grip_force_mn = out.max_grip_force_mn.max(force);
+                out.max_grip_torque_mn_mm = out.max_grip_torque_mn_mm.max(torque);
+                if force > self.params.grip_force_limit_mn
+                    || torque > self.params.grip_torque_limit_mn_mm
+                {
+                    self.release();
+                    out.dropped = true;
                 }
             }
         }

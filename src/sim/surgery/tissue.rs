@@ -229,7 +229,7 @@ mod tests {
         assert!((t.max_dent_mm() - 1.5).abs() < 0.2, "{}", t.max_dent_mm());
         assert!(t.height_at(1.0, 2.0) < -1.0);
         assert!(t.height_at(1.0, 2.0) < t.height_at(4.0, 2.0));
-        assert_eq!(t.height_at(-20.0, -20.0).abs() < 1e-3, true);
+        assert!(t.height_at(-20.0, -20.0).abs() < 1e-3);
         for _ in 0..60 {
             t.relax();
         }
