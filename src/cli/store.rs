@@ -1,4 +1,4 @@
-//! `hbl store`: info, verify and stats of a dataset directory.
+//! `hbl store`: info, verify, stats, merge, pack and unpack of dataset directories.
 
 use std::path::PathBuf;
 

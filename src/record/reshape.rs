@@ -105,6 +105,7 @@ pub fn reshape(
     let mut total_return = 0.0;
     let mut done = 0u64;
     for chunk in ids.chunks(BATCH_EPISODES) {
+        let chunk_started = Instant::now();
         let computed: Vec<Result<(u64, Vec<f64>), RecordError>> = chunk
             .par_iter()
             .map(|&id| {
@@ -132,7 +133,14 @@ pub fn reshape(
             summary.steps += r.len() as u64;
             total_return += r.iter().sum::<f64>();
         }
+        let computed_s = chunk_started.elapsed().as_secs_f64();
         let outcome = writer.write_rewards_batch(&version, &items, plan.force)?;
+        tracing::debug!(
+            episodes = items.len(),
+            read_and_compute_s = computed_s,
+            write_s = chunk_started.elapsed().as_secs_f64() - computed_s,
+            "reshaped a batch"
+        );
         summary.written += outcome.written;
         summary.unchanged += outcome.unchanged;
         done += items.len() as u64;

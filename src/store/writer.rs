@@ -422,15 +422,19 @@ impl DatasetWriter {
             });
         }
         let tmp_name = format!(".{name}.tmp-{}", std::process::id());
-        // Phase 1: every table under its temporary name, then one sync.
+        let ep_dirs: Vec<PathBuf> = prepared.iter().map(|p| p.0.clone()).collect();
+        // Phase 1: every table under its temporary name, then their fsyncs, in parallel.
+        let mut written = Vec::with_capacity(prepared.len());
         for (ep_dir, _, _, _, bytes, _) in &prepared {
             let tmp = ep_dir.join(&tmp_name);
             fs::write(&tmp, bytes)
                 .map_err(|e| StoreError::io("writing a reward table", &tmp, e))?;
+            written.push(tmp);
         }
-        sync_filesystem(&self.dir)?;
-        // Phase 2: tables into place and new commit records under temporary names, one sync.
+        sync_paths(&written)?;
+        // Phase 2: tables into place and new commit records under temporary names, synced.
         let commit_tmp = format!(".{COMMIT_FILE}.tmp-{}", std::process::id());
+        written.clear();
         for (ep_dir, _, record, rewards, bytes, sha) in &mut prepared {
             let final_path = ep_dir.join(&name);
             fs::rename(ep_dir.join(&tmp_name), &final_path).map_err(|e| {
@@ -461,14 +465,16 @@ impl DatasetWriter {
             let tmp = ep_dir.join(&commit_tmp);
             fs::write(&tmp, json)
                 .map_err(|e| StoreError::io("writing a commit record", &tmp, e))?;
+            written.push(tmp);
         }
-        sync_filesystem(&self.dir)?;
-        // Phase 3: the commit points, then one sync.
+        written.extend(ep_dirs.iter().cloned());
+        sync_paths(&written)?;
+        // Phase 3: the commit points, then the directories that hold them.
         for (ep_dir, commit_path, ..) in &prepared {
             fs::rename(ep_dir.join(&commit_tmp), commit_path)
                 .map_err(|e| StoreError::io("replacing a commit record", commit_path, e))?;
         }
-        sync_filesystem(&self.dir)?;
+        sync_paths(&ep_dirs)?;
         Ok(BatchOutcome {
             written: prepared.len(),
             unchanged,
@@ -580,11 +586,35 @@ pub struct BatchOutcome {
     pub unchanged: usize,
 }
 
-/// Flushes everything written to the file system holding `dir` (one `syncfs`).
-fn sync_filesystem(dir: &Path) -> Result<()> {
-    let f = fs::File::open(dir)
-        .map_err(|e| StoreError::io("opening the dataset to sync it", dir, e))?;
-    rustix::fs::syncfs(&f).map_err(|e| StoreError::io("syncing the file system", dir, e.into()))
+/// Fsyncs files and directories from several threads at once, so the file system can group
+/// their journal commits (a `syncfs` would also flush every other process's dirty data).
+fn sync_paths(paths: &[PathBuf]) -> Result<()> {
+    const THREADS: usize = 16;
+    if paths.is_empty() {
+        return Ok(());
+    }
+    let chunk = paths.len().div_ceil(THREADS);
+    std::thread::scope(|s| {
+        let handles: Vec<_> = paths
+            .chunks(chunk)
+            .map(|part| {
+                s.spawn(move || -> Result<()> {
+                    for p in part {
+                        let f = fs::File::open(p)
+                            .map_err(|e| StoreError::io("opening a file to sync it", p, e))?;
+                        f.sync_all()
+                            .map_err(|e| StoreError::io("syncing a file", p, e))?;
+                    }
+                    Ok(())
+                })
+            })
+            .collect();
+        for h in handles {
+            h.join()
+                .unwrap_or_else(|_| Err(StoreError::Config("a sync thread panicked".into())))?;
+        }
+        Ok(())
+    })
 }
 
 /// One episode being written. Dropping it without `commit` discards it.

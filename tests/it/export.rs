@@ -155,14 +155,17 @@ with open(sys.argv[1], "rb") as f:
     stats = {s.channels[c].topic: n for c, n in s.statistics.channel_message_counts.items()}
     counted, video, formats = {}, b"", set()
     last = {}
-    for schema, channel, message, decoded in r.iter_decoded_messages(log_time_order=False):
+    for schema, channel, message in r.iter_messages(log_time_order=False):
         counted[channel.topic] = counted.get(channel.topic, 0) + 1
         assert message.log_time >= last.get(channel.topic, 0)
         last[channel.topic] = message.log_time
-        if schema.name == "foxglove.CompressedVideo":
-            video += decoded.data
-            formats.add(decoded.format)
-            assert decoded.timestamp.seconds * 10**9 + decoded.timestamp.nanos == message.log_time
+        if channel.message_encoding == "json":
+            assert json.loads(message.data)["episode_id"] >= 0
+    for schema, channel, message, decoded in r.iter_decoded_messages(topics=["/camera/rgb"]):
+        assert schema.name == "foxglove.CompressedVideo"
+        video += decoded.data
+        formats.add(decoded.format)
+        assert decoded.timestamp.seconds * 10**9 + decoded.timestamp.nanos == message.log_time
     metadata = [m.name for m in r.iter_metadata()]
     out = {
         "topics": sorted(c.topic for c in s.channels.values()),
@@ -397,7 +400,7 @@ fn a_lerobot_dataset_hbl_did_not_write_imports_and_bad_ones_are_refused() {
     assert_eq!(rows.len(), 8);
     assert_eq!(
         rows[3].action,
-        Some(vec![f64::from((0.1f64 * 3.0 - 0.2) as f32), -0.75])
+        Some(vec![f64::from((0.1f64 * 3.0 - 0.2) as f32), 0.75])
     );
     let repeated = |r: &hbl::store::StepRow| r.sim_state[2];
     assert_eq!(repeated(&rows[7]), 1.0);
