@@ -1,7 +1,9 @@
-//! `hbl demo`: the README's main job on a built-in default. Records Needle Master episodes
-//! (`needle:two-gates`, OU noise around the expert, one 224×224 camera) into a new dataset,
-//! verifies every file, reshapes the rewards from stored simulator state (v1 must reproduce
-//! the live rewards exactly; v2 is added as a second version) and summarises the result.
+//! `hbl demo`: the README's main job on a built-in default — curriculum Hybrid Batch Learning
+//! on Needle Master, end to end. Records `needle:two-gates` episodes with an exploring
+//! state-mode policy (OU noise around the expert) and camera frames, verifies every file,
+//! checks that rewards recomputed from stored simulator state equal the live ones, then trains
+//! an image network with α = 0.96 replaying that state-recorded data beside two live
+//! environments, evaluates greedily on live environments, and prints a table and its plot.
 
 use std::path::PathBuf;
 
@@ -19,8 +21,11 @@ pub(crate) struct Args {
     #[arg(long)]
     out: Option<PathBuf>,
     /// Episodes to record.
-    #[arg(long, default_value_t = 40)]
+    #[arg(long, default_value_t = 300)]
     episodes: u64,
+    /// Training transitions of the image network (playback and live together).
+    #[arg(long, default_value_t = 20_000)]
+    train_steps: u64,
     /// Environments run in parallel.
     #[arg(long, default_value_t = 2)]
     workers: usize,
@@ -40,11 +45,13 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
     let out = args.out.unwrap_or_else(free_dir);
     let plan = RecordPlan {
         env: "needle:two-gates".into(),
-        size_px: 224,
+        size_px: 64,
         step_size_mm: 1.0,
         sim_latency_ms: 0,
         reset_latency_ms: 0,
-        policy: "ou:expert".into(),
+        // Exploring but informative: OU noise of σ 0.2 around the expert (σ 0.5, the paper's
+        // training noise, almost never passes both gates).
+        policy: "ou:expert:sigma=0.2".into(),
         episodes: args.episodes,
         workers: args.workers,
         seed: args.seed,
@@ -114,29 +121,69 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         v1.episodes,
         v1.steps as f64 / v1.elapsed_s.max(1e-9)
     );
-    let ds = Dataset::open(&out)?;
-    let stats = ds.stats();
-    println!(
-        "4. summary   dataset {} ({} episodes, {} steps)",
-        ds.manifest().dataset_id,
-        ds.episodes().len(),
-        ds.total_steps()
+    // 4. Curriculum HBL: an image network learns from the state-recorded data (α = 0.96).
+    let run = out.with_file_name(format!(
+        "{}-run",
+        out.file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "demo".into())
+    ));
+    let cfg = run.with_extension("config.json");
+    std::fs::write(
+        &cfg,
+        r#"{"eval_every": 5000, "eval_episodes": 10, "train_freq": 8, "batch_size": 32, "learning_starts": 1000}"#,
+    )
+    .with_context(|| format!("cannot write {}", cfg.display()))?;
+    let args = super::replay_train::Args::demo(
+        out.clone(),
+        run.clone(),
+        args.train_steps,
+        args.seed,
+        Some(cfg),
     );
-    for (name, s) in stats
-        .iter()
-        .filter(|(k, _)| k.starts_with("reward.") || k.starts_with("observation."))
-    {
+    let s = super::replay_train::run_plan(&args).context("demo: replay-train failed")?;
+    let rows = crate::rl::metrics::read(&run.join(crate::rl::metrics::FILE_NAME))?;
+    let plot = run.join("curves.png");
+    crate::rl::plot::plot_runs(
+        &[("curriculum alpha 0.96".into(), rows.clone())],
+        &plot,
+        900,
+        600,
+    )?;
+    println!(
+        "4. trained   image network (64x64) on playback of the state-recorded data + 2 live envs:"
+    );
+    println!(
+        "   {:>12} {:>10} {:>10} {:>14} {:>12}",
+        "transitions", "alpha", "updates", "eval success", "wall s"
+    );
+    let hybrid = std::fs::read_to_string(run.join("hybrid.csv")).unwrap_or_default();
+    for (row, line) in rows.iter().zip(hybrid.lines().skip(1)) {
+        let alpha = line.split(',').nth(3).unwrap_or("-");
         println!(
-            "   {name:<32} mean {:>9.4}  std {:>9.4}  min {:>9.4}  max {:>9.4}",
-            s.mean,
-            s.std(),
-            s.min,
-            s.max
+            "   {:>12} {:>10} {:>10} {:>13.0}% {:>12.1}",
+            row.env_steps,
+            alpha,
+            row.updates,
+            100.0 * row.eval_success_rate,
+            row.wall_s
         );
     }
     println!(
-        "   next: hbl store info {0} | hbl env render --env needle:two-gates --policy expert --out demo.gif",
-        out.display()
+        "   {} transitions ({} playback, {} live), alpha {:.3}, {:.0} s; plot {}",
+        s.transitions,
+        s.playback_steps,
+        s.live_steps,
+        s.alpha_realised,
+        s.wall_s,
+        plot.display()
+    );
+    let ds = Dataset::open(&out)?;
+    println!(
+        "   dataset {} ({} episodes); run {}",
+        out.display(),
+        ds.episodes().len(),
+        run.display()
     );
     Ok(Outcome::Ok)
 }

@@ -12,6 +12,7 @@ mod import;
 mod plot;
 mod progress;
 mod record;
+mod replay_train;
 mod reshape;
 mod store;
 mod train;
@@ -40,6 +41,8 @@ enum Command {
     Demo(demo::Args),
     /// Run a simulator with a policy and store every episode.
     Record(record::Args),
+    /// Hybrid Batch Learning: train on playback of a dataset mixed with live environments.
+    ReplayTrain(replay_train::Args),
     /// Recompute rewards from stored simulator state as a new reward version.
     Reshape(reshape::Args),
     /// Inspect and run the built-in environments.
@@ -84,6 +87,7 @@ pub fn main() -> ExitCode {
         Command::Env(cmd) => env::run(cmd),
         Command::Record(args) => record::run(args),
         Command::Reshape(args) => reshape::run(args),
+        Command::ReplayTrain(args) => replay_train::run(args),
         Command::Store(cmd) => store::run(cmd),
         Command::Train(args) => train::run(args),
         Command::Plot(args) => plot::run(args),

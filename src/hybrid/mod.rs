@@ -5,6 +5,8 @@
 
 pub mod mix;
 pub mod playback;
+pub mod replay_train;
 
 pub use mix::AlphaMixer;
 pub use playback::{PlaybackEnv, PlaybackOptions};
+pub use replay_train::{HybridError, ReplayTrainPlan, ReplayTrainSummary, replay_train};

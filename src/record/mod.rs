@@ -256,9 +256,18 @@ pub fn record(
         return Err(RecordError::Plan("--workers must be at least 1".into()));
     }
     // Everything that can be refused is checked before the output is touched.
-    let probe_env = sim::make_env_with(&plan.env, &env_options(plan))?;
+    let mut options = env_options(plan);
+    let probe_env = sim::make_env_with(&plan.env, &options)?;
     let spec = probe_env.spec().clone();
-    let probe_policy = sim::make_policy(&plan.policy, &plan.env, &spec)?;
+    let probe_policy = make_policy(&plan.policy, &plan.env, &spec)?;
+    if let Some((mode, size)) = probe_policy.1 {
+        // A trained network acts on what it was trained on: its mode and image size.
+        options.mode = mode;
+        if let Some(size) = size {
+            options.image_size_px = size;
+        }
+    }
+    let probe_policy = probe_policy.0;
     let cameras = camera_configs(plan, probe_env.as_ref())?;
     let reward = probe_env.reward_version().to_string();
     let fps_num = u32::try_from(1_000_000_000 / spec.control_period_ns.max(1))
@@ -303,7 +312,7 @@ pub fn record(
     let halt = AtomicBool::new(false);
     pool.install(|| {
         ids.par_iter().with_max_len(1).for_each_init(
-            || Worker::new(plan, &cameras),
+            || Worker::new(plan, &options, &cameras),
             |worker, &id| {
                 if stop.load(Ordering::Relaxed) || halt.load(Ordering::Relaxed) {
                     return;
@@ -409,9 +418,13 @@ struct Worker {
 }
 
 impl Worker {
-    fn new(plan: &RecordPlan, cameras: &[CameraConfig]) -> Result<Worker, RecordError> {
-        let env = sim::make_env_with(&plan.env, &env_options(plan))?;
-        let policy = sim::make_policy(&plan.policy, &plan.env, env.spec())?;
+    fn new(
+        plan: &RecordPlan,
+        options: &EnvOptions,
+        cameras: &[CameraConfig],
+    ) -> Result<Worker, RecordError> {
+        let env = sim::make_env_with(&plan.env, options)?;
+        let policy = make_policy(&plan.policy, &plan.env, env.spec())?.0;
         Ok(Worker {
             env,
             policy,
@@ -520,6 +533,38 @@ impl Worker {
             bytes: record.files.iter().map(|f| f.size_bytes).sum(),
         }))
     }
+}
+
+/// A behaviour policy by name: the simulators' registry, plus `checkpoint:RUN` (a trained
+/// network acting greedily) and `ou:checkpoint:RUN` (with the paper's OU noise). For a
+/// checkpoint, also the observation mode and image size it must be fed.
+fn make_policy(
+    name: &str,
+    env: &str,
+    spec: &crate::spec::EnvSpec,
+) -> Result<(Box<dyn Policy>, Option<(crate::env::ObsMode, Option<u32>)>), RecordError> {
+    let (noisy, run) = match (
+        name.strip_prefix("ou:checkpoint:"),
+        name.strip_prefix("checkpoint:"),
+    ) {
+        (Some(run), _) => (true, Some(run)),
+        (None, Some(run)) => (false, Some(run)),
+        _ => (false, None),
+    };
+    let Some(run) = run else {
+        return Ok((sim::make_policy(name, env, spec)?, None));
+    };
+    let policy = crate::rl::CheckpointPolicy::load(std::path::Path::new(run), spec)
+        .map_err(|e| RecordError::Plan(format!("--policy {name}: {e}")))?;
+    let policy = if noisy {
+        policy
+            .with_ou(crate::env::OuConfig::default())
+            .map_err(|e| RecordError::Plan(format!("--policy {name}: {e}")))?
+    } else {
+        policy
+    };
+    let mode = (policy.mode(), policy.image_size_px());
+    Ok((Box::new(policy), Some(mode)))
 }
 
 /// Parses `K/N` (0-based K < N).

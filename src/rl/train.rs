@@ -10,7 +10,8 @@
 //!
 //! Run directory: `config.json` (the `DdqnConfig`), `run.json` (`RunInfo`: environment name,
 //! mode, image size, seed, workers, spec), `metrics.csv`, `checkpoint/` (networks, targets,
-//! optimisers, replay, counters, per-slot state). Seeds: slot `i` starts episode `k` with
+//! optimisers, replay, counters, per-slot state), `best/` (network 0 at the best evaluation so
+//! far: highest success rate, then return). Seeds: slot `i` starts episode `k` with
 //! `episode_seed(derive_seed(seed, VEC_SLOT + i), k)` (the `VecEnv` rule) and resets its
 //! exploration with `policy_seed` of that; episode ids count episode starts in slot order, and
 //! `assign_net(id)` picks the network.
@@ -141,6 +142,9 @@ struct DriverState {
     accum: Accum,
     first_success_90: Option<MetricsRow>,
     last_row: Option<MetricsRow>,
+    /// (success rate, return) of the best evaluation so far, whose network 0 is in `best/`.
+    #[serde(default)]
+    best: Option<(f64, f64)>,
     wall_s: f64,
     slots: Vec<SlotState>,
 }
@@ -159,7 +163,7 @@ struct Slot {
     episode_return: f64,
 }
 
-fn explorer(config: &DdqnConfig, spec: &EnvSpec) -> Explorer {
+pub fn explorer(config: &DdqnConfig, spec: &EnvSpec) -> Explorer {
     match config.exploration {
         ExplorationKind::Ou => {
             Explorer::Ou(OuNoise::new(&spec.action, config.ou_theta, config.ou_sigma))
@@ -219,7 +223,7 @@ fn image_hw(info: &RunInfo, kind: NetKind) -> Option<(usize, usize)> {
 
 /// Greedy episodes on `envs`: `episodes` of them, started with seeds of evaluation round
 /// `first_episode..`; returns (mean return, success rate).
-fn evaluate(
+pub fn evaluate(
     learner: &mut Ddqn,
     envs: &mut [Box<dyn Env>],
     episodes: usize,
@@ -487,6 +491,7 @@ pub fn train(
                 accum: Accum::default(),
                 first_success_90: None,
                 last_row: None,
+                best: None,
                 wall_s: 0.0,
                 slots: Vec::new(),
             }
@@ -654,6 +659,18 @@ pub fn train(
             );
             if st.first_success_90.is_none() && row.eval_success_rate >= 0.9 {
                 st.first_success_90 = Some(row.clone());
+            }
+            let score = (row.eval_success_rate, row.eval_return_mean);
+            if score.0.is_finite()
+                && st
+                    .best
+                    .is_none_or(|b| score.0 > b.0 || (score.0 == b.0 && score.1 > b.1))
+            {
+                st.best = Some(score);
+                let best = dir.join("best");
+                std::fs::create_dir_all(&best).map_err(|e| RlError::io(&best, e))?;
+                learner.save_acting_net(&best.join("q0.bpk"))?;
+                write_json(&best.join("metrics_row.json"), &row)?;
             }
             st.accum = Accum::default();
             st.last_row = Some(row);

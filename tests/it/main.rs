@@ -9,6 +9,7 @@ mod hybrid;
 mod learner;
 mod needle;
 mod record;
+mod replay_train;
 mod store;
 mod store_cli;
 mod store_crash;

@@ -1,0 +1,201 @@
+//! `hbl replay-train`: Hybrid Batch Learning — playback of a dataset mixed with live
+//! environments at a playback share α, curriculum from state-recorded data into image mode.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::{Context, bail};
+
+use super::{Outcome, progress};
+use crate::env::{Env, ObsMode};
+use crate::hybrid::{self, ReplayTrainPlan};
+use crate::rl::{self, DdqnConfig, RunInfo};
+use crate::sim::{self, EnvOptions};
+use crate::store::Dataset;
+
+#[derive(Debug, clap::Args)]
+pub(crate) struct Args {
+    /// Share of training transitions that come from playback: 0 online only, 1 pure batch.
+    #[arg(long)]
+    alpha: f64,
+    /// Dataset to play back (needed when --alpha > 0).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Live environment (default: the dataset's).
+    #[arg(long)]
+    env: Option<String>,
+    /// What the networks read: state, image or mixed (image works on state-recorded data).
+    #[arg(long, default_value = "state")]
+    mode: ObsMode,
+    /// Camera side in pixels in image and mixed modes (stored frames are resized to it).
+    #[arg(long, default_value_t = 64)]
+    size: u32,
+    /// Reward version of the dataset to train on.
+    #[arg(long, default_value = "v1")]
+    reward: String,
+    /// Live environments, each stepping in its own thread.
+    #[arg(long, default_value_t = 2)]
+    live: usize,
+    /// Playback environments.
+    #[arg(long, default_value_t = 4)]
+    playback: usize,
+    /// Training transitions (playback and live together).
+    #[arg(long)]
+    steps: u64,
+    /// New run directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// JSON file of hyperparameters (any subset of config.json's fields).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Injected wall-clock latency per live step in ms (emulates a slow simulator).
+    #[arg(long, default_value_t = 0)]
+    sim_latency_ms: u64,
+    /// Evaluation environments.
+    #[arg(long, default_value_t = 2)]
+    eval_workers: usize,
+}
+
+pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
+    let summary = run_plan(&args)?;
+    println!(
+        "replay-train: {} transitions ({} playback, {} live, alpha {:.3}), {} updates in {:.1} s (updates {:.1} s, live wait {:.1} s, playback {:.1} s, eval {:.1} s); last eval success {}, return {}; run in {}",
+        summary.transitions,
+        summary.playback_steps,
+        summary.live_steps,
+        summary.alpha_realised,
+        summary.updates,
+        summary.wall_s,
+        summary.update_s,
+        summary.live_wait_s,
+        summary.playback_s,
+        summary.eval_s,
+        summary.last.as_ref().map_or("-".into(), |r| format!(
+            "{:.0}%",
+            100.0 * r.eval_success_rate
+        )),
+        summary
+            .last
+            .as_ref()
+            .map_or("-".into(), |r| format!("{:.3}", r.eval_return_mean)),
+        args.out.display()
+    );
+    Ok(if summary.interrupted {
+        Outcome::Interrupted
+    } else {
+        Outcome::Ok
+    })
+}
+
+/// Builds and runs the plan; shared with `hbl demo`.
+pub(crate) fn run_plan(args: &Args) -> anyhow::Result<hybrid::ReplayTrainSummary> {
+    let data = match &args.data {
+        Some(d) => {
+            Some(Arc::new(Dataset::open(d).with_context(|| {
+                format!("cannot open --data {}", d.display())
+            })?))
+        }
+        None => None,
+    };
+    let env = match (&args.env, &data) {
+        (Some(e), _) => e.clone(),
+        (None, Some(d)) => d.manifest().env.name.clone(),
+        (None, None) => bail!("--env is required without --data"),
+    };
+    let config = match &args.config {
+        Some(p) => DdqnConfig::from_file(p)
+            .with_context(|| format!("cannot read config {}", p.display()))?,
+        None => DdqnConfig::default(),
+    };
+    let live_options = EnvOptions {
+        mode: args.mode,
+        image_size_px: args.size,
+        sim_latency_ms: args.sim_latency_ms,
+        ..EnvOptions::default()
+    };
+    let eval_options = EnvOptions {
+        sim_latency_ms: 0,
+        ..live_options.clone()
+    };
+    let build = |n: usize, o: &EnvOptions| -> anyhow::Result<Vec<Box<dyn Env>>> {
+        (0..n)
+            .map(|_| {
+                sim::make_env_with(&env, o)
+                    .with_context(|| format!("cannot build environment {env}"))
+            })
+            .collect()
+    };
+    let live_n = if args.alpha >= 1.0 { 0 } else { args.live };
+    let live_envs = build(live_n, &live_options)?;
+    let eval_envs = build(args.eval_workers.max(1), &eval_options)?;
+    let spec = eval_envs
+        .first()
+        .map(|e| e.spec().clone())
+        .context("no evaluation environment")?;
+    let plan = ReplayTrainPlan {
+        config,
+        info: RunInfo {
+            format_version: rl::train::RUN_FORMAT_VERSION,
+            env: env.clone(),
+            mode: args.mode,
+            image_size_px: args.size,
+            seed: args.seed,
+            workers: live_n,
+            spec,
+        },
+        run_dir: args.out.clone(),
+        steps: args.steps,
+        alpha: args.alpha,
+        data,
+        reward_version: args.reward.clone(),
+        playback_envs: args.playback,
+    };
+    tracing::info!(
+        "replay-train {} in {} mode: alpha {}, {} live + {} playback environments, {} transitions",
+        env,
+        args.mode,
+        args.alpha,
+        live_n,
+        if args.alpha > 0.0 { args.playback } else { 0 },
+        args.steps
+    );
+    let stop = super::stop_flag()?;
+    let bar = progress::bar(args.steps, "transitions");
+    let summary = hybrid::replay_train(&plan, live_envs, eval_envs, stop, &mut |t, _| {
+        bar.set_position(t)
+    })
+    .with_context(|| format!("replay-train into {} failed", args.out.display()))?;
+    bar.finish_and_clear();
+    Ok(summary)
+}
+
+impl Args {
+    /// The arguments `hbl demo` uses for its curriculum run.
+    #[allow(clippy::too_many_arguments)] // reason: one field per CLI flag
+    pub(crate) fn demo(
+        data: PathBuf,
+        out: PathBuf,
+        steps: u64,
+        seed: u64,
+        config: Option<PathBuf>,
+    ) -> Self {
+        Args {
+            alpha: 0.96,
+            data: Some(data),
+            env: None,
+            mode: ObsMode::Image,
+            size: 64,
+            reward: "v1".into(),
+            live: 2,
+            playback: 4,
+            steps,
+            out,
+            config,
+            seed,
+            sim_latency_ms: 0,
+            eval_workers: 2,
+        }
+    }
+}
