@@ -8,6 +8,7 @@
 //! `task:variant`; today the only task is `needle`.
 
 pub mod needle;
+pub mod params;
 pub mod surgery;
 
 use std::path::Path;

@@ -7,6 +7,7 @@
 //! This file does not simulate, store or decode anything (see `record`).
 
 use crate::env::EnvError;
+use crate::sim::params::overrides;
 
 use super::record::{GateEvent, Record};
 
@@ -321,36 +322,6 @@ fn reward_v2_flat(prev: &[f64], record: &[f64], action: &[f64]) -> Result<f64, E
         &Record::from_values(record)?,
         action,
     ))
-}
-
-/// Parses overrides of a parameter struct, validates them, and lists those that differ from
-/// the defaults.
-fn overrides<P>(
-    version: &str,
-    params: Option<&serde_json::Value>,
-    defaults: P,
-    validate: fn(&P) -> Result<(), EnvError>,
-) -> Result<(P, serde_json::Value), EnvError>
-where
-    P: serde::Serialize + serde::de::DeserializeOwned + Copy,
-{
-    let p: P = match params {
-        Some(v) => serde_json::from_value(v.clone())
-            .map_err(|e| EnvError::InvalidOption(format!("reward {version} parameters: {e}")))?,
-        None => defaults,
-    };
-    validate(&p)?;
-    let mut changed = serde_json::Map::new();
-    if let (Ok(serde_json::Value::Object(given)), Ok(serde_json::Value::Object(defaults))) =
-        (serde_json::to_value(p), serde_json::to_value(defaults))
-    {
-        for (k, v) in given {
-            if defaults.get(&k) != Some(&v) {
-                changed.insert(k, v);
-            }
-        }
-    }
-    Ok((p, serde_json::Value::Object(changed)))
 }
 
 /// Reward `version` with parameter overrides (a JSON object of `V1Params` or `V2Params`

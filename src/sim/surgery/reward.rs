@@ -15,6 +15,7 @@
 //! hands to the store, so `hbl reshape` reproduces live rewards bit for bit.
 
 use crate::env::EnvError;
+use crate::sim::params::overrides;
 
 use super::Task;
 use super::record::{PHASE_EXITED, PHASE_INSERTED, PHASE_OUTSIDE, Record};
@@ -286,35 +287,6 @@ pub fn flat_reward_fn(task: Task, version: &str) -> Option<FlatRewardFn> {
         (Task::Suture, "v1") => Some(suture_v1_flat),
         _ => None,
     }
-}
-
-/// Parses overrides, validates them, and lists those that differ from the defaults.
-fn overrides<P>(
-    version: &str,
-    params: Option<&serde_json::Value>,
-    defaults: P,
-    validate: fn(&P) -> Result<(), EnvError>,
-) -> Result<(P, serde_json::Value), EnvError>
-where
-    P: serde::Serialize + serde::de::DeserializeOwned + Copy,
-{
-    let p: P = match params {
-        Some(v) => serde_json::from_value(v.clone())
-            .map_err(|e| EnvError::InvalidOption(format!("reward {version} parameters: {e}")))?,
-        None => defaults,
-    };
-    validate(&p)?;
-    let mut changed = serde_json::Map::new();
-    if let (Ok(serde_json::Value::Object(given)), Ok(serde_json::Value::Object(defaults))) =
-        (serde_json::to_value(p), serde_json::to_value(defaults))
-    {
-        for (k, v) in given {
-            if defaults.get(&k) != Some(&v) {
-                changed.insert(k, v);
-            }
-        }
-    }
-    Ok((p, serde_json::Value::Object(changed)))
 }
 
 /// Reward `version` of `task` with parameter overrides (a JSON object of `ReachV1Params` or
