@@ -137,11 +137,11 @@ fn parts(
             TensorData::new(vec![0.5f32; batch * 6], [batch, 6]),
             dev,
         )),
-        image: px.map(|p| {
-            Tensor::from_data(
-                TensorData::new(vec![0.5f32; batch * 3 * p * p], [batch, 3, p, p]),
-                dev,
-            )
+        image: None,
+        patches: px.map(|p| {
+            let side = (p - 1) / config.net.cnn_strides[0] + 1;
+            let rows = batch * side * side;
+            Tensor::from_data(TensorData::new(vec![0.5f32; rows * 27], [rows, 27]), dev)
         }),
     };
     let actions =
@@ -201,6 +201,7 @@ fn conv_only(px: usize, batch: usize, widths: &[(usize, usize, usize)], budget: 
     let mut side = px;
     let mut total_fwd = 0.0;
     let mut total_bwd = 0.0;
+    let mut total_gemm = 0.0;
     for &(c_in, c_out, stride) in widths {
         let conv = Conv2dConfig::new([c_in, c_out], [3, 3])
             .with_stride([stride, stride])
@@ -223,14 +224,36 @@ fn conv_only(px: usize, batch: usize, widths: &[(usize, usize, usize)], budget: 
         let fb = rate(budget, 3, || {
             black_box(conv.forward(x.clone()).sum().backward());
         });
+        // The same arithmetic as one GEMM on an im2col-shaped matrix: what the convolution
+        // would cost without layout changes and im2col.
+        let infer = backend::inference_device();
+        let a = Tensor::<2>::from_data(
+            TensorData::new(
+                vec![0.5f32; batch * out * out * c_in * 9],
+                [batch * out * out, c_in * 9],
+            ),
+            &infer,
+        );
+        let w = Tensor::<2>::from_data(
+            TensorData::new(vec![0.5f32; c_in * 9 * c_out], [c_in * 9, c_out]),
+            &infer,
+        );
+        let g = rate(budget, 3, || {
+            black_box(a.clone().matmul(w.clone()).into_data());
+        });
         total_fwd += 1.0 / f;
         total_bwd += 1.0 / fb;
+        total_gemm += 1.0 / g;
         println!(
-            "  conv {c_in:>4}→{c_out:<4} s{stride} {side:>3}px: fwd {:>7.3} ms ({:>5.1} GFLOP/s)  fwd+bwd {:>7.3} ms ({:>5.1} GFLOP/s)",
+            "  conv {c_in:>4}→{c_out:<4} s{stride} {side:>3}px: fwd {:>7.3} ms ({:>5.1} GFLOP/s)  fwd+bwd {:>7.3} ms ({:>5.1} GFLOP/s)  same-size GEMM {:>7.3} ms ({:>5.1} GFLOP/s, im2col [{}×{}])",
             1e3 / f,
             flops / 1e9 * f,
             1e3 / fb,
-            3.0 * flops / 1e9 * fb
+            3.0 * flops / 1e9 * fb,
+            1e3 / g,
+            flops / 1e9 * g,
+            batch * out * out,
+            c_in * 9
         );
         side = out;
     }
@@ -259,7 +282,7 @@ fn main() {
 
     if want("state") {
         updates_per_s(
-            "state net (default 256-256, batch 64)",
+            "state net (256-256, batch 64)",
             &state,
             NetKind::State,
             None,
@@ -289,7 +312,7 @@ fn main() {
     }
     if want("image64") {
         updates_per_s(
-            "image net 64px (cap 64, batch 32)",
+            "image net 64px (default: base 8, cap 32, batch 32)",
             &image,
             NetKind::Image,
             Some(64),
@@ -297,17 +320,30 @@ fn main() {
             5,
         );
         updates_per_s(
-            "mixed net 64px (cap 64, batch 32)",
+            "mixed net 64px (default, batch 32)",
             &image,
             NetKind::Mixed,
             Some(64),
             budget,
             5,
         );
+        for (label, norm) in [
+            (
+                "image net 64px (default, LayerNorm)",
+                hbl::rl::NormKind::Layer,
+            ),
+            ("image net 64px (default, no norm)", hbl::rl::NormKind::None),
+        ] {
+            let mut c = image.clone();
+            c.net.norm = norm;
+            updates_per_s(label, &c, NetKind::Image, Some(64), budget, 5);
+        }
         let mut c = image.clone();
-        c.net.cnn_max_width = 256;
+        c.net.cnn_base_width = 16;
+        c.net.cnn_max_width = 64;
+        c.net.cnn_strides = vec![2, 1, 2, 1, 2, 1, 2, 2];
         updates_per_s(
-            "image net 64px (cap 256, batch 32)",
+            "image net 64px (base 16, cap 64, paper strides)",
             &c,
             NetKind::Image,
             Some(64),
@@ -317,7 +353,7 @@ fn main() {
     }
     if want("image224") {
         updates_per_s(
-            "image net 224px (cap 64, batch 32)",
+            "image net 224px (default, batch 32)",
             &image,
             NetKind::Image,
             Some(224),
@@ -348,7 +384,7 @@ fn main() {
                 Some(64),
             ),
             (
-                "act latency, 8 envs, image 224px (cap 64)",
+                "act latency, 8 envs, image 224px (default)",
                 &image,
                 NetKind::Image,
                 Some(224),
@@ -383,7 +419,7 @@ fn main() {
             budget,
         );
         parts(
-            "parts: image net 64px cap 64 batch 32",
+            "parts: image net 64px default batch 32",
             &image,
             NetKind::Image,
             Some(64),
@@ -402,7 +438,13 @@ fn main() {
             }
             v
         };
-        println!("convolutions of the default CNN (cap 64), batch 32:");
+        println!("convolutions of the default CNN (base 8, cap 32), 64 px, batch 32:");
         conv_only(64, 32, &widths(&image), Duration::from_millis(800));
+        let mut wide = image.clone();
+        wide.net.cnn_base_width = 16;
+        wide.net.cnn_max_width = 64;
+        wide.net.cnn_strides = vec![2, 1, 2, 1, 2, 1, 2, 2];
+        println!("convolutions of a wider CNN (base 16, cap 64, paper strides), 64 px, batch 32:");
+        conv_only(64, 32, &widths(&wide), Duration::from_millis(800));
     }
 }

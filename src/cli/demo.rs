@@ -131,7 +131,9 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
     let cfg = run.with_extension("config.json");
     std::fs::write(
         &cfg,
-        r#"{"eval_every": 5000, "eval_episodes": 10, "train_freq": 8, "batch_size": 32, "learning_starts": 1000}"#,
+        // LayerNorm, the clipped-min target and 3-step returns: the configuration that solved
+        // needle:two-gates in state mode (the BatchNorm default diverged there).
+        r#"{"net": {"norm": "layer"}, "target": "clipped_min", "n_step": 3, "eval_every": 5000, "eval_episodes": 10, "train_freq": 8, "batch_size": 32, "learning_starts": 1000}"#,
     )
     .with_context(|| format!("cannot write {}", cfg.display()))?;
     let args = super::replay_train::Args::demo(

@@ -72,18 +72,19 @@ pub enum ExplorationKind {
 pub struct NetConfig {
     /// Hidden widths of the fully connected layers before the output layer (the reference's
     /// state net is s → 100 → 50 → |A|: three layers).
-    #[config(default = "vec![256, 256]")]
+    #[config(default = "vec![100, 50]")]
     pub hidden: Vec<usize>,
     /// Channels of the first of the 8 convolutions; each next layer doubles them up to
     /// `cnn_max_width`.
-    #[config(default = 16)]
+    #[config(default = 8)]
     pub cnn_base_width: usize,
     /// Widest convolution (the paper: 2048).
-    #[config(default = 64)]
+    #[config(default = 32)]
     pub cnn_max_width: usize,
-    /// Strides of the 8 convolutions (3×3, padding 1); five halvings take 224 px to 7 and 64 px
-    /// to 2.
-    #[config(default = "vec![2, 1, 2, 1, 2, 1, 2, 2]")]
+    /// Strides of the 8 convolutions (3×3, padding 1). The default halves four times early
+    /// (64 px → 4, 224 px → 14), which keeps a 64 px update within the CPU budget; the paper's
+    /// layout (`DdqnConfig::paper`) halves five times spread out (224 px → 7).
+    #[config(default = "vec![2, 2, 2, 1, 2, 1, 1, 1]")]
     pub cnn_strides: Vec<usize>,
     /// Width of the image branch and of the state branch before they are joined (mixed mode).
     #[config(default = 64)]
@@ -184,7 +185,9 @@ impl DdqnConfig {
     pub fn paper() -> Self {
         let mut c = Self::new();
         c.net.hidden = vec![100, 50];
+        c.net.cnn_base_width = 16;
         c.net.cnn_max_width = 2048;
+        c.net.cnn_strides = vec![2, 1, 2, 1, 2, 1, 2, 2];
         c.net.branch_width = 50;
         c.loss = LossKind::Mse;
         c.learning_rate = 5e-5;

@@ -246,13 +246,16 @@ impl Ddqn {
         }
         let online_valid: Vec<QNet> = online.iter().map(Module::valid).collect();
         let target: Vec<QNet> = online.iter().map(Module::valid).collect();
-        let replay = ReplayBuffer::new(
+        let mut replay = ReplayBuffer::new(
             config.replay_capacity,
             state_dim,
             image.map(|s| (s.height_px, s.width_px)),
             config.gamma,
             config.n_step,
         )?;
+        if kind.has_image() {
+            replay.set_patch_stride(config.net.cnn_strides.first().copied());
+        }
         Ok(Self {
             config: config.clone(),
             kind,
@@ -316,11 +319,10 @@ impl Ddqn {
                     device,
                 )
             }),
-            image: self.image.map(|s| {
-                Tensor::from_data(
-                    TensorData::new(frames.to_vec(), [b, s.channels, s.height_px, s.width_px]),
-                    device,
-                )
+            image: None,
+            patches: self.image.map(|_| {
+                let rows = frames.len() / 27;
+                Tensor::from_data(TensorData::new(frames.to_vec(), [rows, 27]), device)
             }),
         }
     }
@@ -334,6 +336,7 @@ impl Ddqn {
             self.kind,
             self.state_dim,
             self.image,
+            self.config.net.cnn_strides.first().copied().unwrap_or(1),
             obs,
             &self.infer_device,
             &mut self.scratch,
@@ -548,6 +551,18 @@ impl Ddqn {
         })
     }
 
+    /// Writes online network 0 (the acting network) alone to `path` (a burnpack file).
+    pub fn save_acting_net(&self, path: &Path) -> Result<(), RlError> {
+        self.online[0]
+            .valid()
+            .into_record()
+            .save(path)
+            .map_err(|e| RlError::Record {
+                path: path.to_path_buf(),
+                message: e.to_string(),
+            })
+    }
+
     /// Writes networks, targets, optimiser states, the sampling stream and (when the config
     /// says so) the replay ring into `dir`.
     pub fn save(&self, dir: &Path) -> Result<(), RlError> {
@@ -649,6 +664,10 @@ impl Ddqn {
         let rp = dir.join("replay.bin");
         if config.checkpoint_replay && rp.exists() {
             me.replay = ReplayBuffer::load(&rp)?;
+            if kind.has_image() {
+                me.replay
+                    .set_patch_stride(config.net.cnn_strides.first().copied());
+            }
         }
         me.rng = state.rng.restore().ok_or_else(|| RlError::Format {
             path: p.clone(),

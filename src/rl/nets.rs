@@ -73,6 +73,9 @@ pub struct NetInput {
     pub state: Option<Tensor<2>>,
     /// `[B, C, H, W]`, values in [0, 1].
     pub image: Option<Tensor<4>>,
+    /// The first convolution's input patches `[B·H₁·W₁, C·9]` (`frames_to_patches`), used in
+    /// place of `image` when present: the first layer then runs as one matrix product.
+    pub patches: Option<Tensor<2>>,
 }
 
 /// Linear → ReLU → norm.
@@ -103,13 +106,34 @@ pub struct ConvBlock {
 }
 
 impl ConvBlock {
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let x = relu(self.conv.forward(x));
+    fn norm(&self, x: Tensor<4>) -> Tensor<4> {
         match (&self.bn, &self.gn) {
             (Some(bn), _) => bn.forward(x),
             (None, Some(gn)) => gn.forward(x),
             (None, None) => x,
         }
+    }
+
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        self.norm(relu(self.conv.forward(x)))
+    }
+
+    /// The same block on im2col patches `[B·H₁·W₁, C·9]`: the convolution as one GEMM with
+    /// its own weights (Flex's direct convolution for 3-channel inputs is ~20× slower than
+    /// the GEMM of the same arithmetic; see `benches/learner.rs`).
+    fn forward_patches(&self, patches: Tensor<2>, b: usize, h: usize, w: usize) -> Tensor<4> {
+        let [c_out, c_in, kh, kw] = self.conv.weight.val().dims();
+        let wt = self
+            .conv
+            .weight
+            .val()
+            .reshape([c_out, c_in * kh * kw])
+            .transpose();
+        let mut y = patches.matmul(wt);
+        if let Some(bias) = &self.conv.bias {
+            y = y.add(bias.val().unsqueeze_dim::<2>(0));
+        }
+        self.norm(relu(y.reshape([b, h, w, c_out]).permute([0, 3, 1, 2])))
     }
 }
 
@@ -125,6 +149,10 @@ pub struct QNet {
     aux_head: Option<Linear>,
     #[module(skip)]
     kind: NetKind,
+    #[module(skip)]
+    image: Option<ImageShape>,
+    #[module(skip)]
+    first_stride: usize,
 }
 
 /// PyTorch's default initialisation of a layer with `fan_in` inputs.
@@ -271,6 +299,8 @@ impl QNet {
             q_head,
             aux_head,
             kind,
+            image: if kind.has_image() { image } else { None },
+            first_stride: config.cnn_strides.first().copied().unwrap_or(1),
         })
     }
 
@@ -278,8 +308,32 @@ impl QNet {
         self.kind
     }
 
+    /// Stride of the first convolution (what `frames_to_patches` needs).
+    pub fn first_stride(&self) -> usize {
+        self.first_stride
+    }
+
     pub fn has_aux_head(&self) -> bool {
         self.aux_head.is_some()
+    }
+
+    /// Running means and variances of every BatchNorm layer, concatenated (empty without
+    /// BatchNorm); for tests and diagnostics.
+    pub fn batch_norm_statistics(&self) -> Vec<f32> {
+        let bns = self.convs.iter().filter_map(|b| b.bn.as_ref()).chain(
+            self.image_branch
+                .iter()
+                .chain(&self.state_branch)
+                .chain(&self.hidden)
+                .filter_map(|b| b.bn.as_ref()),
+        );
+        let mut out = Vec::new();
+        for bn in bns {
+            for t in [bn.running_mean.value_sync(), bn.running_var.value_sync()] {
+                out.extend(t.into_data().try_into_vec::<f32>().unwrap_or_default());
+            }
+        }
+        out
     }
 
     /// Q-values `[B, |A|]` and the auxiliary state prediction, if the network has the head.
@@ -288,8 +342,18 @@ impl QNet {
             RlError::Observation(format!("a {:?} network needs {what} input", self.kind))
         };
         let image_features = if self.kind.has_image() {
-            let mut x = input.image.ok_or_else(|| missing("an image"))?;
-            for block in &self.convs {
+            let mut blocks = self.convs.iter();
+            let mut x = match (input.patches, self.image, self.convs.first()) {
+                (Some(p), Some(shape), Some(first)) => {
+                    let h = (shape.height_px - 1) / self.first_stride + 1;
+                    let w = (shape.width_px - 1) / self.first_stride + 1;
+                    let b = p.dims()[0] / (h * w).max(1);
+                    blocks.next();
+                    first.forward_patches(p, b, h, w)
+                }
+                _ => input.image.ok_or_else(|| missing("an image"))?,
+            };
+            for block in blocks {
                 x = block.forward(x);
             }
             Some(x.flatten::<2>(1, 3))
@@ -317,12 +381,14 @@ impl QNet {
 }
 
 /// Builds the network input of a batch of observations on `device`: states `[B, state_dim]`
-/// (when the network reads them) and frames `[B, 3, H, W]` (for image kinds), refusing
-/// observations whose shapes do not fit. `scratch` is reused for the frame conversion.
+/// (when the network reads them) and first-layer patches of the frames (`frames_to_patches`
+/// with `first_stride`, for image kinds), refusing observations whose shapes do not fit.
+/// `scratch` is reused for the frame conversion.
 pub fn observation_input<O: std::borrow::Borrow<crate::env::Observation>>(
     kind: NetKind,
     state_dim: usize,
     image: Option<ImageShape>,
+    first_stride: usize,
     obs: &[O],
     device: &Device,
     scratch: &mut Vec<f32>,
@@ -370,9 +436,9 @@ pub fn observation_input<O: std::borrow::Borrow<crate::env::Observation>>(
                     }
                 }
             }
-            frames_to_chw(&slices, s.height_px, s.width_px, scratch);
+            let rows = frames_to_patches(&slices, s.height_px, s.width_px, first_stride, scratch);
             Some(Tensor::from_data(
-                TensorData::new(scratch.clone(), [b, s.channels, s.height_px, s.width_px]),
+                TensorData::new(scratch.clone(), [rows, 27]),
                 device,
             ))
         }
@@ -381,8 +447,56 @@ pub fn observation_input<O: std::borrow::Borrow<crate::env::Observation>>(
         state: kind
             .has_state_input()
             .then(|| Tensor::from_data(TensorData::new(states, [b, state_dim]), device)),
-        image: image_tensor,
+        image: None,
+        patches: image_tensor,
     })
+}
+
+/// Writes the 3×3, padding-1 patches of `frames` (RGB rows, `u8`, HWC) seen by a first
+/// convolution of `stride`, as rows `[B·H₁·W₁, 27]` in [0, 1] with columns in the order
+/// (channel, ky, kx) of a `[c_out, 3, 3, 3]` convolution weight; returns the row count.
+pub fn frames_to_patches(
+    frames: &[&[u8]],
+    height_px: usize,
+    width_px: usize,
+    stride: usize,
+    out: &mut Vec<f32>,
+) -> usize {
+    let stride = stride.max(1);
+    let ho = (height_px.max(1) - 1) / stride + 1;
+    let wo = (width_px.max(1) - 1) / stride + 1;
+    let rows = frames.len() * ho * wo;
+    out.clear();
+    out.resize(rows * 27, 0.0);
+    let mut row = 0;
+    for frame in frames {
+        for oy in 0..ho {
+            for ox in 0..wo {
+                let dst = &mut out[row * 27..(row + 1) * 27];
+                for ky in 0..3 {
+                    let y = (oy * stride + ky) as isize - 1;
+                    if y < 0 || y as usize >= height_px {
+                        continue;
+                    }
+                    for kx in 0..3 {
+                        let x = (ox * stride + kx) as isize - 1;
+                        if x < 0 || x as usize >= width_px {
+                            continue;
+                        }
+                        let src = (y as usize * width_px + x as usize) * 3;
+                        if let Some(px) = frame.get(src..src + 3) {
+                            let k = ky * 3 + kx;
+                            dst[k] = f32::from(px[0]) / 255.0;
+                            dst[9 + k] = f32::from(px[1]) / 255.0;
+                            dst[18 + k] = f32::from(px[2]) / 255.0;
+                        }
+                    }
+                }
+                row += 1;
+            }
+        }
+    }
+    rows
 }
 
 /// Writes `frames` (RGB rows, `u8`, HWC) as one `[B, 3, H, W]` block of `f32` in [0, 1].
@@ -409,9 +523,11 @@ mod tests {
 
     #[test]
     fn cnn_shapes_follow_strides_and_cap() {
-        let mut c = NetConfig::new();
-        assert_eq!(cnn_widths(&c), vec![16, 32, 64, 64, 64, 64, 64, 64]);
-        c.cnn_max_width = 2048;
+        let c = NetConfig::new();
+        assert_eq!(cnn_widths(&c), vec![8, 16, 32, 32, 32, 32, 32, 32]);
+        assert_eq!(cnn_output_side(64, &c.cnn_strides), 4);
+        assert_eq!(cnn_output_side(224, &c.cnn_strides), 14);
+        let c = crate::rl::DdqnConfig::paper().net;
         assert_eq!(cnn_widths(&c), vec![16, 32, 64, 128, 256, 512, 1024, 2048]);
         assert_eq!(cnn_output_side(224, &c.cnn_strides), 7);
         assert_eq!(cnn_output_side(64, &c.cnn_strides), 2);
@@ -438,10 +554,61 @@ mod tests {
             let input = NetInput {
                 state: Some(Tensor::zeros([5, 6], &device)),
                 image: Some(Tensor::zeros([5, 3, 32, 32], &device)),
+                patches: None,
             };
             let (q, aux) = net.forward(input).expect("forward");
             assert_eq!(q.dims(), [5, 51]);
             assert_eq!(aux.map(|a| a.dims()), kind.has_image().then_some([5, 6]));
+        }
+    }
+
+    #[test]
+    fn the_patch_path_equals_the_convolution() {
+        let device = crate::rl::backend::inference_device();
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        for stride in [1, 2] {
+            let mut c = NetConfig::new();
+            c.cnn_strides[0] = stride;
+            let shape = ImageShape {
+                channels: 3,
+                height_px: 18,
+                width_px: 14,
+            };
+            let net =
+                QNet::new(NetKind::Image, &c, 6, 5, Some(shape), &mut rng, &device).expect("net");
+            let frames: Vec<Vec<u8>> = (0..3)
+                .map(|_| (0..18 * 14 * 3).map(|_| rng.random()).collect())
+                .collect();
+            let refs: Vec<&[u8]> = frames.iter().map(Vec::as_slice).collect();
+            let mut chw = Vec::new();
+            frames_to_chw(&refs, 18, 14, &mut chw);
+            let mut patches = Vec::new();
+            let rows = frames_to_patches(&refs, 18, 14, stride, &mut patches);
+            let image = Tensor::from_data(TensorData::new(chw, [3, 3, 18, 14]), &device);
+            let patches = Tensor::from_data(TensorData::new(patches, [rows, 27]), &device);
+            let a = net
+                .forward(NetInput {
+                    state: None,
+                    image: Some(image),
+                    patches: None,
+                })
+                .expect("conv")
+                .0;
+            let b = net
+                .forward(NetInput {
+                    state: None,
+                    image: None,
+                    patches: Some(patches),
+                })
+                .expect("gemm")
+                .0;
+            let (a, b) = (
+                a.into_data().try_into_vec::<f32>().expect("a"),
+                b.into_data().try_into_vec::<f32>().expect("b"),
+            );
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() < 1e-4, "stride {stride}: {x} vs {y}");
+            }
         }
     }
 
@@ -472,6 +639,7 @@ mod tests {
         let x = || NetInput {
             state: Some(Tensor::ones([2, 6], &device)),
             image: None,
+            patches: None,
         };
         let a = make().forward(x()).expect("a").0.into_data();
         let b = make().forward(x()).expect("b").0.into_data();

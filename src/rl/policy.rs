@@ -34,8 +34,18 @@ pub struct CheckpointPolicy {
 }
 
 impl CheckpointPolicy {
-    /// Loads the policy of the run in `run_dir` for environments of `spec`.
+    /// Loads the policy of the run in `run_dir` (its last checkpoint) for environments of
+    /// `spec`.
     pub fn load(run_dir: &Path, spec: &EnvSpec) -> Result<Self, RlError> {
+        Self::load_from(run_dir, &checkpoint_dir(run_dir), spec)
+    }
+
+    /// Loads network 0 as it was at the run's best evaluation (`RUN/best/`).
+    pub fn load_best(run_dir: &Path, spec: &EnvSpec) -> Result<Self, RlError> {
+        Self::load_from(run_dir, &run_dir.join("best"), spec)
+    }
+
+    fn load_from(run_dir: &Path, net_dir: &Path, spec: &EnvSpec) -> Result<Self, RlError> {
         let (info, config) = load_run(run_dir)?;
         if info.spec.state_dim != spec.state_dim || info.spec.action != spec.action {
             return Err(RlError::Run {
@@ -54,7 +64,7 @@ impl CheckpointPolicy {
         let kind = NetKind::from_mode(info.mode);
         let px = info.image_size_px as usize;
         let hw = kind.has_image().then_some((px, px));
-        let net = load_acting_net(&checkpoint_dir(run_dir), &config, spec, kind, hw)?;
+        let net = load_acting_net(net_dir, &config, spec, kind, hw)?;
         Ok(Self {
             net,
             image: hw.map(|(h, w)| ImageShape {
@@ -106,6 +116,7 @@ impl CheckpointPolicy {
             self.net.kind(),
             self.info.spec.state_dim as usize,
             self.image,
+            self.net.first_stride(),
             obs,
             &self.device,
             &mut self.scratch,

@@ -20,7 +20,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::RlError;
-use super::nets::frames_to_chw;
+use super::nets::{frames_to_chw, frames_to_patches};
 use crate::env::Observation;
 
 /// A stored transition: observation sequence numbers and what happened between them.
@@ -62,7 +62,8 @@ pub struct Batch {
     /// `[B, state_dim]` states of s (also the auxiliary targets).
     pub states: Vec<f32>,
     pub next_states: Vec<f32>,
-    /// `[B, 3, H, W]` frames of s in [0, 1] (empty without frames).
+    /// Frames of s in [0, 1] (empty without frames): `[B, 3, H, W]`, or first-layer patches
+    /// `[B·H₁·W₁, 27]` after `set_patch_stride`.
     pub frames: Vec<f32>,
     pub next_frames: Vec<f32>,
     pub actions: Vec<u32>,
@@ -101,6 +102,8 @@ pub struct ReplayBuffer {
     frames: Vec<u8>,
     queues: [VecDeque<Transition>; 2],
     streams: Vec<Stream>,
+    /// When set, `fill_batch` writes first-layer patches (`frames_to_patches`) instead of CHW.
+    patch_stride: Option<usize>,
 }
 
 /// Grows `v` to hold `need` more items, by at most a sixteenth beyond what it holds (so the
@@ -143,11 +146,18 @@ impl ReplayBuffer {
             frames: Vec::new(),
             queues: [VecDeque::new(), VecDeque::new()],
             streams: Vec::new(),
+            patch_stride: None,
         })
     }
 
     pub fn capacity(&self) -> usize {
         self.capacity
+    }
+
+    /// Makes `fill_batch` write the frames as 3×3 first-layer patches of this stride
+    /// (`nets::frames_to_patches`, what `QNet` reads fastest) instead of `[B, 3, H, W]`.
+    pub fn set_patch_stride(&mut self, stride: Option<usize>) {
+        self.patch_stride = stride;
     }
 
     /// Observations currently held.
@@ -423,8 +433,17 @@ impl ReplayBuffer {
             };
             let s: Vec<&[u8]> = transitions.iter().map(|t| frame(t.obs)).collect();
             let n: Vec<&[u8]> = transitions.iter().map(|t| frame(t.next_obs)).collect();
-            frames_to_chw(&s, self.frame_hw.0, self.frame_hw.1, &mut out.frames);
-            frames_to_chw(&n, self.frame_hw.0, self.frame_hw.1, &mut out.next_frames);
+            let (h, w) = self.frame_hw;
+            match self.patch_stride {
+                Some(stride) => {
+                    frames_to_patches(&s, h, w, stride, &mut out.frames);
+                    frames_to_patches(&n, h, w, stride, &mut out.next_frames);
+                }
+                None => {
+                    frames_to_chw(&s, h, w, &mut out.frames);
+                    frames_to_chw(&n, h, w, &mut out.next_frames);
+                }
+            }
         } else {
             out.frames.clear();
             out.next_frames.clear();
@@ -566,6 +585,7 @@ impl ReplayBuffer {
             frames,
             queues,
             streams: h.streams,
+            patch_stride: None,
         })
     }
 

@@ -1,0 +1,734 @@
+//! The learner (`hbl::rl`): per-network data assignment, OU statistics and snapping,
+//! BatchNorm isolation of target networks, the replay ring's memory and sampling, resume
+//! equivalence, a CI-sized learning test on a tiny deterministic task, the checkpoint policy,
+//! and `hbl train` / `hbl plot` on Needle Master.
+
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+
+use hbl::env::{Env, EnvError, Frame, ObsMode, Observation, OuConfig, Policy, Step};
+use hbl::rl::ddqn::module_values;
+use hbl::rl::explore::OuNoise;
+use hbl::rl::nets::NetKind;
+use hbl::rl::replay::{Batch, ReplayBuffer};
+use hbl::rl::{CheckpointPolicy, Ddqn, DdqnConfig, NormKind, RunInfo, TrainPlan, metrics};
+use hbl::spec::{ActionDim, ActionSpec, CameraSpec, DType, EnvSpec, FieldSpec};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const LEN: i32 = 6;
+const PX: u32 = 16;
+
+/// A corridor of LEN+1 cells: move left, stay or right (3 bins over [−1, 1]); reaching the
+/// right end terminates with +1, every other step costs 0.05; 20 steps truncate. The start
+/// cell is `seed % 3`. Images show the agent as a bright column.
+struct Corridor {
+    spec: EnvSpec,
+    cameras: Vec<CameraSpec>,
+    mode: ObsMode,
+    pos: i32,
+    t: u32,
+    active: bool,
+}
+
+impl Corridor {
+    fn new(mode: ObsMode) -> Self {
+        Self {
+            spec: EnvSpec {
+                name: "test:corridor".into(),
+                version: 1,
+                state_dim: 2,
+                state_names: vec![],
+                action: ActionSpec {
+                    dims: vec![ActionDim {
+                        name: "move".into(),
+                        bins: 3,
+                        low: -1.0,
+                        high: 1.0,
+                    }],
+                },
+                control_period_ns: 1,
+                max_steps: 20,
+                sim_state_fields: vec![FieldSpec::new("pos", DType::I32, 1)],
+            },
+            cameras: vec![CameraSpec::rgb("rgb", PX, PX)],
+            mode,
+            pos: 0,
+            t: 0,
+            active: false,
+        }
+    }
+
+    fn observe(&self, obs: &mut Observation) {
+        obs.state.clear();
+        obs.state
+            .extend([self.pos as f32 / LEN as f32, self.t as f32 / 20.0]);
+        obs.image = self.mode.has_image().then(|| {
+            let mut rgb = vec![0u8; (PX * PX * 3) as usize];
+            let col = (self.pos * 2) as u32;
+            for y in 0..PX {
+                for c in 0..3 {
+                    rgb[((y * PX + col) * 3 + c) as usize] = 255;
+                }
+            }
+            Frame {
+                width_px: PX,
+                height_px: PX,
+                rgb,
+            }
+        });
+    }
+}
+
+impl Env for Corridor {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+    fn cameras(&self) -> &[CameraSpec] {
+        &self.cameras
+    }
+    fn mode(&self) -> ObsMode {
+        self.mode
+    }
+    fn reward_version(&self) -> &str {
+        "v1"
+    }
+    fn reset_into(&mut self, seed: u64, observation: &mut Observation) {
+        self.pos = (seed % 3) as i32;
+        self.t = 0;
+        self.active = true;
+        self.observe(observation);
+    }
+    fn step_into(&mut self, action_index: u32, out: &mut Step) -> Result<(), EnvError> {
+        if action_index >= 3 {
+            return Err(EnvError::ActionOutOfRange {
+                index: action_index,
+                n_actions: 3,
+            });
+        }
+        if !self.active {
+            return Err(EnvError::NeedsReset);
+        }
+        self.pos = (self.pos + action_index as i32 - 1).clamp(0, LEN);
+        self.t += 1;
+        out.action_index = action_index;
+        out.executed_action = vec![f64::from(action_index) - 1.0];
+        out.terminated = self.pos == LEN;
+        out.truncated = !out.terminated && self.t >= 20;
+        out.reward = if out.terminated { 1.0 } else { -0.05 };
+        out.info.success = out.terminated;
+        out.info.step_index = self.t;
+        self.active = !(out.terminated || out.truncated);
+        self.observe(&mut out.observation);
+        Ok(())
+    }
+    fn sim_state(&self, out: &mut Vec<f64>) {
+        out.clear();
+        out.push(f64::from(self.pos));
+    }
+    fn render(&mut self, _camera: &str, out: &mut [u8]) -> Result<(), EnvError> {
+        let mut o = Observation::default();
+        let mode = self.mode;
+        self.mode = ObsMode::Image;
+        self.observe(&mut o);
+        self.mode = mode;
+        if let Some(f) = o.image {
+            out.copy_from_slice(&f.rgb);
+        }
+        Ok(())
+    }
+}
+
+fn envs(n: usize, mode: ObsMode) -> Vec<Box<dyn Env>> {
+    (0..n)
+        .map(|_| Box::new(Corridor::new(mode)) as Box<dyn Env>)
+        .collect()
+}
+
+fn tiny_config() -> DdqnConfig {
+    let mut c = DdqnConfig::default();
+    c.net.hidden = vec![32, 32];
+    c.batch_size = 32;
+    c.train_freq = 2;
+    c.learning_starts = 200;
+    c.learning_rate = 1e-3;
+    c.tau = 0.02;
+    c.replay_capacity = 5000;
+    c.eval_every = 500;
+    c.eval_episodes = 3;
+    c
+}
+
+fn info(mode: ObsMode, seed: u64, workers: usize) -> RunInfo {
+    RunInfo {
+        format_version: hbl::rl::train::RUN_FORMAT_VERSION,
+        env: "test:corridor".into(),
+        mode,
+        image_size_px: PX,
+        seed,
+        workers,
+        spec: Corridor::new(mode).spec.clone(),
+    }
+}
+
+fn run(
+    config: &DdqnConfig,
+    mode: ObsMode,
+    dir: &Path,
+    steps: u64,
+    resume: bool,
+) -> hbl::rl::TrainSummary {
+    let plan = TrainPlan {
+        config: config.clone(),
+        info: info(mode, 7, 2),
+        run_dir: dir.to_path_buf(),
+        steps,
+        resume,
+    };
+    hbl::rl::train(
+        &plan,
+        envs(2, mode),
+        envs(3, mode),
+        &AtomicBool::new(false),
+        &mut |_| {},
+    )
+    .expect("train")
+}
+
+#[test]
+fn learns_the_corridor_in_seconds_and_the_checkpoint_acts_greedily() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let run_dir = dir.path().join("run");
+    let summary = run(&tiny_config(), ObsMode::State, &run_dir, 4000, false);
+    let rows = metrics::read(&run_dir.join(metrics::FILE_NAME)).expect("metrics");
+    assert_eq!(rows.len(), 8);
+    let last = rows.last().expect("row");
+    assert_eq!(
+        last.eval_success_rate, 1.0,
+        "greedy policy solves the corridor: {rows:?}"
+    );
+    assert!(summary.first_success_90.is_some());
+    // Optimal return from start cell s: LEN − s − 1 steps at −0.05, then +1.
+    assert!(last.eval_return_mean > 0.7, "{last:?}");
+    // Q-values stay within the achievable range (no divergence).
+    assert!(last.q_max < 1.5, "{last:?}");
+
+    // The checkpoint is a policy that solves the task from every start.
+    let spec = Corridor::new(ObsMode::State).spec.clone();
+    let mut policy = CheckpointPolicy::load(&run_dir, &spec).expect("policy");
+    assert_eq!(policy.mode(), ObsMode::State);
+    for start in 0..3u64 {
+        let mut env = Corridor::new(ObsMode::State);
+        let mut obs = env.reset(start);
+        policy.reset(start);
+        let mut steps = 0;
+        loop {
+            let step = env.step(policy.act(&obs)).expect("step");
+            steps += 1;
+            if step.done() {
+                assert!(step.info.success, "start {start}: not solved");
+                break;
+            }
+            obs = step.observation;
+        }
+        assert_eq!(
+            steps,
+            LEN as u64 - start,
+            "start {start}: the greedy path is the shortest"
+        );
+    }
+    // The best evaluation's network is kept too, and it also solves the task.
+    let mut best = CheckpointPolicy::load_best(&run_dir, &spec).expect("best");
+    let mut env = Corridor::new(ObsMode::State);
+    let mut obs = env.reset(0);
+    let solved = loop {
+        let step = env.step(best.act(&obs)).expect("step");
+        if step.done() {
+            break step.info.success;
+        }
+        obs = step.observation;
+    };
+    assert!(solved, "best network solves the corridor");
+    // With OU noise it still acts in range, and a wrong spec is refused.
+    let mut noisy = CheckpointPolicy::load(&run_dir, &spec)
+        .expect("policy")
+        .with_ou(OuConfig::default())
+        .expect("ou");
+    noisy.reset(1);
+    assert!(
+        noisy
+            .name()
+            .starts_with("ou(theta=0.15,sigma=0.5):checkpoint:")
+    );
+    assert!(noisy.act(&Corridor::new(ObsMode::State).reset(0)) < 3);
+    let mut other = spec.clone();
+    other.state_dim = 3;
+    assert!(CheckpointPolicy::load(&run_dir, &other).is_err());
+}
+
+#[test]
+fn a_resumed_run_equals_an_uninterrupted_one() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let mut config = tiny_config();
+    config.eval_every = 200;
+    config.n_step = 3;
+    let whole = dir.path().join("whole");
+    let parts = dir.path().join("parts");
+    run(&config, ObsMode::State, &whole, 1000, false);
+    run(&config, ObsMode::State, &parts, 600, false);
+    run(&config, ObsMode::State, &parts, 1000, true);
+    let strip = |p: &Path| -> Vec<metrics::MetricsRow> {
+        metrics::read(&p.join(metrics::FILE_NAME))
+            .expect("metrics")
+            .iter()
+            .map(metrics::MetricsRow::without_timing)
+            .collect()
+    };
+    let (a, b) = (strip(&whole), strip(&parts));
+    assert_eq!(a.len(), 5);
+    assert_eq!(a, b, "metrics of the resumed run differ");
+    let spec = Corridor::new(ObsMode::State).spec.clone();
+    let load = |p: &Path| {
+        Ddqn::load(&p.join("checkpoint"), &config, &spec, NetKind::State, None).expect("load")
+    };
+    let (la, lb) = (load(&whole), load(&parts));
+    for i in 0..2 {
+        assert_eq!(
+            module_values(la.online(i)),
+            module_values(lb.online(i)),
+            "online {i}"
+        );
+        assert_eq!(
+            module_values(la.target(i)),
+            module_values(lb.target(i)),
+            "target {i}"
+        );
+    }
+    assert_eq!(la.updates(), lb.updates());
+    assert!(la.replay().same_contents(lb.replay()));
+    // Resuming needs the same number of environments.
+    let plan = TrainPlan {
+        config: config.clone(),
+        info: info(ObsMode::State, 7, 2),
+        run_dir: parts.clone(),
+        steps: 1200,
+        resume: true,
+    };
+    assert!(
+        hbl::rl::train(
+            &plan,
+            envs(3, ObsMode::State),
+            envs(1, ObsMode::State),
+            &AtomicBool::new(false),
+            &mut |_| {}
+        )
+        .is_err()
+    );
+    // A fresh run refuses a directory that holds one.
+    assert!(
+        hbl::rl::train(
+            &TrainPlan {
+                resume: false,
+                ..plan
+            },
+            envs(2, ObsMode::State),
+            envs(1, ObsMode::State),
+            &AtomicBool::new(false),
+            &mut |_| {}
+        )
+        .is_err()
+    );
+}
+
+#[test]
+fn each_transition_trains_exactly_the_network_of_its_episode() {
+    let spec = Corridor::new(ObsMode::State).spec.clone();
+    let mut config = tiny_config();
+    config.replay_capacity = 1000;
+    let mut d = Ddqn::new(&config, &spec, NetKind::State, None, 0).expect("learner");
+    // Episode e has e + 1 steps; episodes 0, 2, 4 → net 0 (1 + 3 + 5 = 9), 1, 3, 5 → net 1 (2 + 4 + 6 = 12).
+    let mut env = Corridor::new(ObsMode::State);
+    for e in 0..6u64 {
+        let mut obs = env.reset(0);
+        for t in 0..=e {
+            let step = env.step(1).expect("step");
+            d.add_transition(
+                (e % 2) as usize,
+                e,
+                &obs,
+                step.action_index,
+                step.reward,
+                &step.observation,
+                false,
+                t == e,
+            )
+            .expect("add");
+            obs = step.observation;
+        }
+    }
+    assert_eq!((d.replay().len(0), d.replay().len(1)), (9, 12));
+    // Training samples each network's own queue only: network 1 trains while 0 has no data.
+    let mut d = Ddqn::new(&config, &spec, NetKind::State, None, 0).expect("learner");
+    let obs = env.reset(0);
+    let step = env.step(2).expect("step");
+    d.add_transition(0, 1, &obs, 2, step.reward, &step.observation, false, false)
+        .expect("add");
+    assert!(d.update_net(0).expect("update").is_none());
+    assert!(d.update_net(1).expect("update").is_some());
+    assert_eq!(d.updates(), [0, 1]);
+}
+
+#[test]
+fn ou_noise_has_its_stationary_spread_and_snaps_to_the_nearest_bin() {
+    let action = ActionSpec {
+        dims: vec![ActionDim {
+            name: "steer".into(),
+            bins: 51,
+            low: -1.0,
+            high: 1.0,
+        }],
+    };
+    let (theta, sigma) = (0.15, 0.5);
+    let mut ou = OuNoise::new(&action, theta, sigma);
+    let mut xs = Vec::new();
+    for episode in 0..200u64 {
+        ou.reset(episode);
+        assert_eq!(ou.noise(), &[0.0]);
+        for t in 0..500 {
+            let k = ou.apply(&action, 25);
+            let x = ou.noise()[0];
+            assert_eq!(
+                k,
+                action.dims[0].nearest_bin(x.clamp(-1.0, 1.0)),
+                "executed bin is the nearest to clip(greedy + x)"
+            );
+            if t >= 100 {
+                xs.push(x);
+            }
+        }
+    }
+    let n = xs.len() as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    let sd = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt();
+    let stationary = sigma / (1.0 - (1.0 - theta) * (1.0 - theta) as f64).sqrt();
+    assert!(mean.abs() < 0.05, "mean {mean}");
+    assert!(
+        (sd / stationary - 1.0).abs() < 0.05,
+        "sd {sd} vs stationary {stationary}"
+    );
+    // Around an off-centre greedy action the clip keeps the action in range.
+    ou.reset(3);
+    for _ in 0..1000 {
+        assert!(ou.apply(&action, 50) <= 50);
+    }
+}
+
+#[test]
+fn target_networks_keep_their_own_batchnorm_statistics() {
+    let spec = Corridor::new(ObsMode::State).spec.clone();
+    let mut config = tiny_config();
+    config.net.norm = NormKind::Batch;
+    config.hard_update_period = 1000;
+    let mut d = Ddqn::new(&config, &spec, NetKind::State, None, 3).expect("learner");
+    let mut env = Corridor::new(ObsMode::State);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    for e in 0..40u64 {
+        let mut obs = env.reset(e);
+        loop {
+            let step = env.step(rng.random_range(0..3)).expect("step");
+            d.add_transition(
+                0,
+                e,
+                &obs,
+                step.action_index,
+                step.reward,
+                &step.observation,
+                step.terminated,
+                step.truncated,
+            )
+            .expect("add");
+            if step.done() {
+                break;
+            }
+            obs = step.observation;
+        }
+    }
+    let probe: Vec<Observation> = (0..3u64)
+        .map(|s| Corridor::new(ObsMode::State).reset(s))
+        .collect();
+    let target_stats = d.target(0).batch_norm_statistics();
+    let online_stats = d.online(0).batch_norm_statistics();
+    assert!(!target_stats.is_empty());
+    let target_out = module_values(d.target(0));
+    let q_before = d.q_values(&probe).expect("q");
+    for _ in 0..5 {
+        d.update_net(0).expect("update");
+    }
+    assert_ne!(
+        d.online(0).batch_norm_statistics(),
+        online_stats,
+        "training moves the online running statistics"
+    );
+    assert_eq!(
+        d.target(0).batch_norm_statistics(),
+        target_stats,
+        "the target's running statistics are its own"
+    );
+    assert_eq!(
+        module_values(d.target(0)),
+        target_out,
+        "the target is untouched until its update"
+    );
+    assert_ne!(d.q_values(&probe).expect("q"), q_before);
+    // Acting is in inference mode: a sample's Q-values do not depend on the rest of the batch.
+    let alone = d.q_values(&probe[..1]).expect("q");
+    assert_eq!(&d.q_values(&probe).expect("q")[..3], &alone[..]);
+
+    // Soft updates mix the running statistics too: θ̄ ← (1 − τ)θ̄ + τθ.
+    config.hard_update_period = 0;
+    config.tau = 0.5;
+    let mut d2 = Ddqn::new(&config, &spec, NetKind::State, None, 3).expect("learner");
+    for e in 0..2u64 {
+        let mut obs = env.reset(e);
+        for _ in 0..10 {
+            let step = env.step(0).expect("step");
+            d2.add_transition(0, 0, &obs, 0, step.reward, &step.observation, false, false)
+                .expect("add");
+            obs = step.observation;
+        }
+    }
+    let before = d2.target(0).batch_norm_statistics();
+    d2.update_net(0).expect("update");
+    let online = d2.online(0).batch_norm_statistics();
+    let after = d2.target(0).batch_norm_statistics();
+    for ((a, b), o) in after.iter().zip(&before).zip(&online) {
+        assert!(
+            (a - (0.5 * b + 0.5 * o)).abs() < 1e-6,
+            "{a} vs mix of {b} and {o}"
+        );
+    }
+}
+
+#[test]
+fn replay_ring_of_64px_frames_stays_within_its_memory_bound() {
+    let px = 64usize;
+    let capacity = 3000;
+    let mut rb = ReplayBuffer::new(capacity, 2, Some((px, px)), 0.99, 1).expect("rb");
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let frame = |v: u32| Frame {
+        width_px: px as u32,
+        height_px: px as u32,
+        rgb: vec![(v % 256) as u8; px * px * 3],
+    };
+    let mut counter = 0u32;
+    for e in 0..200u64 {
+        let len = rng.random_range(5..40);
+        let stream = (e % 4) as usize;
+        let mut obs = Observation {
+            state: vec![counter as f32, 0.0],
+            image: Some(frame(counter)),
+        };
+        for t in 0..len {
+            counter += 1;
+            let next = Observation {
+                state: vec![counter as f32, 0.0],
+                image: Some(frame(counter)),
+            };
+            rb.add_transition(
+                stream,
+                (e % 2) as usize,
+                &obs,
+                0,
+                0.0,
+                &next,
+                t + 1 == len,
+                false,
+            )
+            .expect("add");
+            obs = next;
+        }
+        counter += 1;
+    }
+    assert_eq!(rb.observations(), capacity);
+    let raw = rb.frame_bytes_held();
+    assert_eq!(raw, capacity * px * px * 3);
+    assert!(
+        (rb.memory_bytes() as f64) <= 1.1 * raw as f64,
+        "{} bytes for {raw} bytes of frames",
+        rb.memory_bytes()
+    );
+    let mut srng = ChaCha8Rng::seed_from_u64(9);
+    let picks = rb.sample(1, 128, &mut srng).expect("sample");
+    let again = rb
+        .sample(1, 128, &mut ChaCha8Rng::seed_from_u64(9))
+        .expect("sample");
+    assert_eq!(picks.len(), 128);
+    let mut b = Batch::default();
+    rb.fill_batch(&picks, &mut b);
+    for i in 0..b.len {
+        let s = b.states[2 * i] as u32;
+        assert_eq!(
+            b.next_states[2 * i] as u32,
+            s + 1,
+            "s′ is the next observation"
+        );
+        assert_eq!(
+            b.frames[i * 3 * px * px],
+            (s % 256) as f32 / 255.0,
+            "frame matches its state"
+        );
+        assert_eq!(
+            b.next_frames[i * 3 * px * px],
+            ((s + 1) % 256) as f32 / 255.0
+        );
+    }
+    assert_eq!(picks, again, "sampling is a function of the seed");
+}
+
+#[test]
+fn mixed_mode_trains_and_its_checkpoint_acts_on_images() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let run_dir = dir.path().join("mixed");
+    let mut config = tiny_config();
+    config.learning_starts = 50;
+    config.eval_every = 150;
+    config.net.cnn_strides = vec![2, 1, 2, 1, 1, 1, 1, 1];
+    config.net.cnn_max_width = 16;
+    config.net.norm = NormKind::Layer;
+    let summary = run(&config, ObsMode::Mixed, &run_dir, 300, false);
+    assert!(summary.updates > 0);
+    let rows = metrics::read(&run_dir.join(metrics::FILE_NAME)).expect("metrics");
+    assert!(
+        rows.iter()
+            .all(|r| r.aux_loss.is_finite() && r.aux_loss > 0.0),
+        "{rows:?}"
+    );
+    let spec = Corridor::new(ObsMode::Mixed).spec.clone();
+    let mut policy = CheckpointPolicy::load(&run_dir, &spec).expect("policy");
+    assert_eq!(
+        (policy.mode(), policy.image_size_px()),
+        (ObsMode::Mixed, Some(PX))
+    );
+    let obs = Corridor::new(ObsMode::Mixed).reset(0);
+    assert!(policy.act(&obs) < 3);
+}
+
+#[test]
+fn hbl_train_and_plot_on_needle() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let run_dir = dir.path().join("needle");
+    let cfg = dir.path().join("cfg.json");
+    std::fs::write(
+        &cfg,
+        r#"{"learning_starts": 100, "train_freq": 8, "eval_every": 200, "eval_episodes": 1}"#,
+    )
+    .expect("cfg");
+    let hbl = env!("CARGO_BIN_EXE_hbl");
+    let out = std::process::Command::new(hbl)
+        .args([
+            "-q",
+            "train",
+            "--env",
+            "needle:two-gates",
+            "--mode",
+            "image",
+            "--size",
+            "32",
+            "--steps",
+            "200",
+            "--workers",
+            "2",
+            "--seed",
+            "3",
+        ])
+        .arg("--out")
+        .arg(&run_dir)
+        .arg("--config")
+        .arg(&cfg)
+        .output()
+        .expect("run hbl");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("to 200 env steps"), "{stdout}");
+    for f in [
+        "config.json",
+        "run.json",
+        "metrics.csv",
+        "curves.png",
+        "checkpoint/q0.bpk",
+        "checkpoint/replay.bin",
+        "checkpoint/driver.json",
+    ] {
+        assert!(run_dir.join(f).exists(), "{f} missing");
+    }
+    let saved = DdqnConfig::from_file(&run_dir.join("config.json")).expect("config.json");
+    assert_eq!((saved.learning_starts, saved.eval_every), (100, 200));
+    // Resume to 300 steps, then plot both the run and its metrics file.
+    let out = std::process::Command::new(hbl)
+        .args(["-q", "train", "--steps", "300", "--resume"])
+        .arg(&run_dir)
+        .output()
+        .expect("resume");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(
+        metrics::read(&run_dir.join(metrics::FILE_NAME))
+            .expect("rows")
+            .last()
+            .map(|r| r.env_steps),
+        Some(300)
+    );
+    let png = dir.path().join("curves.png");
+    let out = std::process::Command::new(hbl)
+        .arg("plot")
+        .arg(&run_dir)
+        .arg(run_dir.join("metrics.csv"))
+        .arg("--out")
+        .arg(&png)
+        .output()
+        .expect("plot");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(std::fs::read(&png).expect("png").starts_with(b"\x89PNG"));
+    // Refusals: an existing run without --resume, an unknown config field.
+    let out = std::process::Command::new(hbl)
+        .args([
+            "train",
+            "--env",
+            "needle:two-gates",
+            "--steps",
+            "10",
+            "--out",
+        ])
+        .arg(&run_dir)
+        .output()
+        .expect("run");
+    assert_eq!(out.status.code(), Some(2));
+    std::fs::write(&cfg, r#"{"gama": 0.9}"#).expect("cfg");
+    let out = std::process::Command::new(hbl)
+        .args([
+            "train",
+            "--env",
+            "needle:two-gates",
+            "--steps",
+            "10",
+            "--out",
+        ])
+        .arg(dir.path().join("other"))
+        .arg("--config")
+        .arg(&cfg)
+        .output()
+        .expect("run");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("gama"));
+}
