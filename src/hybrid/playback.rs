@@ -19,6 +19,9 @@ use crate::env::{Env, EnvError, Frame, ObsMode, Observation, Step, StepInfo};
 use crate::spec::{CameraKind, CameraSpec, EnvSpec};
 use crate::store::{Dataset, EpisodeData, FrameReader, StoreError};
 
+/// Decoded episodes a playback environment keeps (about 30 KB each for Needle Master).
+const CACHE_EPISODES: usize = 256;
+
 /// How a playback environment is set up.
 #[derive(Debug, Clone)]
 pub struct PlaybackOptions {
@@ -40,7 +43,10 @@ pub struct PlaybackEnv {
     ids: Vec<u64>,
     /// Camera of the image observations (the dataset's first RGB camera).
     camera: Option<CameraSpec>,
-    episode: Option<EpisodeData>,
+    episode: Option<Arc<EpisodeData>>,
+    /// Recently played episodes, decoded (steps and rewards only; frames are always decoded
+    /// afresh), so that replaying an episode costs no Parquet decode. Bounded.
+    cache: std::collections::VecDeque<(u64, Arc<EpisodeData>)>,
     success: bool,
     frames: Option<FrameReader>,
     frame_buf: Vec<u8>,
@@ -112,6 +118,7 @@ impl PlaybackEnv {
             ids,
             camera,
             episode: None,
+            cache: std::collections::VecDeque::new(),
             success: false,
             frames: None,
             frame_buf: Vec::new(),
@@ -132,9 +139,20 @@ impl PlaybackEnv {
     }
 
     fn load(&mut self, id: u64) -> Result<(), StoreError> {
-        let data = self
-            .dataset
-            .load_episode(id, &self.options.reward_version)?;
+        let data = match self.cache.iter().find(|(cached, _)| *cached == id) {
+            Some((_, data)) => data.clone(),
+            None => {
+                let data = Arc::new(
+                    self.dataset
+                        .load_episode(id, &self.options.reward_version)?,
+                );
+                if self.cache.len() == CACHE_EPISODES {
+                    self.cache.pop_front();
+                }
+                self.cache.push_back((id, data.clone()));
+                data
+            }
+        };
         self.success = self.dataset.episode(id)?.success;
         self.frames = match (&self.camera, self.options.mode.has_image()) {
             (Some(cam), true) => {
