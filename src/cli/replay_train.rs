@@ -56,6 +56,54 @@ pub(crate) struct Args {
     /// Evaluation environments.
     #[arg(long, default_value_t = 2)]
     eval_workers: usize,
+    /// Play back only successful episodes.
+    #[arg(long)]
+    only_success: bool,
+    /// Play back only episodes recorded by this policy (as `hbl store info --json` names it).
+    #[arg(long)]
+    only_policy: Option<String>,
+    /// Play back only episode ids in FIRST..END (END exclusive).
+    #[arg(long)]
+    episode_range: Option<String>,
+}
+
+/// The episode ids of `data` that pass the filters, or `None` when no filter is given.
+fn filtered_episodes(args: &Args, data: &Dataset) -> anyhow::Result<Option<Vec<u64>>> {
+    if !args.only_success && args.only_policy.is_none() && args.episode_range.is_none() {
+        return Ok(None);
+    }
+    let range = match &args.episode_range {
+        None => 0..u64::MAX,
+        Some(text) => {
+            let (a, b) = text
+                .split_once("..")
+                .with_context(|| format!("--episode-range {text:?} is not FIRST..END"))?;
+            let a: u64 = a
+                .trim()
+                .parse()
+                .with_context(|| format!("--episode-range {text:?}: {a:?} is not an id"))?;
+            let b: u64 = b
+                .trim()
+                .parse()
+                .with_context(|| format!("--episode-range {text:?}: {b:?} is not an id"))?;
+            a..b
+        }
+    };
+    let ids: Vec<u64> = data
+        .episodes()
+        .iter()
+        .filter(|e| !args.only_success || e.success)
+        .filter(|e| args.only_policy.as_ref().is_none_or(|p| &e.policy == p))
+        .filter(|e| range.contains(&e.episode_id))
+        .map(|e| e.episode_id)
+        .collect();
+    if ids.is_empty() {
+        bail!(
+            "no episode of {} passes the playback filters",
+            data.dir().display()
+        );
+    }
+    Ok(Some(ids))
 }
 
 pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
@@ -97,6 +145,10 @@ pub(crate) fn run_plan(args: &Args) -> anyhow::Result<hybrid::ReplayTrainSummary
                 format!("cannot open --data {}", d.display())
             })?))
         }
+        None => None,
+    };
+    let episodes = match &data {
+        Some(d) => filtered_episodes(args, d)?,
         None => None,
     };
     let env = match (&args.env, &data) {
@@ -151,6 +203,7 @@ pub(crate) fn run_plan(args: &Args) -> anyhow::Result<hybrid::ReplayTrainSummary
         data,
         reward_version: args.reward.clone(),
         playback_envs: args.playback,
+        episodes,
     };
     tracing::info!(
         "replay-train {} in {} mode: alpha {}, {} live + {} playback environments, {} transitions",
@@ -196,6 +249,9 @@ impl Args {
             seed,
             sim_latency_ms: 0,
             eval_workers: 2,
+            only_success: false,
+            only_policy: None,
+            episode_range: None,
         }
     }
 }

@@ -65,6 +65,8 @@ pub struct ReplayTrainPlan {
     pub reward_version: String,
     /// Playback environments (each plays one stored episode at a time).
     pub playback_envs: usize,
+    /// Episodes to play back (`None`: all of the dataset).
+    pub episodes: Option<Vec<u64>>,
 }
 
 /// Wall-clock and step accounting of a run.
@@ -235,7 +237,7 @@ pub fn replay_train(
                     reward_version: plan.reward_version.clone(),
                     mode: info.mode,
                     image_size_px: info.image_size_px,
-                    episodes: None,
+                    episodes: plan.episodes.clone(),
                 },
             )?;
             play.push(PlaySlot {
