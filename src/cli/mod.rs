@@ -37,7 +37,7 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Write a small dataset with a built-in environment, then verify and summarise it.
+    /// The main job: curriculum Hybrid Batch Learning on Needle Master, end to end.
     Demo(demo::Args),
     /// Run a simulator with a policy and store every episode.
     Record(record::Args),
@@ -52,7 +52,7 @@ enum Command {
     Export(export::Args),
     /// Import a LeRobot v3.0 dataset as a new hbl dataset.
     Import(import::Args),
-    /// Inspect, verify, summarise and merge datasets.
+    /// Inspect, verify, summarise, merge, pack and unpack datasets.
     #[command(subcommand)]
     Store(store::Command),
     /// Train the paper's DDQN on live environments (state, image or mixed observations).

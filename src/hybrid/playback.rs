@@ -6,7 +6,8 @@
 //!
 //! In image or mixed mode the observation's image is the stored camera frame, decoded
 //! sequentially (the playback path) and resized to the requested size when it differs — this
-//! is how state-recorded data trains image networks (curriculum HBL). Memory holds one episode.
+//! is how state-recorded data trains image networks (curriculum HBL). Memory holds the episode
+//! being played and a bounded cache of recently played ones (steps and rewards only).
 //! Errors while loading an episode cannot be returned by `reset_into` (the trait's reset is
 //! infallible); they are kept and returned by the next `step_into`.
 
