@@ -8,7 +8,7 @@
 set -euo pipefail
 
 apt_pkgs=(pkg-config clang libclang-dev libavcodec-dev libavformat-dev libavutil-dev
-          libswscale-dev libswresample-dev ffmpeg python3 python3-pip)
+          libswscale-dev libswresample-dev ffmpeg procps python3 python3-pip)
 # module=package where the import name differs from the PyPI name.
 py_mods=(pyarrow mcap mcap_protobuf=mcap-protobuf-support)
 
