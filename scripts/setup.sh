@@ -12,17 +12,18 @@ apt_pkgs=(pkg-config clang libclang-dev libavcodec-dev libavformat-dev libavutil
 # module=package where the import name differs from the PyPI name.
 py_mods=(pyarrow mcap mcap_protobuf=mcap-protobuf-support)
 
-missing=()
-for p in "${apt_pkgs[@]}"; do
-  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
-done
-# python3 may come from pyenv rather than Debian: accept any python3 on PATH.
-if command -v python3 >/dev/null 2>&1; then
-  missing=("${missing[@]/python3}")
-  missing=("${missing[@]/python3-pip}")
+# python3 may come from pyenv rather than Debian: any python3 on PATH with pip will do.
+have_python=false
+if command -v python3 >/dev/null 2>&1 && python3 -m pip --version >/dev/null 2>&1; then
+  have_python=true
 fi
 filtered=()
-for p in "${missing[@]}"; do [ -n "$p" ] && filtered+=("$p"); done
+for p in "${apt_pkgs[@]}"; do
+  if $have_python && { [ "$p" = python3 ] || [ "$p" = python3-pip ]; }; then
+    continue
+  fi
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || filtered+=("$p")
+done
 
 if [ ${#filtered[@]} -gt 0 ]; then
   echo "setup: installing ${filtered[*]}" >&2
@@ -38,7 +39,10 @@ for entry in "${py_mods[@]}"; do
   pkg="${entry#*=}"
   if ! python3 -c "import $m" >/dev/null 2>&1; then
     echo "setup: installing python module $m ($pkg)" >&2
-    python3 -m pip install -q --disable-pip-version-check "$pkg" >/dev/null
+    # Debian's own python3 refuses pip installs outside a venv (PEP 668): test clients only,
+    # so install them for the user in that case.
+    python3 -m pip install -q --disable-pip-version-check "$pkg" >/dev/null 2>&1 ||
+      python3 -m pip install -q --disable-pip-version-check --user --break-system-packages "$pkg" >/dev/null
   fi
 done
 
