@@ -201,7 +201,6 @@ fn conv_only(px: usize, batch: usize, widths: &[(usize, usize, usize)], budget: 
     let mut side = px;
     let mut total_fwd = 0.0;
     let mut total_bwd = 0.0;
-    let mut total_gemm = 0.0;
     for &(c_in, c_out, stride) in widths {
         let conv = Conv2dConfig::new([c_in, c_out], [3, 3])
             .with_stride([stride, stride])
@@ -243,7 +242,6 @@ fn conv_only(px: usize, batch: usize, widths: &[(usize, usize, usize)], budget: 
         });
         total_fwd += 1.0 / f;
         total_bwd += 1.0 / fb;
-        total_gemm += 1.0 / g;
         println!(
             "  conv {c_in:>4}→{c_out:<4} s{stride} {side:>3}px: fwd {:>7.3} ms ({:>5.1} GFLOP/s)  fwd+bwd {:>7.3} ms ({:>5.1} GFLOP/s)  same-size GEMM {:>7.3} ms ({:>5.1} GFLOP/s, im2col [{}×{}])",
             1e3 / f,

@@ -16,7 +16,7 @@ use std::str::FromStr;
 use crate::spec::{CameraSpec, EnvSpec};
 
 pub use latency::Latency;
-pub use policy::{ConstantPolicy, OuConfig, OuNoisePolicy, Policy, UniformRandomPolicy};
+pub use policy::{ConstantPolicy, OuConfig, OuNoise, OuNoisePolicy, Policy, UniformRandomPolicy};
 pub use vec_env::{VecEnv, VecStep};
 
 /// What an environment puts in its observations besides the state vector.

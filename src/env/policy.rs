@@ -135,16 +135,85 @@ impl OuConfig {
     }
 }
 
-/// Quantized OU exploration: `x ← x + θ(0 − x) + σ·ε` per action dimension, the executed
-/// action is `clip(base + x)` snapped to the nearest bin. The process rests at 0 after each
-/// reset; there is no decay.
+/// The quantized Ornstein–Uhlenbeck process of the paper, one per environment: per action
+/// dimension `x ← x + θ(0 − x) + σ·ε` (ε standard normal, noise in units of half the range),
+/// the executed action is `clip(value(base bin) + x·half_range)` snapped to the *nearest* bin,
+/// so the executed action is the bin a learner trains on. It rests at 0 after each reset; there
+/// is no decay. The one implementation: `OuNoisePolicy` and the learner's exploration use it.
+#[derive(Debug, Clone)]
+pub struct OuNoise {
+    theta: f64,
+    sigma: f64,
+    noise: Vec<f64>,
+    bins: Vec<u32>,
+    rng: ChaCha8Rng,
+}
+
+impl OuNoise {
+    pub fn new(action: &ActionSpec, theta: f64, sigma: f64) -> Self {
+        Self {
+            theta,
+            sigma,
+            noise: vec![0.0; action.dim()],
+            bins: vec![0; action.dim()],
+            rng: ChaCha8Rng::seed_from_u64(0),
+        }
+    }
+
+    /// Back to rest, random stream reseeded from `derive_seed(seed, 1)`.
+    pub fn reset(&mut self, seed: u64) {
+        self.rng = ChaCha8Rng::seed_from_u64(super::derive_seed(seed, 1));
+        self.noise.iter_mut().for_each(|x| *x = 0.0);
+    }
+
+    /// Current noise per dimension, in units of half the action range.
+    pub fn noise(&self) -> &[f64] {
+        &self.noise
+    }
+
+    /// The random stream (for checkpoints).
+    pub fn rng(&self) -> &ChaCha8Rng {
+        &self.rng
+    }
+
+    /// Restores a saved state; false when `noise` does not fit the action space.
+    pub fn restore(&mut self, noise: &[f64], rng: ChaCha8Rng) -> bool {
+        if noise.len() != self.noise.len() {
+            return false;
+        }
+        self.noise.copy_from_slice(noise);
+        self.rng = rng;
+        true
+    }
+
+    /// Advances the process one step and returns the executed action index around `base`.
+    pub fn apply(&mut self, action: &ActionSpec, base: u32) -> u32 {
+        let Some(base_bins) = action.unflatten(base) else {
+            return base;
+        };
+        for (((x, dim), slot), &k) in self
+            .noise
+            .iter_mut()
+            .zip(&action.dims)
+            .zip(&mut self.bins)
+            .zip(&base_bins)
+        {
+            let epsilon: f64 = self.rng.sample(StandardNormal);
+            *x += self.theta * (0.0 - *x) + self.sigma * epsilon;
+            let half_range = 0.5 * (dim.high - dim.low);
+            let value = (dim.value(k) + *x * half_range).clamp(dim.low, dim.high);
+            *slot = dim.nearest_bin(value);
+        }
+        action.flatten(&self.bins).unwrap_or(base)
+    }
+}
+
+/// A base policy with quantized OU noise (`OuNoise`) around its actions.
 pub struct OuNoisePolicy {
     base: Box<dyn Policy>,
     action: ActionSpec,
     config: OuConfig,
-    noise: Vec<f64>,
-    bins: Vec<u32>,
-    rng: ChaCha8Rng,
+    ou: OuNoise,
 }
 
 impl OuNoisePolicy {
@@ -158,15 +227,13 @@ impl OuNoisePolicy {
             base,
             action: action.clone(),
             config,
-            noise: vec![0.0; action.dim()],
-            bins: vec![0; action.dim()],
-            rng: ChaCha8Rng::seed_from_u64(0),
+            ou: OuNoise::new(action, config.theta, config.sigma),
         })
     }
 
     /// The current noise values, one per action dimension (for tests and diagnostics).
     pub fn noise(&self) -> &[f64] {
-        &self.noise
+        self.ou.noise()
     }
 }
 
@@ -181,31 +248,13 @@ impl Policy for OuNoisePolicy {
     }
 
     fn reset(&mut self, seed: u64) {
-        self.rng = ChaCha8Rng::seed_from_u64(super::derive_seed(seed, 1));
+        self.ou.reset(seed);
         self.base.reset(super::derive_seed(seed, 2));
-        self.noise.iter_mut().for_each(|x| *x = 0.0);
     }
 
     fn act(&mut self, observation: &Observation) -> u32 {
         let base_index = self.base.act(observation);
-        let Some(base_bins) = self.action.unflatten(base_index) else {
-            return base_index;
-        };
-        for (((x, dim), slot), &k) in self
-            .noise
-            .iter_mut()
-            .zip(&self.action.dims)
-            .zip(&mut self.bins)
-            .zip(&base_bins)
-        {
-            let epsilon: f64 = self.rng.sample(StandardNormal);
-            *x += self.config.theta * (0.0 - *x) + self.config.sigma * epsilon;
-            // The noise lives in units of half the range, as the reference's [-1, 1] actions.
-            let half_range = 0.5 * (dim.high - dim.low);
-            let value = (dim.value(k) + *x * half_range).clamp(dim.low, dim.high);
-            *slot = dim.nearest_bin(value);
-        }
-        self.action.flatten(&self.bins).unwrap_or(base_index)
+        self.ou.apply(&self.action, base_index)
     }
 }
 

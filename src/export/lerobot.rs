@@ -204,33 +204,16 @@ fn vec_type(dt: DataType, width: usize) -> DataType {
     }
 }
 
-fn fsl_f32(values: Vec<f32>, width: usize) -> Result<ArrayRef> {
+/// A column of `width` values per row: the values themselves when `width` is 1 (LeRobot reads
+/// a 1-dimensional feature as a plain number), else a fixed-size list.
+fn fixed_list(values: ArrayRef, width: usize) -> Result<ArrayRef> {
     if width == 1 {
-        return Ok(Arc::new(Float32Array::from(values)));
+        return Ok(values);
     }
+    let dt = values.data_type().clone();
     Ok(Arc::new(
-        FixedSizeListArray::try_new(
-            item(DataType::Float32),
-            width as i32,
-            Arc::new(Float32Array::from(values)),
-            None,
-        )
-        .map_err(|e| ExportError::Plan(format!("building a list column: {e}")))?,
-    ))
-}
-
-fn fsl_f64(values: Vec<f64>, width: usize) -> Result<ArrayRef> {
-    if width == 1 {
-        return Ok(Arc::new(Float64Array::from(values)));
-    }
-    Ok(Arc::new(
-        FixedSizeListArray::try_new(
-            item(DataType::Float64),
-            width as i32,
-            Arc::new(Float64Array::from(values)),
-            None,
-        )
-        .map_err(|e| ExportError::Plan(format!("building a list column: {e}")))?,
+        FixedSizeListArray::try_new(item(dt), width as i32, values, None)
+            .map_err(|e| ExportError::Plan(format!("building a list column: {e}")))?,
     ))
 }
 
@@ -578,8 +561,8 @@ fn export_into(
         }
         let idx: Vec<i64> = (0..rows as i64).collect();
         let mut columns: Vec<ArrayRef> = vec![
-            fsl_f32(obs, s)?,
-            fsl_f32(act, a)?,
+            fixed_list(Arc::new(Float32Array::from(obs)), s)?,
+            fixed_list(Arc::new(Float32Array::from(act)), a)?,
             Arc::new(Float32Array::from(rew)),
             Arc::new(BooleanArray::from(done)),
             Arc::new(BooleanArray::from(trunc)),
@@ -600,7 +583,10 @@ fn export_into(
             )),
         ];
         if w > 0 {
-            columns.push(fsl_f64(cols.sim_state.clone(), w)?);
+            columns.push(fixed_list(
+                Arc::new(Float64Array::from(cols.sim_state.clone())),
+                w,
+            )?);
         }
         let batch = RecordBatch::try_new(schema.clone(), columns)
             .map_err(|e| ExportError::Plan(format!("building the frame table: {e}")))?;

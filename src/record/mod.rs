@@ -288,7 +288,7 @@ pub fn record(
     drop(probe_policy);
     let writer = open_output(plan, config)?;
     let base = if plan.append {
-        first_free_id(&writer)?
+        writer.append_base_id()
     } else {
         0
     };
@@ -366,22 +366,6 @@ pub fn record(
         interrupted: n < ids.len() as u64,
         episode_ids: results.iter().map(|r| r.0).collect(),
     })
-}
-
-fn first_free_id(writer: &DatasetWriter) -> Result<u64, RecordError> {
-    let ds = store::Dataset::open(writer.dir())?;
-    let tomb = ds.episodes().iter().map(|e| e.episode_id).max();
-    let deleted = std::fs::read_dir(writer.dir().join(store::manifest::DELETED_DIR))
-        .map(|d| {
-            d.flatten()
-                .filter_map(|e| e.file_name().to_string_lossy().parse::<u64>().ok())
-                .max()
-        })
-        .unwrap_or(None);
-    let max = tomb.max(deleted);
-    let n = u64::from(writer.manifest().shard.count);
-    // Start at the next multiple of N so that shard K/N of an appended run still owns `≡ K`.
-    Ok(max.map_or(0, |m| (m + 1).div_ceil(n) * n))
 }
 
 fn set_error(slot: &Mutex<Option<RecordError>>, halt: &AtomicBool, e: RecordError) {

@@ -9,66 +9,14 @@
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::env::derive_seed;
 use crate::spec::ActionSpec;
 
-/// Quantized OU noise over the dimensions of an action space.
-#[derive(Debug, Clone)]
-pub struct OuNoise {
-    theta: f64,
-    sigma: f64,
-    noise: Vec<f64>,
-    bins: Vec<u32>,
-    rng: ChaCha8Rng,
-}
-
-impl OuNoise {
-    pub fn new(action: &ActionSpec, theta: f64, sigma: f64) -> Self {
-        Self {
-            theta,
-            sigma,
-            noise: vec![0.0; action.dim()],
-            bins: vec![0; action.dim()],
-            rng: ChaCha8Rng::seed_from_u64(0),
-        }
-    }
-
-    /// Back to rest, stream reseeded (`derive_seed(seed, 1)`, as `env::OuNoisePolicy`).
-    pub fn reset(&mut self, seed: u64) {
-        self.rng = ChaCha8Rng::seed_from_u64(derive_seed(seed, 1));
-        self.noise.iter_mut().for_each(|x| *x = 0.0);
-    }
-
-    /// Current noise per dimension, in units of half the action range.
-    pub fn noise(&self) -> &[f64] {
-        &self.noise
-    }
-
-    /// Advances the process one step and returns the executed action index: each dimension's
-    /// `clip(value(greedy bin) + x·half_range)` snapped to the nearest bin.
-    pub fn apply(&mut self, action: &ActionSpec, greedy: u32) -> u32 {
-        let Some(base) = action.unflatten(greedy) else {
-            return greedy;
-        };
-        for (((x, dim), slot), &k) in self
-            .noise
-            .iter_mut()
-            .zip(&action.dims)
-            .zip(&mut self.bins)
-            .zip(&base)
-        {
-            let e: f64 = self.rng.sample(StandardNormal);
-            *x += self.theta * (0.0 - *x) + self.sigma * e;
-            let half_range = 0.5 * (dim.high - dim.low);
-            let value = (dim.value(k) + *x * half_range).clamp(dim.low, dim.high);
-            *slot = dim.nearest_bin(value);
-        }
-        action.flatten(&self.bins).unwrap_or(greedy)
-    }
-}
+/// The quantized OU process is the environment module's (one implementation for behaviour
+/// policies and for the learner).
+pub use crate::env::OuNoise;
 
 /// Serialisable position of a ChaCha stream.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -167,8 +115,8 @@ impl Explorer {
     pub fn state(&self) -> ExplorerState {
         match self {
             Explorer::Ou(ou) => ExplorerState {
-                noise: ou.noise.clone(),
-                rng: Some(RngState::of(&ou.rng)),
+                noise: ou.noise().to_vec(),
+                rng: Some(RngState::of(ou.rng())),
             },
             Explorer::EpsilonGreedy { rng, .. } => ExplorerState {
                 noise: vec![],
@@ -188,12 +136,7 @@ impl Explorer {
                 let Some(rng) = state.rng.as_ref().and_then(RngState::restore) else {
                     return false;
                 };
-                if state.noise.len() != ou.noise.len() {
-                    return false;
-                }
-                ou.noise.clone_from(&state.noise);
-                ou.rng = rng;
-                true
+                ou.restore(&state.noise, rng)
             }
             Explorer::EpsilonGreedy { rng, .. } => {
                 match state.rng.as_ref().and_then(RngState::restore) {

@@ -546,6 +546,16 @@ impl DatasetWriter {
         }
     }
 
+    /// The first id after every id this dataset ever used (committed, in flight, deleted or in
+    /// an unreadable episode directory), rounded up to a multiple of the shard count: where a
+    /// run appended to the dataset starts, so shard K/N of it still owns the ids `≡ K mod N`.
+    pub fn append_base_id(&self) -> u64 {
+        let ids = lock(&self.ids);
+        let n = u64::from(lock(&self.manifest).shard.count);
+        let max = ids.used.iter().chain(ids.in_flight.iter()).max().copied();
+        max.map_or(0, |m| (m + 1).div_ceil(n) * n)
+    }
+
     /// Records the running command in the manifest's provenance.
     pub fn note_provenance(&self) -> Result<()> {
         self.add_provenance(&[Provenance::current()])

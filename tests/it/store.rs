@@ -362,6 +362,11 @@ fn ids_are_stable_deletes_never_renumber_and_ids_are_never_reused() {
     );
     let explicit = write_episode(&w, Some(10), 2, true);
     assert_eq!(explicit.episode_id, 10);
+    assert_eq!(
+        w.append_base_id(),
+        11,
+        "an appended run starts after every id ever used"
+    );
     drop(w);
     assert!(verify(&dir).unwrap().is_ok());
 }
@@ -404,6 +409,12 @@ fn shards_use_disjoint_ids() {
                 Some(u64::from(k) + 1)
             )
             .is_err()
+        );
+        assert_eq!(
+            w.append_base_id(),
+            12,
+            "the next multiple of 3 after id {}",
+            9 + k
         );
     }
 }
