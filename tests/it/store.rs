@@ -684,3 +684,28 @@ fn ffprobe_counts_the_frames() {
         "codec, B-frames, frames: {s}"
     );
 }
+
+/// A reward table that an interrupted reshape renamed into place before replacing the commit
+/// record is harmless debris: verify counts it as a leftover and rereading stays correct, while
+/// any other unlisted file is a problem.
+#[test]
+fn unlisted_reward_tables_are_leftovers_other_unlisted_files_are_problems() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("ds");
+    let w = create(&dir, vec![]);
+    write_episode(&w, None, 3, true);
+    drop(w);
+    let ep = dir.join("episodes/ep-000000000000");
+    fs::copy(ep.join("reward-v1.parquet"), ep.join("reward-v9.parquet")).unwrap();
+    let report = verify(&dir).unwrap();
+    assert!(report.is_ok(), "{:?}", report.problems);
+    assert_eq!(report.leftovers, 1);
+    assert!(
+        Dataset::open(&dir).unwrap().read_rewards(0, "v9").is_err(),
+        "an unlisted table is not a reward version"
+    );
+    fs::write(ep.join("notes.txt"), "stray").unwrap();
+    let report = verify(&dir).unwrap();
+    assert_eq!(report.problems.len(), 1);
+    assert_eq!(report.problems[0].path, ep.join("notes.txt"));
+}
