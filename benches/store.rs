@@ -4,7 +4,15 @@
 //! state-only read steps/s, bytes per step and peak memory; finally writes 20,000 more steps to
 //! show whether peak memory grows with dataset length.
 //!
-//! `cargo bench --bench store` (set `HBL_BENCH_STEPS` to change the 10,000).
+//! Then compaction (`hbl store compact`), twice: 2,000 state-only Needle Master episodes
+//! recorded once (short ones with `ou:expert`, 150-step ones with `straight`), copied, one
+//! copy compacted; state-only read steps/s (a fresh `Dataset`'s first pass, and passes over an
+//! open one), full step-table read steps/s, and `reshape` steps/s (reward v2, the whole
+//! `hbl reshape` code path: open, read, compute, write, manifest, card) on the loose and the
+//! compacted copy of the same data.
+//!
+//! `cargo bench --bench store` (set `HBL_BENCH_STEPS` to change the 10,000 and
+//! `HBL_BENCH_EPISODES` the 2,000; `HBL_BENCH_ONLY=compact` runs only the compaction part).
 
 use std::time::Instant;
 
@@ -188,6 +196,178 @@ fn write_steps(w: &DatasetWriter, steps: usize, rng: &mut rand_chacha::ChaCha8Rn
 }
 
 fn main() {
+    if std::env::var("HBL_BENCH_ONLY").as_deref() != Ok("compact") {
+        video_and_tables();
+    }
+    // Short episodes (the expert finishes in about 26 steps) and full-length ones (driving
+    // straight, every episode runs to the 150-step limit).
+    for policy in ["ou:expert", "straight"] {
+        compaction(policy);
+    }
+}
+
+fn copy_dir(src: &std::path::Path, dst: &std::path::Path) {
+    std::fs::create_dir_all(dst).expect("mkdir");
+    for entry in std::fs::read_dir(src).expect("read_dir") {
+        let entry = entry.expect("entry");
+        let to = dst.join(entry.file_name());
+        if entry.file_type().expect("type").is_dir() {
+            copy_dir(&entry.path(), &to);
+        } else if entry.file_name() != ".lock" {
+            std::fs::copy(entry.path(), &to).expect("copy");
+        }
+    }
+}
+
+fn count_files(dir: &std::path::Path) -> usize {
+    std::fs::read_dir(dir)
+        .expect("read_dir")
+        .map(|e| {
+            let e = e.expect("entry");
+            if e.file_type().expect("type").is_dir() {
+                count_files(&e.path())
+            } else {
+                1
+            }
+        })
+        .sum()
+}
+
+/// State-only read rates of a dataset: a fresh `Dataset`'s first pass over every episode
+/// (every byte hashed, every footer parsed), then repeated passes for about a second.
+fn state_read(dir: &std::path::Path) -> (f64, f64, f64) {
+    let t = Instant::now();
+    let ds = Dataset::open(dir).expect("open");
+    let open_s = t.elapsed().as_secs_f64();
+    let ids: Vec<u64> = ds.episodes().iter().map(|e| e.episode_id).collect();
+    let rows = ds.total_steps() + ids.len() as u64;
+    let mut obs = Vec::new();
+    let t = Instant::now();
+    for &id in &ids {
+        obs.clear();
+        ds.read_observations(id, &mut obs).expect("observations");
+    }
+    let first = rows as f64 / t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let mut rounds = 0u64;
+    while t.elapsed().as_secs_f64() < 1.0 {
+        for &id in &ids {
+            obs.clear();
+            ds.read_observations(id, &mut obs).expect("observations");
+        }
+        rounds += 1;
+    }
+    let steady = (rows * rounds) as f64 / t.elapsed().as_secs_f64();
+    (open_s, first, steady)
+}
+
+/// Full step-table reads (every column, decoded and checked) of a fresh `Dataset`, steps/s.
+fn columns_read(dir: &std::path::Path) -> f64 {
+    let ds = Dataset::open(dir).expect("open");
+    let t = Instant::now();
+    let mut rows = 0usize;
+    for e in ds.episodes() {
+        rows += ds.read_step_columns(e.episode_id).expect("columns").rows();
+    }
+    rows as f64 / t.elapsed().as_secs_f64()
+}
+
+fn reshape_rate(dir: &std::path::Path) -> (f64, u64) {
+    let plan = hbl::record::reshape::ReshapePlan {
+        dir: dir.to_path_buf(),
+        version: "v2".into(),
+        params: None,
+        name: None,
+        force: false,
+    };
+    let t = Instant::now();
+    let s = hbl::record::reshape::reshape(&plan, &|_, _| {}).expect("reshape");
+    assert_eq!(s.written, s.episodes, "every episode gains v2");
+    (s.steps as f64 / t.elapsed().as_secs_f64(), s.steps)
+}
+
+fn compaction(policy: &str) {
+    let episodes: u64 = std::env::var("HBL_BENCH_EPISODES")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(2000);
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let loose = tmp.path().join("loose");
+    let plan = hbl::record::RecordPlan {
+        env: "needle:two-gates".into(),
+        size_px: 64,
+        step_size_mm: 1.0,
+        sim_latency_ms: 0,
+        reset_latency_ms: 0,
+        policy: policy.into(),
+        episodes,
+        workers: 2,
+        seed: 1,
+        cameras: hbl::record::CameraChoice::default(),
+        codec: hbl::store::video::VideoCodec::H264,
+        shard: Shard::default(),
+        append: false,
+        out: loose.clone(),
+    };
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let t = Instant::now();
+    let rec = hbl::record::record(&plan, &stop, &|_, _| {}).expect("record");
+    let record_s = t.elapsed().as_secs_f64();
+    let packed = tmp.path().join("packed");
+    copy_dir(&loose, &packed);
+    let t = Instant::now();
+    let summary = hbl::store::compact(&packed, &hbl::store::CompactOptions::default(), &|_, _| {})
+        .expect("compact");
+    let compact_s = t.elapsed().as_secs_f64();
+    let (lo_open, lo_first, lo_steady) = state_read(&loose);
+    let (pk_open, pk_first, pk_steady) = state_read(&packed);
+    let (lo_cols, pk_cols) = (columns_read(&loose), columns_read(&packed));
+    // Reshape copies, so both runs start from the same state.
+    let (loose_r, packed_r) = (tmp.path().join("loose-r"), tmp.path().join("packed-r"));
+    copy_dir(&loose, &loose_r);
+    copy_dir(&packed, &packed_r);
+    let (lo_reshape, reshaped) = reshape_rate(&loose_r);
+    let (pk_reshape, _) = reshape_rate(&packed_r);
+    let same = {
+        let (a, b) = (
+            Dataset::open(&loose_r).expect("open"),
+            Dataset::open(&packed_r).expect("open"),
+        );
+        a.episodes().iter().all(|e| {
+            a.read_rewards(e.episode_id, "v2").expect("v2")
+                == b.read_rewards(e.episode_id, "v2").expect("v2")
+        })
+    };
+    assert!(same, "reshape stores the same rewards on both copies");
+    println!(
+        "compaction benchmark: {} state-only episodes, {} steps (needle:two-gates, {policy}; recorded in {record_s:.1} s)",
+        rec.episodes, rec.steps
+    );
+    println!(
+        "  compact:            {compact_s:.2} s into {} shards; files {} -> {}, bytes {} -> {}",
+        summary.shards_written,
+        count_files(&loose),
+        count_files(&packed),
+        summary.bytes_before,
+        summary.bytes_after
+    );
+    println!(
+        "  state-only read:    loose {lo_first:>10.0} steps/s first pass, {lo_steady:>10.0} steps/s repeated (open {:.0} ms)",
+        lo_open * 1e3
+    );
+    println!(
+        "                      compacted {pk_first:>6.0} steps/s first pass, {pk_steady:>10.0} steps/s repeated (open {:.0} ms)",
+        pk_open * 1e3
+    );
+    println!(
+        "  full step table:    loose {lo_cols:>10.0} steps/s, compacted {pk_cols:>10.0} steps/s (first pass)"
+    );
+    println!(
+        "  reshape (v2, {reshaped} steps): loose {lo_reshape:>8.0} steps/s, compacted {pk_reshape:>8.0} steps/s"
+    );
+}
+
+fn video_and_tables() {
     let steps: usize = std::env::var("HBL_BENCH_STEPS")
         .ok()
         .and_then(|s| s.parse().ok())

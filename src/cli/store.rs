@@ -1,4 +1,4 @@
-//! `hbl store`: info, verify, stats, merge, pack and unpack of dataset directories.
+//! `hbl store`: info, verify, stats, merge, compact, pack and unpack of dataset directories.
 
 use std::path::PathBuf;
 
@@ -33,6 +33,17 @@ pub(crate) enum Command {
         #[arg(required = true, num_args = 2..)]
         dirs: Vec<PathBuf>,
     },
+    /// Fold loose episodes' tables into size-bounded shards (format v2; crash-safe, rerun to finish).
+    Compact {
+        /// The dataset directory.
+        dir: PathBuf,
+        /// Bound on a shard's Parquet tables, in MiB (videos stay per episode).
+        #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..=1 << 20))]
+        max_shard_mb: u64,
+        /// Print the summary as JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Pack a verified dataset into one .tar (manifest, card and committed episodes only).
     Pack {
         /// The dataset directory.
@@ -62,6 +73,11 @@ pub(crate) fn run(cmd: Command) -> anyhow::Result<Outcome> {
         Command::Info { dir, json } => info(&dir, json),
         Command::Verify { dir, json } => verify(&dir, json),
         Command::Stats { dir, json } => stats(&dir, json),
+        Command::Compact {
+            dir,
+            max_shard_mb,
+            json,
+        } => compact(&dir, max_shard_mb, json),
         Command::Pack { dir, out } => {
             let s = crate::export::pack(&dir, &out)
                 .with_context(|| format!("cannot pack {} into {}", dir.display(), out.display()))?;
@@ -103,6 +119,44 @@ pub(crate) fn run(cmd: Command) -> anyhow::Result<Outcome> {
     }
 }
 
+fn compact(dir: &std::path::Path, max_shard_mb: u64, as_json: bool) -> anyhow::Result<Outcome> {
+    let options = store::CompactOptions {
+        max_shard_bytes: max_shard_mb << 20,
+        ..store::CompactOptions::default()
+    };
+    let bar = super::progress::bar(0, "episodes");
+    let progress = |done: u64, total: u64| {
+        bar.set_length(total);
+        bar.set_position(done);
+    };
+    let result = store::compact(dir, &options, &progress);
+    bar.finish_and_clear();
+    let s = result.with_context(|| format!("cannot compact dataset {}", dir.display()))?;
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+        return Ok(Outcome::Ok);
+    }
+    println!(
+        "compacted {} episodes into {} new shard(s) ({} episodes were already compacted{}): {} files, {} bytes before; {} files, {} bytes after",
+        s.episodes_compacted,
+        s.shards_written,
+        s.episodes_already_compacted,
+        if s.episodes_adopted > 0 || s.leftovers_removed > 0 || s.shards_removed > 0 {
+            format!(
+                "; finished an interrupted run: {} episodes adopted, {} leftover files and {} unused shards removed",
+                s.episodes_adopted, s.leftovers_removed, s.shards_removed
+            )
+        } else {
+            String::new()
+        },
+        s.files_before,
+        s.bytes_before,
+        s.files_after,
+        s.bytes_after
+    );
+    Ok(Outcome::Ok)
+}
+
 fn open(dir: &std::path::Path) -> anyhow::Result<Dataset> {
     Dataset::open(dir).with_context(|| format!("cannot open dataset {}", dir.display()))
 }
@@ -133,11 +187,11 @@ fn info(dir: &std::path::Path, as_json: bool) -> anyhow::Result<Outcome> {
     let ds = open(dir)?;
     let m = ds.manifest();
     let episodes = ds.episodes();
-    let bytes: u64 = episodes
-        .iter()
-        .flat_map(|e| e.files.iter())
-        .map(|f| f.size_bytes)
-        .sum();
+    let bytes = ds
+        .stored_bytes()
+        .with_context(|| format!("cannot read the shards of {}", dir.display()))?;
+    let shards = ds.shard_dirs().len();
+    let compacted = episodes.iter().filter(|e| e.compacted.is_some()).count();
     let steps = ds.total_steps();
     let successes = episodes.iter().filter(|e| e.success).count();
     if as_json {
@@ -147,6 +201,8 @@ fn info(dir: &std::path::Path, as_json: bool) -> anyhow::Result<Outcome> {
             "episodes": episodes.len(),
             "steps": steps,
             "bytes": bytes,
+            "shards": shards,
+            "compacted_episodes": compacted,
             "bytes_per_step": if steps == 0 { None } else { Some(bytes as f64 / steps as f64) },
             "success_rate": if episodes.is_empty() { None } else { Some(successes as f64 / episodes.len() as f64) },
             "reward_versions": reward_summary(&ds),
@@ -209,6 +265,12 @@ fn info(dir: &std::path::Path, as_json: bool) -> anyhow::Result<Outcome> {
             100.0 * successes as f64 / episodes.len() as f64
         }
     );
+    if shards > 0 {
+        println!(
+            "shards       {shards} ({compacted} of {} episodes compacted)",
+            episodes.len()
+        );
+    }
     for r in reward_summary(&ds) {
         println!(
             "reward       {} ({}) in {} episodes, mean return {}, success {}",

@@ -2,7 +2,8 @@
 //!
 //! `pack` refuses a dataset that fails verification and writes the manifest, the tombstones,
 //! the dataset card and every committed episode (commit record first, then exactly the files
-//! it lists) with fixed metadata (mode 0644, time 0), so packing the same dataset twice gives
+//! it lists), then the shards compacted episodes use (`shard.json` first, then its tables), with
+//! fixed metadata (mode 0644, time 0), so packing the same dataset twice gives
 //! the same bytes; staging debris and the lock file are left out. `unpack` extracts into a new
 //! or empty directory, refusing any entry that is not a plain file or directory (symlinks, hard
 //! links, devices) or whose path is absolute or climbs out (`..`), then checks every file
@@ -115,6 +116,10 @@ pub fn pack(dir: &Path, out: &Path) -> Result<PackSummary> {
                     format!("{}/{ep}/{}", manifest::EPISODES_DIR, f.name),
                 )?;
             }
+        }
+        // A compacted dataset's tables: every file of the shards its episodes use.
+        for rel in ds.shard_files()? {
+            add(&mut builder, dir.join(&rel), rel)?;
         }
         let inner = builder
             .into_inner()

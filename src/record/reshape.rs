@@ -104,7 +104,8 @@ pub fn reshape(
     };
     let mut total_return = 0.0;
     let mut done = 0u64;
-    for chunk in ids.chunks(BATCH_EPISODES) {
+    for chunk in batches_by_shard(&ds, &ids, BATCH_EPISODES) {
+        let chunk = chunk.as_slice();
         let chunk_started = Instant::now();
         let computed: Vec<Result<(u64, Vec<f64>), RecordError>> = chunk
             .par_iter()
@@ -158,6 +159,29 @@ pub fn reshape(
     };
     summary.elapsed_s = started.elapsed().as_secs_f64();
     Ok(summary)
+}
+
+/// Splits `ids` into batches of about `size` that never split the members of one compacted
+/// shard, so each shard's reward table is written once.
+fn batches_by_shard(ds: &Dataset, ids: &[u64], size: usize) -> Vec<Vec<u64>> {
+    let shard_of = |id: u64| {
+        ds.episode(id)
+            .ok()
+            .and_then(|e| e.compacted.as_ref().map(|c| c.shard.clone()))
+    };
+    let mut out: Vec<Vec<u64>> = Vec::new();
+    let mut last: Option<String> = None;
+    for &id in ids {
+        let shard = shard_of(id);
+        match out.last_mut() {
+            Some(batch) if batch.len() < size || (shard.is_some() && shard == last) => {
+                batch.push(id)
+            }
+            _ => out.push(vec![id]),
+        }
+        last = shard;
+    }
+    out
 }
 
 /// Whether `version` differs from what the dataset holds under its name.

@@ -71,11 +71,12 @@ fn render(ds: &Dataset, license: &str) -> String {
     let successes = eps.iter().filter(|e| e.success).count();
     let terminated = eps.iter().filter(|e| e.terminated).count();
     let truncated = eps.iter().filter(|e| e.truncated).count();
-    let bytes: u64 = eps
-        .iter()
-        .flat_map(|e| e.files.iter())
-        .map(|f| f.size_bytes)
-        .sum();
+    let bytes: u64 = ds.stored_bytes().unwrap_or_else(|_| {
+        eps.iter()
+            .flat_map(|e| e.files.iter())
+            .map(|f| f.size_bytes)
+            .sum()
+    });
     let mut policies: BTreeMap<&str, usize> = BTreeMap::new();
     for e in eps {
         *policies.entry(e.policy.as_str()).or_default() += 1;
@@ -102,7 +103,7 @@ fn render(ds: &Dataset, license: &str) -> String {
     );
     let _ = writeln!(
         s,
-        "`hbl store verify .`; this card is rewritten by `hbl record`, `hbl reshape` and `hbl store merge`."
+        "`hbl store verify .`; this card is rewritten by `hbl record`, `hbl reshape`, `hbl store merge` and `hbl store compact`."
     );
     let _ = writeln!(s);
     let _ = writeln!(s, "## Environment");

@@ -60,6 +60,13 @@ pub enum StoreError {
         expected: String,
         actual: String,
     },
+    #[error("checksum mismatch: {what} of {path} has sha256 {actual}, shard.json says {expected}")]
+    RangeChecksum {
+        path: PathBuf,
+        what: String,
+        expected: String,
+        actual: String,
+    },
     #[error("size mismatch: {path} is {actual} bytes, the commit record says {expected}")]
     Size {
         path: PathBuf,

@@ -21,14 +21,20 @@ use super::stats::FeatureStats;
 use super::video::CodecProfile;
 use crate::spec::{CameraSpec, EnvSpec};
 
-/// The on-disk format version this build writes and the newest it reads.
-pub const FORMAT_VERSION: u32 = 1;
+/// The newest on-disk format version this build reads and writes: 2, a dataset with compacted
+/// shards (`shards/`). A dataset that uses nothing of version 2 is written as version 1
+/// (`LOOSE_FORMAT_VERSION`), so older hbl keeps reading it until it is compacted.
+pub const FORMAT_VERSION: u32 = 2;
+/// The version of a manifest or commit record that needs nothing newer: loose episodes only.
+pub const LOOSE_FORMAT_VERSION: u32 = 1;
 pub const MANIFEST_FILE: &str = "manifest.json";
 pub const COMMIT_FILE: &str = "commit.json";
 pub const EPISODES_DIR: &str = "episodes";
 pub const STAGING_DIR: &str = ".staging";
 pub const DELETED_DIR: &str = "deleted";
 pub const LOCK_FILE: &str = ".lock";
+pub const SHARDS_DIR: &str = "shards";
+pub const SHARD_FILE: &str = "shard.json";
 
 /// Dataset-level facts.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -155,12 +161,191 @@ pub struct CommitRecord {
     pub files: Vec<FileEntry>,
     /// Per-feature statistics of this episode, merged exactly into dataset statistics.
     pub stats: BTreeMap<String, FeatureStats>,
+    /// Set once the episode is compacted (format version 2): its step, reward and frame-index
+    /// tables are then rows of a shard's tables, and `files` lists only what stays in the
+    /// episode directory (the videos). Absent for a loose episode.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub compacted: Option<CompactedRef>,
 }
 
 impl CommitRecord {
     pub fn file(&self, name: &str) -> Option<&FileEntry> {
         self.files.iter().find(|f| f.name == name)
     }
+}
+
+/// Where a compacted episode's tables are: its rows of a shard under `shards/`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CompactedRef {
+    /// The shard's directory name (`shard-000003`).
+    pub shard: String,
+    /// The episode's first row in every table of the shard.
+    pub row_offset: u64,
+    /// Its row count (`length + 1`), the same in every table.
+    pub rows: u64,
+}
+
+/// `shards/shard-NNNNNN/shard.json`: the members of a shard, the files that hold their tables,
+/// and their reward versions.
+///
+/// Every table of a shard holds the members' rows in member order, in the same row groups (each
+/// a run of whole episodes, `row_groups` members long); each file lists the SHA-256 of every row
+/// group's bytes and of its footer, so a reader checks one row group, not the whole shard,
+/// before it decodes an episode. A compacted episode's returns and reward statistics live here,
+/// not in its commit record, so adding a reward version to a shard rewrites two files, whatever
+/// the number of members.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ShardManifest {
+    pub format_version: u32,
+    /// The directory name, `shard-NNNNNN`.
+    pub name: String,
+    /// Members in id order (deleted ones included: their rows stay, unread).
+    pub episodes: Vec<ShardMember>,
+    /// Number of members in each row group, in order (they sum to the member count).
+    pub row_groups: Vec<u32>,
+    /// Every file of the shard but this one, sorted by name.
+    pub files: Vec<ShardFile>,
+    /// Reward version → where it is and what it sums to per member.
+    pub rewards: BTreeMap<String, ShardReward>,
+}
+
+/// One member of a shard.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ShardMember {
+    pub episode_id: u64,
+    pub row_offset: u64,
+    pub rows: u64,
+    /// Digest of the loose tables the member was built from (`tables_digest`): a re-run of an
+    /// interrupted compaction points an episode at its shard copy only if they still match.
+    pub source_sha256: String,
+}
+
+/// A reward version of a shard.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ShardReward {
+    /// The table (`reward-<name>.parquet`, or `reward-<name>+<n>.parquet` once rewritten, so
+    /// a crash never leaves shard.json pointing at a half-replaced file).
+    pub file: String,
+    /// Per member: its undiscounted return, or null where the member lacks the version (its
+    /// rows are then null).
+    pub returns: Vec<Option<f64>>,
+    /// Per member: statistics of its rewards (the `reward.<name>` feature), null where absent.
+    pub stats: Vec<Option<FeatureStats>>,
+}
+
+/// One table file of a shard.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ShardFile {
+    pub name: String,
+    pub size_bytes: u64,
+    pub sha256: String,
+    /// Where the footer region starts (just after the last row group).
+    pub tail_offset: u64,
+    /// SHA-256 of the bytes from `tail_offset` to the end (the Parquet footer).
+    pub tail_sha256: String,
+    /// SHA-256 of each row group's bytes, in order.
+    pub row_groups: Vec<String>,
+}
+
+impl ShardManifest {
+    pub fn file(&self, name: &str) -> Option<&ShardFile> {
+        self.files.iter().find(|f| f.name == name)
+    }
+
+    /// Member index of an episode.
+    pub fn member(&self, id: u64) -> Option<usize> {
+        self.episodes
+            .binary_search_by_key(&id, |m| m.episode_id)
+            .ok()
+    }
+
+    /// Whether member `i` holds reward version `name`.
+    pub fn has_reward(&self, i: usize, name: &str) -> bool {
+        self.rewards
+            .get(name)
+            .and_then(|r| r.returns.get(i))
+            .is_some_and(Option::is_some)
+    }
+
+    /// Copies member `i`'s returns and reward statistics into an episode's record.
+    pub fn fill_rewards(&self, i: usize, record: &mut CommitRecord) {
+        for (name, r) in &self.rewards {
+            if let Some(Some(ret)) = r.returns.get(i) {
+                record.returns.insert(name.clone(), *ret);
+            }
+            if let Some(Some(st)) = r.stats.get(i) {
+                record.stats.insert(format!("reward.{name}"), *st);
+            }
+        }
+    }
+}
+
+/// The tables of an episode (steps, rewards, frame indexes), as opposed to its videos.
+pub fn is_table_file(name: &str) -> bool {
+    name == steps_file()
+        || (name.starts_with("reward-") && name.ends_with(".parquet"))
+        || (name.starts_with("cam-") && name.ends_with(".index.parquet"))
+}
+
+/// A digest of the table entries of a commit record (name and SHA-256 of each, in name order).
+pub fn tables_digest(record: &CommitRecord) -> String {
+    let mut names: Vec<&FileEntry> = record
+        .files
+        .iter()
+        .filter(|f| is_table_file(&f.name))
+        .collect();
+    names.sort_by(|a, b| a.name.cmp(&b.name));
+    let mut text = String::new();
+    for f in names {
+        text.push_str(&f.name);
+        text.push(' ');
+        text.push_str(&f.sha256);
+        text.push('\n');
+    }
+    sha256_hex(text.as_bytes())
+}
+
+/// Directory name of a shard.
+pub fn shard_dir_name(n: u64) -> String {
+    format!("shard-{n:06}")
+}
+
+/// Parses `shard-000003` back into 3.
+pub fn parse_shard_dir_name(name: &str) -> Option<u64> {
+    let digits = name.strip_prefix("shard-")?;
+    if digits.len() < 6 || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    digits.parse().ok()
+}
+
+pub fn shards_dir(dir: &Path) -> PathBuf {
+    dir.join(SHARDS_DIR)
+}
+
+pub fn read_shard_manifest(shard_dir: &Path) -> Result<ShardManifest> {
+    let path = shard_dir.join(SHARD_FILE);
+    let bytes =
+        fs::read(&path).map_err(|e| StoreError::io("reading a shard manifest", &path, e))?;
+    let m: ShardManifest = serde_json::from_slice(&bytes).map_err(|e| StoreError::BadManifest {
+        path: path.clone(),
+        message: e.to_string(),
+    })?;
+    if m.format_version > FORMAT_VERSION {
+        return Err(StoreError::NewerFormat {
+            path,
+            found: m.format_version,
+            supported: FORMAT_VERSION,
+        });
+    }
+    Ok(m)
+}
+
+pub fn shard_manifest_json(path: &Path, m: &ShardManifest) -> Result<Vec<u8>> {
+    serde_json::to_vec_pretty(m).map_err(|e| StoreError::BadManifest {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
 }
 
 /// Directory name of an episode: zero-padded so a listing sorts by id.
@@ -285,8 +470,36 @@ pub fn write_manifest(dir: &Path, manifest: &Manifest) -> Result<()> {
 
 pub fn read_commit(path: &Path) -> Result<CommitRecord> {
     let bytes = fs::read(path).map_err(|e| StoreError::io("reading a commit record", path, e))?;
+    parse_commit(path, &bytes)
+}
+
+/// The few fields of a commit record a reward write needs, parsed without the rest.
+#[derive(Debug, Clone, Deserialize)]
+pub struct CommitHead {
+    pub format_version: u32,
+    pub length: u32,
+    #[serde(default)]
+    pub compacted: Option<CompactedRef>,
+}
+
+pub fn parse_commit_head(path: &Path, bytes: &[u8]) -> Result<CommitHead> {
+    let head: CommitHead = serde_json::from_slice(bytes).map_err(|e| StoreError::BadManifest {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    if head.format_version > FORMAT_VERSION {
+        return Err(StoreError::NewerFormat {
+            path: path.to_path_buf(),
+            found: head.format_version,
+            supported: FORMAT_VERSION,
+        });
+    }
+    Ok(head)
+}
+
+pub fn parse_commit(path: &Path, bytes: &[u8]) -> Result<CommitRecord> {
     let record: CommitRecord =
-        serde_json::from_slice(&bytes).map_err(|e| StoreError::BadManifest {
+        serde_json::from_slice(bytes).map_err(|e| StoreError::BadManifest {
             path: path.to_path_buf(),
             message: e.to_string(),
         })?;

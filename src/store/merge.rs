@@ -112,7 +112,7 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<MergeSummary> {
     let result = (|| {
         for ds in &datasets {
             for e in ds.episodes() {
-                writer.import_episode(&ds.episode_dir(e.episode_id), e)?;
+                writer.import_from(ds, e.episode_id)?;
                 summary.episodes += 1;
                 summary.steps += u64::from(e.length);
             }

@@ -3,15 +3,18 @@
 //! versioned tables beside the steps.
 //!
 //! Owns the on-disk format (`manifest`, `tables`, `video`), writing (`writer`), reading
-//! (`reader`), verification (`verify`) and statistics (`stats`). It knows environments only
+//! (`reader`, and `shard` for compacted tables), compaction (`compact`), verification
+//! (`verify`) and statistics (`stats`). It knows environments only
 //! through `crate::spec` and never uses `sim`, `rl` or `cli`. The format is described in
 //! `schemas/README.md`; its version is `manifest::FORMAT_VERSION`.
 
 mod card;
+mod compact;
 mod error;
 pub mod manifest;
 mod merge;
 mod reader;
+mod shard;
 pub mod stats;
 pub mod tables;
 mod verify;
@@ -19,10 +22,13 @@ pub mod video;
 mod writer;
 
 pub use card::{CARD_FILE, write_card};
+pub use compact::{
+    CompactOptions, CompactSummary, DEFAULT_MAX_SHARD_BYTES, DEFAULT_ROW_GROUP_ROWS, compact,
+};
 pub use error::{Result, StoreError};
 pub use manifest::{
-    CameraConfig, CommitRecord, FORMAT_VERSION, FileEntry, Manifest, Provenance, RewardVersion,
-    Shard,
+    CameraConfig, CommitRecord, CompactedRef, FORMAT_VERSION, FileEntry, LOOSE_FORMAT_VERSION,
+    Manifest, Provenance, RewardVersion, Shard, ShardFile, ShardManifest, ShardMember,
 };
 pub use merge::{MergeSummary, merge};
 pub use reader::{Dataset, EpisodeData, FrameReader, StepRow, Transition};

@@ -2,20 +2,27 @@
 //! batches, as columns, as typed rows, or only the observations), its reward versions, its
 //! transitions, and its camera frames sequentially or by frame number.
 //!
-//! Readers take no lock and see only committed episodes. Every Parquet file is read whole
-//! into memory (one episode's worth), checked against the SHA-256 in its commit record, and
-//! decoded from there, so a flipped bit is an error, never silently different data. Memory is
-//! bounded by one episode, whatever the dataset's length.
+//! Readers take no lock and see only committed episodes. A loose episode's Parquet file is read
+//! whole into memory (one episode's worth), checked against the SHA-256 in its commit record,
+//! and decoded from there, so a flipped bit is an error, never silently different data. A
+//! compacted episode's rows are read from its shard the same way, one row group checked against
+//! its SHA-256 in `shard.json` (see `shard`). Every method serves loose and compacted episodes
+//! alike. Memory is bounded by one episode plus a bounded cache of shard footers, whatever the
+//! dataset's length.
 
 use std::collections::BTreeSet;
 use std::fs;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use arrow_array::RecordBatch;
+use arrow_schema::SchemaRef;
 use bytes::Bytes;
+use rayon::prelude::*;
 
 use super::error::{Result, StoreError};
 use super::manifest::{self, COMMIT_FILE, CameraConfig, CommitRecord, Manifest};
+use super::shard::{ShardCache, ShardHandle};
 use super::stats::{StatsMap, merge_maps};
 use super::tables::{self, StepColumns, col};
 use super::video::{FrameIndexEntry, VideoReader};
@@ -27,6 +34,18 @@ pub struct Dataset {
     manifest: Manifest,
     episodes: Vec<CommitRecord>,
     damaged: Vec<(PathBuf, String)>,
+    /// Shards read so far (shared by clones).
+    shards: Arc<ShardCache>,
+}
+
+/// A table of an episode, wherever it is stored.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum Table<'a> {
+    Steps,
+    /// A reward version, by name.
+    Reward(&'a str),
+    /// A camera's frame index, by camera name.
+    FrameIndex(&'a str),
 }
 
 /// One step-table row, typed.
@@ -120,6 +139,7 @@ impl Dataset {
                     manifest,
                     episodes: vec![],
                     damaged: vec![],
+                    shards: Arc::new(ShardCache::new(dir)),
                 });
             }
             Err(e) => return Err(StoreError::io("listing episodes", &episodes_dir, e)),
@@ -138,8 +158,16 @@ impl Dataset {
         }
         names.sort();
         let mut episodes = Vec::with_capacity(names.len());
-        for (id, path) in names {
-            match manifest::read_commit(&path.join(COMMIT_FILE)) {
+        // Commit records are many small files: read them in parallel, keep them in id order.
+        let read: Vec<(u64, PathBuf, Result<CommitRecord>)> = names
+            .into_par_iter()
+            .map(|(id, path)| {
+                let r = manifest::read_commit(&path.join(COMMIT_FILE));
+                (id, path, r)
+            })
+            .collect();
+        for (id, path, read) in read {
+            match read {
                 Ok(r) if r.episode_id == id => episodes.push(r),
                 Ok(r) => damaged.push((
                     path,
@@ -154,11 +182,29 @@ impl Dataset {
                 }
             }
         }
+        // A compacted episode's reward versions are its shard's.
+        let shards = Arc::new(ShardCache::new(dir));
+        let mut complete = Vec::with_capacity(episodes.len());
+        for mut record in episodes {
+            match fill_from_shard(&shards, &mut record) {
+                Ok(()) => complete.push(record),
+                Err(e) => {
+                    tracing::warn!(episode = record.episode_id, error = %e, "skipping an episode whose shard cannot be read");
+                    damaged.push((
+                        manifest::episodes_dir(dir)
+                            .join(manifest::episode_dir_name(record.episode_id))
+                            .join(COMMIT_FILE),
+                        e.to_string(),
+                    ));
+                }
+            }
+        }
         Ok(Dataset {
             dir: dir.to_path_buf(),
             manifest,
-            episodes,
+            episodes: complete,
             damaged,
+            shards,
         })
     }
 
@@ -173,6 +219,22 @@ impl Dataset {
     /// The episode table, sorted by id.
     pub fn episodes(&self) -> &[CommitRecord] {
         &self.episodes
+    }
+
+    /// Adds an episode committed after this dataset was opened (by a writer of the same
+    /// directory, e.g. live episodes recorded during `replay-train --record`), keeping the
+    /// table sorted; an id already listed is replaced.
+    pub fn add_committed(&mut self, mut record: CommitRecord) {
+        if let Err(e) = fill_from_shard(&self.shards, &mut record) {
+            tracing::warn!(episode = record.episode_id, error = %e, "an added episode's shard cannot be read");
+        }
+        match self
+            .episodes
+            .binary_search_by_key(&record.episode_id, |e| e.episode_id)
+        {
+            Ok(i) => self.episodes[i] = record,
+            Err(i) => self.episodes.insert(i, record),
+        }
     }
 
     /// Episodes found on disk whose commit record is unreadable, with the reason.
@@ -199,30 +261,154 @@ impl Dataset {
         manifest::episodes_dir(&self.dir).join(manifest::episode_dir_name(id))
     }
 
-    fn checked_bytes(&self, id: u64, name: &str) -> Result<(PathBuf, Bytes)> {
+    /// The shard directories (relative to the dataset, `shards/shard-000003`) that hold the
+    /// tables of listed episodes, once each, in name order.
+    pub fn shard_dirs(&self) -> Vec<String> {
+        let names: BTreeSet<&str> = self
+            .episodes
+            .iter()
+            .filter_map(|e| e.compacted.as_ref().map(|c| c.shard.as_str()))
+            .collect();
+        names
+            .into_iter()
+            .map(|n| format!("{}/{n}", manifest::SHARDS_DIR))
+            .collect()
+    }
+
+    /// Every file of the shards that hold listed episodes, relative to the dataset directory
+    /// (each shard's `shard.json` first, then its tables): what a copy of the dataset needs
+    /// besides the manifest, tombstones and episode directories.
+    pub fn shard_files(&self) -> Result<Vec<String>> {
+        let mut out = Vec::new();
+        for rel in self.shard_dirs() {
+            let name = rel.rsplit('/').next().unwrap_or_default();
+            let handle = self.shards.handle(name)?;
+            out.push(format!("{rel}/{}", manifest::SHARD_FILE));
+            for f in &handle.manifest().files {
+                out.push(format!("{rel}/{}", f.name));
+            }
+        }
+        Ok(out)
+    }
+
+    /// Bytes stored for the listed episodes: their files, and every file of their shards
+    /// (rows of deleted members included).
+    pub fn stored_bytes(&self) -> Result<u64> {
+        let mut bytes: u64 = self
+            .episodes
+            .iter()
+            .flat_map(|e| e.files.iter())
+            .map(|f| f.size_bytes)
+            .sum();
+        for rel in self.shard_files()? {
+            let path = self.dir.join(&rel);
+            bytes += fs::metadata(&path)
+                .map_err(|e| StoreError::io("reading a shard file's size", &path, e))?
+                .len();
+        }
+        Ok(bytes)
+    }
+
+    /// One of the episode's tables as Arrow batches, checked; only `columns` if given.
+    pub(crate) fn table_batches(
+        &self,
+        id: u64,
+        table: Table<'_>,
+        columns: Option<&[&str]>,
+    ) -> Result<(PathBuf, Vec<RecordBatch>)> {
         let record = self.episode(id)?;
-        let path = self.episode_dir(id).join(name);
-        let entry = record.file(name).ok_or_else(|| StoreError::BadEpisode {
-            episode: id,
-            message: format!("commit record lists no file {name}"),
-        })?;
-        let bytes = manifest::read_checked(&path, entry)?;
-        Ok((path, Bytes::from(bytes)))
+        let Some(c) = &record.compacted else {
+            let (name, schema) = match table {
+                Table::Steps => (
+                    manifest::steps_file().to_string(),
+                    tables::steps_schema(&self.manifest.env),
+                ),
+                Table::Reward(v) => (manifest::reward_file(v), tables::reward_schema()),
+                Table::FrameIndex(cam) => (
+                    manifest::frame_index_file(cam),
+                    tables::frame_index_schema(),
+                ),
+            };
+            let path = self.episode_dir(id).join(&name);
+            let entry = record.file(&name).ok_or_else(|| StoreError::BadEpisode {
+                episode: id,
+                message: format!("commit record lists no file {name}"),
+            })?;
+            let bytes = Bytes::from(manifest::read_checked(&path, entry)?);
+            let batches = tables::read_batches(bytes, &schema, columns)
+                .map_err(|e| schema_or_parquet(&path, e))?;
+            return Ok((path, batches));
+        };
+        let read = |handle: &ShardHandle| -> Result<(PathBuf, Vec<RecordBatch>)> {
+            let shard = handle.manifest();
+            let bad = |message: String| StoreError::BadEpisode {
+                episode: id,
+                message,
+            };
+            let member = shard
+                .member(id)
+                .ok_or_else(|| bad(format!("shard {} does not list this episode", c.shard)))?;
+            let m = &shard.episodes[member];
+            if m.row_offset != c.row_offset
+                || m.rows != c.rows
+                || c.rows != u64::from(record.length) + 1
+            {
+                return Err(bad(format!(
+                    "commit record says rows {}+{} of shard {}, shard.json says {}+{} ({} steps)",
+                    c.row_offset, c.rows, c.shard, m.row_offset, m.rows, record.length
+                )));
+            }
+            let (name, schema): (String, SchemaRef) = match table {
+                Table::Steps => (
+                    manifest::steps_file().to_string(),
+                    tables::steps_schema(&self.manifest.env),
+                ),
+                Table::Reward(v) => (
+                    shard
+                        .rewards
+                        .get(v)
+                        .filter(|_| shard.has_reward(member, v))
+                        .map(|r| r.file.clone())
+                        .ok_or_else(|| {
+                            bad(format!(
+                                "shard {} holds no reward version {v:?} for it",
+                                c.shard
+                            ))
+                        })?,
+                    tables::reward_schema(),
+                ),
+                Table::FrameIndex(cam) => (
+                    manifest::frame_index_file(cam),
+                    tables::shard_frame_index_schema(),
+                ),
+            };
+            let (path, batches) = handle.read(&name, &schema, member, columns)?;
+            if let Table::FrameIndex(_) = table {
+                tables::check_episode_id(&batches, id)
+                    .map_err(|e| StoreError::parquet(&path, e))?;
+            }
+            Ok((path, batches))
+        };
+        match read(self.shards.handle(&c.shard)?.as_ref()) {
+            Ok(r) => Ok(r),
+            Err(first) => {
+                // The cached shard.json may be older than the commit record (a reward version
+                // added since): reread it once before giving up.
+                tracing::debug!(episode = id, error = %first, "shard read failed; rereading shard.json");
+                self.shards.invalidate(&c.shard);
+                read(self.shards.handle(&c.shard)?.as_ref())
+            }
+        }
     }
 
     /// The episode's step table as Arrow record batches.
     pub fn read_steps(&self, id: u64) -> Result<Vec<RecordBatch>> {
-        let (path, bytes) = self.checked_bytes(id, manifest::steps_file())?;
-        let schema = tables::steps_schema(&self.manifest.env);
-        tables::read_batches(bytes, &schema, None).map_err(|e| schema_or_parquet(&path, e))
+        Ok(self.table_batches(id, Table::Steps, None)?.1)
     }
 
     /// The episode's step table as columns.
     pub fn read_step_columns(&self, id: u64) -> Result<StepColumns> {
-        let (path, bytes) = self.checked_bytes(id, manifest::steps_file())?;
-        let schema = tables::steps_schema(&self.manifest.env);
-        let batches =
-            tables::read_batches(bytes, &schema, None).map_err(|e| schema_or_parquet(&path, e))?;
+        let (path, batches) = self.table_batches(id, Table::Steps, None)?;
         let cols = tables::decode_steps(&self.manifest.env, &batches)
             .map_err(|e| StoreError::parquet(&path, e))?;
         let record = self.episode(id)?;
@@ -269,10 +455,7 @@ impl Dataset {
     /// Appends the episode's observations (`(length + 1) × state_dim` floats) to `out`,
     /// reading only that column.
     pub fn read_observations(&self, id: u64, out: &mut Vec<f32>) -> Result<()> {
-        let (path, bytes) = self.checked_bytes(id, manifest::steps_file())?;
-        let schema = tables::steps_schema(&self.manifest.env);
-        let batches = tables::read_batches(bytes, &schema, Some(&[col::OBSERVATION]))
-            .map_err(|e| schema_or_parquet(&path, e))?;
+        let (path, batches) = self.table_batches(id, Table::Steps, Some(&[col::OBSERVATION]))?;
         tables::decode_observations(&self.manifest.env, &batches, out)
             .map_err(|e| StoreError::parquet(&path, e))
     }
@@ -281,7 +464,11 @@ impl Dataset {
     pub fn read_rewards(&self, id: u64, version: &str) -> Result<Vec<f64>> {
         let record = self.episode(id)?;
         let name = manifest::reward_file(version);
-        if record.file(&name).is_none() {
+        let listed = match &record.compacted {
+            None => record.file(&name).is_some(),
+            Some(_) => record.returns.contains_key(version),
+        };
+        if !listed {
             return Err(StoreError::NoSuchReward {
                 episode: id,
                 name: version.into(),
@@ -293,9 +480,7 @@ impl Dataset {
                     .join(", "),
             });
         }
-        let (path, bytes) = self.checked_bytes(id, &name)?;
-        let batches = tables::read_batches(bytes, &tables::reward_schema(), None)
-            .map_err(|e| schema_or_parquet(&path, e))?;
+        let (path, batches) = self.table_batches(id, Table::Reward(version), None)?;
         tables::decode_rewards(&batches, record.length as usize + 1)
             .map_err(|e| StoreError::parquet(&path, e))
     }
@@ -333,9 +518,7 @@ impl Dataset {
     /// The per-frame index of one camera of one episode.
     pub fn frame_index(&self, id: u64, camera: &str) -> Result<Vec<FrameIndexEntry>> {
         self.camera(camera)?;
-        let (path, bytes) = self.checked_bytes(id, &manifest::frame_index_file(camera))?;
-        let batches = tables::read_batches(bytes, &tables::frame_index_schema(), None)
-            .map_err(|e| schema_or_parquet(&path, e))?;
+        let (path, batches) = self.table_batches(id, Table::FrameIndex(camera), None)?;
         let index =
             tables::decode_frame_index(&batches).map_err(|e| StoreError::parquet(&path, e))?;
         let record = self.episode(id)?;
@@ -396,7 +579,24 @@ impl Dataset {
     }
 }
 
-fn schema_or_parquet(path: &Path, e: tables::TableError) -> StoreError {
+/// Fills a compacted episode's returns and reward statistics from its shard.
+fn fill_from_shard(shards: &ShardCache, record: &mut CommitRecord) -> Result<()> {
+    let Some(c) = &record.compacted else {
+        return Ok(());
+    };
+    let handle = shards.handle(&c.shard)?;
+    let shard = handle.manifest();
+    let member = shard
+        .member(record.episode_id)
+        .ok_or_else(|| StoreError::BadEpisode {
+            episode: record.episode_id,
+            message: format!("compacted into shard {}, which does not list it", c.shard),
+        })?;
+    shard.fill_rewards(member, record);
+    Ok(())
+}
+
+pub(crate) fn schema_or_parquet(path: &Path, e: tables::TableError) -> StoreError {
     if e.0.contains("column") || e.0.contains("expected") {
         StoreError::Schema {
             path: path.to_path_buf(),

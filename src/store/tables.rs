@@ -19,9 +19,13 @@ use arrow_schema::{DataType, Field, FieldRef, Fields, Schema, SchemaRef};
 use bytes::Bytes;
 use parquet::arrow::ArrowWriter;
 use parquet::arrow::ProjectionMask;
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::arrow_reader::{
+    ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder,
+};
 use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::metadata::{ParquetMetaData, ParquetMetaDataReader};
 use parquet::file::properties::WriterProperties;
+use parquet::file::reader::{ChunkReader, Length};
 
 use super::video::FrameIndexEntry;
 use crate::spec::{DType, EnvSpec, FieldSpec};
@@ -187,6 +191,15 @@ fn to_parquet(batch: &RecordBatch, metadata: &[(&str, String)]) -> TResult<Vec<u
 
 /// Encodes an episode's steps as a Parquet file in memory.
 pub fn encode_steps(env: &EnvSpec, c: &StepColumns) -> TResult<Vec<u8>> {
+    let batch = steps_batch(env, c)?;
+    to_parquet(
+        &batch,
+        &[("hbl.table", "steps".into()), ("hbl.env", env.name.clone())],
+    )
+}
+
+/// An episode's steps as one record batch of the step-table schema.
+pub fn steps_batch(env: &EnvSpec, c: &StepColumns) -> TResult<RecordBatch> {
     let rows = c.rows();
     let schema = steps_schema(env);
     let a = env.action.dim();
@@ -223,11 +236,7 @@ pub fn encode_steps(env: &EnvSpec, c: &StepColumns) -> TResult<Vec<u8>> {
         Arc::new(obs),
         Arc::new(sim),
     ];
-    let batch = RecordBatch::try_new(schema, columns)?;
-    to_parquet(
-        &batch,
-        &[("hbl.table", "steps".into()), ("hbl.env", env.name.clone())],
-    )
+    Ok(RecordBatch::try_new(schema, columns)?)
 }
 
 fn arrow_buffer_nulls(valid: &[bool]) -> arrow_buffer::NullBuffer {
@@ -512,27 +521,46 @@ pub fn decode_observations(
 
 /// Encodes a reward table: `rewards[k]` for rows `0..T`, null on row `T`.
 pub fn encode_rewards(rewards: &[f64], name: &str, params_sha256: &str) -> TResult<Vec<u8>> {
-    let rows = rewards.len() + 1;
-    let mut step = UInt32Builder::with_capacity(rows);
-    let mut r = Float64Builder::with_capacity(rows);
-    for (k, &v) in rewards.iter().enumerate() {
+    let batch = reward_batch(
+        &rewards
+            .iter()
+            .map(|&r| Some(r))
+            .chain(std::iter::once(None))
+            .collect::<Vec<_>>(),
+    )?;
+    to_parquet(&batch, &reward_metadata(name, params_sha256))
+}
+
+fn reward_metadata(name: &str, params_sha256: &str) -> Vec<(&'static str, String)> {
+    vec![
+        ("hbl.table", "reward".into()),
+        ("hbl.reward.name", name.into()),
+        ("hbl.reward.params_sha256", params_sha256.into()),
+    ]
+}
+
+/// One episode's reward rows (`step_index` 0.., the values as given, null where `None`).
+pub fn reward_batch(values: &[Option<f64>]) -> TResult<RecordBatch> {
+    let mut step = UInt32Builder::with_capacity(values.len());
+    let mut r = Float64Builder::with_capacity(values.len());
+    for (k, v) in values.iter().enumerate() {
         step.append_value(k as u32);
-        r.append_value(v);
+        r.append_option(*v);
     }
-    step.append_value(rewards.len() as u32);
-    r.append_null();
-    let batch = RecordBatch::try_new(
+    Ok(RecordBatch::try_new(
         reward_schema(),
         vec![Arc::new(step.finish()), Arc::new(r.finish())],
-    )?;
-    to_parquet(
-        &batch,
-        &[
-            ("hbl.table", "reward".into()),
-            ("hbl.reward.name", name.into()),
-            ("hbl.reward.params_sha256", params_sha256.into()),
-        ],
-    )
+    )?)
+}
+
+/// Every reward row of a table as read (`None` where null), for rewriting a shard's table.
+pub fn decode_reward_values(batches: &[RecordBatch]) -> TResult<Vec<Option<f64>>> {
+    let mut out = Vec::new();
+    for batch in batches {
+        let r = column::<Float64Array>(batch, "reward")?;
+        out.extend((0..batch.num_rows()).map(|i| (!r.is_null(i)).then(|| r.value(i))));
+    }
+    Ok(out)
 }
 
 /// Decodes a reward table into `T` rewards, checking alignment with a `rows`-row step table.
@@ -569,26 +597,65 @@ pub fn decode_rewards(batches: &[RecordBatch], rows: usize) -> TResult<Vec<f64>>
 
 /// Encodes a camera's frame index.
 pub fn encode_frame_index(index: &[FrameIndexEntry]) -> TResult<Vec<u8>> {
+    let batch = frame_index_batch(index, None)?;
+    to_parquet(&batch, &[("hbl.table", "frame_index".into())])
+}
+
+/// A frame index as one record batch; with an episode id, in the shard schema (an
+/// `episode_id` column first).
+pub fn frame_index_batch(
+    index: &[FrameIndexEntry],
+    episode_id: Option<u64>,
+) -> TResult<RecordBatch> {
     let mut key = BooleanBuilder::with_capacity(index.len());
     for e in index {
         key.append_value(e.keyframe);
     }
-    let batch = RecordBatch::try_new(
-        frame_index_schema(),
-        vec![
-            Arc::new(UInt32Array::from_iter_values(index.iter().map(|e| e.frame))),
-            Arc::new(Int64Array::from_iter_values(index.iter().map(|e| e.pts))),
-            Arc::new(Int64Array::from_iter_values(index.iter().map(|e| e.dts))),
-            Arc::new(key.finish()),
-            Arc::new(UInt64Array::from_iter_values(
-                index.iter().map(|e| e.byte_offset),
-            )),
-            Arc::new(UInt32Array::from_iter_values(
-                index.iter().map(|e| e.size_bytes),
-            )),
-        ],
-    )?;
-    to_parquet(&batch, &[("hbl.table", "frame_index".into())])
+    let mut columns: Vec<ArrayRef> = Vec::with_capacity(7);
+    if let Some(id) = episode_id {
+        columns.push(Arc::new(UInt64Array::from(vec![id; index.len()])));
+    }
+    columns.extend([
+        Arc::new(UInt32Array::from_iter_values(index.iter().map(|e| e.frame))) as ArrayRef,
+        Arc::new(Int64Array::from_iter_values(index.iter().map(|e| e.pts))),
+        Arc::new(Int64Array::from_iter_values(index.iter().map(|e| e.dts))),
+        Arc::new(key.finish()),
+        Arc::new(UInt64Array::from_iter_values(
+            index.iter().map(|e| e.byte_offset),
+        )),
+        Arc::new(UInt32Array::from_iter_values(
+            index.iter().map(|e| e.size_bytes),
+        )),
+    ]);
+    let schema = match episode_id {
+        Some(_) => shard_frame_index_schema(),
+        None => frame_index_schema(),
+    };
+    Ok(RecordBatch::try_new(schema, columns)?)
+}
+
+/// The schema of a shard's frame index: the episode's frame index with its `episode_id`.
+pub fn shard_frame_index_schema() -> SchemaRef {
+    let mut fields = vec![Arc::new(Field::new(
+        col::EPISODE_ID,
+        DataType::UInt64,
+        false,
+    ))];
+    fields.extend(frame_index_schema().fields().iter().cloned());
+    Arc::new(Schema::new(fields))
+}
+
+/// Checks that every row of a shard table's batches belongs to episode `id`.
+pub fn check_episode_id(batches: &[RecordBatch], id: u64) -> TResult<()> {
+    for batch in batches {
+        let ep = column::<UInt64Array>(batch, col::EPISODE_ID)?;
+        if let Some(other) = ep.values().iter().find(|&&v| v != id) {
+            return Err(TableError(format!(
+                "rows of episode {other} where episode {id} was expected"
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// Decodes a frame index, checking that frames are numbered `0..n` in order.
@@ -620,4 +687,256 @@ pub fn decode_frame_index(batches: &[RecordBatch]) -> TResult<Vec<FrameIndexEntr
         }
     }
     Ok(out)
+}
+
+/// Writes a shard table in memory: episodes in the order pushed, in row groups ended by
+/// `end_row_group`, with no page index (so a table is its row groups back to back, then the
+/// footer).
+pub struct RowGroupFile {
+    writer: ArrowWriter<Vec<u8>>,
+    row_groups: usize,
+}
+
+impl RowGroupFile {
+    pub fn steps(env: &EnvSpec, shard: &str) -> TResult<Self> {
+        Self::new(
+            steps_schema(env),
+            &[
+                ("hbl.table", "steps".into()),
+                ("hbl.env", env.name.clone()),
+                ("hbl.shard", shard.into()),
+            ],
+        )
+    }
+
+    pub fn rewards(name: &str, params_sha256: &str, shard: &str) -> TResult<Self> {
+        let mut meta = reward_metadata(name, params_sha256);
+        meta.push(("hbl.shard", shard.into()));
+        Self::new(reward_schema(), &meta)
+    }
+
+    pub fn frame_index(camera: &str, shard: &str) -> TResult<Self> {
+        Self::new(
+            shard_frame_index_schema(),
+            &[
+                ("hbl.table", "frame_index".into()),
+                ("hbl.camera", camera.into()),
+                ("hbl.shard", shard.into()),
+            ],
+        )
+    }
+
+    fn new(schema: SchemaRef, metadata: &[(&str, String)]) -> TResult<Self> {
+        let props = WriterProperties::builder()
+            .set_compression(Compression::ZSTD(ZstdLevel::try_new(3)?))
+            .set_statistics_enabled(parquet::file::properties::EnabledStatistics::None)
+            .set_dictionary_enabled(false)
+            .set_offset_index_disabled(true)
+            .set_max_row_group_row_count(None)
+            .set_max_row_group_bytes(None)
+            .set_created_by(format!("hbl {}", env!("CARGO_PKG_VERSION")))
+            .build();
+        let mut writer = ArrowWriter::try_new(Vec::with_capacity(1 << 20), schema, Some(props))?;
+        for (k, v) in metadata {
+            writer.append_key_value_metadata(parquet::file::metadata::KeyValue::new(
+                k.to_string(),
+                v.clone(),
+            ));
+        }
+        Ok(RowGroupFile {
+            writer,
+            row_groups: 0,
+        })
+    }
+
+    /// Appends one episode's rows to the current row group.
+    pub fn push(&mut self, batch: &RecordBatch) -> TResult<()> {
+        if batch.num_rows() == 0 {
+            return Err(TableError("an episode's table has no rows".into()));
+        }
+        self.writer.write(batch)?;
+        Ok(())
+    }
+
+    /// Ends the current row group (which must hold rows).
+    pub fn end_row_group(&mut self) -> TResult<()> {
+        if self.writer.in_progress_rows() == 0 {
+            return Err(TableError("an empty row group".into()));
+        }
+        self.writer.flush()?;
+        self.row_groups += 1;
+        Ok(())
+    }
+
+    /// Bytes written so far (row groups).
+    pub fn bytes_written(&self) -> usize {
+        self.writer.bytes_written()
+    }
+
+    pub fn finish(self) -> TResult<Vec<u8>> {
+        if self.writer.in_progress_rows() != 0 {
+            return Err(TableError("rows after the last row group".into()));
+        }
+        let expected = self.row_groups;
+        let bytes = self.writer.into_inner()?;
+        let found = ParquetMetaDataReader::new()
+            .parse_and_finish(&Bytes::from(bytes.clone()))?
+            .num_row_groups();
+        if found != expected {
+            return Err(TableError(format!(
+                "wrote {found} row groups where {expected} were ended"
+            )));
+        }
+        Ok(bytes)
+    }
+}
+
+/// The byte layout of a shard table: each row group's range and where the footer starts.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TableLayout {
+    /// `(start, end)` of each row group.
+    pub row_groups: Vec<(u64, u64)>,
+    pub tail_offset: u64,
+}
+
+/// The layout of a table from its metadata, checking that row groups lie back to back from
+/// the magic bytes to the footer (what a shard table must look like).
+pub fn table_layout(meta: &ParquetMetaData, file_len: u64) -> TResult<TableLayout> {
+    let mut row_groups = Vec::with_capacity(meta.num_row_groups());
+    let mut at = 4u64;
+    for (i, rg) in meta.row_groups().iter().enumerate() {
+        let mut start = u64::MAX;
+        let mut end = 0u64;
+        for c in rg.columns() {
+            let (s, len) = checked_range(c)?;
+            start = start.min(s);
+            end = end.max(s + len);
+        }
+        if rg.columns().is_empty() || start != at || end > file_len {
+            return Err(TableError(format!(
+                "row group {i} is not where a shard table keeps it (bytes {start}..{end}, expected from {at})"
+            )));
+        }
+        row_groups.push((start, end));
+        at = end;
+    }
+    Ok(TableLayout {
+        row_groups,
+        tail_offset: at,
+    })
+}
+
+fn checked_range(c: &parquet::file::metadata::ColumnChunkMetaData) -> TResult<(u64, u64)> {
+    let start = c.dictionary_page_offset().unwrap_or(c.data_page_offset());
+    let len = c.compressed_size();
+    if start < 0 || len < 0 {
+        return Err(TableError("negative column chunk offset or size".into()));
+    }
+    Ok((start as u64, len as u64))
+}
+
+/// Parses a whole table's metadata from its bytes.
+pub fn parse_metadata(bytes: &Bytes) -> TResult<ParquetMetaData> {
+    Ok(ParquetMetaDataReader::new().parse_and_finish(bytes)?)
+}
+
+/// Parses a table's footer from its tail bytes (`tail_offset..file_len`), checking the schema.
+pub fn parse_footer(
+    tail: Bytes,
+    tail_offset: u64,
+    file_len: u64,
+    expected: &Schema,
+) -> TResult<ArrowReaderMetadata> {
+    let reader = RangeBytes {
+        offset: tail_offset,
+        bytes: tail,
+        file_len,
+    };
+    let meta = ParquetMetaDataReader::new().parse_and_finish(&reader)?;
+    let meta = ArrowReaderMetadata::try_new(Arc::new(meta), ArrowReaderOptions::new())?;
+    check_schema(meta.schema(), expected)?;
+    Ok(meta)
+}
+
+/// Reads one row group of a table whose metadata is known, from that row group's bytes alone
+/// (`bytes` start at file offset `offset`), as one batch; with `columns`, only those top-level
+/// columns.
+pub fn read_row_group(
+    meta: &ArrowReaderMetadata,
+    bytes: Bytes,
+    offset: u64,
+    file_len: u64,
+    row_group: usize,
+    columns: Option<&[&str]>,
+) -> TResult<Vec<RecordBatch>> {
+    let reader = RangeBytes {
+        offset,
+        bytes,
+        file_len,
+    };
+    let builder = ParquetRecordBatchReaderBuilder::new_with_metadata(reader, meta.clone())
+        .with_row_groups(vec![row_group]);
+    let builder = match columns {
+        None => builder,
+        Some(names) => {
+            let schema = meta.schema();
+            let indices: Vec<usize> = names
+                .iter()
+                .map(|n| schema.index_of(n).map_err(|e| TableError(e.to_string())))
+                .collect::<TResult<_>>()?;
+            let mask = ProjectionMask::roots(builder.parquet_schema(), indices);
+            builder.with_projection(mask)
+        }
+    };
+    // The whole row group as one batch, so an episode is one slice of it.
+    let rows = meta.metadata().row_group(row_group).num_rows().max(1) as usize;
+    let reader = builder.with_batch_size(rows).build()?;
+    let mut out = Vec::new();
+    for batch in reader {
+        out.push(batch?);
+    }
+    Ok(out)
+}
+
+/// A part of a file held in memory, read through Parquet's `ChunkReader`: a request outside
+/// the part is an error, so a reader can never silently use bytes that were not checked.
+struct RangeBytes {
+    offset: u64,
+    bytes: Bytes,
+    file_len: u64,
+}
+
+impl RangeBytes {
+    fn slice(&self, start: u64, len: u64) -> parquet::errors::Result<Bytes> {
+        let end = self.offset + self.bytes.len() as u64;
+        if start < self.offset || start + len > end {
+            return Err(parquet::errors::ParquetError::General(format!(
+                "read of bytes {start}..{} outside the checked range {}..{end}",
+                start + len,
+                self.offset
+            )));
+        }
+        let from = (start - self.offset) as usize;
+        Ok(self.bytes.slice(from..from + len as usize))
+    }
+}
+
+impl Length for RangeBytes {
+    fn len(&self) -> u64 {
+        self.file_len
+    }
+}
+
+impl ChunkReader for RangeBytes {
+    type T = bytes::buf::Reader<Bytes>;
+
+    fn get_read(&self, start: u64) -> parquet::errors::Result<Self::T> {
+        let end = self.offset + self.bytes.len() as u64;
+        use bytes::Buf;
+        Ok(self.slice(start, end.saturating_sub(start))?.reader())
+    }
+
+    fn get_bytes(&self, start: u64, length: usize) -> parquet::errors::Result<Bytes> {
+        self.slice(start, length as u64)
+    }
 }

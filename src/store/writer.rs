@@ -6,9 +6,11 @@
 //! record, fsyncs, renames the staging directory to `episodes/ep-N`, and fsyncs `episodes/`.
 //! The rename is the commit point: a crash before it leaves only staging debris (removed by
 //! the next writer), a crash after it leaves a complete episode. Nothing already committed is
-//! ever rewritten except a commit record gaining a reward version, which is itself an atomic
-//! replace. Only one process writes a dataset at a time (an OS file lock on `.lock`); within a
-//! process many threads may write episodes concurrently through one `DatasetWriter`.
+//! ever rewritten except a commit record gaining a reward version or, once, pointing at the
+//! shard that took its tables (`compact`), each an atomic replace; a compacted episode's reward
+//! versions are written into its shard instead. Only one process writes a dataset at a time
+//! (an OS file lock on `.lock`); within a process many threads may write episodes concurrently
+//! through one `DatasetWriter`.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fs;
@@ -16,11 +18,14 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicU64, Ordering};
 
+use rayon::prelude::*;
+
 use super::error::{Result, StoreError};
 use super::manifest::{
-    self, COMMIT_FILE, CameraConfig, CommitRecord, DELETED_DIR, EPISODES_DIR, FORMAT_VERSION,
-    FileEntry, LOCK_FILE, Manifest, Provenance, RewardVersion, STAGING_DIR, Shard,
+    self, COMMIT_FILE, CameraConfig, CommitRecord, DELETED_DIR, EPISODES_DIR, FileEntry, LOCK_FILE,
+    LOOSE_FORMAT_VERSION, Manifest, Provenance, RewardVersion, STAGING_DIR, Shard,
 };
+use super::reader::Dataset;
 use super::stats::{FeatureStats, StatsMap};
 use super::tables::{self, StepColumns};
 use super::video::VideoWriter;
@@ -139,7 +144,7 @@ impl DatasetWriter {
                 .map_err(|e| StoreError::io("creating a dataset subdirectory", &p, e))?;
         }
         let manifest = Manifest {
-            format_version: FORMAT_VERSION,
+            format_version: LOOSE_FORMAT_VERSION,
             dataset_id: random_id(),
             env: config.env,
             cameras: config.cameras,
@@ -361,6 +366,8 @@ impl DatasetWriter {
     /// crash leaves each episode with either its old commit record or the new one and a
     /// complete table. Rewards equal to those already stored change nothing; different rewards
     /// under an existing name are refused (before anything is written) unless `force`.
+    /// Compacted episodes are grouped by shard: one new reward table and one `shard.json`
+    /// replacement per shard, whatever the number of members (see `compact`).
     pub fn write_rewards_batch(
         &self,
         version: &RewardVersion,
@@ -372,18 +379,33 @@ impl DatasetWriter {
         // Phase 0: check and encode everything; nothing is written if any episode refuses.
         let mut prepared = Vec::with_capacity(items.len());
         let mut unchanged = 0;
-        for (id, rewards) in items {
+        let mut compacted: BTreeMap<String, Vec<(u64, &[f64])>> = BTreeMap::new();
+        // Commit records are many small files: read them in parallel. A compacted episode's
+        // rewards go to its shard, so its record needs no full parse.
+        let heads: Vec<Result<(Vec<u8>, manifest::CommitHead)>> = items
+            .par_iter()
+            .map(|(id, _)| {
+                let path = manifest::episodes_dir(&self.dir)
+                    .join(manifest::episode_dir_name(*id))
+                    .join(COMMIT_FILE);
+                let bytes = fs::read(&path)
+                    .map_err(|e| StoreError::io("reading a commit record", &path, e))?;
+                let head = manifest::parse_commit_head(&path, &bytes)?;
+                Ok((bytes, head))
+            })
+            .collect();
+        for ((id, rewards), head) in items.iter().zip(heads) {
             let id = *id;
             let ep_dir = manifest::episodes_dir(&self.dir).join(manifest::episode_dir_name(id));
             let commit_path = ep_dir.join(COMMIT_FILE);
-            let record = manifest::read_commit(&commit_path)?;
-            if rewards.len() != record.length as usize {
+            let (bytes, head) = head?;
+            if rewards.len() != head.length as usize {
                 return Err(StoreError::BadEpisode {
                     episode: id,
                     message: format!(
                         "{} rewards for an episode of {} steps",
                         rewards.len(),
-                        record.length
+                        head.length
                     ),
                 });
             }
@@ -395,6 +417,14 @@ impl DatasetWriter {
                     message: format!("is {r}"),
                 });
             }
+            if let Some(c) = head.compacted {
+                compacted
+                    .entry(c.shard)
+                    .or_default()
+                    .push((id, rewards.as_slice()));
+                continue;
+            }
+            let record = manifest::parse_commit(&commit_path, &bytes)?;
             let bytes = tables::encode_rewards(rewards, &version.name, &version.params_sha256)
                 .map_err(|e| StoreError::parquet(ep_dir.join(&name), e))?;
             let sha = manifest::sha256_hex(&bytes);
@@ -415,9 +445,20 @@ impl DatasetWriter {
             }
             prepared.push((ep_dir, commit_path, record, rewards, bytes, sha));
         }
+        let mut shard_plans = Vec::with_capacity(compacted.len());
+        for (shard, members) in compacted {
+            let plan =
+                super::compact::plan_shard_rewards(&self.dir, &shard, version, &members, force)?;
+            unchanged += plan.unchanged;
+            shard_plans.push(plan);
+        }
+        let mut written_shard_members = 0;
+        for plan in shard_plans {
+            written_shard_members += super::compact::write_shard_rewards(plan)?;
+        }
         if prepared.is_empty() {
             return Ok(BatchOutcome {
-                written: 0,
+                written: written_shard_members,
                 unchanged,
             });
         }
@@ -476,15 +517,125 @@ impl DatasetWriter {
         }
         sync_paths(&ep_dirs)?;
         Ok(BatchOutcome {
-            written: prepared.len(),
+            written: prepared.len() + written_shard_members,
             unchanged,
         })
+    }
+
+    /// Atomically replaces the commit records of many episodes (`(episode directory, new
+    /// record)`), with batched durability: every record under a temporary name, their fsyncs,
+    /// the renames, then the directories' fsyncs. Each episode has its old record or its new
+    /// one whenever the process stops.
+    pub(crate) fn replace_commits(&self, items: &[(PathBuf, &CommitRecord)]) -> Result<()> {
+        if items.is_empty() {
+            return Ok(());
+        }
+        let commit_tmp = format!(".{COMMIT_FILE}.tmp-{}", std::process::id());
+        let mut written = Vec::with_capacity(items.len());
+        for (ep_dir, record) in items {
+            let json = serde_json::to_vec_pretty(record).map_err(|e| StoreError::BadManifest {
+                path: ep_dir.join(COMMIT_FILE),
+                message: e.to_string(),
+            })?;
+            let tmp = ep_dir.join(&commit_tmp);
+            fs::write(&tmp, json)
+                .map_err(|e| StoreError::io("writing a commit record", &tmp, e))?;
+            written.push(tmp);
+        }
+        sync_paths(&written)?;
+        let dirs: Vec<PathBuf> = items.iter().map(|(d, _)| d.clone()).collect();
+        for ep_dir in &dirs {
+            let path = ep_dir.join(COMMIT_FILE);
+            fs::rename(ep_dir.join(&commit_tmp), &path)
+                .map_err(|e| StoreError::io("replacing a commit record", &path, e))?;
+        }
+        sync_paths(&dirs)
+    }
+
+    /// Raises the manifest's format version to `version` (never lowers it).
+    pub(crate) fn require_format_version(&self, version: u32) -> Result<()> {
+        let mut m = lock(&self.manifest);
+        if m.format_version >= version {
+            return Ok(());
+        }
+        m.format_version = version;
+        manifest::write_manifest(&self.dir, &m)
+    }
+
+    /// Copies episode `id` of dataset `src` into this one under the same id (see
+    /// `import_episode`). A compacted episode becomes a loose one: its rows are read from the
+    /// shard (checked) and written as the episode's own tables.
+    pub fn import_from(&self, src: &Dataset, id: u64) -> Result<()> {
+        let record = src.episode(id)?;
+        if record.compacted.is_none() {
+            return self.import_episode(&src.episode_dir(id), record);
+        }
+        let m = src.manifest();
+        let mut files: Vec<(String, Vec<u8>)> = Vec::new();
+        let path = src.episode_dir(id).join(manifest::steps_file());
+        files.push((
+            manifest::steps_file().to_string(),
+            tables::encode_steps(&m.env, &src.read_step_columns(id)?)
+                .map_err(|e| StoreError::parquet(&path, e))?,
+        ));
+        for v in record.returns.keys() {
+            let rewards = src.read_rewards(id, v)?;
+            let sha = m
+                .reward_versions
+                .iter()
+                .find(|r| &r.name == v)
+                .map_or(String::new(), |r| r.params_sha256.clone());
+            let name = manifest::reward_file(v);
+            files.push((
+                name.clone(),
+                tables::encode_rewards(&rewards, v, &sha)
+                    .map_err(|e| StoreError::parquet(src.episode_dir(id).join(&name), e))?,
+            ));
+        }
+        for c in &m.cameras {
+            let name = manifest::frame_index_file(&c.spec.name);
+            files.push((
+                name.clone(),
+                tables::encode_frame_index(&src.frame_index(id, &c.spec.name)?)
+                    .map_err(|e| StoreError::parquet(src.episode_dir(id).join(&name), e))?,
+            ));
+        }
+        let mut loose = record.clone();
+        loose.format_version = LOOSE_FORMAT_VERSION;
+        loose.compacted = None;
+        loose.files.retain(|f| !manifest::is_table_file(&f.name));
+        for (name, bytes) in &files {
+            loose.files.push(FileEntry {
+                name: name.clone(),
+                size_bytes: bytes.len() as u64,
+                sha256: manifest::sha256_hex(bytes),
+            });
+        }
+        loose.files.sort_by(|a, b| a.name.cmp(&b.name));
+        self.import_with(&src.episode_dir(id), &loose, &files)
     }
 
     /// Copies a committed episode of another dataset into this one under the same id, with the
     /// same commit protocol as a fresh episode (staging, fsync, rename). Every file is checked
     /// against its SHA-256 while it is copied.
     pub fn import_episode(&self, src_episode_dir: &Path, record: &CommitRecord) -> Result<()> {
+        if record.compacted.is_some() {
+            return Err(StoreError::BadEpisode {
+                episode: record.episode_id,
+                message: "is compacted: its tables are in a shard; import it with import_from"
+                    .into(),
+            });
+        }
+        self.import_with(src_episode_dir, record, &[])
+    }
+
+    /// `import_episode`, with some of the record's files given in memory instead of copied.
+    fn import_with(
+        &self,
+        src_episode_dir: &Path,
+        record: &CommitRecord,
+        given: &[(String, Vec<u8>)],
+    ) -> Result<()> {
         let id = record.episode_id;
         {
             let mut ids = lock(&self.ids);
@@ -516,6 +667,10 @@ impl DatasetWriter {
             fs::create_dir_all(&staging)
                 .map_err(|e| StoreError::io("creating a staging directory", &staging, e))?;
             for entry in &record.files {
+                if let Some((_, bytes)) = given.iter().find(|(n, _)| *n == entry.name) {
+                    manifest::write_synced(&staging.join(&entry.name), bytes)?;
+                    continue;
+                }
                 let src = src_episode_dir.join(&entry.name);
                 let bytes = manifest::read_checked(&src, entry)?;
                 manifest::write_synced(&staging.join(&entry.name), &bytes)?;
@@ -938,7 +1093,7 @@ impl EpisodeWriter<'_> {
         files.push(self.write_file(&reward_name, &rewards)?);
         files.sort_by(|a, b| a.name.cmp(&b.name));
         let record = CommitRecord {
-            format_version: FORMAT_VERSION,
+            format_version: LOOSE_FORMAT_VERSION,
             episode_id: id,
             env: spec.name.clone(),
             seed: self.meta.seed,
@@ -951,6 +1106,7 @@ impl EpisodeWriter<'_> {
             frames,
             files,
             stats: episode_stats(&spec, &self.cols, &live.name, &self.rewards),
+            compacted: None,
         };
         let json = serde_json::to_vec_pretty(&record).map_err(|e| StoreError::BadManifest {
             path: self.staging.join(COMMIT_FILE),

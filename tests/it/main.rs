@@ -12,5 +12,6 @@ mod record;
 mod replay_train;
 mod store;
 mod store_cli;
+mod store_compact;
 mod store_crash;
 mod surgery;
