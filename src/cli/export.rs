@@ -1,5 +1,6 @@
 //! `hbl export`: a dataset as LeRobot v3.0 (a directory) or MCAP (one file), for the tools
-//! others already use.
+//! others already use; prints how each camera went (copied, re-encoded, depth) and what LeRobot
+//! has no place for, depth precision included.
 
 use std::path::PathBuf;
 
@@ -12,7 +13,8 @@ use crate::export::{self, LeRobotOptions, McapOptions};
 pub(crate) enum Format {
     /// LeRobot v3.0 dataset directory (Parquet + MP4 + meta/).
     Lerobot,
-    /// One MCAP file (Foxglove CompressedVideo + JSON state/action/reward channels).
+    /// One MCAP file (Foxglove CompressedVideo for RGB, RawImage 16UC1 for depth, JSON
+    /// state/action/reward channels).
     Mcap,
 }
 
@@ -35,7 +37,8 @@ pub(crate) struct Args {
     /// lerobot: the task string of every episode (default: the environment name).
     #[arg(long)]
     task: Option<String>,
-    /// lerobot: re-encode every camera to H.264 instead of copying packets.
+    /// lerobot: re-encode every RGB camera to H.264 instead of copying packets (depth cameras
+    /// are always encoded as lossless 12-bit HEVC).
     #[arg(long)]
     reencode: bool,
     /// lerobot: size cap of one data file in MiB (a new file starts past it).

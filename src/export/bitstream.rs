@@ -1,8 +1,8 @@
 //! Compressed-video bitstream plumbing without re-encoding: finding the codec configuration
 //! box (`avcC`, `av1C`) of an MP4 file, and turning MP4 samples (length-prefixed H.264 NAL
 //! units, AV1 low-overhead OBUs) into the self-contained frames Foxglove's `CompressedVideo`
-//! wants — H.264 in Annex B with SPS/PPS before every keyframe, AV1 with the sequence header
-//! on every keyframe.
+//! wants — H.264 in Annex B with SPS/PPS before every keyframe, AV1 as whole temporal units
+//! (a temporal delimiter first, the sequence header on every keyframe).
 
 use std::path::Path;
 
@@ -206,19 +206,28 @@ pub fn to_foxglove_frame(
             Ok(out)
         }
         CodecConfig::Av1 { config_obus } => {
-            if !keyframe || config_obus.is_empty() || av1_has_sequence_header(sample) {
-                return Ok(sample.to_vec());
-            }
-            let mut out = Vec::with_capacity(sample.len() + config_obus.len());
-            // A temporal delimiter, if any, must stay first.
+            // A temporal unit opens with a temporal delimiter (AV1 §7.5); MP4 samples drop it
+            // (AV1-ISOBMFF §2.4), so it is put back: each message is then a whole temporal
+            // unit in the low-overhead format, and the channel's messages concatenated form
+            // a valid `.obu` stream.
             let td = av1_leading_temporal_delimiter(sample);
-            out.extend_from_slice(&sample[..td]);
-            out.extend_from_slice(config_obus);
+            let mut out = Vec::with_capacity(sample.len() + config_obus.len() + 2);
+            if td == 0 {
+                out.extend_from_slice(&AV1_TEMPORAL_DELIMITER);
+            } else {
+                out.extend_from_slice(&sample[..td]);
+            }
+            if keyframe && !config_obus.is_empty() && !av1_has_sequence_header(sample) {
+                out.extend_from_slice(config_obus);
+            }
             out.extend_from_slice(&sample[td..]);
             Ok(out)
         }
     }
 }
+
+/// A temporal delimiter OBU: type 2, `obu_has_size_field`, size 0.
+const AV1_TEMPORAL_DELIMITER: [u8; 2] = [0x12, 0x00];
 
 /// (OBU type, total OBU length) of the OBU at the start of `b`, for OBUs with a size field.
 fn av1_obu(b: &[u8]) -> Option<(u8, usize)> {
@@ -284,6 +293,25 @@ mod tests {
             to_foxglove_frame(Path::new("x"), &config, &[0, 0, 0, 2, 0x41, 5], false, 1).unwrap();
         assert_eq!(delta, vec![0, 0, 0, 1, 0x41, 5]);
         assert!(to_foxglove_frame(Path::new("x"), &config, &[0, 0, 0, 9, 0x41], false, 1).is_err());
+    }
+
+    #[test]
+    fn av1_samples_get_a_temporal_delimiter_and_keyframes_the_sequence_header() {
+        let seq = vec![0x0a, 1, 0xaa];
+        let config = CodecConfig::Av1 {
+            config_obus: seq.clone(),
+        };
+        let frame_obu = [0x32, 2, 7, 8];
+        let key = to_foxglove_frame(Path::new("x"), &config, &frame_obu, true, 0).unwrap();
+        assert_eq!(key, vec![0x12, 0, 0x0a, 1, 0xaa, 0x32, 2, 7, 8]);
+        let delta = to_foxglove_frame(Path::new("x"), &config, &frame_obu, false, 1).unwrap();
+        assert_eq!(delta, vec![0x12, 0, 0x32, 2, 7, 8]);
+        // A sample that already has both keeps them where they are.
+        let full = [0x12, 0, 0x0a, 1, 0xbb, 0x32, 2, 7, 8];
+        assert_eq!(
+            to_foxglove_frame(Path::new("x"), &config, &full, true, 2).unwrap(),
+            full.to_vec()
+        );
     }
 
     #[test]

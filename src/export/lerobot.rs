@@ -3,16 +3,18 @@
 //! Export writes `meta/info.json`, `meta/stats.json`, `meta/tasks.parquet`,
 //! `meta/episodes/chunk-000/file-000.parquet`, `data/chunk-XXX/file-XXX.parquet` (many episodes
 //! per file, one row group per episode) and `videos/observation.images.<camera>/chunk-XXX/
-//! file-XXX.mp4` (episodes concatenated by copying packets when the stored codec allows, else
-//! re-encoded to H.264). Each episode of `T` steps becomes `T + 1` LeRobot frames, so frame
+//! file-XXX.mp4` (episodes concatenated by copying packets when the stored codec — H.264 or
+//! AV1 — allows, else re-encoded to H.264; depth cameras as lossless 12-bit HEVC depth maps, see
+//! `depth`). Each episode of `T` steps becomes `T + 1` LeRobot frames, so frame
 //! counts and timestamps (`frame_index / fps`) agree with the store; what LeRobot has no place
 //! for goes into declared extra columns and a sidecar (`meta/hbl/manifest.json`), listed in
 //! the summary's `unmapped`.
 //!
 //! Import reads a v3.0 dataset — one hbl wrote (restored exactly from the sidecar and extra
 //! columns) or one it did not (a new spec: continuous actions binned, the final observation
-//! repeated, LeRobot's own columns kept as simulator-state fields) — checking every data file
-//! and video against the episodes table before the output is created.
+//! repeated, LeRobot's own columns kept as simulator-state fields; depth maps through LeRobot's
+//! own dequantisation) — checking every data file and video against the episodes table before
+//! the output is created.
 
 use std::collections::BTreeMap;
 use std::fs;
@@ -34,6 +36,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
 use super::bitstream;
+use super::depth::{self, DepthMapping, DepthVideoReader, DepthVideoWriter, LeRobotDepth};
 use super::remux::RemuxWriter;
 use super::{ExportError, FieldNote, Result};
 use crate::spec::{ActionDim, ActionSpec, CameraKind, CameraSpec, DType, EnvSpec, FieldSpec};
@@ -127,6 +130,9 @@ struct Sidecar {
     reward_version: String,
     manifest: Manifest,
     episodes: Vec<SidecarEpisode>,
+    /// Per depth camera: how the 12-bit values of its video map back to stored codes.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    depth: BTreeMap<String, DepthMapping>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -286,11 +292,16 @@ struct CameraOut {
     /// Frames in the current file before the next episode.
     offset_frames: u64,
     stats: VecStats,
+    /// Depth cameras: how stored codes become the video's 12-bit values.
+    depth: Option<DepthMapping>,
+    /// The episodes in the current file (depth files are checked against them when closed).
+    file_ids: Vec<u64>,
 }
 
 enum Sink {
     Remux(RemuxWriter),
     Encode(VideoWriter, PathBuf),
+    Depth(DepthVideoWriter, PathBuf),
 }
 
 impl CameraOut {
@@ -303,18 +314,30 @@ impl CameraOut {
         match &self.sink {
             Some(Sink::Remux(r)) => r.bytes(),
             Some(Sink::Encode(_, p)) => fs::metadata(p).map(|m| m.len()).unwrap_or(0),
+            Some(Sink::Depth(w, _)) => w.bytes(),
             None => 0,
         }
     }
 
-    fn close(&mut self) -> Result<()> {
+    /// Finishes the current file; a depth file is then decoded and checked value for value.
+    fn close(&mut self, ds: &Dataset) -> Result<()> {
         match self.sink.take() {
             Some(Sink::Remux(r)) => r.finish()?,
             Some(Sink::Encode(w, _)) => {
                 w.finish()?;
             }
+            Some(Sink::Depth(w, path)) => {
+                w.finish()?;
+                let mapping = self.depth.ok_or_else(|| {
+                    ExportError::bad(&path, "depth camera without a depth mapping")
+                })?;
+                let frames =
+                    depth::check_lossless(ds, &self.file_ids, &self.name, &mapping, &path)?;
+                tracing::debug!(path = %path.display(), frames, "depth video decoded back exactly");
+            }
             None => {}
         }
+        self.file_ids.clear();
         Ok(())
     }
 }
@@ -417,31 +440,63 @@ fn export_into(
             placement: format!("column {HBL_SIM} (float64 x {w}, names in info.json)"),
         });
     }
-    // Cameras: remux where every episode's stream can be copied, else re-encode; depth skipped.
+    // Cameras: remux where every episode's stream can be copied, else re-encode; depth as
+    // lossless 12-bit HEVC over the range the data spans (skipped without libx265).
     let mut cameras: Vec<CameraOut> = Vec::new();
     let mut camera_reports = Vec::new();
+    let ids: Vec<u64> = episodes.iter().map(|e| e.episode_id).collect();
     for c in &m.cameras {
+        let key = format!("observation.images.{}", c.spec.name);
+        let mut mapping = None;
         if c.spec.kind == CameraKind::Depth {
-            camera_reports.push(CameraExport {
-                camera: c.spec.name.clone(),
-                key: String::new(),
-                mode: "skipped".into(),
-                files: 0,
-                reason: "depth (FFV1 gray16) has no LeRobot video encoding here".into(),
-            });
+            if !depth::encoder_available() {
+                tracing::warn!(camera = %c.spec.name, "no libx265 in this FFmpeg: depth camera not exported");
+                camera_reports.push(CameraExport {
+                    camera: c.spec.name.clone(),
+                    key: String::new(),
+                    mode: "skipped".into(),
+                    files: 0,
+                    reason: format!(
+                        "this FFmpeg has no {}, which LeRobot depth (HEVC gray12le) needs; install an FFmpeg built with libx265",
+                        depth::ENCODER
+                    ),
+                });
+                unmapped.push(FieldNote {
+                    field: format!("depth camera {}", c.spec.name),
+                    placement: format!("not exported (no {} encoder)", depth::ENCODER),
+                });
+                continue;
+            }
+            let step = c
+                .profile
+                .depth_step_mm
+                .unwrap_or(crate::store::video::DEFAULT_DEPTH_STEP_MM);
+            let (lo, hi) = depth::code_range(ds, &ids, &c.spec.name)?;
+            let dm = DepthMapping::for_range(step, lo, hi);
             unmapped.push(FieldNote {
-                field: format!("depth camera {}", c.spec.name),
-                placement: "not exported".into(),
+                field: format!(
+                    "depth camera {} (16-bit codes of {step} mm, {:.2}..{:.2} mm in the data)",
+                    c.spec.name,
+                    f64::from(lo) * step,
+                    f64::from(hi) * step
+                ),
+                placement: format!(
+                    "{key}: 12-bit values, lossless HEVC gray12le, linear from video.depth_min {} m to video.depth_max {} m (info.json, {SIDECAR}); depth kept {}",
+                    (dm.depth_min_m() * 1e9).round() / 1e9,
+                    (dm.depth_max_m() * 1e9).round() / 1e9,
+                    dm.precision()
+                ),
             });
-            continue;
+            mapping = Some(dm);
         }
-        let copyable = !opts.force_reencode
+        let copyable = mapping.is_none()
+            && !opts.force_reencode
             && c.profile.container == Container::Mp4
             && matches!(c.profile.codec, VideoCodec::H264 | VideoCodec::Av1)
             && same_codec_config(ds, episodes, c)?;
         cameras.push(CameraOut {
             name: c.spec.name.clone(),
-            key: format!("observation.images.{}", c.spec.name),
+            key,
             spec: c.spec.clone(),
             remux: copyable,
             file_index: 0,
@@ -449,6 +504,8 @@ fn export_into(
             sink: None,
             offset_frames: 0,
             stats: VecStats::default(),
+            depth: mapping,
+            file_ids: Vec::new(),
         });
     }
     let sim_names: Vec<String> = env
@@ -500,6 +557,7 @@ fn export_into(
     let mut stats: BTreeMap<&'static str, VecStats> = BTreeMap::new();
     let mut sidecar_eps = Vec::with_capacity(episodes.len());
     let spf = f64::from(1u32) / f64::from(fps);
+    let stats_every = episodes.len().div_ceil(100).max(1);
 
     for (pos, record) in episodes.iter().enumerate() {
         let id = record.episode_id;
@@ -630,7 +688,17 @@ fn export_into(
                     fs::create_dir_all(parent)
                         .map_err(|e| ExportError::io("creating a directory", parent, e))?;
                 }
-                cam.sink = Some(if cam.remux {
+                cam.sink = Some(if cam.depth.is_some() {
+                    Sink::Depth(
+                        DepthVideoWriter::create(
+                            &path,
+                            cam.spec.width_px,
+                            cam.spec.height_px,
+                            (fps, 1),
+                        )?,
+                        path,
+                    )
+                } else if cam.remux {
                     Sink::Remux(RemuxWriter::new(&path, (fps, 1)))
                 } else {
                     Sink::Encode(
@@ -642,25 +710,51 @@ fn export_into(
                 cam.files += 1;
             }
             let from = cam.offset_frames;
-            let mut reader = ds.frames(id, &cam.name)?;
             let mut buf = vec![0u8; cam.spec.frame_bytes()];
-            // Image statistics from a few frames per episode (LeRobot samples too).
+            // Image statistics from three frames of at most ~100 episodes spread over the
+            // export (LeRobot samples too; opening a decoder per episode is most of the cost).
             let picks = [0usize, t / 2, t];
-            for &k in &picks {
-                reader.read_rgb(k as u32, &mut buf)?;
-                let mut per_channel = [
-                    FeatureStats::default(),
-                    FeatureStats::default(),
-                    FeatureStats::default(),
-                ];
-                for px in buf.chunks_exact(3) {
-                    for (c, &v) in px.iter().enumerate() {
-                        per_channel[c].push(f64::from(v) / 255.0);
+            if cam.depth.is_none() && pos % stats_every == 0 {
+                let mut reader = ds.frames(id, &cam.name)?;
+                for &k in &picks {
+                    reader.read_rgb(k as u32, &mut buf)?;
+                    let mut per_channel = [
+                        FeatureStats::default(),
+                        FeatureStats::default(),
+                        FeatureStats::default(),
+                    ];
+                    for px in buf.chunks_exact(3) {
+                        for (c, &v) in px.iter().enumerate() {
+                            per_channel[c].push(f64::from(v) / 255.0);
+                        }
                     }
+                    cam.stats.merge(&VecStats(per_channel.to_vec()));
                 }
-                cam.stats.merge(&VecStats(per_channel.to_vec()));
             }
             let copied = match cam.sink.as_mut() {
+                Some(Sink::Depth(writer, path)) => {
+                    let mapping = cam.depth.ok_or_else(|| {
+                        ExportError::bad(&*path, "depth camera without a depth mapping")
+                    })?;
+                    let mut values =
+                        vec![0u16; cam.spec.width_px as usize * cam.spec.height_px as usize];
+                    // Depth statistics in millimetres (of what the video gives back).
+                    let mut mm = FeatureStats::default();
+                    let n = depth::for_each_code_frame(ds, id, &cam.name, |k, codes| {
+                        for (v, &c) in values.iter_mut().zip(codes) {
+                            *v = mapping.value(c);
+                        }
+                        if picks.contains(&k) {
+                            for &v in &values {
+                                mm.push(f64::from(mapping.mm(v)));
+                            }
+                        }
+                        writer.push(&values)
+                    })?;
+                    cam.stats.merge(&VecStats(vec![mm]));
+                    cam.file_ids.push(id);
+                    n as u64
+                }
                 Some(Sink::Remux(r)) => {
                     let name =
                         crate::store::manifest::video_file(&cam.name, cfg.profile.file_extension());
@@ -696,7 +790,7 @@ fn export_into(
                 cam.offset_frames as f64 / f64::from(fps),
             ));
             if cam.bytes() >= opts.video_file_bytes {
-                cam.close()?;
+                cam.close(ds)?;
                 cam.file_index += 1;
             }
         }
@@ -730,7 +824,7 @@ fn export_into(
         writer.close().map_err(|e| ExportError::parquet(&path, e))?;
     }
     for cam in cameras.iter_mut() {
-        cam.close()?;
+        cam.close(ds)?;
     }
 
     // meta/episodes, meta/tasks, meta/stats.json, meta/info.json, the sidecar.
@@ -747,6 +841,10 @@ fn export_into(
 
     let mut features = serde_json::Map::new();
     for cam in &cameras {
+        if let Some(dm) = &cam.depth {
+            features.insert(cam.key.clone(), depth_feature(&cam.spec, dm, fps));
+            continue;
+        }
         let codec = if cam.remux {
             ds.camera(&cam.name)?.profile.codec.name().to_string()
         } else {
@@ -813,10 +911,28 @@ fn export_into(
         reward_version: reward.to_string(),
         manifest: m.clone(),
         episodes: sidecar_eps,
+        depth: cameras
+            .iter()
+            .filter_map(|c| c.depth.map(|d| (c.name.clone(), d)))
+            .collect(),
     };
     write_json(&out.join(SIDECAR), &sidecar)?;
 
     for cam in &cameras {
+        if let Some(dm) = &cam.depth {
+            camera_reports.push(CameraExport {
+                camera: cam.name.clone(),
+                key: cam.key.clone(),
+                mode: "depth".into(),
+                files: cam.files,
+                reason: format!(
+                    "12-bit HEVC gray12le, lossless ({}, every frame intra, decoded back and checked); depth {}",
+                    depth::ENCODER,
+                    dm.precision()
+                ),
+            });
+            continue;
+        }
         camera_reports.push(CameraExport {
             camera: cam.name.clone(),
             key: cam.key.clone(),
@@ -842,6 +958,45 @@ fn export_into(
         unmapped,
         bytes,
         elapsed_s: 0.0,
+    })
+}
+
+/// The `info.json` feature of a depth camera, in LeRobot's depth convention
+/// (`lerobot.configs.video.DepthEncoderConfig`): 12-bit values, linear between
+/// `video.depth_min` and `video.depth_max` metres, plus hbl's exact mapping.
+fn depth_feature(spec: &CameraSpec, dm: &DepthMapping, fps: u32) -> Value {
+    json!({
+        "dtype": "video",
+        "shape": [spec.height_px, spec.width_px, 1],
+        "names": ["height", "width", "channels"],
+        "info": {
+            "video.height": spec.height_px,
+            "video.width": spec.width_px,
+            "video.codec": "hevc",
+            "video.pix_fmt": depth::PIX_FMT,
+            "video.is_depth_map": true,
+            "is_depth_map": true,
+            "video.fps": fps,
+            "video.channels": 1,
+            "has_audio": false,
+            "video.g": 1,
+            "video.crf": null,
+            "video.preset": "fast",
+            "video.extra_options": {"x265-params": DepthVideoWriter::X265_PARAMS},
+            "video.lossless": true,
+            "video.depth_min": dm.depth_min_m(),
+            "video.depth_max": dm.depth_max_m(),
+            "video.shift": 0.0,
+            "video.use_log": false,
+            "video.quant_bits": 12,
+            "video.qmax": depth::QMAX,
+            "depth_unit": "mm",
+            "hbl.depth_step_mm": dm.step_mm,
+            "hbl.depth_min_code": dm.min_code,
+            "hbl.depth_codes_per_value": dm.codes_per_value,
+            "hbl.depth_quantum_mm": dm.quantum_mm(),
+            "hbl.depth_max_error_mm": dm.max_error_mm(),
+        },
     })
 }
 
@@ -1313,9 +1468,61 @@ fn load_rows(cache: &mut Option<DataCache>, ep: &SrcEpisode, extras: &[String]) 
 /// An open video file of the source with its frame times in seconds.
 struct SrcVideo {
     path: PathBuf,
-    reader: VideoReader,
+    reader: SrcReader,
     index: Vec<crate::store::video::FrameIndexEntry>,
     times: Vec<f64>,
+}
+
+/// The decoder of a source video: RGB through the store's reader, depth as raw samples.
+enum SrcReader {
+    Rgb(VideoReader),
+    Depth(DepthVideoReader),
+}
+
+/// How a depth feature's decoded values become millimetres.
+#[derive(Debug, Clone, Copy)]
+enum DepthDecode {
+    /// Written by hbl: the sidecar's mapping gives the stored codes back.
+    Hbl(DepthMapping),
+    /// LeRobot's own quantisation, from the feature's `info`.
+    LeRobot(LeRobotDepth),
+}
+
+impl DepthDecode {
+    fn mm(&self, value: u16) -> f32 {
+        match self {
+            DepthDecode::Hbl(m) => m.mm(value),
+            DepthDecode::LeRobot(l) => l.mm(value),
+        }
+    }
+
+    /// The quantisation step of the imported depth camera: the original one for hbl data,
+    /// else one whose 16-bit range reaches `depth_max`.
+    fn step_mm(&self) -> f64 {
+        match self {
+            DepthDecode::Hbl(m) => m.step_mm,
+            DepthDecode::LeRobot(l) => depth::step_for_max_mm(l.depth_max_m * 1000.0),
+        }
+    }
+
+    fn describe(&self) -> String {
+        match self {
+            DepthDecode::Hbl(m) => format!(
+                "hbl's 12-bit mapping from {SIDECAR}: stored codes of {} mm back {}",
+                m.step_mm,
+                m.precision()
+            ),
+            DepthDecode::LeRobot(l) => format!(
+                "LeRobot's {} dequantisation over {}..{} m (shift {} m, qmax {}), stored as millimetres with a {} mm step",
+                if l.use_log { "logarithmic" } else { "linear" },
+                l.depth_min_m,
+                l.depth_max_m,
+                l.shift_m,
+                l.qmax,
+                self.step_mm()
+            ),
+        }
+    }
 }
 
 fn open_video(path: &Path, spec: &CameraSpec) -> Result<SrcVideo> {
@@ -1323,8 +1530,16 @@ fn open_video(path: &Path, spec: &CameraSpec) -> Result<SrcVideo> {
         return Err(ExportError::bad(path, "video file is missing"));
     }
     let index = crate::store::video::index_file(path)?;
-    let reader = VideoReader::open(path, spec)?;
-    let (num, den) = reader.stream_time_base();
+    let reader = match spec.kind {
+        CameraKind::Rgb => SrcReader::Rgb(VideoReader::open(path, spec)?),
+        CameraKind::Depth => {
+            SrcReader::Depth(DepthVideoReader::open(path, spec.width_px, spec.height_px)?)
+        }
+    };
+    let (num, den) = match &reader {
+        SrcReader::Rgb(r) => r.stream_time_base(),
+        SrcReader::Depth(r) => r.stream_time_base(),
+    };
     let times = index
         .iter()
         .map(|e| e.pts as f64 * f64::from(num) / f64::from(den))
@@ -1455,7 +1670,7 @@ pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<Im
         .and_then(|v| v.as_str())
         .unwrap_or(VIDEO_PATH)
         .to_string();
-    let video_keys: Vec<String> = features
+    let mut video_keys: Vec<String> = features
         .iter()
         .filter(|(_, f)| f.get("dtype").and_then(|d| d.as_str()) == Some("video"))
         .map(|(k, _)| k.clone())
@@ -1464,6 +1679,16 @@ pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<Im
         .ok()
         .and_then(|b| serde_json::from_slice(&b).ok())
         .filter(|_| features.contains_key(HBL_FINAL));
+    if let Some(sc) = &sidecar {
+        // Frames are handed to the writer in the order of the dataset's cameras.
+        video_keys.sort_by_key(|k| {
+            sc.manifest
+                .cameras
+                .iter()
+                .position(|c| format!("observation.images.{}", c.spec.name) == *k)
+                .unwrap_or(usize::MAX)
+        });
+    }
     let mut notes = Vec::new();
     let known = [
         OBS_STATE,
@@ -1551,10 +1776,18 @@ pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<Im
     }
     src_eps.sort_by_key(|e| e.index);
 
-    // Cameras.
+    // Cameras (depth maps are features flagged `is_depth_map`).
     let mut cam_specs = Vec::new();
+    let mut depth_decodes: Vec<Option<DepthDecode>> = Vec::new();
     for k in &video_keys {
         let f = &features[k];
+        let vinfo = f
+            .get("info")
+            .or_else(|| f.get("video_info"))
+            .cloned()
+            .unwrap_or(Value::Null);
+        let flag = |key: &str| vinfo.get(key).and_then(|v| v.as_bool()).unwrap_or(false);
+        let is_depth = flag("is_depth_map") || flag("video.is_depth_map");
         let shape: Vec<u64> = f
             .get("shape")
             .and_then(|s| s.as_array())
@@ -1565,22 +1798,58 @@ pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<Im
             .and_then(|s| s.as_array())
             .map(|a| a.iter().filter_map(|v| v.as_str()).collect())
             .unwrap_or_default();
+        let channels_ok = |c: u64| c == 3 || (is_depth && c == 1);
         let (h, w) = match (shape.as_slice(), names.first().copied()) {
-            ([c, h, w], Some("channels")) if *c == 3 => (*h, *w),
-            ([h, w, _], _) => (*h, *w),
+            ([c, h, w], Some("channels" | "channel")) if channels_ok(*c) => (*h, *w),
+            ([h, w, c], _) if !is_depth || *c == 1 => (*h, *w),
+            ([h, w], _) if is_depth => (*h, *w),
             _ => {
                 return Err(ExportError::bad(
                     &info_path,
-                    format!("video feature {k:?} has shape {shape:?}, expected [height, width, 3]"),
+                    format!(
+                        "video feature {k:?} has shape {shape:?}, expected [height, width, 3] (or [height, width, 1] for a depth map)"
+                    ),
                 ));
             }
         };
         let name = sanitize(k.strip_prefix("observation.images.").unwrap_or(k));
-        let spec = CameraSpec::rgb(&name, w as u32, h as u32);
+        let spec = if is_depth {
+            CameraSpec {
+                kind: CameraKind::Depth,
+                ..CameraSpec::rgb(&name, w as u32, h as u32)
+            }
+        } else {
+            CameraSpec::rgb(&name, w as u32, h as u32)
+        };
         spec.validate()
             .map_err(|m| ExportError::bad(&info_path, format!("video feature {k:?}: {m}")))?;
+        let decode = if is_depth {
+            let hbl = sidecar.as_ref().and_then(|sc| sc.depth.get(&name).copied());
+            let decode = match hbl {
+                Some(m) => DepthDecode::Hbl(m),
+                None => {
+                    let l = LeRobotDepth::from_info(&vinfo);
+                    l.validate().map_err(|m| {
+                        ExportError::bad(&info_path, format!("depth feature {k:?}: {m}"))
+                    })?;
+                    DepthDecode::LeRobot(l)
+                }
+            };
+            notes.push(FieldNote {
+                field: format!("depth map {k}"),
+                placement: format!("depth camera {name}: {}", decode.describe()),
+            });
+            Some(decode)
+        } else {
+            None
+        };
         cam_specs.push(spec);
+        depth_decodes.push(decode);
     }
+    let profile_of = |spec: &CameraSpec, decode: &Option<DepthDecode>| match decode {
+        Some(d) if spec.kind == CameraKind::Depth => CodecProfile::depth_with_step(d.step_mm()),
+        _ => CodecProfile::h264(),
+    };
 
     // Pre-pass: every file present, every episode's rows and frames where the table says.
     let mut videos: BTreeMap<PathBuf, SrcVideo> = BTreeMap::new();
@@ -1653,12 +1922,18 @@ pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<Im
                 .filter(|c| cam_specs.iter().any(|s| s.name == c.spec.name))
                 .cloned()
                 .collect();
-            if cams.len() != cam_specs.len() {
+            if cams.len() != cam_specs.len()
+                || cams.iter().zip(&cam_specs).any(|(c, s)| {
+                    (&c.spec.name, c.spec.kind, c.spec.width_px, c.spec.height_px)
+                        != (&s.name, s.kind, s.width_px, s.height_px)
+                })
+            {
                 cams = cam_specs
                     .iter()
-                    .map(|s| CameraConfig {
+                    .zip(&depth_decodes)
+                    .map(|(s, d)| CameraConfig {
                         spec: s.clone(),
-                        profile: CodecProfile::h264(),
+                        profile: profile_of(s, d),
                     })
                     .collect();
             }
@@ -1761,9 +2036,10 @@ pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<Im
             });
             let cams = cam_specs
                 .iter()
-                .map(|s| CameraConfig {
+                .zip(&depth_decodes)
+                .map(|(s, d)| CameraConfig {
                     spec: s.clone(),
-                    profile: CodecProfile::h264(),
+                    profile: profile_of(s, d),
                 })
                 .collect();
             let live = RewardVersion::new("lerobot", "lerobot/next.reward", json!({}));
@@ -1786,7 +2062,11 @@ pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<Im
         &writer,
         &src_eps,
         &extras,
-        &cam_specs,
+        &cam_specs
+            .iter()
+            .cloned()
+            .zip(depth_decodes.iter().copied())
+            .collect::<Vec<_>>(),
         &mut videos,
         sidecar.as_ref(),
         opts,
@@ -1815,6 +2095,22 @@ pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<Im
     }
 }
 
+/// A decoded frame of one camera, as the writer takes it.
+enum FrameBuf {
+    Rgb(Vec<u8>),
+    /// The video's samples and the millimetres they stand for.
+    Depth(Vec<u16>, Vec<f32>),
+}
+
+impl FrameBuf {
+    fn frame(&self) -> Frame<'_> {
+        match self {
+            FrameBuf::Rgb(b) => Frame::Rgb(b),
+            FrameBuf::Depth(_, mm) => Frame::Depth(mm),
+        }
+    }
+}
+
 fn max_bins_for(dims: usize) -> u32 {
     let mut b = 1u32;
     while (b as u64 + 1)
@@ -1831,7 +2127,7 @@ fn write_import(
     writer: &DatasetWriter,
     eps: &[SrcEpisode],
     extras: &[String],
-    cams: &[CameraSpec],
+    cams: &[(CameraSpec, Option<DepthDecode>)],
     videos: &mut BTreeMap<PathBuf, SrcVideo>,
     sidecar: Option<&Sidecar>,
     opts: &ImportOptions,
@@ -1840,7 +2136,16 @@ fn write_import(
     let mut cache: Option<DataCache> = None;
     let mut steps = 0u64;
     let mut frames = 0u64;
-    let mut bufs: Vec<Vec<u8>> = cams.iter().map(|c| vec![0u8; c.frame_bytes()]).collect();
+    let mut bufs: Vec<FrameBuf> = cams
+        .iter()
+        .map(|(c, _)| match c.kind {
+            CameraKind::Rgb => FrameBuf::Rgb(vec![0u8; c.frame_bytes()]),
+            CameraKind::Depth => {
+                let px = c.width_px as usize * c.height_px as usize;
+                FrameBuf::Depth(vec![0u16; px], vec![0f32; px])
+            }
+        })
+        .collect();
     for ep in eps {
         let rows = load_rows(&mut cache, ep, extras)?;
         let n = rows.state.len();
@@ -1860,14 +2165,30 @@ fn write_import(
             _ => Some(ep.index),
         };
         let mut ew = writer.begin_episode(meta, id)?;
-        let mut decode = |r: usize, bufs: &mut Vec<Vec<u8>>| -> Result<()> {
+        let mut decode = |r: usize, bufs: &mut Vec<FrameBuf>| -> Result<()> {
             for (ci, (path, from, _)) in ep.videos.iter().enumerate() {
                 let v = videos
                     .get_mut(path)
                     .ok_or_else(|| ExportError::bad(path, "video not opened"))?;
                 let k = v.frame_at(from + rows.timestamp[r], opts.tolerance_s)?;
                 let SrcVideo { reader, index, .. } = v;
-                reader.read_frame_rgb(index, k, &mut bufs[ci])?;
+                match (reader, &mut bufs[ci], cams.get(ci).and_then(|(_, d)| *d)) {
+                    (SrcReader::Rgb(reader), FrameBuf::Rgb(buf), _) => {
+                        reader.read_frame_rgb(index, k, buf)?
+                    }
+                    (SrcReader::Depth(reader), FrameBuf::Depth(values, mm), Some(d)) => {
+                        reader.read(k, values)?;
+                        for (m, &v) in mm.iter_mut().zip(values.iter()) {
+                            *m = d.mm(v);
+                        }
+                    }
+                    _ => {
+                        return Err(ExportError::bad(
+                            path,
+                            "camera kind and video kind disagree",
+                        ));
+                    }
+                }
             }
             Ok(())
         };
@@ -1891,7 +2212,7 @@ fn write_import(
         let obs_of = |r: usize| -> Vec<f32> { rows.state[r].iter().map(|&v| v as f32).collect() };
         decode(0, &mut bufs)?;
         {
-            let frames_ref: Vec<Frame> = bufs.iter().map(|b| Frame::Rgb(b)).collect();
+            let frames_ref: Vec<Frame> = bufs.iter().map(FrameBuf::frame).collect();
             ew.reset(&obs_of(0), &sim_of(0, false), &frames_ref)?;
         }
         let transitions = if hbl_rows { n - 1 } else { n };
@@ -1939,7 +2260,7 @@ fn write_import(
             if !repeated {
                 decode(next, &mut bufs)?;
             }
-            let frames_ref: Vec<Frame> = bufs.iter().map(|b| Frame::Rgb(b)).collect();
+            let frames_ref: Vec<Frame> = bufs.iter().map(FrameBuf::frame).collect();
             let last = k + 1 == transitions;
             ew.step(StepInput {
                 action_index,

@@ -1,8 +1,12 @@
 //! MCAP export: one file that Foxglove opens. Each RGB camera becomes a `foxglove.CompressedVideo`
 //! channel (protobuf; one message per frame; H.264 converted from MP4's length-prefixed packets
-//! to Annex B with SPS/PPS before every keyframe, AV1 with the sequence header on keyframes —
-//! packets are copied, never re-encoded, when the stored stream is H.264 or AV1; FFV1 streams
-//! are re-encoded to H.264 first). State, action and every reward version are JSON channels.
+//! to Annex B with SPS/PPS before every keyframe, AV1 as one temporal unit per message — a
+//! temporal delimiter, the sequence header on keyframes, then the frame's OBUs — so packets are
+//! copied, never re-encoded, when the stored stream is H.264 or AV1; FFV1 streams are re-encoded
+//! to H.264 first). Each depth camera becomes a `foxglove.RawImage` channel with encoding
+//! `16UC1`: the stored 16-bit codes as they are, one message per frame at the same log times as
+//! the RGB frames, with the millimetres per code (`hbl.depth_step_mm`) in the channel metadata.
+//! State, action and every reward version are JSON channels.
 //! Episodes are laid end to end on one timeline (integer nanoseconds, one control period apart)
 //! and each is described by an `hbl.episode` Metadata record. Chunks are zstd-compressed, with
 //! message, chunk and metadata indexes and statistics in the summary.
@@ -18,8 +22,7 @@ use ::mcap::{Compression, WriteOptions};
 use serde::Serialize;
 use serde_json::json;
 
-use super::bitstream;
-use super::{ExportError, Result, protobuf};
+use super::{ExportError, Result, bitstream, depth, protobuf};
 use crate::spec::CameraKind;
 use crate::store::video::{CodecProfile, Container, FrameIndexEntry, VideoCodec, VideoWriter};
 use crate::store::{Dataset, manifest};
@@ -38,8 +41,9 @@ pub struct McapOptions {
 pub struct McapCamera {
     pub camera: String,
     pub topic: String,
-    /// `copy` (packets converted to Annex B / OBUs), `reencode` or `skipped`.
+    /// `copy` (packets converted to Annex B / OBUs), `reencode` or `raw` (depth as RawImage).
     pub mode: String,
+    /// The CompressedVideo format (`h264`, `av1`) or RawImage encoding (`16UC1`).
     pub format: String,
 }
 
@@ -111,11 +115,17 @@ pub fn export_mcap(src: &Path, out: &Path, opts: &McapOptions) -> Result<McapSum
     match result {
         Ok(mut s) => {
             s.bytes = fs::metadata(out).map(|m| m.len()).unwrap_or(0);
-            s.dataset_bytes = episodes
-                .iter()
-                .flat_map(|e| e.files.iter())
-                .map(|f| f.size_bytes)
-                .sum();
+            // The whole dataset's stored bytes (shard tables of a compacted dataset included)
+            // when every episode is exported; otherwise the chosen episodes' own files.
+            s.dataset_bytes = if episodes.len() == ds.episodes().len() {
+                ds.stored_bytes()?
+            } else {
+                episodes
+                    .iter()
+                    .flat_map(|e| e.files.iter())
+                    .map(|f| f.size_bytes)
+                    .sum()
+            };
             s.elapsed_s = started.elapsed().as_secs_f64();
             Ok(s)
         }
@@ -134,7 +144,12 @@ struct CameraPlan {
     file_name: String,
     format: &'static str,
     sequence: u32,
+    /// `Some((width, height))` for a depth camera (RawImage messages).
+    depth: Option<(u32, u32)>,
 }
+
+/// The RawImage encoding of depth frames: 16-bit unsigned, one channel, little-endian.
+const DEPTH_ENCODING: &str = "16UC1";
 
 fn write_file(
     ds: &Dataset,
@@ -161,14 +176,55 @@ fn write_file(
     let no_meta = BTreeMap::new();
     let mut cameras = Vec::new();
     let mut reports = Vec::new();
+    let mut image_schema = None;
     for c in &m.cameras {
         let topic = format!("/camera/{}", c.spec.name);
         if c.spec.kind == CameraKind::Depth {
+            let schema = match image_schema {
+                Some(id) => id,
+                None => {
+                    let id = w
+                        .add_schema(
+                            "foxglove.RawImage",
+                            "protobuf",
+                            &protobuf::raw_image_descriptor_set(),
+                        )
+                        .map_err(|e| mcap_err(out, e))?;
+                    image_schema = Some(id);
+                    id
+                }
+            };
+            let step = c
+                .profile
+                .depth_step_mm
+                .unwrap_or(crate::store::video::DEFAULT_DEPTH_STEP_MM);
+            let mut meta = BTreeMap::new();
+            meta.insert("hbl.camera".to_string(), c.spec.name.clone());
+            meta.insert("hbl.kind".to_string(), "depth".to_string());
+            meta.insert("hbl.depth_step_mm".to_string(), step.to_string());
+            meta.insert(
+                "hbl.depth_unit".to_string(),
+                format!("{DEPTH_ENCODING} value x {step} = millimetres (0: no reading)"),
+            );
+            meta.insert("hbl.codec".to_string(), c.profile.summary());
+            let channel = w
+                .add_channel(schema, &topic, "protobuf", &meta)
+                .map_err(|e| mcap_err(out, e))?;
             reports.push(McapCamera {
                 camera: c.spec.name.clone(),
-                topic: String::new(),
-                mode: "skipped".into(),
-                format: "depth has no CompressedVideo format".into(),
+                topic: topic.clone(),
+                mode: "raw".into(),
+                format: DEPTH_ENCODING.into(),
+            });
+            cameras.push(CameraPlan {
+                name: c.spec.name.clone(),
+                topic,
+                channel,
+                reencode: false,
+                file_name: manifest::video_file(&c.spec.name, c.profile.file_extension()),
+                format: DEPTH_ENCODING,
+                sequence: 0,
+                depth: Some((c.spec.width_px, c.spec.height_px)),
             });
             continue;
         }
@@ -206,6 +262,7 @@ fn write_file(
             file_name: manifest::video_file(&c.spec.name, c.profile.file_extension()),
             format,
             sequence: 0,
+            depth: None,
         });
     }
     let state_schema = w
@@ -276,6 +333,25 @@ fn write_file(
         // Each camera's frames as self-contained CompressedVideo payloads.
         let mut camera_frames: Vec<Vec<Vec<u8>>> = Vec::with_capacity(cameras.len());
         for cam in &cameras {
+            if cam.depth.is_some() {
+                let mut frames = Vec::with_capacity(rows);
+                depth::for_each_code_frame(ds, id, &cam.name, |_, codes| {
+                    let mut bytes = Vec::with_capacity(codes.len() * 2);
+                    for c in codes {
+                        bytes.extend_from_slice(&c.to_le_bytes());
+                    }
+                    frames.push(bytes);
+                    Ok(())
+                })?;
+                if frames.len() != rows {
+                    return Err(ExportError::bad(
+                        ds.episode_dir(id).join(&cam.file_name),
+                        format!("{} depth frames for {rows} steps", frames.len()),
+                    ));
+                }
+                camera_frames.push(frames);
+                continue;
+            }
             let (bytes, index, path) = if cam.reencode {
                 reencode_episode(ds, id, &cam.name, out)?
             } else {
@@ -333,7 +409,20 @@ fn write_file(
         for k in 0..rows {
             let time = start_ns + cols.time_ns[k] as u64;
             for (cam, frames) in cameras.iter_mut().zip(&camera_frames) {
-                let data = protobuf::compressed_video(time, &cam.name, &frames[k], cam.format);
+                let data = match cam.depth {
+                    Some((width, height)) => protobuf::raw_image(
+                        time,
+                        &protobuf::RawImage {
+                            frame_id: &cam.name,
+                            width,
+                            height,
+                            encoding: DEPTH_ENCODING,
+                            step: width * 2,
+                            data: &frames[k],
+                        },
+                    ),
+                    None => protobuf::compressed_video(time, &cam.name, &frames[k], cam.format),
+                };
                 w.write_to_known_channel(
                     &MessageHeader {
                         channel_id: cam.channel,

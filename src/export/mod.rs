@@ -2,12 +2,16 @@
 //!
 //! `lerobot` writes and reads LeRobot v3.0 datasets (Parquet frames with many episodes per
 //! file, one concatenated MP4 per camera and file, the `meta/` tables); `mcap` writes one MCAP
-//! file with each camera as `foxglove.CompressedVideo` (H.264 Annex B, remuxed, never
-//! re-encoded when the stored stream allows) and state, action and reward channels; `pack`
-//! packs a dataset into one `.tar` and unpacks it with every checksum checked. This module uses
-//! only `spec` and `store`; it prints nothing (the CLI reports the summaries it returns).
+//! file with each RGB camera as `foxglove.CompressedVideo` (H.264 Annex B or AV1 temporal units,
+//! remuxed, never re-encoded when the stored stream allows), each depth camera as
+//! `foxglove.RawImage` `16UC1`, and state, action and reward channels; `depth` is the depth
+//! plumbing both share (LeRobot's lossless 12-bit HEVC depth maps and their mapping to stored
+//! codes); `pack` packs a dataset into one `.tar` and unpacks it with every checksum checked.
+//! This module uses only `spec` and `store`; it prints nothing (the CLI reports the summaries
+//! it returns).
 
 mod bitstream;
+pub mod depth;
 pub mod lerobot;
 pub mod mcap;
 pub mod pack;
