@@ -4,7 +4,8 @@
 //! optimiser step, soft target update, `.valid()` copies; convolutions alone).
 //!
 //! Run with `cargo bench --bench learner` (`-- WORD` runs only groups whose name contains
-//! WORD: state, image64, image224, act, parts, conv). An "update" is one gradient step of one
+//! WORD: state, image64, image224, channels, act, parts, conv; `channels` is the image net at
+//! 64 px reading 3 (mono), 4 (mono + depth) and 6 (stereo) input channels, batch 32). An "update" is one gradient step of one
 //! Q-network including its double-Q target computation and soft target update; a training
 //! call of the paper's DDQN is two of them.
 
@@ -43,6 +44,15 @@ fn spec(state_dim: u32, bins: u32) -> EnvSpec {
 }
 
 fn observation(rng: &mut ChaCha8Rng, state_dim: usize, px: Option<usize>) -> Observation {
+    observation_c(rng, state_dim, px, 3)
+}
+
+fn observation_c(
+    rng: &mut ChaCha8Rng,
+    state_dim: usize,
+    px: Option<usize>,
+    channels: usize,
+) -> Observation {
     Observation {
         state: (0..state_dim)
             .map(|_| rng.random_range(-1.0..1.0))
@@ -50,19 +60,36 @@ fn observation(rng: &mut ChaCha8Rng, state_dim: usize, px: Option<usize>) -> Obs
         image: px.map(|n| Frame {
             width_px: n as u32,
             height_px: n as u32,
-            rgb: (0..n * n * 3).map(|_| rng.random()).collect(),
+            channels: channels as u32,
+            pixels: (0..n * n * channels).map(|_| rng.random()).collect(),
         }),
     }
 }
 
 /// A learner whose replay holds `n` random transitions in episodes of 50.
 fn filled(config: &DdqnConfig, kind: NetKind, px: Option<usize>, n: usize) -> Ddqn {
+    filled_c(config, kind, px, 3, n)
+}
+
+/// `filled` with images of `channels` channels.
+fn filled_c(
+    config: &DdqnConfig,
+    kind: NetKind,
+    px: Option<usize>,
+    channels: usize,
+    n: usize,
+) -> Ddqn {
     let spec = spec(6, 51);
-    let mut d = Ddqn::new(config, &spec, kind, px.map(|p| (p, p)), 1).expect("learner");
+    let image = px.map(|p| ImageShape {
+        channels,
+        height_px: p,
+        width_px: p,
+    });
+    let mut d = Ddqn::with_image_shape(config, &spec, kind, image, 1).expect("learner");
     let mut rng = ChaCha8Rng::seed_from_u64(2);
-    let mut obs = observation(&mut rng, 6, px);
+    let mut obs = observation_c(&mut rng, 6, px, channels);
     for t in 0..n {
-        let next = observation(&mut rng, 6, px);
+        let next = observation_c(&mut rng, 6, px, channels);
         let end = t % 50 == 49;
         d.add_transition(
             0,
@@ -76,7 +103,7 @@ fn filled(config: &DdqnConfig, kind: NetKind, px: Option<usize>, n: usize) -> Dd
         )
         .expect("add");
         obs = if end {
-            observation(&mut rng, 6, px)
+            observation_c(&mut rng, 6, px, channels)
         } else {
             next
         };
@@ -348,6 +375,23 @@ fn main() {
             budget,
             3,
         );
+    }
+    if want("channels") {
+        use hbl::env::ImageInput;
+        for input in [ImageInput::Mono, ImageInput::MonoDepth, ImageInput::Stereo] {
+            let channels = input.channels() as usize;
+            let mut d = filled_c(&image, NetKind::Image, Some(64), channels, 2000);
+            let first = d.online(0).first_conv_in_channels();
+            assert_eq!(first, Some(channels));
+            let r = rate(budget, 5, || {
+                black_box(d.update_net(0).expect("update"));
+            });
+            let name = format!("image net 64px, {channels} ch ({input}), batch 32");
+            println!(
+                "{name:<44} {r:>10.1} updates/s   {:>9.3} ms/update",
+                1e3 / r
+            );
+        }
     }
     if want("image224") {
         updates_per_s(

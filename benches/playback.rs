@@ -70,6 +70,7 @@ fn main() {
             reward_version: "v1".into(),
             mode,
             image_size_px: size,
+            image_input: hbl::env::ImageInput::Mono,
             episodes: None,
         };
         let mut env = PlaybackEnv::new(ds.clone(), options).expect("playback env");

@@ -260,15 +260,49 @@ pub struct CameraSpec {
     pub kind: CameraKind,
     pub width_px: u32,
     pub height_px: u32,
+    /// Depth cameras: the range an image observation clips depth to before scaling it to
+    /// `0..=255` (`env::depth_to_u8`), chosen by the simulator for its scene and stored with
+    /// the dataset so that playback quantises exactly as the live environment. `None` for RGB
+    /// cameras (and for depth cameras of datasets recorded before it was stored).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depth_range_mm: Option<DepthRange>,
+}
+
+/// A depth interval in whole millimetres, `near_mm < far_mm`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DepthRange {
+    pub near_mm: u32,
+    pub far_mm: u32,
 }
 
 impl CameraSpec {
+    /// Whether both describe the same frames (name, kind, size), whatever depth range either
+    /// carries: datasets recorded before the range was stored hold depth cameras without one.
+    pub fn same_frames(&self, other: &CameraSpec) -> bool {
+        self.name == other.name
+            && self.kind == other.kind
+            && self.width_px == other.width_px
+            && self.height_px == other.height_px
+    }
+
     pub fn rgb(name: &str, width_px: u32, height_px: u32) -> Self {
         Self {
             name: name.into(),
             kind: CameraKind::Rgb,
             width_px,
             height_px,
+            depth_range_mm: None,
+        }
+    }
+
+    /// A depth camera whose image-observation range is `range`.
+    pub fn depth(name: &str, width_px: u32, height_px: u32, range: DepthRange) -> Self {
+        Self {
+            name: name.into(),
+            kind: CameraKind::Depth,
+            width_px,
+            height_px,
+            depth_range_mm: Some(range),
         }
     }
 
@@ -300,6 +334,21 @@ impl CameraSpec {
                 "camera {}: size {}x{} must be even (4:2:0 video)",
                 self.name, self.width_px, self.height_px
             ));
+        }
+        match (self.kind, self.depth_range_mm) {
+            (CameraKind::Rgb, Some(_)) => {
+                return Err(format!(
+                    "camera {}: an RGB camera has no depth range",
+                    self.name
+                ));
+            }
+            (CameraKind::Depth, Some(r)) if r.near_mm >= r.far_mm => {
+                return Err(format!(
+                    "camera {}: depth range {}..{} mm is empty",
+                    self.name, r.near_mm, r.far_mm
+                ));
+            }
+            _ => {}
         }
         Ok(())
     }

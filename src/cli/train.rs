@@ -7,7 +7,7 @@ use std::sync::atomic::AtomicBool;
 use anyhow::{Context, bail};
 
 use super::{Outcome, progress};
-use crate::env::{Env, ObsMode};
+use crate::env::{Env, ImageInput, ObsMode};
 use crate::rl::{self, DdqnConfig, RunInfo, TrainPlan};
 use crate::sim::{self, EnvOptions};
 
@@ -22,6 +22,10 @@ pub(crate) struct Args {
     /// Camera side in pixels (square) in image and mixed modes (the paper: 224).
     #[arg(long, default_value_t = 64)]
     size: u32,
+    /// Cameras the image networks read: mono (3 channels, the default), stereo (left + right,
+    /// 6) or mono,depth (RGB + depth, 4). Needle Master has only mono.
+    #[arg(long)]
+    cameras: Option<ImageInput>,
     /// Total environment steps of the run (summed over the training environments).
     #[arg(long)]
     steps: u64,
@@ -49,6 +53,7 @@ fn build_envs(info: &RunInfo, n: usize) -> anyhow::Result<Vec<Box<dyn Env>>> {
     let options = EnvOptions {
         mode: info.mode,
         image_size_px: info.image_size_px,
+        image_input: info.image_input,
         ..EnvOptions::default()
     };
     (0..n)
@@ -68,6 +73,14 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                 && env != &info.env
             {
                 bail!("--env {env} differs from the run's {}", info.env);
+            }
+            if let Some(cameras) = args.cameras
+                && cameras != info.image_input
+            {
+                bail!(
+                    "--cameras {cameras} differs from the run's {}",
+                    info.image_input
+                );
             }
             (
                 TrainPlan {
@@ -95,11 +108,16 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                     .with_context(|| format!("cannot read config {}", p.display()))?,
                 None => DdqnConfig::default(),
             };
+            let image_input = args.cameras.unwrap_or_default();
+            if !args.mode.has_image() && image_input != ImageInput::Mono {
+                bail!("--cameras {image_input} needs --mode image or mixed");
+            }
             let probe = sim::make_env_with(
                 &env,
                 &EnvOptions {
                     mode: args.mode,
                     image_size_px: args.size,
+                    image_input,
                     ..EnvOptions::default()
                 },
             )
@@ -109,6 +127,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                 env,
                 mode: args.mode,
                 image_size_px: args.size,
+                image_input,
                 seed: args.seed,
                 workers: args.workers,
                 spec: probe.spec().clone(),

@@ -1,11 +1,13 @@
 //! The `Env` trait every simulator and the playback environment implement, the observation
-//! and step-result types, seed derivation, vectorised environments (`vec_env`) and the
-//! task-independent policies (`policy`).
+//! and step-result types, seed derivation, vectorised environments (`vec_env`), the
+//! task-independent policies (`policy`) and the camera stacks of image observations
+//! (`image`: `ImageInput`, the depth-to-`u8` quantisation).
 //!
 //! This module owns the *vocabulary* of interaction only. It owns no simulator (those live in
 //! `crate::sim`, which builds on this module, together with the name registry `make_env`), no
 //! reward function and no storage: it never uses `crate::store`, `crate::sim` or `crate::cli`.
 
+pub mod image;
 pub mod latency;
 pub mod policy;
 pub mod vec_env;
@@ -15,6 +17,7 @@ use std::str::FromStr;
 
 use crate::spec::{CameraSpec, EnvSpec};
 
+pub use image::{ImageInput, depth_to_u8};
 pub use latency::Latency;
 pub use policy::{ConstantPolicy, OuConfig, OuNoise, OuNoisePolicy, Policy, UniformRandomPolicy};
 pub use vec_env::{VecEnv, VecStep};
@@ -26,7 +29,8 @@ pub enum ObsMode {
     /// The state vector only; nothing is rendered unless `render` is called.
     #[default]
     State,
-    /// An RGB image of the default camera every step (the state vector is still filled in).
+    /// An image every step — the default camera's RGB, or the `ImageInput` camera stack the
+    /// environment was built with (the state vector is still filled in).
     Image,
     /// Image and state vector.
     Mixed,
@@ -68,22 +72,37 @@ impl FromStr for ObsMode {
     }
 }
 
-/// One RGB24 frame, row-major, `3 * width_px * height_px` bytes.
+/// One image observation: `channels` `u8` values per pixel, interleaved (HWC), row-major,
+/// `channels * width_px * height_px` bytes. RGB24 (3 channels) for a mono camera; the camera
+/// stacks of `ImageInput` otherwise (layout in `env::image`).
 #[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub struct Frame {
     pub width_px: u32,
     pub height_px: u32,
-    pub rgb: Vec<u8>,
+    pub channels: u32,
+    pub pixels: Vec<u8>,
 }
 
 impl Frame {
-    /// A black frame of the camera's size.
+    /// A black RGB frame of the camera's size.
     pub fn for_camera(camera: &CameraSpec) -> Self {
+        Self::black(camera.width_px, camera.height_px, 3)
+    }
+
+    /// A black frame of `channels` channels.
+    pub fn black(width_px: u32, height_px: u32, channels: u32) -> Self {
         Self {
-            width_px: camera.width_px,
-            height_px: camera.height_px,
-            rgb: vec![0; camera.frame_bytes()],
+            width_px,
+            height_px,
+            channels,
+            pixels: vec![0; width_px as usize * height_px as usize * channels as usize],
         }
+    }
+
+    /// Whether the frame has this shape (and as many bytes as the shape says).
+    pub fn has_shape(&self, width_px: u32, height_px: u32, channels: u32) -> bool {
+        (self.width_px, self.height_px, self.channels) == (width_px, height_px, channels)
+            && self.pixels.len() == width_px as usize * height_px as usize * channels as usize
     }
 }
 
@@ -92,7 +111,8 @@ impl Frame {
 pub struct Observation {
     /// The state vector (`spec().state_dim` entries), present in every mode.
     pub state: Vec<f32>,
-    /// The default camera's frame in image and mixed mode; `None` in state mode.
+    /// The image in image and mixed mode (the default camera's RGB, or the camera stack the
+    /// environment was built with); `None` in state mode.
     pub image: Option<Frame>,
 }
 
@@ -203,6 +223,13 @@ pub enum EnvError {
     ActionOutOfRange { index: u32, n_actions: u32 },
     #[error("the episode has ended or was never started: call reset before step")]
     NeedsReset,
+    #[error("--cameras {input}: {source_name} has no {missing} camera (it has: {known})")]
+    MissingCamera {
+        input: ImageInput,
+        source_name: String,
+        missing: &'static str,
+        known: String,
+    },
     #[error("unknown camera {name:?} (this environment has: {known})")]
     UnknownCamera { name: String, known: String },
     #[error("frame buffer of {got} bytes for camera {camera}, which needs {want}")]

@@ -4,10 +4,15 @@
 //! chosen reward version, the recorded `terminated`/`truncated` and, as `executed_action` /
 //! `action_index`, the action that was actually taken, so the learner trains on what happened.
 //!
-//! In image or mixed mode the observation's image is the stored camera frame, decoded
-//! sequentially (the playback path) and resized to the requested size when it differs — this
-//! is how state-recorded data trains image networks (curriculum HBL). Memory holds the episode
-//! being played and a bounded cache of recently played ones (steps and rewards only).
+//! In image or mixed mode the observation's image is the camera stack of
+//! `PlaybackOptions::image_input` (mono `rgb`, stereo `left` + `right`, or `rgb` + depth) built
+//! from the stored frames: each needed camera decoded sequentially (the playback path), depth
+//! (stored in mm) quantised to `u8` by `env::depth_to_u8` over the range the dataset stores
+//! with its depth camera — the live environment's quantisation — each resized to the
+//! requested size when it differs, then interleaved (layout in `env::image`). This is also how
+//! state-recorded data trains image networks (curriculum HBL). A dataset without a needed
+//! camera is refused at construction. Memory holds the episode being played and a bounded
+//! cache of recently played ones (steps and rewards only).
 //! Errors while loading an episode cannot be returned by `reset_into` (the trait's reset is
 //! infallible); they are kept and returned by the next `step_into`.
 
@@ -16,7 +21,8 @@ use std::sync::Arc;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::env::{Env, EnvError, Frame, ObsMode, Observation, Step, StepInfo};
+use crate::env::image::{depth_plane_to_u8, interleave, resize_hwc};
+use crate::env::{Env, EnvError, Frame, ImageInput, ObsMode, Observation, Step, StepInfo};
 use crate::spec::{CameraKind, CameraSpec, EnvSpec};
 use crate::store::{Dataset, EpisodeData, FrameReader, StoreError};
 
@@ -31,6 +37,8 @@ pub struct PlaybackOptions {
     pub mode: ObsMode,
     /// Side of the image observation in px (frames are resized to it when they differ).
     pub image_size_px: u32,
+    /// Cameras stacked into the image observation (image and mixed modes).
+    pub image_input: ImageInput,
     /// Episodes to draw from (`None`: every episode of the dataset).
     pub episodes: Option<Vec<u64>>,
 }
@@ -42,15 +50,21 @@ pub struct PlaybackEnv {
     cameras: Vec<CameraSpec>,
     options: PlaybackOptions,
     ids: Vec<u64>,
-    /// Camera of the image observations (the dataset's first RGB camera).
-    camera: Option<CameraSpec>,
+    /// Cameras of the image observations, in channel order (empty in state mode).
+    stack: Vec<CameraSpec>,
     episode: Option<Arc<EpisodeData>>,
     /// Recently played episodes, decoded (steps and rewards only; frames are always decoded
     /// afresh), so that replaying an episode costs no Parquet decode. Bounded.
     cache: std::collections::VecDeque<(u64, Arc<EpisodeData>)>,
     success: bool,
-    frames: Option<FrameReader>,
-    frame_buf: Vec<u8>,
+    /// One sequential reader per camera of `stack` while an episode is played in image mode.
+    readers: Vec<FrameReader>,
+    /// Decode buffers: an RGB frame, a depth frame (mm), its `u8` plane.
+    rgb_buf: Vec<u8>,
+    depth_buf: Vec<f32>,
+    plane_buf: Vec<u8>,
+    /// Per-camera images at the observation size, before interleaving: (bytes, channels).
+    parts: Vec<(Vec<u8>, usize)>,
     /// Row of the step table the environment is at.
     row: usize,
     error: Option<StoreError>,
@@ -60,7 +74,7 @@ pub struct PlaybackEnv {
 
 impl PlaybackEnv {
     /// A playback environment over `dataset`. Fails if the dataset is empty, lacks the reward
-    /// version, or has no RGB camera while an image mode is asked for.
+    /// version, or lacks a camera of the stack while an image mode is asked for.
     pub fn new(dataset: Arc<Dataset>, options: PlaybackOptions) -> Result<Self, EnvError> {
         let invalid = |m: String| EnvError::InvalidOption(m);
         let ids: Vec<u64> = match &options.episodes {
@@ -91,19 +105,37 @@ impl PlaybackEnv {
                 )));
             }
         }
-        let camera = dataset
+        let stored: Vec<CameraSpec> = dataset
             .manifest()
             .cameras
             .iter()
-            .find(|c| c.spec.kind == CameraKind::Rgb)
-            .map(|c| c.spec.clone());
-        if options.mode.has_image() && camera.is_none() {
-            return Err(invalid(format!(
-                "{} mode needs camera frames, and {} stores none; hint: record with --cameras mono",
-                options.mode,
-                dataset.dir().display()
-            )));
-        }
+            .map(|c| c.spec.clone())
+            .collect();
+        let stack = if options.mode.has_image() {
+            let source = format!("dataset {}", dataset.dir().display());
+            options
+                .image_input
+                .select(&stored, &source)
+                .map_err(|e| match e {
+                    EnvError::MissingCamera {
+                        input,
+                        missing,
+                        known,
+                        ..
+                    } => invalid(format!(
+                        "{} mode with --cameras {input} needs {missing} camera frames, and {source} stores {}; hint: record it with hbl record --cameras {input}",
+                        options.mode,
+                        if known.is_empty() {
+                            "none".to_string()
+                        } else {
+                            format!("only {known}")
+                        },
+                    )),
+                    other => other,
+                })?
+        } else {
+            Vec::new()
+        };
         let observed = CameraSpec::rgb("rgb", options.image_size_px, options.image_size_px);
         observed.validate().map_err(invalid)?;
         Ok(PlaybackEnv {
@@ -117,12 +149,15 @@ impl PlaybackEnv {
             dataset,
             options,
             ids,
-            camera,
+            stack,
             episode: None,
             cache: std::collections::VecDeque::new(),
             success: false,
-            frames: None,
-            frame_buf: Vec::new(),
+            readers: Vec::new(),
+            rgb_buf: Vec::new(),
+            depth_buf: Vec::new(),
+            plane_buf: Vec::new(),
+            parts: Vec::new(),
             row: 0,
             error: None,
             divergent_steps: 0,
@@ -132,6 +167,31 @@ impl PlaybackEnv {
     /// The episode being played, if any.
     pub fn episode_id(&self) -> Option<u64> {
         self.episode.as_ref().map(|e| e.steps.episode_id)
+    }
+
+    /// Makes episode `id` available to the next resets; `dataset` is a newer snapshot of the
+    /// same dataset that lists it (`replay-train --record` adds live episodes this way). The
+    /// episode being played is not disturbed.
+    pub fn add_episode(&mut self, dataset: Arc<Dataset>, id: u64) -> Result<(), EnvError> {
+        let e = dataset
+            .episode(id)
+            .map_err(|e| EnvError::InvalidOption(e.to_string()))?;
+        if !e.returns.contains_key(&self.options.reward_version) {
+            return Err(EnvError::InvalidOption(format!(
+                "recorded episode {id} has no reward version {:?}",
+                self.options.reward_version
+            )));
+        }
+        self.dataset = dataset;
+        if !self.ids.contains(&id) {
+            self.ids.push(id);
+        }
+        Ok(())
+    }
+
+    /// Episodes this environment draws from.
+    pub fn episode_count(&self) -> usize {
+        self.ids.len()
     }
 
     /// How often the agent's action differed from the recorded one.
@@ -155,20 +215,18 @@ impl PlaybackEnv {
             }
         };
         self.success = self.dataset.episode(id)?.success;
-        self.frames = match (&self.camera, self.options.mode.has_image()) {
-            (Some(cam), true) => {
-                let reader = self.dataset.frames(id, &cam.name)?;
-                self.frame_buf = vec![0; cam.frame_bytes()];
-                Some(reader)
+        self.readers.clear();
+        if self.options.mode.has_image() {
+            for cam in &self.stack {
+                self.readers.push(self.dataset.frames(id, &cam.name)?);
             }
-            _ => None,
-        };
+        }
         self.episode = Some(data);
         self.row = 0;
         Ok(())
     }
 
-    /// Fills `observation` with row `self.row`: the state, and the next decoded frame.
+    /// Fills `observation` with row `self.row`: the state, and the next decoded frames.
     fn observe(&mut self, observation: &mut Observation) -> Result<(), StoreError> {
         let Some(ep) = &self.episode else {
             return Ok(());
@@ -178,65 +236,66 @@ impl PlaybackEnv {
         observation
             .state
             .extend_from_slice(&ep.steps.observation[self.row * s..(self.row + 1) * s]);
-        match (&mut self.frames, &self.camera) {
-            (Some(reader), Some(cam)) => {
-                if !reader.next_rgb(&mut self.frame_buf)? {
-                    return Err(StoreError::BadEpisode {
-                        episode: ep.steps.episode_id,
-                        message: format!("camera {} ended before step {}", cam.name, self.row),
-                    });
+        if self.readers.is_empty() {
+            observation.image = None;
+            return Ok(());
+        }
+        let episode = ep.steps.episode_id;
+        let size = self.options.image_size_px;
+        let frame = observation.image.get_or_insert_with(Frame::default);
+        frame.width_px = size;
+        frame.height_px = size;
+        frame.channels = self.options.image_input.channels();
+        self.parts.resize_with(self.stack.len(), Default::default);
+        let mut single_channels = 0;
+        for (k, (reader, cam)) in self.readers.iter_mut().zip(&self.stack).enumerate() {
+            let ended = || StoreError::BadEpisode {
+                episode,
+                message: format!("camera {} ended before step {}", cam.name, self.row),
+            };
+            let from = (cam.width_px, cam.height_px);
+            // A single camera is resized straight into the observation.
+            let (dst, channels) = if self.stack.len() == 1 {
+                (&mut frame.pixels, &mut single_channels)
+            } else {
+                let (buf, c) = &mut self.parts[k];
+                (buf, c)
+            };
+            match (cam.kind, cam.depth_range_mm) {
+                (CameraKind::Depth, Some(range)) => {
+                    self.depth_buf
+                        .resize(cam.width_px as usize * cam.height_px as usize, 0.0);
+                    if !reader.next_depth(&mut self.depth_buf)? {
+                        return Err(ended());
+                    }
+                    depth_plane_to_u8(&self.depth_buf, range, &mut self.plane_buf);
+                    resize_hwc(&self.plane_buf, 1, from, (size, size), dst);
+                    *channels = 1;
                 }
-                let size = self.options.image_size_px;
-                let frame = observation.image.get_or_insert_with(Frame::default);
-                frame.width_px = size;
-                frame.height_px = size;
-                resize_rgb(
-                    &self.frame_buf,
-                    cam.width_px,
-                    cam.height_px,
-                    size,
-                    size,
-                    &mut frame.rgb,
-                );
+                _ => {
+                    self.rgb_buf.resize(cam.frame_bytes(), 0);
+                    if !reader.next_rgb(&mut self.rgb_buf)? {
+                        return Err(ended());
+                    }
+                    resize_hwc(&self.rgb_buf, 3, from, (size, size), dst);
+                    *channels = 3;
+                }
             }
-            _ => observation.image = None,
+        }
+        if self.stack.len() > 1 {
+            let parts: Vec<(&[u8], usize)> =
+                self.parts.iter().map(|(b, c)| (b.as_slice(), *c)).collect();
+            interleave(&parts, size as usize * size as usize, &mut frame.pixels);
         }
         Ok(())
     }
 }
 
 /// Resizes RGB24 `src` (w×h) into `out` (W×H): copied when the sizes agree, else area-averaged
-/// (box filter) when shrinking and nearest-neighbour when growing.
+/// (box filter) when shrinking and nearest-neighbour when growing (`env::image::resize_hwc`
+/// with 3 channels).
 pub fn resize_rgb(src: &[u8], w: u32, h: u32, out_w: u32, out_h: u32, out: &mut Vec<u8>) {
-    out.clear();
-    if (w, h) == (out_w, out_h) {
-        out.extend_from_slice(src);
-        return;
-    }
-    let (w, h, ow, oh) = (w as usize, h as usize, out_w as usize, out_h as usize);
-    out.resize(ow * oh * 3, 0);
-    for oy in 0..oh {
-        let y0 = oy * h / oh;
-        let y1 = ((oy + 1) * h / oh).max(y0 + 1).min(h);
-        for ox in 0..ow {
-            let x0 = ox * w / ow;
-            let x1 = ((ox + 1) * w / ow).max(x0 + 1).min(w);
-            let mut acc = [0u32; 3];
-            for y in y0..y1 {
-                for x in x0..x1 {
-                    let p = (y * w + x) * 3;
-                    for c in 0..3 {
-                        acc[c] += u32::from(src[p + c]);
-                    }
-                }
-            }
-            let n = ((y1 - y0) * (x1 - x0)) as u32;
-            let q = (oy * ow + ox) * 3;
-            for c in 0..3 {
-                out[q + c] = ((acc[c] + n / 2) / n) as u8;
-            }
-        }
-    }
+    resize_hwc(src, 3, (w, h), (out_w, out_h), out);
 }
 
 impl Env for PlaybackEnv {
@@ -308,7 +367,7 @@ impl Env for PlaybackEnv {
         out.observation = obs;
         r.map_err(|e| EnvError::Sim(Box::new(e)))?;
         if last {
-            self.frames = None;
+            self.readers.clear();
         }
         Ok(())
     }
@@ -346,13 +405,21 @@ impl Env for PlaybackEnv {
             return Err(EnvError::NeedsReset);
         };
         // Random access by frame number: rendering is rare on the playback path.
+        let sim = |e: StoreError| EnvError::Sim(Box::new(e));
         let mut reader = self
             .dataset
             .frames(ep.steps.episode_id, camera)
-            .map_err(|e| EnvError::Sim(Box::new(e)))?;
-        reader
-            .read_rgb(self.row as u32, out)
-            .map_err(|e| EnvError::Sim(Box::new(e)))
+            .map_err(sim)?;
+        if cam.kind == CameraKind::Depth {
+            // As a live depth camera renders: little-endian f32 mm per pixel.
+            let mut mm = vec![0.0f32; out.len() / 4];
+            reader.read_depth(self.row as u32, &mut mm).map_err(sim)?;
+            for (o, d) in out.chunks_exact_mut(4).zip(&mm) {
+                o.copy_from_slice(&d.to_le_bytes());
+            }
+            return Ok(());
+        }
+        reader.read_rgb(self.row as u32, out).map_err(sim)
     }
 }
 

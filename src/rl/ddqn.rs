@@ -187,6 +187,9 @@ pub struct Ddqn {
     target: Vec<QNet>,
     optim: Vec<ModuleOptimizer>,
     replay: ReplayBuffer,
+    /// The second ring of `--mix batch` (RLPD-style): offline (playback) transitions, and the
+    /// share of every minibatch drawn from it.
+    offline: Option<(ReplayBuffer, f64)>,
     rng: ChaCha8Rng,
     updates: [u64; 2],
     batch: Batch,
@@ -205,7 +208,7 @@ fn optimizer(config: &DdqnConfig) -> ModuleOptimizer {
 impl Ddqn {
     /// A learner for environments of `spec` observed in `kind`; `image_hw` is the (height,
     /// width) of image observations (RGB), needed by image kinds. `seed` fixes the initial
-    /// weights and the minibatch sampling.
+    /// weights and the minibatch sampling. `with_image_shape` takes other channel counts.
     pub fn new(
         config: &DdqnConfig,
         spec: &EnvSpec,
@@ -213,16 +216,29 @@ impl Ddqn {
         image_hw: Option<(usize, usize)>,
         seed: u64,
     ) -> Result<Self, RlError> {
+        let image = image_hw.map(|(h, w)| ImageShape {
+            channels: 3,
+            height_px: h,
+            width_px: w,
+        });
+        Self::with_image_shape(config, spec, kind, image, seed)
+    }
+
+    /// `new` for images of any shape (channels × height × width: 3 mono, 6 stereo, 4 mono +
+    /// depth; `RunInfo::image_shape` gives a run's).
+    pub fn with_image_shape(
+        config: &DdqnConfig,
+        spec: &EnvSpec,
+        kind: NetKind,
+        image: Option<ImageShape>,
+        seed: u64,
+    ) -> Result<Self, RlError> {
         config.validate()?;
         let n_actions = spec.action.n_actions() as usize;
         let state_dim = spec.state_dim as usize;
-        let image = match (kind.has_image(), image_hw) {
+        let image = match (kind.has_image(), image) {
             (false, _) => None,
-            (true, Some((h, w))) => Some(ImageShape {
-                channels: 3,
-                height_px: h,
-                width_px: w,
-            }),
+            (true, Some(shape)) => Some(shape),
             (true, None) => {
                 return Err(RlError::Config(format!(
                     "a {kind:?} learner needs the image size"
@@ -246,10 +262,10 @@ impl Ddqn {
         }
         let online_valid: Vec<QNet> = online.iter().map(Module::valid).collect();
         let target: Vec<QNet> = online.iter().map(Module::valid).collect();
-        let mut replay = ReplayBuffer::new(
+        let mut replay = ReplayBuffer::with_frames(
             config.replay_capacity,
             state_dim,
-            image.map(|s| (s.height_px, s.width_px)),
+            image,
             config.gamma,
             config.n_step,
         )?;
@@ -269,6 +285,7 @@ impl Ddqn {
             target,
             optim: vec![optimizer(config), optimizer(config)],
             replay,
+            offline: None,
             rng: ChaCha8Rng::seed_from_u64(derive_seed(seed, 0x12)),
             updates: [0, 0],
             batch: Batch::default(),
@@ -320,9 +337,10 @@ impl Ddqn {
                 )
             }),
             image: None,
-            patches: self.image.map(|_| {
-                let rows = frames.len() / 27;
-                Tensor::from_data(TensorData::new(frames.to_vec(), [rows, 27]), device)
+            patches: self.image.map(|shape| {
+                let cols = 9 * shape.channels.max(1);
+                let rows = frames.len() / cols;
+                Tensor::from_data(TensorData::new(frames.to_vec(), [rows, cols]), device)
             }),
         }
     }
@@ -394,6 +412,125 @@ impl Ddqn {
         )
     }
 
+    /// Switches to fixed-ratio minibatches (`--mix batch`, as RLPD): a second replay ring of
+    /// the same capacity takes the transitions given to `add_offline_transition`, and every
+    /// minibatch draws `round(share · batch_size)` of its transitions from it and the rest
+    /// from the main ring (all from whichever ring is the only one holding transitions of the
+    /// network). The offline ring is not part of checkpoints.
+    pub fn enable_offline_buffer(&mut self, share: f64) -> Result<(), RlError> {
+        if !(0.0..=1.0).contains(&share) {
+            return Err(RlError::Config(format!(
+                "offline batch share {share} is not in [0, 1]"
+            )));
+        }
+        let mut ring = ReplayBuffer::with_frames(
+            self.config.replay_capacity,
+            self.state_dim,
+            self.image,
+            self.config.gamma,
+            self.config.n_step,
+        )?;
+        if self.kind.has_image() {
+            ring.set_patch_stride(self.config.net.cnn_strides.first().copied());
+        }
+        self.offline = Some((ring, share));
+        Ok(())
+    }
+
+    /// The offline ring of `--mix batch`, if enabled.
+    pub fn offline_replay(&self) -> Option<&ReplayBuffer> {
+        self.offline.as_ref().map(|(r, _)| r)
+    }
+
+    /// `add_transition` into the offline ring (`enable_offline_buffer` first; without it the
+    /// transition goes to the main ring).
+    #[allow(clippy::too_many_arguments)]
+    pub fn add_offline_transition(
+        &mut self,
+        stream: usize,
+        episode_id: u64,
+        obs: &Observation,
+        action: u32,
+        reward: f64,
+        next_obs: &Observation,
+        terminated: bool,
+        truncated: bool,
+    ) -> Result<(), RlError> {
+        let Some((ring, _)) = self.offline.as_mut() else {
+            return self.add_transition(
+                stream, episode_id, obs, action, reward, next_obs, terminated, truncated,
+            );
+        };
+        if action as usize >= self.n_actions {
+            return Err(RlError::Observation(format!(
+                "action {action} is outside 0..{}",
+                self.n_actions
+            )));
+        }
+        ring.add_transition(
+            stream,
+            assign_net(episode_id),
+            obs,
+            action,
+            reward,
+            next_obs,
+            terminated,
+            truncated,
+        )
+    }
+
+    /// Samples network `net`'s minibatch into `self.batch`; `false` when it has no data.
+    fn sample_batch(&mut self, net: usize) -> bool {
+        let size = self.config.batch_size;
+        let mut batch = std::mem::take(&mut self.batch);
+        let filled = match self.offline.as_mut() {
+            None => match self.replay.sample(net, size, &mut self.rng) {
+                Some(ts) => {
+                    self.replay.fill_batch(&ts, &mut batch);
+                    true
+                }
+                None => false,
+            },
+            Some((offline, share)) => {
+                let off_n = ((*share * size as f64).round() as usize).min(size);
+                let has_off = offline.len(net) > 0;
+                let has_on = self.replay.len(net) > 0;
+                let (off_n, on_n) = match (has_off, has_on) {
+                    (false, false) => (0, 0),
+                    (true, false) => (size, 0),
+                    (false, true) => (0, size),
+                    (true, true) => (off_n, size - off_n),
+                };
+                let off = (off_n > 0)
+                    .then(|| offline.sample(net, off_n, &mut self.rng))
+                    .flatten();
+                let on = (on_n > 0)
+                    .then(|| self.replay.sample(net, on_n, &mut self.rng))
+                    .flatten();
+                match (off, on) {
+                    (None, None) => false,
+                    (Some(ts), None) => {
+                        offline.fill_batch(&ts, &mut batch);
+                        true
+                    }
+                    (None, Some(ts)) => {
+                        self.replay.fill_batch(&ts, &mut batch);
+                        true
+                    }
+                    (Some(a), Some(b)) => {
+                        offline.fill_batch(&a, &mut batch);
+                        let mut second = Batch::default();
+                        self.replay.fill_batch(&b, &mut second);
+                        batch.append(&second);
+                        true
+                    }
+                }
+            }
+        };
+        self.batch = batch;
+        filled
+    }
+
     fn tensor_values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
         t.into_data().try_into_vec::<f32>().unwrap_or_default()
     }
@@ -433,15 +570,9 @@ impl Ddqn {
     /// One gradient step of network `net` on a fresh minibatch of its own transitions; `None`
     /// when it has none yet.
     pub fn update_net(&mut self, net: usize) -> Result<Option<UpdateStats>, RlError> {
-        let Some(ts) = self
-            .replay
-            .sample(net, self.config.batch_size, &mut self.rng)
-        else {
+        if !self.sample_batch(net) {
             return Ok(None);
-        };
-        let mut batch = std::mem::take(&mut self.batch);
-        self.replay.fill_batch(&ts, &mut batch);
-        self.batch = batch;
+        }
         let y = self.targets(net)?;
         let b = self.batch.len;
         let device = self.train_device.clone();
@@ -612,7 +743,7 @@ impl Ddqn {
         config: &DdqnConfig,
         spec: &EnvSpec,
         kind: NetKind,
-        image_hw: Option<(usize, usize)>,
+        image: Option<ImageShape>,
     ) -> Result<Self, RlError> {
         let p = dir.join("learner.json");
         let text = std::fs::read_to_string(&p).map_err(|e| RlError::io(&p, e))?;
@@ -620,7 +751,7 @@ impl Ddqn {
             path: p.clone(),
             message: e.to_string(),
         })?;
-        let mut me = Self::new(config, spec, kind, image_hw, 0)?;
+        let mut me = Self::with_image_shape(config, spec, kind, image, 0)?;
         if state.kind != kind
             || state.state_dim != me.state_dim
             || state.n_actions != me.n_actions
@@ -679,19 +810,14 @@ impl Ddqn {
 }
 
 /// Loads only online network 0 of a checkpoint directory, on the inference device (for
-/// acting), building its structure from `config` and the spec.
+/// acting), building its structure from `config`, the spec and the image shape.
 pub fn load_acting_net(
     dir: &Path,
     config: &DdqnConfig,
     spec: &EnvSpec,
     kind: NetKind,
-    image_hw: Option<(usize, usize)>,
+    image: Option<ImageShape>,
 ) -> Result<QNet, RlError> {
-    let image = image_hw.map(|(h, w)| ImageShape {
-        channels: 3,
-        height_px: h,
-        width_px: w,
-    });
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let device = backend::inference_device();
     let net = QNet::new(
@@ -751,6 +877,64 @@ mod tests {
         assert_eq!(y, vec![1.0 + 0.9 * 4.0, -0.5 + 0.5 * 8.0]);
         // Ties go to the first maximum.
         assert_eq!(argmax_rows(&[1.0, 3.0, 3.0, 0.0, 0.0, 0.0], 3), vec![1, 0]);
+    }
+
+    #[test]
+    fn batch_mix_draws_the_offline_share_of_every_minibatch() {
+        let spec = EnvSpec {
+            name: "test:mix".into(),
+            version: 1,
+            state_dim: 2,
+            state_names: vec![],
+            action: crate::spec::ActionSpec {
+                dims: vec![crate::spec::ActionDim {
+                    name: "a".into(),
+                    bins: 3,
+                    low: -1.0,
+                    high: 1.0,
+                }],
+            },
+            control_period_ns: 1,
+            max_steps: 10,
+            sim_state_fields: vec![],
+        };
+        let config = DdqnConfig::new().with_batch_size(32);
+        let mut learner = Ddqn::new(&config, &spec, NetKind::State, None, 3).unwrap();
+        learner.enable_offline_buffer(0.75).unwrap();
+        let obs = |k: usize| Observation {
+            state: vec![k as f32, 0.0],
+            image: None,
+        };
+        // Offline transitions carry reward 1, online ones reward 0; all go to network 0
+        // (even episode id), 100 of each kind.
+        for k in 0..100 {
+            learner
+                .add_offline_transition(0, 0, &obs(k), 0, 1.0, &obs(k + 1), false, false)
+                .unwrap();
+            learner
+                .add_transition(1, 0, &obs(k), 0, 0.0, &obs(k + 1), false, false)
+                .unwrap();
+        }
+        assert_eq!(learner.offline_replay().map(|r| r.len(0)), Some(100));
+        for _ in 0..5 {
+            assert!(learner.sample_batch(0));
+            let offline = learner.batch.rewards.iter().filter(|&&r| r == 1.0).count();
+            assert_eq!(learner.batch.len, 32);
+            assert_eq!(offline, 24, "round(0.75 · 32) from the offline ring");
+        }
+        // Network 1 has no transitions in either ring.
+        assert!(!learner.sample_batch(1));
+        // Without online data the whole batch comes from the offline ring.
+        let mut only_offline = Ddqn::new(&config, &spec, NetKind::State, None, 3).unwrap();
+        only_offline.enable_offline_buffer(0.25).unwrap();
+        for k in 0..10 {
+            only_offline
+                .add_offline_transition(0, 0, &obs(k), 0, 1.0, &obs(k + 1), false, false)
+                .unwrap();
+        }
+        assert!(only_offline.sample_batch(0));
+        assert!(only_offline.batch.rewards.iter().all(|&r| r == 1.0));
+        assert!(only_offline.update().unwrap().updates > 0);
     }
 
     #[test]

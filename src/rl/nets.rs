@@ -12,8 +12,9 @@
 //! output layers are bare Linear. Weights are drawn from the caller's seeded RNG with PyTorch's
 //! default rule, U(−1/√fan_in, 1/√fan_in), so a seed fixes them whatever else runs.
 //!
-//! Images enter as `u8` RGB rows (HWC) and are scaled to [0, 1] in CHW order by
-//! `frames_to_chw`.
+//! Images enter as `u8` rows of C interleaved channels (HWC: 3 mono RGB, 6 stereo, 4 mono +
+//! depth; `env::image`) and are scaled to [0, 1] in CHW order by `frames_to_chw`, or into the
+//! first convolution's `C·9`-column patches by `frames_to_patches`.
 
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -22,7 +23,7 @@ use burn::nn::{
     LayerNormConfig, Linear, PaddingConfig2d,
 };
 use burn::tensor::activation::relu;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -97,7 +98,19 @@ impl FcBlock {
     }
 }
 
-/// Conv 3×3 → ReLU → norm.
+/// Conv 3×3 (padding 1) → ReLU → norm, on the NHWC activation matrix `[B·H·W, C]` (one row
+/// per pixel, rows in (image, y, x) order).
+///
+/// The convolution runs as im2col + one GEMM built from burn tensor ops: one row `select` of
+/// the input matrix with a zero row appended (the padding) gives the `[B·H'·W', 9·C]` patch
+/// matrix, which multiplies the weight as a `[9·C, C_out]` matrix. BatchNorm and GroupNorm
+/// are computed from tensor primitives on the same matrix (per-column statistics, no
+/// transpose). Parameters, running statistics and records are those of the `Conv2d`,
+/// `BatchNorm` and `GroupNorm` modules, and the results equal them within float rounding
+/// (tested); on Flex this is about twice as fast as those modules on NCHW, whose norms
+/// transpose every activation and whose convolution backward runs as a transposed and a
+/// dilated convolution (docs/experiments.md, "Why convolutions are slow on flex";
+/// `benches/conv.rs`).
 #[derive(Module, Debug)]
 pub struct ConvBlock {
     conv: Conv2d,
@@ -105,35 +118,211 @@ pub struct ConvBlock {
     gn: Option<GroupNorm>,
 }
 
+/// Side of a 3×3, padding-1 convolution's output.
+fn conv_out(side: usize, stride: usize) -> usize {
+    (side.max(1) - 1) / stride.max(1) + 1
+}
+
+/// Row indices of the im2col of `images` NHWC images of `h`×`w` for a 3×3, padding-1
+/// convolution of `stride`: `[images·H'·W'·9]` in (image, y', x', ky, kx) order, indexing the
+/// rows `[images·h·w, C]` of the input with one zero row appended (index `images·h·w`), which
+/// the taps outside the image read.
+fn im2col_rows(images: usize, h: usize, w: usize, stride: usize) -> Vec<i64> {
+    let (ho, wo) = (conv_out(h, stride), conv_out(w, stride));
+    let pad = (images * h * w) as i64;
+    let mut idx = Vec::with_capacity(images * ho * wo * 9);
+    for b in 0..images {
+        for oy in 0..ho {
+            for ox in 0..wo {
+                for ky in 0..3 {
+                    let y = (oy * stride + ky).checked_sub(1).filter(|&y| y < h);
+                    for kx in 0..3 {
+                        let x = (ox * stride + kx).checked_sub(1).filter(|&x| x < w);
+                        idx.push(match (y, x) {
+                            (Some(y), Some(x)) => ((b * h + y) * w + x) as i64,
+                            _ => pad,
+                        });
+                    }
+                }
+            }
+        }
+    }
+    idx
+}
+
+/// Im2col indices kept per (device, autodiff, images, h, w, stride): a network sees a handful
+/// of shapes (the acting batch, the training batch), and building the index costs about as
+/// much as the row select it drives.
+type IndexKey = (Device, bool, usize, usize, usize, usize);
+static IM2COL_CACHE: std::sync::Mutex<Vec<(IndexKey, Tensor<1, Int>)>> =
+    std::sync::Mutex::new(Vec::new());
+const IM2COL_CACHE_LEN: usize = 32;
+
+fn im2col_index(
+    images: usize,
+    h: usize,
+    w: usize,
+    stride: usize,
+    device: &Device,
+) -> Tensor<1, Int> {
+    let key = (device.clone(), device.is_autodiff(), images, h, w, stride);
+    let cache = IM2COL_CACHE.lock();
+    if let Ok(cache) = &cache
+        && let Some((_, t)) = cache.iter().find(|(k, _)| *k == key)
+    {
+        return t.clone();
+    }
+    drop(cache);
+    let idx = im2col_rows(images, h, w, stride);
+    let n = idx.len();
+    let t = Tensor::<1, Int>::from_data(TensorData::new(idx, [n]), device);
+    if let Ok(mut cache) = IM2COL_CACHE.lock() {
+        if cache.len() >= IM2COL_CACHE_LEN {
+            cache.remove(0);
+        }
+        cache.push((key, t.clone()));
+    }
+    t
+}
+
+/// BatchNorm of the rows `x` `[N, C]` per column, with `bn`'s parameters and running
+/// statistics and its rules: batch statistics (biased variance) and a momentum update of the
+/// running ones in a training forward (autodiff device, layer not frozen), running statistics
+/// otherwise.
+fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
+    let gamma = bn.gamma.val().unsqueeze_dim::<2>(0);
+    let beta = bn.beta.val().unsqueeze_dim::<2>(0);
+    let device = x.device();
+    if device.is_autodiff() && bn.training.is_enabled() {
+        // Column sums run sequentially down the rows, so a mean taken directly is off by
+        // about √N·ε·|mean|, which normalising by a small σ amplifies. Summing the values
+        // shifted by an untracked first estimate makes the error relative to σ instead (the
+        // gradient is unchanged: the shift is a constant).
+        let shift = x.clone().detach().mean_dim(0);
+        let shifted = x.sub(shift.clone());
+        let offset = shifted.clone().mean_dim(0);
+        let centred = shifted.sub(offset.clone());
+        let mean = offset.add(shift);
+        let var = centred.clone().square().mean_dim(0);
+        let scale = var.clone().add_scalar(bn.epsilon).sqrt().recip().mul(gamma);
+        let m = bn.momentum;
+        let update = |running: Tensor<1>, batch: Tensor<2>| {
+            running
+                .to_device(&device)
+                .mul_scalar(1.0 - m)
+                .add(batch.detach().squeeze_dim::<1>(0).mul_scalar(m))
+                .detach()
+        };
+        bn.running_mean
+            .update(update(bn.running_mean.value_sync(), mean));
+        bn.running_var
+            .update(update(bn.running_var.value_sync(), var));
+        centred.mul(scale).add(beta)
+    } else {
+        let mean = bn
+            .running_mean
+            .value()
+            .to_device(&device)
+            .unsqueeze_dim::<2>(0);
+        let var = bn
+            .running_var
+            .value()
+            .to_device(&device)
+            .unsqueeze_dim::<2>(0);
+        let scale = var.add_scalar(bn.epsilon).sqrt().recip().mul(gamma);
+        let shift = beta.sub(mean.mul(scale.clone()));
+        x.mul(scale).add(shift)
+    }
+}
+
+/// GroupNorm of the rows `x` `[images·H·W, C]` of `images` images with `gn`'s parameters, for
+/// one group (`conv_block` builds no other): statistics over each image's H·W·C values.
+fn group_norm_rows(gn: &GroupNorm, x: Tensor<2>, images: usize) -> Tensor<2> {
+    let [rows, c] = x.dims();
+    let per_image = x.reshape([images, rows / images.max(1) * c]);
+    let mean = per_image.clone().mean_dim(1);
+    let centred = per_image.sub(mean);
+    let var = centred.clone().square().mean_dim(1);
+    let normed = centred
+        .div(var.add_scalar(gn.epsilon).sqrt())
+        .reshape([rows, c]);
+    match (&gn.gamma, &gn.beta) {
+        (Some(g), Some(b)) if gn.affine => normed
+            .mul(g.val().unsqueeze_dim::<2>(0))
+            .add(b.val().unsqueeze_dim::<2>(0)),
+        _ => normed,
+    }
+}
+
 impl ConvBlock {
-    fn norm(&self, x: Tensor<4>) -> Tensor<4> {
+    fn stride(&self) -> usize {
+        self.conv.stride[0]
+    }
+
+    /// ReLU(y + bias) → norm, on output rows of `images` images.
+    fn activate(&self, y: Tensor<2>, images: usize) -> Tensor<2> {
+        let y = match &self.conv.bias {
+            Some(bias) => y.add(bias.val().unsqueeze_dim::<2>(0)),
+            None => y,
+        };
+        let y = relu(y);
         match (&self.bn, &self.gn) {
-            (Some(bn), _) => bn.forward(x),
-            (None, Some(gn)) => gn.forward(x),
-            (None, None) => x,
+            (Some(bn), _) => batch_norm_rows(bn, y),
+            (None, Some(gn)) => group_norm_rows(gn, y, images),
+            (None, None) => y,
         }
     }
 
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.norm(relu(self.conv.forward(x)))
+    /// The block on the rows `x` `[images·h·w, C]`; returns the output rows and their h, w.
+    fn forward_rows(
+        &self,
+        x: Tensor<2>,
+        images: usize,
+        h: usize,
+        w: usize,
+    ) -> (Tensor<2>, usize, usize) {
+        let [_, c_in] = x.dims();
+        let [c_out, _, kh, kw] = self.conv.weight.dims();
+        let s = self.stride();
+        let (ho, wo) = (conv_out(h, s), conv_out(w, s));
+        let device = x.device();
+        let padded = Tensor::cat(vec![x, Tensor::zeros([1, c_in], &device)], 0);
+        let patches = padded
+            .select(0, im2col_index(images, h, w, s, &device))
+            .reshape([images * ho * wo, kh * kw * c_in]);
+        // [c_out, c_in, ky, kx] → rows (ky, kx, c_in), the columns of `patches`.
+        let weight = self
+            .conv
+            .weight
+            .val()
+            .permute([2, 3, 1, 0])
+            .reshape([kh * kw * c_in, c_out]);
+        (self.activate(patches.matmul(weight), images), ho, wo)
     }
 
-    /// The same block on im2col patches `[B·H₁·W₁, C·9]`: the convolution as one GEMM with
-    /// its own weights (Flex's direct convolution for 3-channel inputs is ~20× slower than
-    /// the GEMM of the same arithmetic; see `benches/learner.rs`).
-    fn forward_patches(&self, patches: Tensor<2>, b: usize, h: usize, w: usize) -> Tensor<4> {
-        let [c_out, c_in, kh, kw] = self.conv.weight.val().dims();
-        let wt = self
+    /// The block on im2col patches `[images·H₁·W₁, C·9]` (`frames_to_patches`, columns in
+    /// (channel, ky, kx) order): one GEMM with the weight as `[C·9, C_out]`; returns the rows.
+    fn forward_patches(&self, patches: Tensor<2>, images: usize) -> Tensor<2> {
+        let [c_out, c_in, kh, kw] = self.conv.weight.dims();
+        let weight = self
             .conv
             .weight
             .val()
             .reshape([c_out, c_in * kh * kw])
             .transpose();
-        let mut y = patches.matmul(wt);
-        if let Some(bias) = &self.conv.bias {
-            y = y.add(bias.val().unsqueeze_dim::<2>(0));
+        self.activate(patches.matmul(weight), images)
+    }
+
+    /// The same block through burn's `Conv2d` and norm modules on NCHW: the reference the
+    /// tests hold `forward_rows` to.
+    #[cfg(test)]
+    fn forward_nchw(&self, x: Tensor<4>) -> Tensor<4> {
+        let y = relu(self.conv.forward(x));
+        match (&self.bn, &self.gn) {
+            (Some(bn), _) => bn.forward(y),
+            (None, Some(gn)) => gn.forward(y),
+            (None, None) => y,
         }
-        self.norm(relu(y.reshape([b, h, w, c_out]).permute([0, 3, 1, 2])))
     }
 }
 
@@ -313,6 +502,16 @@ impl QNet {
         self.first_stride
     }
 
+    /// Shape of the images the network reads (image kinds).
+    pub fn image_shape(&self) -> Option<ImageShape> {
+        self.image
+    }
+
+    /// Input channels of the first convolution's weight (image kinds).
+    pub fn first_conv_in_channels(&self) -> Option<usize> {
+        self.convs.first().map(|b| b.conv.weight.dims()[1])
+    }
+
     pub fn has_aux_head(&self) -> bool {
         self.aux_head.is_some()
     }
@@ -338,37 +537,81 @@ impl QNet {
 
     /// Q-values `[B, |A|]` and the auxiliary state prediction, if the network has the head.
     pub fn forward(&self, input: NetInput) -> Result<(Tensor<2>, Option<Tensor<2>>), RlError> {
-        let missing = |what: &str| {
-            RlError::Observation(format!("a {:?} network needs {what} input", self.kind))
-        };
         let image_features = if self.kind.has_image() {
-            let mut blocks = self.convs.iter();
-            let mut x = match (input.patches, self.image, self.convs.first()) {
-                (Some(p), Some(shape), Some(first)) => {
-                    let h = (shape.height_px - 1) / self.first_stride + 1;
-                    let w = (shape.width_px - 1) / self.first_stride + 1;
-                    let b = p.dims()[0] / (h * w).max(1);
-                    blocks.next();
-                    first.forward_patches(p, b, h, w)
-                }
-                _ => input.image.ok_or_else(|| missing("an image"))?,
-            };
-            for block in blocks {
-                x = block.forward(x);
-            }
-            Some(x.flatten::<2>(1, 3))
+            Some(self.cnn_features(input.image, input.patches)?)
         } else {
             None
         };
+        self.trunk(image_features, input.state)
+    }
+
+    fn missing(&self, what: &str) -> RlError {
+        RlError::Observation(format!("a {:?} network needs {what} input", self.kind))
+    }
+
+    /// The CNN's output `[B, C·h·w]` (flattened in (c, y, x) order) of the first layer's
+    /// patches, or else of the images `[B, C, H, W]`. It runs on NHWC rows `[B·h·w, C]`
+    /// (see `ConvBlock`).
+    fn cnn_features(
+        &self,
+        image: Option<Tensor<4>>,
+        patches: Option<Tensor<2>>,
+    ) -> Result<Tensor<2>, RlError> {
+        let mut blocks = self.convs.iter();
+        let (mut x, b, mut h, mut w) = match (patches, self.image, self.convs.first()) {
+            (Some(p), Some(shape), Some(first)) => {
+                let h = conv_out(shape.height_px, self.first_stride);
+                let w = conv_out(shape.width_px, self.first_stride);
+                let b = p.dims()[0] / (h * w).max(1);
+                blocks.next();
+                (first.forward_patches(p, b), b, h, w)
+            }
+            _ => {
+                let image = image.ok_or_else(|| self.missing("an image"))?;
+                let [b, c, h, w] = image.dims();
+                (image.permute([0, 2, 3, 1]).reshape([b * h * w, c]), b, h, w)
+            }
+        };
+        for block in blocks {
+            (x, h, w) = block.forward_rows(x, b, h, w);
+        }
+        let [_, c] = x.dims();
+        Ok(x.reshape([b, h * w, c])
+            .swap_dims(1, 2)
+            .reshape([b, c * h * w]))
+    }
+
+    /// `forward` with the CNN run by burn's `Conv2d` and norm modules on NCHW images: the
+    /// reference the tests hold the NHWC formulation to.
+    #[cfg(test)]
+    fn forward_reference(
+        &self,
+        image: Tensor<4>,
+        state: Option<Tensor<2>>,
+    ) -> Result<(Tensor<2>, Option<Tensor<2>>), RlError> {
+        let mut x = image;
+        for block in &self.convs {
+            x = block.forward_nchw(x);
+        }
+        self.trunk(Some(x.flatten::<2>(1, 3)), state)
+    }
+
+    /// Everything after the CNN: branches, hidden layers, heads.
+    fn trunk(
+        &self,
+        image_features: Option<Tensor<2>>,
+        state: Option<Tensor<2>>,
+    ) -> Result<(Tensor<2>, Option<Tensor<2>>), RlError> {
+        let missing = |what: &str| self.missing(what);
         let mut x = match self.kind {
-            NetKind::State => input.state.ok_or_else(|| missing("a state"))?,
+            NetKind::State => state.ok_or_else(|| missing("a state"))?,
             NetKind::Image => image_features.ok_or_else(|| missing("an image"))?,
             NetKind::Mixed => {
                 let (Some(ib), Some(sb)) = (&self.image_branch, &self.state_branch) else {
                     return Err(missing("branch"));
                 };
                 let img = ib.forward(image_features.ok_or_else(|| missing("an image"))?);
-                let st = sb.forward(input.state.ok_or_else(|| missing("a state"))?);
+                let st = sb.forward(state.ok_or_else(|| missing("a state"))?);
                 Tensor::cat(vec![img, st], 1)
             }
         };
@@ -417,16 +660,23 @@ pub fn observation_input<O: std::borrow::Borrow<crate::env::Observation>>(
             for o in obs {
                 match &o.borrow().image {
                     Some(f)
-                        if f.height_px as usize == s.height_px
-                            && f.width_px as usize == s.width_px
-                            && f.rgb.len() == 3 * s.height_px * s.width_px =>
+                        if f.has_shape(
+                            s.width_px as u32,
+                            s.height_px as u32,
+                            s.channels as u32,
+                        ) =>
                     {
-                        slices.push(f.rgb.as_slice())
+                        slices.push(f.pixels.as_slice())
                     }
                     Some(f) => {
                         return Err(RlError::Observation(format!(
-                            "frame {}×{} px, the network reads {}×{}",
-                            f.width_px, f.height_px, s.width_px, s.height_px
+                            "frame {}×{} px of {} channels, the network reads {}×{} of {}",
+                            f.width_px,
+                            f.height_px,
+                            f.channels,
+                            s.width_px,
+                            s.height_px,
+                            s.channels
                         )));
                     }
                     None => {
@@ -436,9 +686,16 @@ pub fn observation_input<O: std::borrow::Borrow<crate::env::Observation>>(
                     }
                 }
             }
-            let rows = frames_to_patches(&slices, s.height_px, s.width_px, first_stride, scratch);
+            let rows = frames_to_patches(
+                &slices,
+                s.channels,
+                s.height_px,
+                s.width_px,
+                first_stride,
+                scratch,
+            );
             Some(Tensor::from_data(
-                TensorData::new(scratch.clone(), [rows, 27]),
+                TensorData::new(scratch.clone(), [rows, 9 * s.channels]),
                 device,
             ))
         }
@@ -452,27 +709,31 @@ pub fn observation_input<O: std::borrow::Borrow<crate::env::Observation>>(
     })
 }
 
-/// Writes the 3×3, padding-1 patches of `frames` (RGB rows, `u8`, HWC) seen by a first
-/// convolution of `stride`, as rows `[B·H₁·W₁, 27]` in [0, 1] with columns in the order
-/// (channel, ky, kx) of a `[c_out, 3, 3, 3]` convolution weight; returns the row count.
+/// Writes the 3×3, padding-1 patches of `frames` (rows of `channels` interleaved `u8`
+/// channels, HWC) seen by a first convolution of `stride`, as rows `[B·H₁·W₁, 9·C]` in [0, 1]
+/// with columns in the order (channel, ky, kx) of a `[c_out, C, 3, 3]` convolution weight;
+/// returns the row count.
 pub fn frames_to_patches(
     frames: &[&[u8]],
+    channels: usize,
     height_px: usize,
     width_px: usize,
     stride: usize,
     out: &mut Vec<f32>,
 ) -> usize {
+    let c = channels.max(1);
+    let cols = 9 * c;
     let stride = stride.max(1);
     let ho = (height_px.max(1) - 1) / stride + 1;
     let wo = (width_px.max(1) - 1) / stride + 1;
     let rows = frames.len() * ho * wo;
     out.clear();
-    out.resize(rows * 27, 0.0);
+    out.resize(rows * cols, 0.0);
     let mut row = 0;
     for frame in frames {
         for oy in 0..ho {
             for ox in 0..wo {
-                let dst = &mut out[row * 27..(row + 1) * 27];
+                let dst = &mut out[row * cols..(row + 1) * cols];
                 for ky in 0..3 {
                     let y = (oy * stride + ky) as isize - 1;
                     if y < 0 || y as usize >= height_px {
@@ -483,12 +744,12 @@ pub fn frames_to_patches(
                         if x < 0 || x as usize >= width_px {
                             continue;
                         }
-                        let src = (y as usize * width_px + x as usize) * 3;
-                        if let Some(px) = frame.get(src..src + 3) {
+                        let src = (y as usize * width_px + x as usize) * c;
+                        if let Some(px) = frame.get(src..src + c) {
                             let k = ky * 3 + kx;
-                            dst[k] = f32::from(px[0]) / 255.0;
-                            dst[9 + k] = f32::from(px[1]) / 255.0;
-                            dst[18 + k] = f32::from(px[2]) / 255.0;
+                            for (ch, &v) in px.iter().enumerate() {
+                                dst[9 * ch + k] = f32::from(v) / 255.0;
+                            }
                         }
                     }
                 }
@@ -499,19 +760,26 @@ pub fn frames_to_patches(
     rows
 }
 
-/// Writes `frames` (RGB rows, `u8`, HWC) as one `[B, 3, H, W]` block of `f32` in [0, 1].
-pub fn frames_to_chw(frames: &[&[u8]], height_px: usize, width_px: usize, out: &mut Vec<f32>) {
+/// Writes `frames` (rows of `channels` interleaved `u8` channels, HWC) as one `[B, C, H, W]`
+/// block of `f32` in [0, 1].
+pub fn frames_to_chw(
+    frames: &[&[u8]],
+    channels: usize,
+    height_px: usize,
+    width_px: usize,
+    out: &mut Vec<f32>,
+) {
+    let c = channels.max(1);
     let plane = height_px * width_px;
     out.clear();
-    out.resize(frames.len() * 3 * plane, 0.0);
+    out.resize(frames.len() * c * plane, 0.0);
     for (b, frame) in frames.iter().enumerate() {
-        let base = b * 3 * plane;
-        let (r, rest) = out[base..base + 3 * plane].split_at_mut(plane);
-        let (g, bl) = rest.split_at_mut(plane);
-        for (p, px) in frame.chunks_exact(3).take(plane).enumerate() {
-            r[p] = f32::from(px[0]) / 255.0;
-            g[p] = f32::from(px[1]) / 255.0;
-            bl[p] = f32::from(px[2]) / 255.0;
+        let base = b * c * plane;
+        let block = &mut out[base..base + c * plane];
+        for (p, px) in frame.chunks_exact(c).take(plane).enumerate() {
+            for (ch, &v) in px.iter().enumerate() {
+                block[ch * plane + p] = f32::from(v) / 255.0;
+            }
         }
     }
 }
@@ -566,26 +834,28 @@ mod tests {
     fn the_patch_path_equals_the_convolution() {
         let device = crate::rl::backend::inference_device();
         let mut rng = ChaCha8Rng::seed_from_u64(4);
-        for stride in [1, 2] {
+        for (stride, channels) in [(1, 3), (2, 3), (2, 4), (1, 6)] {
             let mut c = NetConfig::new();
             c.cnn_strides[0] = stride;
             let shape = ImageShape {
-                channels: 3,
+                channels,
                 height_px: 18,
                 width_px: 14,
             };
             let net =
                 QNet::new(NetKind::Image, &c, 6, 5, Some(shape), &mut rng, &device).expect("net");
+            assert_eq!(net.first_conv_in_channels(), Some(channels));
             let frames: Vec<Vec<u8>> = (0..3)
-                .map(|_| (0..18 * 14 * 3).map(|_| rng.random()).collect())
+                .map(|_| (0..18 * 14 * channels).map(|_| rng.random()).collect())
                 .collect();
             let refs: Vec<&[u8]> = frames.iter().map(Vec::as_slice).collect();
             let mut chw = Vec::new();
-            frames_to_chw(&refs, 18, 14, &mut chw);
+            frames_to_chw(&refs, channels, 18, 14, &mut chw);
             let mut patches = Vec::new();
-            let rows = frames_to_patches(&refs, 18, 14, stride, &mut patches);
-            let image = Tensor::from_data(TensorData::new(chw, [3, 3, 18, 14]), &device);
-            let patches = Tensor::from_data(TensorData::new(patches, [rows, 27]), &device);
+            let rows = frames_to_patches(&refs, channels, 18, 14, stride, &mut patches);
+            let image = Tensor::from_data(TensorData::new(chw, [3, channels, 18, 14]), &device);
+            let patches =
+                Tensor::from_data(TensorData::new(patches, [rows, 9 * channels]), &device);
             let a = net
                 .forward(NetInput {
                     state: None,
@@ -607,17 +877,343 @@ mod tests {
                 b.into_data().try_into_vec::<f32>().expect("b"),
             );
             for (x, y) in a.iter().zip(&b) {
-                assert!((x - y).abs() < 1e-4, "stride {stride}: {x} vs {y}");
+                assert!(
+                    (x - y).abs() < 1e-4,
+                    "stride {stride}, {channels} channels: {x} vs {y}"
+                );
             }
         }
+    }
+
+    fn random_tensor<const D: usize>(
+        rng: &mut ChaCha8Rng,
+        dims: [usize; D],
+        low: f32,
+        device: &Device,
+    ) -> Tensor<D> {
+        let n = dims.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| rng.random_range(low..1.0)).collect();
+        Tensor::from_data(TensorData::new(v, dims), device)
+    }
+
+    fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().try_into_vec::<f32>().expect("f32 values")
+    }
+
+    /// Equal within 1e-4, relative for values above 1 (gradients sum many terms).
+    fn assert_close(what: &str, a: Option<Vec<f32>>, b: Option<Vec<f32>>) {
+        let (a, b) = (a.expect(what), b.expect(what));
+        assert_eq!(a.len(), b.len(), "{what}: lengths");
+        for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+            assert!(
+                (x - y).abs() <= 1e-4 * x.abs().max(1.0),
+                "{what}[{i}]: {x} vs {y}"
+            );
+        }
+    }
+
+    #[test]
+    fn conv_blocks_equal_burns_conv2d_and_norms_forward_and_backward() {
+        let device = crate::rl::backend::train_device();
+        let shapes = [
+            (3, 8, 2, 18, 14),
+            (8, 16, 2, 9, 7),
+            (16, 32, 1, 8, 8),
+            (32, 32, 2, 5, 5),
+            (32, 32, 1, 4, 4),
+            (6, 4, 1, 7, 9),
+            (4, 5, 2, 1, 3),
+        ];
+        for (k, &(c_in, c_out, stride, h, w)) in shapes.iter().enumerate() {
+            for norm in [NormKind::Batch, NormKind::Layer, NormKind::None] {
+                let make = || {
+                    let mut rng = ChaCha8Rng::seed_from_u64(k as u64);
+                    conv_block(&mut rng, c_in, c_out, stride, norm, &device)
+                };
+                // Two equal blocks, so that each path moves its own running statistics.
+                let (reference, block) = (make(), make());
+                let mut rng = ChaCha8Rng::seed_from_u64(100 + k as u64);
+                let b = 3;
+                let (ho, wo) = (conv_out(h, stride), conv_out(w, stride));
+                let x = random_tensor(&mut rng, [b, c_in, h, w], -1.0, &device);
+                let mix = random_tensor(&mut rng, [b, c_out, ho, wo], -1.0, &device);
+                let what = format!("{c_in}→{c_out} stride {stride} {h}×{w} {norm:?}");
+                // Training forward (batch statistics) and backward of a random mix of outputs.
+                let xa = x.clone().require_grad();
+                let ya = reference.forward_nchw(xa.clone());
+                let ga = ya.clone().mul(mix.clone()).sum().backward();
+                let xb = x.clone().require_grad();
+                let rows = xb.clone().permute([0, 2, 3, 1]).reshape([b * h * w, c_in]);
+                let (yb, h2, w2) = block.forward_rows(rows, b, h, w);
+                assert_eq!((h2, w2), (ho, wo), "{what}");
+                let yb = yb.reshape([b, ho, wo, c_out]).permute([0, 3, 1, 2]);
+                let gb = yb.clone().mul(mix).sum().backward();
+                let tag = |t: &str| format!("{what}: {t}");
+                assert_close(&tag("output"), Some(values(ya)), Some(values(yb)));
+                assert_close(
+                    &tag("input gradient"),
+                    xa.grad(&ga).map(values),
+                    xb.grad(&gb).map(values),
+                );
+                assert_close(
+                    &tag("weight gradient"),
+                    reference.conv.weight.grad(&ga).map(values),
+                    block.conv.weight.grad(&gb).map(values),
+                );
+                let bias = |c: &ConvBlock, g| c.conv.bias.as_ref().and_then(|p| p.grad(g));
+                assert_close(
+                    &tag("bias gradient"),
+                    bias(&reference, &ga).map(values),
+                    bias(&block, &gb).map(values),
+                );
+                if let (Some(na), Some(nb)) = (&reference.bn, &block.bn) {
+                    for (t, a, b) in [
+                        ("gamma gradient", na.gamma.grad(&ga), nb.gamma.grad(&gb)),
+                        ("beta gradient", na.beta.grad(&ga), nb.beta.grad(&gb)),
+                        (
+                            "running mean",
+                            Some(na.running_mean.value()),
+                            Some(nb.running_mean.value()),
+                        ),
+                        (
+                            "running variance",
+                            Some(na.running_var.value()),
+                            Some(nb.running_var.value()),
+                        ),
+                    ] {
+                        assert_close(&tag(t), a.map(values), b.map(values));
+                    }
+                }
+                if let (Some(na), Some(nb)) = (&reference.gn, &block.gn) {
+                    let g = |n: &GroupNorm, grads| n.gamma.as_ref().and_then(|p| p.grad(grads));
+                    let be = |n: &GroupNorm, grads| n.beta.as_ref().and_then(|p| p.grad(grads));
+                    assert_close(
+                        &tag("gamma gradient"),
+                        g(na, &ga).map(values),
+                        g(nb, &gb).map(values),
+                    );
+                    assert_close(
+                        &tag("beta gradient"),
+                        be(na, &ga).map(values),
+                        be(nb, &gb).map(values),
+                    );
+                }
+                // Inference forward (running statistics, moved by the training forward above).
+                let (va, vb) = (reference.valid(), block.valid());
+                let xi = x.inner();
+                let ya = va.forward_nchw(xi.clone());
+                let rows = xi.permute([0, 2, 3, 1]).reshape([b * h * w, c_in]);
+                let yb = vb.forward_rows(rows, b, h, w).0;
+                let yb = yb.reshape([b, ho, wo, c_out]).permute([0, 3, 1, 2]);
+                assert_close(&tag("inference output"), Some(values(ya)), Some(values(yb)));
+            }
+        }
+    }
+
+    /// Largest difference of `b` from `a`, relative to max(1, |a|).
+    fn max_rel_diff(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs() / x.abs().max(1.0))
+            .fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn networks_equal_their_conv2d_reference() {
+        // Whole networks in training mode: BatchNorm's batch statistics over few rows (the last
+        // layers see 1×1 or 2×2 maps) make Q and the gradients ill-conditioned: float rounding
+        // of either formulation moves them by more than 1e-4 (burn's BatchNorm is itself the
+        // less accurate of the two, see `batch_norm_rows_is_as_accurate_as_burns`). The bound
+        // there is what the reference moves by when each input value is scaled by 1 ± 1e-5 (at
+        // least 1e-4); without BatchNorm, blocks alone and inference forwards are held to 1e-4.
+        let train = crate::rl::backend::train_device();
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        for (kind, norm, px, channels, b) in [
+            (NetKind::Image, NormKind::Batch, 16, 3, 8),
+            (NetKind::Image, NormKind::Batch, 32, 3, 16),
+            (NetKind::Mixed, NormKind::Batch, 20, 4, 8),
+            (NetKind::Image, NormKind::Layer, 16, 3, 8),
+            (NetKind::Image, NormKind::None, 18, 6, 8),
+        ] {
+            let mut c = NetConfig::new();
+            c.norm = norm;
+            let shape = ImageShape {
+                channels,
+                height_px: px,
+                width_px: px,
+            };
+            let net = QNet::new(kind, &c, 6, 5, Some(shape), &mut rng, &train).expect("net");
+            let image = random_tensor(&mut rng, [b, channels, px, px], 0.0, &train);
+            let state = random_tensor(&mut rng, [b, 6], -1.0, &train);
+            let mix = random_tensor(&mut rng, [b, 5], -1.0, &train);
+            let what = format!("{kind:?} {norm:?} {px} px batch {b}");
+            // Q, aux and every conv weight's gradient of a random mix of the Q-values.
+            let run = |out: Result<(Tensor<2>, Option<Tensor<2>>), RlError>| {
+                let (q, aux) = out.expect("forward");
+                let grads = q.clone().mul(mix.clone()).sum().backward();
+                let mut v = vec![values(q), aux.map(values).unwrap_or_default()];
+                for block in &net.convs {
+                    v.push(block.conv.weight.grad(&grads).map(values).expect("grad"));
+                }
+                v
+            };
+            let reference = run(net.forward_reference(image.clone(), Some(state.clone())));
+            let noise = random_tensor(&mut rng, [b, channels, px, px], -1.0, &train);
+            let nudged_image = image.clone().mul(noise.mul_scalar(1e-5).add_scalar(1.0));
+            let nudged = run(net.forward_reference(nudged_image, Some(state.clone())));
+            let ours = run(net.forward(NetInput {
+                state: Some(state.clone()),
+                image: Some(image.clone()),
+                patches: None,
+            }));
+            for (i, ((a, n), o)) in reference.iter().zip(&nudged).zip(&ours).enumerate() {
+                let part = match i {
+                    0 => "Q".to_string(),
+                    1 => "aux".to_string(),
+                    _ => format!("conv {} weight gradient", i - 2),
+                };
+                let bound = max_rel_diff(a, n).max(1e-4);
+                let diff = max_rel_diff(a, o);
+                assert!(
+                    diff <= bound,
+                    "{what}: {part} differs by {diff:.2e}, the reference moves by {bound:.2e}"
+                );
+            }
+            let valid = net.valid();
+            let (qa, aux_a) = valid
+                .forward_reference(image.clone().inner(), Some(state.clone().inner()))
+                .expect("reference");
+            let (qb, aux_b) = valid
+                .forward(NetInput {
+                    state: Some(state.inner()),
+                    image: Some(image.inner()),
+                    patches: None,
+                })
+                .expect("forward");
+            assert_close(
+                &format!("{what}: inference Q"),
+                Some(values(qa)),
+                Some(values(qb)),
+            );
+            assert_close(
+                &format!("{what}: inference aux"),
+                aux_a.map(values),
+                aux_b.map(values),
+            );
+        }
+    }
+
+    #[test]
+    fn batch_norm_rows_is_as_accurate_as_burns() {
+        // Columns with |mean| ≫ σ, where a mean summed directly loses digits that normalising
+        // by σ then amplifies; the truth in f64.
+        let device = crate::rl::backend::train_device();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for (n, c, spread) in [
+            (4096, 16, 0.01),
+            (32768, 8, 0.01),
+            (512, 32, 0.01),
+            (4096, 4, 1.0),
+        ] {
+            let v: Vec<f32> = (0..n * c)
+                .map(|i| (3.0 + (i % c) as f64 + spread * rng.random_range(-1.0..1.0)) as f32)
+                .collect();
+            let mut truth = vec![0.0f64; n * c];
+            for j in 0..c {
+                let col: Vec<f64> = (0..n).map(|i| f64::from(v[i * c + j])).collect();
+                let mean = col.iter().sum::<f64>() / n as f64;
+                let var = col.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64;
+                for (i, x) in col.iter().enumerate() {
+                    truth[i * c + j] = (x - mean) / (var + 1e-5).sqrt();
+                }
+            }
+            let error = |out: Tensor<2>| {
+                values(out)
+                    .iter()
+                    .zip(&truth)
+                    .map(|(x, t)| (f64::from(*x) - t).abs())
+                    .fold(0.0, f64::max)
+            };
+            let bn = BatchNormConfig::new(c).init(&device);
+            let x = Tensor::<2>::from_data(TensorData::new(v, [n, c]), &device);
+            let burn = error(bn.forward(x.clone()));
+            let ours = error(batch_norm_rows(&bn, x));
+            assert!(
+                ours <= burn.max(1e-5),
+                "{n}×{c}, spread {spread}: error {ours:.2e}, burn's {burn:.2e}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_training_step_is_identical_whatever_the_thread_count() {
+        let step = || {
+            let device = crate::rl::backend::train_device();
+            let mut rng = ChaCha8Rng::seed_from_u64(12);
+            let shape = ImageShape {
+                channels: 3,
+                height_px: 64,
+                width_px: 64,
+            };
+            let c = NetConfig::new();
+            let net =
+                QNet::new(NetKind::Image, &c, 6, 5, Some(shape), &mut rng, &device).expect("net");
+            let b = 32;
+            let frames: Vec<Vec<u8>> = (0..b)
+                .map(|_| (0..64 * 64 * 3).map(|_| rng.random()).collect())
+                .collect();
+            let refs: Vec<&[u8]> = frames.iter().map(Vec::as_slice).collect();
+            let mut patches = Vec::new();
+            let rows = frames_to_patches(&refs, 3, 64, 64, c.cnn_strides[0], &mut patches);
+            let patches = Tensor::from_data(TensorData::new(patches, [rows, 27]), &device);
+            let (q, _) = net
+                .forward(NetInput {
+                    state: None,
+                    image: None,
+                    patches: Some(patches),
+                })
+                .expect("forward");
+            let grads = q.clone().mul_scalar(0.5).sum().backward();
+            let mut out = values(q);
+            for block in &net.convs {
+                out.extend(block.conv.weight.grad(&grads).map(values).expect("grad"));
+            }
+            out
+        };
+        let runs: Vec<Vec<f32>> = [1, 2, 3]
+            .into_iter()
+            .map(|threads| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .expect("pool")
+                    .install(step)
+            })
+            .collect();
+        assert_eq!(runs[0], runs[1], "1 vs 2 threads");
+        assert_eq!(runs[0], runs[2], "1 vs 3 threads");
+    }
+
+    #[test]
+    fn im2col_rows_read_the_zero_row_outside_the_image() {
+        // One 2×3 image, stride 2: outputs (0, 0) and (0, 1); the zero row is index 6.
+        let idx = im2col_rows(1, 2, 3, 2);
+        assert_eq!(idx.len(), 2 * 9);
+        assert_eq!(&idx[..9], &[6, 6, 6, 6, 0, 1, 6, 3, 4]);
+        assert_eq!(&idx[9..], &[6, 6, 6, 1, 2, 6, 4, 5, 6]);
     }
 
     #[test]
     fn frames_become_planar_unit_floats() {
         let frame: Vec<u8> = vec![255, 0, 51, 0, 255, 102];
         let mut out = Vec::new();
-        frames_to_chw(&[&frame], 1, 2, &mut out);
+        frames_to_chw(&[&frame], 3, 1, 2, &mut out);
         assert_eq!(out, vec![1.0, 0.0, 0.0, 1.0, 0.2, 0.4]);
+        // Two pixels of mono + depth: planes r, g, b, depth.
+        let frame: Vec<u8> = vec![255, 0, 51, 102, 0, 255, 102, 51];
+        frames_to_chw(&[&frame], 4, 1, 2, &mut out);
+        assert_eq!(out, vec![1.0, 0.0, 0.0, 1.0, 0.2, 0.4, 0.4, 0.2]);
     }
 
     #[test]

@@ -5,7 +5,8 @@
 //! online network 0 of its checkpoint (the network the learner acts with), and refuses a spec
 //! with other states or actions. It acts greedily (BatchNorm in inference mode), or with the
 //! paper's quantized OU noise around the greedy action (`with_ou`). The observations it is given
-//! must be of the run's mode and image size (`mode()`, `image_size_px()` say which).
+//! must be of the run's mode, image size and camera stack (`mode()`, `image_size_px()`,
+//! `image_input()` say which).
 
 use std::path::{Path, PathBuf};
 
@@ -17,7 +18,7 @@ use super::ddqn::{argmax_rows, load_acting_net};
 use super::explore::OuNoise;
 use super::nets::{ImageShape, NetKind, QNet, observation_input};
 use super::train::{RunInfo, checkpoint_dir, load_run};
-use crate::env::{ObsMode, Observation, OuConfig, Policy};
+use crate::env::{ImageInput, ObsMode, Observation, OuConfig, Policy};
 use crate::spec::{ActionSpec, EnvSpec};
 
 /// Greedy (or OU-noised) actions of a trained Q-network.
@@ -62,16 +63,11 @@ impl CheckpointPolicy {
             });
         }
         let kind = NetKind::from_mode(info.mode);
-        let px = info.image_size_px as usize;
-        let hw = kind.has_image().then_some((px, px));
-        let net = load_acting_net(net_dir, &config, spec, kind, hw)?;
+        let image = info.image_shape();
+        let net = load_acting_net(net_dir, &config, spec, kind, image)?;
         Ok(Self {
             net,
-            image: hw.map(|(h, w)| ImageShape {
-                channels: 3,
-                height_px: h,
-                width_px: w,
-            }),
+            image,
             info,
             run_dir: run_dir.to_path_buf(),
             action: spec.action.clone(),
@@ -105,9 +101,19 @@ impl CheckpointPolicy {
             .then_some(self.info.image_size_px)
     }
 
+    /// The cameras stacked into the images the network reads (image and mixed modes).
+    pub fn image_input(&self) -> Option<ImageInput> {
+        self.info.mode.has_image().then_some(self.info.image_input)
+    }
+
     /// How the run was made.
     pub fn run_info(&self) -> &RunInfo {
         &self.info
+    }
+
+    /// The network the policy acts with.
+    pub fn net(&self) -> &QNet {
+        &self.net
     }
 
     /// Greedy actions for a batch of observations (one forward pass, no noise).

@@ -20,7 +20,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::RlError;
-use super::nets::{frames_to_chw, frames_to_patches};
+use super::nets::{ImageShape, frames_to_chw, frames_to_patches};
 use crate::env::Observation;
 
 /// A stored transition: observation sequence numbers and what happened between them.
@@ -62,8 +62,8 @@ pub struct Batch {
     /// `[B, state_dim]` states of s (also the auxiliary targets).
     pub states: Vec<f32>,
     pub next_states: Vec<f32>,
-    /// Frames of s in [0, 1] (empty without frames): `[B, 3, H, W]`, or first-layer patches
-    /// `[B·H₁·W₁, 27]` after `set_patch_stride`.
+    /// Frames of s in [0, 1] (empty without frames): `[B, C, H, W]`, or first-layer patches
+    /// `[B·H₁·W₁, 9·C]` after `set_patch_stride`.
     pub frames: Vec<f32>,
     pub next_frames: Vec<f32>,
     pub actions: Vec<u32>,
@@ -71,11 +71,28 @@ pub struct Batch {
     pub bootstraps: Vec<f32>,
 }
 
+impl Batch {
+    /// Appends `other`'s transitions after this batch's (both from rings of the same shape).
+    pub fn append(&mut self, other: &Batch) {
+        self.len += other.len;
+        self.states.extend_from_slice(&other.states);
+        self.next_states.extend_from_slice(&other.next_states);
+        self.frames.extend_from_slice(&other.frames);
+        self.next_frames.extend_from_slice(&other.next_frames);
+        self.actions.extend_from_slice(&other.actions);
+        self.rewards.extend_from_slice(&other.rewards);
+        self.bootstraps.extend_from_slice(&other.bootstraps);
+    }
+}
+
 #[derive(Debug, Serialize, Deserialize)]
 struct Header {
     state_dim: usize,
     frame_height_px: usize,
     frame_width_px: usize,
+    /// Channels of a frame (files from before channels were stored hold RGB).
+    #[serde(default = "rgb_channels")]
+    frame_channels: usize,
     capacity: usize,
     gamma: f64,
     n_step: usize,
@@ -88,11 +105,16 @@ struct Header {
 
 const MAGIC: &[u8; 8] = b"HBLRPL01";
 
+fn rgb_channels() -> usize {
+    3
+}
+
 /// The replay ring of observations and the two transition queues.
 #[derive(Debug, Clone)]
 pub struct ReplayBuffer {
     state_dim: usize,
     frame_hw: (usize, usize),
+    frame_channels: usize,
     frame_bytes: usize,
     capacity: usize,
     gamma: f64,
@@ -120,11 +142,28 @@ fn reserve_bounded<T>(v: &mut Vec<T>, need: usize, total: usize) {
 
 impl ReplayBuffer {
     /// A ring of `capacity` observations with `state_dim` states and, when `frame_hw` is
-    /// `Some((height, width))`, RGB frames of that size.
+    /// `Some((height, width))`, RGB frames of that size (`with_frames` for other channels).
     pub fn new(
         capacity: usize,
         state_dim: usize,
         frame_hw: Option<(usize, usize)>,
+        gamma: f64,
+        n_step: usize,
+    ) -> Result<Self, RlError> {
+        let frames = frame_hw.map(|(h, w)| ImageShape {
+            channels: 3,
+            height_px: h,
+            width_px: w,
+        });
+        Self::with_frames(capacity, state_dim, frames, gamma, n_step)
+    }
+
+    /// A ring of `capacity` observations with `state_dim` states and, when `frames` is given,
+    /// frames of that shape (C interleaved `u8` channels each, stored once per observation).
+    pub fn with_frames(
+        capacity: usize,
+        state_dim: usize,
+        frames: Option<ImageShape>,
         gamma: f64,
         n_step: usize,
     ) -> Result<Self, RlError> {
@@ -133,11 +172,12 @@ impl ReplayBuffer {
                 "replay capacity {capacity} and n_step {n_step} must be ≥ 2 and ≥ 1"
             )));
         }
-        let (h, w) = frame_hw.unwrap_or((0, 0));
+        let (h, w, c) = frames.map_or((0, 0, 0), |s| (s.height_px, s.width_px, s.channels));
         Ok(Self {
             state_dim,
             frame_hw: (h, w),
-            frame_bytes: h * w * 3,
+            frame_channels: c,
+            frame_bytes: h * w * c,
             capacity,
             gamma,
             n_step,
@@ -155,7 +195,7 @@ impl ReplayBuffer {
     }
 
     /// Makes `fill_batch` write the frames as 3×3 first-layer patches of this stride
-    /// (`nets::frames_to_patches`, what `QNet` reads fastest) instead of `[B, 3, H, W]`.
+    /// (`nets::frames_to_patches`, what `QNet` reads fastest) instead of `[B, C, H, W]`.
     pub fn set_patch_stride(&mut self, stride: Option<usize>) {
         self.patch_stride = stride;
     }
@@ -220,14 +260,13 @@ impl ReplayBuffer {
             )));
         }
         if self.frame_bytes > 0 {
+            let (h, w) = self.frame_hw;
             match &obs.image {
-                Some(f)
-                    if f.rgb.len() == self.frame_bytes
-                        && f.height_px as usize == self.frame_hw.0 => {}
+                Some(f) if f.has_shape(w as u32, h as u32, self.frame_channels as u32) => {}
                 Some(f) => {
                     return Err(RlError::Observation(format!(
-                        "frame {}×{} px, the replay holds {}×{}",
-                        f.width_px, f.height_px, self.frame_hw.1, self.frame_hw.0
+                        "frame {}×{} px of {} channels, the replay holds {w}×{h} of {}",
+                        f.width_px, f.height_px, f.channels, self.frame_channels
                     )));
                 }
                 None => {
@@ -251,7 +290,7 @@ impl ReplayBuffer {
         }
         match &obs.image {
             Some(f) if self.frame_bytes > 0 => {
-                self.frames[i * self.frame_bytes..(i + 1) * self.frame_bytes] == f.rgb[..]
+                self.frames[i * self.frame_bytes..(i + 1) * self.frame_bytes] == f.pixels[..]
             }
             _ => self.frame_bytes == 0,
         }
@@ -271,9 +310,9 @@ impl ReplayBuffer {
             let fb = self.frame_bytes;
             if self.frames.len() < (i + 1) * fb {
                 reserve_bounded(&mut self.frames, fb, self.capacity * fb);
-                self.frames.extend_from_slice(&f.rgb);
+                self.frames.extend_from_slice(&f.pixels);
             } else {
-                self.frames[i * fb..(i + 1) * fb].copy_from_slice(&f.rgb);
+                self.frames[i * fb..(i + 1) * fb].copy_from_slice(&f.pixels);
             }
         }
         self.written += 1;
@@ -434,14 +473,15 @@ impl ReplayBuffer {
             let s: Vec<&[u8]> = transitions.iter().map(|t| frame(t.obs)).collect();
             let n: Vec<&[u8]> = transitions.iter().map(|t| frame(t.next_obs)).collect();
             let (h, w) = self.frame_hw;
+            let c = self.frame_channels;
             match self.patch_stride {
                 Some(stride) => {
-                    frames_to_patches(&s, h, w, stride, &mut out.frames);
-                    frames_to_patches(&n, h, w, stride, &mut out.next_frames);
+                    frames_to_patches(&s, c, h, w, stride, &mut out.frames);
+                    frames_to_patches(&n, c, h, w, stride, &mut out.next_frames);
                 }
                 None => {
-                    frames_to_chw(&s, h, w, &mut out.frames);
-                    frames_to_chw(&n, h, w, &mut out.next_frames);
+                    frames_to_chw(&s, c, h, w, &mut out.frames);
+                    frames_to_chw(&n, c, h, w, &mut out.next_frames);
                 }
             }
         } else {
@@ -467,6 +507,7 @@ impl ReplayBuffer {
             state_dim: self.state_dim,
             frame_height_px: self.frame_hw.0,
             frame_width_px: self.frame_hw.1,
+            frame_channels: self.frame_channels,
             capacity: self.capacity,
             gamma: self.gamma,
             n_step: self.n_step,
@@ -529,7 +570,12 @@ impl ReplayBuffer {
         let mut json = vec![0u8; len];
         r.read_exact(&mut json).map_err(io)?;
         let h: Header = serde_json::from_slice(&json).map_err(|e| bad(e.to_string()))?;
-        let frame_bytes = h.frame_height_px * h.frame_width_px * 3;
+        let frame_channels = if h.frame_height_px * h.frame_width_px == 0 {
+            0
+        } else {
+            h.frame_channels
+        };
+        let frame_bytes = h.frame_height_px * h.frame_width_px * frame_channels;
         if h.capacity < 2
             || h.states_len > h.capacity * h.state_dim
             || h.frames_len > h.capacity * frame_bytes
@@ -576,6 +622,7 @@ impl ReplayBuffer {
         Ok(Self {
             state_dim: h.state_dim,
             frame_hw: (h.frame_height_px, h.frame_width_px),
+            frame_channels,
             frame_bytes,
             capacity: h.capacity,
             gamma: h.gamma,
@@ -593,6 +640,7 @@ impl ReplayBuffer {
     pub fn same_contents(&self, other: &Self) -> bool {
         self.state_dim == other.state_dim
             && self.frame_hw == other.frame_hw
+            && self.frame_channels == other.frame_channels
             && self.capacity == other.capacity
             && self.written == other.written
             && self.states == other.states
@@ -609,12 +657,17 @@ mod tests {
     use rand::SeedableRng;
 
     fn obs(v: f32, px: Option<usize>) -> Observation {
+        obs_c(v, px, 3)
+    }
+
+    fn obs_c(v: f32, px: Option<usize>, channels: usize) -> Observation {
         Observation {
             state: vec![v, -v],
             image: px.map(|n| Frame {
                 width_px: n as u32,
                 height_px: n as u32,
-                rgb: vec![(v as i64 % 251) as u8; n * n * 3],
+                channels: channels as u32,
+                pixels: vec![(v as i64 % 251) as u8; n * n * channels],
             }),
         }
     }
@@ -695,53 +748,82 @@ mod tests {
     fn ring_wraps_drops_stale_transitions_and_stays_within_memory_bound() {
         let px = 32;
         let cap = 500;
-        let mut rb = ReplayBuffer::new(cap, 2, Some((px, px)), 0.99, 1).expect("rb");
-        for ep in 0..40u32 {
-            for t in 0..30u32 {
-                let v = (ep * 100 + t) as f32;
-                rb.add_transition(
-                    (ep % 3) as usize,
-                    (ep % 2) as usize,
-                    &obs(v, Some(px)),
-                    t,
+        for channels in [3, 4, 6] {
+            let shape = ImageShape {
+                channels,
+                height_px: px,
+                width_px: px,
+            };
+            let mut rb = ReplayBuffer::with_frames(cap, 2, Some(shape), 0.99, 1).expect("rb");
+            for ep in 0..40u32 {
+                for t in 0..30u32 {
+                    let v = (ep * 100 + t) as f32;
+                    rb.add_transition(
+                        (ep % 3) as usize,
+                        (ep % 2) as usize,
+                        &obs_c(v, Some(px), channels),
+                        t,
+                        0.0,
+                        &obs_c(v + 1.0, Some(px), channels),
+                        false,
+                        t == 29,
+                    )
+                    .expect("add");
+                }
+            }
+            assert_eq!(rb.observations(), cap);
+            let raw = rb.frame_bytes_held();
+            assert_eq!(raw, cap * px * px * channels);
+            assert!(
+                rb.memory_bytes() as f64 <= 1.1 * raw as f64,
+                "{channels} channels: {} bytes for {raw} frame bytes",
+                rb.memory_bytes()
+            );
+            let mut rng = ChaCha8Rng::seed_from_u64(5);
+            for net in 0..2 {
+                let batch = rb.sample(net, 256, &mut rng).expect("sample");
+                let mut b = Batch::default();
+                rb.fill_batch(&batch, &mut b);
+                for i in 0..b.len {
+                    assert_eq!(b.next_states[2 * i], b.states[2 * i] + 1.0, "s′ follows s");
+                    assert_eq!(b.frames.len(), b.len * channels * px * px);
+                }
+            }
+            // A frame of another channel count is refused, naming both counts.
+            let e = rb
+                .add_transition(
+                    0,
+                    0,
+                    &obs_c(0.0, Some(px), 3 + channels % 3 + 1),
+                    0,
                     0.0,
-                    &obs(v + 1.0, Some(px)),
+                    &obs_c(1.0, Some(px), channels),
                     false,
-                    t == 29,
+                    false,
                 )
-                .expect("add");
-            }
-        }
-        assert_eq!(rb.observations(), cap);
-        let raw = rb.frame_bytes_held();
-        assert!(
-            rb.memory_bytes() as f64 <= 1.1 * raw as f64,
-            "{} bytes for {raw} frame bytes",
-            rb.memory_bytes()
-        );
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
-        for net in 0..2 {
-            let batch = rb.sample(net, 256, &mut rng).expect("sample");
-            let mut b = Batch::default();
-            rb.fill_batch(&batch, &mut b);
-            for i in 0..b.len {
-                assert_eq!(b.next_states[2 * i], b.states[2 * i] + 1.0, "s′ follows s");
-                assert_eq!(b.frames.len(), b.len * 3 * px * px);
-            }
+                .err()
+                .map(|e| e.to_string())
+                .unwrap_or_default();
+            assert!(e.contains(&format!("of {channels}")), "{e}");
         }
     }
 
     #[test]
     fn sampling_is_seeded_and_save_load_round_trips() {
-        let mut rb = ReplayBuffer::new(64, 2, Some((16, 16)), 0.9, 2).expect("rb");
+        let shape = ImageShape {
+            channels: 6,
+            height_px: 16,
+            width_px: 16,
+        };
+        let mut rb = ReplayBuffer::with_frames(64, 2, Some(shape), 0.9, 2).expect("rb");
         for t in 0..100u32 {
             rb.add_transition(
                 t as usize % 2,
                 t as usize % 2,
-                &obs(t as f32, Some(16)),
+                &obs_c(t as f32, Some(16), 6),
                 t,
                 0.5,
-                &obs(t as f32 + 0.5, Some(16)),
+                &obs_c(t as f32 + 0.5, Some(16), 6),
                 t % 7 == 0,
                 false,
             )

@@ -9,7 +9,7 @@
 //! is the one the environment reports it executed.
 //!
 //! Run directory: `config.json` (the `DdqnConfig`), `run.json` (`RunInfo`: environment name,
-//! mode, image size, seed, workers, spec), `metrics.csv`, `checkpoint/` (networks, targets,
+//! mode, image size, camera stack, seed, workers, spec), `metrics.csv`, `checkpoint/` (networks, targets,
 //! optimisers, replay, counters, per-slot state), `best/` (network 0 at the best evaluation so
 //! far: highest success rate, then return). Seeds: slot `i` starts episode `k` with
 //! `episode_seed(derive_seed(seed, VEC_SLOT + i), k)` (the `VecEnv` rule) and resets its
@@ -33,9 +33,10 @@ use super::config::{DdqnConfig, ExplorationKind};
 use super::ddqn::{Ddqn, UpdateStats};
 use super::explore::{Explorer, ExplorerState, OuNoise};
 use super::metrics::{self, MetricsRow};
-use super::nets::NetKind;
+use super::nets::{ImageShape, NetKind};
 use crate::env::{
-    Env, EnvError, ObsMode, Observation, Step, derive_seed, episode_seed, policy_seed, streams,
+    Env, EnvError, ImageInput, ObsMode, Observation, Step, derive_seed, episode_seed, policy_seed,
+    streams,
 };
 use crate::spec::EnvSpec;
 
@@ -53,10 +54,26 @@ pub struct RunInfo {
     pub mode: ObsMode,
     /// Side of the square camera the networks read (image and mixed modes).
     pub image_size_px: u32,
+    /// Cameras stacked into the image the networks read (image and mixed modes; runs from
+    /// before the choice existed read mono).
+    #[serde(default)]
+    pub image_input: ImageInput,
     pub seed: u64,
     /// Training environments.
     pub workers: usize,
     pub spec: EnvSpec,
+}
+
+impl RunInfo {
+    /// Shape of the images the networks read: `None` in state mode.
+    pub fn image_shape(&self) -> Option<ImageShape> {
+        let px = self.image_size_px as usize;
+        self.mode.has_image().then_some(ImageShape {
+            channels: self.image_input.channels() as usize,
+            height_px: px,
+            width_px: px,
+        })
+    }
 }
 
 /// What to train and where.
@@ -216,11 +233,6 @@ pub fn checkpoint_dir(run_dir: &Path) -> PathBuf {
     dir
 }
 
-fn image_hw(info: &RunInfo, kind: NetKind) -> Option<(usize, usize)> {
-    kind.has_image()
-        .then_some((info.image_size_px as usize, info.image_size_px as usize))
-}
-
 /// Greedy episodes on `envs`: `episodes` of them, started with seeds of evaluation round
 /// `first_episode..`; returns (mean return, success rate).
 pub fn evaluate(
@@ -372,7 +384,7 @@ pub fn train(
         }
     }
     let kind = NetKind::from_mode(info.mode);
-    let hw = image_hw(info, kind);
+    let hw = info.image_shape();
     let metrics_path = dir.join(metrics::FILE_NAME);
 
     let (mut learner, saved) = if plan.resume {
@@ -413,7 +425,10 @@ pub fn train(
             .map_err(|e| RlError::io(&dir.join("config.json"), e))?;
         write_json(&dir.join("run.json"), info)?;
         metrics::create(&metrics_path)?;
-        (Ddqn::new(config, &spec, kind, hw, info.seed)?, None)
+        (
+            Ddqn::with_image_shape(config, &spec, kind, hw, info.seed)?,
+            None,
+        )
     };
 
     // Slots: fresh episodes, or the checkpoint's episodes replayed.

@@ -15,7 +15,8 @@ use std::path::Path;
 use std::sync::Arc;
 
 use crate::env::{
-    ConstantPolicy, Env, EnvError, ObsMode, OuConfig, OuNoisePolicy, Policy, UniformRandomPolicy,
+    ConstantPolicy, Env, EnvError, ImageInput, ObsMode, OuConfig, OuNoisePolicy, Policy,
+    UniformRandomPolicy,
 };
 use crate::spec::EnvSpec;
 
@@ -27,6 +28,9 @@ pub struct EnvOptions {
     pub mode: ObsMode,
     /// Side of the square RGB camera, px (even, 16..=8192; default 224).
     pub image_size_px: u32,
+    /// Cameras stacked into image observations (default mono; needle has only `rgb`, so it
+    /// refuses the others in image and mixed mode).
+    pub image_input: ImageInput,
     /// Reward function version (default `v1`).
     pub reward_version: String,
     /// Surgery: translation per unit action, mm (finite, positive; default 1).
@@ -43,6 +47,7 @@ impl Default for EnvOptions {
         Self {
             mode: n.mode,
             image_size_px: n.image_size_px,
+            image_input: n.image_input,
             reward_version: n.reward_version,
             step_size_mm: 1.0,
             sim_latency_ms: 0,
@@ -164,6 +169,7 @@ pub fn make_env_with(name: &str, options: &EnvOptions) -> Result<Box<dyn Env>, E
     let needle_options = NeedleOptions {
         mode: options.mode,
         image_size_px: options.image_size_px,
+        image_input: options.image_input,
         reward_version: options.reward_version.clone(),
     };
     let env: Box<dyn Env> = Box::new(NeedleEnv::new(name, source, &needle_options)?);
@@ -184,6 +190,7 @@ pub fn surgery_options(options: &EnvOptions) -> surgery::SurgeryOptions {
     surgery::SurgeryOptions {
         mode: options.mode,
         image_size_px: options.image_size_px,
+        image_input: options.image_input,
         reward_version: options.reward_version.clone(),
         step_mm: options.step_size_mm,
         sim_latency_ms: options.sim_latency_ms,
@@ -208,6 +215,7 @@ pub fn make_needle_env(name: &str, options: &EnvOptions) -> Result<NeedleEnv, En
     let needle_options = NeedleOptions {
         mode: options.mode,
         image_size_px: options.image_size_px,
+        image_input: options.image_input,
         reward_version: options.reward_version.clone(),
     };
     NeedleEnv::new(name, source, &needle_options)

@@ -1,7 +1,8 @@
 //! The learner (`hbl::rl`): per-network data assignment, OU statistics and snapping,
 //! BatchNorm isolation of target networks, the replay ring's memory and sampling, resume
 //! equivalence, a CI-sized learning test on a tiny deterministic task, the checkpoint policy,
-//! and `hbl train` / `hbl plot` on Needle Master.
+//! `hbl train` / `hbl plot` on Needle Master, and stereo and mono + depth image runs on surgery
+//! (6- and 4-channel networks, their checkpoints driving `hbl record`).
 
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
@@ -74,7 +75,8 @@ impl Corridor {
             Frame {
                 width_px: PX,
                 height_px: PX,
-                rgb,
+                channels: 3,
+                pixels: rgb,
             }
         });
     }
@@ -133,7 +135,7 @@ impl Env for Corridor {
         self.observe(&mut o);
         self.mode = mode;
         if let Some(f) = o.image {
-            out.copy_from_slice(&f.rgb);
+            out.copy_from_slice(&f.pixels);
         }
         Ok(())
     }
@@ -165,6 +167,7 @@ fn info(mode: ObsMode, seed: u64, workers: usize) -> RunInfo {
         env: "test:corridor".into(),
         mode,
         image_size_px: PX,
+        image_input: hbl::env::ImageInput::Mono,
         seed,
         workers,
         spec: Corridor::new(mode).spec.clone(),
@@ -518,7 +521,8 @@ fn replay_ring_of_64px_frames_stays_within_its_memory_bound() {
     let frame = |v: u32| Frame {
         width_px: px as u32,
         height_px: px as u32,
-        rgb: vec![(v % 256) as u8; px * px * 3],
+        channels: 3,
+        pixels: vec![(v % 256) as u8; px * px * 3],
     };
     let mut counter = 0u32;
     for e in 0..200u64 {
@@ -731,4 +735,165 @@ fn hbl_train_and_plot_on_needle() {
         .expect("run");
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("gama"));
+}
+
+/// `hbl train --cameras stereo` and `--cameras mono,depth` on surgery:reach at 32 px with a
+/// tiny CNN: the run trains, run.json names the stack, the checkpoint's first convolution
+/// reads 6 / 4 channels, and `hbl record --policy checkpoint:RUN` builds environments that
+/// serve that stack. Needle Master refuses a stereo run, naming the flag and its camera.
+#[test]
+fn stereo_and_depth_surgery_runs_train_6_and_4_channel_networks() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let cfg = dir.path().join("cfg.json");
+    std::fs::write(
+        &cfg,
+        r#"{"learning_starts": 64, "train_freq": 8, "batch_size": 16, "eval_every": 200,
+            "eval_episodes": 1, "replay_capacity": 2000,
+            "net": {"hidden": [16], "cnn_base_width": 4, "cnn_max_width": 8}}"#,
+    )
+    .expect("cfg");
+    let hbl = env!("CARGO_BIN_EXE_hbl");
+    let spec = hbl::sim::make_env("surgery:reach", ObsMode::State)
+        .expect("env")
+        .spec()
+        .clone();
+    for (cameras, channels, mode) in [
+        ("stereo", 6usize, ObsMode::Image),
+        ("mono,depth", 4, ObsMode::Mixed),
+    ] {
+        let run_dir = dir.path().join(cameras.replace(',', "-"));
+        let out = std::process::Command::new(hbl)
+            .args([
+                "-q",
+                "train",
+                "--env",
+                "surgery:reach",
+                "--mode",
+                mode.as_str(),
+                "--cameras",
+                cameras,
+                "--size",
+                "32",
+                "--steps",
+                "200",
+                "--workers",
+                "2",
+                "--eval-workers",
+                "1",
+            ])
+            .arg("--out")
+            .arg(&run_dir)
+            .arg("--config")
+            .arg(&cfg)
+            .output()
+            .expect("run hbl");
+        assert!(
+            out.status.success(),
+            "{cameras}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let run_json: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(run_dir.join("run.json")).expect("run.json"),
+        )
+        .expect("json");
+        assert_eq!(run_json["image_input"], cameras, "{run_json}");
+        let rows = metrics::read(&run_dir.join(metrics::FILE_NAME)).expect("metrics");
+        assert!(rows.last().is_some_and(|r| r.updates > 0), "{rows:?}");
+
+        let mut policy = CheckpointPolicy::load(&run_dir, &spec).expect("policy");
+        assert_eq!(policy.net().first_conv_in_channels(), Some(channels));
+        assert_eq!(
+            policy.net().image_shape().map(|s| s.channels),
+            Some(channels)
+        );
+        assert_eq!(policy.image_input().map(|i| i.as_str()), Some(cameras));
+        // The policy acts on the live stack its run names.
+        let options = hbl::sim::EnvOptions {
+            mode,
+            image_size_px: 32,
+            image_input: cameras.parse().expect("input"),
+            ..hbl::sim::EnvOptions::default()
+        };
+        let mut env = hbl::sim::make_env_with("surgery:reach", &options).expect("env");
+        let obs = env.reset(1);
+        assert_eq!(
+            obs.image.as_ref().map(|f| f.channels as usize),
+            Some(channels)
+        );
+        assert!(policy.act(&obs) < 27);
+
+        // `hbl record --policy checkpoint:RUN` feeds the network its own stack.
+        let data = dir
+            .path()
+            .join(format!("rec-{}", cameras.replace(',', "-")));
+        let plan = hbl::record::RecordPlan {
+            env: "surgery:reach".into(),
+            size_px: 32,
+            step_size_mm: 1.0,
+            sim_latency_ms: 0,
+            reset_latency_ms: 0,
+            policy: format!("checkpoint:{}", run_dir.display()),
+            episodes: 1,
+            workers: 1,
+            seed: 4,
+            cameras: hbl::record::CameraChoice::default(),
+            codec: hbl::store::video::VideoCodec::Ffv1,
+            shard: Default::default(),
+            append: false,
+            out: data,
+        };
+        let summary = hbl::record::record(&plan, &AtomicBool::new(false), &|_, _| {})
+            .expect("record with the checkpoint");
+        assert_eq!(summary.episodes, 1);
+    }
+
+    // Needle Master has one RGB camera.
+    let out = std::process::Command::new(hbl)
+        .args([
+            "train",
+            "--env",
+            "needle:two-gates",
+            "--mode",
+            "image",
+            "--cameras",
+            "stereo",
+            "--steps",
+            "10",
+            "--out",
+        ])
+        .arg(dir.path().join("needle-stereo"))
+        .output()
+        .expect("run");
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("--cameras stereo") && stderr.contains("it has: rgb"),
+        "{stderr}"
+    );
+    assert!(!dir.path().join("needle-stereo").exists());
+    // A stack without an image mode, and an unknown stack, are refused naming the flag.
+    for (mode, cameras) in [("state", "stereo"), ("image", "thermal")] {
+        let out = std::process::Command::new(hbl)
+            .args([
+                "train",
+                "--env",
+                "surgery:reach",
+                "--mode",
+                mode,
+                "--cameras",
+                cameras,
+                "--steps",
+                "10",
+                "--out",
+            ])
+            .arg(dir.path().join("refused"))
+            .output()
+            .expect("run");
+        assert_eq!(out.status.code(), Some(2), "{mode} {cameras}");
+        assert!(
+            String::from_utf8_lossy(&out.stderr).contains("--cameras"),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
 }

@@ -421,10 +421,10 @@ fn image_observations_render_the_scene() {
     let obs = env.reset(0);
     assert_eq!(obs.state.len(), 6);
     let image = obs.image.expect("mixed mode has an image");
-    assert_eq!(image.rgb.len(), 224 * 224 * 3);
+    assert_eq!(image.pixels.len(), 224 * 224 * 3);
     let px = |x: usize, y: usize| -> [u8; 3] {
         let i = 3 * (y * 224 + x);
-        [image.rgb[i], image.rgb[i + 1], image.rgb[i + 2]]
+        [image.pixels[i], image.pixels[i + 1], image.pixels[i + 2]]
     };
     assert_eq!(px(0, 0), [99, 153, 174], "background");
     assert_eq!(px(151, 186), [232, 146, 124], "light tissue");
@@ -484,7 +484,7 @@ fn image_observations_render_the_scene() {
     )
     .expect("env");
     let obs = small.reset(5);
-    assert_eq!(obs.image.expect("image").rgb.len(), 64 * 64 * 3);
+    assert_eq!(obs.image.expect("image").pixels.len(), 64 * 64 * 3);
 }
 
 /// Runs slot-wise random policies on a vectorised environment and fingerprints everything.
@@ -687,4 +687,35 @@ fn bad_input_gives_clear_errors() {
         .expect("missing")
         .to_string();
     assert!(e.contains("/no/such/level.txt"), "{e}");
+}
+
+/// Needle Master has one RGB camera: image observations of a stereo or depth stack are
+/// refused at construction, naming the option and the camera there is; state mode ignores
+/// the stack.
+#[test]
+fn needle_refuses_stereo_and_depth_stacks() {
+    use hbl::env::ImageInput;
+    for input in [ImageInput::Stereo, ImageInput::MonoDepth] {
+        for mode in [ObsMode::Image, ObsMode::Mixed] {
+            let options = EnvOptions {
+                mode,
+                image_size_px: 32,
+                image_input: input,
+                ..EnvOptions::default()
+            };
+            let e = make_env_with("needle:two-gates", &options)
+                .err()
+                .map(|e| e.to_string())
+                .unwrap_or_default();
+            assert!(
+                e.contains(&format!("--cameras {input}")) && e.contains("(it has: rgb)"),
+                "{e}"
+            );
+        }
+        let state = EnvOptions {
+            image_input: input,
+            ..EnvOptions::default()
+        };
+        assert!(make_env_with("needle:random", &state).is_ok());
+    }
 }

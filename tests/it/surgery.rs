@@ -1,7 +1,8 @@
 //! Surgery 3D (`surgery:reach`, `surgery:suture`): registry, determinism across thread
 //! counts, rewards recomputed from records, drop / penetration / damage / phase regression
 //! observed in constructed situations, the experts' success rates, depth and stereo
-//! rendering, bad input, latency, and the non-finite-physics fault path.
+//! rendering, stereo and mono + depth image observations, bad input, latency, and the
+//! non-finite-physics fault path.
 
 use std::io::Write;
 use std::sync::{Arc, Mutex};
@@ -132,7 +133,7 @@ fn trace(task: Task, seed: u64) -> (Vec<Vec<f64>>, Vec<u64>, Vec<Vec<u8>>) {
         let mut all = obs
             .image
             .as_ref()
-            .map(|f| f.rgb.clone())
+            .map(|f| f.pixels.clone())
             .unwrap_or_default();
         for c in &cams {
             let mut buf = vec![0u8; c.frame_bytes()];
@@ -448,10 +449,10 @@ fn image_observations_and_dents_show_in_the_image() {
     let mut e = SurgeryEnv::new(Task::Suture, &options).expect("env");
     let obs = e.reset(3);
     let frame = obs.image.expect("image");
-    assert_eq!(frame.rgb.len(), 96 * 96 * 3);
-    let mut rgb = vec![0u8; frame.rgb.len()];
+    assert_eq!(frame.pixels.len(), 96 * 96 * 3);
+    let mut rgb = vec![0u8; frame.pixels.len()];
     e.render("rgb", &mut rgb).expect("rgb");
-    assert_eq!(rgb, frame.rgb, "the observation is the rgb camera");
+    assert_eq!(rgb, frame.pixels, "the observation is the rgb camera");
     // Press the tissue, then lift the needle far away: the dent is still in the image.
     drive(&mut e, Task::Suture, &[0.0, 0.0, 0.0, 1.0], 6);
     drive(&mut e, Task::Suture, &[0.0, 0.0, -1.0, 0.0], 9);
@@ -474,6 +475,79 @@ fn image_observations_and_dents_show_in_the_image() {
         })
         .count();
     assert!(deeper > 5, "{deeper} pixels see the dent deeper");
+}
+
+/// The camera stacks of image observations: stereo interleaves the left and right renders
+/// (6 channels), mono + depth appends the depth render quantised by `env::depth_to_u8` over
+/// the depth camera's stored range (4 channels); state mode renders nothing.
+#[test]
+fn stereo_and_depth_observations_stack_the_camera_renders() {
+    use hbl::env::ImageInput;
+    let size = 32u32;
+    let px = (size * size) as usize;
+    for input in [ImageInput::Stereo, ImageInput::MonoDepth] {
+        let options = SurgeryOptions {
+            mode: ObsMode::Image,
+            image_size_px: size,
+            image_input: input,
+            ..SurgeryOptions::default()
+        };
+        let mut e = SurgeryEnv::new(Task::Reach, &options).expect("env");
+        let mut obs = e.reset(5);
+        for step in 0..3 {
+            let frame = obs.image.clone().expect("image");
+            let c = input.channels() as usize;
+            assert_eq!(
+                (frame.width_px, frame.height_px, frame.channels),
+                (size, size, c as u32)
+            );
+            assert_eq!(frame.pixels.len(), px * c);
+            let render = |e: &mut SurgeryEnv, cam: &str, bytes: usize| {
+                let mut b = vec![0u8; bytes];
+                e.render(cam, &mut b).expect("render");
+                b
+            };
+            match input {
+                ImageInput::Stereo => {
+                    let l = render(&mut e, "left", px * 3);
+                    let r = render(&mut e, "right", px * 3);
+                    assert_ne!(l, r, "the eyes see different images");
+                    for p in 0..px {
+                        assert_eq!(&frame.pixels[p * 6..p * 6 + 3], &l[p * 3..p * 3 + 3]);
+                        assert_eq!(&frame.pixels[p * 6 + 3..p * 6 + 6], &r[p * 3..p * 3 + 3]);
+                    }
+                }
+                _ => {
+                    let rgb = render(&mut e, "rgb", px * 3);
+                    let depth = render(&mut e, "depth", px * 4);
+                    let range = e
+                        .cameras()
+                        .iter()
+                        .find(|c| c.name == "depth")
+                        .and_then(|c| c.depth_range_mm)
+                        .expect("the depth camera names its range");
+                    assert_eq!(range, surgery::depth_image_range());
+                    let mut seen = std::collections::BTreeSet::new();
+                    for p in 0..px {
+                        assert_eq!(&frame.pixels[p * 4..p * 4 + 3], &rgb[p * 3..p * 3 + 3]);
+                        let d = &depth[p * 4..p * 4 + 4];
+                        let mm = f32::from_le_bytes([d[0], d[1], d[2], d[3]]);
+                        assert_eq!(frame.pixels[p * 4 + 3], hbl::env::depth_to_u8(mm, range));
+                        seen.insert(frame.pixels[p * 4 + 3]);
+                    }
+                    // The scene spans many codes: the range fits it.
+                    assert!(seen.len() > 20, "{} depth codes", seen.len());
+                }
+            }
+            obs = e.step(13 + step).expect("step").observation;
+        }
+        let state = SurgeryOptions {
+            mode: ObsMode::State,
+            ..options
+        };
+        let mut e = SurgeryEnv::new(Task::Reach, &state).expect("env");
+        assert!(e.reset(5).image.is_none());
+    }
 }
 
 #[test]

@@ -30,7 +30,7 @@ use std::sync::Arc;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::env::{Env, EnvError, Frame, ObsMode, Observation, Step};
+use crate::env::{Env, EnvError, Frame, ImageInput, ObsMode, Observation, Step};
 use crate::spec::{ActionDim, ActionSpec, CameraSpec, EnvSpec};
 
 pub use dynamics::NeedleSim;
@@ -78,6 +78,8 @@ pub struct NeedleOptions {
     pub mode: ObsMode,
     /// Side of the square RGB camera, px (even, 16..=8192).
     pub image_size_px: u32,
+    /// Cameras of image observations: only `Mono` (the one `rgb` camera) is served.
+    pub image_input: ImageInput,
     /// Reward function version for `Step::reward`.
     pub reward_version: String,
 }
@@ -87,6 +89,7 @@ impl Default for NeedleOptions {
         Self {
             mode: ObsMode::State,
             image_size_px: DEFAULT_IMAGE_SIZE_PX,
+            image_input: ImageInput::Mono,
             reward_version: "v1".into(),
         }
     }
@@ -150,6 +153,12 @@ impl NeedleEnv {
         spec.validate().map_err(EnvError::InvalidOption)?;
         let camera = CameraSpec::rgb(CAMERA, options.image_size_px, options.image_size_px);
         camera.validate().map_err(EnvError::InvalidOption)?;
+        if options.mode.has_image() {
+            // Needle Master has one RGB camera: stereo and depth stacks are refused here.
+            options
+                .image_input
+                .select(std::slice::from_ref(&camera), name)?;
+        }
         let reward = reward::reward_fn_or_err(&options.reward_version)?;
         let sim = NeedleSim::new(source.template());
         let current = sim.record();
@@ -207,14 +216,14 @@ impl NeedleEnv {
             let frame = observation
                 .image
                 .get_or_insert_with(|| Frame::for_camera(camera));
-            if frame.rgb.len() != camera.frame_bytes() {
+            if !frame.has_shape(camera.width_px, camera.height_px, 3) {
                 *frame = Frame::for_camera(camera);
             }
-            let mut rgb = std::mem::take(&mut frame.rgb);
+            let mut rgb = std::mem::take(&mut frame.pixels);
             // The size was just checked, so this cannot fail.
             let _ = self.render_into(&mut rgb);
             if let Some(frame) = observation.image.as_mut() {
-                frame.rgb = rgb;
+                frame.pixels = rgb;
             }
         } else {
             observation.image = None;

@@ -45,6 +45,12 @@ pub const CAMERA_FOV_RAD: f64 = 40.0 * std::f64::consts::PI / 180.0;
 pub const STEREO_BASELINE_MM: f64 = 5.0;
 /// Depth written where no surface is hit, mm.
 pub const BACKGROUND_DEPTH_MM: f32 = 1000.0;
+/// Range of the depth camera's `u8` image observations (`CameraSpec::depth_range_mm`), mm:
+/// the scene seen by the endoscope lies within it — the tissue pad at 99..129 mm, the table to
+/// 173 mm in the image corners, the needle starting at 96 mm with room for the tool to rise
+/// toward the lens — so one code is 120/255 ≈ 0.47 mm and only the background saturates.
+pub const DEPTH_IMAGE_NEAR_MM: u32 = 60;
+pub const DEPTH_IMAGE_FAR_MM: u32 = 180;
 
 pub fn v(a: [f64; 3]) -> DVec3 {
     DVec3::new(a[0], a[1], a[2])

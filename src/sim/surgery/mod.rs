@@ -18,10 +18,13 @@
 //!
 //! Observations: a 22-float state vector in the camera frame (x right, y down, z forward;
 //! positions in cm) in every mode — its first `MINIMAL_STATE_LEN` entries (tool pose, grasp)
-//! are the minimal state of `mixed` mode — plus the `rgb` image in `image` and `mixed` mode.
-//! Cameras: `rgb` (centre eye), `left` and `right` (stereo, 5 mm apart), `depth` (centre eye,
-//! f32 mm). The auxiliary target of the learner's auxiliary loss is the tip and the current
-//! target in the camera frame (`SurgeryEnv::aux_target_into`, `Env::aux_target`).
+//! are the minimal state of `mixed` mode — plus, in `image` and `mixed` mode, the camera stack
+//! of `SurgeryOptions::image_input`: `rgb` (3 channels), `left` + `right` (6) or `rgb` + depth
+//! quantised to `u8` by `env::depth_to_u8` over `geometry::DEPTH_IMAGE_NEAR_MM..FAR_MM` (4);
+//! only the cameras of the stack are rendered. Cameras: `rgb` (centre eye), `left` and `right`
+//! (stereo, 5 mm apart), `depth` (centre eye, f32 mm). The auxiliary target of the learner's
+//! auxiliary loss is the tip and the current target in the camera frame
+//! (`SurgeryEnv::aux_target_into`, `Env::aux_target`).
 //!
 //! Deliberate differences from the reference (spec §6): the executed action is the bin value
 //! (the all-zero action is allowed and recorded as executed); rotation is allowed in every
@@ -41,8 +44,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::DVec3;
 
-use crate::env::{Env, EnvError, Frame, ObsMode, Observation, Step};
-use crate::spec::{ActionDim, ActionSpec, CameraKind, CameraSpec, EnvSpec};
+use crate::env::image::{depth_bytes_to_u8, interleave};
+use crate::env::{Env, EnvError, Frame, ImageInput, ObsMode, Observation, Step};
+use crate::spec::{ActionDim, ActionSpec, CameraSpec, DepthRange, EnvSpec};
 
 pub use expert::{SurgeryExpert, SurgeryExpertConfig};
 pub use geometry::{Camera, Eye};
@@ -156,6 +160,8 @@ pub struct SurgeryOptions {
     pub mode: ObsMode,
     /// Side of the square cameras, px (even, 16..=4096).
     pub image_size_px: u32,
+    /// Cameras stacked into image observations (image and mixed modes; default mono).
+    pub image_input: ImageInput,
     /// Reward function version for `Step::reward`.
     pub reward_version: String,
     /// Translation per unit action, mm (finite, positive; default 1).
@@ -176,6 +182,7 @@ impl Default for SurgeryOptions {
         Self {
             mode: ObsMode::State,
             image_size_px: DEFAULT_IMAGE_SIZE_PX,
+            image_input: ImageInput::Mono,
             reward_version: "v1".into(),
             step_mm: 1.0,
             rotation_step_rad: 0.1,
@@ -288,13 +295,26 @@ pub fn cameras(size_px: u32) -> Vec<CameraSpec> {
         CameraSpec::rgb(CAMERA_RGB, size_px, size_px),
         CameraSpec::rgb(CAMERA_LEFT, size_px, size_px),
         CameraSpec::rgb(CAMERA_RIGHT, size_px, size_px),
-        CameraSpec {
-            name: CAMERA_DEPTH.into(),
-            kind: CameraKind::Depth,
-            width_px: size_px,
-            height_px: size_px,
-        },
+        CameraSpec::depth(CAMERA_DEPTH, size_px, size_px, depth_image_range()),
     ]
+}
+
+/// The depth range of the depth camera's `u8` image observations.
+pub fn depth_image_range() -> DepthRange {
+    DepthRange {
+        near_mm: geometry::DEPTH_IMAGE_NEAR_MM,
+        far_mm: geometry::DEPTH_IMAGE_FAR_MM,
+    }
+}
+
+/// The eye a camera is drawn from, and whether it is the depth camera.
+fn eye_of(camera: &str) -> (Eye, bool) {
+    match camera {
+        CAMERA_LEFT => (Eye::Left, false),
+        CAMERA_RIGHT => (Eye::Right, false),
+        CAMERA_DEPTH => (Eye::Centre, true),
+        _ => (Eye::Centre, false),
+    }
 }
 
 /// A surgery environment.
@@ -316,6 +336,12 @@ pub struct SurgeryEnv {
     bad_pierce: bool,
     damage_mm: f64,
     current: Record,
+    /// The cameras of image observations, in channel order (empty in state mode).
+    stack: Vec<CameraSpec>,
+    /// Per-camera renders of a multi-camera stack: (bytes, `u8` channels).
+    stack_buffers: Vec<(Vec<u8>, usize)>,
+    /// The depth camera's render (little-endian `f32` mm) before quantisation.
+    depth_raw: Vec<u8>,
     renderer: Option<Renderer>,
     /// Number of the current state (for render caches).
     version: u64,
@@ -337,6 +363,11 @@ impl SurgeryEnv {
         for c in &cameras {
             c.validate().map_err(EnvError::InvalidOption)?;
         }
+        let stack = if options.mode.has_image() {
+            options.image_input.select(&cameras, task.env_name())?
+        } else {
+            Vec::new()
+        };
         let reward = reward::reward_fn_or_err(task, &options.reward_version)?;
         let start_roll_rad = entry_roll_rad();
         let command = Command {
@@ -361,6 +392,9 @@ impl SurgeryEnv {
             bad_pierce: false,
             damage_mm: 0.0,
             current: Record::default(),
+            stack_buffers: Vec::new(),
+            depth_raw: Vec::new(),
+            stack,
             renderer: None,
             version: 0,
             step_index: 0,
@@ -619,23 +653,56 @@ impl SurgeryEnv {
 
     fn observe(&mut self, observation: &mut Observation) {
         self.write_state(&mut observation.state);
-        if self.options.mode.has_image() {
-            let camera = &self.cameras[0];
-            let want = camera.frame_bytes();
-            let frame = observation
-                .image
-                .get_or_insert_with(|| Frame::for_camera(camera));
-            if frame.rgb.len() != want {
-                *frame = Frame::for_camera(camera);
-            }
-            let mut rgb = std::mem::take(&mut frame.rgb);
-            self.draw(Eye::Centre, false, &mut rgb);
-            if let Some(frame) = observation.image.as_mut() {
-                frame.rgb = rgb;
-            }
-        } else {
+        if self.stack.is_empty() {
             observation.image = None;
+            return;
         }
+        let size = self.options.image_size_px;
+        let channels = self.options.image_input.channels();
+        let frame = observation
+            .image
+            .get_or_insert_with(|| Frame::black(size, size, channels));
+        if !frame.has_shape(size, size, channels) {
+            *frame = Frame::black(size, size, channels);
+        }
+        let mut pixels = std::mem::take(&mut frame.pixels);
+        if self.options.image_input == ImageInput::Mono {
+            self.draw(Eye::Centre, false, &mut pixels);
+        } else {
+            self.draw_stack(&mut pixels);
+        }
+        if let Some(frame) = observation.image.as_mut() {
+            frame.pixels = pixels;
+        }
+    }
+
+    /// Renders each camera of a multi-camera stack and interleaves them into `out` (HWC).
+    fn draw_stack(&mut self, out: &mut Vec<u8>) {
+        let mut buffers = std::mem::take(&mut self.stack_buffers);
+        buffers.resize_with(self.stack.len(), Default::default);
+        let mut raw = std::mem::take(&mut self.depth_raw);
+        for (k, (buf, channels)) in buffers.iter_mut().enumerate() {
+            let camera = self.stack[k].clone();
+            let (eye, depth) = eye_of(&camera.name);
+            match camera.depth_range_mm {
+                Some(range) if depth => {
+                    raw.resize(camera.frame_bytes(), 0);
+                    self.draw(eye, true, &mut raw);
+                    depth_bytes_to_u8(&raw, range, buf);
+                    *channels = 1;
+                }
+                _ => {
+                    buf.resize(camera.frame_bytes(), 0);
+                    self.draw(eye, false, buf);
+                    *channels = 3;
+                }
+            }
+        }
+        let pixels = (self.options.image_size_px as usize).pow(2);
+        let parts: Vec<(&[u8], usize)> = buffers.iter().map(|(b, c)| (b.as_slice(), *c)).collect();
+        interleave(&parts, pixels, out);
+        self.stack_buffers = buffers;
+        self.depth_raw = raw;
     }
 
     fn draw(&mut self, eye: Eye, depth: bool, out: &mut [u8]) {
@@ -802,12 +869,7 @@ impl Env for SurgeryEnv {
                 want,
             });
         }
-        let (eye, depth) = match camera {
-            CAMERA_LEFT => (Eye::Left, false),
-            CAMERA_RIGHT => (Eye::Right, false),
-            CAMERA_DEPTH => (Eye::Centre, true),
-            _ => (Eye::Centre, false),
-        };
+        let (eye, depth) = eye_of(camera);
         self.draw(eye, depth, out);
         Ok(())
     }

@@ -22,6 +22,7 @@ fn depth_cam(w: u32, h: u32) -> CameraSpec {
         kind: CameraKind::Depth,
         width_px: w,
         height_px: h,
+        depth_range_mm: None,
     }
 }
 
