@@ -2,13 +2,16 @@
 # The paper's alpha table on Needle Master (state mode): the same number of training
 # transitions with alpha in {1, 0.96, 0.9, 0.8, 0}, live steps carrying an injected latency.
 # Prints best greedy evaluation return and success and wall time per alpha; writes the runs
-# and a plot of their curves under OUT (default out/alpha-table).
-# Usage: scripts/experiment-alpha.sh [TRANSITIONS] [LATENCY_MS] [OUT]
+# and a plot of their curves under OUT (default out/alpha-table). MIX is how playback and live
+# transitions meet in minibatches: `transitions` (the paper, one replay ring) or `batch`
+# (RLPD-style, two rings, every minibatch alpha from playback).
+# Usage: scripts/experiment-alpha.sh [TRANSITIONS] [LATENCY_MS] [OUT] [MIX]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 steps=${1:-20000}
 latency=${2:-20}
 out=${3:-out/alpha-table}
+mix=${4:-transitions}
 hbl=target/release/hbl
 cargo build --release --quiet --bin hbl
 mkdir -p "$out"
@@ -23,7 +26,7 @@ runs=()
 for alpha in 1 0.96 0.9 0.8 0; do
   run="$out/run-alpha-$alpha"
   rm -rf "$run"
-  "$hbl" -q replay-train --alpha "$alpha" --data "$out/data" --mode state --steps "$steps" --live 2 \
+  "$hbl" -q replay-train --alpha "$alpha" --data "$out/data" --mode state --steps "$steps" --live 2 --mix "$mix" \
     --sim-latency-ms "$latency" --config "$out/config.json" --seed 1 --out "$run" >/dev/null
   python3 - "$run" "$alpha" <<'PY'
 import csv, sys

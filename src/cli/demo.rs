@@ -3,13 +3,15 @@
 //! state-mode policy (OU noise around the expert) and camera frames, verifies every file,
 //! checks that rewards recomputed from stored simulator state equal the live ones, then trains
 //! an image network with α = 0.96 replaying that state-recorded data beside two live
-//! environments, evaluates greedily on live environments, and prints a table and its plot.
+//! environments, evaluates greedily on live environments, and prints a table and its plot;
+//! last, the same HBL run on the stored state vectors, for comparison.
 
 use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 
 use super::{Outcome, progress};
+use crate::env::ObsMode;
 use crate::record::reshape::{self, ReshapePlan};
 use crate::record::{self, CameraChoice, RecordPlan};
 use crate::store::video::VideoCodec;
@@ -136,18 +138,42 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         r#"{"net": {"norm": "layer"}, "target": "clipped_min", "n_step": 3, "eval_every": 5000, "eval_episodes": 10, "train_freq": 8, "batch_size": 32, "learning_starts": 1000}"#,
     )
     .with_context(|| format!("cannot write {}", cfg.display()))?;
-    let args = super::replay_train::Args::demo(
+    let image_args = super::replay_train::Args::demo(
         out.clone(),
         run.clone(),
+        ObsMode::Image,
+        args.train_steps,
+        args.seed,
+        Some(cfg.clone()),
+    );
+    let s = super::replay_train::run_plan(&image_args).context("demo: replay-train failed")?;
+    let rows = crate::rl::metrics::read(&run.join(crate::rl::metrics::FILE_NAME))?;
+    // The same HBL run from the stored state vectors: the learner and the data at work
+    // without the cost of learning to see (an image network needs far more updates than a
+    // 2-core machine gives in minutes; see docs/experiments.md).
+    let state_run = run.with_file_name(format!(
+        "{}-state",
+        run.file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "demo-run".into())
+    ));
+    let state_args = super::replay_train::Args::demo(
+        out.clone(),
+        state_run.clone(),
+        ObsMode::State,
         args.train_steps,
         args.seed,
         Some(cfg),
     );
-    let s = super::replay_train::run_plan(&args).context("demo: replay-train failed")?;
-    let rows = crate::rl::metrics::read(&run.join(crate::rl::metrics::FILE_NAME))?;
+    let state = super::replay_train::run_plan(&state_args)
+        .context("demo: replay-train (state) failed")?;
+    let state_rows = crate::rl::metrics::read(&state_run.join(crate::rl::metrics::FILE_NAME))?;
     let plot = run.join("curves.png");
     crate::rl::plot::plot_runs(
-        &[("curriculum alpha 0.96".into(), rows.clone())],
+        &[
+            ("image, alpha 0.96 (curriculum)".into(), rows.clone()),
+            ("state, alpha 0.96".into(), state_rows.clone()),
+        ],
         &plot,
         900,
         600,
@@ -179,6 +205,21 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         s.alpha_realised,
         s.wall_s,
         plot.display()
+    );
+    let best = state_rows
+        .iter()
+        .map(|r| r.eval_success_rate)
+        .fold(0.0, f64::max);
+    println!(
+        "5. trained   state network on the same data, alpha {:.3}: best greedy success {:.0}%, last {}, {:.0} s; run {}",
+        state.alpha_realised,
+        100.0 * best,
+        state
+            .last
+            .as_ref()
+            .map_or("-".into(), |r| format!("{:.0}%", 100.0 * r.eval_success_rate)),
+        state.wall_s,
+        state_run.display()
     );
     let ds = Dataset::open(&out)?;
     println!(

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use anyhow::{Context, bail};
 
 use super::{Outcome, progress};
-use crate::env::{Env, ObsMode};
+use crate::env::{Env, ImageInput, ObsMode};
 use crate::hybrid::{self, ReplayTrainPlan};
 use crate::rl::{self, DdqnConfig, RunInfo};
 use crate::sim::{self, EnvOptions};
@@ -30,6 +30,10 @@ pub(crate) struct Args {
     /// Camera side in pixels in image and mixed modes (stored frames are resized to it).
     #[arg(long, default_value_t = 64)]
     size: u32,
+    /// Cameras the image networks read: mono (3 channels), stereo (left + right, 6) or
+    /// mono,depth (RGB + depth, 4); the dataset must store them (hbl record --cameras).
+    #[arg(long, default_value = "mono")]
+    cameras: ImageInput,
     /// Reward version of the dataset to train on.
     #[arg(long, default_value = "v1")]
     reward: String,
@@ -65,6 +69,18 @@ pub(crate) struct Args {
     /// Play back only episode ids in FIRST..END (END exclusive).
     #[arg(long)]
     episode_range: Option<String>,
+    /// Commit the live environments' episodes to --data as they finish (frames and every
+    /// reward version included); they join playback at once.
+    #[arg(long)]
+    record: bool,
+    /// How playback and live transitions meet in minibatches: `transitions` (the paper: one
+    /// replay ring, α is the share of transitions) or `batch` (RLPD: two rings, every
+    /// minibatch takes --batch-offline-share of it from playback).
+    #[arg(long, default_value = "transitions", value_parser = ["transitions", "batch"])]
+    mix: String,
+    /// Share of each minibatch drawn from playback with `--mix batch` (default: α).
+    #[arg(long)]
+    batch_offline_share: Option<f64>,
 }
 
 /// The episode ids of `data` that pass the filters, or `None` when no filter is given.
@@ -130,6 +146,16 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
             .map_or("-".into(), |r| format!("{:.3}", r.eval_return_mean)),
         args.out.display()
     );
+    if args.record {
+        println!(
+            "recorded {} live episodes into {} ({} joined playback)",
+            summary.recorded_episodes,
+            args.data
+                .as_deref()
+                .map_or_else(String::new, |d| d.display().to_string()),
+            summary.recorded_joined
+        );
+    }
     Ok(if summary.interrupted {
         Outcome::Interrupted
     } else {
@@ -161,9 +187,64 @@ pub(crate) fn run_plan(args: &Args) -> anyhow::Result<hybrid::ReplayTrainSummary
             .with_context(|| format!("cannot read config {}", p.display()))?,
         None => DdqnConfig::default(),
     };
+    if args.record && args.data.is_none() {
+        bail!("--record needs --data (the dataset the live episodes are committed to)");
+    }
+    if args.batch_offline_share.is_some() && args.mix != "batch" {
+        bail!("--batch-offline-share needs --mix batch");
+    }
+    let mix = match args.mix.as_str() {
+        "batch" => {
+            let share = args.batch_offline_share.unwrap_or(args.alpha);
+            if !(0.0..=1.0).contains(&share) {
+                bail!("--batch-offline-share {share} is not in [0, 1]");
+            }
+            hybrid::MixMode::Batch {
+                offline_share: share,
+            }
+        }
+        _ => hybrid::MixMode::Transitions,
+    };
+    // Recording renders the dataset's cameras at their stored size; in state mode the live
+    // environments are built at that size (their observations carry no image anyway).
+    let camera_px = data
+        .as_ref()
+        .and_then(|d| d.manifest().cameras.first().map(|c| c.spec.width_px));
+    let live_px = match (args.record, args.mode.has_image(), camera_px) {
+        (true, false, Some(px)) => px,
+        _ => args.size,
+    };
+    let record = if args.record {
+        let dir = args.data.as_deref().context("--record needs --data")?;
+        let writer = crate::store::DatasetWriter::open(dir)
+            .with_context(|| format!("--record: cannot open {} for writing", dir.display()))?;
+        let joins = if args.only_policy.is_some() || args.episode_range.is_some() {
+            hybrid::RecordJoin::Never
+        } else if args.only_success {
+            hybrid::RecordJoin::Successful
+        } else {
+            hybrid::RecordJoin::All
+        };
+        let run_name = args
+            .out
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "run".into());
+        Some(hybrid::RecordLive {
+            writer: Arc::new(writer),
+            joins,
+            policy: format!("replay-train:{run_name}"),
+        })
+    } else {
+        None
+    };
+    if !args.mode.has_image() && args.cameras != ImageInput::Mono {
+        bail!("--cameras {} needs --mode image or mixed", args.cameras);
+    }
     let live_options = EnvOptions {
         mode: args.mode,
-        image_size_px: args.size,
+        image_size_px: live_px,
+        image_input: args.cameras,
         sim_latency_ms: args.sim_latency_ms,
         ..EnvOptions::default()
     };
@@ -193,6 +274,7 @@ pub(crate) fn run_plan(args: &Args) -> anyhow::Result<hybrid::ReplayTrainSummary
             env: env.clone(),
             mode: args.mode,
             image_size_px: args.size,
+            image_input: args.cameras,
             seed: args.seed,
             workers: live_n,
             spec,
@@ -204,6 +286,8 @@ pub(crate) fn run_plan(args: &Args) -> anyhow::Result<hybrid::ReplayTrainSummary
         reward_version: args.reward.clone(),
         playback_envs: args.playback,
         episodes,
+        mix,
+        record,
     };
     tracing::info!(
         "replay-train {} in {} mode: alpha {}, {} live + {} playback environments, {} transitions",
@@ -230,6 +314,7 @@ impl Args {
     pub(crate) fn demo(
         data: PathBuf,
         out: PathBuf,
+        mode: ObsMode,
         steps: u64,
         seed: u64,
         config: Option<PathBuf>,
@@ -238,8 +323,9 @@ impl Args {
             alpha: 0.96,
             data: Some(data),
             env: None,
-            mode: ObsMode::Image,
+            mode,
             size: 64,
+            cameras: ImageInput::Mono,
             reward: "v1".into(),
             live: 2,
             playback: 4,
@@ -252,6 +338,9 @@ impl Args {
             only_success: false,
             only_policy: None,
             episode_range: None,
+            record: false,
+            mix: "transitions".into(),
+            batch_offline_share: None,
         }
     }
 }

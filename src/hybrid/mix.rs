@@ -11,6 +11,18 @@ pub enum Source {
     Live,
 }
 
+/// How playback and live transitions reach the learner's minibatches.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[serde(rename_all = "snake_case", tag = "mix")]
+pub enum MixMode {
+    /// The paper's HBL: both kinds go into one replay ring and minibatches are drawn
+    /// uniformly from it, so their composition follows the ring's (α when it holds the run).
+    Transitions,
+    /// RLPD-style: playback transitions go to an offline ring, live ones to an online ring,
+    /// and every minibatch takes `offline_share` of its transitions from the offline ring.
+    Batch { offline_share: f64 },
+}
+
 /// A deficit counter that interleaves playback and live transitions at ratio α.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AlphaMixer {

@@ -7,6 +7,8 @@ pub mod mix;
 pub mod playback;
 pub mod replay_train;
 
-pub use mix::AlphaMixer;
+pub use mix::{AlphaMixer, MixMode};
 pub use playback::{PlaybackEnv, PlaybackOptions};
-pub use replay_train::{HybridError, ReplayTrainPlan, ReplayTrainSummary, replay_train};
+pub use replay_train::{
+    HybridError, RecordJoin, RecordLive, ReplayTrainPlan, ReplayTrainSummary, replay_train,
+};

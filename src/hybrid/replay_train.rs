@@ -20,15 +20,16 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::time::Instant;
 
-use super::mix::{AlphaMixer, Source};
+use super::mix::{AlphaMixer, MixMode, Source};
 use super::playback::{PlaybackEnv, PlaybackOptions};
 use crate::env::{
     Env, EnvError, Observation, Step, derive_seed, episode_seed, policy_seed, streams,
 };
+use crate::record::{LiveRecorder, RecordError};
 use crate::rl::config::DdqnConfig;
 use crate::rl::train::{RunInfo, checkpoint_dir, evaluate, explorer};
 use crate::rl::{Ddqn, Explorer, MetricsRow, NetKind, RlError};
-use crate::store::Dataset;
+use crate::store::{CommitRecord, Dataset, DatasetWriter, EpisodeWriter, StoreError};
 
 /// Errors of a replay-train run.
 #[derive(Debug, thiserror::Error)]
@@ -39,6 +40,10 @@ pub enum HybridError {
     Rl(#[from] RlError),
     #[error(transparent)]
     Env(#[from] EnvError),
+    #[error(transparent)]
+    Record(#[from] RecordError),
+    #[error(transparent)]
+    Store(#[from] StoreError),
     #[error("{context}: {source} ({path})")]
     Io {
         context: &'static str,
@@ -67,6 +72,32 @@ pub struct ReplayTrainPlan {
     pub playback_envs: usize,
     /// Episodes to play back (`None`: all of the dataset).
     pub episodes: Option<Vec<u64>>,
+    /// How playback and live transitions are mixed into minibatches.
+    pub mix: MixMode,
+    /// `--record`: the live environments' episodes are committed to the dataset as they
+    /// finish and join playback.
+    pub record: Option<RecordLive>,
+}
+
+/// Where and how `--record` stores live episodes.
+#[derive(Debug, Clone)]
+pub struct RecordLive {
+    /// Writer of the dataset played back (`ReplayTrainPlan::data`'s directory).
+    pub writer: Arc<DatasetWriter>,
+    /// Which recorded episodes playback may draw (the run's playback filters).
+    pub joins: RecordJoin,
+    /// Policy name stored with the episodes.
+    pub policy: String,
+}
+
+/// Which of the episodes recorded during a run join playback.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RecordJoin {
+    All,
+    /// Only successful ones (`--only-success`).
+    Successful,
+    /// None (playback is restricted to listed episodes).
+    Never,
 }
 
 /// Wall-clock and step accounting of a run.
@@ -85,6 +116,10 @@ pub struct ReplayTrainSummary {
     pub last: Option<MetricsRow>,
     /// First evaluation that reached 90% greedy success: (transitions, wall seconds).
     pub first_success_90: Option<(u64, f64)>,
+    /// Live episodes committed to the dataset (`--record`), and how many joined playback.
+    pub recorded_episodes: u64,
+    pub recorded_joined: u64,
+    pub mix: Option<MixMode>,
     pub interrupted: bool,
 }
 
@@ -97,15 +132,18 @@ enum Command {
 }
 
 struct LiveResult {
-    step: Result<Step, EnvError>,
+    step: Result<Step, HybridError>,
     /// The first observation of the next episode, when the step ended one (or after `Reset`).
     reset_observation: Option<Observation>,
+    /// The episode this step ended, as committed to the dataset (`--record`).
+    committed: Option<CommitRecord>,
 }
 
 /// A live environment running in its own thread.
 struct LiveSlot {
     commands: mpsc::Sender<Command>,
     results: mpsc::Receiver<LiveResult>,
+    thread: Option<std::thread::JoinHandle<()>>,
     slot_seed: u64,
     episode_index: u64,
     episode_id: u64,
@@ -114,55 +152,170 @@ struct LiveSlot {
     episode_return: f64,
 }
 
+/// What a live thread needs to record its episodes (`--record`).
+struct LiveRecording {
+    writer: Arc<DatasetWriter>,
+    recorder: LiveRecorder,
+    ids: LiveIds,
+}
+
+/// Dataset ids of one live slot's episodes, fixed in advance so that they do not depend on
+/// which thread finishes first: episode k of slot i is `base + (k·slots + i)·stride`.
+#[derive(Debug, Clone, Copy)]
+struct LiveIds {
+    base: u64,
+    stride: u64,
+    slot: u64,
+    slots: u64,
+}
+
+impl LiveIds {
+    fn id(&self, episode_index: u64) -> u64 {
+        self.base + (episode_index * self.slots + self.slot) * self.stride
+    }
+}
+
 fn spawn_live(
-    mut env: Box<dyn Env>,
+    env: Box<dyn Env>,
     slot_seed: u64,
-) -> (mpsc::Sender<Command>, mpsc::Receiver<LiveResult>) {
+    recording: Option<LiveRecording>,
+) -> Result<
+    (
+        mpsc::Sender<Command>,
+        mpsc::Receiver<LiveResult>,
+        std::thread::JoinHandle<()>,
+    ),
+    HybridError,
+> {
     let (ctx, crx) = mpsc::channel::<Command>();
     let (rtx, rrx) = mpsc::channel::<LiveResult>();
-    std::thread::Builder::new()
+    let handle = std::thread::Builder::new()
         .name("hbl-live".into())
-        .spawn(move || {
-            let mut episode_index = 0u64;
-            let mut step = Step::default();
-            for cmd in crx {
-                let result = match cmd {
-                    Command::Reset(seed) => {
-                        let mut obs = Observation::default();
-                        env.reset_into(seed, &mut obs);
-                        LiveResult {
-                            step: Ok(Step::default()),
-                            reset_observation: Some(obs),
+        .spawn(move || live_loop(env, slot_seed, recording, crx, rtx))
+        .map_err(|e| HybridError::Plan(format!("cannot start a live environment thread: {e}")))?;
+    Ok((ctx, rrx, handle))
+}
+
+/// Starts recording the episode the environment was just reset into (no-op without
+/// `--record`).
+fn begin_recording<'w>(
+    writer: Option<&'w DatasetWriter>,
+    rec: &mut Option<(LiveRecorder, LiveIds)>,
+    ep: &mut Option<EpisodeWriter<'w>>,
+    env: &mut dyn Env,
+    episode_index: u64,
+    seed: u64,
+    obs: &Observation,
+) -> Result<(), HybridError> {
+    if let (Some(w), Some((recorder, ids))) = (writer, rec.as_mut()) {
+        *ep = Some(recorder.begin(w, env, ids.id(episode_index), seed, &obs.state)?);
+    }
+    Ok(())
+}
+
+/// The body of a live thread: executes commands in order and answers each.
+fn live_loop(
+    mut env: Box<dyn Env>,
+    slot_seed: u64,
+    recording: Option<LiveRecording>,
+    commands: mpsc::Receiver<Command>,
+    results: mpsc::Sender<LiveResult>,
+) {
+    let (writer, mut rec) = match recording {
+        Some(r) => (Some(r.writer), Some((r.recorder, r.ids))),
+        None => (None, None),
+    };
+    let writer = writer.as_deref();
+    // The episode being recorded; dropping it (a stopped run) discards it.
+    let mut ep: Option<EpisodeWriter<'_>> = None;
+    let mut episode_index = 0u64;
+    let mut step = Step::default();
+    for cmd in commands {
+        let result = match cmd {
+            Command::Reset(seed) => {
+                let mut obs = Observation::default();
+                env.reset_into(seed, &mut obs);
+                let r = begin_recording(
+                    writer,
+                    &mut rec,
+                    &mut ep,
+                    env.as_mut(),
+                    episode_index,
+                    seed,
+                    &obs,
+                );
+                LiveResult {
+                    step: r.map(|()| Step::default()),
+                    reset_observation: Some(obs),
+                    committed: None,
+                }
+            }
+            Command::Step(a) => match env.step_into(a, &mut step) {
+                Err(e) => LiveResult {
+                    step: Err(e.into()),
+                    reset_observation: None,
+                    committed: None,
+                },
+                Ok(()) => {
+                    let mut outcome: Result<Option<CommitRecord>, HybridError> = Ok(None);
+                    if let (Some(w), Some((recorder, _)), Some(e)) =
+                        (writer, rec.as_mut(), ep.as_mut())
+                    {
+                        outcome = recorder
+                            .step(e, env.as_mut(), &step)
+                            .map_err(HybridError::from)
+                            .map(|()| None);
+                        if step.done()
+                            && outcome.is_ok()
+                            && let Some(e) = ep.take()
+                        {
+                            outcome = recorder
+                                .finish(w, e, step.info.success)
+                                .map(Some)
+                                .map_err(HybridError::from);
                         }
                     }
-                    Command::Step(a) => match env.step_into(a, &mut step) {
-                        Ok(()) if step.done() => {
-                            episode_index += 1;
-                            let mut obs = Observation::default();
-                            env.reset_into(episode_seed(slot_seed, episode_index), &mut obs);
-                            LiveResult {
-                                step: Ok(step.clone()),
-                                reset_observation: Some(obs),
+                    let mut reset_observation = None;
+                    if step.done() {
+                        episode_index += 1;
+                        let seed = episode_seed(slot_seed, episode_index);
+                        let mut obs = Observation::default();
+                        env.reset_into(seed, &mut obs);
+                        if outcome.is_ok() {
+                            let r = begin_recording(
+                                writer,
+                                &mut rec,
+                                &mut ep,
+                                env.as_mut(),
+                                episode_index,
+                                seed,
+                                &obs,
+                            );
+                            if let Err(e) = r {
+                                outcome = Err(e);
                             }
                         }
-                        Ok(()) => LiveResult {
+                        reset_observation = Some(obs);
+                    }
+                    match outcome {
+                        Ok(committed) => LiveResult {
                             step: Ok(step.clone()),
-                            reset_observation: None,
+                            reset_observation,
+                            committed,
                         },
                         Err(e) => LiveResult {
                             step: Err(e),
-                            reset_observation: None,
+                            reset_observation,
+                            committed: None,
                         },
-                    },
-                };
-                if rtx.send(result).is_err() {
-                    break;
+                    }
                 }
-            }
-        })
-        .map(|_| ())
-        .unwrap_or_else(|e| tracing::error!("cannot start a live environment thread: {e}"));
-    (ctx, rrx)
+            },
+        };
+        if results.send(result).is_err() {
+            break;
+        }
+    }
 }
 
 struct PlaySlot {
@@ -237,6 +390,7 @@ pub fn replay_train(
                     reward_version: plan.reward_version.clone(),
                     mode: info.mode,
                     image_size_px: info.image_size_px,
+                    image_input: info.image_input,
                     episodes: plan.episodes.clone(),
                 },
             )?;
@@ -248,6 +402,41 @@ pub fn replay_train(
                 step: Step::default(),
             });
         }
+    }
+    // --record: the live episodes go into the dataset played back, cameras and reward
+    // versions as it stores them; refused before anything is written.
+    let mut recorders: Vec<Option<LiveRecording>> = Vec::new();
+    let mut master: Option<Dataset> = None;
+    if let Some(rec) = &plan.record {
+        let data = plan.data.as_ref().ok_or_else(|| {
+            HybridError::Plan("--record needs --data (the dataset to record into)".into())
+        })?;
+        if rec.writer.dir() != data.dir() {
+            return Err(HybridError::Plan(format!(
+                "--record writes into {}, but playback reads {}",
+                rec.writer.dir().display(),
+                data.dir().display()
+            )));
+        }
+        let shard = rec.writer.manifest().shard;
+        let ids = LiveIds {
+            // A multiple of the shard count, plus this shard's residue: every id is owned.
+            base: rec.writer.append_base_id() + u64::from(shard.index),
+            stride: u64::from(shard.count.max(1)),
+            slot: 0,
+            slots: live_envs.len() as u64,
+        };
+        for (i, env) in live_envs.iter().enumerate() {
+            recorders.push(Some(LiveRecording {
+                writer: rec.writer.clone(),
+                recorder: LiveRecorder::new(&rec.writer, env.as_ref(), &rec.policy)?,
+                ids: LiveIds {
+                    slot: i as u64,
+                    ..ids
+                },
+            }));
+        }
+        master = Some((**data).clone());
     }
     let dir = plan.run_dir.as_path();
     if dir.exists()
@@ -275,25 +464,23 @@ pub fn replay_train(
         .map_err(|e| io("writing hybrid.csv", &hybrid_path, e))?;
 
     let kind = NetKind::from_mode(info.mode);
-    let px = info.image_size_px as usize;
-    let mut learner = Ddqn::new(
-        config,
-        &spec,
-        kind,
-        kind.has_image().then_some((px, px)),
-        info.seed,
-    )?;
+    let mut learner = Ddqn::with_image_shape(config, &spec, kind, info.image_shape(), info.seed)?;
+    if let MixMode::Batch { offline_share } = plan.mix {
+        learner.enable_offline_buffer(offline_share)?;
+    }
 
     // Live slots: start every env's first episode, then send each its first action.
     const LIVE_IDS: u64 = 1 << 40;
     let mut live: Vec<LiveSlot> = Vec::with_capacity(live_envs.len());
     let mut next_live_id = LIVE_IDS;
-    for (i, env) in live_envs.into_iter().enumerate() {
+    recorders.resize_with(live_envs.len(), || None);
+    for (i, (env, recording)) in live_envs.into_iter().zip(recorders).enumerate() {
         let slot_seed = derive_seed(info.seed, streams::VEC_SLOT.wrapping_add(i as u64));
-        let (commands, results) = spawn_live(env, slot_seed);
+        let (commands, results, thread) = spawn_live(env, slot_seed, recording)?;
         let mut slot = LiveSlot {
             commands,
             results,
+            thread: Some(thread),
             slot_seed,
             episode_index: 0,
             episode_id: next_live_id,
@@ -306,6 +493,7 @@ pub fn replay_train(
         slot.explorer.reset(policy_seed(seed));
         send(&slot, Command::Reset(seed))?;
         let r = receive(&slot)?;
+        r.step?;
         slot.obs = r.reset_observation.unwrap_or_default();
         live.push(slot);
     }
@@ -325,7 +513,8 @@ pub fn replay_train(
     let mut eval_round = 0u64;
     let mut train_calls = 0u64;
     let mut recent: Vec<(f64, bool)> = Vec::new();
-    let mut accum = (0u64, 0.0f64, 0.0f64);
+    // Updates, loss sum, Q mean sum, auxiliary loss sum and Q max since the last row.
+    let mut accum = (0u64, 0.0f64, 0.0f64, 0.0f64, f64::NEG_INFINITY);
     let mut last_row_t = Instant::now();
     let (mut last_row_steps, mut last_row_updates) = (0u64, 0u64);
     while transitions < plan.steps {
@@ -349,7 +538,12 @@ pub fn replay_train(
                 play_rr += 1;
                 p.env.step_into(0, &mut p.step)?;
                 let id = p.env.episode_id().unwrap_or(0);
-                learner.add_transition(
+                let add = match plan.mix {
+                    MixMode::Transitions => Ddqn::add_transition,
+                    MixMode::Batch { .. } => Ddqn::add_offline_transition,
+                };
+                add(
+                    &mut learner,
                     live.len() + index,
                     id,
                     &p.obs,
@@ -377,6 +571,23 @@ pub fn replay_train(
                 let r = receive(slot)?;
                 summary.live_wait_s += t.elapsed().as_secs_f64();
                 let step = r.step?;
+                if let Some(record) = r.committed {
+                    summary.recorded_episodes += 1;
+                    let joins = match plan.record.as_ref().map(|r| r.joins) {
+                        Some(RecordJoin::All) => true,
+                        Some(RecordJoin::Successful) => record.success,
+                        Some(RecordJoin::Never) | None => false,
+                    };
+                    if let (true, Some(m)) = (joins, master.as_mut()) {
+                        let id = record.episode_id;
+                        m.add_committed(record);
+                        let snapshot = Arc::new(m.clone());
+                        for p in play.iter_mut() {
+                            p.env.add_episode(snapshot.clone(), id)?;
+                        }
+                        summary.recorded_joined += 1;
+                    }
+                }
                 learner.add_transition(
                     (live_rr - 1) % n,
                     slot.episode_id,
@@ -428,6 +639,8 @@ pub fn replay_train(
                 accum.0 += 1;
                 accum.1 += s.loss;
                 accum.2 += s.q_mean;
+                accum.3 += s.aux_loss;
+                accum.4 = accum.4.max(s.q_max);
             }
             train_calls += 1;
         }
@@ -468,9 +681,13 @@ pub fn replay_train(
                     recent.iter().filter(|r| r.1).count() as f64 / recent.len() as f64
                 },
                 loss: if accum.0 == 0 { f64::NAN } else { accum.1 / n },
-                aux_loss: f64::NAN,
+                aux_loss: if accum.0 == 0 || !learner.kind().has_image() {
+                    f64::NAN
+                } else {
+                    accum.3 / n
+                },
                 q_mean: if accum.0 == 0 { f64::NAN } else { accum.2 / n },
-                q_max: f64::NAN,
+                q_max: if accum.0 == 0 { f64::NAN } else { accum.4 },
                 env_steps_per_s: (transitions - last_row_steps) as f64 / dt,
                 updates_per_s: (updates - last_row_updates) as f64 / dt,
                 replay_observations: learner.replay().observations() as u64,
@@ -494,15 +711,29 @@ pub fn replay_train(
                 summary.first_success_90 = Some((transitions, wall));
             }
             summary.last = Some(row);
-            accum = (0, 0.0, 0.0);
+            accum = (0, 0.0, 0.0, 0.0, f64::NEG_INFINITY);
             last_row_t = Instant::now();
             last_row_steps = transitions;
             last_row_updates = updates;
         }
         progress(transitions, plan.steps);
     }
-    // Stop the live threads (dropping the command senders ends their loops).
+    // Stop the live threads (dropping the command senders ends their loops; an episode being
+    // recorded is discarded) and wait for them, so nothing is written after the run.
+    let threads: Vec<_> = live.iter_mut().filter_map(|s| s.thread.take()).collect();
     drop(live);
+    for t in threads {
+        if t.join().is_err() {
+            tracing::error!("a live environment thread panicked");
+        }
+    }
+    if let Some(rec) = &plan.record {
+        if summary.recorded_episodes > 0 {
+            rec.writer.note_provenance()?;
+        }
+        crate::store::write_card(rec.writer.dir())?;
+    }
+    summary.mix = Some(plan.mix);
     learner.save(&checkpoint_dir(dir))?;
     summary.transitions = transitions;
     summary.alpha_realised = mixer.realised();

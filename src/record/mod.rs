@@ -9,6 +9,7 @@
 //! This module glues `sim`, `env` and `store`; it prints nothing (progress goes through a
 //! callback) and knows nothing of the command line.
 
+pub mod live;
 pub mod reshape;
 
 use std::path::PathBuf;
@@ -23,9 +24,10 @@ use crate::sim::{self, EnvOptions};
 use crate::spec::{CameraKind, CameraSpec};
 use crate::store::video::{CodecProfile, VideoCodec};
 use crate::store::{
-    self, CameraConfig, DatasetConfig, DatasetWriter, EpisodeMeta, Frame, RewardVersion, Shard,
-    StepInput, StoreError,
+    self, CameraConfig, DatasetConfig, DatasetWriter, RewardVersion, Shard, StoreError,
 };
+
+pub use live::LiveRecorder;
 
 /// Which camera streams to store.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -208,7 +210,11 @@ fn open_output(plan: &RecordPlan, config: DatasetConfig) -> Result<DatasetWriter
                 config.env.name, config.env.version, m.env.name, m.env.version
             )));
         }
-        if m.cameras != config.cameras {
+        let same_cameras = m.cameras.len() == config.cameras.len()
+            && m.cameras.iter().zip(&config.cameras).all(|(a, b)| {
+                a.spec.same_frames(&b.spec) && a.profile == b.profile
+            });
+        if !same_cameras {
             return Err(mismatch("camera set or codec"));
         }
         if m.shard != config.shard {
@@ -260,12 +266,27 @@ pub fn record(
     let probe_env = sim::make_env_with(&plan.env, &options)?;
     let spec = probe_env.spec().clone();
     let probe_policy = make_policy(&plan.policy, &plan.env, &spec)?;
-    if let Some((mode, size)) = probe_policy.1 {
-        // A trained network acts on what it was trained on: its mode and image size.
-        options.mode = mode;
-        if let Some(size) = size {
+    if let Some(fed) = probe_policy.1 {
+        // A trained network acts on what it was trained on: its mode, image size and camera
+        // stack; an environment that cannot show it those is refused here.
+        options.mode = fed.mode;
+        if let Some(size) = fed.image_size_px {
             options.image_size_px = size;
         }
+        if let Some(input) = fed.image_input {
+            options.image_input = input;
+        }
+        sim::make_env_with(&plan.env, &options).map_err(|e| {
+            RecordError::Plan(format!(
+                "--policy {}: the network reads {} mode{}, which {} cannot serve: {e}",
+                plan.policy,
+                fed.mode,
+                fed.image_input
+                    .map(|i| format!(" with --cameras {i}"))
+                    .unwrap_or_default(),
+                plan.env
+            ))
+        })?;
     }
     let probe_policy = probe_policy.0;
     let cameras = camera_configs(plan, probe_env.as_ref())?;
@@ -312,7 +333,7 @@ pub fn record(
     let halt = AtomicBool::new(false);
     pool.install(|| {
         ids.par_iter().with_max_len(1).for_each_init(
-            || Worker::new(plan, &options, &cameras),
+            || Worker::new(plan, &options, &writer),
             |worker, &id| {
                 if stop.load(Ordering::Relaxed) || halt.load(Ordering::Relaxed) {
                     return;
@@ -387,16 +408,11 @@ struct EpisodeOutcome {
     bytes: u64,
 }
 
-/// One worker thread's environment, policy and buffers, reused across its episodes.
+/// One worker thread's environment, policy and recorder, reused across its episodes.
 struct Worker {
     env: Box<dyn Env>,
     policy: Box<dyn Policy>,
-    cameras: Vec<CameraSpec>,
-    /// Rendered bytes per camera: RGB24, or little-endian f32 millimetres for depth.
-    frames: Vec<Vec<u8>>,
-    /// Depth cameras' frames as millimetres (empty for RGB cameras).
-    depth_mm: Vec<Vec<f32>>,
-    sim_state: Vec<f64>,
+    recorder: LiveRecorder,
     observation: Observation,
     step: Step,
 }
@@ -405,58 +421,18 @@ impl Worker {
     fn new(
         plan: &RecordPlan,
         options: &EnvOptions,
-        cameras: &[CameraConfig],
+        writer: &DatasetWriter,
     ) -> Result<Worker, RecordError> {
         let env = sim::make_env_with(&plan.env, options)?;
         let policy = make_policy(&plan.policy, &plan.env, env.spec())?.0;
+        let recorder = LiveRecorder::new(writer, env.as_ref(), &policy.name())?;
         Ok(Worker {
             env,
             policy,
-            cameras: cameras.iter().map(|c| c.spec.clone()).collect(),
-            frames: cameras
-                .iter()
-                .map(|c| vec![0u8; c.spec.frame_bytes()])
-                .collect(),
-            depth_mm: cameras
-                .iter()
-                .map(|c| match c.spec.kind {
-                    CameraKind::Depth => vec![0.0; c.spec.frame_bytes() / 4],
-                    CameraKind::Rgb => Vec::new(),
-                })
-                .collect(),
-            sim_state: Vec::new(),
+            recorder,
             observation: Observation::default(),
             step: Step::default(),
         })
-    }
-
-    fn render(&mut self) -> Result<(), RecordError> {
-        for ((cam, buf), depth) in self
-            .cameras
-            .iter()
-            .zip(self.frames.iter_mut())
-            .zip(self.depth_mm.iter_mut())
-        {
-            self.env.render(&cam.name, buf)?;
-            if cam.kind == CameraKind::Depth {
-                for (d, b) in depth.iter_mut().zip(buf.chunks_exact(4)) {
-                    *d = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-                }
-            }
-        }
-        Ok(())
-    }
-
-    fn frame_refs(&self) -> Vec<Frame<'_>> {
-        self.frames
-            .iter()
-            .zip(&self.depth_mm)
-            .zip(&self.cameras)
-            .map(|((f, d), c)| match c.kind {
-                CameraKind::Rgb => Frame::Rgb(f),
-                CameraKind::Depth => Frame::Depth(d),
-            })
-            .collect()
     }
 
     fn episode(
@@ -470,17 +446,13 @@ impl Worker {
         let seed = episode_seed(run_seed, id);
         self.env.reset_into(seed, &mut self.observation);
         self.policy.reset(policy_seed(seed));
-        let mut ep = writer.begin_episode(
-            EpisodeMeta {
-                seed,
-                policy: self.policy.name(),
-            },
-            Some(id),
+        let mut ep = self.recorder.begin(
+            writer,
+            self.env.as_mut(),
+            id,
+            seed,
+            &self.observation.state,
         )?;
-        self.sim_state.clear();
-        self.env.sim_state(&mut self.sim_state);
-        self.render()?;
-        ep.reset(&self.observation.state, &self.sim_state, &self.frame_refs())?;
         let mut ret = 0.0;
         loop {
             if stop.load(Ordering::Relaxed) || halt.load(Ordering::Relaxed) {
@@ -489,27 +461,15 @@ impl Worker {
             }
             let action = self.policy.act(&self.observation);
             self.env.step_into(action, &mut self.step)?;
-            self.sim_state.clear();
-            self.env.sim_state(&mut self.sim_state);
-            self.render()?;
+            self.recorder
+                .step(&mut ep, self.env.as_mut(), &self.step)?;
             ret += self.step.reward;
-            let frames = self.frame_refs();
-            ep.step(StepInput {
-                action_index: self.step.action_index,
-                action: &self.step.executed_action,
-                reward: self.step.reward,
-                observation: &self.step.observation.state,
-                sim_state: &self.sim_state,
-                frames: &frames,
-                terminated: self.step.terminated,
-                truncated: self.step.truncated,
-            })?;
             if self.step.done() {
                 break;
             }
             std::mem::swap(&mut self.observation, &mut self.step.observation);
         }
-        let record = ep.commit(self.step.info.success)?;
+        let record = self.recorder.finish(writer, ep, self.step.info.success)?;
         Ok(Some(EpisodeOutcome {
             steps: u64::from(record.length),
             success: record.success,
@@ -519,14 +479,22 @@ impl Worker {
     }
 }
 
+/// What a checkpoint policy must be fed: its run's observation mode, image size and camera
+/// stack (the last two in image and mixed modes).
+struct PolicyInput {
+    mode: crate::env::ObsMode,
+    image_size_px: Option<u32>,
+    image_input: Option<crate::env::ImageInput>,
+}
+
 /// A behaviour policy by name: the simulators' registry, plus `checkpoint:RUN` (a trained
 /// network acting greedily) and `ou:checkpoint:RUN` (with the paper's OU noise). For a
-/// checkpoint, also the observation mode and image size it must be fed.
+/// checkpoint, also what it must be fed.
 fn make_policy(
     name: &str,
     env: &str,
     spec: &crate::spec::EnvSpec,
-) -> Result<(Box<dyn Policy>, Option<(crate::env::ObsMode, Option<u32>)>), RecordError> {
+) -> Result<(Box<dyn Policy>, Option<PolicyInput>), RecordError> {
     let (noisy, run) = match (
         name.strip_prefix("ou:checkpoint:"),
         name.strip_prefix("checkpoint:"),
@@ -547,8 +515,12 @@ fn make_policy(
     } else {
         policy
     };
-    let mode = (policy.mode(), policy.image_size_px());
-    Ok((Box::new(policy), Some(mode)))
+    let fed = PolicyInput {
+        mode: policy.mode(),
+        image_size_px: policy.image_size_px(),
+        image_input: policy.image_input(),
+    };
+    Ok((Box::new(policy), Some(fed)))
 }
 
 /// Parses `K/N` (0-based K < N).

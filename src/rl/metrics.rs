@@ -20,23 +20,40 @@ pub const FILE_NAME: &str = "metrics.csv";
 
 pub const HEADER: &str = "env_steps,episodes,updates,wall_s,eval_episodes,eval_return_mean,eval_success_rate,train_return_mean,train_success_rate,loss,aux_loss,q_mean,q_max,env_steps_per_s,updates_per_s,replay_observations";
 
-/// One row of `metrics.csv`.
+/// An `f64` that JSON may hold as `null`: serde_json writes NaN (a metric with nothing to
+/// average yet, e.g. the auxiliary loss of a state network) as `null`, and reads it back as NaN.
+fn f64_or_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
+/// One row of `metrics.csv` (also kept in checkpoints as JSON, NaN as `null`).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct MetricsRow {
     pub env_steps: u64,
     pub episodes: u64,
     pub updates: u64,
+    #[serde(deserialize_with = "f64_or_nan")]
     pub wall_s: f64,
     pub eval_episodes: u64,
+    #[serde(deserialize_with = "f64_or_nan")]
     pub eval_return_mean: f64,
+    #[serde(deserialize_with = "f64_or_nan")]
     pub eval_success_rate: f64,
+    #[serde(deserialize_with = "f64_or_nan")]
     pub train_return_mean: f64,
+    #[serde(deserialize_with = "f64_or_nan")]
     pub train_success_rate: f64,
+    #[serde(deserialize_with = "f64_or_nan")]
     pub loss: f64,
+    #[serde(deserialize_with = "f64_or_nan")]
     pub aux_loss: f64,
+    #[serde(deserialize_with = "f64_or_nan")]
     pub q_mean: f64,
+    #[serde(deserialize_with = "f64_or_nan")]
     pub q_max: f64,
+    #[serde(deserialize_with = "f64_or_nan")]
     pub env_steps_per_s: f64,
+    #[serde(deserialize_with = "f64_or_nan")]
     pub updates_per_s: f64,
     pub replay_observations: u64,
 }
@@ -156,6 +173,22 @@ pub fn truncate_after(path: &Path, max_env_steps: u64) -> Result<(), RlError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rows_with_nan_round_trip_through_json() {
+        let row = MetricsRow {
+            env_steps: 7,
+            aux_loss: f64::NAN,
+            q_max: f64::NAN,
+            loss: 0.5,
+            ..MetricsRow::default()
+        };
+        let json = serde_json::to_string(&row).unwrap();
+        assert!(json.contains("\"aux_loss\":null"), "{json}");
+        let back: MetricsRow = serde_json::from_str(&json).unwrap();
+        assert!(back.aux_loss.is_nan() && back.q_max.is_nan());
+        assert_eq!((back.env_steps, back.loss), (7, 0.5));
+    }
 
     #[test]
     fn rows_round_trip_through_the_file() {

@@ -222,3 +222,219 @@ fn datasets_that_cannot_serve_the_run_are_refused_before_anything_is_written() {
         assert!(!run.exists(), "{extra:?} created {}", run.display());
     }
 }
+
+fn episode_policies(data: &Path) -> Vec<(u64, String, u64)> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(data.join("episodes")).unwrap() {
+        let commit = entry.unwrap().path().join("commit.json");
+        let v: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&commit).unwrap()).unwrap();
+        out.push((
+            v["episode_id"].as_u64().unwrap(),
+            v["policy"].as_str().unwrap().to_string(),
+            v["frames"]["rgb"].as_u64().unwrap_or(0),
+        ));
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn record_commits_live_episodes_with_every_reward_version_and_they_join_playback() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("nm");
+    record(&data, &["--cameras", "mono", "--size", "32"]);
+    let (code, _, err) = hbl(&["reshape", "--reward", "v2", data.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    let copy = tmp.path().join("nm-copy");
+    crate::common::copy_dir(&data, &copy);
+    let cfg = config(tmp.path());
+    let mut outputs = Vec::new();
+    for (name, dir) in [("a", &data), ("b", &copy)] {
+        let run = tmp.path().join(name);
+        let (code, stdout, err) = hbl(&[
+            "replay-train",
+            "--alpha",
+            "0.5",
+            "--data",
+            dir.to_str().unwrap(),
+            "--reward",
+            "v2",
+            "--record",
+            "--steps",
+            "3000",
+            "--config",
+            &cfg,
+            "--seed",
+            "2",
+            "--out",
+            run.to_str().unwrap(),
+        ]);
+        assert_eq!(code, 0, "{err}");
+        let summary: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(run.join("summary.json")).unwrap()).unwrap();
+        let recorded = summary["recorded_episodes"].as_u64().unwrap();
+        assert!(recorded >= 5, "1500 live steps end several episodes: {summary}");
+        assert_eq!(summary["recorded_joined"].as_u64(), Some(recorded));
+        assert!(
+            stdout.contains(&format!("recorded {recorded} live episodes")),
+            "{stdout}"
+        );
+        let eps = episode_policies(dir);
+        let live: Vec<_> = eps
+            .iter()
+            .filter(|e| e.1 == format!("replay-train:{name}"))
+            .collect();
+        // Every live episode that finished was committed (the in-flight ones at the end may
+        // have finished after the last consumed step), each with its frames.
+        assert!(live.len() as u64 >= recorded, "{eps:?}");
+        assert_eq!(eps.len(), 24 + live.len());
+        assert!(live.iter().all(|e| e.2 > 1), "frames stored: {live:?}");
+        // The dataset verifies, and reshaping v2 again changes nothing: the recorded v2
+        // rewards are exactly the registry's.
+        let (code, out, err) = hbl(&["store", "verify", dir.to_str().unwrap()]);
+        assert_eq!(code, 0, "{out}{err}");
+        let (code, out, err) = hbl(&["reshape", "--reward", "v2", dir.to_str().unwrap()]);
+        assert_eq!(code, 0, "{err}");
+        assert!(out.contains(" 0 written"), "{out}");
+        let card = std::fs::read_to_string(dir.join("README.md")).unwrap();
+        assert!(card.contains(&format!("replay-train:{name}")), "{card}");
+        let ids: Vec<u64> = live.iter().map(|e| e.0).collect();
+        outputs.push((hybrid_rows(&run), ids));
+    }
+    // Same seed, same data: the same live episodes, under the same ids, and the same run.
+    let strip = |r: &Vec<Vec<String>>| -> Vec<Vec<String>> {
+        r.iter()
+            .map(|row| [&row[0..6], &row[11..13]].concat())
+            .collect()
+    };
+    assert_eq!(strip(&outputs[0].0), strip(&outputs[1].0));
+    assert_eq!(outputs[0].1, outputs[1].1);
+}
+
+#[test]
+fn record_is_refused_when_the_live_camera_cannot_match_the_dataset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("nm");
+    record(&data, &["--cameras", "mono", "--size", "32"]);
+    let before = episode_policies(&data);
+    let run = tmp.path().join("run");
+    let (code, _, err) = hbl(&[
+        "replay-train",
+        "--alpha",
+        "0.5",
+        "--data",
+        data.to_str().unwrap(),
+        "--mode",
+        "image",
+        "--size",
+        "48",
+        "--record",
+        "--steps",
+        "100",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("32×32") && err.contains("--size 32"), "{err}");
+    assert!(!run.exists(), "nothing written");
+    assert_eq!(episode_policies(&data), before);
+    let (code, _, err) = hbl(&[
+        "replay-train",
+        "--alpha",
+        "0",
+        "--env",
+        "needle:two-gates",
+        "--record",
+        "--steps",
+        "100",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 2);
+    assert!(err.contains("--record needs --data"), "{err}");
+}
+
+#[test]
+fn batch_mix_holds_alpha_and_is_deterministic() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("nm");
+    record(&data, &["--cameras", "none"]);
+    let cfg = config(tmp.path());
+    let mut rows = Vec::new();
+    for name in ["a", "b"] {
+        let run = tmp.path().join(name);
+        let (code, stdout, err) = hbl(&[
+            "replay-train",
+            "--alpha",
+            "0.8",
+            "--mix",
+            "batch",
+            "--batch-offline-share",
+            "0.5",
+            "--data",
+            data.to_str().unwrap(),
+            "--steps",
+            "2000",
+            "--config",
+            &cfg,
+            "--seed",
+            "4",
+            "--out",
+            run.to_str().unwrap(),
+        ]);
+        assert_eq!(code, 0, "{err}");
+        assert!(
+            stdout.contains("2000 transitions (1600 playback, 400 live, alpha 0.800)"),
+            "{stdout}"
+        );
+        let summary: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(run.join("summary.json")).unwrap()).unwrap();
+        assert_eq!(summary["mix"]["mix"], "batch", "{summary}");
+        assert_eq!(summary["mix"]["offline_share"], 0.5, "{summary}");
+        rows.push(hybrid_rows(&run));
+    }
+    let strip = |r: &Vec<Vec<String>>| -> Vec<Vec<String>> {
+        r.iter()
+            .map(|row| [&row[0..6], &row[11..13]].concat())
+            .collect()
+    };
+    assert_eq!(strip(&rows[0]), strip(&rows[1]));
+    let (code, _, err) = hbl(&[
+        "replay-train",
+        "--alpha",
+        "0.8",
+        "--batch-offline-share",
+        "0.5",
+        "--data",
+        data.to_str().unwrap(),
+        "--steps",
+        "10",
+        "--out",
+        tmp.path().join("c").to_str().unwrap(),
+    ]);
+    assert_eq!(code, 2);
+    assert!(err.contains("--batch-offline-share needs --mix batch"), "{err}");
+}
+
+#[test]
+fn the_demo_runs_end_to_end_at_a_small_scale() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("demo");
+    let (code, stdout, err) = hbl(&[
+        "demo",
+        "--episodes",
+        "12",
+        "--train-steps",
+        "1200",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    for step in ["1. recorded  12 episodes", "2. verified  12 of 12", "3. reshaped", "4. trained", "5. trained"] {
+        assert!(stdout.contains(step), "{step:?} missing from:\n{stdout}");
+    }
+    assert!(stdout.contains("1200 transitions ("), "{stdout}");
+    assert!(tmp.path().join("demo-run").join("curves.png").is_file());
+    assert!(tmp.path().join("demo-run-state").join("metrics.csv").is_file());
+}

@@ -1,0 +1,251 @@
+//! Recording episodes of an environment that someone else drives: `LiveRecorder` stores the
+//! episodes of a learner's live environments (`hbl replay-train --record`) in an existing
+//! dataset, frames included, as `hbl record` would have stored them.
+//!
+//! The driver resets and steps the environment itself and hands each result to the recorder,
+//! which renders the dataset's cameras, reads the simulator-state record and writes the step.
+//! Rewards are not taken from the environment: the environment may be computing the learner's
+//! reward version, so the dataset's live reward and every other registered reward version are
+//! recomputed from the stored simulator-state records with the task's reward registry — the
+//! very functions `hbl reshape` uses — so a recorded episode serves every version the dataset
+//! already serves. The caller chooses episode ids (deterministically; see `replay_train`).
+
+use crate::env::{Env, Step};
+use crate::sim;
+use crate::spec::{CameraKind, CameraSpec};
+use crate::store::{
+    CommitRecord, DatasetWriter, EpisodeMeta, EpisodeWriter, Frame, RewardVersion, StepInput,
+    manifest,
+};
+
+use super::RecordError;
+
+/// One reward version of the dataset with its bound function.
+struct VersionFn {
+    version: RewardVersion,
+    reward: sim::needle::reward::BoundFlatReward,
+    /// Rewards of the episode being recorded.
+    rewards: Vec<f64>,
+}
+
+/// Buffers and reward functions for recording one environment's episodes into a dataset.
+pub struct LiveRecorder {
+    cameras: Vec<CameraSpec>,
+    /// Rendered bytes per camera: RGB24, or little-endian f32 millimetres for depth.
+    frames: Vec<Vec<u8>>,
+    depth_mm: Vec<Vec<f32>>,
+    previous: Vec<f64>,
+    current: Vec<f64>,
+    /// Index into `versions` of the dataset's live reward.
+    live: usize,
+    versions: Vec<VersionFn>,
+    policy: String,
+}
+
+impl LiveRecorder {
+    /// A recorder for `env`'s episodes into `writer`'s dataset. Refuses an environment whose
+    /// spec differs from the dataset's or that cannot render one of the dataset's cameras at
+    /// its stored size, and reward versions the registry cannot recompute.
+    pub fn new(writer: &DatasetWriter, env: &dyn Env, policy: &str) -> Result<Self, RecordError> {
+        let m = writer.manifest();
+        let dir = writer.dir().display().to_string();
+        if env.spec() != &m.env {
+            return Err(RecordError::Plan(format!(
+                "--record: the live environment ({} v{}) is not the one {dir} holds ({} v{})",
+                env.spec().name,
+                env.spec().version,
+                m.env.name,
+                m.env.version
+            )));
+        }
+        let mut cameras = Vec::with_capacity(m.cameras.len());
+        for c in &m.cameras {
+            let live = env.cameras().iter().find(|l| l.name == c.spec.name);
+            match live {
+                Some(l) if l.same_frames(&c.spec) => cameras.push(c.spec.clone()),
+                Some(l) => {
+                    return Err(RecordError::Plan(format!(
+                        "--record: {dir} stores camera {} at {}×{} px, the live environment renders it at {}×{}; hint: train with --size {}",
+                        c.spec.name,
+                        c.spec.width_px,
+                        c.spec.height_px,
+                        l.width_px,
+                        l.height_px,
+                        c.spec.width_px
+                    )));
+                }
+                None => {
+                    return Err(RecordError::Plan(format!(
+                        "--record: {dir} stores camera {}, which the live environment does not render",
+                        c.spec.name
+                    )));
+                }
+            }
+        }
+        let mut versions = Vec::with_capacity(m.reward_versions.len());
+        for v in &m.reward_versions {
+            let registry = v.function.rsplit('/').next().unwrap_or_default();
+            let resolved = sim::resolve_reward(&m.env.name, registry, Some(&v.params))?;
+            let check = RewardVersion::new(&v.name, &resolved.function, resolved.params.clone());
+            if check.params_sha256 != v.params_sha256 {
+                return Err(RecordError::Plan(format!(
+                    "--record: reward version {} of {dir} ({} {}) cannot be recomputed by this hbl (it resolves to {} {})",
+                    v.name, v.function, v.params, resolved.function, resolved.params
+                )));
+            }
+            versions.push(VersionFn {
+                version: v.clone(),
+                reward: resolved.reward,
+                rewards: Vec::new(),
+            });
+        }
+        let live = versions
+            .iter()
+            .position(|v| v.version.name == m.live_reward)
+            .ok_or_else(|| {
+                RecordError::Plan(format!(
+                    "{dir}: live reward {} is not registered",
+                    m.live_reward
+                ))
+            })?;
+        Ok(Self {
+            frames: cameras
+                .iter()
+                .map(|c| vec![0u8; c.frame_bytes()])
+                .collect(),
+            depth_mm: cameras
+                .iter()
+                .map(|c| match c.kind {
+                    CameraKind::Depth => vec![0.0; c.frame_bytes() / 4],
+                    CameraKind::Rgb => Vec::new(),
+                })
+                .collect(),
+            cameras,
+            previous: Vec::new(),
+            current: Vec::new(),
+            live,
+            versions,
+            policy: policy.to_string(),
+        })
+    }
+
+    fn render(&mut self, env: &mut dyn Env) -> Result<(), RecordError> {
+        for ((cam, buf), depth) in self
+            .cameras
+            .iter()
+            .zip(self.frames.iter_mut())
+            .zip(self.depth_mm.iter_mut())
+        {
+            env.render(&cam.name, buf)?;
+            if cam.kind == CameraKind::Depth {
+                for (d, b) in depth.iter_mut().zip(buf.chunks_exact(4)) {
+                    *d = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn frame_refs(&self) -> Vec<Frame<'_>> {
+        self.frames
+            .iter()
+            .zip(&self.depth_mm)
+            .zip(&self.cameras)
+            .map(|((f, d), c)| match c.kind {
+                CameraKind::Rgb => Frame::Rgb(f),
+                CameraKind::Depth => Frame::Depth(d),
+            })
+            .collect()
+    }
+
+    /// Starts episode `id` (reset with `seed`) from the environment's current, just-reset
+    /// state whose observation is `state`.
+    pub fn begin<'w>(
+        &mut self,
+        writer: &'w DatasetWriter,
+        env: &mut dyn Env,
+        id: u64,
+        seed: u64,
+        state: &[f32],
+    ) -> Result<EpisodeWriter<'w>, RecordError> {
+        let mut ep = writer.begin_episode(
+            EpisodeMeta {
+                seed,
+                policy: self.policy.clone(),
+            },
+            Some(id),
+        )?;
+        self.current.clear();
+        env.sim_state(&mut self.current);
+        self.render(env)?;
+        for v in &mut self.versions {
+            v.rewards.clear();
+        }
+        ep.reset(state, &self.current, &self.frame_refs())?;
+        Ok(ep)
+    }
+
+    /// Stores the step the environment just took.
+    pub fn step(
+        &mut self,
+        ep: &mut EpisodeWriter<'_>,
+        env: &mut dyn Env,
+        step: &Step,
+    ) -> Result<(), RecordError> {
+        std::mem::swap(&mut self.previous, &mut self.current);
+        self.current.clear();
+        env.sim_state(&mut self.current);
+        self.render(env)?;
+        let k = ep.len();
+        for v in &mut self.versions {
+            let r = (v.reward)(&self.previous, &self.current, &step.executed_action).map_err(
+                |e| {
+                    RecordError::Plan(format!(
+                        "episode {}, step {k}: cannot compute reward {}: {e}",
+                        ep.id(),
+                        v.version.name
+                    ))
+                },
+            )?;
+            v.rewards.push(r);
+        }
+        let frames = self.frame_refs();
+        ep.step(StepInput {
+            action_index: step.action_index,
+            action: &step.executed_action,
+            reward: self.versions[self.live].rewards[k],
+            observation: &step.observation.state,
+            sim_state: &self.current,
+            frames: &frames,
+            terminated: step.terminated,
+            truncated: step.truncated,
+        })?;
+        Ok(())
+    }
+
+    /// Commits the finished episode with its other reward versions, and returns its commit
+    /// record as it now stands on disk.
+    pub fn finish(
+        &mut self,
+        writer: &DatasetWriter,
+        ep: EpisodeWriter<'_>,
+        success: bool,
+    ) -> Result<CommitRecord, RecordError> {
+        let record = ep.commit(success)?;
+        let id = record.episode_id;
+        let mut extra = false;
+        for (i, v) in self.versions.iter().enumerate() {
+            if i != self.live {
+                writer.write_rewards(id, &v.version, &v.rewards, false)?;
+                extra = true;
+            }
+        }
+        if !extra {
+            return Ok(record);
+        }
+        let path = manifest::episodes_dir(writer.dir())
+            .join(manifest::episode_dir_name(id))
+            .join(manifest::COMMIT_FILE);
+        Ok(manifest::read_commit(&path)?)
+    }
+}
