@@ -165,8 +165,8 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         args.seed,
         Some(cfg),
     );
-    let state = super::replay_train::run_plan(&state_args)
-        .context("demo: replay-train (state) failed")?;
+    let state =
+        super::replay_train::run_plan(&state_args).context("demo: replay-train (state) failed")?;
     let state_rows = crate::rl::metrics::read(&state_run.join(crate::rl::metrics::FILE_NAME))?;
     let plot = run.join("curves.png");
     crate::rl::plot::plot_runs(
@@ -214,10 +214,10 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         "5. trained   state network on the same data, alpha {:.3}: best greedy success {:.0}%, last {}, {:.0} s; run {}",
         state.alpha_realised,
         100.0 * best,
-        state
-            .last
-            .as_ref()
-            .map_or("-".into(), |r| format!("{:.0}%", 100.0 * r.eval_success_rate)),
+        state.last.as_ref().map_or("-".into(), |r| format!(
+            "{:.0}%",
+            100.0 * r.eval_success_rate
+        )),
         state.wall_s,
         state_run.display()
     );

@@ -109,10 +109,7 @@ impl LiveRecorder {
                 ))
             })?;
         Ok(Self {
-            frames: cameras
-                .iter()
-                .map(|c| vec![0u8; c.frame_bytes()])
-                .collect(),
+            frames: cameras.iter().map(|c| vec![0u8; c.frame_bytes()]).collect(),
             depth_mm: cameras
                 .iter()
                 .map(|c| match c.kind {
@@ -198,15 +195,14 @@ impl LiveRecorder {
         self.render(env)?;
         let k = ep.len();
         for v in &mut self.versions {
-            let r = (v.reward)(&self.previous, &self.current, &step.executed_action).map_err(
-                |e| {
+            let r =
+                (v.reward)(&self.previous, &self.current, &step.executed_action).map_err(|e| {
                     RecordError::Plan(format!(
                         "episode {}, step {k}: cannot compute reward {}: {e}",
                         ep.id(),
                         v.version.name
                     ))
-                },
-            )?;
+                })?;
             v.rewards.push(r);
         }
         let frames = self.frame_refs();

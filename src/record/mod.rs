@@ -211,9 +211,10 @@ fn open_output(plan: &RecordPlan, config: DatasetConfig) -> Result<DatasetWriter
             )));
         }
         let same_cameras = m.cameras.len() == config.cameras.len()
-            && m.cameras.iter().zip(&config.cameras).all(|(a, b)| {
-                a.spec.same_frames(&b.spec) && a.profile == b.profile
-            });
+            && m.cameras
+                .iter()
+                .zip(&config.cameras)
+                .all(|(a, b)| a.spec.same_frames(&b.spec) && a.profile == b.profile);
         if !same_cameras {
             return Err(mismatch("camera set or codec"));
         }
@@ -446,13 +447,9 @@ impl Worker {
         let seed = episode_seed(run_seed, id);
         self.env.reset_into(seed, &mut self.observation);
         self.policy.reset(policy_seed(seed));
-        let mut ep = self.recorder.begin(
-            writer,
-            self.env.as_mut(),
-            id,
-            seed,
-            &self.observation.state,
-        )?;
+        let mut ep =
+            self.recorder
+                .begin(writer, self.env.as_mut(), id, seed, &self.observation.state)?;
         let mut ret = 0.0;
         loop {
             if stop.load(Ordering::Relaxed) || halt.load(Ordering::Relaxed) {
@@ -461,8 +458,7 @@ impl Worker {
             }
             let action = self.policy.act(&self.observation);
             self.env.step_into(action, &mut self.step)?;
-            self.recorder
-                .step(&mut ep, self.env.as_mut(), &self.step)?;
+            self.recorder.step(&mut ep, self.env.as_mut(), &self.step)?;
             ret += self.step.reward;
             if self.step.done() {
                 break;

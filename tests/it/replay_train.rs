@@ -274,7 +274,10 @@ fn record_commits_live_episodes_with_every_reward_version_and_they_join_playback
         let summary: serde_json::Value =
             serde_json::from_slice(&std::fs::read(run.join("summary.json")).unwrap()).unwrap();
         let recorded = summary["recorded_episodes"].as_u64().unwrap();
-        assert!(recorded >= 5, "1500 live steps end several episodes: {summary}");
+        assert!(
+            recorded >= 5,
+            "1500 live steps end several episodes: {summary}"
+        );
         assert_eq!(summary["recorded_joined"].as_u64(), Some(recorded));
         assert!(
             stdout.contains(&format!("recorded {recorded} live episodes")),
@@ -414,7 +417,10 @@ fn batch_mix_holds_alpha_and_is_deterministic() {
         tmp.path().join("c").to_str().unwrap(),
     ]);
     assert_eq!(code, 2);
-    assert!(err.contains("--batch-offline-share needs --mix batch"), "{err}");
+    assert!(
+        err.contains("--batch-offline-share needs --mix batch"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -431,10 +437,21 @@ fn the_demo_runs_end_to_end_at_a_small_scale() {
         out.to_str().unwrap(),
     ]);
     assert_eq!(code, 0, "{err}");
-    for step in ["1. recorded  12 episodes", "2. verified  12 of 12", "3. reshaped", "4. trained", "5. trained"] {
+    for step in [
+        "1. recorded  12 episodes",
+        "2. verified  12 of 12",
+        "3. reshaped",
+        "4. trained",
+        "5. trained",
+    ] {
         assert!(stdout.contains(step), "{step:?} missing from:\n{stdout}");
     }
     assert!(stdout.contains("1200 transitions ("), "{stdout}");
     assert!(tmp.path().join("demo-run").join("curves.png").is_file());
-    assert!(tmp.path().join("demo-run-state").join("metrics.csv").is_file());
+    assert!(
+        tmp.path()
+            .join("demo-run-state")
+            .join("metrics.csv")
+            .is_file()
+    );
 }
