@@ -1446,6 +1446,14 @@ impl WriterState {
     }
 }
 
+impl VideoWriter {
+    /// Drops an unfinished stream on purpose (its episode is being discarded), without the
+    /// warning an accidental drop gets.
+    pub fn abandon(mut self) {
+        self.state = None;
+    }
+}
+
 impl Drop for VideoWriter {
     fn drop(&mut self) {
         if self.state.is_some() {

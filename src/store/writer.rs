@@ -1145,7 +1145,9 @@ impl Drop for EpisodeWriter<'_> {
             return;
         }
         // Discarded (aborted, failed or interrupted): remove what it wrote and free its id.
-        self.videos.clear();
+        for video in self.videos.drain(..) {
+            video.abandon();
+        }
         if let Err(e) = fs::remove_dir_all(&self.staging) {
             tracing::warn!(path = %self.staging.display(), error = %e, "could not remove a discarded episode's staging directory");
         }
