@@ -185,26 +185,41 @@ fn im2col_index(
     t
 }
 
-/// BatchNorm of the rows `x` `[N, C]` per column, with `bn`'s parameters and running
-/// statistics and its rules: batch statistics (biased variance) and a momentum update of the
-/// running ones in a training forward (autodiff device, layer not frozen), running statistics
-/// otherwise.
-fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
+/// Column means `[1, C]` of the rows `x` `[b·h·w, C]` of `b` images of h×w (`hw`): Flex sums
+/// a column sequentially down the rows, so the sum runs over x, then y, then images, which keeps
+/// the rounding near (√w + √h + √b)·ε rather than √(b·h·w)·ε.
+fn column_mean(x: Tensor<2>, [b, h, w]: [usize; 3]) -> Tensor<2> {
+    let [n, c] = x.dims();
+    if b * h * w != n {
+        return x.mean_dim(0);
+    }
+    x.reshape([b, h, w, c])
+        .mean_dim(2)
+        .mean_dim(1)
+        .mean_dim(0)
+        .reshape([1, c])
+}
+
+/// BatchNorm of the rows `x` `[b·h·w, C]` of `b` images of h×w (`shape`) per column, with `bn`'s
+/// parameters and running statistics and its rules: batch statistics (biased variance) and a
+/// momentum update of the running ones in a training forward (autodiff device, layer not
+/// frozen), running statistics otherwise.
+fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>, shape: [usize; 3]) -> Tensor<2> {
     let gamma = bn.gamma.val().unsqueeze_dim::<2>(0);
     let beta = bn.beta.val().unsqueeze_dim::<2>(0);
     let device = x.device();
     if device.is_autodiff() && bn.training.is_enabled() {
-        // Column sums run sequentially down the rows, so a mean taken directly is off by
-        // about √N·ε·|mean|, which normalising by a small σ amplifies. Summing the values
-        // shifted by an untracked first estimate makes the error relative to σ instead (the
-        // gradient is unchanged: the shift is a constant).
-        let shift = x.clone().detach().mean_dim(0);
+        // Statistics of the values shifted by an untracked first estimate of the mean: their
+        // rounding is then relative to σ rather than to |mean| (which normalising by a small
+        // σ would amplify), and E[s²] − E[s]² has nothing to cancel. The shift is a constant,
+        // so the gradient is that of the plain formula.
+        let shift = column_mean(x.clone().detach(), shape);
         let shifted = x.sub(shift.clone());
-        let offset = shifted.clone().mean_dim(0);
-        let centred = shifted.sub(offset.clone());
-        let mean = offset.add(shift);
-        let var = centred.clone().square().mean_dim(0);
+        let offset = column_mean(shifted.clone(), shape);
+        let var = column_mean(shifted.clone().square(), shape).sub(offset.clone().square());
         let scale = var.clone().add_scalar(bn.epsilon).sqrt().recip().mul(gamma);
+        let bias = beta.sub(offset.clone().mul(scale.clone()));
+        let mean = offset.add(shift);
         let m = bn.momentum;
         let update = |running: Tensor<1>, batch: Tensor<2>| {
             running
@@ -217,7 +232,7 @@ fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
             .update(update(bn.running_mean.value_sync(), mean));
         bn.running_var
             .update(update(bn.running_var.value_sync(), var));
-        centred.mul(scale).add(beta)
+        shifted.mul(scale).add(bias)
     } else {
         let mean = bn
             .running_mean
@@ -259,16 +274,16 @@ impl ConvBlock {
         self.conv.stride[0]
     }
 
-    /// ReLU(y + bias) → norm, on output rows of `images` images.
-    fn activate(&self, y: Tensor<2>, images: usize) -> Tensor<2> {
+    /// ReLU(y + bias) → norm, on the output rows of `shape` = [images, h, w].
+    fn activate(&self, y: Tensor<2>, shape: [usize; 3]) -> Tensor<2> {
         let y = match &self.conv.bias {
             Some(bias) => y.add(bias.val().unsqueeze_dim::<2>(0)),
             None => y,
         };
         let y = relu(y);
         match (&self.bn, &self.gn) {
-            (Some(bn), _) => batch_norm_rows(bn, y),
-            (None, Some(gn)) => group_norm_rows(gn, y, images),
+            (Some(bn), _) => batch_norm_rows(bn, y, shape),
+            (None, Some(gn)) => group_norm_rows(gn, y, shape[0]),
             (None, None) => y,
         }
     }
@@ -297,12 +312,14 @@ impl ConvBlock {
             .val()
             .permute([2, 3, 1, 0])
             .reshape([kh * kw * c_in, c_out]);
-        (self.activate(patches.matmul(weight), images), ho, wo)
+        let y = self.activate(patches.matmul(weight), [images, ho, wo]);
+        (y, ho, wo)
     }
 
     /// The block on im2col patches `[images·H₁·W₁, C·9]` (`frames_to_patches`, columns in
-    /// (channel, ky, kx) order): one GEMM with the weight as `[C·9, C_out]`; returns the rows.
-    fn forward_patches(&self, patches: Tensor<2>, images: usize) -> Tensor<2> {
+    /// (channel, ky, kx) order; `shape` = [images, H₁, W₁]): one GEMM with the weight as
+    /// `[C·9, C_out]`; returns the rows.
+    fn forward_patches(&self, patches: Tensor<2>, shape: [usize; 3]) -> Tensor<2> {
         let [c_out, c_in, kh, kw] = self.conv.weight.dims();
         let weight = self
             .conv
@@ -310,7 +327,7 @@ impl ConvBlock {
             .val()
             .reshape([c_out, c_in * kh * kw])
             .transpose();
-        self.activate(patches.matmul(weight), images)
+        self.activate(patches.matmul(weight), shape)
     }
 
     /// The same block through burn's `Conv2d` and norm modules on NCHW: the reference the
@@ -564,7 +581,7 @@ impl QNet {
                 let w = conv_out(shape.width_px, self.first_stride);
                 let b = p.dims()[0] / (h * w).max(1);
                 blocks.next();
-                (first.forward_patches(p, b), b, h, w)
+                (first.forward_patches(p, [b, h, w]), b, h, w)
             }
             _ => {
                 let image = image.ok_or_else(|| self.missing("an image"))?;
@@ -1107,17 +1124,29 @@ mod tests {
     #[test]
     fn batch_norm_rows_is_as_accurate_as_burns() {
         // Columns with |mean| ≫ σ, where a mean summed directly loses digits that normalising
-        // by σ then amplifies; the truth in f64.
+        // by σ then amplifies, and (spread 0) post-ReLU columns that are mostly zero (the
+        // share of zeros growing with the column index up to 99.9 %); the truth in f64.
         let device = crate::rl::backend::train_device();
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        for (n, c, spread) in [
-            (4096, 16, 0.01),
-            (32768, 8, 0.01),
-            (512, 32, 0.01),
-            (4096, 4, 1.0),
+        for (shape, c, spread) in [
+            ([4, 32, 32], 16, 0.01),
+            ([32, 32, 32], 8, 0.01),
+            ([32, 4, 4], 32, 0.01),
+            ([16, 16, 16], 4, 1.0),
+            ([32, 32, 32], 8, 0.0),
         ] {
+            let n = shape.iter().product::<usize>();
             let v: Vec<f32> = (0..n * c)
-                .map(|i| (3.0 + (i % c) as f64 + spread * rng.random_range(-1.0..1.0)) as f32)
+                .map(|i| {
+                    let j = (i % c) as f64;
+                    let u: f64 = rng.random_range(-1.0..1.0);
+                    if spread == 0.0 {
+                        let zeros = 1.0 - 0.5 * 0.002f64.powf(j / (c - 1) as f64);
+                        (u - (2.0 * zeros - 1.0)).max(0.0) as f32
+                    } else {
+                        (3.0 + j + spread * u) as f32
+                    }
+                })
                 .collect();
             let mut truth = vec![0.0f64; n * c];
             for j in 0..c {
@@ -1138,10 +1167,10 @@ mod tests {
             let bn = BatchNormConfig::new(c).init(&device);
             let x = Tensor::<2>::from_data(TensorData::new(v, [n, c]), &device);
             let burn = error(bn.forward(x.clone()));
-            let ours = error(batch_norm_rows(&bn, x));
+            let ours = error(batch_norm_rows(&bn, x, shape));
             assert!(
-                ours <= burn.max(1e-5),
-                "{n}×{c}, spread {spread}: error {ours:.2e}, burn's {burn:.2e}"
+                ours <= burn.max(1e-6),
+                "{shape:?}×{c}, spread {spread}: error {ours:.2e}, burn's {burn:.2e}"
             );
         }
     }
