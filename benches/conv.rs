@@ -17,10 +17,23 @@
 //!   GroupNorm;
 //! - `threads`: CPU time over wall time of the training step (are both cores busy?) and the
 //!   step under rayon pools of 1 and 2 threads;
-//! - `state`: pieces of a state-network update (batch 64, hidden 100-50).
+//! - `state`: pieces of a state-network update (batch 64, hidden 100-50);
+//! - `norm`: BatchNorm and GroupNorm of each block's output alone, NCHW and NHWC rows;
+//! - `means`: column means of the NHWC rows, one `mean_dim(0)` or summed level by level;
+//! - `select`: the im2col row select of each block alone, and its backward scatter-add;
+//! - `gemm`: the three GEMMs of each block (forward, input and weight gradients);
+//! - `net`: the crate's `QNet` (inference forward, training forward + backward, + Adam);
+//! - `pair`: two learners' updates in turn and at once under `rayon::join` (does Flex leave
+//!   the second core to a second update?);
+//! - `profile` (only by that exact word): a 10 s loop of one step for `perf record`, the step
+//!   chosen by `CONV_PROFILE` (`update`, `qnet`, `flex`, `select`, `bn4d`, `bnrows`, `meandim`).
 //!
 //! Other builds may run on the same machine: every comparison runs its variants interleaved,
 //! round by round, in one process, and reports the median over the rounds.
+
+/// The allocator of the `hbl` binary (`src/main.rs`), so that the figures are the binary's.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -176,6 +189,8 @@ enum Norm {
     Batch,
     /// burn's BatchNorm module whatever the layout.
     BatchModule,
+    /// BatchNorm from primitives whatever the layout.
+    BatchPrim,
     Group,
     None,
 }
@@ -189,6 +204,7 @@ fn flex_nchw(b: &Block, x: Tensor<4>, norm: Norm) -> Tensor<4> {
     let y = relu(b.conv.forward(x));
     match norm {
         Norm::Batch | Norm::BatchModule => b.bn.forward(y),
+        Norm::BatchPrim => batch_norm_nchw(&b.bn, y),
         Norm::Group => b.gn.forward(y),
         Norm::None => y,
     }
@@ -311,45 +327,56 @@ fn select_nhwc(
     let cols = padded.select(0, idx).reshape([n * ho * wo, 9 * c]);
     let y = bias_relu(&b.conv, cols.matmul(nhwc_weight(&b.conv)));
     match norm {
-        Norm::Batch => batch_norm_rows(&b.bn, y),
+        Norm::Batch | Norm::BatchPrim => batch_norm_rows(&b.bn, y, [n, ho, wo]),
         Norm::BatchModule => b.bn.forward(y),
         Norm::Group => group_norm_rows(&b.gn, y, n),
         Norm::None => y,
     }
 }
 
-/// BatchNorm on the NHWC matrix `[rows, c]` from tensor primitives, as `nets.rs`: the
-/// statistics are column means (no transpose of the activation, which `batch_norm_train` does
-/// twice forward and twice backward); training mode on the autodiff device, running
-/// statistics otherwise.
-fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
+/// Column means of rows `[b·h·w, C]` summed over x, then y, then images (as `nets.rs`).
+fn column_mean(x: Tensor<2>, [b, h, w]: [usize; 3]) -> Tensor<2> {
+    let [n, c] = x.dims();
+    if b * h * w != n {
+        return x.mean_dim(0);
+    }
+    x.reshape([b, h, w, c])
+        .mean_dim(2)
+        .mean_dim(1)
+        .mean_dim(0)
+        .reshape([1, c])
+}
+
+/// BatchNorm on the NHWC matrix `[b·h·w, C]` from tensor primitives, as `nets.rs`: column
+/// statistics of the values shifted by an untracked first estimate of the mean (no transpose
+/// of the activation, which `batch_norm_train` does twice forward and twice backward);
+/// training mode on the autodiff device, running statistics otherwise.
+fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>, shape: [usize; 3]) -> Tensor<2> {
     let gamma = bn.gamma.val().unsqueeze_dim::<2>(0);
     let beta = bn.beta.val().unsqueeze_dim::<2>(0);
-    if x.device().is_autodiff() && bn.training.is_enabled() {
-        // Shifted by an untracked first estimate of the mean, as `nets.rs` (accuracy).
-        let shift = x.clone().detach().mean_dim(0);
+    let device = x.device();
+    if device.is_autodiff() && bn.training.is_enabled() {
+        let shift = column_mean(x.clone().detach(), shape);
         let shifted = x.sub(shift.clone());
-        let offset = shifted.clone().mean_dim(0);
-        let centred = shifted.sub(offset.clone());
-        let mean = offset.add(shift);
-        let var = centred.clone().square().mean_dim(0);
+        let offset = column_mean(shifted.clone(), shape);
+        let var = column_mean(shifted.clone().square(), shape).sub(offset.clone().square());
         let scale = var.clone().add_scalar(bn.epsilon).sqrt().recip().mul(gamma);
+        let bias = beta.sub(offset.clone().mul(scale.clone()));
+        let mean = offset.add(shift);
         let m = bn.momentum;
-        let rm = bn.running_mean.value_sync().to_device(&mean.device());
-        let rv = bn.running_var.value_sync().to_device(&mean.device());
-        bn.running_mean.update(
-            rm.mul_scalar(1.0 - m)
-                .add(mean.detach().squeeze_dim(0).mul_scalar(m))
-                .detach(),
-        );
-        bn.running_var.update(
-            rv.mul_scalar(1.0 - m)
-                .add(var.detach().squeeze_dim(0).mul_scalar(m))
-                .detach(),
-        );
-        centred.mul(scale).add(beta)
+        let update = |running: Tensor<1>, batch: Tensor<2>| {
+            running
+                .to_device(&device)
+                .mul_scalar(1.0 - m)
+                .add(batch.detach().squeeze_dim::<1>(0).mul_scalar(m))
+                .detach()
+        };
+        bn.running_mean
+            .update(update(bn.running_mean.value_sync(), mean));
+        bn.running_var
+            .update(update(bn.running_var.value_sync(), var));
+        shifted.mul(scale).add(bias)
     } else {
-        let device = x.device();
         let mean = bn
             .running_mean
             .value()
@@ -360,6 +387,52 @@ fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
             .value()
             .to_device(&device)
             .unsqueeze_dim::<2>(0);
+        let scale = var.add_scalar(bn.epsilon).sqrt().recip().mul(gamma);
+        let shift = beta.sub(mean.mul(scale.clone()));
+        x.mul(scale).add(shift)
+    }
+}
+
+/// `batch_norm_rows` on NCHW: the statistics are means over W, then H, then images, no
+/// transpose.
+fn batch_norm_nchw(bn: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
+    let c = bn.gamma.dims()[0];
+    let gamma = bn.gamma.val().reshape([1, c, 1, 1]);
+    let beta = bn.beta.val().reshape([1, c, 1, 1]);
+    let device = x.device();
+    let mean3 = |t: Tensor<4>| t.mean_dim(3).mean_dim(2).mean_dim(0);
+    if device.is_autodiff() && bn.training.is_enabled() {
+        let shift = mean3(x.clone().detach());
+        let shifted = x.sub(shift.clone());
+        let offset = mean3(shifted.clone());
+        let var = mean3(shifted.clone().square()).sub(offset.clone().square());
+        let scale = var.clone().add_scalar(bn.epsilon).sqrt().recip().mul(gamma);
+        let bias = beta.sub(offset.clone().mul(scale.clone()));
+        let mean = offset.add(shift);
+        let m = bn.momentum;
+        let update = |running: Tensor<1>, batch: Tensor<4>| {
+            running
+                .to_device(&device)
+                .mul_scalar(1.0 - m)
+                .add(batch.detach().reshape([c]).mul_scalar(m))
+                .detach()
+        };
+        bn.running_mean
+            .update(update(bn.running_mean.value_sync(), mean));
+        bn.running_var
+            .update(update(bn.running_var.value_sync(), var));
+        shifted.mul(scale).add(bias)
+    } else {
+        let mean = bn
+            .running_mean
+            .value()
+            .to_device(&device)
+            .reshape([1, c, 1, 1]);
+        let var = bn
+            .running_var
+            .value()
+            .to_device(&device)
+            .reshape([1, c, 1, 1]);
         let scale = var.add_scalar(bn.epsilon).sqrt().recip().mul(gamma);
         let shift = beta.sub(mean.mul(scale.clone()));
         x.mul(scale).add(shift)
@@ -410,116 +483,161 @@ fn input(rng: &mut ChaCha8Rng, dims: [usize; 4], device: &Device) -> Tensor<4> {
 
 // ---------------------------------------------------------------------------------------------
 
+/// Per block of the default CNN: inference forward, training forward and its backward (timed
+/// apart inside one call, so that no forward leaves its graph behind), the Adam step of the
+/// block's parameters, and the block's BatchNorm alone (forward + backward); for the old
+/// formulation (flex `Conv2d` + burn's BatchNorm on NCHW) and the new one (`nets.rs`: NHWC rows,
+/// im2col select + GEMM, BatchNorm from primitives). Block inputs track gradients, as inside
+/// the network, except the first block's (the image).
 fn layers(batch: usize, px: usize) {
     let train = backend::train_device();
     let infer = backend::inference_device();
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
     println!(
-        "layers: flex Conv2d blocks (conv → ReLU → BatchNorm, NCHW), {px} px, batch {batch}; ms per call, median of 7 rounds"
+        "layers: conv → ReLU → BatchNorm blocks, {px} px, batch {batch}; ms per call, median of 7 rounds"
     );
-    println!(
-        "  {:<24} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
-        "block", "fwd inf", "fwd ad", "bwd", "Adam", "BN f+b", "conv inf", "GEMM"
-    );
-    let mut sums = [0.0f64; 7];
-    for (c_in, c_out, s, side) in layout(px) {
-        let blk = block(&mut rng, c_in, c_out, s, &train);
-        let valid = blk.valid();
-        let x = input(&mut rng, [batch, c_in, side, side], &train);
-        let xi = x.clone().inner();
-        let o = out_side(side, s);
-        let y_in = input(&mut rng, [batch, c_out, o, o], &train);
-        let rows = batch * o * o;
-        let a = Tensor::<2>::from_data(
-            TensorData::new(random(&mut rng, rows * c_in * 9, 1.0), [rows, c_in * 9]),
-            &infer,
+    for nhwc in [false, true] {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        println!(
+            "  {}",
+            if nhwc {
+                "new: NHWC rows, im2col select + GEMM, BatchNorm from primitives"
+            } else {
+                "old: flex Conv2d + burn BatchNorm, NCHW"
+            }
         );
-        let wm = Tensor::<2>::from_data(
-            TensorData::new(random(&mut rng, c_in * 9 * c_out, 1.0), [c_in * 9, c_out]),
-            &infer,
+        println!(
+            "  {:<22} {:>9} {:>9} {:>9} {:>9} {:>9}",
+            "block", "fwd inf", "fwd train", "bwd", "Adam", "BN f+b"
         );
-        let mut model = blk.clone();
-        let mut optim = AdamConfig::new().init();
-        let grads_of = |m: &Block| {
-            let g = flex_nchw(m, x.clone(), Norm::Batch).sum().backward();
-            GradientsParams::from_grads(g, m)
-        };
-        let mut vs = vec![
-            variant("fwd inf", || {
-                black_box(flex_nchw(&valid, xi.clone(), Norm::Batch).into_data());
-            }),
-            variant("fwd ad", || {
-                black_box(flex_nchw(&blk, x.clone(), Norm::Batch).into_data());
-            }),
-            variant("fwd+bwd", || {
-                black_box(flex_nchw(&blk, x.clone(), Norm::Batch).sum().backward());
-            }),
-            variant("fwd+bwd+Adam", || {
-                let g = grads_of(&model);
-                model = optim.step(1e-4, model.clone(), g);
-            }),
-            variant("BN fwd+bwd", || {
-                black_box(blk.bn.forward(y_in.clone()).sum().backward());
-            }),
-            variant("conv alone inf", || {
-                black_box(valid.conv.forward(xi.clone()).into_data());
-            }),
-            variant("GEMM", || {
-                black_box(a.clone().matmul(wm.clone()).into_data());
-            }),
-        ];
-        let ms = interleaved(7, Duration::from_millis(60), &mut vs);
-        let row = [
-            ms[0],
-            ms[1],
-            ms[2] - ms[1],
-            ms[3] - ms[2],
-            ms[4],
-            ms[5],
-            ms[6],
-        ];
-        for (s, r) in sums.iter_mut().zip(row) {
-            *s += r;
+        let mut sums = [0.0f64; 5];
+        for (k, (c_in, c_out, s, side)) in layout(px).into_iter().enumerate() {
+            let blk = block(&mut rng, c_in, c_out, s, &train);
+            let valid = blk.valid();
+            let o = out_side(side, s);
+            let x4 = input(&mut rng, [batch, c_in, side, side], &train);
+            let xr = nchw_to_rows(x4.clone());
+            let track = |t: Tensor<2>| if k == 0 { t } else { t.detach().require_grad() };
+            let (x4t, xrt) = (
+                if k == 0 {
+                    x4.clone()
+                } else {
+                    x4.clone().require_grad()
+                },
+                track(xr.clone()),
+            );
+            let (x4i, xri) = (x4.inner(), xr.inner());
+            let idx = index_tensor(im2col_rows(batch, side, side, s), &train);
+            let idx_i = index_tensor(im2col_rows(batch, side, side, s), &infer);
+            let y_rows = Tensor::<2>::from_data(
+                TensorData::new(
+                    random(&mut rng, batch * o * o * c_out, 1.0),
+                    [batch * o * o, c_out],
+                ),
+                &train,
+            )
+            .require_grad();
+            let y_4 = Tensor::<4>::from_data(
+                rows_to_nchw(y_rows.clone().inner(), batch, o, o).into_data(),
+                &train,
+            )
+            .require_grad();
+            let fwd = |m: &Block, train_input: bool| -> Tensor<1> {
+                match (nhwc, train_input) {
+                    (false, true) => flex_nchw(m, x4t.clone(), Norm::Batch).sum().reshape([1]),
+                    (false, false) => flex_nchw(m, x4i.clone(), Norm::Batch).sum().reshape([1]),
+                    (true, true) => {
+                        select_nhwc(m, xrt.clone(), idx.clone(), batch, o, o, Norm::Batch)
+                            .sum()
+                            .reshape([1])
+                    }
+                    (true, false) => {
+                        select_nhwc(m, xri.clone(), idx_i.clone(), batch, o, o, Norm::Batch)
+                            .sum()
+                            .reshape([1])
+                    }
+                }
+            };
+            let split = std::cell::RefCell::new((Vec::new(), Vec::new()));
+            let mut model = blk.clone();
+            let mut optim = AdamConfig::new().init();
+            let mut vs = vec![
+                variant("fwd inf", || {
+                    black_box(fwd(&valid, false).into_data());
+                }),
+                variant("fwd+bwd", || {
+                    let t0 = Instant::now();
+                    let l = fwd(&blk, true);
+                    let _ = black_box(l.clone().into_data());
+                    let t1 = Instant::now();
+                    black_box(l.backward());
+                    let t2 = Instant::now();
+                    let mut sp = split.borrow_mut();
+                    sp.0.push((t1 - t0).as_secs_f64() * 1e3);
+                    sp.1.push((t2 - t1).as_secs_f64() * 1e3);
+                }),
+                variant("fwd+bwd+Adam", || {
+                    let g = GradientsParams::from_grads(fwd(&model, true).backward(), &model);
+                    model = optim.step(1e-4, model.clone(), g);
+                }),
+                variant("BN f+b", || {
+                    if nhwc {
+                        black_box(
+                            batch_norm_rows(&blk.bn, y_rows.clone(), [batch, o, o])
+                                .sum()
+                                .backward(),
+                        );
+                    } else {
+                        black_box(blk.bn.forward(y_4.clone()).sum().backward());
+                    }
+                }),
+            ];
+            let ms = interleaved(7, Duration::from_millis(60), &mut vs);
+            let (f, b) = {
+                let sp = split.borrow();
+                (median(sp.0.clone()), median(sp.1.clone()))
+            };
+            let row = [ms[0], f, b, ms[2] - ms[1], ms[3]];
+            for (s, r) in sums.iter_mut().zip(row) {
+                *s += r;
+            }
+            println!(
+                "  {:<22} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3}",
+                format!("{c_in:>2}→{c_out:<2} s{s} {side:>3}px"),
+                row[0],
+                row[1],
+                row[2],
+                row[3],
+                row[4]
+            );
         }
         println!(
-            "  {:<24} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3}",
-            format!("{c_in:>2}→{c_out:<2} s{s} {side:>3}px"),
-            row[0],
-            row[1],
-            row[2],
-            row[3],
-            row[4],
-            row[5],
-            row[6]
+            "  {:<22} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3}",
+            "sum", sums[0], sums[1], sums[2], sums[3], sums[4]
         );
     }
     println!(
-        "  {:<24} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3}",
-        "sum", sums[0], sums[1], sums[2], sums[3], sums[4], sums[5], sums[6]
-    );
-    println!(
-        "  (bwd = fwd+bwd − fwd ad; Adam = fwd+bwd+Adam − fwd+bwd; BN f+b on the block's output shape; GEMM = the conv's arithmetic as one [B·Ho·Wo × 9C]·[9C × Cout] product)"
+        "  (fwd train includes reading the result back; Adam = (fwd+bwd+Adam) − (fwd+bwd); the net runs block 1 as a GEMM on patches, see `stack`)"
     );
 }
 
 fn forms(batch: usize, px: usize) {
     let train = backend::train_device();
     let mut rng = ChaCha8Rng::seed_from_u64(2);
-    const NAMES: [&str; 5] = ["flex", "unfold", "slices", "select", "sel+BNp"];
+    const NAMES: [&str; 6] = ["flex", "unfold", "slices", "select", "sel+BNp", "flex+BNp"];
     println!(
-        "forms: one block (conv → ReLU → BatchNorm) per formulation, {px} px, batch {batch}; ms per call, median of 7 rounds"
+        "forms: one block (conv → ReLU → BatchNorm) per formulation, {px} px, batch {batch}, input gradient included; ms per call, median of 7 rounds"
     );
     println!(
         "  (flex: Conv2d NCHW; unfold: pad + 2 unfold NCHW; slices: pad + 9 strided slices + cat NHWC; select: one row select on NHWC rows; \
-         the four with burn's BatchNorm module; sel+BNp: select with BatchNorm from primitives on the rows)"
+         the four with burn's BatchNorm module; sel+BNp: select with BatchNorm from primitives on the rows; flex+BNp: Conv2d NCHW with BatchNorm from primitives on NCHW)"
     );
     let head: String = NAMES.iter().map(|n| format!(" {n:>8}")).collect();
     println!("  {:<20}{head} |{head} | max |Δ|", "block");
     println!(
-        "  {:<20} {:>44} | {:>44} |",
+        "  {:<20} {:>53} | {:>53} |",
         "", "forward (inference device)", "forward + backward (autodiff)"
     );
-    let mut sums = [0.0f64; 10];
+    let mut sums = [0.0f64; 12];
     for (c_in, c_out, s, side) in layout(px) {
         let blk = block(&mut rng, c_in, c_out, s, &train);
         let valid = blk.valid();
@@ -533,6 +651,13 @@ fn forms(batch: usize, px: usize) {
         let xi_nhwc = x_nhwc.clone().inner();
         let x_rows = nchw_to_rows(x.clone());
         let xi_rows = x_rows.clone().inner();
+        // Inputs as gradient-tracked leaves, as inside the network (the backward then computes
+        // the input gradient too).
+        let (x, x_nhwc, x_rows) = (
+            x.require_grad(),
+            x_nhwc.detach().require_grad(),
+            x_rows.detach().require_grad(),
+        );
         let rows = im2col_rows(batch, side, side, s);
         let idx = index_tensor(rows.clone(), &train);
         let idx_i = index_tensor(rows, &backend::inference_device());
@@ -553,7 +678,8 @@ fn forms(batch: usize, px: usize) {
                 slices_nhwc(&blk, x_nhwc.clone()).permute([0, 3, 1, 2]),
             ),
             max_diff(reference.clone(), sel(Norm::BatchModule)),
-            max_diff(reference, sel(Norm::Batch)),
+            max_diff(reference.clone(), sel(Norm::Batch)),
+            max_diff(reference, flex_nchw(&blk, x.clone(), Norm::BatchPrim)),
         ]
         .into_iter()
         .fold(0.0, f32::max);
@@ -584,6 +710,9 @@ fn forms(batch: usize, px: usize) {
                 let y = select_nhwc(v, xi_rows.clone(), idx_i.clone(), batch, o, o, Norm::Batch);
                 black_box(y.into_data());
             }),
+            variant("flex+BNp fwd", || {
+                black_box(flex_nchw(v, xi.clone(), Norm::BatchPrim).into_data());
+            }),
             variant("flex fwd+bwd", || {
                 black_box(flex_nchw(b, x.clone(), Norm::Batch).sum().backward());
             }),
@@ -610,6 +739,9 @@ fn forms(batch: usize, px: usize) {
                 black_box(y.sum().backward());
             }),
         ];
+        vs.push(variant("flex+BNp fwd+bwd", || {
+            black_box(flex_nchw(b, x.clone(), Norm::BatchPrim).sum().backward());
+        }));
         let ms = interleaved(7, Duration::from_millis(60), &mut vs);
         for (s, r) in sums.iter_mut().zip(&ms) {
             *s += r;
@@ -618,8 +750,8 @@ fn forms(batch: usize, px: usize) {
         println!(
             "  {:<20}{} |{} | {diff:.1e}",
             format!("{c_in:>2}→{c_out:<2} s{s} {side:>3}px"),
-            cells(&ms[..5]),
-            cells(&ms[5..])
+            cells(&ms[..6]),
+            cells(&ms[6..])
         );
         if c_in == 3 {
             println!(
@@ -693,13 +825,25 @@ fn norm(batch: usize, px: usize) {
         let x4 = input(&mut rng, [batch, c, o, o], &train);
         let xr = nchw_to_rows(x4.clone());
         let (x4i, xri) = (x4.clone().inner(), xr.clone().inner());
+        // Inputs track gradients, as inside the network.
+        let (x4, xr) = (x4.require_grad(), xr.detach().require_grad());
         let d_train = max_diff(
             blk.bn.forward(x4.clone()),
-            rows_to_nchw(batch_norm_rows(&blk.bn, xr.clone()), batch, o, o),
+            rows_to_nchw(
+                batch_norm_rows(&blk.bn, xr.clone(), [batch, o, o]),
+                batch,
+                o,
+                o,
+            ),
         );
         let d_inf = max_diff(
             valid.bn.forward(x4i.clone()),
-            rows_to_nchw(batch_norm_rows(&valid.bn, xri.clone()), batch, o, o),
+            rows_to_nchw(
+                batch_norm_rows(&valid.bn, xri.clone(), [batch, o, o]),
+                batch,
+                o,
+                o,
+            ),
         );
         let d_gn = max_diff(
             blk.gn.forward(x4.clone()),
@@ -713,7 +857,7 @@ fn norm(batch: usize, px: usize) {
                 black_box(valid.bn.forward(xri.clone()).into_data());
             }),
             variant("BN prim inf", || {
-                black_box(batch_norm_rows(&valid.bn, xri.clone()).into_data());
+                black_box(batch_norm_rows(&valid.bn, xri.clone(), [batch, o, o]).into_data());
             }),
             variant("BN 4D f+b", || {
                 black_box(blk.bn.forward(x4.clone()).sum().backward());
@@ -722,7 +866,11 @@ fn norm(batch: usize, px: usize) {
                 black_box(blk.bn.forward(xr.clone()).sum().backward());
             }),
             variant("BN prim f+b", || {
-                black_box(batch_norm_rows(&blk.bn, xr.clone()).sum().backward());
+                black_box(
+                    batch_norm_rows(&blk.bn, xr.clone(), [batch, o, o])
+                        .sum()
+                        .backward(),
+                );
             }),
             variant("GN 4D f+b", || {
                 black_box(blk.gn.forward(x4.clone()).sum().backward());
@@ -787,6 +935,7 @@ fn cnn_forward(
             let x = rows_to_nchw(y, batch, side, side);
             let mut x = match norm {
                 Norm::Batch | Norm::BatchModule => first.bn.forward(x),
+                Norm::BatchPrim => batch_norm_nchw(&first.bn, x),
                 Norm::Group => first.gn.forward(x),
                 Norm::None => x,
             };
@@ -797,7 +946,7 @@ fn cnn_forward(
         }
         Some(idx) => {
             let mut x = match norm {
-                Norm::Batch => batch_norm_rows(&first.bn, y),
+                Norm::Batch | Norm::BatchPrim => batch_norm_rows(&first.bn, y, [batch, side, side]),
                 Norm::BatchModule => first.bn.forward(y),
                 Norm::Group => group_norm_rows(&first.gn, y, batch),
                 Norm::None => y,
@@ -855,77 +1004,73 @@ fn stack(batch: usize, px: usize) {
     let pi = p.clone().inner();
     let idx = indices(batch, px, &train);
     let idx_i = indices(batch, px, &infer);
-    for norm in [Norm::Batch, Norm::Group, Norm::None] {
-        let a = cnn_forward(&net, p.clone(), batch, px, None, norm);
-        let b = cnn_forward(&net, p.clone(), batch, px, Some(&idx), norm);
-        let d = max_diff(a.unsqueeze::<4>(), b.unsqueeze::<4>());
-        let label = match norm {
-            Norm::Batch | Norm::BatchModule => "BatchNorm",
-            Norm::Group => "GroupNorm(1)",
-            Norm::None => "no norm",
-        };
-        let mut m_flex = net.clone();
-        let mut m_nhwc = net.clone();
-        let mut o_flex = AdamConfig::new().init();
-        let mut o_nhwc = AdamConfig::new().init();
-        let mut vs = vec![
-            variant(format!("{label}: flex NCHW, inference forward"), || {
-                black_box(cnn_forward(&valid, pi.clone(), batch, px, None, norm).into_data());
-            }),
-            variant(format!("{label}: NHWC select, inference forward"), || {
-                black_box(
-                    cnn_forward(&valid, pi.clone(), batch, px, Some(&idx_i), norm).into_data(),
-                );
-            }),
-            variant(format!("{label}: flex NCHW, forward + backward"), || {
-                black_box(
-                    cnn_forward(&net, p.clone(), batch, px, None, norm)
-                        .sum()
-                        .backward(),
-                );
-            }),
-            variant(format!("{label}: NHWC select, forward + backward"), || {
-                black_box(
-                    cnn_forward(&net, p.clone(), batch, px, Some(&idx), norm)
-                        .sum()
-                        .backward(),
-                );
-            }),
-            variant(
-                format!("{label}: flex NCHW, forward + backward + Adam"),
-                || {
-                    let g = cnn_forward(&m_flex, p.clone(), batch, px, None, norm)
-                        .sum()
-                        .backward();
-                    let g = GradientsParams::from_grads(g, &m_flex);
-                    m_flex = o_flex.step(1e-4, m_flex.clone(), g);
-                },
-            ),
-            variant(
-                format!("{label}: NHWC select, forward + backward + Adam"),
-                || {
-                    let g = cnn_forward(&m_nhwc, p.clone(), batch, px, Some(&idx), norm)
+    let groups: [(&str, Vec<(&str, bool, Norm)>); 3] = [
+        (
+            "BatchNorm",
+            vec![
+                ("flex NCHW + BatchNorm module", false, Norm::Batch),
+                ("flex NCHW + BatchNorm primitives", false, Norm::BatchPrim),
+                ("NHWC select + BatchNorm primitives", true, Norm::Batch),
+            ],
+        ),
+        (
+            "GroupNorm(1)",
+            vec![
+                ("flex NCHW + GroupNorm module", false, Norm::Group),
+                ("NHWC select + GroupNorm primitives", true, Norm::Group),
+            ],
+        ),
+        (
+            "no norm",
+            vec![
+                ("flex NCHW", false, Norm::None),
+                ("NHWC select", true, Norm::None),
+            ],
+        ),
+    ];
+    for (label, forms) in groups {
+        let reference = cnn_forward(&net, p.clone(), batch, px, None, forms[0].2).unsqueeze::<4>();
+        let mut vs = Vec::new();
+        let mut diffs = Vec::new();
+        for &(name, nhwc, norm) in &forms {
+            let (ix, ix_i) = (nhwc.then_some(&idx[..]), nhwc.then_some(&idx_i[..]));
+            diffs.push(max_diff(
+                reference.clone(),
+                cnn_forward(&net, p.clone(), batch, px, ix, norm).unsqueeze::<4>(),
+            ));
+            let (valid, pi, p, net) = (&valid, &pi, &p, &net);
+            vs.push(variant(format!("{name}: inference forward"), move || {
+                black_box(cnn_forward(valid, pi.clone(), batch, px, ix_i, norm).into_data());
+            }));
+            let mut model = net.clone();
+            let mut optim = AdamConfig::new().init();
+            vs.push(variant(
+                format!("{name}: forward + backward + Adam"),
+                move || {
+                    let g = cnn_forward(&model, p.clone(), batch, px, ix, norm)
                         .sum()
                         .backward();
-                    let g = GradientsParams::from_grads(g, &m_nhwc);
-                    m_nhwc = o_nhwc.step(1e-4, m_nhwc.clone(), g);
+                    let g = GradientsParams::from_grads(g, &model);
+                    model = optim.step(1e-4, model.clone(), g);
                 },
-            ),
-        ];
+            ));
+        }
         let ms = interleaved(9, Duration::from_millis(150), &mut vs);
         print_table(
             &format!(
-                "stack: the whole CNN, {px} px, batch {batch}, {label} (max |Δ| of the features {d:.1e}); median of 9 rounds"
+                "stack: the whole CNN, {px} px, batch {batch}, {label}, first block on patches; median of 9 rounds"
             ),
             &vs,
             &ms,
         );
         // A DDQN update runs two inference forwards (targets) and one training step.
-        println!(
-            "  → per update (2 inference fwd + fwd/bwd/Adam): flex {:.2} ms, NHWC select {:.2} ms",
-            2.0 * ms[0] + ms[4],
-            2.0 * ms[1] + ms[5]
-        );
+        for (k, &(name, ..)) in forms.iter().enumerate() {
+            println!(
+                "  → {name}: 2 inference forwards + training step {:.2} ms (features differ from the first by {:.1e})",
+                2.0 * ms[2 * k] + ms[2 * k + 1],
+                diffs[k]
+            );
+        }
     }
 }
 
@@ -995,6 +1140,57 @@ fn threads(batch: usize, px: usize) {
     print_table("  rayon pool size (median of 7 rounds):", &vs, &ms);
 }
 
+/// 6 state values, 51 actions.
+fn bench_spec() -> hbl::spec::EnvSpec {
+    use hbl::spec::{ActionDim, ActionSpec, EnvSpec};
+    EnvSpec {
+        name: "bench:conv".into(),
+        version: 1,
+        state_dim: 6,
+        state_names: vec![],
+        action: ActionSpec {
+            dims: vec![ActionDim {
+                name: "a".into(),
+                bins: 51,
+                low: -1.0,
+                high: 1.0,
+            }],
+        },
+        control_period_ns: 1,
+        max_steps: 150,
+        sim_state_fields: vec![],
+    }
+}
+
+/// A DDQN learner (default config, image net at `px`, batch `batch`) whose replay holds 2,000
+/// random transitions in episodes of 50, for network 0.
+fn filled_learner(batch: usize, px: usize) -> hbl::rl::Ddqn {
+    use hbl::env::{Frame, Observation};
+    let spec = bench_spec();
+    let mut config = hbl::rl::DdqnConfig::default();
+    config.batch_size = batch;
+    let kind = hbl::rl::NetKind::Image;
+    let mut d = hbl::rl::Ddqn::new(&config, &spec, kind, Some((px, px)), 1).expect("learner");
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let mut obs = || Observation {
+        state: (0..6).map(|_| rng.random_range(-1.0..1.0)).collect(),
+        image: Some(Frame {
+            width_px: px as u32,
+            height_px: px as u32,
+            channels: 3,
+            pixels: (0..px * px * 3).map(|_| rng.random()).collect(),
+        }),
+    };
+    let mut o = obs();
+    for t in 0..2000u64 {
+        let next = obs();
+        d.add_transition(0, 2 * (t / 50), &o, 3, 0.5, &next, t % 50 == 49, false)
+            .expect("add");
+        o = next;
+    }
+    d
+}
+
 fn profile(batch: usize, px: usize) {
     let train = backend::train_device();
     let mut rng = ChaCha8Rng::seed_from_u64(6);
@@ -1035,8 +1231,28 @@ fn profile(batch: usize, px: usize) {
                 black_box(out.sum().backward());
             })
         }
+        "update" => {
+            let mut d = filled_learner(batch, px);
+            Box::new(move || {
+                black_box(d.update_net(0).expect("update"));
+            })
+        }
+        "meandim" => {
+            let x = Tensor::<2>::from_data(
+                TensorData::new(random(&mut rng, 512 * 32, 1.0), [512, 32]),
+                &train,
+            )
+            .require_grad();
+            Box::new(move || {
+                black_box(x.clone().mean_dim(0).sum().backward());
+            })
+        }
         "bnrows" => Box::new(|| {
-            black_box(batch_norm_rows(bn, xr.clone()).sum().backward());
+            black_box(
+                batch_norm_rows(bn, xr.clone(), [batch, 32, 32])
+                    .sum()
+                    .backward(),
+            );
         }),
         _ => Box::new(|| {
             let x = cnn_forward(&net, p.clone(), batch, px, Some(&idx), Norm::Batch);
@@ -1052,6 +1268,190 @@ fn profile(batch: usize, px: usize) {
     println!(
         "profile {what}: {n} steps, {:.3} ms each",
         1e3 * start.elapsed().as_secs_f64() / f64::from(n)
+    );
+}
+
+/// Column means of the NHWC rows of each block's output: one `mean_dim(0)`, or summed over x,
+/// then y, then images (`column_mean`), forward and forward + backward.
+fn means(batch: usize, px: usize) {
+    let train = backend::train_device();
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    println!(
+        "means: column means of each block's output rows, {px} px, batch {batch}; ms per call, median of 7 rounds"
+    );
+    println!(
+        "  {:<22} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
+        "rows", "dim0 fwd", "3lvl fwd", "2lvl fwd", "dim0 f+b", "3lvl f+b", "2lvl f+b"
+    );
+    for (_, c, s, side) in layout(px) {
+        let o = out_side(side, s);
+        let n = batch * o * o;
+        let x = Tensor::<2>::from_data(
+            TensorData::new(random(&mut rng, n * c, 1.0), [n, c]),
+            &train,
+        )
+        .require_grad();
+        let two = |x: Tensor<2>| {
+            x.reshape([batch, o * o, c])
+                .mean_dim(1)
+                .mean_dim(0)
+                .reshape([1, c])
+        };
+        // Forward-only calls on an untracked copy: a tracked forward without backward leaves
+        // its graph to be cleaned up by the next backward, which then pays for all of them.
+        let xi = x.clone().inner();
+        let mut vs = vec![
+            variant("dim0", || {
+                black_box(xi.clone().mean_dim(0).into_data());
+            }),
+            variant("3lvl", || {
+                black_box(column_mean(xi.clone(), [batch, o, o]).into_data());
+            }),
+            variant("2lvl", || {
+                black_box(two(xi.clone()).into_data());
+            }),
+            variant("dim0 fb", || {
+                black_box(x.clone().mean_dim(0).sum().backward());
+            }),
+            variant("3lvl fb", || {
+                black_box(column_mean(x.clone(), [batch, o, o]).sum().backward());
+            }),
+            variant("2lvl fb", || {
+                black_box(two(x.clone()).sum().backward());
+            }),
+        ];
+        let ms = interleaved(7, Duration::from_millis(30), &mut vs);
+        println!(
+            "  {:<22} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.3}",
+            format!("[{n}×{c}]"),
+            ms[0],
+            ms[1],
+            ms[2],
+            ms[3],
+            ms[4],
+            ms[5]
+        );
+    }
+}
+
+/// The im2col row select of each block alone: forward, and forward + backward (the backward is
+/// a zero tensor and a scatter-add of 9·rows rows of C values), against the same scatter-add as
+/// a plain loop.
+fn select_cost(batch: usize, px: usize) {
+    let train = backend::train_device();
+    let infer = backend::inference_device();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    println!(
+        "select: the im2col select of each block, {px} px, batch {batch}; ms per call, median of 7 rounds"
+    );
+    println!(
+        "  {:<26} {:>9} {:>9} {:>11}",
+        "block input [rows×C]", "fwd", "fwd+bwd", "plain loop"
+    );
+    for (c_in, _, s, side) in layout(px).into_iter().skip(1) {
+        let n = batch * side * side;
+        let x = Tensor::<2>::from_data(
+            TensorData::new(random(&mut rng, n * c_in, 1.0), [n, c_in]),
+            &train,
+        )
+        .require_grad();
+        let rows = im2col_rows(batch, side, side, s);
+        let idx = index_tensor(rows.clone(), &train);
+        // Forward-only calls on the inference device: a forward on the autodiff device without
+        // a backward leaves graph entries that the next backward pays to clean up.
+        let (xi, idx_i) = (x.clone().inner(), index_tensor(rows.clone(), &infer));
+        let o = out_side(side, s);
+        let g: Vec<f32> = random(&mut rng, rows.len() * c_in, 1.0);
+        let mut acc = vec![0.0f32; (n + 1) * c_in];
+        let mut vs = vec![
+            variant("fwd", || {
+                let p = Tensor::cat(vec![xi.clone(), Tensor::zeros([1, c_in], &infer)], 0);
+                black_box(p.select(0, idx_i.clone()).into_data());
+            }),
+            variant("fwd+bwd", || {
+                let p = Tensor::cat(vec![x.clone(), Tensor::zeros([1, c_in], &train)], 0);
+                let cols = p.select(0, idx.clone()).reshape([batch * o * o, 9 * c_in]);
+                black_box(cols.sum().backward());
+            }),
+            variant("loop", || {
+                acc.iter_mut().for_each(|v| *v = 0.0);
+                for (r, &i) in rows.iter().enumerate() {
+                    let dst = &mut acc[i as usize * c_in..(i as usize + 1) * c_in];
+                    for (d, v) in dst.iter_mut().zip(&g[r * c_in..(r + 1) * c_in]) {
+                        *d += v;
+                    }
+                }
+                black_box(&acc);
+            }),
+        ];
+        let ms = interleaved(7, Duration::from_millis(40), &mut vs);
+        println!(
+            "  {:<26} {:>9.3} {:>9.3} {:>11.3}",
+            format!("[{n}×{c_in}] s{s}"),
+            ms[0],
+            ms[1],
+            ms[2]
+        );
+    }
+}
+
+/// The three GEMMs of each block's im2col formulation (forward, input gradient, weight
+/// gradient), as the autodiff backward runs them (transposed views), and the weight gradient
+/// with a contiguous transpose first.
+fn gemm(batch: usize, px: usize) {
+    let infer = backend::inference_device();
+    let mut rng = ChaCha8Rng::seed_from_u64(10);
+    println!(
+        "gemm: the im2col GEMMs of each block, {px} px, batch {batch}; ms per call, median of 7 rounds"
+    );
+    println!(
+        "  {:<22} {:>9} {:>9} {:>9} {:>9}",
+        "block [rows×9C→C']", "forward", "dX=dY·Wᵀ", "dW=Xᵀ·dY", "dW, Xᵀ copied"
+    );
+    let mut sums = [0.0; 4];
+    for (c_in, c_out, s, side) in layout(px) {
+        let o = out_side(side, s);
+        let rows = batch * o * o;
+        let k = 9 * c_in;
+        let t = |r, c, rng: &mut ChaCha8Rng| {
+            Tensor::<2>::from_data(TensorData::new(random(rng, r * c, 1.0), [r, c]), &infer)
+        };
+        let (x, w, dy) = (
+            t(rows, k, &mut rng),
+            t(k, c_out, &mut rng),
+            t(rows, c_out, &mut rng),
+        );
+        let mut vs = vec![
+            variant("fwd", || {
+                black_box(x.clone().matmul(w.clone()).into_data());
+            }),
+            variant("dx", || {
+                black_box(dy.clone().matmul(w.clone().transpose()).into_data());
+            }),
+            variant("dw", || {
+                black_box(x.clone().transpose().matmul(dy.clone()).into_data());
+            }),
+            variant("dw copied", || {
+                let xt = x.clone().transpose().reshape([k, rows]);
+                black_box(xt.matmul(dy.clone()).into_data());
+            }),
+        ];
+        let ms = interleaved(7, Duration::from_millis(40), &mut vs);
+        for (s, m) in sums.iter_mut().zip(&ms) {
+            *s += m;
+        }
+        println!(
+            "  {:<22} {:>9.3} {:>9.3} {:>9.3} {:>9.3}",
+            format!("[{rows}×{k}→{c_out}]"),
+            ms[0],
+            ms[1],
+            ms[2],
+            ms[3]
+        );
+    }
+    println!(
+        "  {:<22} {:>9.3} {:>9.3} {:>9.3} {:>9.3}",
+        "sum", sums[0], sums[1], sums[2], sums[3]
     );
 }
 
@@ -1098,6 +1498,7 @@ fn net(batch: usize, px: usize) {
     let mut models: Vec<QNet> = nets.iter().map(|(_, q)| q.clone()).collect();
     let mut optims: Vec<_> = nets.iter().map(|_| AdamConfig::new().init()).collect();
     let valids: Vec<QNet> = nets.iter().map(|(_, q)| q.valid()).collect();
+    let twin = nets[0].1.clone();
     let mut vs = Vec::new();
     for (((label, q), v), (m, o)) in nets
         .iter()
@@ -1120,6 +1521,75 @@ fn net(batch: usize, px: usize) {
             *m = o.step(1e-4, m.clone(), g);
         }));
     }
+    // The default net's update-equivalent with the two target forwards run on a scoped thread
+    // beside the training forward (which stays on this thread: BatchNorm's running statistics
+    // are kept per thread).
+    {
+        let (q, v) = (&nets[0].1, &valids[0]);
+        let target = v.clone();
+        let (pi, loss) = (&pi, &loss);
+        vs.push(variant(
+            "BatchNorm: update-equivalent, sequential",
+            move || {
+                black_box(v.forward(input(pi)).expect("forward").0.into_data());
+                black_box(target.forward(input(pi)).expect("forward").0.into_data());
+                black_box(loss(q).backward());
+            },
+        ));
+        let target = v.clone();
+        vs.push(variant(
+            "BatchNorm: update-equivalent, targets on a thread beside",
+            move || {
+                std::thread::scope(|s| {
+                    let t = s.spawn(|| {
+                        black_box(v.forward(input(pi)).expect("forward").0.into_data());
+                        black_box(target.forward(input(pi)).expect("forward").0.into_data());
+                    });
+                    let l = loss(q);
+                    let _ = t.join();
+                    black_box(l.backward());
+                })
+            },
+        ));
+        let target = v.clone();
+        vs.push(variant(
+            "BatchNorm: update-equivalent, each target on its own thread",
+            move || {
+                std::thread::scope(|s| {
+                    let a = s.spawn(|| black_box(v.forward(input(pi)).expect("fwd").0.into_data()));
+                    let b = s
+                        .spawn(|| black_box(target.forward(input(pi)).expect("fwd").0.into_data()));
+                    let l = loss(q);
+                    let _ = (a.join(), b.join());
+                    black_box(l.backward());
+                })
+            },
+        ));
+    }
+    // The two online networks of DDQN trained one after the other, or at once on two threads.
+    {
+        let (a, b) = (&nets[0].1, &twin);
+        let loss = &loss;
+        vs.push(variant(
+            "BatchNorm: two training steps, one after the other",
+            move || {
+                black_box(loss(a).backward());
+                black_box(loss(b).backward());
+            },
+        ));
+        vs.push(variant(
+            "BatchNorm: two training steps on two threads",
+            move || {
+                std::thread::scope(|s| {
+                    let t = s.spawn(|| {
+                        black_box(loss(b).backward());
+                    });
+                    black_box(loss(a).backward());
+                    let _ = t.join();
+                })
+            },
+        ));
+    }
     let ms = interleaved(9, Duration::from_millis(150), &mut vs);
     print_table(
         &format!("net: the crate's QNet (image, {px} px, batch {batch}); median of 9 rounds"),
@@ -1133,6 +1603,26 @@ fn net(batch: usize, px: usize) {
         );
     }
     let _ = infer;
+}
+
+/// A state-network learner of `config` whose replay holds 2,000 random transitions.
+fn filled_state_learner(config: &hbl::rl::DdqnConfig) -> hbl::rl::Ddqn {
+    use hbl::env::Observation;
+    let mut d = hbl::rl::Ddqn::new(config, &bench_spec(), hbl::rl::NetKind::State, None, 1)
+        .expect("learner");
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let mut obs = || Observation {
+        state: (0..6).map(|_| rng.random_range(-1.0..1.0)).collect(),
+        image: None,
+    };
+    let mut o = obs();
+    for t in 0..2000u64 {
+        let next = obs();
+        d.add_transition(0, 2 * (t / 50), &o, 3, 0.5, &next, t % 50 == 49, false)
+            .expect("add");
+        o = next;
+    }
+    d
 }
 
 fn state() {
@@ -1160,29 +1650,31 @@ fn state() {
     let mut optim = AdamConfig::new().init();
     let mut tgt = target.clone();
     let mv = online.valid();
+    // Whole updates of the learner, default config (Huber, gradient clipping 10) and without
+    // clipping / with MSE, interleaved.
+    let learners: Vec<(String, std::cell::RefCell<hbl::rl::Ddqn>)> = [
+        ("default (Huber, clip 10)", 10.0, hbl::rl::LossKind::Huber),
+        ("no gradient clipping", 0.0, hbl::rl::LossKind::Huber),
+        ("MSE, no clipping", 0.0, hbl::rl::LossKind::Mse),
+    ]
+    .into_iter()
+    .map(|(label, clip, loss)| {
+        let mut c = hbl::rl::DdqnConfig::default();
+        c.batch_size = 64;
+        c.grad_clip_norm = clip;
+        c.loss = loss;
+        (
+            label.to_string(),
+            std::cell::RefCell::new(filled_state_learner(&c)),
+        )
+    })
+    .collect();
     let mut vs = vec![
         variant("two inference forwards (targets), read back", || {
             let (a, _) = valid.forward(input(&infer)).expect("fwd");
             let (t, _) = target.forward(input(&infer)).expect("fwd");
             black_box((a.into_data(), t.into_data()));
         }),
-        variant(
-            "both target nets in one batched forward? (same net twice, 2B rows)",
-            || {
-                let x = Tensor::<2>::from_data(
-                    TensorData::new([states.clone(), states.clone()].concat(), [2 * b, sd]),
-                    &infer,
-                );
-                let (a, _) = valid
-                    .forward(NetInput {
-                        state: Some(x),
-                        image: None,
-                        patches: None,
-                    })
-                    .expect("fwd");
-                black_box(a.into_data());
-            },
-        ),
         variant("train forward + loss + backward", || {
             let (q, _) = online.forward(input(&train)).expect("fwd");
             let loss = q
@@ -1204,6 +1696,32 @@ fn state() {
             let g = GradientsParams::from_grads(loss.backward(), &model);
             model = optim.step(1e-4, model.clone(), g);
         }),
+        variant(
+            "train forward + Huber (abs/clamp_max form) + backward",
+            || {
+                let (q, _) = online.forward(input(&train)).expect("fwd");
+                let td = q.gather(1, actions.clone()).reshape([b]).sub(y.clone());
+                let a = td.abs();
+                let c = a.clone().clamp_max(1.0);
+                let l = c
+                    .clone()
+                    .square()
+                    .mul_scalar(0.5)
+                    .add(a.sub(c).mul_scalar(1.0))
+                    .mean();
+                black_box(l.backward());
+            },
+        ),
+        variant(
+            "train forward + Huber (c·(td − c/2), c = clamp(td)) + backward",
+            || {
+                let (q, _) = online.forward(input(&train)).expect("fwd");
+                let td = q.gather(1, actions.clone()).reshape([b]).sub(y.clone());
+                let c = td.clone().clamp(-1.0, 1.0);
+                let l = c.clone().mul(td.sub(c.mul_scalar(0.5))).mean();
+                black_box(l.backward());
+            },
+        ),
         variant("valid()", || {
             black_box(online.valid());
         }),
@@ -1217,6 +1735,11 @@ fn state() {
             black_box(t.mean().into_data());
         }),
     ];
+    for (label, d) in &learners {
+        vs.push(variant(format!("Ddqn::update_net, {label}"), move || {
+            black_box(d.borrow_mut().update_net(0).expect("update"));
+        }));
+    }
     let ms = interleaved(9, Duration::from_millis(100), &mut vs);
     print_table(
         "state: pieces of a state-network update (batch 64, hidden 100-50, 51 actions); median of 9 rounds",
@@ -1228,7 +1751,12 @@ fn state() {
 fn main() {
     let filter: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with('-'));
     let want = |g: &str| filter.as_deref().is_none_or(|f| g.contains(f));
-    let (batch, px) = (32, 64);
+    // `CONV_PX=224` runs the groups at another image size.
+    let px = std::env::var("CONV_PX")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(64);
+    let batch = 32;
     println!(
         "burn Flex backend, {} rayon threads",
         rayon::current_num_threads()
@@ -1245,6 +1773,15 @@ fn main() {
     if want("stack") {
         stack(batch, px);
     }
+    if want("means") {
+        means(batch, px);
+    }
+    if want("select") {
+        select_cost(batch, px);
+    }
+    if want("gemm") {
+        gemm(batch, px);
+    }
     if want("net") {
         net(batch, px);
     }
@@ -1254,8 +1791,53 @@ fn main() {
     if want("state") {
         state();
     }
+    if want("pair") {
+        pair(batch, px);
+    }
+
     // Not in the default run: a 10 s loop of one training step for `perf record`.
     if filter.as_deref() == Some("profile") {
         profile(batch, px);
     }
+}
+
+/// Two independent learners' updates one after the other, and at once under `rayon::join`:
+/// does Flex leave the second core to a second update?
+fn pair(batch: usize, px: usize) {
+    let mut a = filled_learner(batch, px);
+    let mut b = filled_learner(batch, px);
+    let mut sa = filled_state_learner(&hbl::rl::DdqnConfig::default());
+    let mut sb = filled_state_learner(&hbl::rl::DdqnConfig::default());
+    let a = std::cell::RefCell::new(&mut a);
+    let b = std::cell::RefCell::new(&mut b);
+    let sa = std::cell::RefCell::new(&mut sa);
+    let sb = std::cell::RefCell::new(&mut sb);
+    let mut vs = vec![
+        variant("image: two updates in turn", || {
+            black_box(a.borrow_mut().update_net(0).expect("update"));
+            black_box(b.borrow_mut().update_net(0).expect("update"));
+        }),
+        variant("image: two updates in rayon::join", || {
+            let (mut x, mut y) = (a.borrow_mut(), b.borrow_mut());
+            let (x, y): (&mut hbl::rl::Ddqn, &mut hbl::rl::Ddqn) = (&mut x, &mut y);
+            black_box(rayon::join(
+                || x.update_net(0).is_ok(),
+                || y.update_net(0).is_ok(),
+            ));
+        }),
+        variant("state: two updates in turn", || {
+            black_box(sa.borrow_mut().update_net(0).expect("update"));
+            black_box(sb.borrow_mut().update_net(0).expect("update"));
+        }),
+        variant("state: two updates in rayon::join", || {
+            let (mut x, mut y) = (sa.borrow_mut(), sb.borrow_mut());
+            let (x, y): (&mut hbl::rl::Ddqn, &mut hbl::rl::Ddqn) = (&mut x, &mut y);
+            black_box(rayon::join(
+                || x.update_net(0).is_ok(),
+                || y.update_net(0).is_ok(),
+            ));
+        }),
+    ];
+    let ms = interleaved(7, Duration::from_millis(300), &mut vs);
+    print_table("pair: ms per two updates", &vs, &ms);
 }

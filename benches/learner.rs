@@ -5,9 +5,15 @@
 //!
 //! Run with `cargo bench --bench learner` (`-- WORD` runs only groups whose name contains
 //! WORD: state, image64, image224, channels, act, parts, conv; `channels` is the image net at
-//! 64 px reading 3 (mono), 4 (mono + depth) and 6 (stereo) input channels, batch 32). An "update" is one gradient step of one
-//! Q-network including its double-Q target computation and soft target update; a training
-//! call of the paper's DDQN is two of them.
+//! 64 px reading 3 (mono), 4 (mono + depth) and 6 (stereo) input channels, batch 32). An
+//! "update" is one gradient step of one Q-network including its double-Q target computation
+//! and soft target update; a training call of the paper's DDQN (`Ddqn::update`) is two of them,
+//! one per network, which for image networks run at once on two threads. updates/s counts the
+//! updates of training calls; "one net alone" is the time of one `update_net` call.
+
+/// The allocator of the `hbl` binary (`src/main.rs`), so that the figures are the binary's.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -123,6 +129,8 @@ fn rate(budget: Duration, min_iters: u32, mut f: impl FnMut()) -> f64 {
     f64::from(n) / start.elapsed().as_secs_f64()
 }
 
+/// Prints the updates/s of the training call `Ddqn::update` (one step of each network; image
+/// networks' steps run at once) and the ms of one network's step alone (`update_net`).
 fn updates_per_s(
     name: &str,
     config: &DdqnConfig,
@@ -132,12 +140,19 @@ fn updates_per_s(
     min_iters: u32,
 ) {
     let mut d = filled(config, kind, px, 2000);
-    let r = rate(budget, min_iters, || {
+    let mut per_call = 0;
+    let calls = rate(budget, min_iters, || {
+        per_call = black_box(d.update().expect("update")).updates;
+    });
+    assert_eq!(per_call, 2, "both networks have data");
+    let one = rate(budget, min_iters, || {
         black_box(d.update_net(0).expect("update"));
     });
+    let r = calls * per_call as f64;
     println!(
-        "{name:<44} {r:>10.1} updates/s   {:>9.3} ms/update",
-        1e3 / r
+        "{name:<50} {r:>8.1} updates/s {:>9.3} ms/update | one net alone {:>9.3} ms",
+        1e3 / r,
+        1e3 / one
     );
 }
 
@@ -307,7 +322,7 @@ fn main() {
 
     if want("state") {
         updates_per_s(
-            "state net (256-256, batch 64)",
+            "state net (default 100-50, batch 64)",
             &state,
             NetKind::State,
             None,
@@ -317,7 +332,7 @@ fn main() {
         let mut p = DdqnConfig::paper();
         p.batch_size = 64;
         updates_per_s(
-            "state net (paper 100-50, batch 64)",
+            "state net (paper config, batch 64)",
             &p,
             NetKind::State,
             None,
@@ -327,8 +342,18 @@ fn main() {
         let mut l = state.clone();
         l.net.norm = hbl::rl::NormKind::Layer;
         updates_per_s(
-            "state net (256-256 LayerNorm, batch 64)",
+            "state net (default, LayerNorm, batch 64)",
             &l,
+            NetKind::State,
+            None,
+            budget,
+            20,
+        );
+        let mut wide = state.clone();
+        wide.net.hidden = vec![256, 256];
+        updates_per_s(
+            "state net (256-256, batch 64)",
+            &wide,
             NetKind::State,
             None,
             budget,
@@ -383,9 +408,10 @@ fn main() {
             let mut d = filled_c(&image, NetKind::Image, Some(64), channels, 2000);
             let first = d.online(0).first_conv_in_channels();
             assert_eq!(first, Some(channels));
-            let r = rate(budget, 5, || {
-                black_box(d.update_net(0).expect("update"));
-            });
+            let r = 2.0
+                * rate(budget, 5, || {
+                    black_box(d.update().expect("update"));
+                });
             let name = format!("image net 64px, {channels} ch ({input}), batch 32");
             println!(
                 "{name:<44} {r:>10.1} updates/s   {:>9.3} ms/update",
@@ -443,7 +469,7 @@ fn main() {
     }
     if want("parts") {
         parts(
-            "parts: state net 256-256 batch 64",
+            "parts: state net default 100-50 batch 64",
             &state,
             NetKind::State,
             None,
@@ -453,7 +479,7 @@ fn main() {
         let mut p = DdqnConfig::paper();
         p.batch_size = 64;
         parts(
-            "parts: state net 100-50 batch 64",
+            "parts: state net paper config batch 64",
             &p,
             NetKind::State,
             None,

@@ -12,6 +12,9 @@
 //!   steps).
 //! - Target update after each update of network `i`: soft (`θ̄ ← (1−τ)θ̄ + τθ`, on parameters
 //!   *and* BatchNorm running statistics) or hard every `hard_update_period` updates.
+//! - A training call (`update`) samples both networks' minibatches, takes both steps against
+//!   the targets as they stand at its start, then updates the targets: the two steps are
+//!   independent, and image-network steps run at once on two threads (same result).
 //!
 //! BatchNorm: online networks live on the autodiff device and normalise with batch statistics
 //! only in their training forward. Acting (`act`, network 0 as the reference) and target
@@ -97,6 +100,18 @@ pub fn double_q_targets(
             r + g * v
         })
         .collect()
+}
+
+/// Mean Huber loss of the TD errors `td` with threshold `delta`: ½·td² inside ±δ,
+/// δ·|td| − ½·δ² outside.
+pub fn huber_loss(td: Tensor<1>, delta: f64) -> Tensor<1> {
+    let a = td.abs();
+    let c = a.clone().clamp_max(delta);
+    c.clone()
+        .square()
+        .mul_scalar(0.5)
+        .add(a.sub(c).mul_scalar(delta))
+        .mean()
 }
 
 /// Index of the largest value of each row of `q` (`[B × A]`), first on ties.
@@ -192,7 +207,8 @@ pub struct Ddqn {
     offline: Option<(ReplayBuffer, f64)>,
     rng: ChaCha8Rng,
     updates: [u64; 2],
-    batch: Batch,
+    /// The minibatch each network's next step trains on.
+    batches: [Batch; 2],
     scratch: Vec<f32>,
 }
 
@@ -202,6 +218,137 @@ fn optimizer(config: &DdqnConfig) -> ModuleOptimizer {
     match config.optimizer {
         OptimizerKind::Adam => AdamConfig::new().with_grad_clipping(clip).init(),
         OptimizerKind::Sgd => SgdConfig::new().with_gradient_clipping(clip).init(),
+    }
+}
+
+/// Values of a tensor as `f32`s (empty when it holds another type).
+fn tensor_values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_into_vec::<f32>().unwrap_or_default()
+}
+
+/// What one network's gradient step reads of the learner: its configuration and shapes, the
+/// devices, and the `.valid()` copies and targets of both networks (read-only, so the steps of
+/// the two networks can run at once).
+struct StepContext<'a> {
+    config: &'a DdqnConfig,
+    kind: NetKind,
+    state_dim: usize,
+    n_actions: usize,
+    image: Option<ImageShape>,
+    train_device: &'a Device,
+    infer_device: &'a Device,
+    online_valid: &'a [QNet],
+    target: &'a [QNet],
+}
+
+impl StepContext<'_> {
+    /// Network input of `b` batch rows (states `[b × state_dim]`, first-layer patches).
+    fn input(&self, states: &[f32], frames: &[f32], b: usize, device: &Device) -> NetInput {
+        NetInput {
+            state: self.kind.has_state_input().then(|| {
+                Tensor::from_data(
+                    TensorData::new(states.to_vec(), [b, self.state_dim]),
+                    device,
+                )
+            }),
+            image: None,
+            patches: self.image.map(|shape| {
+                let cols = 9 * shape.channels.max(1);
+                let rows = frames.len() / cols;
+                Tensor::from_data(TensorData::new(frames.to_vec(), [rows, cols]), device)
+            }),
+        }
+    }
+
+    /// Targets of `batch` for network `net`.
+    fn targets(&self, net: usize, batch: &Batch) -> Result<Vec<f32>, RlError> {
+        let b = batch.len;
+        let next = self.input(&batch.next_states, &batch.next_frames, b, self.infer_device);
+        let (q_online, q_t0, q_t1) = match self.config.target {
+            TargetKind::VanHasselt => {
+                let (on, _) = self.online_valid[net].forward(next.clone())?;
+                let (tg, _) = self.target[net].forward(next)?;
+                (tensor_values(on), tensor_values(tg), Vec::new())
+            }
+            TargetKind::ClippedMin => {
+                let (t0, _) = self.target[0].forward(next.clone())?;
+                let (t1, _) = self.target[1].forward(next)?;
+                (Vec::new(), tensor_values(t0), tensor_values(t1))
+            }
+        };
+        Ok(double_q_targets(
+            self.config.target,
+            &batch.rewards,
+            &batch.bootstraps,
+            &q_online,
+            &q_t0,
+            &q_t1,
+            self.n_actions,
+        ))
+    }
+
+    /// One gradient step of online network `model` (network `net`) on `batch`: targets,
+    /// loss, backward and the optimiser step; returns the stepped network.
+    fn step(
+        &self,
+        net: usize,
+        batch: &Batch,
+        model: QNet,
+        optim: &mut ModuleOptimizer,
+    ) -> Result<(QNet, UpdateStats), RlError> {
+        let y = self.targets(net, batch)?;
+        let b = batch.len;
+        let device = self.train_device;
+        let input = self.input(&batch.states, &batch.frames, b, device);
+        let (q, aux) = model.forward(input)?;
+        let actions: Vec<i64> = batch.actions.iter().map(|&a| i64::from(a)).collect();
+        let actions = Tensor::<2, Int>::from_data(TensorData::new(actions, [b, 1]), device);
+        let q_sa = q.gather(1, actions).reshape([b]);
+        let y = Tensor::<1>::from_data(TensorData::new(y, [b]), device);
+        let td = q_sa.clone().sub(y);
+        let q_loss = match self.config.loss {
+            LossKind::Mse => td.square().mean(),
+            LossKind::Huber => huber_loss(td, self.config.huber_delta),
+        };
+        let (loss, aux_loss) = match aux {
+            Some(pred) => {
+                let truth = Tensor::<2>::from_data(
+                    TensorData::new(batch.states.clone(), [b, self.state_dim]),
+                    device,
+                );
+                let l = pred.sub(truth).square().mean();
+                (
+                    q_loss
+                        .clone()
+                        .add(l.clone().mul_scalar(self.config.net.aux_weight)),
+                    Some(l),
+                )
+            }
+            None => (q_loss.clone(), None),
+        };
+        let first = |t: Tensor<1>| {
+            f64::from(
+                tensor_values(t.inner())
+                    .first()
+                    .copied()
+                    .unwrap_or(f32::NAN),
+            )
+        };
+        let q_values = tensor_values(q_sa.inner());
+        let stats = UpdateStats {
+            updates: 1,
+            loss: first(q_loss),
+            aux_loss: aux_loss.map_or(0.0, first),
+            q_mean: q_values.iter().map(|&v| f64::from(v)).sum::<f64>() / b.max(1) as f64,
+            q_max: q_values
+                .iter()
+                .copied()
+                .fold(f32::NEG_INFINITY, f32::max)
+                .into(),
+        };
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let model = optim.step(self.config.learning_rate, model, grads);
+        Ok((model, stats))
     }
 }
 
@@ -288,7 +435,7 @@ impl Ddqn {
             offline: None,
             rng: ChaCha8Rng::seed_from_u64(derive_seed(seed, 0x12)),
             updates: [0, 0],
-            batch: Batch::default(),
+            batches: [Batch::default(), Batch::default()],
             scratch: Vec::new(),
         })
     }
@@ -326,23 +473,6 @@ impl Ddqn {
     /// Target network `i` (inference device).
     pub fn target(&self, i: usize) -> &QNet {
         &self.target[i]
-    }
-
-    fn input(&self, states: &[f32], frames: &[f32], b: usize, device: &Device) -> NetInput {
-        NetInput {
-            state: self.kind.has_state_input().then(|| {
-                Tensor::from_data(
-                    TensorData::new(states.to_vec(), [b, self.state_dim]),
-                    device,
-                )
-            }),
-            image: None,
-            patches: self.image.map(|shape| {
-                let cols = 9 * shape.channels.max(1);
-                let rows = frames.len() / cols;
-                Tensor::from_data(TensorData::new(frames.to_vec(), [rows, cols]), device)
-            }),
-        }
     }
 
     /// Network input of observations, on the inference device.
@@ -479,10 +609,11 @@ impl Ddqn {
         )
     }
 
-    /// Samples network `net`'s minibatch into `self.batch`; `false` when it has no data.
+    /// Samples network `net`'s minibatch into `self.batches[net]`; `false` when it has no
+    /// data.
     fn sample_batch(&mut self, net: usize) -> bool {
         let size = self.config.batch_size;
-        let mut batch = std::mem::take(&mut self.batch);
+        let mut batch = std::mem::take(&mut self.batches[net]);
         let filled = match self.offline.as_mut() {
             None => match self.replay.sample(net, size, &mut self.rng) {
                 Some(ts) => {
@@ -527,118 +658,42 @@ impl Ddqn {
                 }
             }
         };
-        self.batch = batch;
+        self.batches[net] = batch;
         filled
     }
 
-    fn tensor_values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.into_data().try_into_vec::<f32>().unwrap_or_default()
+    /// What a gradient step reads, borrowed from `self`, and the parts it changes: the
+    /// optimisers, the sampled batches and the online networks, apart so that the steps of
+    /// the two networks can run at once.
+    fn split(
+        &mut self,
+    ) -> (
+        StepContext<'_>,
+        &mut [ModuleOptimizer],
+        &[Batch; 2],
+        &[QNet],
+    ) {
+        (
+            StepContext {
+                config: &self.config,
+                kind: self.kind,
+                state_dim: self.state_dim,
+                n_actions: self.n_actions,
+                image: self.image,
+                train_device: &self.train_device,
+                infer_device: &self.infer_device,
+                online_valid: &self.online_valid,
+                target: &self.target,
+            },
+            &mut self.optim,
+            &self.batches,
+            &self.online,
+        )
     }
 
-    /// Targets of the batch in `self.batch` for network `net`.
-    fn targets(&self, net: usize) -> Result<Vec<f32>, RlError> {
-        let b = self.batch.len;
-        let next = self.input(
-            &self.batch.next_states,
-            &self.batch.next_frames,
-            b,
-            &self.infer_device,
-        );
-        let (q_online, q_t0, q_t1) = match self.config.target {
-            TargetKind::VanHasselt => {
-                let (on, _) = self.online_valid[net].forward(next.clone())?;
-                let (tg, _) = self.target[net].forward(next)?;
-                (Self::tensor_values(on), Self::tensor_values(tg), Vec::new())
-            }
-            TargetKind::ClippedMin => {
-                let (t0, _) = self.target[0].forward(next.clone())?;
-                let (t1, _) = self.target[1].forward(next)?;
-                (Vec::new(), Self::tensor_values(t0), Self::tensor_values(t1))
-            }
-        };
-        Ok(double_q_targets(
-            self.config.target,
-            &self.batch.rewards,
-            &self.batch.bootstraps,
-            &q_online,
-            &q_t0,
-            &q_t1,
-            self.n_actions,
-        ))
-    }
-
-    /// One gradient step of network `net` on a fresh minibatch of its own transitions; `None`
-    /// when it has none yet.
-    pub fn update_net(&mut self, net: usize) -> Result<Option<UpdateStats>, RlError> {
-        if !self.sample_batch(net) {
-            return Ok(None);
-        }
-        let y = self.targets(net)?;
-        let b = self.batch.len;
-        let device = self.train_device.clone();
-        let model = self.online[net].clone();
-        let input = self.input(&self.batch.states, &self.batch.frames, b, &device);
-        let (q, aux) = model.forward(input)?;
-        let actions: Vec<i64> = self.batch.actions.iter().map(|&a| i64::from(a)).collect();
-        let actions = Tensor::<2, Int>::from_data(TensorData::new(actions, [b, 1]), &device);
-        let q_sa = q.gather(1, actions).reshape([b]);
-        let y = Tensor::<1>::from_data(TensorData::new(y, [b]), &device);
-        let td = q_sa.clone().sub(y);
-        let q_loss = match self.config.loss {
-            LossKind::Mse => td.square().mean(),
-            LossKind::Huber => {
-                let delta = self.config.huber_delta;
-                let a = td.abs();
-                let c = a.clone().clamp_max(delta);
-                c.clone()
-                    .square()
-                    .mul_scalar(0.5)
-                    .add(a.sub(c).mul_scalar(delta))
-                    .mean()
-            }
-        };
-        let (loss, aux_loss) = match aux {
-            Some(pred) => {
-                let truth = Tensor::<2>::from_data(
-                    TensorData::new(self.batch.states.clone(), [b, self.state_dim]),
-                    &device,
-                );
-                let l = pred.sub(truth).square().mean();
-                (
-                    q_loss
-                        .clone()
-                        .add(l.clone().mul_scalar(self.config.net.aux_weight)),
-                    Some(l),
-                )
-            }
-            None => (q_loss.clone(), None),
-        };
-        let q_values = Self::tensor_values(q_sa.inner());
-        let stats = UpdateStats {
-            updates: 1,
-            loss: f64::from(
-                Self::tensor_values(q_loss.inner())
-                    .first()
-                    .copied()
-                    .unwrap_or(f32::NAN),
-            ),
-            aux_loss: aux_loss.map_or(0.0, |l| {
-                f64::from(
-                    Self::tensor_values(l.inner())
-                        .first()
-                        .copied()
-                        .unwrap_or(f32::NAN),
-                )
-            }),
-            q_mean: q_values.iter().map(|&v| f64::from(v)).sum::<f64>() / b.max(1) as f64,
-            q_max: q_values
-                .iter()
-                .copied()
-                .fold(f32::NEG_INFINITY, f32::max)
-                .into(),
-        };
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
-        let model = self.optim[net].step(self.config.learning_rate, model, grads);
+    /// Installs `model` as online network `net` after one of its gradient steps: its
+    /// `.valid()` copy, the update counter and the target update.
+    fn finish_step(&mut self, net: usize, model: QNet) {
         self.online_valid[net] = model.valid();
         self.online[net] = model;
         self.updates[net] += 1;
@@ -650,24 +705,55 @@ impl Ddqn {
             let target = self.target[net].clone();
             self.target[net] = polyak_update(target, &self.online_valid[net], self.config.tau);
         }
+    }
+
+    /// One gradient step of network `net` on a fresh minibatch of its own transitions; `None`
+    /// when it has none yet.
+    pub fn update_net(&mut self, net: usize) -> Result<Option<UpdateStats>, RlError> {
+        if !self.sample_batch(net) {
+            return Ok(None);
+        }
+        let (ctx, optim, batches, online) = self.split();
+        let (model, stats) = ctx.step(net, &batches[net], online[net].clone(), &mut optim[net])?;
+        self.finish_step(net, model);
         Ok(Some(stats))
     }
 
     /// `updates_per_train` gradient steps of each network (those with data), averaged.
+    ///
+    /// Each round samples both minibatches (network 0's first, from the one sampling stream),
+    /// then takes both steps against the target networks as they were at the round's start,
+    /// and only then updates the targets. The steps are independent, so for image networks
+    /// they run at once on two threads (Flex keeps about one core busy per step; see
+    /// `benches/conv.rs`, group `pair`); a state-network step (~0.5 ms) is too short for the
+    /// hand-off to pay, so those run in turn. Either way the result is the same.
     pub fn update(&mut self) -> Result<UpdateStats, RlError> {
         let mut sum = UpdateStats {
             q_max: f64::NEG_INFINITY,
             ..UpdateStats::default()
         };
+        let parallel = self.kind.has_image();
         for _ in 0..self.config.updates_per_train {
-            for net in 0..2 {
-                if let Some(s) = self.update_net(net)? {
-                    sum.updates += 1;
-                    sum.loss += s.loss;
-                    sum.aux_loss += s.aux_loss;
-                    sum.q_mean += s.q_mean;
-                    sum.q_max = sum.q_max.max(s.q_max);
-                }
+            let has = [self.sample_batch(0), self.sample_batch(1)];
+            let (ctx, optim, batches, online) = self.split();
+            let (optim0, optim1) = optim.split_at_mut(1);
+            let step = |net: usize, optim: &mut ModuleOptimizer| {
+                has[net].then(|| ctx.step(net, &batches[net], online[net].clone(), optim))
+            };
+            let (first, second) = if parallel {
+                rayon::join(|| step(0, &mut optim0[0]), || step(1, &mut optim1[0]))
+            } else {
+                (step(0, &mut optim0[0]), step(1, &mut optim1[0]))
+            };
+            for (net, result) in [(0, first), (1, second)] {
+                let Some(result) = result else { continue };
+                let (model, s) = result?;
+                self.finish_step(net, model);
+                sum.updates += 1;
+                sum.loss += s.loss;
+                sum.aux_loss += s.aux_loss;
+                sum.q_mean += s.q_mean;
+                sum.q_max = sum.q_max.max(s.q_max);
             }
         }
         if sum.updates == 0 {
@@ -918,8 +1004,12 @@ mod tests {
         assert_eq!(learner.offline_replay().map(|r| r.len(0)), Some(100));
         for _ in 0..5 {
             assert!(learner.sample_batch(0));
-            let offline = learner.batch.rewards.iter().filter(|&&r| r == 1.0).count();
-            assert_eq!(learner.batch.len, 32);
+            let offline = learner.batches[0]
+                .rewards
+                .iter()
+                .filter(|&&r| r == 1.0)
+                .count();
+            assert_eq!(learner.batches[0].len, 32);
             assert_eq!(offline, 24, "round(0.75 · 32) from the offline ring");
         }
         // Network 1 has no transitions in either ring.
@@ -933,8 +1023,38 @@ mod tests {
                 .unwrap();
         }
         assert!(only_offline.sample_batch(0));
-        assert!(only_offline.batch.rewards.iter().all(|&r| r == 1.0));
+        assert!(only_offline.batches[0].rewards.iter().all(|&r| r == 1.0));
         assert!(only_offline.update().unwrap().updates > 0);
+    }
+
+    #[test]
+    fn huber_loss_is_quadratic_inside_and_linear_outside() {
+        let device = backend::train_device();
+        let errors = [-3.0f32, -1.0, -0.25, 0.0, 0.5, 1.0, 2.5];
+        let delta = 1.0f64;
+        let td =
+            Tensor::<1>::from_data(TensorData::new(errors.to_vec(), [7]), &device).require_grad();
+        let loss = huber_loss(td.clone(), delta);
+        let grads = loss.backward();
+        let value = f64::from(tensor_values(loss.inner())[0]);
+        let expect: f64 = errors
+            .iter()
+            .map(|&e| {
+                let e = f64::from(e);
+                if e.abs() <= delta {
+                    0.5 * e * e
+                } else {
+                    delta * e.abs() - 0.5 * delta * delta
+                }
+            })
+            .sum::<f64>()
+            / 7.0;
+        assert!((value - expect).abs() < 1e-6, "{value} vs {expect}");
+        let grad = tensor_values(td.grad(&grads).expect("gradient"));
+        let want: Vec<f32> = errors.iter().map(|e| e.clamp(-1.0, 1.0) / 7.0).collect();
+        for (g, w) in grad.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-6, "{grad:?} vs {want:?}");
+        }
     }
 
     #[test]

@@ -512,6 +512,94 @@ fn target_networks_keep_their_own_batchnorm_statistics() {
     }
 }
 
+/// An image learner on corridor frames whose replay holds 30 episodes (both networks').
+fn filled_image_learner(config: &DdqnConfig) -> Ddqn {
+    let spec = Corridor::new(ObsMode::Image).spec.clone();
+    let hw = Some((PX as usize, PX as usize));
+    let mut d = Ddqn::new(config, &spec, NetKind::Image, hw, 5).expect("learner");
+    let mut env = Corridor::new(ObsMode::Image);
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    for e in 0..30u64 {
+        let mut obs = env.reset(e);
+        loop {
+            let step = env.step(rng.random_range(0..3)).expect("step");
+            d.add_transition(
+                0,
+                e,
+                &obs,
+                step.action_index,
+                step.reward,
+                &step.observation,
+                step.terminated,
+                step.truncated,
+            )
+            .expect("add");
+            if step.done() {
+                break;
+            }
+            obs = step.observation;
+        }
+    }
+    d
+}
+
+#[test]
+fn the_two_networks_steps_give_the_same_result_on_one_thread_two_threads_or_in_turn() {
+    // `update` runs the two image-network steps at once; they must be independent: the same
+    // networks come out of a 1-thread pool, a 2-thread pool, and `update_net(0)` then
+    // `update_net(1)` (with the default van Hasselt targets network 1 never reads network 0).
+    let mut config = tiny_config();
+    config.net.cnn_strides = vec![2, 1, 2, 1, 1, 1, 1, 1];
+    config.net.cnn_max_width = 16;
+    config.batch_size = 8;
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("pool");
+        pool.install(|| {
+            let mut d = filled_image_learner(&config);
+            let mut stats = Vec::new();
+            for _ in 0..3 {
+                stats.push(d.update().expect("update"));
+            }
+            (d, stats)
+        })
+    };
+    let values = |d: &Ddqn| {
+        (0..2)
+            .flat_map(|i| [module_values(d.online(i)), module_values(d.target(i))])
+            .collect::<Vec<_>>()
+    };
+    let (one, one_stats) = run(1);
+    let (two, two_stats) = run(2);
+    assert_eq!(one.updates(), [3, 3]);
+    assert!(
+        one_stats
+            .iter()
+            .all(|s| s.updates == 2 && s.loss.is_finite())
+    );
+    assert_eq!(one_stats, two_stats);
+    assert!(
+        values(&one) == values(&two),
+        "1 and 2 threads must agree bit for bit"
+    );
+    let mut in_turn = filled_image_learner(&config);
+    for _ in 0..3 {
+        in_turn.update_net(0).expect("update");
+        in_turn.update_net(1).expect("update");
+    }
+    assert!(
+        values(&one) == values(&in_turn),
+        "update equals the steps in turn"
+    );
+    let fresh = filled_image_learner(&config);
+    assert!(
+        values(&one) != values(&fresh),
+        "the steps changed the networks"
+    );
+}
+
 #[test]
 fn replay_ring_of_64px_frames_stays_within_its_memory_bound() {
     let px = 64usize;
