@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
 # Installs the system packages hbl needs to build and test on Debian 12:
-# FFmpeg's dev libraries (ffmpeg-next links them), clang/libclang (bindgen),
+# a C toolchain (the linker, mimalloc's C sources), FFmpeg's dev libraries (ffmpeg-next links
+# them), clang/libclang (bindgen),
 # pkg-config, the ffmpeg CLI (ffprobe is a test client) and the Python test clients:
 # pyarrow, mcap (MCAP reader) and mcap-protobuf-support (decodes foxglove.CompressedVideo).
 # LeRobot itself is not installed: it needs torch, whose PyPI wheels pull ~3 GB of CUDA packages.
 # Idempotent and quiet when everything is present.
 set -euo pipefail
 
-apt_pkgs=(pkg-config clang libclang-dev libavcodec-dev libavformat-dev libavutil-dev
+apt_pkgs=(gcc libc6-dev pkg-config clang libclang-dev libavcodec-dev libavformat-dev libavutil-dev
           libswscale-dev libswresample-dev ffmpeg procps python3 python3-pip)
 # module=package where the import name differs from the PyPI name.
 py_mods=(pyarrow mcap mcap_protobuf=mcap-protobuf-support)
