@@ -41,7 +41,7 @@ Run (2 intra-op threads by default, as the Rust bench on this 2-core machine):
     scripts/bench-torch.sh image64             # only groups whose name contains the word
     scripts/bench-torch.sh --quick             # short budget, for checking the script
     scripts/bench-torch.sh --params-only       # parameter counts vs hbl's, no timing
-    /work/torch-venv/bin/python benches/torch_learner.py --threads 1 state
+    python3 benches/torch_learner.py --threads 1 state
 
 Run it on an otherwise idle machine: with the default OpenMP wait policy, PyTorch's 2 threads
 stall at every parallel region while another process holds a core (on this machine, with a Rust
