@@ -309,7 +309,8 @@ fn main() {
     let want = |g: &str| filter.as_deref().is_none_or(|f| g.contains(f));
     let budget = Duration::from_secs(3);
     println!(
-        "burn Flex backend, {} rayon threads",
+        "burn {} backend, {} rayon threads",
+        backend::name(),
         rayon::current_num_threads()
     );
 

@@ -42,18 +42,46 @@ pub use replay::ReplayBuffer;
 pub use train::{RunInfo, TrainPlan, TrainProgress, TrainSummary, train};
 
 /// The compute backend, chosen by measurement (see `benches/learner.rs`): burn's Flex CPU
-/// backend. Changing backend is a change to these two functions only.
+/// backend by default. The optional Cargo features `ndarray` and `tch` (never built in CI)
+/// select burn's NdArray or LibTorch CPU backend instead, for measuring against Flex; with
+/// both on, `tch` wins. Changing backend is a change to this module only.
 pub mod backend {
     use burn::tensor::Device;
 
+    /// The backend's name: `"flex"`, `"ndarray"` or `"tch"`.
+    pub fn name() -> &'static str {
+        if cfg!(feature = "tch") {
+            "tch"
+        } else if cfg!(feature = "ndarray") {
+            "ndarray"
+        } else {
+            "flex"
+        }
+    }
+
     /// Device for inference forwards (acting, targets): no autodiff, BatchNorm in inference mode.
+    #[cfg(feature = "tch")]
+    #[allow(deprecated)] // reason: burn 0.22 deprecates LibTorch; kept only to measure it
+    pub fn inference_device() -> Device {
+        Device::libtorch()
+    }
+
+    /// Device for inference forwards (acting, targets): no autodiff, BatchNorm in inference mode.
+    #[cfg(all(feature = "ndarray", not(feature = "tch")))]
+    #[allow(deprecated)] // reason: burn 0.22 deprecates NdArray; kept only to measure it
+    pub fn inference_device() -> Device {
+        Device::ndarray()
+    }
+
+    /// Device for inference forwards (acting, targets): no autodiff, BatchNorm in inference mode.
+    #[cfg(not(any(feature = "ndarray", feature = "tch")))]
     pub fn inference_device() -> Device {
         Device::flex()
     }
 
     /// Device the online networks train on (autodiff over `inference_device`).
     pub fn train_device() -> Device {
-        Device::flex().autodiff()
+        inference_device().autodiff()
     }
 }
 
