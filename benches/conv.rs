@@ -49,6 +49,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use hbl::rl::backend;
+use hbl::rl::nets::{batch_norm_rows, column_mean, group_norm_rows};
 
 /// One timed variant: a name and the closure that runs it once.
 struct Variant<'a> {
@@ -334,65 +335,6 @@ fn select_nhwc(
     }
 }
 
-/// Column means of rows `[b·h·w, C]` summed over x, then y, then images (as `nets.rs`).
-fn column_mean(x: Tensor<2>, [b, h, w]: [usize; 3]) -> Tensor<2> {
-    let [n, c] = x.dims();
-    if b * h * w != n {
-        return x.mean_dim(0);
-    }
-    x.reshape([b, h, w, c])
-        .mean_dim(2)
-        .mean_dim(1)
-        .mean_dim(0)
-        .reshape([1, c])
-}
-
-/// BatchNorm on the NHWC matrix `[b·h·w, C]` from tensor primitives, as `nets.rs`: column
-/// statistics of the values shifted by an untracked first estimate of the mean (no transpose
-/// of the activation, which `batch_norm_train` does twice forward and twice backward);
-/// training mode on the autodiff device, running statistics otherwise.
-fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>, shape: [usize; 3]) -> Tensor<2> {
-    let gamma = bn.gamma.val().unsqueeze_dim::<2>(0);
-    let beta = bn.beta.val().unsqueeze_dim::<2>(0);
-    let device = x.device();
-    if device.is_autodiff() && bn.training.is_enabled() {
-        let shift = column_mean(x.clone().detach(), shape);
-        let shifted = x.sub(shift.clone());
-        let offset = column_mean(shifted.clone(), shape);
-        let var = column_mean(shifted.clone().square(), shape).sub(offset.clone().square());
-        let scale = var.clone().add_scalar(bn.epsilon).sqrt().recip().mul(gamma);
-        let bias = beta.sub(offset.clone().mul(scale.clone()));
-        let mean = offset.add(shift);
-        let m = bn.momentum;
-        let update = |running: Tensor<1>, batch: Tensor<2>| {
-            running
-                .to_device(&device)
-                .mul_scalar(1.0 - m)
-                .add(batch.detach().squeeze_dim::<1>(0).mul_scalar(m))
-                .detach()
-        };
-        bn.running_mean
-            .update(update(bn.running_mean.value_sync(), mean));
-        bn.running_var
-            .update(update(bn.running_var.value_sync(), var));
-        shifted.mul(scale).add(bias)
-    } else {
-        let mean = bn
-            .running_mean
-            .value()
-            .to_device(&device)
-            .unsqueeze_dim::<2>(0);
-        let var = bn
-            .running_var
-            .value()
-            .to_device(&device)
-            .unsqueeze_dim::<2>(0);
-        let scale = var.add_scalar(bn.epsilon).sqrt().recip().mul(gamma);
-        let shift = beta.sub(mean.mul(scale.clone()));
-        x.mul(scale).add(shift)
-    }
-}
-
 /// `batch_norm_rows` on NCHW: the statistics are means over W, then H, then images, no
 /// transpose.
 fn batch_norm_nchw(bn: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
@@ -436,24 +378,6 @@ fn batch_norm_nchw(bn: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
         let scale = var.add_scalar(bn.epsilon).sqrt().recip().mul(gamma);
         let shift = beta.sub(mean.mul(scale.clone()));
         x.mul(scale).add(shift)
-    }
-}
-
-/// GroupNorm with one group on the NHWC matrix `[n·h·w, c]` of `n` images.
-fn group_norm_rows(gn: &GroupNorm, y: Tensor<2>, n: usize) -> Tensor<2> {
-    let [rows, c] = y.dims();
-    let per = y.reshape([n, rows / n * c]);
-    let mean = per.clone().mean_dim(1);
-    let centred = per.sub(mean);
-    let var = centred.clone().square().mean_dim(1);
-    let normed = centred
-        .div(var.add_scalar(gn.epsilon).sqrt())
-        .reshape([rows, c]);
-    match (&gn.gamma, &gn.beta) {
-        (Some(g), Some(be)) => normed
-            .mul(g.val().unsqueeze_dim::<2>(0))
-            .add(be.val().unsqueeze_dim::<2>(0)),
-        _ => normed,
     }
 }
 

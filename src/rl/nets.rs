@@ -188,7 +188,7 @@ fn im2col_index(
 /// Column means `[1, C]` of the rows `x` `[b·h·w, C]` of `b` images of h×w (`hw`): Flex sums
 /// a column sequentially down the rows, so the sum runs over x, then y, then images, which keeps
 /// the rounding near (√w + √h + √b)·ε rather than √(b·h·w)·ε.
-fn column_mean(x: Tensor<2>, [b, h, w]: [usize; 3]) -> Tensor<2> {
+pub fn column_mean(x: Tensor<2>, [b, h, w]: [usize; 3]) -> Tensor<2> {
     let [n, c] = x.dims();
     if b * h * w != n {
         return x.mean_dim(0);
@@ -204,7 +204,7 @@ fn column_mean(x: Tensor<2>, [b, h, w]: [usize; 3]) -> Tensor<2> {
 /// parameters and running statistics and its rules: batch statistics (biased variance) and a
 /// momentum update of the running ones in a training forward (autodiff device, layer not
 /// frozen), running statistics otherwise.
-fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>, shape: [usize; 3]) -> Tensor<2> {
+pub fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>, shape: [usize; 3]) -> Tensor<2> {
     let gamma = bn.gamma.val().unsqueeze_dim::<2>(0);
     let beta = bn.beta.val().unsqueeze_dim::<2>(0);
     let device = x.device();
@@ -252,7 +252,7 @@ fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>, shape: [usize; 3]) -> Tensor<2>
 
 /// GroupNorm of the rows `x` `[images·H·W, C]` of `images` images with `gn`'s parameters, for
 /// one group (`conv_block` builds no other): statistics over each image's H·W·C values.
-fn group_norm_rows(gn: &GroupNorm, x: Tensor<2>, images: usize) -> Tensor<2> {
+pub fn group_norm_rows(gn: &GroupNorm, x: Tensor<2>, images: usize) -> Tensor<2> {
     let [rows, c] = x.dims();
     let per_image = x.reshape([images, rows / images.max(1) * c]);
     let mean = per_image.clone().mean_dim(1);

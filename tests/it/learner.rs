@@ -434,28 +434,7 @@ fn target_networks_keep_their_own_batchnorm_statistics() {
     config.hard_update_period = 1000;
     let mut d = Ddqn::new(&config, &spec, NetKind::State, None, 3).expect("learner");
     let mut env = Corridor::new(ObsMode::State);
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    for e in 0..40u64 {
-        let mut obs = env.reset(e);
-        loop {
-            let step = env.step(rng.random_range(0..3)).expect("step");
-            d.add_transition(
-                0,
-                e,
-                &obs,
-                step.action_index,
-                step.reward,
-                &step.observation,
-                step.terminated,
-                step.truncated,
-            )
-            .expect("add");
-            if step.done() {
-                break;
-            }
-            obs = step.observation;
-        }
-    }
+    add_random_episodes(&mut d, &mut env, 40, 1);
     let probe: Vec<Observation> = (0..3u64)
         .map(|s| Corridor::new(ObsMode::State).reset(s))
         .collect();
@@ -517,9 +496,15 @@ fn filled_image_learner(config: &DdqnConfig) -> Ddqn {
     let spec = Corridor::new(ObsMode::Image).spec.clone();
     let hw = Some((PX as usize, PX as usize));
     let mut d = Ddqn::new(config, &spec, NetKind::Image, hw, 5).expect("learner");
-    let mut env = Corridor::new(ObsMode::Image);
-    let mut rng = ChaCha8Rng::seed_from_u64(2);
-    for e in 0..30u64 {
+    add_random_episodes(&mut d, &mut Corridor::new(ObsMode::Image), 30, 2);
+    d
+}
+
+/// Adds `episodes` whole episodes of `env` under uniformly random actions (episode ids 0, 1,
+/// …, so both networks get data), from a stream seeded with `seed`.
+fn add_random_episodes(d: &mut Ddqn, env: &mut Corridor, episodes: u64, seed: u64) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    for e in 0..episodes {
         let mut obs = env.reset(e);
         loop {
             let step = env.step(rng.random_range(0..3)).expect("step");
@@ -540,7 +525,6 @@ fn filled_image_learner(config: &DdqnConfig) -> Ddqn {
             obs = step.observation;
         }
     }
-    d
 }
 
 #[test]
