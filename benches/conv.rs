@@ -1682,41 +1682,27 @@ fn main() {
         .unwrap_or(64);
     let batch = 32;
     println!(
-        "burn Flex backend, {} rayon threads",
+        "burn {} backend, {} rayon threads",
+        backend::name(),
         rayon::current_num_threads()
     );
-    if want("layers") {
-        layers(batch, px);
-    }
-    if want("forms") {
-        forms(batch, px);
-    }
-    if want("norm") {
-        norm(batch, px);
-    }
-    if want("stack") {
-        stack(batch, px);
-    }
-    if want("means") {
-        means(batch, px);
-    }
-    if want("select") {
-        select_cost(batch, px);
-    }
-    if want("gemm") {
-        gemm(batch, px);
-    }
-    if want("net") {
-        net(batch, px);
-    }
-    if want("threads") {
-        threads(batch, px);
-    }
-    if want("state") {
-        state();
-    }
-    if want("pair") {
-        pair(batch, px);
+    let groups: [(&str, fn(usize, usize)); 11] = [
+        ("layers", layers),
+        ("forms", forms),
+        ("norm", norm),
+        ("stack", stack),
+        ("means", means),
+        ("select", select_cost),
+        ("gemm", gemm),
+        ("net", net),
+        ("threads", threads),
+        ("state", |_, _| state()),
+        ("pair", pair),
+    ];
+    for (name, group) in groups {
+        if want(name) {
+            group(batch, px);
+        }
     }
 
     // Not in the default run: a 10 s loop of one training step for `perf record`.
