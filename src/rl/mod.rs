@@ -22,6 +22,7 @@
 
 pub mod config;
 pub mod ddqn;
+pub mod driver;
 pub mod explore;
 pub mod metrics;
 pub mod nets;
