@@ -8,11 +8,17 @@
 //! playback transitions and updates while the (slow) simulator works. Live results are
 //! consumed in a fixed round-robin order, so a run is a function of its seed alone, however
 //! long each live step takes. Playback steps need no forward pass: their action is the
-//! recorded one. Evaluation runs greedy episodes on separate live environments. Besides the
-//! learner's `metrics.csv`, `hybrid.csv` records the paper's wall-clock terms (time in
-//! updates, waiting for live simulation, in playback, in evaluation), the step counts and the
-//! realised α.
+//! recorded one.
+//!
+//! What it shares with `hbl train` is `rl::driver`'s: the run directory (`config.json`,
+//! `run.json`, `metrics.csv` — whose `episodes` counts finished live episodes — and `best/`),
+//! one training call every `train_freq` transitions, greedy evaluation on separate live
+//! environments every `eval_every` transitions, the metrics rows. What is its own: the α
+//! mixer, playback, the live threads, `--record`, and `hybrid.csv`, which records the paper's
+//! wall-clock terms (time in updates, waiting for live simulation, in playback, in
+//! evaluation), the step counts and the realised α.
 
+use std::collections::VecDeque;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -27,7 +33,7 @@ use crate::env::{
 };
 use crate::record::{LiveRecorder, RecordError};
 use crate::rl::config::DdqnConfig;
-use crate::rl::train::{RunInfo, checkpoint_dir, evaluate, explorer};
+use crate::rl::driver::{Driver, RunInfo, checkpoint_dir, create_run_dir, explorer};
 use crate::rl::{Ddqn, Explorer, MetricsRow, NetKind, RlError};
 use crate::store::{CommitRecord, Dataset, DatasetWriter, EpisodeWriter, StoreError};
 
@@ -122,6 +128,13 @@ pub struct ReplayTrainSummary {
     pub mix: Option<MixMode>,
     pub interrupted: bool,
 }
+
+/// Episode ids of live episodes in the replay ring start here (playback keeps the dataset's).
+const LIVE_IDS: u64 = 1 << 40;
+/// Stream of playback slot seeds: slot `i` draws from `derive_seed(seed, PLAYBACK_STREAM + i)`.
+const PLAYBACK_STREAM: u64 = 0x0500_0000;
+/// Transitions the `alpha_window` column of `hybrid.csv` is measured over.
+const ALPHA_WINDOW: usize = 1000;
 
 /// Header of `hybrid.csv`.
 pub const HYBRID_CSV_HEADER: &str = "transitions,playback_steps,live_steps,alpha_window,alpha_total,updates,wall_s,update_s,live_wait_s,playback_s,eval_s,eval_return_mean,eval_success_rate";
@@ -334,21 +347,13 @@ fn io(context: &'static str, path: &Path, source: std::io::Error) -> HybridError
     }
 }
 
-/// Runs Hybrid Batch Learning as `plan` says, with `live_envs` exploring and `eval_envs`
-/// evaluating (both built by the caller as `plan.info` describes).
-pub fn replay_train(
+/// Refuses live (and evaluation) environments the run cannot train on.
+fn check_live_envs(
     plan: &ReplayTrainPlan,
-    live_envs: Vec<Box<dyn Env>>,
-    mut eval_envs: Vec<Box<dyn Env>>,
-    stop: &AtomicBool,
-    progress: &mut dyn FnMut(u64, u64),
-) -> Result<ReplayTrainSummary, HybridError> {
-    let started = Instant::now();
-    let config = &plan.config;
-    config.validate()?;
-    let mut mixer = AlphaMixer::new(plan.alpha).map_err(HybridError::Plan)?;
-    let info = &plan.info;
-    let spec = info.spec.clone();
+    live_envs: &[Box<dyn Env>],
+    eval_envs: &[Box<dyn Env>],
+) -> Result<(), HybridError> {
+    let (info, spec) = (&plan.info, &plan.info.spec);
     if plan.alpha < 1.0 && live_envs.is_empty() {
         return Err(HybridError::Plan(format!(
             "--alpha {} needs live environments (--live at least 1)",
@@ -356,34 +361,42 @@ pub fn replay_train(
         )));
     }
     for (i, e) in live_envs.iter().chain(eval_envs.iter()).enumerate() {
-        if e.spec() != &spec || e.mode() != info.mode {
+        if e.spec() != spec || e.mode() != info.mode {
             return Err(HybridError::Plan(format!(
                 "live environment {i} is not {} in {} mode",
                 spec.name, info.mode
             )));
         }
     }
-    // Playback: refused before anything is written when the dataset cannot serve the run.
-    let mut play: Vec<PlaySlot> = Vec::new();
-    if plan.alpha > 0.0 {
-        let data = plan
-            .data
-            .clone()
-            .ok_or_else(|| HybridError::Plan(format!("--alpha {} needs --data", plan.alpha)))?;
-        let m = &data.manifest().env;
-        if m.name != spec.name || m.state_dim != spec.state_dim || m.action != spec.action {
-            return Err(HybridError::Plan(format!(
-                "dataset {} holds {} ({} states, {} actions), the run trains {} ({} states, {} actions)",
-                data.dir().display(),
-                m.name,
-                m.state_dim,
-                m.action.n_actions(),
-                spec.name,
-                spec.state_dim,
-                spec.action.n_actions()
-            )));
-        }
-        for i in 0..plan.playback_envs.max(1) {
+    Ok(())
+}
+
+/// The playback environments (none when α = 0); refused, before anything is written, when
+/// the dataset cannot serve the run.
+fn playback_slots(plan: &ReplayTrainPlan) -> Result<Vec<PlaySlot>, HybridError> {
+    if plan.alpha <= 0.0 {
+        return Ok(Vec::new());
+    }
+    let (info, spec) = (&plan.info, &plan.info.spec);
+    let data = plan
+        .data
+        .clone()
+        .ok_or_else(|| HybridError::Plan(format!("--alpha {} needs --data", plan.alpha)))?;
+    let m = &data.manifest().env;
+    if m.name != spec.name || m.state_dim != spec.state_dim || m.action != spec.action {
+        return Err(HybridError::Plan(format!(
+            "dataset {} holds {} ({} states, {} actions), the run trains {} ({} states, {} actions)",
+            data.dir().display(),
+            m.name,
+            m.state_dim,
+            m.action.n_actions(),
+            spec.name,
+            spec.state_dim,
+            spec.action.n_actions()
+        )));
+    }
+    (0..plan.playback_envs.max(1))
+        .map(|i| {
             let env = PlaybackEnv::new(
                 data.clone(),
                 PlaybackOptions {
@@ -394,87 +407,75 @@ pub fn replay_train(
                     episodes: plan.episodes.clone(),
                 },
             )?;
-            play.push(PlaySlot {
+            Ok(PlaySlot {
                 env,
-                slot_seed: derive_seed(info.seed, 0x0500_0000 + i as u64),
+                slot_seed: derive_seed(info.seed, PLAYBACK_STREAM + i as u64),
                 episode_index: 0,
                 obs: Observation::default(),
                 step: Step::default(),
-            });
-        }
+            })
+        })
+        .collect()
+}
+
+/// `--record`: one recording per live environment, into the dataset played back (cameras
+/// and reward versions as it stores them), and that dataset's reader to add episodes to;
+/// refused before anything is written. Without `--record`, nothing.
+fn live_recorders(
+    plan: &ReplayTrainPlan,
+    live_envs: &[Box<dyn Env>],
+) -> Result<(Vec<Option<LiveRecording>>, Option<Dataset>), HybridError> {
+    let Some(rec) = &plan.record else {
+        return Ok((live_envs.iter().map(|_| None).collect(), None));
+    };
+    let data = plan.data.as_ref().ok_or_else(|| {
+        HybridError::Plan("--record needs --data (the dataset to record into)".into())
+    })?;
+    if rec.writer.dir() != data.dir() {
+        return Err(HybridError::Plan(format!(
+            "--record writes into {}, but playback reads {}",
+            rec.writer.dir().display(),
+            data.dir().display()
+        )));
     }
-    // --record: the live episodes go into the dataset played back, cameras and reward
-    // versions as it stores them; refused before anything is written.
-    let mut recorders: Vec<Option<LiveRecording>> = Vec::new();
-    let mut master: Option<Dataset> = None;
-    if let Some(rec) = &plan.record {
-        let data = plan.data.as_ref().ok_or_else(|| {
-            HybridError::Plan("--record needs --data (the dataset to record into)".into())
-        })?;
-        if rec.writer.dir() != data.dir() {
-            return Err(HybridError::Plan(format!(
-                "--record writes into {}, but playback reads {}",
-                rec.writer.dir().display(),
-                data.dir().display()
-            )));
-        }
-        let shard = rec.writer.manifest().shard;
-        let ids = LiveIds {
-            // A multiple of the shard count, plus this shard's residue: every id is owned.
-            base: rec.writer.append_base_id() + u64::from(shard.index),
-            stride: u64::from(shard.count.max(1)),
-            slot: 0,
-            slots: live_envs.len() as u64,
-        };
-        for (i, env) in live_envs.iter().enumerate() {
-            recorders.push(Some(LiveRecording {
+    let shard = rec.writer.manifest().shard;
+    let ids = LiveIds {
+        // A multiple of the shard count, plus this shard's residue: every id is owned.
+        base: rec.writer.append_base_id() + u64::from(shard.index),
+        stride: u64::from(shard.count.max(1)),
+        slot: 0,
+        slots: live_envs.len() as u64,
+    };
+    let recorders = live_envs
+        .iter()
+        .enumerate()
+        .map(|(i, env)| {
+            Ok(Some(LiveRecording {
                 writer: rec.writer.clone(),
                 recorder: LiveRecorder::new(&rec.writer, env.as_ref(), &rec.policy)?,
                 ids: LiveIds {
                     slot: i as u64,
                     ..ids
                 },
-            }));
-        }
-        master = Some((**data).clone());
-    }
-    let dir = plan.run_dir.as_path();
-    if dir.exists()
-        && std::fs::read_dir(dir)
-            .map_err(|e| io("listing the run directory", dir, e))?
-            .next()
-            .is_some()
-    {
-        return Err(HybridError::Plan(format!(
-            "{} exists and is not empty; hint: choose a new --out",
-            dir.display()
-        )));
-    }
-    std::fs::create_dir_all(dir).map_err(|e| io("creating the run directory", dir, e))?;
-    std::fs::write(dir.join("config.json"), config.to_json())
-        .map_err(|e| io("writing config.json", dir, e))?;
-    let run_json = serde_json::to_vec_pretty(info).map_err(|e| HybridError::Plan(e.to_string()))?;
-    std::fs::write(dir.join("run.json"), run_json).map_err(|e| io("writing run.json", dir, e))?;
-    let metrics_path = dir.join(crate::rl::metrics::FILE_NAME);
-    crate::rl::metrics::create(&metrics_path)?;
-    let hybrid_path = dir.join("hybrid.csv");
-    let mut hybrid_csv = std::fs::File::create(&hybrid_path)
-        .map_err(|e| io("creating hybrid.csv", &hybrid_path, e))?;
-    writeln!(hybrid_csv, "{HYBRID_CSV_HEADER}")
-        .map_err(|e| io("writing hybrid.csv", &hybrid_path, e))?;
+            }))
+        })
+        .collect::<Result<Vec<_>, HybridError>>()?;
+    Ok((recorders, Some((**data).clone())))
+}
 
-    let kind = NetKind::from_mode(info.mode);
-    let mut learner = Ddqn::with_image_shape(config, &spec, kind, info.image_shape(), info.seed)?;
-    if let MixMode::Batch { offline_share } = plan.mix {
-        learner.enable_offline_buffer(offline_share)?;
-    }
-
-    // Live slots: start every env's first episode, then send each its first action.
-    const LIVE_IDS: u64 = 1 << 40;
-    let mut live: Vec<LiveSlot> = Vec::with_capacity(live_envs.len());
+/// Starts every live environment's first episode in its thread, then sends each its first
+/// action; returns the slots and the next live episode id.
+fn start_live(
+    learner: &mut Ddqn,
+    envs: Vec<Box<dyn Env>>,
+    recorders: Vec<Option<LiveRecording>>,
+    config: &DdqnConfig,
+    info: &RunInfo,
+) -> Result<(Vec<LiveSlot>, u64), HybridError> {
+    let spec = &info.spec;
+    let mut live: Vec<LiveSlot> = Vec::with_capacity(envs.len());
     let mut next_live_id = LIVE_IDS;
-    recorders.resize_with(live_envs.len(), || None);
-    for (i, (env, recording)) in live_envs.into_iter().zip(recorders).enumerate() {
+    for (i, (env, recording)) in envs.into_iter().zip(recorders).enumerate() {
         let slot_seed = derive_seed(info.seed, streams::VEC_SLOT.wrapping_add(i as u64));
         let (commands, results, thread) = spawn_live(env, slot_seed, recording)?;
         let mut slot = LiveSlot {
@@ -485,7 +486,7 @@ pub fn replay_train(
             episode_index: 0,
             episode_id: next_live_id,
             obs: Observation::default(),
-            explorer: explorer(config, &spec),
+            explorer: explorer(config, spec),
             episode_return: 0.0,
         };
         next_live_id += 1;
@@ -497,252 +498,323 @@ pub fn replay_train(
         slot.obs = r.reset_observation.unwrap_or_default();
         live.push(slot);
     }
-    let mut transitions = 0u64;
     for slot in &mut live {
-        choose_and_send(&mut learner, slot, &spec, transitions)?;
+        choose_and_send(learner, slot, spec, 0)?;
     }
+    Ok((live, next_live_id))
+}
+
+/// `hybrid.csv`: one row per evaluation with the paper's wall-clock terms.
+struct HybridCsv {
+    path: PathBuf,
+    file: std::fs::File,
+}
+
+impl HybridCsv {
+    fn create(dir: &Path) -> Result<Self, HybridError> {
+        let path = dir.join("hybrid.csv");
+        let mut file =
+            std::fs::File::create(&path).map_err(|e| io("creating hybrid.csv", &path, e))?;
+        writeln!(file, "{HYBRID_CSV_HEADER}").map_err(|e| io("writing hybrid.csv", &path, e))?;
+        Ok(Self { path, file })
+    }
+
+    fn append(
+        &mut self,
+        row: &MetricsRow,
+        s: &ReplayTrainSummary,
+        alpha_window: f64,
+        alpha_total: f64,
+    ) -> Result<(), HybridError> {
+        writeln!(
+            self.file,
+            "{},{},{},{alpha_window},{alpha_total},{},{},{},{},{},{},{},{}",
+            row.env_steps,
+            s.playback_steps,
+            s.live_steps,
+            row.updates,
+            row.wall_s,
+            s.update_s,
+            s.live_wait_s,
+            s.playback_s,
+            s.eval_s,
+            row.eval_return_mean,
+            row.eval_success_rate
+        )
+        .map_err(|e| io("writing hybrid.csv", &self.path, e))
+    }
+}
+
+/// A hybrid run between two transitions.
+struct HybridRun<'p> {
+    plan: &'p ReplayTrainPlan,
+    learner: Ddqn,
+    driver: Driver,
+    mixer: AlphaMixer,
+    live: Vec<LiveSlot>,
+    play: Vec<PlaySlot>,
+    /// Sources of the last `ALPHA_WINDOW` transitions (true: playback).
+    window: VecDeque<bool>,
+    live_rr: usize,
+    play_rr: usize,
+    next_live_id: u64,
+    /// The dataset as it grows with recorded episodes (`--record`).
+    master: Option<Dataset>,
+    csv: HybridCsv,
+    summary: ReplayTrainSummary,
+}
+
+impl HybridRun<'_> {
+    /// Which kind the next transition comes from.
+    fn next_source(&mut self) -> Source {
+        if self.live.is_empty() {
+            Source::Playback
+        } else if self.play.is_empty() {
+            Source::Live
+        } else {
+            self.mixer.next()
+        }
+    }
+
+    /// One transition of the next playback environment in turn.
+    fn playback_step(&mut self) -> Result<(), HybridError> {
+        let t = Instant::now();
+        let index = self.play_rr % self.play.len();
+        let p = &mut self.play[index];
+        self.play_rr += 1;
+        p.env.step_into(0, &mut p.step)?;
+        let id = p.env.episode_id().unwrap_or(0);
+        let add = match self.plan.mix {
+            MixMode::Transitions => Ddqn::add_transition,
+            MixMode::Batch { .. } => Ddqn::add_offline_transition,
+        };
+        add(
+            &mut self.learner,
+            self.live.len() + index,
+            id,
+            &p.obs,
+            p.step.action_index,
+            p.step.reward,
+            &p.step.observation,
+            p.step.terminated,
+            p.step.truncated,
+        )?;
+        if p.step.done() {
+            p.episode_index += 1;
+            p.env
+                .reset_into(episode_seed(p.slot_seed, p.episode_index), &mut p.obs);
+        } else {
+            std::mem::swap(&mut p.obs, &mut p.step.observation);
+        }
+        self.summary.playback_steps += 1;
+        self.summary.playback_s += t.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    /// An episode a live thread committed (`--record`) joins playback if the run says so.
+    fn recorded(&mut self, record: CommitRecord) -> Result<(), HybridError> {
+        self.summary.recorded_episodes += 1;
+        let joins = match self.plan.record.as_ref().map(|r| r.joins) {
+            Some(RecordJoin::All) => true,
+            Some(RecordJoin::Successful) => record.success,
+            Some(RecordJoin::Never) | None => false,
+        };
+        if let (true, Some(m)) = (joins, self.master.as_mut()) {
+            let id = record.episode_id;
+            m.add_committed(record);
+            let snapshot = Arc::new(m.clone());
+            for p in self.play.iter_mut() {
+                p.env.add_episode(snapshot.clone(), id)?;
+            }
+            self.summary.recorded_joined += 1;
+        }
+        Ok(())
+    }
+
+    /// Consumes the next live environment's step (in round-robin order) and sends it its
+    /// next action.
+    fn live_step(&mut self) -> Result<(), HybridError> {
+        let t = Instant::now();
+        let index = self.live_rr % self.live.len();
+        self.live_rr += 1;
+        let r = receive(&self.live[index])?;
+        self.summary.live_wait_s += t.elapsed().as_secs_f64();
+        let step = r.step?;
+        if let Some(record) = r.committed {
+            self.recorded(record)?;
+        }
+        let slot = &mut self.live[index];
+        self.learner.add_transition(
+            index,
+            slot.episode_id,
+            &slot.obs,
+            step.action_index,
+            step.reward,
+            &step.observation,
+            step.terminated,
+            step.truncated,
+        )?;
+        slot.episode_return += step.reward;
+        if step.done() {
+            self.driver
+                .finish_episode(slot.episode_return, step.info.success);
+            slot.episode_return = 0.0;
+            slot.episode_index += 1;
+            slot.episode_id = self.next_live_id;
+            self.next_live_id += 1;
+            slot.explorer.reset(policy_seed(episode_seed(
+                slot.slot_seed,
+                slot.episode_index,
+            )));
+            slot.obs = r.reset_observation.unwrap_or_default();
+        } else {
+            slot.obs = step.observation;
+        }
+        let spec = &self.plan.info.spec;
+        choose_and_send(&mut self.learner, slot, spec, self.driver.env_steps())?;
+        self.summary.live_steps += 1;
+        Ok(())
+    }
+
+    /// Counts a transition of `source`.
+    fn count(&mut self, source: Source) {
+        self.mixer.record(source);
+        if self.window.len() == ALPHA_WINDOW {
+            self.window.pop_front();
+        }
+        self.window.push_back(source == Source::Playback);
+        self.driver.advance(1);
+    }
+
+    /// The training calls due (one every `train_freq` transitions, as in online training).
+    fn train(&mut self) -> Result<(), HybridError> {
+        let t = Instant::now();
+        self.driver.train(&mut self.learner)?;
+        self.summary.update_s += t.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    /// An evaluation round: greedy episodes, a row of `metrics.csv` and one of `hybrid.csv`.
+    fn evaluate(&mut self, eval_envs: &mut [Box<dyn Env>]) -> Result<(), HybridError> {
+        let t = Instant::now();
+        let eval = self.driver.evaluate(&mut self.learner, eval_envs)?;
+        self.summary.eval_s += t.elapsed().as_secs_f64();
+        let row = self.driver.record_evaluation(&self.learner, eval)?;
+        let alpha_window =
+            self.window.iter().filter(|p| **p).count() as f64 / self.window.len().max(1) as f64;
+        self.csv
+            .append(&row, &self.summary, alpha_window, self.mixer.realised())?;
+        self.summary.last = Some(row);
+        Ok(())
+    }
+
+    /// Stops the live threads, finishes `--record`, saves the networks and `summary.json`.
+    fn finish(mut self, started: Instant) -> Result<ReplayTrainSummary, HybridError> {
+        // Dropping the command senders ends the live threads' loops (an episode being
+        // recorded is discarded); waiting for them means nothing is written after the run.
+        let threads: Vec<_> = self
+            .live
+            .iter_mut()
+            .filter_map(|s| s.thread.take())
+            .collect();
+        drop(self.live);
+        for t in threads {
+            if t.join().is_err() {
+                tracing::error!("a live environment thread panicked");
+            }
+        }
+        let mut summary = self.summary;
+        if let Some(rec) = &self.plan.record {
+            if summary.recorded_episodes > 0 {
+                rec.writer.note_provenance()?;
+            }
+            crate::store::write_card(rec.writer.dir())?;
+        }
+        let dir = self.plan.run_dir.as_path();
+        summary.mix = Some(self.plan.mix);
+        self.learner.save(&checkpoint_dir(dir))?;
+        summary.transitions = self.driver.env_steps();
+        summary.alpha_realised = self.mixer.realised();
+        summary.updates = self.learner.updates().iter().sum();
+        summary.first_success_90 = self
+            .driver
+            .progress()
+            .first_success_90
+            .as_ref()
+            .map(|r| (r.env_steps, r.wall_s));
+        summary.wall_s = started.elapsed().as_secs_f64();
+        let json =
+            serde_json::to_vec_pretty(&summary).map_err(|e| HybridError::Plan(e.to_string()))?;
+        std::fs::write(dir.join("summary.json"), json)
+            .map_err(|e| io("writing summary.json", dir, e))?;
+        Ok(summary)
+    }
+}
+
+/// Runs Hybrid Batch Learning as `plan` says, with `live_envs` exploring and `eval_envs`
+/// evaluating (both built by the caller as `plan.info` describes).
+pub fn replay_train(
+    plan: &ReplayTrainPlan,
+    live_envs: Vec<Box<dyn Env>>,
+    mut eval_envs: Vec<Box<dyn Env>>,
+    stop: &AtomicBool,
+    progress: &mut dyn FnMut(u64, u64),
+) -> Result<ReplayTrainSummary, HybridError> {
+    let started = Instant::now();
+    let (config, info) = (&plan.config, &plan.info);
+    config.validate()?;
+    let mixer = AlphaMixer::new(plan.alpha).map_err(HybridError::Plan)?;
+    check_live_envs(plan, &live_envs, &eval_envs)?;
+    let mut play = playback_slots(plan)?;
+    let (recorders, master) = live_recorders(plan, &live_envs)?;
+    let dir = plan.run_dir.as_path();
+    create_run_dir(dir, config, info, "choose a new --out")?;
+    let csv = HybridCsv::create(dir)?;
+    let kind = NetKind::from_mode(info.mode);
+    let mut learner =
+        Ddqn::with_image_shape(config, &info.spec, kind, info.image_shape(), info.seed)?;
+    if let MixMode::Batch { offline_share } = plan.mix {
+        learner.enable_offline_buffer(offline_share)?;
+    }
+    let (live, next_live_id) = start_live(&mut learner, live_envs, recorders, config, info)?;
     for p in play.iter_mut() {
         p.env.reset_into(episode_seed(p.slot_seed, 0), &mut p.obs);
     }
-
-    let mut summary = ReplayTrainSummary::default();
-    let mut window: std::collections::VecDeque<bool> =
-        std::collections::VecDeque::with_capacity(1000);
-    let (mut live_rr, mut play_rr) = (0usize, 0usize);
-    let mut next_eval = config.eval_every.max(1);
-    let mut eval_round = 0u64;
-    let mut train_calls = 0u64;
-    let mut recent: Vec<(f64, bool)> = Vec::new();
-    // Updates, loss sum, Q mean sum, auxiliary loss sum and Q max since the last row.
-    let mut accum = (0u64, 0.0f64, 0.0f64, 0.0f64, f64::NEG_INFINITY);
-    let mut last_row_t = Instant::now();
-    let (mut last_row_steps, mut last_row_updates) = (0u64, 0u64);
-    while transitions < plan.steps {
+    let driver = Driver::new(config, dir, plan.steps, info.seed, started)
+        .with_nan_aux_loss_without_head(true);
+    let mut run = HybridRun {
+        plan,
+        learner,
+        driver,
+        mixer,
+        live,
+        play,
+        window: VecDeque::with_capacity(ALPHA_WINDOW),
+        live_rr: 0,
+        play_rr: 0,
+        next_live_id,
+        master,
+        csv,
+        summary: ReplayTrainSummary::default(),
+    };
+    while !run.driver.finished() {
         if stop.load(Ordering::Relaxed) {
-            summary.interrupted = true;
+            run.summary.interrupted = true;
             break;
         }
-        let source = if live.is_empty() {
-            Source::Playback
-        } else if play.is_empty() {
-            Source::Live
-        } else {
-            mixer.next()
-        };
+        let source = run.next_source();
         match source {
-            Source::Playback => {
-                let t = Instant::now();
-                let n_play = play.len();
-                let index = play_rr % n_play;
-                let p = &mut play[index];
-                play_rr += 1;
-                p.env.step_into(0, &mut p.step)?;
-                let id = p.env.episode_id().unwrap_or(0);
-                let add = match plan.mix {
-                    MixMode::Transitions => Ddqn::add_transition,
-                    MixMode::Batch { .. } => Ddqn::add_offline_transition,
-                };
-                add(
-                    &mut learner,
-                    live.len() + index,
-                    id,
-                    &p.obs,
-                    p.step.action_index,
-                    p.step.reward,
-                    &p.step.observation,
-                    p.step.terminated,
-                    p.step.truncated,
-                )?;
-                if p.step.done() {
-                    p.episode_index += 1;
-                    p.env
-                        .reset_into(episode_seed(p.slot_seed, p.episode_index), &mut p.obs);
-                } else {
-                    std::mem::swap(&mut p.obs, &mut p.step.observation);
-                }
-                summary.playback_steps += 1;
-                summary.playback_s += t.elapsed().as_secs_f64();
-            }
-            Source::Live => {
-                let t = Instant::now();
-                let n = live.len();
-                let slot = &mut live[live_rr % n];
-                live_rr += 1;
-                let r = receive(slot)?;
-                summary.live_wait_s += t.elapsed().as_secs_f64();
-                let step = r.step?;
-                if let Some(record) = r.committed {
-                    summary.recorded_episodes += 1;
-                    let joins = match plan.record.as_ref().map(|r| r.joins) {
-                        Some(RecordJoin::All) => true,
-                        Some(RecordJoin::Successful) => record.success,
-                        Some(RecordJoin::Never) | None => false,
-                    };
-                    if let (true, Some(m)) = (joins, master.as_mut()) {
-                        let id = record.episode_id;
-                        m.add_committed(record);
-                        let snapshot = Arc::new(m.clone());
-                        for p in play.iter_mut() {
-                            p.env.add_episode(snapshot.clone(), id)?;
-                        }
-                        summary.recorded_joined += 1;
-                    }
-                }
-                learner.add_transition(
-                    (live_rr - 1) % n,
-                    slot.episode_id,
-                    &slot.obs,
-                    step.action_index,
-                    step.reward,
-                    &step.observation,
-                    step.terminated,
-                    step.truncated,
-                )?;
-                slot.episode_return += step.reward;
-                if step.done() {
-                    recent.push((slot.episode_return, step.info.success));
-                    if recent.len() > config.train_stats_window.max(1) {
-                        recent.remove(0);
-                    }
-                    slot.episode_return = 0.0;
-                    slot.episode_index += 1;
-                    slot.episode_id = next_live_id;
-                    next_live_id += 1;
-                    slot.explorer.reset(policy_seed(episode_seed(
-                        slot.slot_seed,
-                        slot.episode_index,
-                    )));
-                    slot.obs = r.reset_observation.unwrap_or_default();
-                } else {
-                    slot.obs = step.observation;
-                }
-                choose_and_send(&mut learner, slot, &spec, transitions)?;
-                summary.live_steps += 1;
-            }
+            Source::Playback => run.playback_step()?,
+            Source::Live => run.live_step()?,
         }
-        mixer.record(source);
-        if window.len() == 1000 {
-            window.pop_front();
+        run.count(source);
+        run.train()?;
+        if run.driver.evaluation_due() {
+            run.evaluate(&mut eval_envs)?;
         }
-        window.push_back(source == Source::Playback);
-        transitions += 1;
-        // Updates: one train call every train_freq transitions, as in online training.
-        let due = transitions / config.train_freq.max(1);
-        if transitions < config.learning_starts {
-            train_calls = due;
-        }
-        while train_calls < due {
-            let t = Instant::now();
-            let s = learner.update()?;
-            summary.update_s += t.elapsed().as_secs_f64();
-            if s.updates > 0 {
-                accum.0 += 1;
-                accum.1 += s.loss;
-                accum.2 += s.q_mean;
-                accum.3 += s.aux_loss;
-                accum.4 = accum.4.max(s.q_max);
-            }
-            train_calls += 1;
-        }
-        if transitions >= next_eval || transitions >= plan.steps {
-            let t = Instant::now();
-            let (ret, success) = evaluate(
-                &mut learner,
-                &mut eval_envs,
-                config.eval_episodes,
-                info.seed,
-                eval_round * config.eval_episodes as u64,
-            )?;
-            summary.eval_s += t.elapsed().as_secs_f64();
-            eval_round += 1;
-            while next_eval <= transitions {
-                next_eval += config.eval_every.max(1);
-            }
-            let wall = started.elapsed().as_secs_f64();
-            let updates: u64 = learner.updates().iter().sum();
-            let dt = last_row_t.elapsed().as_secs_f64().max(1e-9);
-            let n = accum.0.max(1) as f64;
-            let row = MetricsRow {
-                env_steps: transitions,
-                episodes: eval_round,
-                updates,
-                wall_s: wall,
-                eval_episodes: config.eval_episodes as u64,
-                eval_return_mean: ret,
-                eval_success_rate: success,
-                train_return_mean: if recent.is_empty() {
-                    f64::NAN
-                } else {
-                    recent.iter().map(|r| r.0).sum::<f64>() / recent.len() as f64
-                },
-                train_success_rate: if recent.is_empty() {
-                    f64::NAN
-                } else {
-                    recent.iter().filter(|r| r.1).count() as f64 / recent.len() as f64
-                },
-                loss: if accum.0 == 0 { f64::NAN } else { accum.1 / n },
-                aux_loss: if accum.0 == 0 || !learner.kind().has_image() {
-                    f64::NAN
-                } else {
-                    accum.3 / n
-                },
-                q_mean: if accum.0 == 0 { f64::NAN } else { accum.2 / n },
-                q_max: if accum.0 == 0 { f64::NAN } else { accum.4 },
-                env_steps_per_s: (transitions - last_row_steps) as f64 / dt,
-                updates_per_s: (updates - last_row_updates) as f64 / dt,
-                replay_observations: learner.replay().observations() as u64,
-            };
-            crate::rl::metrics::append(&metrics_path, &row)?;
-            let alpha_window =
-                window.iter().filter(|p| **p).count() as f64 / window.len().max(1) as f64;
-            writeln!(
-                hybrid_csv,
-                "{transitions},{},{},{alpha_window},{},{updates},{wall},{},{},{},{},{ret},{success}",
-                summary.playback_steps,
-                summary.live_steps,
-                mixer.realised(),
-                summary.update_s,
-                summary.live_wait_s,
-                summary.playback_s,
-                summary.eval_s
-            )
-            .map_err(|e| io("writing hybrid.csv", &hybrid_path, e))?;
-            if summary.first_success_90.is_none() && success >= 0.9 {
-                summary.first_success_90 = Some((transitions, wall));
-            }
-            summary.last = Some(row);
-            accum = (0, 0.0, 0.0, 0.0, f64::NEG_INFINITY);
-            last_row_t = Instant::now();
-            last_row_steps = transitions;
-            last_row_updates = updates;
-        }
-        progress(transitions, plan.steps);
+        progress(run.driver.env_steps(), plan.steps);
     }
-    // Stop the live threads (dropping the command senders ends their loops; an episode being
-    // recorded is discarded) and wait for them, so nothing is written after the run.
-    let threads: Vec<_> = live.iter_mut().filter_map(|s| s.thread.take()).collect();
-    drop(live);
-    for t in threads {
-        if t.join().is_err() {
-            tracing::error!("a live environment thread panicked");
-        }
-    }
-    if let Some(rec) = &plan.record {
-        if summary.recorded_episodes > 0 {
-            rec.writer.note_provenance()?;
-        }
-        crate::store::write_card(rec.writer.dir())?;
-    }
-    summary.mix = Some(plan.mix);
-    learner.save(&checkpoint_dir(dir))?;
-    summary.transitions = transitions;
-    summary.alpha_realised = mixer.realised();
-    summary.updates = learner.updates().iter().sum();
-    summary.wall_s = started.elapsed().as_secs_f64();
-    let json = serde_json::to_vec_pretty(&summary).map_err(|e| HybridError::Plan(e.to_string()))?;
-    std::fs::write(dir.join("summary.json"), json)
-        .map_err(|e| io("writing summary.json", dir, e))?;
-    Ok(summary)
+    run.finish(started)
 }
 
 fn send(slot: &LiveSlot, cmd: Command) -> Result<(), HybridError> {

@@ -455,3 +455,54 @@ fn the_demo_runs_end_to_end_at_a_small_scale() {
             .is_file()
     );
 }
+
+#[test]
+fn runs_keep_the_best_network_and_count_finished_live_episodes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("nm");
+    record(&data, &["--cameras", "none"]);
+    let run = tmp.path().join("run");
+    let cfg = config(tmp.path());
+    // --record commits every live episode the loop consumes the end of, so the count of
+    // recorded episodes is the count of finished live episodes.
+    let (code, _, err) = hbl(&[
+        "replay-train",
+        "--alpha",
+        "0.5",
+        "--data",
+        data.to_str().unwrap(),
+        "--mode",
+        "state",
+        "--record",
+        "--steps",
+        "2000",
+        "--config",
+        &cfg,
+        "--seed",
+        "3",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("summary.json")).unwrap()).unwrap();
+    let finished = summary["recorded_episodes"].as_u64().unwrap();
+    assert!(finished >= 5, "1000 live steps end several episodes");
+    let rows = hbl::rl::metrics::read(&run.join("metrics.csv")).unwrap();
+    assert_eq!(rows.len(), 4, "an evaluation every 500 transitions");
+    let episodes: Vec<u64> = rows.iter().map(|r| r.episodes).collect();
+    assert!(episodes.is_sorted(), "{episodes:?}");
+    assert_eq!(
+        episodes.last().copied(),
+        Some(finished),
+        "episodes counts finished live episodes, not evaluation rounds"
+    );
+    // best/: network 0 at the best evaluation, which `CheckpointPolicy::load_best` reads.
+    assert!(run.join("best").join("q0.bpk").is_file());
+    let best: hbl::rl::MetricsRow =
+        serde_json::from_slice(&std::fs::read(run.join("best").join("metrics_row.json")).unwrap())
+            .unwrap();
+    assert!(rows.iter().any(|r| r.env_steps == best.env_steps));
+    let (info, _) = hbl::rl::train::load_run(&run).unwrap();
+    hbl::rl::CheckpointPolicy::load_best(&run, &info.spec).unwrap();
+}
