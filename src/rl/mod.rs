@@ -12,8 +12,10 @@
 //! - `explore`: quantized Ornstein–Uhlenbeck noise with nearest-bin snapping, ε-greedy, greedy;
 //! - `ddqn`: two online Q-networks, their two targets and optimisers (`Ddqn`): `act` (one
 //!   batched greedy forward), `add_transition`, `update`, checkpoints;
-//! - `train`: the `hbl train` driver over any `Vec<Box<dyn Env>>` (evaluation, metrics,
-//!   checkpoints, exact resume);
+//! - `driver`: what every training loop shares (`Driver`): the run directory, the update and
+//!   evaluation schedules, the stats window, metrics rows, first-success-90 and `best/`;
+//! - `train`: the `hbl train` lockstep loop over any `Vec<Box<dyn Env>>` on the driver
+//!   (checkpoints, exact resume);
 //! - `metrics`, `plot`: the metrics table (`metrics.csv`) and PNG learning curves;
 //! - `policy`: a checkpoint as an `env::Policy` (`CheckpointPolicy::load(run_dir, &spec)`).
 //!
