@@ -20,7 +20,7 @@ use crate::spec::{CameraSpec, EnvSpec};
 pub use image::{ImageInput, depth_to_u8};
 pub use latency::Latency;
 pub use policy::{ConstantPolicy, OuConfig, OuNoise, OuNoisePolicy, Policy, UniformRandomPolicy};
-pub use vec_env::{VecEnv, VecStep};
+pub use vec_env::{VecEnv, VecStep, slot_seed};
 
 /// What an environment puts in its observations besides the state vector.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]

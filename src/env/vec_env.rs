@@ -12,6 +12,13 @@ use rayon::prelude::*;
 use super::{Env, EnvError, Observation, Step, derive_seed, episode_seed, streams};
 use crate::spec::EnvSpec;
 
+/// The seed slot `slot` of a vectorised run draws its episode seeds from (episode `k`:
+/// `episode_seed(slot_seed(run_seed, slot), k)`): the rule `VecEnv` and the training loops,
+/// which step their slots themselves, share.
+pub fn slot_seed(run_seed: u64, slot: usize) -> u64 {
+    derive_seed(run_seed, streams::VEC_SLOT.wrapping_add(slot as u64))
+}
+
 /// What one slot did in one vectorised step.
 #[derive(Debug, Clone, Default)]
 pub struct VecStep {
@@ -104,7 +111,7 @@ impl VecEnv {
             .map(|(i, env)| Slot {
                 env,
                 error: None,
-                slot_seed: derive_seed(run_seed, streams::VEC_SLOT.wrapping_add(i as u64)),
+                slot_seed: slot_seed(run_seed, i),
                 episode_index: 0,
                 episode_seed: 0,
                 observation: Observation::default(),

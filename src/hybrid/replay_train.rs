@@ -29,7 +29,7 @@ use std::time::Instant;
 use super::mix::{AlphaMixer, MixMode, Source};
 use super::playback::{PlaybackEnv, PlaybackOptions};
 use crate::env::{
-    Env, EnvError, Observation, Step, derive_seed, episode_seed, policy_seed, streams,
+    Env, EnvError, Observation, Step, derive_seed, episode_seed, policy_seed, slot_seed,
 };
 use crate::record::{LiveRecorder, RecordError};
 use crate::rl::config::DdqnConfig;
@@ -188,18 +188,18 @@ impl LiveIds {
     }
 }
 
+/// A live thread's command sender, result receiver and handle.
+type LiveThread = (
+    mpsc::Sender<Command>,
+    mpsc::Receiver<LiveResult>,
+    std::thread::JoinHandle<()>,
+);
+
 fn spawn_live(
     env: Box<dyn Env>,
     slot_seed: u64,
     recording: Option<LiveRecording>,
-) -> Result<
-    (
-        mpsc::Sender<Command>,
-        mpsc::Receiver<LiveResult>,
-        std::thread::JoinHandle<()>,
-    ),
-    HybridError,
-> {
+) -> Result<LiveThread, HybridError> {
     let (ctx, crx) = mpsc::channel::<Command>();
     let (rtx, rrx) = mpsc::channel::<LiveResult>();
     let handle = std::thread::Builder::new()
@@ -476,7 +476,7 @@ fn start_live(
     let mut live: Vec<LiveSlot> = Vec::with_capacity(envs.len());
     let mut next_live_id = LIVE_IDS;
     for (i, (env, recording)) in envs.into_iter().zip(recorders).enumerate() {
-        let slot_seed = derive_seed(info.seed, streams::VEC_SLOT.wrapping_add(i as u64));
+        let slot_seed = slot_seed(info.seed, i);
         let (commands, results, thread) = spawn_live(env, slot_seed, recording)?;
         let mut slot = LiveSlot {
             commands,

@@ -12,7 +12,7 @@
 //! mode, image size, camera stack, seed, workers, spec), `metrics.csv`, `checkpoint/` (networks,
 //! targets, optimisers, replay, counters, per-slot state), `best/` (network 0 at the best
 //! evaluation so far: highest success rate, then return). Seeds: slot `i` starts episode `k`
-//! with `episode_seed(derive_seed(seed, VEC_SLOT + i), k)` (the `VecEnv` rule) and resets its
+//! with `episode_seed(slot_seed(seed, i), k)` (the `VecEnv` rule) and resets its
 //! exploration with `policy_seed` of that; episode ids count episode starts in slot order, and
 //! `assign_net(id)` picks the network.
 //!
@@ -38,9 +38,7 @@ pub use super::driver::{
 use super::explore::{Explorer, ExplorerState};
 use super::metrics::{self, MetricsRow};
 use super::nets::NetKind;
-use crate::env::{
-    Env, EnvError, Observation, Step, derive_seed, episode_seed, policy_seed, streams,
-};
+use crate::env::{Env, EnvError, Observation, Step, episode_seed, policy_seed, slot_seed};
 use crate::spec::EnvSpec;
 
 /// What to train and where.
@@ -120,7 +118,7 @@ impl Slot {
     fn new(env: Box<dyn Env>, i: usize, seed: u64, config: &DdqnConfig, spec: &EnvSpec) -> Self {
         Self {
             env,
-            slot_seed: derive_seed(seed, streams::VEC_SLOT.wrapping_add(i as u64)),
+            slot_seed: slot_seed(seed, i),
             obs: Observation::default(),
             step: Step::default(),
             error: None,
@@ -433,7 +431,10 @@ pub fn train(
             let eval = driver.evaluate(&mut learner, &mut eval_envs)?;
             driver.record_evaluation(&learner, eval)?;
             let every = config.checkpoint_every_evals;
-            if every > 0 && driver.progress().eval_rounds % every == 0 && !driver.finished() {
+            if every > 0
+                && driver.progress().eval_rounds.is_multiple_of(every)
+                && !driver.finished()
+            {
                 save_checkpoint(dir, &learner, &slots, &driver, next_episode_id)?;
             }
         }

@@ -458,7 +458,7 @@ fn the_demo_runs_end_to_end_at_a_small_scale() {
 
 #[test]
 fn runs_keep_the_best_network_and_count_finished_live_episodes() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = tempfile::tempdir().expect("tmp");
     let data = tmp.path().join("nm");
     record(&data, &["--cameras", "none"]);
     let run = tmp.path().join("run");
@@ -470,7 +470,7 @@ fn runs_keep_the_best_network_and_count_finished_live_episodes() {
         "--alpha",
         "0.5",
         "--data",
-        data.to_str().unwrap(),
+        data.to_str().expect("utf-8"),
         "--mode",
         "state",
         "--record",
@@ -481,14 +481,17 @@ fn runs_keep_the_best_network_and_count_finished_live_episodes() {
         "--seed",
         "3",
         "--out",
-        run.to_str().unwrap(),
+        run.to_str().expect("utf-8"),
     ]);
     assert_eq!(code, 0, "{err}");
     let summary: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(run.join("summary.json")).unwrap()).unwrap();
-    let finished = summary["recorded_episodes"].as_u64().unwrap();
+        serde_json::from_slice(&std::fs::read(run.join("summary.json")).expect("summary"))
+            .expect("summary.json");
+    let finished = summary["recorded_episodes"]
+        .as_u64()
+        .expect("recorded_episodes");
     assert!(finished >= 5, "1000 live steps end several episodes");
-    let rows = hbl::rl::metrics::read(&run.join("metrics.csv")).unwrap();
+    let rows = hbl::rl::metrics::read(&run.join("metrics.csv")).expect("metrics.csv");
     assert_eq!(rows.len(), 4, "an evaluation every 500 transitions");
     let episodes: Vec<u64> = rows.iter().map(|r| r.episodes).collect();
     assert!(episodes.is_sorted(), "{episodes:?}");
@@ -499,10 +502,11 @@ fn runs_keep_the_best_network_and_count_finished_live_episodes() {
     );
     // best/: network 0 at the best evaluation, which `CheckpointPolicy::load_best` reads.
     assert!(run.join("best").join("q0.bpk").is_file());
-    let best: hbl::rl::MetricsRow =
-        serde_json::from_slice(&std::fs::read(run.join("best").join("metrics_row.json")).unwrap())
-            .unwrap();
+    let best: hbl::rl::MetricsRow = serde_json::from_slice(
+        &std::fs::read(run.join("best").join("metrics_row.json")).expect("row"),
+    )
+    .expect("best/metrics_row.json");
     assert!(rows.iter().any(|r| r.env_steps == best.env_steps));
-    let (info, _) = hbl::rl::train::load_run(&run).unwrap();
-    hbl::rl::CheckpointPolicy::load_best(&run, &info.spec).unwrap();
+    let (info, _) = hbl::rl::train::load_run(&run).expect("run.json");
+    hbl::rl::CheckpointPolicy::load_best(&run, &info.spec).expect("best/ loads");
 }
