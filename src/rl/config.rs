@@ -89,7 +89,11 @@ pub struct NetConfig {
     /// Width of the image branch and of the state branch before they are joined (mixed mode).
     #[config(default = 64)]
     pub branch_width: usize,
-    #[config(default = "NormKind::Batch")]
+    /// LayerNorm by default: with BatchNorm (the paper's), the training forward normalises by
+    /// batch statistics while targets and acting use running statistics, and the Q-values
+    /// diverge (docs/experiments.md §2: 5 of 8 seeds of the corridor test overshoot the
+    /// achievable return by 2–100×; LayerNorm holds all 8 within 3 %).
+    #[config(default = "NormKind::Layer")]
     pub norm: NormKind,
     /// Weight of the auxiliary L2 state-prediction loss added to the Q loss (image and mixed
     /// modes; 0 removes the head).
@@ -102,7 +106,9 @@ pub struct NetConfig {
 pub struct DdqnConfig {
     #[config(default = "NetConfig::new()")]
     pub net: NetConfig,
-    #[config(default = "TargetKind::VanHasselt")]
+    /// The reference's clipped double-Q by default: it holds the Q-values closer to the
+    /// achievable return than van Hasselt's target on Needle Master (docs/experiments.md §2).
+    #[config(default = "TargetKind::ClippedMin")]
     pub target: TargetKind,
     #[config(default = "LossKind::Huber")]
     pub loss: LossKind,
@@ -129,8 +135,9 @@ pub struct DdqnConfig {
     /// Observations the replay ring holds (each frame once).
     #[config(default = 100000)]
     pub replay_capacity: usize,
-    /// n of n-step returns (1: one-step TD).
-    #[config(default = 1)]
+    /// n of n-step returns (1: one-step TD). 3 carries a gate's reward back three times as
+    /// fast per update.
+    #[config(default = 3)]
     pub n_step: usize,
     /// Environment steps before the first update.
     #[config(default = 2000)]
@@ -143,7 +150,10 @@ pub struct DdqnConfig {
     /// (0: soft updates with `tau`).
     #[config(default = 0)]
     pub hard_update_period: u64,
-    #[config(default = "ExplorationKind::Ou")]
+    /// ε-greedy by default: the paper's OU noise (σ 0.5, stationary spread ≈ 0.95 of the
+    /// half-range) swamps the greedy action, so a learner almost never sees its own policy
+    /// finish an episode (docs/experiments.md §2).
+    #[config(default = "ExplorationKind::EpsilonGreedy")]
     pub exploration: ExplorationKind,
     #[config(default = 0.15)]
     pub ou_theta: f64,
@@ -189,6 +199,10 @@ impl DdqnConfig {
         c.net.cnn_max_width = 2048;
         c.net.cnn_strides = vec![2, 1, 2, 1, 2, 1, 2, 2];
         c.net.branch_width = 50;
+        c.net.norm = NormKind::Batch;
+        c.target = TargetKind::ClippedMin;
+        c.n_step = 1;
+        c.exploration = ExplorationKind::Ou;
         c.loss = LossKind::Mse;
         c.learning_rate = 5e-5;
         c.grad_clip_norm = 0.0;
@@ -346,11 +360,11 @@ mod tests {
     #[test]
     fn partial_config_merges_over_defaults_and_unknown_fields_fail() {
         let c = DdqnConfig::from_json_str(
-            r#"{"gamma": 0.9, "net": {"norm": "layer"}, "target": "clipped_min"}"#,
+            r#"{"gamma": 0.9, "net": {"norm": "batch"}, "target": "clipped_min"}"#,
         )
         .expect("valid");
         assert_eq!(c.gamma, 0.9);
-        assert_eq!(c.net.norm, NormKind::Layer);
+        assert_eq!(c.net.norm, NormKind::Batch);
         assert_eq!(c.target, TargetKind::ClippedMin);
         assert_eq!(c.batch_size, DdqnConfig::default().batch_size);
         assert!(DdqnConfig::from_json_str(r#"{"gama": 0.9}"#).is_err());

@@ -984,7 +984,8 @@ mod tests {
             max_steps: 10,
             sim_state_fields: vec![],
         };
-        let config = DdqnConfig::new().with_batch_size(32);
+        // One-step transitions, so that a transition's reward tells its ring.
+        let config = DdqnConfig::new().with_batch_size(32).with_n_step(1);
         let mut learner = Ddqn::new(&config, &spec, NetKind::State, None, 3).unwrap();
         learner.enable_offline_buffer(0.75).unwrap();
         let obs = |k: usize| Observation {

@@ -30,6 +30,8 @@ struct Corridor {
     pos: i32,
     t: u32,
     active: bool,
+    /// Frames carry nothing: every pixel black (the mixed-mode control).
+    blank: bool,
 }
 
 impl Corridor {
@@ -57,6 +59,15 @@ impl Corridor {
             pos: 0,
             t: 0,
             active: false,
+            blank: false,
+        }
+    }
+
+    /// The corridor with black frames: an image carries nothing, the state everything.
+    fn blank(mode: ObsMode) -> Self {
+        Self {
+            blank: true,
+            ..Self::new(mode)
         }
     }
 
@@ -67,7 +78,7 @@ impl Corridor {
         obs.image = self.mode.has_image().then(|| {
             let mut rgb = vec![0u8; (PX * PX * 3) as usize];
             let col = (self.pos * 2) as u32;
-            for y in 0..PX {
+            for y in (0..PX).filter(|_| !self.blank) {
                 for c in 0..3 {
                     rgb[((y * PX + col) * 3 + c) as usize] = 255;
                 }
@@ -348,6 +359,8 @@ fn each_transition_trains_exactly_the_network_of_its_episode() {
     let spec = Corridor::new(ObsMode::State).spec.clone();
     let mut config = tiny_config();
     config.replay_capacity = 1000;
+    // One-step transitions, so that each step is one queued transition at once.
+    config.n_step = 1;
     let mut d = Ddqn::new(&config, &spec, NetKind::State, None, 0).expect("learner");
     // Episode e has e + 1 steps; episodes 0, 2, 4 → net 0 (1 + 3 + 5 = 9), 1, 3, 5 → net 1 (2 + 4 + 6 = 12).
     let mut env = Corridor::new(ObsMode::State);
@@ -531,8 +544,9 @@ fn add_random_episodes(d: &mut Ddqn, env: &mut Corridor, episodes: u64, seed: u6
 fn the_two_networks_steps_give_the_same_result_on_one_thread_two_threads_or_in_turn() {
     // `update` runs the two image-network steps at once; they must be independent: the same
     // networks come out of a 1-thread pool, a 2-thread pool, and `update_net(0)` then
-    // `update_net(1)` (with the default van Hasselt targets network 1 never reads network 0).
+    // `update_net(1)` (with van Hasselt targets network 1 never reads network 0).
     let mut config = tiny_config();
+    config.target = hbl::rl::TargetKind::VanHasselt;
     config.net.cnn_strides = vec![2, 1, 2, 1, 1, 1, 1, 1];
     config.net.cnn_max_width = 16;
     config.batch_size = 8;
@@ -968,4 +982,82 @@ fn stereo_and_depth_surgery_runs_train_6_and_4_channel_networks() {
             String::from_utf8_lossy(&out.stderr)
         );
     }
+}
+
+/// The root cause of the Q-value overshoot on other CPUs: with BatchNorm the corridor's
+/// Q-values diverged on 5 of 8 seeds here (q_max 2.6–111 against an achievable return of 1).
+/// The default learner must hold them near the return, and solve the task, on every seed.
+#[test]
+fn the_default_learner_holds_q_to_the_achievable_return_on_every_seed() {
+    for seed in 0..4u64 {
+        let dir = tempfile::tempdir().expect("tmp");
+        let run_dir = dir.path().join("run");
+        let plan = TrainPlan {
+            config: tiny_config(),
+            info: info(ObsMode::State, seed, 2),
+            run_dir: run_dir.clone(),
+            steps: 4000,
+            resume: false,
+        };
+        hbl::rl::train(
+            &plan,
+            envs(2, ObsMode::State),
+            envs(3, ObsMode::State),
+            &AtomicBool::new(false),
+            &mut |_| {},
+        )
+        .expect("train");
+        let rows = metrics::read(&run_dir.join(metrics::FILE_NAME)).expect("metrics");
+        let last = rows.last().expect("row");
+        assert_eq!(last.eval_success_rate, 1.0, "seed {seed}: {rows:?}");
+        for r in &rows {
+            assert!(r.q_max < 1.7, "seed {seed}: Q overshoots the return: {r:?}");
+        }
+        assert!(
+            last.q_max < 1.25,
+            "seed {seed}: Q overshoots the return: {last:?}"
+        );
+    }
+}
+
+/// The learning outcome of the default config, pinned: `hbl train --mode state` with no
+/// `--config` solves `needle:two-gates` (every greedy evaluation episode passes both gates) in
+/// a short fixed-seed run, and its `best/` network is the solving one. On main before the
+/// defaults changed (BatchNorm, van Hasselt, one-step TD, OU σ 0.5) no seed of 10 got there in
+/// 200,000 steps; now the first 90% evaluation comes at 25,000–70,000 steps
+/// (docs/experiments.md §2), so 100,000 leaves a margin for other CPUs' rounding.
+#[test]
+fn the_default_state_learner_solves_needle_two_gates() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let run_dir = dir.path().join("needle-state");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_hbl"))
+        .args([
+            "-q",
+            "train",
+            "--env",
+            "needle:two-gates",
+            "--mode",
+            "state",
+            "--steps",
+            "100000",
+            "--seed",
+            "2",
+        ])
+        .arg("--out")
+        .arg(&run_dir)
+        .output()
+        .expect("run hbl");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rows = metrics::read(&run_dir.join(metrics::FILE_NAME)).expect("metrics");
+    let best = rows.iter().map(|r| r.eval_success_rate).fold(0.0, f64::max);
+    assert!(best >= 0.9, "no evaluation reached 90%: {rows:?}");
+    let best_row: metrics::MetricsRow = serde_json::from_str(
+        &std::fs::read_to_string(run_dir.join("best/metrics_row.json")).expect("best row"),
+    )
+    .expect("best row json");
+    assert!(best_row.eval_success_rate >= 0.9, "{best_row:?}");
 }
