@@ -168,8 +168,9 @@ pub struct DdqnConfig {
     /// Evaluate (greedy episodes on live environments) every this many environment steps.
     #[config(default = 5000)]
     pub eval_every: u64,
-    /// Greedy episodes per evaluation, spread over the evaluation environments.
-    #[config(default = 4)]
+    /// Greedy episodes per evaluation, spread over the evaluation environments: 20, so that a
+    /// success rate on random targets (surgery:reach) moves in steps of 5 %.
+    #[config(default = 20)]
     pub eval_episodes: usize,
     /// Write a checkpoint at every this many evaluations (0: only at the end of the run).
     #[config(default = 1)]

@@ -1061,3 +1061,35 @@ fn the_default_state_learner_solves_needle_two_gates() {
     .expect("best row json");
     assert!(best_row.eval_success_rate >= 0.9, "{best_row:?}");
 }
+
+/// Pixels that learn, pinned on a task small enough for CI: an image network (16 px, no state
+/// input) learns the corridor from its frames alone — the agent is a bright column — and its
+/// best evaluation is a greedy policy that solves it from every start.
+#[test]
+fn an_image_network_learns_the_corridor_from_frames() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let run_dir = dir.path().join("image");
+    let mut config = tiny_config();
+    config.net.cnn_strides = vec![2, 1, 2, 1, 1, 1, 1, 1];
+    config.net.cnn_max_width = 16;
+    let summary = run(&config, ObsMode::Image, &run_dir, 2000, false);
+    let rows = metrics::read(&run_dir.join(metrics::FILE_NAME)).expect("metrics");
+    assert!(summary.first_success_90.is_some(), "{rows:?}");
+    let spec = Corridor::new(ObsMode::Image).spec.clone();
+    let mut best = CheckpointPolicy::load_best(&run_dir, &spec).expect("best");
+    for start in 0..3u64 {
+        let mut env = Corridor::new(ObsMode::Image);
+        let mut obs = env.reset(start);
+        let solved = loop {
+            let step = env.step(best.act(&obs)).expect("step");
+            if step.done() {
+                break step.info.success;
+            }
+            obs = step.observation;
+        };
+        assert!(
+            solved,
+            "start {start}: the best image network does not solve it"
+        );
+    }
+}
