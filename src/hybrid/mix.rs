@@ -35,7 +35,7 @@ impl AlphaMixer {
     /// α in [0, 1]: 0 is live only, 1 is playback only, 0.96 the paper's curriculum setting.
     pub fn new(alpha: f64) -> Result<Self, String> {
         if !(0.0..=1.0).contains(&alpha) || !alpha.is_finite() {
-            return Err(format!("--alpha {alpha} is not in [0, 1]"));
+            return Err(format!("α {alpha} is not in [0, 1]"));
         }
         Ok(AlphaMixer {
             alpha,

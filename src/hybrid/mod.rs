@@ -10,5 +10,6 @@ pub mod replay_train;
 pub use mix::{AlphaMixer, MixMode};
 pub use playback::{PlaybackEnv, PlaybackOptions};
 pub use replay_train::{
-    HybridError, RecordJoin, RecordLive, ReplayTrainPlan, ReplayTrainSummary, replay_train,
+    HybridError, HybridEvaluation, RecordJoin, RecordLive, ReplayTrainPlan, ReplayTrainSummary,
+    SettingsError, replay_train,
 };

@@ -43,6 +43,8 @@ pub enum HybridError {
     #[error("{0}")]
     Plan(String),
     #[error(transparent)]
+    Settings(#[from] SettingsError),
+    #[error(transparent)]
     Rl(#[from] RlError),
     #[error(transparent)]
     Env(#[from] EnvError),
@@ -57,6 +59,19 @@ pub enum HybridError {
         #[source]
         source: std::io::Error,
     },
+}
+
+/// A plan's settings that cannot work, found by `ReplayTrainPlan::validate_settings` before
+/// a dataset is opened or a directory created. Messages name the setting, not how a caller
+/// spells it; a command line maps each to its own flag.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SettingsError {
+    #[error("α {0} is not a share in [0, 1]")]
+    Alpha(f64),
+    #[error("α {0} < 1 needs at least one live environment")]
+    NoLive(f64),
+    #[error("α {0} > 0 needs a dataset to play back")]
+    NoData(f64),
 }
 
 /// What to train, from what, where.
@@ -83,6 +98,28 @@ pub struct ReplayTrainPlan {
     /// `--record`: the live environments' episodes are committed to the dataset as they
     /// finish and join playback.
     pub record: Option<RecordLive>,
+}
+
+impl ReplayTrainPlan {
+    /// Checks the settings a plan is made of before anything is opened: α a finite share in
+    /// [0, 1], at least one live environment when α < 1 (`live_envs`: how many the caller
+    /// will build), and a dataset when α > 0. `replay_train` checks them again.
+    pub fn validate_settings(
+        alpha: f64,
+        live_envs: usize,
+        has_data: bool,
+    ) -> Result<(), SettingsError> {
+        if !alpha.is_finite() || !(0.0..=1.0).contains(&alpha) {
+            return Err(SettingsError::Alpha(alpha));
+        }
+        if alpha < 1.0 && live_envs == 0 {
+            return Err(SettingsError::NoLive(alpha));
+        }
+        if alpha > 0.0 && !has_data {
+            return Err(SettingsError::NoData(alpha));
+        }
+        Ok(())
+    }
 }
 
 /// Where and how `--record` stores live episodes.
@@ -127,6 +164,20 @@ pub struct ReplayTrainSummary {
     pub recorded_joined: u64,
     pub mix: Option<MixMode>,
     pub interrupted: bool,
+    /// Every evaluation of the run, in order, with the playback share at that point (what
+    /// `metrics.csv` and `hybrid.csv` hold; not repeated in `summary.json`).
+    #[serde(skip)]
+    pub evaluations: Vec<HybridEvaluation>,
+}
+
+/// One evaluation of a hybrid run: its metrics row and the realised playback share.
+#[derive(Debug, Clone)]
+pub struct HybridEvaluation {
+    pub row: MetricsRow,
+    /// Playback share of the last `ALPHA_WINDOW` (1000) transitions.
+    pub alpha_window: f64,
+    /// Playback share of the run so far.
+    pub alpha_total: f64,
 }
 
 /// Episode ids of live episodes in the replay ring start here (playback keeps the dataset's).
@@ -354,12 +405,7 @@ fn check_live_envs(
     eval_envs: &[Box<dyn Env>],
 ) -> Result<(), HybridError> {
     let (info, spec) = (&plan.info, &plan.info.spec);
-    if plan.alpha < 1.0 && live_envs.is_empty() {
-        return Err(HybridError::Plan(format!(
-            "--alpha {} needs live environments (--live at least 1)",
-            plan.alpha
-        )));
-    }
+    ReplayTrainPlan::validate_settings(plan.alpha, live_envs.len(), plan.data.is_some())?;
     for (i, e) in live_envs.iter().chain(eval_envs.iter()).enumerate() {
         if e.spec() != spec || e.mode() != info.mode {
             return Err(HybridError::Plan(format!(
@@ -378,10 +424,7 @@ fn playback_slots(plan: &ReplayTrainPlan) -> Result<Vec<PlaySlot>, HybridError> 
         return Ok(Vec::new());
     }
     let (info, spec) = (&plan.info, &plan.info.spec);
-    let data = plan
-        .data
-        .clone()
-        .ok_or_else(|| HybridError::Plan(format!("--alpha {} needs --data", plan.alpha)))?;
+    let data = plan.data.clone().ok_or(SettingsError::NoData(plan.alpha))?;
     let m = &data.manifest().env;
     if m.name != spec.name || m.state_dim != spec.state_dim || m.action != spec.action {
         return Err(HybridError::Plan(format!(
@@ -429,11 +472,11 @@ fn live_recorders(
         return Ok((live_envs.iter().map(|_| None).collect(), None));
     };
     let data = plan.data.as_ref().ok_or_else(|| {
-        HybridError::Plan("--record needs --data (the dataset to record into)".into())
+        HybridError::Plan("recording live episodes needs the dataset to record into".into())
     })?;
     if rec.writer.dir() != data.dir() {
         return Err(HybridError::Plan(format!(
-            "--record writes into {}, but playback reads {}",
+            "live episodes would be recorded into {}, but playback reads {}",
             rec.writer.dir().display(),
             data.dir().display()
         )));
@@ -702,8 +745,14 @@ impl HybridRun<'_> {
         let row = self.driver.record_evaluation(&self.learner, eval)?;
         let alpha_window =
             self.window.iter().filter(|p| **p).count() as f64 / self.window.len().max(1) as f64;
+        let alpha_total = self.mixer.realised();
         self.csv
-            .append(&row, &self.summary, alpha_window, self.mixer.realised())?;
+            .append(&row, &self.summary, alpha_window, alpha_total)?;
+        self.summary.evaluations.push(HybridEvaluation {
+            row: row.clone(),
+            alpha_window,
+            alpha_total,
+        });
         self.summary.last = Some(row);
         Ok(())
     }
@@ -763,8 +812,8 @@ pub fn replay_train(
     let started = Instant::now();
     let (config, info) = (&plan.config, &plan.info);
     config.validate()?;
-    let mixer = AlphaMixer::new(plan.alpha).map_err(HybridError::Plan)?;
     check_live_envs(plan, &live_envs, &eval_envs)?;
+    let mixer = AlphaMixer::new(plan.alpha).map_err(HybridError::Plan)?;
     let mut play = playback_slots(plan)?;
     let (recorders, master) = live_recorders(plan, &live_envs)?;
     let dir = plan.run_dir.as_path();
