@@ -4,16 +4,20 @@
 //! checks that rewards recomputed from stored simulator state equal the live ones, then trains
 //! an image network with α = 0.96 replaying that state-recorded data beside two live
 //! environments, evaluates greedily on live environments, and prints a table and its plot;
-//! last, the same HBL run on the stored state vectors, for comparison.
+//! last, the same HBL run on the stored state vectors, for comparison. Its two last lines say
+//! plainly whether each run reached 90% greedy success (the exit code is 0 either way: it is
+//! a demo, not a check).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 
-use super::{Outcome, progress};
-use crate::env::ObsMode;
+use super::{Outcome, progress, replay_train};
+use crate::env::{ImageInput, ObsMode};
+use crate::hybrid::ReplayTrainSummary;
 use crate::record::reshape::{self, ReshapePlan};
 use crate::record::{self, CameraChoice, RecordPlan};
+use crate::rl::{DdqnConfig, MetricsRow};
 use crate::store::video::VideoCodec;
 use crate::store::{self, Dataset};
 
@@ -124,55 +128,30 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         v1.steps as f64 / v1.elapsed_s.max(1e-9)
     );
     // 4. Curriculum HBL: an image network learns from the state-recorded data (α = 0.96).
-    let run = out.with_file_name(format!(
-        "{}-run",
-        out.file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "demo".into())
-    ));
-    let cfg = run.with_extension("config.json");
-    std::fs::write(
-        &cfg,
-        // LayerNorm, the clipped-min target and 3-step returns: the configuration that solved
-        // needle:two-gates in state mode (the BatchNorm default diverged there).
-        r#"{"net": {"norm": "layer"}, "target": "clipped_min", "n_step": 3, "eval_every": 5000, "eval_episodes": 10, "train_freq": 8, "batch_size": 32, "learning_starts": 1000}"#,
-    )
-    .with_context(|| format!("cannot write {}", cfg.display()))?;
-    let image_args = super::replay_train::Args::demo(
-        out.clone(),
-        run.clone(),
-        ObsMode::Image,
-        args.train_steps,
-        args.seed,
-        Some(cfg.clone()),
-    );
-    let s = super::replay_train::run_plan(&image_args).context("demo: replay-train failed")?;
-    let rows = crate::rl::metrics::read(&run.join(crate::rl::metrics::FILE_NAME))?;
+    let run = sibling(&out, "run");
+    let image_settings = demo_settings(&out, &run, ObsMode::Image, args.train_steps, args.seed);
+    let image = replay_train::run_settings(&image_settings).context("demo: replay-train failed")?;
     // The same HBL run from the stored state vectors: the learner and the data at work
     // without the cost of learning to see (an image network needs far more updates than a
     // 2-core machine gives in minutes; see docs/experiments.md).
-    let state_run = run.with_file_name(format!(
-        "{}-state",
-        run.file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "demo-run".into())
-    ));
-    let state_args = super::replay_train::Args::demo(
-        out.clone(),
-        state_run.clone(),
+    let state_run = sibling(&run, "state");
+    let state_settings = demo_settings(
+        &out,
+        &state_run,
         ObsMode::State,
         args.train_steps,
         args.seed,
-        Some(cfg),
     );
     let state =
-        super::replay_train::run_plan(&state_args).context("demo: replay-train (state) failed")?;
-    let state_rows = crate::rl::metrics::read(&state_run.join(crate::rl::metrics::FILE_NAME))?;
+        replay_train::run_settings(&state_settings).context("demo: replay-train (state) failed")?;
     let plot = run.join("curves.png");
+    let rows = |s: &ReplayTrainSummary| -> Vec<MetricsRow> {
+        s.evaluations.iter().map(|e| e.row.clone()).collect()
+    };
     crate::rl::plot::plot_runs(
         &[
-            ("image, alpha 0.96 (curriculum)".into(), rows.clone()),
-            ("state, alpha 0.96".into(), state_rows.clone()),
+            ("image, alpha 0.96 (curriculum)".into(), rows(&image)),
+            ("state, alpha 0.96".into(), rows(&state)),
         ],
         &plot,
         900,
@@ -185,48 +164,124 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         "   {:>12} {:>10} {:>10} {:>14} {:>12}",
         "transitions", "alpha", "updates", "eval success", "wall s"
     );
-    let hybrid = std::fs::read_to_string(run.join("hybrid.csv")).unwrap_or_default();
-    for (row, line) in rows.iter().zip(hybrid.lines().skip(1)) {
-        let alpha = line.split(',').nth(3).unwrap_or("-");
+    for e in &image.evaluations {
         println!(
-            "   {:>12} {:>10} {:>10} {:>13.0}% {:>12.1}",
-            row.env_steps,
-            alpha,
-            row.updates,
-            100.0 * row.eval_success_rate,
-            row.wall_s
+            "   {:>12} {:>10.3} {:>10} {:>13.0}% {:>12.1}",
+            e.row.env_steps,
+            e.alpha_window,
+            e.row.updates,
+            100.0 * e.row.eval_success_rate,
+            e.row.wall_s
         );
     }
     println!(
-        "   {} transitions ({} playback, {} live), alpha {:.3}, {:.0} s; plot {}",
-        s.transitions,
-        s.playback_steps,
-        s.live_steps,
-        s.alpha_realised,
-        s.wall_s,
-        plot.display()
+        "   {} transitions ({} playback, {} live), alpha {:.3}, {:.0} s",
+        image.transitions,
+        image.playback_steps,
+        image.live_steps,
+        image.alpha_realised,
+        image.wall_s,
     );
-    let best = state_rows
-        .iter()
-        .map(|r| r.eval_success_rate)
-        .fold(0.0, f64::max);
     println!(
-        "5. trained   state network on the same data, alpha {:.3}: best greedy success {:.0}%, last {}, {:.0} s; run {}",
-        state.alpha_realised,
-        100.0 * best,
-        state.last.as_ref().map_or("-".into(), |r| format!(
-            "{:.0}%",
-            100.0 * r.eval_success_rate
-        )),
-        state.wall_s,
-        state_run.display()
+        "5. trained   state network on the same data: {} transitions, alpha {:.3}, {:.0} s",
+        state.transitions, state.alpha_realised, state.wall_s
     );
     let ds = Dataset::open(&out)?;
     println!(
-        "   dataset {} ({} episodes); run {}",
+        "   dataset {} ({} episodes)",
         out.display(),
-        ds.episodes().len(),
-        run.display()
+        ds.episodes().len()
     );
-    Ok(Outcome::Ok)
+    // The verdicts last, so that a miss is not buried above.
+    println!();
+    println!("{}", verdict("image run (curriculum, 64 px)", &image, &run));
+    println!("{}", verdict("state run", &state, &state_run));
+    println!("plot {}", plot.display());
+    Ok(if image.interrupted || state.interrupted {
+        Outcome::Interrupted
+    } else {
+        Outcome::Ok
+    })
+}
+
+/// `out`'s sibling `NAME-suffix` (`out/demo-1` → `out/demo-1-run`).
+fn sibling(out: &Path, suffix: &str) -> PathBuf {
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "demo".into());
+    out.with_file_name(format!("{name}-{suffix}"))
+}
+
+/// The demo's replay-train runs: α = 0.96 over the recorded data beside two live
+/// environments, the learner's defaults.
+fn demo_settings(
+    data: &Path,
+    run: &Path,
+    mode: ObsMode,
+    steps: u64,
+    seed: u64,
+) -> replay_train::Settings {
+    // The learner as `hbl train` and `hbl replay-train` run it by default; only evaluation
+    // differs: an evaluation every eighth of the run (at most every 2,500 transitions) draws a
+    // curve of eight or more points, and 10 greedy episodes make "90%" mean 9 of 10 rather
+    // than the default 4 episodes' coarse 75%/100%.
+    let mut config = DdqnConfig::default();
+    config.eval_every = (steps / 8).clamp(100, 2_500);
+    config.eval_episodes = 10;
+    replay_train::Settings {
+        alpha: 0.96,
+        data: Some(data.to_path_buf()),
+        env: None,
+        mode,
+        size: 64,
+        cameras: ImageInput::Mono,
+        reward: "v1".into(),
+        live: 2,
+        playback: 4,
+        steps,
+        out: run.to_path_buf(),
+        config,
+        seed,
+        sim_latency_ms: 0,
+        eval_workers: 2,
+        filter: replay_train::PlaybackFilter::default(),
+        record: false,
+        mix: replay_train::Mix::Transitions,
+        batch_offline_share: None,
+    }
+}
+
+/// `1234567` → `1,234,567`.
+fn thousands(n: u64) -> String {
+    let digits = n.to_string();
+    let mut out = String::with_capacity(digits.len() + digits.len() / 3);
+    for (i, c) in digits.chars().enumerate() {
+        if i > 0 && (digits.len() - i) % 3 == 0 {
+            out.push(',');
+        }
+        out.push(c);
+    }
+    out
+}
+
+/// One plain line saying whether a run reached 90% greedy success.
+fn verdict(label: &str, s: &ReplayTrainSummary, run: &Path) -> String {
+    let best = s
+        .evaluations
+        .iter()
+        .map(|e| e.row.eval_success_rate)
+        .fold(0.0, f64::max);
+    let last = s.last.as_ref().map_or("-".into(), |r| {
+        format!("{:.0}%", 100.0 * r.eval_success_rate)
+    });
+    let reached = match s.first_success_90 {
+        Some((at, _)) => format!("reached 90% at {} transitions", thousands(at)),
+        None => "did NOT reach 90% (see docs/experiments.md §2)".into(),
+    };
+    format!(
+        "{label}: best greedy success {:.0}%, last {last} — {reached}  run {}",
+        100.0 * best,
+        run.display()
+    )
 }

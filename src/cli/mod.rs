@@ -148,6 +148,23 @@ pub(crate) fn quiet() -> bool {
     QUIET.load(std::sync::atomic::Ordering::Relaxed)
 }
 
+/// `--config` of `hbl train` and `hbl replay-train`: inline JSON when the argument, trimmed,
+/// starts with `{`, else the path of a JSON file; any subset of `config.json`'s fields over
+/// the defaults. Without the flag, the defaults.
+pub(crate) fn ddqn_config(arg: Option<&str>) -> anyhow::Result<crate::rl::DdqnConfig> {
+    use anyhow::Context;
+    let Some(arg) = arg else {
+        return Ok(crate::rl::DdqnConfig::default());
+    };
+    if arg.trim_start().starts_with('{') {
+        crate::rl::DdqnConfig::from_json_str(arg)
+            .context("--config: the inline JSON (it starts with `{`) is not a valid config")
+    } else {
+        crate::rl::DdqnConfig::from_file(std::path::Path::new(arg))
+            .with_context(|| format!("--config: cannot read the config file {arg}"))
+    }
+}
+
 /// A flag that becomes true on SIGINT or SIGTERM (installed once per process), so long
 /// commands stop cleanly: finished work kept, work in flight discarded, exit code 130.
 pub(crate) fn stop_flag() -> anyhow::Result<&'static std::sync::atomic::AtomicBool> {

@@ -1,17 +1,29 @@
 //! `hbl replay-train`: Hybrid Batch Learning — playback of a dataset mixed with live
 //! environments at a playback share α, curriculum from state-recorded data into image mode.
+//! The flags become typed `Settings`, which `hbl demo` builds in code; `run_settings` checks
+//! them before it opens the dataset or creates a directory, then builds the plan and runs it.
 
+use std::ops::Range;
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use anyhow::{Context, bail};
+use anyhow::{Context, anyhow, bail};
 
 use super::{Outcome, progress};
 use crate::env::{Env, ImageInput, ObsMode};
-use crate::hybrid::{self, ReplayTrainPlan};
+use crate::hybrid::{self, ReplayTrainPlan, SettingsError};
 use crate::rl::{self, DdqnConfig, RunInfo};
 use crate::sim::{self, EnvOptions};
 use crate::store::Dataset;
+
+/// How playback and live transitions meet in minibatches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum Mix {
+    /// The paper: one replay ring, α is the share of transitions.
+    Transitions,
+    /// RLPD: two rings, every minibatch takes --batch-offline-share of it from playback.
+    Batch,
+}
 
 #[derive(Debug, clap::Args)]
 pub(crate) struct Args {
@@ -49,9 +61,10 @@ pub(crate) struct Args {
     /// New run directory.
     #[arg(long)]
     out: PathBuf,
-    /// JSON file of hyperparameters (any subset of config.json's fields).
+    /// Hyperparameters, any subset of config.json's fields: inline JSON when it starts with
+    /// `{` (e.g. '{"eval_every": 1000}'), else the path of a JSON file.
     #[arg(long)]
-    config: Option<PathBuf>,
+    config: Option<String>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Injected wall-clock latency per live step in ms (emulates a slow simulator).
@@ -76,40 +89,111 @@ pub(crate) struct Args {
     /// How playback and live transitions meet in minibatches: `transitions` (the paper: one
     /// replay ring, α is the share of transitions) or `batch` (RLPD: two rings, every
     /// minibatch takes --batch-offline-share of it from playback).
-    #[arg(long, default_value = "transitions", value_parser = ["transitions", "batch"])]
-    mix: String,
+    #[arg(long, value_enum, default_value_t = Mix::Transitions)]
+    mix: Mix,
     /// Share of each minibatch drawn from playback with `--mix batch` (default: α).
     #[arg(long)]
     batch_offline_share: Option<f64>,
 }
 
+/// Which stored episodes are played back (`--only-success`, `--only-policy`,
+/// `--episode-range`); the default plays back all of them.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct PlaybackFilter {
+    pub(crate) only_success: bool,
+    pub(crate) only_policy: Option<String>,
+    /// Episode ids FIRST..END (END exclusive).
+    pub(crate) episode_range: Option<Range<u64>>,
+}
+
+impl PlaybackFilter {
+    fn is_empty(&self) -> bool {
+        !self.only_success && self.only_policy.is_none() && self.episode_range.is_none()
+    }
+}
+
+/// A replay-train run, typed: what `hbl replay-train`'s flags say, or what `hbl demo` builds.
+#[derive(Debug, Clone)]
+pub(crate) struct Settings {
+    pub(crate) alpha: f64,
+    pub(crate) data: Option<PathBuf>,
+    pub(crate) env: Option<String>,
+    pub(crate) mode: ObsMode,
+    pub(crate) size: u32,
+    pub(crate) cameras: ImageInput,
+    pub(crate) reward: String,
+    pub(crate) live: usize,
+    pub(crate) playback: usize,
+    pub(crate) steps: u64,
+    pub(crate) out: PathBuf,
+    pub(crate) config: DdqnConfig,
+    pub(crate) seed: u64,
+    pub(crate) sim_latency_ms: u64,
+    pub(crate) eval_workers: usize,
+    pub(crate) filter: PlaybackFilter,
+    pub(crate) record: bool,
+    pub(crate) mix: Mix,
+    pub(crate) batch_offline_share: Option<f64>,
+}
+
+/// `--episode-range FIRST..END`.
+fn parse_range(text: &str) -> anyhow::Result<Range<u64>> {
+    let (a, b) = text
+        .split_once("..")
+        .with_context(|| format!("--episode-range {text:?} is not FIRST..END"))?;
+    let a: u64 = a
+        .trim()
+        .parse()
+        .with_context(|| format!("--episode-range {text:?}: {a:?} is not an id"))?;
+    let b: u64 = b
+        .trim()
+        .parse()
+        .with_context(|| format!("--episode-range {text:?}: {b:?} is not an id"))?;
+    Ok(a..b)
+}
+
+impl Args {
+    /// The typed settings the flags say (reads `--config`; opens nothing else).
+    fn settings(&self) -> anyhow::Result<Settings> {
+        Ok(Settings {
+            alpha: self.alpha,
+            data: self.data.clone(),
+            env: self.env.clone(),
+            mode: self.mode,
+            size: self.size,
+            cameras: self.cameras,
+            reward: self.reward.clone(),
+            live: self.live,
+            playback: self.playback,
+            steps: self.steps,
+            out: self.out.clone(),
+            config: super::ddqn_config(self.config.as_deref())?,
+            seed: self.seed,
+            sim_latency_ms: self.sim_latency_ms,
+            eval_workers: self.eval_workers,
+            filter: PlaybackFilter {
+                only_success: self.only_success,
+                only_policy: self.only_policy.clone(),
+                episode_range: self.episode_range.as_deref().map(parse_range).transpose()?,
+            },
+            record: self.record,
+            mix: self.mix,
+            batch_offline_share: self.batch_offline_share,
+        })
+    }
+}
+
 /// The episode ids of `data` that pass the filters, or `None` when no filter is given.
-fn filtered_episodes(args: &Args, data: &Dataset) -> anyhow::Result<Option<Vec<u64>>> {
-    if !args.only_success && args.only_policy.is_none() && args.episode_range.is_none() {
+fn filtered_episodes(filter: &PlaybackFilter, data: &Dataset) -> anyhow::Result<Option<Vec<u64>>> {
+    if filter.is_empty() {
         return Ok(None);
     }
-    let range = match &args.episode_range {
-        None => 0..u64::MAX,
-        Some(text) => {
-            let (a, b) = text
-                .split_once("..")
-                .with_context(|| format!("--episode-range {text:?} is not FIRST..END"))?;
-            let a: u64 = a
-                .trim()
-                .parse()
-                .with_context(|| format!("--episode-range {text:?}: {a:?} is not an id"))?;
-            let b: u64 = b
-                .trim()
-                .parse()
-                .with_context(|| format!("--episode-range {text:?}: {b:?} is not an id"))?;
-            a..b
-        }
-    };
+    let range = filter.episode_range.clone().unwrap_or(0..u64::MAX);
     let ids: Vec<u64> = data
         .episodes()
         .iter()
-        .filter(|e| !args.only_success || e.success)
-        .filter(|e| args.only_policy.as_ref().is_none_or(|p| &e.policy == p))
+        .filter(|e| !filter.only_success || e.success)
+        .filter(|e| filter.only_policy.as_ref().is_none_or(|p| &e.policy == p))
         .filter(|e| range.contains(&e.episode_id))
         .map(|e| e.episode_id)
         .collect();
@@ -122,8 +206,59 @@ fn filtered_episodes(args: &Args, data: &Dataset) -> anyhow::Result<Option<Vec<u
     Ok(Some(ids))
 }
 
+/// The library's settings error with a hint naming the flag to change.
+fn with_hint(e: SettingsError) -> anyhow::Error {
+    let hint = match e {
+        SettingsError::Alpha(_) => {
+            "--alpha is the playback share, from 0 (online only) to 1 (pure batch)"
+        }
+        SettingsError::NoLive(_) => "pass --live 1 or more, or --alpha 1 for pure batch",
+        SettingsError::NoData(_) => {
+            "pass --data DIR to play back, or --alpha 0 to train online only"
+        }
+    };
+    anyhow!("{e}; hint: {hint}")
+}
+
+/// Live environments the run builds: none for pure batch.
+fn live_count(s: &Settings) -> usize {
+    if s.alpha >= 1.0 { 0 } else { s.live }
+}
+
+/// Everything that can be refused from the settings alone, checked before the dataset is
+/// opened, locked or a directory created; returns the minibatch mix.
+fn check_settings(s: &Settings) -> anyhow::Result<hybrid::MixMode> {
+    ReplayTrainPlan::validate_settings(s.alpha, live_count(s), s.data.is_some())
+        .map_err(with_hint)?;
+    if s.env.is_none() && s.data.is_none() {
+        bail!("--env is required without --data");
+    }
+    if s.record && s.data.is_none() {
+        bail!("--record needs --data (the dataset the live episodes are committed to)");
+    }
+    if s.batch_offline_share.is_some() && s.mix != Mix::Batch {
+        bail!("--batch-offline-share needs --mix batch");
+    }
+    if !s.mode.has_image() && s.cameras != ImageInput::Mono {
+        bail!("--cameras {} needs --mode image or mixed", s.cameras);
+    }
+    Ok(match s.mix {
+        Mix::Batch => {
+            let share = s.batch_offline_share.unwrap_or(s.alpha);
+            if !(0.0..=1.0).contains(&share) {
+                bail!("--batch-offline-share {share} is not in [0, 1]");
+            }
+            hybrid::MixMode::Batch {
+                offline_share: share,
+            }
+        }
+        Mix::Transitions => hybrid::MixMode::Transitions,
+    })
+}
+
 pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
-    let summary = run_plan(&args)?;
+    let settings = args.settings()?;
+    let summary = run_settings(&settings)?;
     println!(
         "replay-train: {} transitions ({} playback, {} live, alpha {:.3}), {} updates in {:.1} s (updates {:.1} s, live wait {:.1} s, playback {:.1} s, eval {:.1} s); last eval success {}, return {}; run in {}",
         summary.transitions,
@@ -144,13 +279,14 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
             .last
             .as_ref()
             .map_or("-".into(), |r| format!("{:.3}", r.eval_return_mean)),
-        args.out.display()
+        settings.out.display()
     );
-    if args.record {
+    if settings.record {
         println!(
             "recorded {} live episodes into {} ({} joined playback)",
             summary.recorded_episodes,
-            args.data
+            settings
+                .data
                 .as_deref()
                 .map_or_else(String::new, |d| d.display().to_string()),
             summary.recorded_joined
@@ -163,9 +299,39 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
     })
 }
 
-/// Builds and runs the plan; shared with `hbl demo`.
-pub(crate) fn run_plan(args: &Args) -> anyhow::Result<hybrid::ReplayTrainSummary> {
-    let data = match &args.data {
+/// `--record`: the dataset's writer (its lock taken) and which recorded episodes join
+/// playback; `None` without `--record`.
+fn record_live(s: &Settings) -> anyhow::Result<Option<hybrid::RecordLive>> {
+    if !s.record {
+        return Ok(None);
+    }
+    let dir = s.data.as_deref().context("--record needs --data")?;
+    let writer = crate::store::DatasetWriter::open(dir)
+        .with_context(|| format!("--record: cannot open {} for writing", dir.display()))?;
+    let joins = if s.filter.only_policy.is_some() || s.filter.episode_range.is_some() {
+        hybrid::RecordJoin::Never
+    } else if s.filter.only_success {
+        hybrid::RecordJoin::Successful
+    } else {
+        hybrid::RecordJoin::All
+    };
+    let run_name = s
+        .out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "run".into());
+    Ok(Some(hybrid::RecordLive {
+        writer: Arc::new(writer),
+        joins,
+        policy: format!("replay-train:{run_name}"),
+    }))
+}
+
+/// Checks the settings, then opens the dataset, builds the environments and the plan, and
+/// runs it; shared with `hbl demo`.
+pub(crate) fn run_settings(s: &Settings) -> anyhow::Result<hybrid::ReplayTrainSummary> {
+    let mix = check_settings(s)?;
+    let data = match &s.data {
         Some(d) => {
             Some(Arc::new(Dataset::open(d).with_context(|| {
                 format!("cannot open --data {}", d.display())
@@ -174,78 +340,29 @@ pub(crate) fn run_plan(args: &Args) -> anyhow::Result<hybrid::ReplayTrainSummary
         None => None,
     };
     let episodes = match &data {
-        Some(d) => filtered_episodes(args, d)?,
+        Some(d) => filtered_episodes(&s.filter, d)?,
         None => None,
     };
-    let env = match (&args.env, &data) {
+    let env = match (&s.env, &data) {
         (Some(e), _) => e.clone(),
         (None, Some(d)) => d.manifest().env.name.clone(),
         (None, None) => bail!("--env is required without --data"),
-    };
-    let config = match &args.config {
-        Some(p) => DdqnConfig::from_file(p)
-            .with_context(|| format!("cannot read config {}", p.display()))?,
-        None => DdqnConfig::default(),
-    };
-    if args.record && args.data.is_none() {
-        bail!("--record needs --data (the dataset the live episodes are committed to)");
-    }
-    if args.batch_offline_share.is_some() && args.mix != "batch" {
-        bail!("--batch-offline-share needs --mix batch");
-    }
-    let mix = match args.mix.as_str() {
-        "batch" => {
-            let share = args.batch_offline_share.unwrap_or(args.alpha);
-            if !(0.0..=1.0).contains(&share) {
-                bail!("--batch-offline-share {share} is not in [0, 1]");
-            }
-            hybrid::MixMode::Batch {
-                offline_share: share,
-            }
-        }
-        _ => hybrid::MixMode::Transitions,
     };
     // Recording renders the dataset's cameras at their stored size; in state mode the live
     // environments are built at that size (their observations carry no image anyway).
     let camera_px = data
         .as_ref()
         .and_then(|d| d.manifest().cameras.first().map(|c| c.spec.width_px));
-    let live_px = match (args.record, args.mode.has_image(), camera_px) {
+    let live_px = match (s.record, s.mode.has_image(), camera_px) {
         (true, false, Some(px)) => px,
-        _ => args.size,
+        _ => s.size,
     };
-    let record = if args.record {
-        let dir = args.data.as_deref().context("--record needs --data")?;
-        let writer = crate::store::DatasetWriter::open(dir)
-            .with_context(|| format!("--record: cannot open {} for writing", dir.display()))?;
-        let joins = if args.only_policy.is_some() || args.episode_range.is_some() {
-            hybrid::RecordJoin::Never
-        } else if args.only_success {
-            hybrid::RecordJoin::Successful
-        } else {
-            hybrid::RecordJoin::All
-        };
-        let run_name = args
-            .out
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "run".into());
-        Some(hybrid::RecordLive {
-            writer: Arc::new(writer),
-            joins,
-            policy: format!("replay-train:{run_name}"),
-        })
-    } else {
-        None
-    };
-    if !args.mode.has_image() && args.cameras != ImageInput::Mono {
-        bail!("--cameras {} needs --mode image or mixed", args.cameras);
-    }
+    let record = record_live(s)?;
     let live_options = EnvOptions {
-        mode: args.mode,
+        mode: s.mode,
         image_size_px: live_px,
-        image_input: args.cameras,
-        sim_latency_ms: args.sim_latency_ms,
+        image_input: s.cameras,
+        sim_latency_ms: s.sim_latency_ms,
         ..EnvOptions::default()
     };
     let eval_options = EnvOptions {
@@ -260,31 +377,31 @@ pub(crate) fn run_plan(args: &Args) -> anyhow::Result<hybrid::ReplayTrainSummary
             })
             .collect()
     };
-    let live_n = if args.alpha >= 1.0 { 0 } else { args.live };
+    let live_n = live_count(s);
     let live_envs = build(live_n, &live_options)?;
-    let eval_envs = build(args.eval_workers.max(1), &eval_options)?;
+    let eval_envs = build(s.eval_workers.max(1), &eval_options)?;
     let spec = eval_envs
         .first()
         .map(|e| e.spec().clone())
         .context("no evaluation environment")?;
     let plan = ReplayTrainPlan {
-        config,
+        config: s.config.clone(),
         info: RunInfo {
             format_version: rl::train::RUN_FORMAT_VERSION,
             env: env.clone(),
-            mode: args.mode,
-            image_size_px: args.size,
-            image_input: args.cameras,
-            seed: args.seed,
+            mode: s.mode,
+            image_size_px: s.size,
+            image_input: s.cameras,
+            seed: s.seed,
             workers: live_n,
             spec,
         },
-        run_dir: args.out.clone(),
-        steps: args.steps,
-        alpha: args.alpha,
+        run_dir: s.out.clone(),
+        steps: s.steps,
+        alpha: s.alpha,
         data,
-        reward_version: args.reward.clone(),
-        playback_envs: args.playback,
+        reward_version: s.reward.clone(),
+        playback_envs: s.playback,
         episodes,
         mix,
         record,
@@ -292,55 +409,22 @@ pub(crate) fn run_plan(args: &Args) -> anyhow::Result<hybrid::ReplayTrainSummary
     tracing::info!(
         "replay-train {} in {} mode: alpha {}, {} live + {} playback environments, {} transitions",
         env,
-        args.mode,
-        args.alpha,
+        s.mode,
+        s.alpha,
         live_n,
-        if args.alpha > 0.0 { args.playback } else { 0 },
-        args.steps
+        if s.alpha > 0.0 { s.playback } else { 0 },
+        s.steps
     );
     let stop = super::stop_flag()?;
-    let bar = progress::bar(args.steps, "transitions");
+    let bar = progress::bar(s.steps, "transitions");
     let summary = hybrid::replay_train(&plan, live_envs, eval_envs, stop, &mut |t, _| {
         bar.set_position(t)
     })
-    .with_context(|| format!("replay-train into {} failed", args.out.display()))?;
+    .map_err(|e| match e {
+        hybrid::HybridError::Settings(e) => with_hint(e),
+        e => anyhow::Error::new(e),
+    })
+    .with_context(|| format!("replay-train into {} failed", s.out.display()))?;
     bar.finish_and_clear();
     Ok(summary)
-}
-
-impl Args {
-    /// The arguments `hbl demo` uses for its curriculum run.
-    #[allow(clippy::too_many_arguments)] // reason: one field per CLI flag
-    pub(crate) fn demo(
-        data: PathBuf,
-        out: PathBuf,
-        mode: ObsMode,
-        steps: u64,
-        seed: u64,
-        config: Option<PathBuf>,
-    ) -> Self {
-        Args {
-            alpha: 0.96,
-            data: Some(data),
-            env: None,
-            mode,
-            size: 64,
-            cameras: ImageInput::Mono,
-            reward: "v1".into(),
-            live: 2,
-            playback: 4,
-            steps,
-            out,
-            config,
-            seed,
-            sim_latency_ms: 0,
-            eval_workers: 2,
-            only_success: false,
-            only_policy: None,
-            episode_range: None,
-            record: false,
-            mix: "transitions".into(),
-            batch_offline_share: None,
-        }
-    }
 }

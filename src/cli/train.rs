@@ -8,7 +8,7 @@ use anyhow::{Context, bail};
 
 use super::{Outcome, progress};
 use crate::env::{Env, ImageInput, ObsMode};
-use crate::rl::{self, DdqnConfig, RunInfo, TrainPlan};
+use crate::rl::{self, RunInfo, TrainPlan};
 use crate::sim::{self, EnvOptions};
 
 #[derive(Debug, clap::Args)]
@@ -32,9 +32,10 @@ pub(crate) struct Args {
     /// New run directory (config.json, run.json, metrics.csv, checkpoint/, curves.png).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// JSON file of hyperparameters (any subset of config.json's fields).
+    /// Hyperparameters, any subset of config.json's fields: inline JSON when it starts with
+    /// `{` (e.g. '{"eval_every": 1000}'), else the path of a JSON file.
     #[arg(long)]
-    config: Option<PathBuf>,
+    config: Option<String>,
     /// Run seed: weights, exploration, episode seeds and minibatches all derive from it.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -103,11 +104,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
             if args.workers == 0 {
                 bail!("--workers must be at least 1");
             }
-            let config = match &args.config {
-                Some(p) => DdqnConfig::from_file(p)
-                    .with_context(|| format!("cannot read config {}", p.display()))?,
-                None => DdqnConfig::default(),
-            };
+            let config = super::ddqn_config(args.config.as_deref())?;
             let image_input = args.cameras.unwrap_or_default();
             if !args.mode.has_image() && image_input != ImageInput::Mono {
                 bail!("--cameras {image_input} needs --mode image or mixed");

@@ -447,6 +447,20 @@ fn the_demo_runs_end_to_end_at_a_small_scale() {
         assert!(stdout.contains(step), "{step:?} missing from:\n{stdout}");
     }
     assert!(stdout.contains("1200 transitions ("), "{stdout}");
+    // The last lines say plainly whether each run reached 90%, then name the plot.
+    let last: Vec<&str> = stdout.lines().rev().take(3).collect();
+    assert!(
+        last[0].starts_with("plot ") && last[0].ends_with("curves.png"),
+        "{stdout}"
+    );
+    for (line, label) in [(last[2], "image run"), (last[1], "state run")] {
+        assert!(
+            line.starts_with(label)
+                && line.contains("best greedy success")
+                && (line.contains("reached 90% at") || line.contains("did NOT reach 90%")),
+            "{line:?} in:\n{stdout}"
+        );
+    }
     assert!(tmp.path().join("demo-run").join("curves.png").is_file());
     assert!(
         tmp.path()
@@ -509,4 +523,65 @@ fn runs_keep_the_best_network_and_count_finished_live_episodes() {
     assert!(rows.iter().any(|r| r.env_steps == best.env_steps));
     let (info, _) = hbl::rl::train::load_run(&run).expect("run.json");
     hbl::rl::CheckpointPolicy::load_best(&run, &info.spec).expect("best/ loads");
+}
+
+/// Every file under `dir` with its length and modification time.
+fn snapshot(dir: &Path) -> Vec<(std::path::PathBuf, u64, std::time::SystemTime)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for entry in std::fs::read_dir(&d).unwrap() {
+            let p = entry.unwrap().path();
+            let m = std::fs::metadata(&p).unwrap();
+            if m.is_dir() {
+                stack.push(p);
+            } else {
+                out.push((p, m.len(), m.modified().unwrap()));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn settings_are_refused_before_the_dataset_is_opened_or_locked() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("nm");
+    record(&data, &["--cameras", "none"]);
+    let before = snapshot(&data);
+    let run = tmp.path().join("run");
+    let cases: [(&[&str], &str); 3] = [
+        (&["--alpha", "1.5", "--record"], "--alpha"),
+        (&["--alpha", "NaN", "--record"], "--alpha"),
+        (&["--alpha", "0.5", "--live", "0", "--record"], "--live"),
+    ];
+    for (extra, flag) in cases {
+        let mut args = vec![
+            "replay-train",
+            "--data",
+            data.to_str().unwrap(),
+            "--steps",
+            "100",
+            "--out",
+            run.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        let (code, _, err) = hbl(&args);
+        assert_eq!(code, 2, "{extra:?}: {err}");
+        assert!(
+            err.contains("hint:") && err.contains(flag),
+            "{extra:?}: {err}"
+        );
+        assert!(!run.exists(), "{extra:?} created {}", run.display());
+        assert_eq!(
+            snapshot(&data),
+            before,
+            "{extra:?} touched {}",
+            data.display()
+        );
+    }
+    // The writer lock is free (a process that took it has exited anyway; this checks that
+    // nothing left the dataset unopenable for writing).
+    assert!(::hbl::store::DatasetWriter::open(&data).is_ok());
 }
