@@ -86,9 +86,7 @@ pub(crate) struct Args {
     /// reward version included); they join playback at once.
     #[arg(long)]
     record: bool,
-    /// How playback and live transitions meet in minibatches: `transitions` (the paper: one
-    /// replay ring, α is the share of transitions) or `batch` (RLPD: two rings, every
-    /// minibatch takes --batch-offline-share of it from playback).
+    /// How playback and live transitions meet in minibatches.
     #[arg(long, value_enum, default_value_t = Mix::Transitions)]
     mix: Mix,
     /// Share of each minibatch drawn from playback with `--mix batch` (default: α).
