@@ -127,21 +127,21 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         v1.episodes,
         v1.steps as f64 / v1.elapsed_s.max(1e-9)
     );
+    train_and_report(&out, args.train_steps, args.seed)
+}
+
+/// Steps 4 and 5: the image and state runs over the dataset at `out`, their table, and the
+/// verdict lines last.
+fn train_and_report(out: &Path, steps: u64, seed: u64) -> anyhow::Result<Outcome> {
     // 4. Curriculum HBL: an image network learns from the state-recorded data (α = 0.96).
-    let run = sibling(&out, "run");
-    let image_settings = demo_settings(&out, &run, ObsMode::Image, args.train_steps, args.seed);
+    let run = sibling(out, "run");
+    let image_settings = demo_settings(out, &run, ObsMode::Image, steps, seed);
     let image = replay_train::run_settings(&image_settings).context("demo: replay-train failed")?;
     // The same HBL run from the stored state vectors: the learner and the data at work
     // without the cost of learning to see (an image network needs far more updates than a
     // 2-core machine gives in minutes; see docs/experiments.md).
     let state_run = sibling(&run, "state");
-    let state_settings = demo_settings(
-        &out,
-        &state_run,
-        ObsMode::State,
-        args.train_steps,
-        args.seed,
-    );
+    let state_settings = demo_settings(out, &state_run, ObsMode::State, steps, seed);
     let state =
         replay_train::run_settings(&state_settings).context("demo: replay-train (state) failed")?;
     let plot = run.join("curves.png");
@@ -186,7 +186,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         "5. trained   state network on the same data: {} transitions, alpha {:.3}, {:.0} s",
         state.transitions, state.alpha_realised, state.wall_s
     );
-    let ds = Dataset::open(&out)?;
+    let ds = Dataset::open(out)?;
     println!(
         "   dataset {} ({} episodes)",
         out.display(),
