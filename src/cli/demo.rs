@@ -32,6 +32,11 @@ pub(crate) struct Args {
     /// Training transitions of the image network (playback and live together).
     #[arg(long, default_value_t = 20_000)]
     train_steps: u64,
+    /// Training transitions of the state network (a state step costs about a hundredth of an
+    /// image step; near-offline learning at α = 0.96 first reaches 90% at 30,000–60,000 of
+    /// them, docs/experiments.md §2.0).
+    #[arg(long, default_value_t = 100_000)]
+    state_steps: u64,
     /// Environments run in parallel.
     #[arg(long, default_value_t = 2)]
     workers: usize,
@@ -127,12 +132,17 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         v1.episodes,
         v1.steps as f64 / v1.elapsed_s.max(1e-9)
     );
-    train_and_report(&out, args.train_steps, args.seed)
+    train_and_report(&out, args.train_steps, args.state_steps, args.seed)
 }
 
 /// Steps 4 and 5: the image and state runs over the dataset at `out`, their table, and the
 /// verdict lines last.
-fn train_and_report(out: &Path, steps: u64, seed: u64) -> anyhow::Result<Outcome> {
+fn train_and_report(
+    out: &Path,
+    steps: u64,
+    state_steps: u64,
+    seed: u64,
+) -> anyhow::Result<Outcome> {
     // 4. Curriculum HBL: an image network learns from the state-recorded data (α = 0.96).
     let run = sibling(out, "run");
     let image_settings = demo_settings(out, &run, ObsMode::Image, steps, seed);
@@ -141,7 +151,7 @@ fn train_and_report(out: &Path, steps: u64, seed: u64) -> anyhow::Result<Outcome
     // without the cost of learning to see (an image network needs far more updates than a
     // 2-core machine gives in minutes; see docs/experiments.md).
     let state_run = sibling(&run, "state");
-    let state_settings = demo_settings(out, &state_run, ObsMode::State, steps, seed);
+    let state_settings = demo_settings(out, &state_run, ObsMode::State, state_steps, seed);
     let state =
         replay_train::run_settings(&state_settings).context("demo: replay-train (state) failed")?;
     let plot = run.join("curves.png");

@@ -67,6 +67,17 @@ pub enum ExplorationKind {
     Greedy,
 }
 
+/// The network the greedy policy reads: acting, evaluation, `best/` and checkpoint policies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GreedyNet {
+    /// Online network 0 (the reference).
+    Online,
+    /// Target network 0: the online network's Polyak average (`tau`), which moves less from
+    /// one update to the next.
+    Target,
+}
+
 /// Shape of the Q-networks.
 #[derive(Config, Debug, PartialEq)]
 pub struct NetConfig {
@@ -99,6 +110,12 @@ pub struct NetConfig {
     /// modes; 0 removes the head).
     #[config(default = 1.0)]
     pub aux_weight: f64,
+    /// Image and mixed modes: the image features are learned from the auxiliary
+    /// state-prediction loss alone — the auxiliary head reads the image encoder's output (the
+    /// first hidden layer in image mode, the image branch in mixed mode) and the Q-loss's
+    /// gradient stops there (the reference's `--freeze`). Needs `aux_weight > 0`.
+    #[config(default = false)]
+    pub freeze_encoder: bool,
 }
 
 /// All hyperparameters of DDQN training.
@@ -150,6 +167,11 @@ pub struct DdqnConfig {
     /// (0: soft updates with `tau`).
     #[config(default = 0)]
     pub hard_update_period: u64,
+    /// The network the greedy policy reads: the Polyak-averaged target by default — on
+    /// needle:two-gates 10 of 10 seeds reach 90% and 6 of 10 end with the last three
+    /// evaluations at ≥ 80%, against 9 and 5 with the online network (docs/experiments.md §2.0).
+    #[config(default = "GreedyNet::Target")]
+    pub greedy_net: GreedyNet,
     /// ε-greedy by default: the paper's OU noise (σ 0.5, stationary spread ≈ 0.95 of the
     /// half-range) swamps the greedy action, so a learner almost never sees its own policy
     /// finish an episode (docs/experiments.md §2).
@@ -204,6 +226,7 @@ impl DdqnConfig {
         c.target = TargetKind::ClippedMin;
         c.n_step = 1;
         c.exploration = ExplorationKind::Ou;
+        c.greedy_net = GreedyNet::Online;
         c.loss = LossKind::Mse;
         c.learning_rate = 5e-5;
         c.grad_clip_norm = 0.0;
@@ -320,6 +343,11 @@ impl DdqnConfig {
         }
         if !(net.aux_weight.is_finite() && net.aux_weight >= 0.0) {
             return bad(format!("net.aux_weight {} is negative", net.aux_weight));
+        }
+        if net.freeze_encoder && net.aux_weight <= 0.0 {
+            return bad(
+                "net.freeze_encoder needs net.aux_weight > 0 (the encoder learns from it)".into(),
+            );
         }
         Ok(())
     }

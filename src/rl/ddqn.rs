@@ -36,7 +36,7 @@ use serde::{Deserialize, Serialize};
 
 use super::RlError;
 use super::backend;
-use super::config::{DdqnConfig, LossKind, OptimizerKind, TargetKind};
+use super::config::{DdqnConfig, GreedyNet, LossKind, OptimizerKind, TargetKind};
 use super::explore::RngState;
 use super::nets::{ImageShape, NetInput, NetKind, QNet, observation_input};
 use super::replay::{Batch, ReplayBuffer};
@@ -491,19 +491,27 @@ impl Ddqn {
         )
     }
 
-    /// Q-values of online network 0 (inference mode), `[B × A]` row-major.
+    /// Q-values of the acting network (`acting_net`, inference mode), `[B × A]` row-major.
     pub fn q_values<O: Borrow<Observation>>(&mut self, obs: &[O]) -> Result<Vec<f32>, RlError> {
         if obs.is_empty() {
             return Ok(Vec::new());
         }
         let input = self.observation_input(obs)?;
-        let (q, _) = self.online_valid[0].forward(input)?;
+        let (q, _) = self.acting_net().forward(input)?;
         q.into_data()
             .try_into_vec::<f32>()
             .map_err(|e| RlError::Observation(format!("{e:?}")))
     }
 
-    /// Greedy actions of online network 0 for a batch of observations, in one forward pass.
+    /// The network the greedy policy reads (`DdqnConfig::greedy_net`), in inference mode.
+    pub fn acting_net(&self) -> &QNet {
+        match self.config.greedy_net {
+            GreedyNet::Online => &self.online_valid[0],
+            GreedyNet::Target => &self.target[0],
+        }
+    }
+
+    /// Greedy actions of the acting network for a batch of observations, in one forward pass.
     pub fn act<O: Borrow<Observation>>(&mut self, obs: &[O]) -> Result<Vec<u32>, RlError> {
         let q = self.q_values(obs)?;
         Ok(argmax_rows(&q, self.n_actions))
@@ -768,10 +776,10 @@ impl Ddqn {
         })
     }
 
-    /// Writes online network 0 (the acting network) alone to `path` (a burnpack file).
+    /// Writes the acting network (`acting_net`) alone to `path` (a burnpack file).
     pub fn save_acting_net(&self, path: &Path) -> Result<(), RlError> {
-        self.online[0]
-            .valid()
+        self.acting_net()
+            .clone()
             .into_record()
             .save(path)
             .map_err(|e| RlError::Record {
@@ -895,10 +903,12 @@ impl Ddqn {
     }
 }
 
-/// Loads only online network 0 of a checkpoint directory, on the inference device (for
-/// acting), building its structure from `config`, the spec and the image shape.
+/// Loads the acting network `file` (`q0.bpk`, or `target0.bpk` of a checkpoint whose greedy
+/// net is the target) of a run's directory, on the inference device (for acting), building its
+/// structure from `config`, the spec and the image shape.
 pub fn load_acting_net(
     dir: &Path,
+    file: &str,
     config: &DdqnConfig,
     spec: &EnvSpec,
     kind: NetKind,
@@ -915,7 +925,7 @@ pub fn load_acting_net(
         &mut rng,
         &device,
     )?;
-    let p = dir.join("q0.bpk");
+    let p = dir.join(file);
     let record = ModuleRecord::load(&p).map_err(|e| RlError::Record {
         path: p.clone(),
         message: e.to_string(),

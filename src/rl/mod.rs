@@ -34,7 +34,8 @@ pub mod replay;
 pub mod train;
 
 pub use config::{
-    DdqnConfig, ExplorationKind, LossKind, NetConfig, NormKind, OptimizerKind, TargetKind,
+    DdqnConfig, ExplorationKind, GreedyNet, LossKind, NetConfig, NormKind, OptimizerKind,
+    TargetKind,
 };
 pub use ddqn::{Ddqn, UpdateStats, assign_net};
 pub use explore::{Explorer, OuNoise};

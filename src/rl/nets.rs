@@ -6,10 +6,14 @@
 //!   head from the last hidden layer regressing the true state (L2 loss).
 //! - `mixed`: the CNN flattened through one layer of `branch_width`, a state branch of
 //!   `branch_width`, concatenated → hidden… → |A|, with the same auxiliary head.
+//! - With `freeze_encoder` (image and mixed): the auxiliary head reads the encoder's output
+//!   instead — the first hidden layer (image) or the image branch (mixed) — and the Q path a
+//!   detached copy, so the encoder learns from the state loss alone (the reference's
+//!   `--freeze`).
 //!
-//! Every hidden block is Linear/Conv → ReLU → norm (BatchNorm by default, as the reference
-//! orders it; LayerNorm, or GroupNorm with one group on convolutions, as the option); the
-//! output layers are bare Linear. Weights are drawn from the caller's seeded RNG with PyTorch's
+//! Every hidden block is Linear/Conv → ReLU → norm (LayerNorm by default, or GroupNorm with
+//! one group on convolutions; BatchNorm, which the reference orders the same way, as the
+//! option); the output layers are bare Linear. Weights are drawn from the caller's seeded RNG with PyTorch's
 //! default rule, U(−1/√fan_in, 1/√fan_in), so a seed fixes them whatever else runs.
 //!
 //! Images enter as `u8` rows of C interleaved channels (HWC: 3 mono RGB, 6 stereo, 4 mono +
@@ -359,6 +363,10 @@ pub struct QNet {
     image: Option<ImageShape>,
     #[module(skip)]
     first_stride: usize,
+    /// The auxiliary head reads the encoder's output and the Q path a detached copy of it
+    /// (`NetConfig::freeze_encoder`).
+    #[module(skip)]
+    freeze_encoder: bool,
 }
 
 /// PyTorch's default initialisation of a layer with `fan_in` inputs.
@@ -495,8 +503,16 @@ impl QNet {
             width = h;
         }
         let q_head = linear(rng, width, n_actions, device);
+        let freeze_encoder = config.freeze_encoder && kind.has_image();
+        // A frozen encoder's output is what the auxiliary head reads: the image branch in mixed
+        // mode, the first hidden layer in image mode.
+        let aux_in = match (freeze_encoder, kind) {
+            (true, NetKind::Mixed) => config.branch_width,
+            (true, _) => config.hidden.first().copied().unwrap_or(width),
+            (false, _) => width,
+        };
         let aux_head = (kind.has_image() && config.aux_weight > 0.0)
-            .then(|| linear(rng, width, state_dim, device));
+            .then(|| linear(rng, aux_in, state_dim, device));
         Ok(Self {
             convs,
             image_branch,
@@ -507,6 +523,7 @@ impl QNet {
             kind,
             image: if kind.has_image() { image } else { None },
             first_stride: config.cnn_strides.first().copied().unwrap_or(1),
+            freeze_encoder,
         })
     }
 
@@ -531,6 +548,24 @@ impl QNet {
 
     pub fn has_aux_head(&self) -> bool {
         self.aux_head.is_some()
+    }
+
+    /// Every float of the image encoder — the convolutions and, with a frozen encoder, the
+    /// block the auxiliary head reads — in visit order; for tests and diagnostics.
+    pub fn encoder_values(&self) -> Vec<f32> {
+        let mut out: Vec<f32> = self
+            .convs
+            .iter()
+            .flat_map(super::ddqn::module_values)
+            .collect();
+        if self.freeze_encoder {
+            let block = match self.kind {
+                NetKind::Mixed => self.image_branch.as_ref(),
+                _ => self.hidden.first(),
+            };
+            out.extend(block.map(super::ddqn::module_values).unwrap_or_default());
+        }
+        out
     }
 
     /// Running means and variances of every BatchNorm layer, concatenated (empty without
@@ -620,6 +655,16 @@ impl QNet {
         state: Option<Tensor<2>>,
     ) -> Result<(Tensor<2>, Option<Tensor<2>>), RlError> {
         let missing = |what: &str| self.missing(what);
+        // With a frozen encoder: the auxiliary prediction of the encoder's output, which the
+        // Q path then reads detached.
+        let mut aux = None;
+        let freeze = |x: Tensor<2>, aux: &mut Option<Tensor<2>>| match &self.aux_head {
+            Some(head) if self.freeze_encoder => {
+                *aux = Some(head.forward(x.clone()));
+                x.detach()
+            }
+            _ => x,
+        };
         let mut x = match self.kind {
             NetKind::State => state.ok_or_else(|| missing("a state"))?,
             NetKind::Image => image_features.ok_or_else(|| missing("an image"))?,
@@ -628,14 +673,20 @@ impl QNet {
                     return Err(missing("branch"));
                 };
                 let img = ib.forward(image_features.ok_or_else(|| missing("an image"))?);
+                let img = freeze(img, &mut aux);
                 let st = sb.forward(state.ok_or_else(|| missing("a state"))?);
                 Tensor::cat(vec![img, st], 1)
             }
         };
-        for block in &self.hidden {
+        for (i, block) in self.hidden.iter().enumerate() {
             x = block.forward(x);
+            if i == 0 && self.kind == NetKind::Image {
+                x = freeze(x, &mut aux);
+            }
         }
-        let aux = self.aux_head.as_ref().map(|h| h.forward(x.clone()));
+        if aux.is_none() {
+            aux = self.aux_head.as_ref().map(|h| h.forward(x.clone()));
+        }
         Ok((self.q_head.forward(x), aux))
     }
 }

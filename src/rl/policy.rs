@@ -14,6 +14,7 @@ use burn::tensor::Device;
 
 use super::RlError;
 use super::backend;
+use super::config::GreedyNet;
 use super::ddqn::{argmax_rows, load_acting_net};
 use super::explore::OuNoise;
 use super::nets::{ImageShape, NetKind, QNet, observation_input};
@@ -38,15 +39,21 @@ impl CheckpointPolicy {
     /// Loads the policy of the run in `run_dir` (its last checkpoint) for environments of
     /// `spec`.
     pub fn load(run_dir: &Path, spec: &EnvSpec) -> Result<Self, RlError> {
-        Self::load_from(run_dir, &checkpoint_dir(run_dir), spec)
+        Self::load_from(run_dir, &checkpoint_dir(run_dir), spec, false)
     }
 
     /// Loads network 0 as it was at the run's best evaluation (`RUN/best/`).
     pub fn load_best(run_dir: &Path, spec: &EnvSpec) -> Result<Self, RlError> {
-        Self::load_from(run_dir, &run_dir.join("best"), spec)
+        Self::load_from(run_dir, &run_dir.join("best"), spec, true)
     }
 
-    fn load_from(run_dir: &Path, net_dir: &Path, spec: &EnvSpec) -> Result<Self, RlError> {
+    /// `acting_only`: `net_dir` holds the acting network alone (`best/`), not a checkpoint.
+    fn load_from(
+        run_dir: &Path,
+        net_dir: &Path,
+        spec: &EnvSpec,
+        acting_only: bool,
+    ) -> Result<Self, RlError> {
         let (info, config) = load_run(run_dir)?;
         if info.spec.state_dim != spec.state_dim || info.spec.action != spec.action {
             return Err(RlError::Run {
@@ -64,7 +71,12 @@ impl CheckpointPolicy {
         }
         let kind = NetKind::from_mode(info.mode);
         let image = info.image_shape();
-        let net = load_acting_net(net_dir, &config, spec, kind, image)?;
+        // A checkpoint keeps online and target networks; `best/` the acting one alone.
+        let file = match config.greedy_net {
+            GreedyNet::Target if !acting_only => "target0.bpk",
+            _ => "q0.bpk",
+        };
+        let net = load_acting_net(net_dir, file, &config, spec, kind, image)?;
         Ok(Self {
             net,
             image,

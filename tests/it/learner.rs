@@ -445,6 +445,8 @@ fn target_networks_keep_their_own_batchnorm_statistics() {
     let mut config = tiny_config();
     config.net.norm = NormKind::Batch;
     config.hard_update_period = 1000;
+    // `q_values` reads the online network, so that its move is seen.
+    config.greedy_net = hbl::rl::GreedyNet::Online;
     let mut d = Ddqn::new(&config, &spec, NetKind::State, None, 3).expect("learner");
     let mut env = Corridor::new(ObsMode::State);
     add_random_episodes(&mut d, &mut env, 40, 1);
@@ -1092,4 +1094,145 @@ fn an_image_network_learns_the_corridor_from_frames() {
             "start {start}: the best image network does not solve it"
         );
     }
+}
+
+/// The mixed-mode control: a mixed network whose frames carry nothing (every pixel black) has
+/// the state in its input, so it must learn the corridor as the state network does — if it
+/// did not, the image branch or the auxiliary loss would be drowning the state.
+#[test]
+fn a_mixed_network_with_blank_frames_learns_like_the_state_network() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let run_dir = dir.path().join("mixed-blank");
+    let mut config = tiny_config();
+    config.net.cnn_strides = vec![2, 1, 2, 1, 1, 1, 1, 1];
+    config.net.cnn_max_width = 16;
+    let blank = |n: usize| {
+        (0..n)
+            .map(|_| Box::new(Corridor::blank(ObsMode::Mixed)) as Box<dyn Env>)
+            .collect::<Vec<_>>()
+    };
+    let plan = TrainPlan {
+        config,
+        info: info(ObsMode::Mixed, 7, 2),
+        run_dir: run_dir.clone(),
+        steps: 2000,
+        resume: false,
+    };
+    let summary = hbl::rl::train(
+        &plan,
+        blank(2),
+        blank(3),
+        &AtomicBool::new(false),
+        &mut |_| {},
+    )
+    .expect("train");
+    let rows = metrics::read(&run_dir.join(metrics::FILE_NAME)).expect("metrics");
+    assert!(summary.first_success_90.is_some(), "{rows:?}");
+    let last = rows.last().expect("row");
+    assert_eq!(last.eval_success_rate, 1.0, "{rows:?}");
+    assert!(last.q_max < 1.25, "{last:?}");
+}
+
+/// `net.freeze_encoder`: the image encoder learns from the auxiliary state loss alone. Two
+/// learners on the same frames and states but different rewards take the same encoder steps
+/// (the Q-loss, which the rewards change, does not reach it) and different Q-head steps.
+#[test]
+fn a_frozen_encoder_learns_from_the_state_loss_alone() {
+    let mut config = tiny_config();
+    config.net.cnn_strides = vec![2, 1, 2, 1, 1, 1, 1, 1];
+    config.net.cnn_max_width = 16;
+    config.net.freeze_encoder = true;
+    config.batch_size = 8;
+    let spec = Corridor::new(ObsMode::Image).spec.clone();
+    let hw = Some((PX as usize, PX as usize));
+    let learner = |reward_scale: f64| {
+        let mut d = Ddqn::new(&config, &spec, NetKind::Image, hw, 5).expect("learner");
+        let mut env = Corridor::new(ObsMode::Image);
+        for e in 0..6u64 {
+            let mut obs = env.reset(e);
+            loop {
+                let step = env.step((e % 3) as u32).expect("step");
+                d.add_transition(
+                    0,
+                    e,
+                    &obs,
+                    step.action_index,
+                    reward_scale * step.reward,
+                    &step.observation,
+                    step.terminated,
+                    step.truncated,
+                )
+                .expect("add");
+                if step.done() {
+                    break;
+                }
+                obs = step.observation;
+            }
+        }
+        for _ in 0..3 {
+            d.update().expect("update");
+        }
+        d
+    };
+    let (a, b) = (learner(1.0), learner(-3.0));
+    let fresh = Ddqn::new(&config, &spec, NetKind::Image, hw, 5).expect("learner");
+    for net in 0..2 {
+        let encoder = a.online(net).encoder_values();
+        assert!(!encoder.is_empty());
+        assert_ne!(
+            encoder,
+            fresh.online(net).encoder_values(),
+            "the encoder learned"
+        );
+        assert_eq!(
+            encoder,
+            b.online(net).encoder_values(),
+            "rewards reached the encoder"
+        );
+        assert_ne!(
+            module_values(a.online(net)),
+            module_values(b.online(net)),
+            "the Q path learned from the rewards"
+        );
+    }
+}
+
+/// `greedy_net: target` (the default): the greedy policy is the Polyak-averaged target network
+/// 0 — in evaluation, in `best/` and in the checkpoint policy (which then loads `target0.bpk`).
+#[test]
+fn the_target_network_is_the_greedy_policy() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let run_dir = dir.path().join("run");
+    let config = tiny_config();
+    assert_eq!(config.greedy_net, hbl::rl::GreedyNet::Target);
+    let summary = run(&config, ObsMode::State, &run_dir, 4000, false);
+    assert!(summary.first_success_90.is_some());
+    let spec = Corridor::new(ObsMode::State).spec.clone();
+    for mut policy in [
+        CheckpointPolicy::load(&run_dir, &spec).expect("policy"),
+        CheckpointPolicy::load_best(&run_dir, &spec).expect("best"),
+    ] {
+        for start in 0..3u64 {
+            let mut env = Corridor::new(ObsMode::State);
+            let mut obs = env.reset(start);
+            let solved = loop {
+                let step = env.step(policy.act(&obs)).expect("step");
+                if step.done() {
+                    break step.info.success;
+                }
+                obs = step.observation;
+            };
+            assert!(
+                solved,
+                "start {start}: the target network does not solve it"
+            );
+        }
+    }
+    // The checkpoint's acting network is target network 0, not online network 0.
+    let ckpt = run_dir.join("checkpoint");
+    let (q0, t0) = (
+        std::fs::read(ckpt.join("q0.bpk")).expect("q0"),
+        std::fs::read(ckpt.join("target0.bpk")).expect("target0"),
+    );
+    assert_ne!(q0, t0);
 }

@@ -433,6 +433,8 @@ fn the_demo_runs_end_to_end_at_a_small_scale() {
         "12",
         "--train-steps",
         "1200",
+        "--state-steps",
+        "1200",
         "--out",
         out.to_str().unwrap(),
     ]);
