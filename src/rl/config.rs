@@ -261,6 +261,29 @@ impl DdqnConfig {
         })
     }
 
+    /// Reads the `config.json` a run saved: as `from_json_str`, except that a field the run's
+    /// hbl did not know yet takes the value that hbl used — `greedy_net` online, so an older
+    /// run's checkpoints and evaluations keep acting with online network 0.
+    pub fn from_saved_json_str(text: &str) -> Result<Self, RlError> {
+        let mut saved: serde_json::Value =
+            serde_json::from_str(text).map_err(|e| RlError::Config(format!("not JSON: {e}")))?;
+        if let Some(fields) = saved.as_object_mut() {
+            fields
+                .entry("greedy_net")
+                .or_insert_with(|| serde_json::Value::from("online"));
+        }
+        Self::from_json_str(&saved.to_string())
+    }
+
+    /// Reads a run's saved config file (see `from_saved_json_str`).
+    pub fn from_saved_file(path: &std::path::Path) -> Result<Self, RlError> {
+        let text = std::fs::read_to_string(path).map_err(|e| RlError::io(path, e))?;
+        Self::from_saved_json_str(&text).map_err(|e| RlError::Format {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })
+    }
+
     /// The config as pretty JSON (what `config.json` holds).
     pub fn to_json(&self) -> String {
         burn::config::config_to_json(self)
@@ -400,6 +423,12 @@ mod tests {
         assert!(DdqnConfig::from_json_str(r#"{"net": {"widths": [1]}}"#).is_err());
         assert!(DdqnConfig::from_json_str(r#"{"gamma": 1.5}"#).is_err());
         let round = DdqnConfig::from_json_str(&DdqnConfig::paper().to_json()).expect("round trip");
+        // A run saved before `greedy_net` existed acted with online network 0.
+        let saved = DdqnConfig::from_saved_json_str(r#"{"gamma": 0.9}"#).expect("saved");
+        assert_eq!(saved.greedy_net, GreedyNet::Online);
+        let default = DdqnConfig::default();
+        let again = DdqnConfig::from_saved_json_str(&default.to_json()).expect("saved");
+        assert_eq!(again, default);
         assert_eq!(round, DdqnConfig::paper());
     }
 }

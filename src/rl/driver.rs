@@ -96,7 +96,7 @@ pub fn load_run(run_dir: &Path) -> Result<(RunInfo, DdqnConfig), RlError> {
             ),
         });
     }
-    let config = DdqnConfig::from_file(&run_dir.join("config.json"))?;
+    let config = DdqnConfig::from_saved_file(&run_dir.join("config.json"))?;
     Ok((info, config))
 }
 
