@@ -123,8 +123,9 @@ pub struct NetConfig {
 pub struct DdqnConfig {
     #[config(default = "NetConfig::new()")]
     pub net: NetConfig,
-    /// The reference's clipped double-Q by default: it holds the Q-values closer to the
-    /// achievable return than van Hasselt's target on Needle Master (docs/experiments.md §2).
+    /// The reference code's clipped double-Q by default: with ε-greedy exploration it solved
+    /// needle:two-gates on both sweep seeds and held it for 26 of 60 evaluations, against one
+    /// seed and 11 with van Hasselt's target (docs/experiments.md §2.0).
     #[config(default = "TargetKind::ClippedMin")]
     pub target: TargetKind,
     #[config(default = "LossKind::Huber")]
@@ -223,7 +224,7 @@ impl DdqnConfig {
         c.net.cnn_strides = vec![2, 1, 2, 1, 2, 1, 2, 2];
         c.net.branch_width = 50;
         c.net.norm = NormKind::Batch;
-        c.target = TargetKind::ClippedMin;
+        c.target = TargetKind::VanHasselt;
         c.n_step = 1;
         c.exploration = ExplorationKind::Ou;
         c.greedy_net = GreedyNet::Online;
@@ -236,6 +237,7 @@ impl DdqnConfig {
         c.learning_starts = 0;
         c.tau = 0.001;
         c.eval_every = 2000;
+        c.eval_episodes = 4;
         c
     }
 
