@@ -1079,20 +1079,22 @@ fn an_image_network_learns_the_corridor_from_frames() {
     assert!(summary.first_success_90.is_some(), "{rows:?}");
     let spec = Corridor::new(ObsMode::Image).spec.clone();
     let mut best = CheckpointPolicy::load_best(&run_dir, &spec).expect("best");
+    assert_solves_every_start(&mut best, ObsMode::Image, "the best image network");
+}
+
+/// Asserts that `policy` finishes the corridor successfully from each of the three starts.
+fn assert_solves_every_start(policy: &mut CheckpointPolicy, mode: ObsMode, what: &str) {
     for start in 0..3u64 {
-        let mut env = Corridor::new(ObsMode::Image);
+        let mut env = Corridor::new(mode);
         let mut obs = env.reset(start);
         let solved = loop {
-            let step = env.step(best.act(&obs)).expect("step");
+            let step = env.step(policy.act(&obs)).expect("step");
             if step.done() {
                 break step.info.success;
             }
             obs = step.observation;
         };
-        assert!(
-            solved,
-            "start {start}: the best image network does not solve it"
-        );
+        assert!(solved, "start {start}: {what} does not solve it");
     }
 }
 
@@ -1212,21 +1214,7 @@ fn the_target_network_is_the_greedy_policy() {
         CheckpointPolicy::load(&run_dir, &spec).expect("policy"),
         CheckpointPolicy::load_best(&run_dir, &spec).expect("best"),
     ] {
-        for start in 0..3u64 {
-            let mut env = Corridor::new(ObsMode::State);
-            let mut obs = env.reset(start);
-            let solved = loop {
-                let step = env.step(policy.act(&obs)).expect("step");
-                if step.done() {
-                    break step.info.success;
-                }
-                obs = step.observation;
-            };
-            assert!(
-                solved,
-                "start {start}: the target network does not solve it"
-            );
-        }
+        assert_solves_every_start(&mut policy, ObsMode::State, "the target network");
     }
     // The checkpoint's acting network is target network 0, not online network 0.
     let ckpt = run_dir.join("checkpoint");
