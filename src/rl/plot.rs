@@ -99,9 +99,21 @@ fn draw_panel<DB: DrawingBackend>(
     let mut chart = builder
         .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
         .map_err(|e| e.to_string())?;
+    // Whole numbers of steps, in thousands once the run is long: labels that fit their slots.
+    let thousands = x1 - x0 >= 10_000.0;
+    let step_label = move |v: &f64| {
+        if thousands {
+            format!("{:.0}k", v / 1000.0)
+        } else {
+            format!("{v:.0}")
+        }
+    };
     let mut mesh = chart.configure_mesh();
     if text {
-        mesh.x_desc("env steps").label_style(("sans-serif", 12));
+        mesh.x_desc("env steps")
+            .x_labels(6)
+            .x_label_formatter(&step_label)
+            .label_style(("sans-serif", 12));
     } else {
         mesh.disable_x_axis().disable_y_axis();
     }
