@@ -627,21 +627,9 @@ impl HybridRun<'_> {
         self.play_rr += 1;
         p.env.step_into(0, &mut p.step)?;
         let id = p.env.episode_id().unwrap_or(0);
-        let add = match self.plan.mix {
-            MixMode::Transitions => Ddqn::add_transition,
-            MixMode::Batch { .. } => Ddqn::add_offline_transition,
-        };
-        add(
-            &mut self.learner,
-            self.live.len() + index,
-            id,
-            &p.obs,
-            p.step.action_index,
-            p.step.reward,
-            &p.step.observation,
-            p.step.terminated,
-            p.step.truncated,
-        )?;
+        let offline = matches!(self.plan.mix, MixMode::Batch { .. });
+        self.learner
+            .add_step(self.live.len() + index, id, &p.obs, &p.step, offline)?;
         if p.step.done() {
             p.episode_index += 1;
             p.env
@@ -687,16 +675,8 @@ impl HybridRun<'_> {
             self.recorded(record)?;
         }
         let slot = &mut self.live[index];
-        self.learner.add_transition(
-            index,
-            slot.episode_id,
-            &slot.obs,
-            step.action_index,
-            step.reward,
-            &step.observation,
-            step.terminated,
-            step.truncated,
-        )?;
+        self.learner
+            .add_step(index, slot.episode_id, &slot.obs, &step, false)?;
         slot.episode_return += step.reward;
         if step.done() {
             self.driver
@@ -829,8 +809,7 @@ pub fn replay_train(
     for p in play.iter_mut() {
         p.env.reset_into(episode_seed(p.slot_seed, 0), &mut p.obs);
     }
-    let driver = Driver::new(config, dir, plan.steps, info.seed, started)
-        .with_nan_aux_loss_without_head(true);
+    let driver = Driver::new(config, dir, plan.steps, info.seed, started);
     let mut run = HybridRun {
         plan,
         learner,

@@ -40,7 +40,7 @@ use super::config::{DdqnConfig, GreedyNet, LossKind, OptimizerKind, TargetKind};
 use super::explore::RngState;
 use super::nets::{ImageShape, NetInput, NetKind, QNet, observation_input};
 use super::replay::{Batch, ReplayBuffer};
-use crate::env::{Observation, derive_seed};
+use crate::env::{Observation, Step, derive_seed};
 use crate::spec::EnvSpec;
 
 /// The network (0 or 1) that trains on the transitions of episode `episode_id`.
@@ -578,6 +578,35 @@ impl Ddqn {
     /// The offline ring of `--mix batch`, if enabled.
     pub fn offline_replay(&self) -> Option<&ReplayBuffer> {
         self.offline.as_ref().map(|(r, _)| r)
+    }
+
+    /// `add_transition` of the step `obs → step` an environment reported (its executed action,
+    /// reward, next observation and end flags); into the offline ring when `offline` (see
+    /// `add_offline_transition`).
+    pub fn add_step(
+        &mut self,
+        stream: usize,
+        episode_id: u64,
+        obs: &Observation,
+        step: &Step,
+        offline: bool,
+    ) -> Result<(), RlError> {
+        let add = if offline {
+            Self::add_offline_transition
+        } else {
+            Self::add_transition
+        };
+        add(
+            self,
+            stream,
+            episode_id,
+            obs,
+            step.action_index,
+            step.reward,
+            &step.observation,
+            step.terminated,
+            step.truncated,
+        )
     }
 
     /// `add_transition` into the offline ring (`enable_offline_buffer` first; without it the

@@ -5,8 +5,9 @@
 //! reached), the evaluation schedule (a round every `eval_every` steps and at the end, greedy
 //! episodes seeded from `EVAL_STREAM` round after round), the window of recent finished
 //! training episodes, the mean of the update statistics between metrics rows, building and
-//! appending the `MetricsRow`, the first row at 90% greedy success, and network 0 of the best
-//! evaluation so far (highest success rate, then return) in `best/`. `Driver` holds it all;
+//! appending the `MetricsRow`, the first row at 90% greedy success, and the acting network
+//! (`Ddqn::acting_net`) of the best evaluation so far (highest success rate, then return) in
+//! `best/`. `Driver` holds it all;
 //! its counters (`DriverProgress`) are what a checkpoint keeps. The loops keep only how they
 //! step their environments.
 
@@ -331,9 +332,6 @@ pub struct Driver {
     stats_window: usize,
     total_steps: u64,
     seed: u64,
-    /// Write NaN rather than the mean of zeros as the auxiliary loss of a network without an
-    /// auxiliary head (what `replay-train` has always written; `train` writes the zeros).
-    nan_aux_without_head: bool,
     started: Instant,
     wall_before_s: f64,
     clock: RowClock,
@@ -360,7 +358,6 @@ impl Driver {
             stats_window: config.train_stats_window.max(1),
             total_steps,
             seed,
-            nan_aux_without_head: false,
             started,
             wall_before_s: 0.0,
             clock: RowClock {
@@ -382,12 +379,6 @@ impl Driver {
         };
         self.progress = progress;
         self.wall_before_s = wall_before_s;
-        self
-    }
-
-    /// Writes NaN as the auxiliary loss when the learner's networks have no auxiliary head.
-    pub fn with_nan_aux_loss_without_head(mut self, on: bool) -> Self {
-        self.nan_aux_without_head = on;
         self
     }
 
@@ -451,16 +442,14 @@ impl Driver {
         self.progress.env_steps >= self.progress.next_eval_at || self.finished()
     }
 
-    /// Counts an evaluation round as begun; returns the index of its first episode.
-    fn begin_evaluation(&mut self) -> u64 {
+    /// Counts an evaluation round as done.
+    fn count_evaluation(&mut self) {
         let p = &mut self.progress;
-        let first = p.eval_episodes_done;
         p.eval_episodes_done += self.eval_episodes as u64;
         p.eval_rounds += 1;
         while p.next_eval_at <= p.env_steps {
             p.next_eval_at += self.eval_every;
         }
-        first
     }
 
     /// Runs the evaluation round due now on `envs`.
@@ -472,7 +461,7 @@ impl Driver {
         let first = self.progress.eval_episodes_done;
         let (return_mean, success_rate) =
             evaluate(learner, envs, self.eval_episodes, self.seed, first)?;
-        self.begin_evaluation();
+        self.count_evaluation();
         Ok(Evaluation {
             return_mean,
             success_rate,
@@ -492,7 +481,9 @@ impl Driver {
             }
         };
         let a = &p.accum;
-        let no_head = self.nan_aux_without_head && !learner.kind().has_image();
+        // A network without an auxiliary head has no auxiliary loss to average (NaN, as the
+        // metrics table documents), not a mean of zeros.
+        let no_head = !learner.online(0).has_aux_head();
         MetricsRow {
             env_steps: p.env_steps,
             episodes: p.episodes_finished,
@@ -533,7 +524,7 @@ impl Driver {
     }
 
     /// Appends the metrics row of evaluation `eval` to `metrics.csv`, keeps it as the first
-    /// row at 90% success and network 0 in `best/` where it qualifies, and starts the next
+    /// row at 90% success and the acting network in `best/` where it qualifies, and starts the next
     /// row's sums; returns the row.
     pub fn record_evaluation(
         &mut self,
@@ -623,7 +614,8 @@ mod tests {
         while !d.finished() {
             d.advance(4);
             if d.evaluation_due() {
-                rounds.push((d.env_steps(), d.begin_evaluation()));
+                rounds.push((d.env_steps(), d.progress().eval_episodes_done));
+                d.count_evaluation();
             }
         }
         // Steps 4, 8, ..., 28: due at 12 (≥ 10), 20 (≥ 20), 28 (the end); seeds continue.

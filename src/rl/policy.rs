@@ -42,7 +42,7 @@ impl CheckpointPolicy {
         Self::load_from(run_dir, &checkpoint_dir(run_dir), spec, false)
     }
 
-    /// Loads network 0 as it was at the run's best evaluation (`RUN/best/`).
+    /// Loads the acting network as it was at the run's best evaluation (`RUN/best/`).
     pub fn load_best(run_dir: &Path, spec: &EnvSpec) -> Result<Self, RlError> {
         Self::load_from(run_dir, &run_dir.join("best"), spec, true)
     }

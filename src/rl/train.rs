@@ -4,13 +4,13 @@
 //! `hbl replay-train` — the run directory, the update and evaluation schedules, the metrics
 //! rows, `best/` — is `rl::driver`'s.
 //!
-//! The loop is thin over `Ddqn` (`act`, `add_transition`) and `Driver`; environments come in
+//! The loop is thin over `Ddqn` (`act`, `add_step`) and `Driver`; environments come in
 //! as `Box<dyn Env>` (a playback environment can stand for a live one) and the action stored
 //! is the one the environment reports it executed.
 //!
 //! Run directory: `config.json` (the `DdqnConfig`), `run.json` (`RunInfo`: environment name,
 //! mode, image size, camera stack, seed, workers, spec), `metrics.csv`, `checkpoint/` (networks,
-//! targets, optimisers, replay, counters, per-slot state), `best/` (network 0 at the best
+//! targets, optimisers, replay, counters, per-slot state), `best/` (the acting network at the best
 //! evaluation so far: highest success rate, then return). Seeds: slot `i` starts episode `k`
 //! with `episode_seed(slot_seed(seed, i), k)` (the `VecEnv` rule) and resets its
 //! exploration with `policy_seed` of that; episode ids count episode starts in slot order, and
@@ -350,16 +350,7 @@ fn lockstep(
             return Err(e.into());
         }
         let step = &slot.step;
-        learner.add_transition(
-            i,
-            slot.episode_id,
-            &slot.obs,
-            step.action_index,
-            step.reward,
-            &step.observation,
-            step.terminated,
-            step.truncated,
-        )?;
+        learner.add_step(i, slot.episode_id, &slot.obs, step, false)?;
         slot.actions.push(step.action_index);
         slot.episode_return += step.reward;
         if step.done() {

@@ -300,7 +300,13 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
     };
     let (a, b) = (strip(&whole), strip(&parts));
     assert_eq!(a.len(), 5);
-    assert_eq!(a, b, "metrics of the resumed run differ");
+    // Compared as text: a state network's aux_loss is NaN, which `==` never equals, and
+    // `{:?}` prints every f64 exactly.
+    assert_eq!(
+        format!("{a:?}"),
+        format!("{b:?}"),
+        "metrics of the resumed run differ"
+    );
     let spec = Corridor::new(ObsMode::State).spec.clone();
     let load = |p: &Path| {
         Ddqn::load(&p.join("checkpoint"), &config, &spec, NetKind::State, None).expect("load")
@@ -523,17 +529,7 @@ fn add_random_episodes(d: &mut Ddqn, env: &mut Corridor, episodes: u64, seed: u6
         let mut obs = env.reset(e);
         loop {
             let step = env.step(rng.random_range(0..3)).expect("step");
-            d.add_transition(
-                0,
-                e,
-                &obs,
-                step.action_index,
-                step.reward,
-                &step.observation,
-                step.terminated,
-                step.truncated,
-            )
-            .expect("add");
+            d.add_step(0, e, &obs, &step, false).expect("add");
             if step.done() {
                 break;
             }
@@ -1153,18 +1149,9 @@ fn a_frozen_encoder_learns_from_the_state_loss_alone() {
         for e in 0..6u64 {
             let mut obs = env.reset(e);
             loop {
-                let step = env.step((e % 3) as u32).expect("step");
-                d.add_transition(
-                    0,
-                    e,
-                    &obs,
-                    step.action_index,
-                    reward_scale * step.reward,
-                    &step.observation,
-                    step.terminated,
-                    step.truncated,
-                )
-                .expect("add");
+                let mut step = env.step((e % 3) as u32).expect("step");
+                step.reward *= reward_scale;
+                d.add_step(0, e, &obs, &step, false).expect("add");
                 if step.done() {
                     break;
                 }
