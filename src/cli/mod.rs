@@ -160,8 +160,9 @@ pub(crate) fn ddqn_config(arg: Option<&str>) -> anyhow::Result<crate::rl::DdqnCo
         crate::rl::DdqnConfig::from_json_str(arg)
             .context("--config: the inline JSON (it starts with `{`) is not a valid config")
     } else {
+        // `from_file`'s error names the file already.
         crate::rl::DdqnConfig::from_file(std::path::Path::new(arg))
-            .with_context(|| format!("--config: cannot read the config file {arg}"))
+            .context("--config: cannot read the config file")
     }
 }
 

@@ -425,6 +425,13 @@ mod tests {
         assert!(DdqnConfig::from_json_str(r#"{"net": {"widths": [1]}}"#).is_err());
         assert!(DdqnConfig::from_json_str(r#"{"gamma": 1.5}"#).is_err());
         let round = DdqnConfig::from_json_str(&DdqnConfig::paper().to_json()).expect("round trip");
+        let frozen_without_loss = r#"{"net": {"freeze_encoder": true, "aux_weight": 0}}"#;
+        let e = DdqnConfig::from_json_str(frozen_without_loss).expect_err("refused");
+        assert!(
+            e.to_string()
+                .contains("net.freeze_encoder needs net.aux_weight"),
+            "{e}"
+        );
         // A run saved before `greedy_net` existed acted with online network 0.
         let saved = DdqnConfig::from_saved_json_str(r#"{"gamma": 0.9}"#).expect("saved");
         assert_eq!(saved.greedy_net, GreedyNet::Online);

@@ -82,6 +82,9 @@ fn bad_configs_exit_2_naming_the_flag_and_the_file() {
                 err.contains("--config") && err.contains(needle),
                 "{verb} {config}: {err:?} should name --config and {needle:?}"
             );
+            if config == missing {
+                assert_eq!(err.matches(missing).count(), 1, "the path once: {err:?}");
+            }
             assert!(!run.exists(), "{verb} {config} created {}", run.display());
         }
     }
