@@ -132,6 +132,11 @@ pub struct DdqnConfig {
     pub loss: LossKind,
     #[config(default = 1.0)]
     pub huber_delta: f64,
+    /// Weight of the conservative Q-learning term (CQL(H), Kumar et al. 2020) added to the
+    /// loss: `mean(logsumexp_a Q(s, a) − Q(s, a_data))`, which pushes down the actions the
+    /// data does not take — what near-offline learning (α close to 1) overestimates. 0: off.
+    #[config(default = 0.0)]
+    pub cql_weight: f64,
     #[config(default = "OptimizerKind::Adam")]
     pub optimizer: OptimizerKind,
     #[config(default = 5e-4)]
@@ -160,6 +165,18 @@ pub struct DdqnConfig {
     /// Environment steps before the first update.
     #[config(default = 2000)]
     pub learning_starts: u64,
+    /// Image and mixed networks with a frozen encoder (`net.freeze_encoder`): minibatch
+    /// updates that train the encoder and auxiliary head on the auxiliary state loss alone,
+    /// over the observations in the replay ring, once `pretrain_after` environment steps are
+    /// made. The encoder is then copied into every network and fixed, each observation's
+    /// features are computed once and cached, and Q-learning runs on them at the speed of a
+    /// fully connected network. 0: no pre-training (the encoder learns along with Q).
+    #[config(default = 0)]
+    pub pretrain_steps: u64,
+    /// Environment steps before pre-training (and so before the first Q update, whatever
+    /// `learning_starts` says); the replay ring then holds about as many observations.
+    #[config(default = 20000)]
+    pub pretrain_after: u64,
     /// Soft target update rate per update: `θ̄ ← (1−τ)θ̄ + τθ` (parameters and BatchNorm
     /// running statistics). Used when `hard_update_period` is 0.
     #[config(default = 0.005)]
@@ -265,7 +282,8 @@ impl DdqnConfig {
 
     /// Reads the `config.json` a run saved: as `from_json_str`, except that a field the run's
     /// hbl did not know yet takes the value that hbl used — `greedy_net` online, so an older
-    /// run's checkpoints and evaluations keep acting with online network 0.
+    /// run's checkpoints and evaluations keep acting with online network 0; no
+    /// `pretrain_steps` and no `net.freeze_encoder`, so its networks keep their structure.
     pub fn from_saved_json_str(text: &str) -> Result<Self, RlError> {
         let mut saved: serde_json::Value =
             serde_json::from_str(text).map_err(|e| RlError::Config(format!("not JSON: {e}")))?;
@@ -273,6 +291,13 @@ impl DdqnConfig {
             fields
                 .entry("greedy_net")
                 .or_insert_with(|| serde_json::Value::from("online"));
+            fields
+                .entry("pretrain_steps")
+                .or_insert_with(|| serde_json::Value::from(0));
+            if let Some(net) = fields.get_mut("net").and_then(|n| n.as_object_mut()) {
+                net.entry("freeze_encoder")
+                    .or_insert_with(|| serde_json::Value::from(false));
+            }
         }
         Self::from_json_str(&saved.to_string())
     }
@@ -305,6 +330,9 @@ impl DdqnConfig {
         }
         if !(self.tau.is_finite() && self.tau > 0.0 && self.tau <= 1.0) {
             return bad(format!("tau {} is outside (0, 1]", self.tau));
+        }
+        if !(self.cql_weight.is_finite() && self.cql_weight >= 0.0) {
+            return bad(format!("cql_weight {} is negative", self.cql_weight));
         }
         if !(self.huber_delta.is_finite() && self.huber_delta > 0.0) {
             return bad(format!("huber_delta {} is not positive", self.huber_delta));
@@ -373,6 +401,15 @@ impl DdqnConfig {
             return bad(
                 "net.freeze_encoder needs net.aux_weight > 0 (the encoder learns from it)".into(),
             );
+        }
+        if self.pretrain_steps > 0 && !net.freeze_encoder {
+            return bad(format!(
+                "pretrain_steps {} needs net.freeze_encoder (a pre-trained encoder is fixed)",
+                self.pretrain_steps
+            ));
+        }
+        if self.pretrain_steps > 0 && self.pretrain_after == 0 {
+            return bad("pretrain_after is 0: pre-training needs observations".into());
         }
         Ok(())
     }

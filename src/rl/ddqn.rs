@@ -37,6 +37,7 @@ use serde::{Deserialize, Serialize};
 use super::RlError;
 use super::backend;
 use super::config::{DdqnConfig, GreedyNet, LossKind, OptimizerKind, TargetKind};
+use super::encoder::{self, FeatureCache, PretrainShape, PretrainStats};
 use super::explore::RngState;
 use super::nets::{ImageShape, NetInput, NetKind, QNet, observation_input};
 use super::replay::{Batch, ReplayBuffer};
@@ -185,6 +186,9 @@ struct LearnerState {
     state_dim: usize,
     n_actions: usize,
     image: Option<ImageShape>,
+    /// The encoder was pre-trained and fixed (`Ddqn::pretrain`); absent in older checkpoints.
+    #[serde(default)]
+    encoder_fixed: bool,
 }
 
 /// Two online Q-networks, two targets, two optimisers and the replay ring.
@@ -210,6 +214,44 @@ pub struct Ddqn {
     /// The minibatch each network's next step trains on.
     batches: [Batch; 2],
     scratch: Vec<f32>,
+    /// State fields that are angles in turns, whose auxiliary error wraps.
+    periodic: Vec<bool>,
+    /// After `pretrain`: the fixed encoder (inference device) and the features it gave the
+    /// observations of the main ring and of the offline ring.
+    fixed: Option<FixedEncoder>,
+}
+
+/// A pre-trained encoder that no longer changes, and its feature caches.
+struct FixedEncoder {
+    encoder: QNet,
+    caches: [FeatureCache; 2],
+}
+
+impl FixedEncoder {
+    /// The encoder and the cache of ring `which` (0 main, 1 offline).
+    fn cache(&mut self, which: usize) -> (&QNet, &mut FeatureCache) {
+        (&self.encoder, &mut self.caches[which])
+    }
+}
+
+/// Fills `out` with the transitions `ts` of `ring`: states, scalars and either the frames or,
+/// with a fixed encoder, the cached features of s and s′.
+fn fill(
+    ring: &ReplayBuffer,
+    fixed: Option<(&QNet, &mut FeatureCache)>,
+    ts: &[super::replay::Transition],
+    out: &mut Batch,
+    device: &Device,
+) -> Result<(), RlError> {
+    let Some((encoder, cache)) = fixed else {
+        ring.fill_batch(ts, out);
+        return Ok(());
+    };
+    ring.fill_scalars(ts, out);
+    let s: Vec<u64> = ts.iter().map(|t| t.obs).collect();
+    let n: Vec<u64> = ts.iter().map(|t| t.next_obs).collect();
+    cache.fill(ring, encoder, &s, &mut out.encoded, device)?;
+    cache.fill(ring, encoder, &n, &mut out.next_encoded, device)
 }
 
 fn optimizer(config: &DdqnConfig) -> ModuleOptimizer {
@@ -239,6 +281,10 @@ struct StepContext<'a> {
     infer_device: &'a Device,
     online_valid: &'a [QNet],
     target: &'a [QNet],
+    /// Batches carry the fixed encoder's features (`Batch::encoded`) instead of frames.
+    encoded: bool,
+    /// State fields that are angles in turns (`encoder::periodic_fields`).
+    periodic: &'a [bool],
 }
 
 impl StepContext<'_> {
@@ -260,19 +306,47 @@ impl StepContext<'_> {
         }
     }
 
+    /// Q-values of `net` for `b` batch rows: from the fixed encoder's features when batches
+    /// carry them, else from states and frames.
+    fn q(
+        &self,
+        net: &QNet,
+        (states, frames, encoded): (&[f32], &[f32], &[f32]),
+        b: usize,
+        device: &Device,
+    ) -> Result<(Tensor<2>, Option<Tensor<2>>), RlError> {
+        if !self.encoded {
+            return net.forward(self.input(states, frames, b, device));
+        }
+        let width = encoded.len() / b.max(1);
+        let features = Tensor::from_data(TensorData::new(encoded.to_vec(), [b, width]), device);
+        let state = self.kind.has_state_input().then(|| {
+            Tensor::from_data(
+                TensorData::new(states.to_vec(), [b, self.state_dim]),
+                device,
+            )
+        });
+        Ok((net.q_from_encoded(features, state)?, None))
+    }
+
     /// Targets of `batch` for network `net`.
     fn targets(&self, net: usize, batch: &Batch) -> Result<Vec<f32>, RlError> {
         let b = batch.len;
-        let next = self.input(&batch.next_states, &batch.next_frames, b, self.infer_device);
+        let next = (
+            batch.next_states.as_slice(),
+            batch.next_frames.as_slice(),
+            batch.next_encoded.as_slice(),
+        );
+        let device = self.infer_device;
         let (q_online, q_t0, q_t1) = match self.config.target {
             TargetKind::VanHasselt => {
-                let (on, _) = self.online_valid[net].forward(next.clone())?;
-                let (tg, _) = self.target[net].forward(next)?;
+                let (on, _) = self.q(&self.online_valid[net], next, b, device)?;
+                let (tg, _) = self.q(&self.target[net], next, b, device)?;
                 (tensor_values(on), tensor_values(tg), Vec::new())
             }
             TargetKind::ClippedMin => {
-                let (t0, _) = self.target[0].forward(next.clone())?;
-                let (t1, _) = self.target[1].forward(next)?;
+                let (t0, _) = self.q(&self.target[0], next, b, device)?;
+                let (t1, _) = self.q(&self.target[1], next, b, device)?;
                 (Vec::new(), tensor_values(t0), tensor_values(t1))
             }
         };
@@ -299,24 +373,35 @@ impl StepContext<'_> {
         let y = self.targets(net, batch)?;
         let b = batch.len;
         let device = self.train_device;
-        let input = self.input(&batch.states, &batch.frames, b, device);
-        let (q, aux) = model.forward(input)?;
+        let now = (
+            batch.states.as_slice(),
+            batch.frames.as_slice(),
+            batch.encoded.as_slice(),
+        );
+        let (q, aux) = self.q(&model, now, b, device)?;
         let actions: Vec<i64> = batch.actions.iter().map(|&a| i64::from(a)).collect();
         let actions = Tensor::<2, Int>::from_data(TensorData::new(actions, [b, 1]), device);
-        let q_sa = q.gather(1, actions).reshape([b]);
+        let q_sa = q.clone().gather(1, actions).reshape([b]);
         let y = Tensor::<1>::from_data(TensorData::new(y, [b]), device);
         let td = q_sa.clone().sub(y);
-        let q_loss = match self.config.loss {
+        let mut q_loss = match self.config.loss {
             LossKind::Mse => td.square().mean(),
             LossKind::Huber => huber_loss(td, self.config.huber_delta),
         };
+        if self.config.cql_weight > 0.0 {
+            // logsumexp over actions, shifted by the (constant) row maximum for stability.
+            let max = q.clone().max_dim(1).detach();
+            let lse = q.sub(max.clone()).exp().sum_dim(1).log().add(max);
+            let conservative = lse.reshape([b]).sub(q_sa.clone()).mean();
+            q_loss = q_loss.add(conservative.mul_scalar(self.config.cql_weight));
+        }
         let (loss, aux_loss) = match aux {
             Some(pred) => {
                 let truth = Tensor::<2>::from_data(
                     TensorData::new(batch.states.clone(), [b, self.state_dim]),
                     device,
                 );
-                let l = pred.sub(truth).square().mean();
+                let l = encoder::aux_l2(pred, truth, self.periodic);
                 (
                     q_loss
                         .clone()
@@ -437,6 +522,8 @@ impl Ddqn {
             updates: [0, 0],
             batches: [Batch::default(), Batch::default()],
             scratch: Vec::new(),
+            periodic: encoder::periodic_fields(&spec.state_names, state_dim),
+            fixed: None,
         })
     }
 
@@ -648,13 +735,21 @@ impl Ddqn {
 
     /// Samples network `net`'s minibatch into `self.batches[net]`; `false` when it has no
     /// data.
-    fn sample_batch(&mut self, net: usize) -> bool {
+    fn sample_batch(&mut self, net: usize) -> Result<bool, RlError> {
         let size = self.config.batch_size;
         let mut batch = std::mem::take(&mut self.batches[net]);
+        let device = &self.infer_device;
+        let mut fixed = self.fixed.as_mut();
         let filled = match self.offline.as_mut() {
             None => match self.replay.sample(net, size, &mut self.rng) {
                 Some(ts) => {
-                    self.replay.fill_batch(&ts, &mut batch);
+                    fill(
+                        &self.replay,
+                        fixed.map(|f| f.cache(0)),
+                        &ts,
+                        &mut batch,
+                        device,
+                    )?;
                     true
                 }
                 None => false,
@@ -675,28 +770,88 @@ impl Ddqn {
                 let on = (on_n > 0)
                     .then(|| self.replay.sample(net, on_n, &mut self.rng))
                     .flatten();
-                match (off, on) {
-                    (None, None) => false,
-                    (Some(ts), None) => {
-                        offline.fill_batch(&ts, &mut batch);
-                        true
-                    }
-                    (None, Some(ts)) => {
-                        self.replay.fill_batch(&ts, &mut batch);
-                        true
-                    }
-                    (Some(a), Some(b)) => {
-                        offline.fill_batch(&a, &mut batch);
+                let any = off.is_some() || on.is_some();
+                let mut first = true;
+                for (ring, ts, which) in [(&*offline, off, 1), (&self.replay, on, 0)] {
+                    let Some(ts) = ts else { continue };
+                    let cache = fixed.as_mut().map(|f| f.cache(which));
+                    if first {
+                        fill(ring, cache, &ts, &mut batch, device)?;
+                        first = false;
+                    } else {
                         let mut second = Batch::default();
-                        self.replay.fill_batch(&b, &mut second);
+                        fill(ring, cache, &ts, &mut second, device)?;
                         batch.append(&second);
-                        true
                     }
                 }
+                any
             }
         };
         self.batches[net] = batch;
-        filled
+        Ok(filled)
+    }
+
+    /// Whether the encoder is still to be pre-trained: an image or mixed learner with
+    /// `pretrain_steps > 0` whose encoder is not fixed yet.
+    pub fn needs_pretraining(&self) -> bool {
+        self.kind.has_image() && self.config.pretrain_steps > 0 && self.fixed.is_none()
+    }
+
+    /// Whether the encoder is pre-trained and fixed (Q-learning runs on cached features).
+    pub fn encoder_fixed(&self) -> bool {
+        self.fixed.is_some()
+    }
+
+    /// Pre-trains online network 0's encoder and auxiliary head on the auxiliary loss alone
+    /// (`pretrain_steps` minibatches of the ring's observations), copies them into the other
+    /// online network and both targets, and fixes the encoder: from now on minibatches carry
+    /// cached features and the updates train the layers after the encoder only.
+    pub fn pretrain(&mut self) -> Result<PretrainStats, RlError> {
+        let (Some(image), Some(width)) = (self.image, self.online[0].encoded_width()) else {
+            return Err(RlError::Config(
+                "pre-training needs an image network with a frozen encoder".into(),
+            ));
+        };
+        let shape = PretrainShape {
+            state_dim: self.state_dim,
+            image,
+            periodic: self.periodic.clone(),
+        };
+        let settings = (
+            self.config.pretrain_steps,
+            self.config.batch_size,
+            self.config.learning_rate,
+        );
+        let (model, stats) = encoder::pretrain(
+            self.online[0].clone(),
+            &self.replay,
+            &shape,
+            settings,
+            &mut self.rng,
+            &self.train_device,
+        )?;
+        self.online[0] = model;
+        self.online_valid[0] = self.online[0].valid();
+        let source = self.online_valid[0].clone();
+        self.online[1] = self.online[1].clone().with_encoder_of(&source);
+        self.online_valid[1] = self.online[1].valid();
+        for t in &mut self.target {
+            *t = t.clone().with_encoder_of(&source);
+        }
+        self.fix_encoder(width);
+        Ok(stats)
+    }
+
+    /// Fixes the encoder of online network 0 (the same in all four networks) with empty caches.
+    fn fix_encoder(&mut self, width: usize) {
+        let capacity = self.config.replay_capacity;
+        self.fixed = Some(FixedEncoder {
+            encoder: self.online_valid[0].clone(),
+            caches: [
+                FeatureCache::new(capacity, width),
+                FeatureCache::new(capacity, width),
+            ],
+        });
     }
 
     /// What a gradient step reads, borrowed from `self`, and the parts it changes: the
@@ -721,6 +876,8 @@ impl Ddqn {
                 infer_device: &self.infer_device,
                 online_valid: &self.online_valid,
                 target: &self.target,
+                encoded: self.fixed.is_some(),
+                periodic: &self.periodic,
             },
             &mut self.optim,
             &self.batches,
@@ -741,13 +898,17 @@ impl Ddqn {
         } else {
             let target = self.target[net].clone();
             self.target[net] = polyak_update(target, &self.online_valid[net], self.config.tau);
+            // (1 − τ)·θ + τ·θ is not θ in floats: a fixed encoder is put back bit for bit.
+            if let Some(fixed) = &self.fixed {
+                self.target[net] = self.target[net].clone().with_encoder_of(&fixed.encoder);
+            }
         }
     }
 
     /// One gradient step of network `net` on a fresh minibatch of its own transitions; `None`
     /// when it has none yet.
     pub fn update_net(&mut self, net: usize) -> Result<Option<UpdateStats>, RlError> {
-        if !self.sample_batch(net) {
+        if !self.sample_batch(net)? {
             return Ok(None);
         }
         let (ctx, optim, batches, online) = self.split();
@@ -771,7 +932,7 @@ impl Ddqn {
         };
         let parallel = self.kind.has_image();
         for _ in 0..self.config.updates_per_train {
-            let has = [self.sample_batch(0), self.sample_batch(1)];
+            let has = [self.sample_batch(0)?, self.sample_batch(1)?];
             let (ctx, optim, batches, online) = self.split();
             let (optim0, optim1) = optim.split_at_mut(1);
             let step = |net: usize, optim: &mut ModuleOptimizer| {
@@ -851,6 +1012,7 @@ impl Ddqn {
             state_dim: self.state_dim,
             n_actions: self.n_actions,
             image: self.image,
+            encoder_fixed: self.fixed.is_some(),
         };
         let p = dir.join("learner.json");
         let json = serde_json::to_string_pretty(&state).map_err(|e| RlError::Format {
@@ -928,6 +1090,15 @@ impl Ddqn {
             message: "bad RNG state".into(),
         })?;
         me.updates = state.updates;
+        if state.encoder_fixed {
+            let width = me.online[0]
+                .encoded_width()
+                .ok_or_else(|| RlError::Format {
+                    path: p.clone(),
+                    message: "checkpoint has a fixed encoder, the config no frozen one".into(),
+                })?;
+            me.fix_encoder(width);
+        }
         Ok(me)
     }
 }
@@ -1043,7 +1214,7 @@ mod tests {
         }
         assert_eq!(learner.offline_replay().map(|r| r.len(0)), Some(100));
         for _ in 0..5 {
-            assert!(learner.sample_batch(0));
+            assert!(learner.sample_batch(0).unwrap());
             let offline = learner.batches[0]
                 .rewards
                 .iter()
@@ -1053,7 +1224,7 @@ mod tests {
             assert_eq!(offline, 24, "round(0.75 · 32) from the offline ring");
         }
         // Network 1 has no transitions in either ring.
-        assert!(!learner.sample_batch(1));
+        assert!(!learner.sample_batch(1).unwrap());
         // Without online data the whole batch comes from the offline ring.
         let mut only_offline = Ddqn::new(&config, &spec, NetKind::State, None, 3).unwrap();
         only_offline.enable_offline_buffer(0.25).unwrap();
@@ -1062,7 +1233,7 @@ mod tests {
                 .add_offline_transition(0, 0, &obs(k), 0, 1.0, &obs(k + 1), false, false)
                 .unwrap();
         }
-        assert!(only_offline.sample_batch(0));
+        assert!(only_offline.sample_batch(0).unwrap());
         assert!(only_offline.batches[0].rewards.iter().all(|&r| r == 1.0));
         assert!(only_offline.update().unwrap().updates > 0);
     }

@@ -428,9 +428,26 @@ impl Driver {
         n
     }
 
-    /// Makes the training calls due now, accumulating their statistics.
+    /// Makes the training calls due now, accumulating their statistics. A learner that is to
+    /// pre-train its encoder (`Ddqn::needs_pretraining`) makes none before `pretrain_after`
+    /// steps (they are not made up), then pre-trains first.
     pub fn train(&mut self, learner: &mut Ddqn) -> Result<(), RlError> {
-        for _ in 0..self.take_due_train_calls() {
+        let due = self.take_due_train_calls();
+        if learner.needs_pretraining() {
+            if self.progress.env_steps < learner.config().pretrain_after {
+                return Ok(());
+            }
+            let s = learner.pretrain()?;
+            tracing::info!(
+                "pre-trained the encoder: {} updates over {} observations in {:.1} s, auxiliary L2 {:.5} → {:.5}",
+                s.steps,
+                s.observations,
+                s.wall_s,
+                s.aux_loss_first,
+                s.aux_loss_last
+            );
+        }
+        for _ in 0..due {
             let s = learner.update()?;
             self.progress.accum.add(&s);
         }

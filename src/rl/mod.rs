@@ -25,6 +25,7 @@
 pub mod config;
 pub mod ddqn;
 pub mod driver;
+pub mod encoder;
 pub mod explore;
 pub mod metrics;
 pub mod nets;

@@ -655,16 +655,13 @@ impl QNet {
         state: Option<Tensor<2>>,
     ) -> Result<(Tensor<2>, Option<Tensor<2>>), RlError> {
         let missing = |what: &str| self.missing(what);
-        // With a frozen encoder: the auxiliary prediction of the encoder's output, which the
-        // Q path then reads detached.
-        let mut aux = None;
-        let freeze = |x: Tensor<2>, aux: &mut Option<Tensor<2>>| match &self.aux_head {
-            Some(head) if self.freeze_encoder => {
-                *aux = Some(head.forward(x.clone()));
-                x.detach()
-            }
-            _ => x,
-        };
+        if self.freeze_encoder {
+            // The auxiliary prediction of the encoder's output, which the Q path then reads
+            // detached.
+            let encoded = self.encoder_block(image_features.ok_or_else(|| missing("an image"))?)?;
+            let aux = self.aux_head.as_ref().map(|h| h.forward(encoded.clone()));
+            return Ok((self.q_from_encoded(encoded.detach(), state)?, aux));
+        }
         let mut x = match self.kind {
             NetKind::State => state.ok_or_else(|| missing("a state"))?,
             NetKind::Image => image_features.ok_or_else(|| missing("an image"))?,
@@ -673,21 +670,113 @@ impl QNet {
                     return Err(missing("branch"));
                 };
                 let img = ib.forward(image_features.ok_or_else(|| missing("an image"))?);
-                let img = freeze(img, &mut aux);
                 let st = sb.forward(state.ok_or_else(|| missing("a state"))?);
                 Tensor::cat(vec![img, st], 1)
             }
         };
-        for (i, block) in self.hidden.iter().enumerate() {
+        for block in &self.hidden {
             x = block.forward(x);
-            if i == 0 && self.kind == NetKind::Image {
-                x = freeze(x, &mut aux);
+        }
+        let aux = self.aux_head.as_ref().map(|h| h.forward(x.clone()));
+        Ok((self.q_head.forward(x), aux))
+    }
+
+    /// The block of a frozen encoder after the CNN: the image branch in mixed mode, the first
+    /// hidden layer in image mode.
+    fn encoder_block(&self, image_features: Tensor<2>) -> Result<Tensor<2>, RlError> {
+        let block = match self.kind {
+            NetKind::Mixed => self.image_branch.as_ref(),
+            _ => self.hidden.first(),
+        };
+        Ok(match block {
+            Some(b) => b.forward(image_features),
+            None => image_features,
+        })
+    }
+
+    /// Width of a frozen encoder's output (`encode`), `None` without one
+    /// (`NetConfig::freeze_encoder`).
+    pub fn encoded_width(&self) -> Option<usize> {
+        if !self.freeze_encoder {
+            return None;
+        }
+        let block = match self.kind {
+            NetKind::Mixed => self.image_branch.as_ref(),
+            _ => self.hidden.first(),
+        };
+        block.map(|b| b.linear.weight.dims()[1])
+    }
+
+    /// A frozen encoder's output `[B, encoded_width]` for the images of `input` (what the
+    /// auxiliary head reads and the Q path reads detached).
+    pub fn encode(&self, input: NetInput) -> Result<Tensor<2>, RlError> {
+        if !self.freeze_encoder {
+            return Err(RlError::Config(
+                "only a network with a frozen encoder has encoded features".into(),
+            ));
+        }
+        let features = self.cnn_features(input.image, input.patches)?;
+        self.encoder_block(features)
+    }
+
+    /// The auxiliary head's state prediction `[B, state_dim]` from a frozen encoder's output,
+    /// computing nothing of the Q path (what pre-training trains).
+    pub fn predict_state(&self, input: NetInput) -> Result<Tensor<2>, RlError> {
+        let head = self.aux_head.as_ref().ok_or_else(|| {
+            RlError::Config("only a network with an auxiliary head predicts the state".into())
+        })?;
+        Ok(head.forward(self.encode(input)?))
+    }
+
+    /// Q-values `[B, |A|]` of a frozen encoder's output (`encode`) and, in mixed mode, the
+    /// state: everything of the network after the encoder.
+    pub fn q_from_encoded(
+        &self,
+        encoded: Tensor<2>,
+        state: Option<Tensor<2>>,
+    ) -> Result<Tensor<2>, RlError> {
+        let (mut x, skip) = match self.kind {
+            NetKind::Mixed => {
+                let sb = self
+                    .state_branch
+                    .as_ref()
+                    .ok_or_else(|| self.missing("branch"))?;
+                let st = sb.forward(state.ok_or_else(|| self.missing("a state"))?);
+                (Tensor::cat(vec![encoded, st], 1), 0)
+            }
+            _ => (encoded, 1),
+        };
+        for block in self.hidden.iter().skip(skip) {
+            x = block.forward(x);
+        }
+        Ok(self.q_head.forward(x))
+    }
+
+    /// This network with the frozen encoder (CNN and the block after it) and auxiliary head of
+    /// `source`, a network of the same structure on any device.
+    pub fn with_encoder_of(mut self, source: &QNet) -> QNet {
+        use super::ddqn::polyak_update;
+        for (mine, theirs) in self.convs.iter_mut().zip(&source.convs) {
+            *mine = polyak_update(mine.clone(), theirs, 1.0);
+        }
+        match self.kind {
+            NetKind::Mixed => {
+                if let (Some(mine), Some(theirs)) = (self.image_branch.take(), &source.image_branch)
+                {
+                    self.image_branch = Some(polyak_update(mine, theirs, 1.0));
+                }
+            }
+            _ => {
+                if let (Some(mine), Some(theirs)) = (self.hidden.first_mut(), source.hidden.first())
+                {
+                    *mine = polyak_update(mine.clone(), theirs, 1.0);
+                }
             }
         }
-        if aux.is_none() {
-            aux = self.aux_head.as_ref().map(|h| h.forward(x.clone()));
+        if let (Some(mine), Some(theirs)) = (self.aux_head.take(), &source.aux_head) {
+            self.aux_head = Some(polyak_update(mine, theirs, 1.0));
         }
-        Ok((self.q_head.forward(x), aux))
+        self
     }
 }
 

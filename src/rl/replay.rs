@@ -69,6 +69,10 @@ pub struct Batch {
     pub actions: Vec<u32>,
     pub rewards: Vec<f32>,
     pub bootstraps: Vec<f32>,
+    /// A fixed encoder's features of s and s′ `[B, width]`, in place of the frames (filled by
+    /// the learner from its feature cache; empty otherwise).
+    pub encoded: Vec<f32>,
+    pub next_encoded: Vec<f32>,
 }
 
 impl Batch {
@@ -82,6 +86,8 @@ impl Batch {
         self.actions.extend_from_slice(&other.actions);
         self.rewards.extend_from_slice(&other.rewards);
         self.bootstraps.extend_from_slice(&other.bootstraps);
+        self.encoded.extend_from_slice(&other.encoded);
+        self.next_encoded.extend_from_slice(&other.next_encoded);
     }
 }
 
@@ -450,10 +456,27 @@ impl ReplayBuffer {
 
     /// Fills `out` with the states, frames and scalars of `transitions`.
     pub fn fill_batch(&self, transitions: &[Transition], out: &mut Batch) {
+        self.fill_scalars(transitions, out);
+        if self.frame_bytes > 0 {
+            let s: Vec<u64> = transitions.iter().map(|t| t.obs).collect();
+            let n: Vec<u64> = transitions.iter().map(|t| t.next_obs).collect();
+            self.frames_of(&s, &mut out.frames);
+            self.frames_of(&n, &mut out.next_frames);
+        } else {
+            out.frames.clear();
+            out.next_frames.clear();
+        }
+    }
+
+    /// Fills `out` with the states and scalars of `transitions`, not their frames (`frames`
+    /// and `next_frames` are left empty).
+    pub fn fill_scalars(&self, transitions: &[Transition], out: &mut Batch) {
         let sd = self.state_dim;
         out.len = transitions.len();
         out.states.clear();
         out.next_states.clear();
+        out.frames.clear();
+        out.next_frames.clear();
         for t in transitions {
             let (a, b) = (self.slot(t.obs), self.slot(t.next_obs));
             out.states
@@ -464,30 +487,48 @@ impl ReplayBuffer {
         out.actions = transitions.iter().map(|t| t.action).collect();
         out.rewards = transitions.iter().map(|t| t.reward).collect();
         out.bootstraps = transitions.iter().map(|t| t.bootstrap).collect();
-        if self.frame_bytes > 0 {
-            let fb = self.frame_bytes;
-            let frame = |seq: u64| {
+    }
+
+    /// Writes the frames of the held observations `seqs` into `out` as the networks read
+    /// them (first-layer patches after `set_patch_stride`, else CHW in [0, 1]); nothing
+    /// without frames.
+    pub fn frames_of(&self, seqs: &[u64], out: &mut Vec<f32>) {
+        out.clear();
+        if self.frame_bytes == 0 {
+            return;
+        }
+        let fb = self.frame_bytes;
+        let frames: Vec<&[u8]> = seqs
+            .iter()
+            .map(|&seq| {
                 let i = self.slot(seq);
                 &self.frames[i * fb..(i + 1) * fb]
-            };
-            let s: Vec<&[u8]> = transitions.iter().map(|t| frame(t.obs)).collect();
-            let n: Vec<&[u8]> = transitions.iter().map(|t| frame(t.next_obs)).collect();
-            let (h, w) = self.frame_hw;
-            let c = self.frame_channels;
-            match self.patch_stride {
-                Some(stride) => {
-                    frames_to_patches(&s, c, h, w, stride, &mut out.frames);
-                    frames_to_patches(&n, c, h, w, stride, &mut out.next_frames);
-                }
-                None => {
-                    frames_to_chw(&s, c, h, w, &mut out.frames);
-                    frames_to_chw(&n, c, h, w, &mut out.next_frames);
-                }
+            })
+            .collect();
+        let (h, w) = self.frame_hw;
+        let c = self.frame_channels;
+        match self.patch_stride {
+            Some(stride) => {
+                frames_to_patches(&frames, c, h, w, stride, out);
             }
-        } else {
-            out.frames.clear();
-            out.next_frames.clear();
+            None => frames_to_chw(&frames, c, h, w, out),
         }
+    }
+
+    /// Draws `n` held observations uniformly with replacement (sequence numbers), or none
+    /// when the ring is empty.
+    pub fn sample_observations(&self, n: usize, rng: &mut ChaCha8Rng) -> Vec<u64> {
+        let held = self.observations() as u64;
+        if held == 0 {
+            return Vec::new();
+        }
+        let first = self.written - held;
+        (0..n).map(|_| first + rng.random_range(0..held)).collect()
+    }
+
+    /// Slot of a held observation in the ring (`seq % capacity`), for caches kept beside it.
+    pub fn slot_of(&self, seq: u64) -> usize {
+        self.slot(seq)
     }
 
     /// The state vector of a held observation.

@@ -1211,3 +1211,143 @@ fn the_target_network_is_the_greedy_policy() {
     );
     assert_ne!(q0, t0);
 }
+
+/// A config whose image learner pre-trains its encoder on the auxiliary loss alone once
+/// `after` environment steps are in the ring, then fixes it.
+fn pretraining_config(steps: u64, after: u64) -> DdqnConfig {
+    let mut config = tiny_config();
+    config.net.cnn_strides = vec![2, 1, 2, 1, 1, 1, 1, 1];
+    config.net.cnn_max_width = 16;
+    config.net.freeze_encoder = true;
+    config.pretrain_steps = steps;
+    config.pretrain_after = after;
+    config
+}
+
+/// Pre-training (`pretrain_steps`): the auxiliary head of the pre-trained encoder predicts the
+/// agent's position from frames it never trained on; the encoder is then the same in all four
+/// networks and stays so through Q updates, which change the rest; and the whole is identical
+/// on one thread and two.
+#[test]
+fn a_pretrained_encoder_predicts_held_out_states_and_stays_fixed() {
+    let config = pretraining_config(300, 1);
+    let spec = Corridor::new(ObsMode::Image).spec.clone();
+    let hw = Some((PX as usize, PX as usize));
+    let learn = || {
+        let mut d = Ddqn::new(&config, &spec, NetKind::Image, hw, 5).expect("learner");
+        // Trained on starts 0 and 1 only: cells 0..=LEN appear, but the held-out episodes
+        // below start at cell 2 with other step counts and actions.
+        let mut env = Corridor::new(ObsMode::Image);
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        for e in 0..40u64 {
+            let mut obs = env.reset(e % 2);
+            loop {
+                let step = env.step(rng.random_range(0..3)).expect("step");
+                d.add_step(0, e, &obs, &step, false).expect("add");
+                if step.done() {
+                    break;
+                }
+                obs = step.observation;
+            }
+        }
+        assert!(d.needs_pretraining() && !d.encoder_fixed());
+        let stats = d.pretrain().expect("pretrain");
+        assert!(d.encoder_fixed() && !d.needs_pretraining());
+        (d, stats)
+    };
+    let (mut d, stats) = learn();
+    assert_eq!(stats.steps, 300);
+    assert!(
+        stats.aux_loss_last < stats.aux_loss_first,
+        "pre-training lowers the auxiliary loss: {stats:?}"
+    );
+    // Held-out frames: every cell reached from start 2, position error of the prediction.
+    let mut env = Corridor::new(ObsMode::Image);
+    let mut held_out = vec![env.reset(2)];
+    for a in [2, 2, 0, 2, 2, 2] {
+        held_out.push(env.step(a).expect("step").observation);
+    }
+    let input = d.observation_input(&held_out).expect("input");
+    let (_, aux) = d.target(0).forward(input).expect("forward");
+    let pred: Vec<f32> = aux
+        .expect("aux head")
+        .into_data()
+        .try_into_vec()
+        .expect("f32");
+    let pos_l2 = held_out
+        .iter()
+        .enumerate()
+        .map(|(i, o)| (pred[i * 2] - o.state[0]).powi(2))
+        .sum::<f32>()
+        / held_out.len() as f32;
+    // Cells are 1/6 = 0.167 apart: an L2 below 0.005 (RMS 0.07) names the cell.
+    assert!(pos_l2 < 0.005, "position L2 on held-out frames {pos_l2}");
+    let encoder = d.online(0).encoder_values();
+    for net in 0..2 {
+        assert_eq!(d.online(net).encoder_values(), encoder, "online {net}");
+        assert_eq!(d.target(net).encoder_values(), encoder, "target {net}");
+    }
+    let before = module_values(d.online(0));
+    for _ in 0..20 {
+        let s = d.update().expect("update");
+        assert!(s.loss.is_finite() && s.aux_loss == 0.0, "{s:?}");
+    }
+    for net in 0..2 {
+        assert_eq!(
+            d.online(net).encoder_values(),
+            encoder,
+            "online {net} after Q updates"
+        );
+        assert_eq!(
+            d.target(net).encoder_values(),
+            encoder,
+            "target {net} after Q updates"
+        );
+    }
+    assert_ne!(module_values(d.online(0)), before, "the Q layers learned");
+    let in_pool = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("pool")
+            .install(|| {
+                let (mut d, stats) = learn();
+                d.update().expect("update");
+                (module_values(d.target(0)), stats.aux_loss_last)
+            })
+    };
+    assert!(
+        in_pool(1) == in_pool(2),
+        "1 and 2 threads must agree bit for bit"
+    );
+}
+
+/// The default image path end to end on the corridor: no Q update before `pretrain_after`
+/// steps, then a pre-trained, fixed encoder and a Q-learner on its cached features that
+/// solves the corridor from every start; `best/` and the last checkpoint carry the same
+/// encoder.
+#[test]
+fn a_pretrained_fixed_encoder_learns_the_corridor_from_frames() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let run_dir = dir.path().join("pretrained");
+    let config = pretraining_config(300, 400);
+    let summary = run(&config, ObsMode::Image, &run_dir, 2000, false);
+    let rows = metrics::read(&run_dir.join(metrics::FILE_NAME)).expect("metrics");
+    assert!(summary.first_success_90.is_some(), "{rows:?}");
+    // Training calls every 2 steps from step 400 to 500 (51, not the 151 from
+    // `learning_starts` 200), 2 networks each.
+    assert_eq!(rows[0].env_steps, 500);
+    assert!(
+        rows[0].updates <= 102,
+        "Q updates before pre-training: {rows:?}"
+    );
+    let spec = Corridor::new(ObsMode::Image).spec.clone();
+    let mut best = CheckpointPolicy::load_best(&run_dir, &spec).expect("best");
+    assert_solves_every_start(
+        &mut best,
+        ObsMode::Image,
+        "the best pre-trained image network",
+    );
+    let last = CheckpointPolicy::load(&run_dir, &spec).expect("last");
+    assert_eq!(best.net().encoder_values(), last.net().encoder_values());
+}

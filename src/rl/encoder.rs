@@ -1,0 +1,223 @@
+//! A pre-trained, fixed image encoder and the features it caches (`DdqnConfig::pretrain_steps`).
+//!
+//! Every stored observation carries its simulator state, so the image encoder of a network
+//! with a frozen encoder (`NetConfig::freeze_encoder`: the CNN and the block after it, read by
+//! the auxiliary head) can be trained on the auxiliary state loss alone before any Q-learning:
+//! `pretrain` does that over observations drawn from the replay ring. The learner then copies
+//! the encoder into all four networks and never changes it again, so an observation's features
+//! are a function of its frame alone: `FeatureCache` computes them once per observation the
+//! minibatches draw (in batches, on the inference device) and keeps them beside the ring, slot
+//! for slot, until the ring overwrites the observation. Q-learning then runs the networks
+//! after the encoder only (`QNet::q_from_encoded`), at the cost of a fully connected network.
+
+use std::time::Instant;
+
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Tensor, TensorData};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::RlError;
+use super::nets::{ImageShape, NetInput, QNet};
+use super::replay::ReplayBuffer;
+
+/// Observations encoded per forward pass when filling the cache.
+const ENCODE_CHUNK: usize = 256;
+
+/// What pre-training did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct PretrainStats {
+    /// Minibatch updates made.
+    pub steps: u64,
+    /// Observations the ring held, which the minibatches were drawn from.
+    pub observations: usize,
+    /// Mean auxiliary L2 loss (state units) over the first and the last tenth of the updates.
+    pub aux_loss_first: f64,
+    pub aux_loss_last: f64,
+    pub wall_s: f64,
+}
+
+/// Shapes of the network being pre-trained.
+pub struct PretrainShape {
+    pub state_dim: usize,
+    pub image: ImageShape,
+    /// Which state fields are angles in turns (`periodic_fields`).
+    pub periodic: Vec<bool>,
+}
+
+/// Which fields of a state vector are angles in turns — named `…_turns`, as units are in this
+/// crate — whose auxiliary error is taken modulo one turn (`aux_l2`).
+pub fn periodic_fields(state_names: &[String], state_dim: usize) -> Vec<bool> {
+    (0..state_dim)
+        .map(|i| state_names.get(i).is_some_and(|n| n.ends_with("_turns")))
+        .collect()
+}
+
+/// Mean squared error of a state prediction `[B, D]` against the truth, with the error of each
+/// periodic field (`periodic[i]`, angles in turns) wrapped into [−½, ½] turn: heading 0.99 and
+/// −0.01 look the same in a frame, and an unwrapped target would ask the network to tell them
+/// apart. (Rounding has no gradient, so the wrapped error's gradient is the plain one.)
+pub fn aux_l2(pred: Tensor<2>, truth: Tensor<2>, periodic: &[bool]) -> Tensor<1> {
+    let diff = pred.sub(truth);
+    if !periodic.iter().any(|&p| p) {
+        return diff.square().mean();
+    }
+    let device = diff.device();
+    let mask: Vec<f32> = periodic
+        .iter()
+        .map(|&p| if p { 1.0 } else { 0.0 })
+        .collect();
+    let mask = Tensor::<2>::from_data(TensorData::new(mask, [1, periodic.len()]), &device);
+    let turns = diff.clone().round().mul(mask);
+    diff.sub(turns).square().mean()
+}
+
+/// Trains `model`'s encoder and auxiliary head (online network, autodiff device) on the
+/// auxiliary loss alone for `steps` minibatches of `batch_size` observations drawn from
+/// `ring` with `rng`, with a fresh Adam at `learning_rate`; returns the trained network.
+pub fn pretrain(
+    mut model: QNet,
+    ring: &ReplayBuffer,
+    shape: &PretrainShape,
+    (steps, batch_size, learning_rate): (u64, usize, f64),
+    rng: &mut ChaCha8Rng,
+    device: &Device,
+) -> Result<(QNet, PretrainStats), RlError> {
+    let start = Instant::now();
+    let mut optim: ModuleOptimizer = AdamConfig::new().init();
+    let tenth = (steps / 10).max(1);
+    let (mut first, mut last) = (0.0, 0.0);
+    let mut frames = Vec::new();
+    for step in 0..steps {
+        let seqs = ring.sample_observations(batch_size, rng);
+        if seqs.is_empty() {
+            return Err(RlError::Config(
+                "pre-training needs observations in the replay ring".into(),
+            ));
+        }
+        let b = seqs.len();
+        let mut states = Vec::with_capacity(b * shape.state_dim);
+        for &seq in &seqs {
+            states.extend_from_slice(ring.state_of(seq).unwrap_or_default());
+        }
+        ring.frames_of(&seqs, &mut frames);
+        let input = patches_input(&shape.image, std::mem::take(&mut frames), device);
+        // Only the auxiliary path: an unused Q output would leave orphaned autodiff nodes
+        // that every later step pays to clean up.
+        let aux = model.predict_state(input)?;
+        let truth = Tensor::<2>::from_data(TensorData::new(states, [b, shape.state_dim]), device);
+        let loss = aux_l2(aux, truth, &shape.periodic);
+        let value = f64::from(
+            loss.clone()
+                .inner()
+                .into_data()
+                .try_into_vec::<f32>()
+                .unwrap_or_default()
+                .first()
+                .copied()
+                .unwrap_or(f32::NAN),
+        );
+        if step < tenth {
+            first += value / tenth as f64;
+        }
+        if step >= steps.saturating_sub(tenth) {
+            last += value / tenth as f64;
+        }
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optim.step(learning_rate, model, grads);
+    }
+    Ok((
+        model,
+        PretrainStats {
+            steps,
+            observations: ring.observations(),
+            aux_loss_first: first,
+            aux_loss_last: last,
+            wall_s: start.elapsed().as_secs_f64(),
+        },
+    ))
+}
+
+/// Encoder input of first-layer patches (`[rows, 9·C]` of `image`'s channels).
+fn patches_input(image: &ImageShape, frames: Vec<f32>, device: &Device) -> NetInput {
+    let cols = 9 * image.channels.max(1);
+    let rows = frames.len() / cols;
+    NetInput {
+        state: None,
+        image: None,
+        patches: Some(Tensor::from_data(
+            TensorData::new(frames, [rows, cols]),
+            device,
+        )),
+    }
+}
+
+/// The fixed encoder's features of a ring's observations, slot for slot.
+#[derive(Debug, Clone, Default)]
+pub struct FeatureCache {
+    width: usize,
+    values: Vec<f32>,
+    /// Sequence number cached in each slot (`u64::MAX`: none).
+    seqs: Vec<u64>,
+}
+
+impl FeatureCache {
+    /// An empty cache for a ring of `capacity` observations and features of `width`.
+    pub fn new(capacity: usize, width: usize) -> Self {
+        Self {
+            width,
+            values: vec![0.0; capacity * width],
+            seqs: vec![u64::MAX; capacity],
+        }
+    }
+
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    /// Writes the features of the held observations `seqs` of `ring` into `out`
+    /// (`[seqs.len(), width]`), encoding with `encoder` (inference device) those not cached.
+    pub fn fill(
+        &mut self,
+        ring: &ReplayBuffer,
+        encoder: &QNet,
+        seqs: &[u64],
+        out: &mut Vec<f32>,
+        device: &Device,
+    ) -> Result<(), RlError> {
+        let mut missing: Vec<u64> = seqs
+            .iter()
+            .copied()
+            .filter(|&seq| self.seqs.get(ring.slot_of(seq)) != Some(&seq))
+            .collect();
+        missing.sort_unstable();
+        missing.dedup();
+        let mut frames = Vec::new();
+        for chunk in missing.chunks(ENCODE_CHUNK) {
+            ring.frames_of(chunk, &mut frames);
+            let image = encoder
+                .image_shape()
+                .ok_or_else(|| RlError::Config("a fixed encoder reads images".into()))?;
+            let input = patches_input(&image, std::mem::take(&mut frames), device);
+            let features = encoder
+                .encode(input)?
+                .into_data()
+                .try_into_vec::<f32>()
+                .map_err(|e| RlError::Observation(format!("{e:?}")))?;
+            let w = self.width;
+            for (k, &seq) in chunk.iter().enumerate() {
+                let slot = ring.slot_of(seq);
+                self.values[slot * w..(slot + 1) * w]
+                    .copy_from_slice(&features[k * w..(k + 1) * w]);
+                self.seqs[slot] = seq;
+            }
+        }
+        out.clear();
+        let w = self.width;
+        for &seq in seqs {
+            let slot = ring.slot_of(seq);
+            out.extend_from_slice(&self.values[slot * w..(slot + 1) * w]);
+        }
+        Ok(())
+    }
+}
