@@ -259,6 +259,7 @@ fn demo_settings(
         record: false,
         mix: replay_train::Mix::Transitions,
         batch_offline_share: None,
+        verb: "replay-train",
     }
 }
 

@@ -132,6 +132,8 @@ pub(crate) struct Settings {
     pub(crate) record: bool,
     pub(crate) mix: Mix,
     pub(crate) batch_offline_share: Option<f64>,
+    /// The verb whose run records (`--record`): recorded episodes' policy is `VERB:RUN`.
+    pub(crate) verb: &'static str,
 }
 
 /// `--episode-range FIRST..END`.
@@ -177,6 +179,7 @@ impl Args {
             record: self.record,
             mix: self.mix,
             batch_offline_share: self.batch_offline_share,
+            verb: "replay-train",
         })
     }
 }
@@ -321,7 +324,7 @@ fn record_live(s: &Settings) -> anyhow::Result<Option<hybrid::RecordLive>> {
     Ok(Some(hybrid::RecordLive {
         writer: Arc::new(writer),
         joins,
-        policy: format!("replay-train:{run_name}"),
+        policy: format!("{}:{run_name}", s.verb),
     }))
 }
 

@@ -48,6 +48,19 @@ pub(crate) struct Args {
     /// Continue the run in this directory from its last checkpoint, up to --steps.
     #[arg(long, conflicts_with_all = ["out", "config"])]
     resume: Option<PathBuf>,
+    /// Record every training episode, with the frames of the environment's mono camera at
+    /// --record-size px, into this new dataset (the curriculum's data: a state learner's
+    /// episodes for an image learner to replay). The run then steps its environments as `hbl
+    /// replay-train --alpha 0 --record` does, each in its own thread, so its numbers differ
+    /// from a run without --record of the same seed.
+    #[arg(long, conflicts_with = "resume")]
+    record: Option<PathBuf>,
+    /// Camera side in pixels of the recorded frames (--record).
+    #[arg(long, default_value_t = 64, requires = "record")]
+    record_size: u32,
+    /// Video codec of the recorded frames (--record): h264, av1 or ffv1 (lossless).
+    #[arg(long, default_value = "h264", requires = "record")]
+    record_codec: crate::store::video::VideoCodec,
 }
 
 fn build_envs(info: &RunInfo, n: usize) -> anyhow::Result<Vec<Box<dyn Env>>> {
@@ -65,7 +78,95 @@ fn build_envs(info: &RunInfo, n: usize) -> anyhow::Result<Vec<Box<dyn Env>>> {
         .collect()
 }
 
+/// `--record DIR`: creates the dataset, then trains through the hybrid loop at α = 0 with every
+/// live episode committed to it.
+fn run_recording(args: &Args, dir: &std::path::Path) -> anyhow::Result<Outcome> {
+    let (Some(env), Some(out)) = (args.env.clone(), args.out.clone()) else {
+        bail!("--record needs --env and --out");
+    };
+    if args.workers == 0 {
+        bail!("--workers must be at least 1");
+    }
+    let config = super::ddqn_config(args.config.as_deref())?;
+    let cameras = args.cameras.unwrap_or_default();
+    let dataset = crate::record::RecordPlan {
+        env: env.clone(),
+        size_px: args.record_size,
+        step_size_mm: 1.0,
+        sim_latency_ms: 0,
+        reset_latency_ms: 0,
+        policy: "train".into(),
+        episodes: 0,
+        workers: args.workers,
+        seed: args.seed,
+        cameras: crate::record::CameraChoice {
+            mono: true,
+            ..Default::default()
+        },
+        codec: args.record_codec,
+        shard: Default::default(),
+        append: false,
+        out: dir.to_path_buf(),
+    };
+    crate::record::create_dataset(&dataset)
+        .with_context(|| format!("--record: cannot create {}", dir.display()))?;
+    let settings = super::replay_train::Settings {
+        alpha: 0.0,
+        data: Some(dir.to_path_buf()),
+        env: Some(env),
+        mode: args.mode,
+        size: args.size,
+        cameras,
+        reward: "v1".into(),
+        live: args.workers,
+        playback: 0,
+        steps: args.steps,
+        out,
+        eval_workers: args
+            .eval_workers
+            .unwrap_or(config.eval_episodes.clamp(1, args.workers)),
+        config,
+        seed: args.seed,
+        sim_latency_ms: 0,
+        filter: Default::default(),
+        record: true,
+        mix: super::replay_train::Mix::Transitions,
+        batch_offline_share: None,
+        verb: "train",
+    };
+    let summary = super::replay_train::run_settings(&settings)?;
+    let last = summary.last.clone().unwrap_or_default();
+    println!(
+        "trained {} to {} env steps ({} updates) in {:.1} s; last evaluation: success {:.0}%, return {:.3}; {}",
+        settings.out.display(),
+        summary.transitions,
+        summary.updates,
+        summary.wall_s,
+        100.0 * last.eval_success_rate,
+        last.eval_return_mean,
+        match summary.first_success_90 {
+            Some((steps, wall_s)) => format!(
+                "≥90% greedy success first at {steps} env steps ({wall_s:.1} s of training)"
+            ),
+            None => "greedy success never reached 90%".into(),
+        }
+    );
+    println!(
+        "recorded {} training episodes into {}",
+        summary.recorded_episodes,
+        dir.display()
+    );
+    Ok(if summary.interrupted {
+        Outcome::Interrupted
+    } else {
+        Outcome::Ok
+    })
+}
+
 pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
+    if let Some(dir) = &args.record {
+        return run_recording(&args, dir);
+    }
     let (plan, resumed) = match &args.resume {
         Some(dir) => {
             let (info, config) = rl::train::load_run(dir)

@@ -242,6 +242,49 @@ fn open_output(plan: &RecordPlan, config: DatasetConfig) -> Result<DatasetWriter
     Ok(DatasetWriter::create(out, config)?)
 }
 
+/// The dataset `plan` records into: the environment's spec, the chosen cameras and codec, its
+/// frame rate and live reward version.
+fn dataset_config(plan: &RecordPlan, env: &dyn Env) -> Result<DatasetConfig, RecordError> {
+    let spec = env.spec();
+    let reward = env.reward_version().to_string();
+    let fps_num = u32::try_from(1_000_000_000 / spec.control_period_ns.max(1))
+        .unwrap_or(1)
+        .max(1);
+    Ok(DatasetConfig {
+        env: spec.clone(),
+        cameras: camera_configs(plan, env)?,
+        fps: (fps_num, 1),
+        shard: plan.shard,
+        live_reward: {
+            // Recorded exactly as `reshape` resolves it, so reshaping the live version again is
+            // recognised as the same function with the same parameters.
+            let resolved = sim::resolve_reward(&plan.env, &reward, None)?;
+            RewardVersion::new(&reward, &resolved.function, resolved.params)
+        },
+    })
+}
+
+/// Creates the empty dataset `record` would record into (environment, cameras, codec, live
+/// reward; `policy`, `episodes` and `workers` are not used), for a learner that commits its own
+/// episodes to it (`hbl train --record`). Refuses an existing dataset and a directory that is
+/// not empty.
+pub fn create_dataset(plan: &RecordPlan) -> Result<(), RecordError> {
+    if plan.out.join(store::manifest::MANIFEST_FILE).exists() {
+        return Err(RecordError::Plan(format!(
+            "a dataset already exists at {}; a learner records into a new one",
+            plan.out.display()
+        )));
+    }
+    let env = sim::make_env_with(&plan.env, &env_options(plan))?;
+    let config = dataset_config(plan, env.as_ref())?;
+    let plan = RecordPlan {
+        append: false,
+        ..plan.clone()
+    };
+    open_output(&plan, config)?;
+    Ok(())
+}
+
 /// Ids this run records: `base + j` for `j in 0..episodes`, those of this shard only.
 fn run_ids(base: u64, episodes: u64, shard: Shard) -> Vec<u64> {
     (base..base + episodes)
@@ -290,23 +333,7 @@ pub fn record(
         })?;
     }
     let probe_policy = probe_policy.0;
-    let cameras = camera_configs(plan, probe_env.as_ref())?;
-    let reward = probe_env.reward_version().to_string();
-    let fps_num = u32::try_from(1_000_000_000 / spec.control_period_ns.max(1))
-        .unwrap_or(1)
-        .max(1);
-    let config = DatasetConfig {
-        env: spec.clone(),
-        cameras: cameras.clone(),
-        fps: (fps_num, 1),
-        shard: plan.shard,
-        live_reward: {
-            // Recorded exactly as `reshape` resolves it, so reshaping the live version again is
-            // recognised as the same function with the same parameters.
-            let resolved = sim::resolve_reward(&plan.env, &reward, None)?;
-            RewardVersion::new(&reward, &resolved.function, resolved.params)
-        },
-    };
+    let config = dataset_config(plan, probe_env.as_ref())?;
     drop(probe_policy);
     let writer = open_output(plan, config)?;
     let base = if plan.append {

@@ -587,3 +587,94 @@ fn settings_are_refused_before_the_dataset_is_opened_or_locked() {
     // nothing left the dataset unopenable for writing).
     assert!(::hbl::store::DatasetWriter::open(&data).is_ok());
 }
+
+/// `hbl train --record DIR`: a state learner's training episodes land in a new dataset with
+/// their frames — the curriculum's data — that verifies and that an image learner then replays;
+/// an existing dataset is refused by name and left as it was.
+#[test]
+fn train_record_stores_the_state_learners_episodes_for_an_image_learner() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("learned");
+    let run = tmp.path().join("state");
+    let cfg = config(tmp.path());
+    let (code, stdout, err) = hbl(&[
+        "train",
+        "--env",
+        "needle:two-gates",
+        "--steps",
+        "1500",
+        "--workers",
+        "2",
+        "--config",
+        &cfg,
+        "--out",
+        run.to_str().unwrap(),
+        "--record",
+        data.to_str().unwrap(),
+        "--record-size",
+        "32",
+        "--record-codec",
+        "ffv1",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let eps = episode_policies(&data);
+    assert!(eps.len() >= 5, "1500 steps end several episodes: {eps:?}");
+    assert!(
+        stdout.contains(&format!("recorded {} training episodes", eps.len())),
+        "{stdout}"
+    );
+    assert!(
+        eps.iter().all(|e| e.1 == "train:state" && e.2 > 1),
+        "{eps:?}"
+    );
+    let (code, out, err) = hbl(&["store", "verify", data.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}{err}");
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(data.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["cameras"][0]["width_px"], 32, "{manifest}");
+    assert_eq!(
+        manifest["cameras"][0]["profile"]["codec"], "ffv1",
+        "{manifest}"
+    );
+    // The image learner replays them.
+    let image = tmp.path().join("image");
+    let (code, _, err) = hbl(&[
+        "replay-train",
+        "--alpha",
+        "0.9",
+        "--data",
+        data.to_str().unwrap(),
+        "--mode",
+        "image",
+        "--size",
+        "32",
+        "--steps",
+        "600",
+        "--config",
+        &cfg,
+        "--out",
+        image.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    // A second run into the same dataset is refused before anything is written.
+    let before = episode_policies(&data);
+    let again = tmp.path().join("again");
+    let (code, _, err) = hbl(&[
+        "train",
+        "--env",
+        "needle:two-gates",
+        "--steps",
+        "500",
+        "--out",
+        again.to_str().unwrap(),
+        "--record",
+        data.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("a dataset already exists at") && err.contains(data.to_str().unwrap()),
+        "{err}"
+    );
+    assert!(!again.exists(), "no run directory for a refused run");
+    assert_eq!(episode_policies(&data), before);
+}
