@@ -8,6 +8,7 @@ use std::process::Command;
 use std::time::Instant;
 
 use super::*;
+use crate::spec::CameraSpec;
 
 const BG: [u8; 3] = [99, 153, 174];
 const YELLOW: [u8; 3] = [236, 214, 58];
