@@ -1,8 +1,9 @@
 //! The store's typed errors. Every variant names the file, episode or field it is about, so a
 //! user reading `error: …` knows what to look at without a backtrace.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
+use super::tables::TableError;
 use super::video::VideoError;
 
 /// Anything that can go wrong opening, writing, reading or verifying a dataset.
@@ -105,3 +106,16 @@ impl StoreError {
 }
 
 pub type Result<T, E = StoreError> = std::result::Result<T, E>;
+
+/// A table that failed to decode: a schema error when the message is about columns or types,
+/// else a Parquet error.
+pub(crate) fn schema_or_parquet(path: &Path, e: TableError) -> StoreError {
+    if e.0.contains("column") || e.0.contains("expected") {
+        StoreError::Schema {
+            path: path.to_path_buf(),
+            message: e.0,
+        }
+    } else {
+        StoreError::parquet(path, e)
+    }
+}

@@ -8,7 +8,7 @@
 //! (its row of the episode table plus the size and SHA-256 of every file it owns), so that a
 //! commit costs O(1) whatever the dataset's length, and is atomic by one directory rename.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -632,6 +632,24 @@ pub fn check_file(path: &Path, entry: &FileEntry) -> Result<()> {
 
 pub fn episodes_dir(dir: &Path) -> PathBuf {
     dir.join(EPISODES_DIR)
+}
+
+/// The ids in `deleted/` (tombstones of deleted episodes).
+pub(crate) fn read_tombstones(dir: &Path) -> Result<BTreeSet<u64>> {
+    let deleted = dir.join(DELETED_DIR);
+    let mut out = BTreeSet::new();
+    if !deleted.exists() {
+        return Ok(out);
+    }
+    for entry in
+        fs::read_dir(&deleted).map_err(|e| StoreError::io("listing deleted/", &deleted, e))?
+    {
+        let entry = entry.map_err(|e| StoreError::io("listing deleted/", &deleted, e))?;
+        if let Ok(id) = entry.file_name().to_string_lossy().parse::<u64>() {
+            out.insert(id);
+        }
+    }
+    Ok(out)
 }
 
 #[cfg(test)]

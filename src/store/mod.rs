@@ -2,11 +2,15 @@
 //! steps in Parquet, camera frames as compressed video with a per-frame index, rewards as
 //! versioned tables beside the steps.
 //!
-//! Owns the on-disk format (`manifest`, `tables`, `video`), writing (`writer`), reading
-//! (`reader`, and `shard` for compacted tables), compaction (`compact`), verification
-//! (`verify`) and statistics (`stats`). It knows environments only
+//! Owns the on-disk format (`manifest`, `tables`, `video`), writing (`writer`, and `rewards`
+//! for reward versions added later), reading (`reader`, and `shard` for compacted tables),
+//! compaction (`compact`), verification (`verify`) and statistics (`stats`). It knows environments only
 //! through `crate::spec` and never uses `sim`, `rl` or `cli`. The format is described in
 //! `schemas/README.md`; its version is `manifest::FORMAT_VERSION`.
+//!
+//! Dependencies among the modules run one way: `error`, `stats`, `video`, `tables` and
+//! `manifest` at the bottom; then `shard`, `reader`, `card`, `writer`, `compact`, `rewards`;
+//! `verify` and `merge` on top. None of them uses one listed after it.
 
 mod card;
 mod compact;
@@ -14,6 +18,7 @@ mod error;
 pub mod manifest;
 mod merge;
 mod reader;
+mod rewards;
 mod shard;
 pub mod stats;
 pub mod tables;
@@ -32,9 +37,8 @@ pub use manifest::{
 };
 pub use merge::{MergeSummary, merge};
 pub use reader::{Dataset, EpisodeData, FrameReader, StepRow, Transition};
+pub use rewards::BatchOutcome;
 pub use stats::{FeatureStats, StatsMap};
 pub use tables::StepColumns;
 pub use verify::{Problem, VerifyReport, verify};
-pub use writer::{
-    BatchOutcome, DatasetConfig, DatasetWriter, EpisodeMeta, EpisodeWriter, Frame, StepInput,
-};
+pub use writer::{DatasetConfig, DatasetWriter, EpisodeMeta, EpisodeWriter, Frame, StepInput};

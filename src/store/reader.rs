@@ -20,7 +20,7 @@ use arrow_schema::SchemaRef;
 use bytes::Bytes;
 use rayon::prelude::*;
 
-use super::error::{Result, StoreError};
+use super::error::{Result, StoreError, schema_or_parquet};
 use super::manifest::{self, COMMIT_FILE, CameraConfig, CommitRecord, Manifest};
 use super::shard::{ShardCache, ShardHandle};
 use super::stats::{StatsMap, merge_maps};
@@ -127,7 +127,7 @@ impl Dataset {
     /// `damaged()` (and reported by `verify`) rather than failing the whole dataset.
     pub fn open(dir: &Path) -> Result<Self> {
         let manifest = manifest::read_manifest(dir)?;
-        let deleted = super::writer::tombstones(dir)?;
+        let deleted = manifest::read_tombstones(dir)?;
         let episodes_dir = manifest::episodes_dir(dir);
         let mut names: Vec<(u64, PathBuf)> = Vec::new();
         let mut damaged = Vec::new();
@@ -594,17 +594,6 @@ fn fill_from_shard(shards: &ShardCache, record: &mut CommitRecord) -> Result<()>
         })?;
     shard.fill_rewards(member, record);
     Ok(())
-}
-
-pub(crate) fn schema_or_parquet(path: &Path, e: tables::TableError) -> StoreError {
-    if e.0.contains("column") || e.0.contains("expected") {
-        StoreError::Schema {
-            path: path.to_path_buf(),
-            message: e.0,
-        }
-    } else {
-        StoreError::parquet(path, e)
-    }
 }
 
 /// Decodes one camera of one episode: sequentially (the playback path) or frame `k` directly.

@@ -20,7 +20,7 @@ use arrow_schema::SchemaRef;
 use bytes::Bytes;
 use parquet::arrow::arrow_reader::ArrowReaderMetadata;
 
-use super::error::{Result, StoreError};
+use super::error::{Result, StoreError, schema_or_parquet};
 use super::manifest::{self, ShardFile, ShardManifest};
 use super::tables::{self, TableLayout};
 
@@ -234,7 +234,7 @@ impl ShardHandle {
         let tail = read_at(&file, &path, entry.tail_offset, len - entry.tail_offset)?;
         check_range(&path, "footer", &entry.tail_sha256, &tail)?;
         let meta = tables::parse_footer(Bytes::from(tail), entry.tail_offset, len, schema)
-            .map_err(|e| super::reader::schema_or_parquet(&path, e))?;
+            .map_err(|e| schema_or_parquet(&path, e))?;
         let layout = tables::table_layout(meta.metadata(), len)
             .map_err(|e| StoreError::parquet(&path, e))?;
         let groups = self.manifest.row_groups.len();
@@ -319,7 +319,7 @@ impl ShardHandle {
                     g,
                     columns,
                 )
-                .map_err(|e| super::reader::schema_or_parquet(&path, e))?;
+                .map_err(|e| schema_or_parquet(&path, e))?;
                 let batch = match batches.as_slice() {
                     [one] => one.clone(),
                     _ => {
