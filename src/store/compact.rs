@@ -28,8 +28,8 @@ use serde::Serialize;
 
 use super::error::{Result, StoreError};
 use super::manifest::{
-    self, COMMIT_FILE, CommitRecord, CompactedRef, RewardVersion, SHARD_FILE, STAGING_DIR,
-    ShardManifest, ShardMember, ShardReward,
+    self, COMMIT_FILE, CommitRecord, CompactedRef, Manifest, RewardVersion, SHARD_FILE,
+    STAGING_DIR, ShardManifest, ShardMember, ShardReward,
 };
 use super::reader::Dataset;
 use super::shard;
@@ -337,154 +337,10 @@ fn build_shard(
     progress: &mut dyn FnMut(u64),
 ) -> Result<Vec<ShardMember>> {
     let dir = ds.dir();
-    let m = ds.manifest();
     let staging = dir
         .join(STAGING_DIR)
         .join(format!("{name}-{}", std::process::id()));
-    let result = (|| {
-        fs::create_dir_all(&staging)
-            .map_err(|e| StoreError::io("creating a shard's staging directory", &staging, e))?;
-        let table_err = |file: &str| {
-            let path = staging.join(file);
-            move |e: tables::TableError| StoreError::parquet(&path, e)
-        };
-        // Reward versions of any member, in the manifest's order, then any unregistered.
-        let mut versions: Vec<&RewardVersion> = Vec::new();
-        let held: BTreeSet<&str> = group
-            .iter()
-            .flat_map(|r| r.returns.keys().map(String::as_str))
-            .collect();
-        for v in &m.reward_versions {
-            if held.contains(v.name.as_str()) {
-                versions.push(v);
-            }
-        }
-        let unregistered: Vec<RewardVersion> = held
-            .iter()
-            .filter(|n| !m.reward_versions.iter().any(|v| v.name == **n))
-            .map(|n| RewardVersion {
-                name: n.to_string(),
-                function: String::new(),
-                params: serde_json::Value::Null,
-                params_sha256: String::new(),
-            })
-            .collect();
-        versions.extend(unregistered.iter());
-        let steps_name = manifest::steps_file().to_string();
-        let mut steps = RowGroupFile::steps(&m.env, name).map_err(table_err(&steps_name))?;
-        let mut rewards: Vec<(String, String, RowGroupFile)> = Vec::new();
-        for v in &versions {
-            let file = manifest::reward_file(&v.name);
-            let w =
-                RowGroupFile::rewards(&v.name, &v.params_sha256, name).map_err(table_err(&file))?;
-            rewards.push((v.name.clone(), file, w));
-        }
-        let mut indexes: Vec<(String, String, RowGroupFile)> = Vec::new();
-        for c in &m.cameras {
-            let file = manifest::frame_index_file(&c.spec.name);
-            let w = RowGroupFile::frame_index(&c.spec.name, name).map_err(table_err(&file))?;
-            indexes.push((c.spec.name.clone(), file, w));
-        }
-        let mut members = Vec::with_capacity(group.len());
-        let mut row_groups: Vec<u32> = Vec::new();
-        let mut in_group = (0u32, 0u64);
-        let mut row_offset = 0u64;
-        // Per reward version: each member's return and reward statistics.
-        type PerMember = (Vec<Option<f64>>, Vec<Option<FeatureStats>>);
-        let mut reward_meta: Vec<PerMember> = vec![(Vec::new(), Vec::new()); rewards.len()];
-        for (k, record) in group.iter().enumerate() {
-            let id = record.episode_id;
-            let cols = ds.read_step_columns(id)?;
-            let rows = cols.rows();
-            steps
-                .push(&tables::steps_batch(&m.env, &cols).map_err(table_err(&steps_name))?)
-                .map_err(table_err(&steps_name))?;
-            for ((v, file, w), (returns, stats)) in rewards.iter_mut().zip(&mut reward_meta) {
-                let values: Vec<Option<f64>> = if record.returns.contains_key(v.as_str()) {
-                    let r = ds.read_rewards(id, v)?;
-                    r.into_iter()
-                        .map(Some)
-                        .chain(std::iter::once(None))
-                        .collect()
-                } else {
-                    vec![None; rows]
-                };
-                w.push(&tables::reward_batch(&values).map_err(table_err(file))?)
-                    .map_err(table_err(file))?;
-                returns.push(record.returns.get(v.as_str()).copied());
-                stats.push(record.stats.get(&format!("reward.{v}")).copied());
-            }
-            for (cam, file, w) in &mut indexes {
-                let index = ds.frame_index(id, cam)?;
-                w.push(&tables::frame_index_batch(&index, Some(id)).map_err(table_err(file))?)
-                    .map_err(table_err(file))?;
-            }
-            members.push(ShardMember {
-                episode_id: id,
-                row_offset,
-                rows: rows as u64,
-                source_sha256: manifest::tables_digest(record),
-            });
-            row_offset += rows as u64;
-            // Row groups of whole episodes, the same in every table.
-            in_group = (in_group.0 + 1, in_group.1 + rows as u64);
-            if in_group.1 >= options.row_group_rows || k + 1 == group.len() {
-                steps.end_row_group().map_err(table_err(&steps_name))?;
-                for (_, file, w) in rewards.iter_mut().chain(indexes.iter_mut()) {
-                    w.end_row_group().map_err(table_err(file))?;
-                }
-                row_groups.push(in_group.0);
-                in_group = (0, 0);
-            }
-            if k % 64 == 63 {
-                progress(64);
-            }
-        }
-        let mut files = Vec::new();
-        let mut reward_map = BTreeMap::new();
-        let mut finished: Vec<(String, Vec<u8>)> = vec![(
-            steps_name.clone(),
-            steps.finish().map_err(table_err(&steps_name))?,
-        )];
-        for ((v, file, w), (returns, stats)) in rewards.into_iter().zip(reward_meta) {
-            reward_map.insert(
-                v,
-                ShardReward {
-                    file: file.clone(),
-                    returns,
-                    stats,
-                },
-            );
-            let bytes = w.finish().map_err(table_err(&file))?;
-            finished.push((file, bytes));
-        }
-        for (_, file, w) in indexes {
-            let bytes = w.finish().map_err(table_err(&file))?;
-            finished.push((file, bytes));
-        }
-        for (file, bytes) in finished {
-            let path = staging.join(&file);
-            let bytes = Bytes::from(bytes);
-            files.push(shard::describe_table(&path, &file, &bytes)?);
-            manifest::write_synced(&path, &bytes)?;
-        }
-        files.sort_by(|a, b| a.name.cmp(&b.name));
-        let shard = ShardManifest {
-            format_version: COMPACTED_FORMAT_VERSION,
-            name: name.to_string(),
-            episodes: members,
-            row_groups,
-            files,
-            rewards: reward_map,
-        };
-        let json_path = staging.join(SHARD_FILE);
-        manifest::write_synced(
-            &json_path,
-            &manifest::shard_manifest_json(&json_path, &shard)?,
-        )?;
-        manifest::sync_dir(&staging)?;
-        Ok(shard)
-    })();
+    let result = stage_shard(ds, name, group, options, &staging, &mut *progress);
     let shard = match result {
         Ok(s) => s,
         Err(e) => {
@@ -518,6 +374,165 @@ fn build_shard(
     point_at_shard(ds, writer, name, &pairs)?;
     progress(group.len() as u64 % 64);
     Ok(shard.episodes)
+}
+
+/// Writes shard `name` of `group` into `staging` (created here): every table, fsynced, then
+/// `shard.json`. Returns the shard's manifest.
+fn stage_shard(
+    ds: &Dataset,
+    name: &str,
+    group: &[&CommitRecord],
+    options: &CompactOptions,
+    staging: &Path,
+    progress: &mut dyn FnMut(u64),
+) -> Result<ShardManifest> {
+    let m = ds.manifest();
+    fs::create_dir_all(staging)
+        .map_err(|e| StoreError::io("creating a shard's staging directory", staging, e))?;
+    let table_err = |file: &str| {
+        let path = staging.join(file);
+        move |e: tables::TableError| StoreError::parquet(&path, e)
+    };
+    let versions = member_versions(&m, group);
+    let steps_name = manifest::steps_file().to_string();
+    let mut steps = RowGroupFile::steps(&m.env, name).map_err(table_err(&steps_name))?;
+    let mut rewards: Vec<(String, String, RowGroupFile)> = Vec::new();
+    for v in &versions {
+        let file = manifest::reward_file(&v.name);
+        let w = RowGroupFile::rewards(&v.name, &v.params_sha256, name).map_err(table_err(&file))?;
+        rewards.push((v.name.clone(), file, w));
+    }
+    let mut indexes: Vec<(String, String, RowGroupFile)> = Vec::new();
+    for c in &m.cameras {
+        let file = manifest::frame_index_file(&c.spec.name);
+        let w = RowGroupFile::frame_index(&c.spec.name, name).map_err(table_err(&file))?;
+        indexes.push((c.spec.name.clone(), file, w));
+    }
+    let mut members = Vec::with_capacity(group.len());
+    let mut row_groups: Vec<u32> = Vec::new();
+    let mut in_group = (0u32, 0u64);
+    let mut row_offset = 0u64;
+    // Per reward version: each member's return and reward statistics.
+    type PerMember = (Vec<Option<f64>>, Vec<Option<FeatureStats>>);
+    let mut reward_meta: Vec<PerMember> = vec![(Vec::new(), Vec::new()); rewards.len()];
+    for (k, record) in group.iter().enumerate() {
+        let id = record.episode_id;
+        let cols = ds.read_step_columns(id)?;
+        let rows = cols.rows();
+        steps
+            .push(&tables::steps_batch(&m.env, &cols).map_err(table_err(&steps_name))?)
+            .map_err(table_err(&steps_name))?;
+        for ((v, file, w), (returns, stats)) in rewards.iter_mut().zip(&mut reward_meta) {
+            let values: Vec<Option<f64>> = if record.returns.contains_key(v.as_str()) {
+                let r = ds.read_rewards(id, v)?;
+                r.into_iter()
+                    .map(Some)
+                    .chain(std::iter::once(None))
+                    .collect()
+            } else {
+                vec![None; rows]
+            };
+            w.push(&tables::reward_batch(&values).map_err(table_err(file))?)
+                .map_err(table_err(file))?;
+            returns.push(record.returns.get(v.as_str()).copied());
+            stats.push(record.stats.get(&format!("reward.{v}")).copied());
+        }
+        for (cam, file, w) in &mut indexes {
+            let index = ds.frame_index(id, cam)?;
+            w.push(&tables::frame_index_batch(&index, Some(id)).map_err(table_err(file))?)
+                .map_err(table_err(file))?;
+        }
+        members.push(ShardMember {
+            episode_id: id,
+            row_offset,
+            rows: rows as u64,
+            source_sha256: manifest::tables_digest(record),
+        });
+        row_offset += rows as u64;
+        // Row groups of whole episodes, the same in every table.
+        in_group = (in_group.0 + 1, in_group.1 + rows as u64);
+        if in_group.1 >= options.row_group_rows || k + 1 == group.len() {
+            steps.end_row_group().map_err(table_err(&steps_name))?;
+            for (_, file, w) in rewards.iter_mut().chain(indexes.iter_mut()) {
+                w.end_row_group().map_err(table_err(file))?;
+            }
+            row_groups.push(in_group.0);
+            in_group = (0, 0);
+        }
+        if k % 64 == 63 {
+            progress(64);
+        }
+    }
+    let mut files = Vec::new();
+    let mut reward_map = BTreeMap::new();
+    let mut finished: Vec<(String, Vec<u8>)> = vec![(
+        steps_name.clone(),
+        steps.finish().map_err(table_err(&steps_name))?,
+    )];
+    for ((v, file, w), (returns, stats)) in rewards.into_iter().zip(reward_meta) {
+        reward_map.insert(
+            v,
+            ShardReward {
+                file: file.clone(),
+                returns,
+                stats,
+            },
+        );
+        let bytes = w.finish().map_err(table_err(&file))?;
+        finished.push((file, bytes));
+    }
+    for (_, file, w) in indexes {
+        let bytes = w.finish().map_err(table_err(&file))?;
+        finished.push((file, bytes));
+    }
+    for (file, bytes) in finished {
+        let path = staging.join(&file);
+        let bytes = Bytes::from(bytes);
+        files.push(shard::describe_table(&path, &file, &bytes)?);
+        manifest::write_synced(&path, &bytes)?;
+    }
+    files.sort_by(|a, b| a.name.cmp(&b.name));
+    let shard = ShardManifest {
+        format_version: COMPACTED_FORMAT_VERSION,
+        name: name.to_string(),
+        episodes: members,
+        row_groups,
+        files,
+        rewards: reward_map,
+    };
+    let json_path = staging.join(SHARD_FILE);
+    manifest::write_synced(
+        &json_path,
+        &manifest::shard_manifest_json(&json_path, &shard)?,
+    )?;
+    manifest::sync_dir(staging)?;
+    Ok(shard)
+}
+
+/// The reward versions of any member of `group`, in the manifest's order, then any
+/// unregistered.
+fn member_versions(m: &Manifest, group: &[&CommitRecord]) -> Vec<RewardVersion> {
+    let held: BTreeSet<&str> = group
+        .iter()
+        .flat_map(|r| r.returns.keys().map(String::as_str))
+        .collect();
+    let mut versions: Vec<RewardVersion> = m
+        .reward_versions
+        .iter()
+        .filter(|v| held.contains(v.name.as_str()))
+        .cloned()
+        .collect();
+    let unregistered = held
+        .iter()
+        .filter(|n| !m.reward_versions.iter().any(|v| v.name == **n))
+        .map(|n| RewardVersion {
+            name: n.to_string(),
+            function: String::new(),
+            params: serde_json::Value::Null,
+            params_sha256: String::new(),
+        });
+    versions.extend(unregistered);
+    versions
 }
 
 /// Replaces each member's commit record by one pointing at shard `name`, then deletes the
