@@ -1,5 +1,5 @@
-//! `compact`: folds loose episodes' tables into size-bounded shards (format version 2), and
-//! writes reward versions into shards for `DatasetWriter::write_rewards_batch`.
+//! `compact`: folds loose episodes' tables into size-bounded shards (format version 2). Reward
+//! versions are written into shards later by `rewards`.
 //!
 //! A shard (`shards/shard-NNNNNN/`) holds, for a run of episodes in id order, one
 //! `steps.parquet`, one `reward-<name>.parquet` per reward version and one
@@ -16,7 +16,8 @@
 //! leaves every episode readable; the next `compact` adopts members of a shard already in place
 //! whose loose tables are unchanged since (same table digest), removes leftovers and shards with
 //! no live member, and compacts what is still loose. A reward version goes into a shard as a new
-//! table under a new name, then `shard.json` is replaced: that rename is its commit point.
+//! table under a new name, then `shard.json` is replaced: that rename is its commit point
+//! (`rewards`).
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fs;
@@ -27,8 +28,8 @@ use serde::Serialize;
 
 use super::error::{Result, StoreError};
 use super::manifest::{
-    self, COMMIT_FILE, CommitRecord, CompactedRef, RewardVersion, SHARD_FILE, STAGING_DIR,
-    ShardManifest, ShardMember, ShardReward,
+    self, COMMIT_FILE, CommitRecord, CompactedRef, Manifest, RewardVersion, SHARD_FILE,
+    STAGING_DIR, ShardManifest, ShardMember, ShardReward,
 };
 use super::reader::Dataset;
 use super::shard;
@@ -336,154 +337,10 @@ fn build_shard(
     progress: &mut dyn FnMut(u64),
 ) -> Result<Vec<ShardMember>> {
     let dir = ds.dir();
-    let m = ds.manifest();
     let staging = dir
         .join(STAGING_DIR)
         .join(format!("{name}-{}", std::process::id()));
-    let result = (|| {
-        fs::create_dir_all(&staging)
-            .map_err(|e| StoreError::io("creating a shard's staging directory", &staging, e))?;
-        let table_err = |file: &str| {
-            let path = staging.join(file);
-            move |e: tables::TableError| StoreError::parquet(&path, e)
-        };
-        // Reward versions of any member, in the manifest's order, then any unregistered.
-        let mut versions: Vec<&RewardVersion> = Vec::new();
-        let held: BTreeSet<&str> = group
-            .iter()
-            .flat_map(|r| r.returns.keys().map(String::as_str))
-            .collect();
-        for v in &m.reward_versions {
-            if held.contains(v.name.as_str()) {
-                versions.push(v);
-            }
-        }
-        let unregistered: Vec<RewardVersion> = held
-            .iter()
-            .filter(|n| !m.reward_versions.iter().any(|v| v.name == **n))
-            .map(|n| RewardVersion {
-                name: n.to_string(),
-                function: String::new(),
-                params: serde_json::Value::Null,
-                params_sha256: String::new(),
-            })
-            .collect();
-        versions.extend(unregistered.iter());
-        let steps_name = manifest::steps_file().to_string();
-        let mut steps = RowGroupFile::steps(&m.env, name).map_err(table_err(&steps_name))?;
-        let mut rewards: Vec<(String, String, RowGroupFile)> = Vec::new();
-        for v in &versions {
-            let file = manifest::reward_file(&v.name);
-            let w =
-                RowGroupFile::rewards(&v.name, &v.params_sha256, name).map_err(table_err(&file))?;
-            rewards.push((v.name.clone(), file, w));
-        }
-        let mut indexes: Vec<(String, String, RowGroupFile)> = Vec::new();
-        for c in &m.cameras {
-            let file = manifest::frame_index_file(&c.spec.name);
-            let w = RowGroupFile::frame_index(&c.spec.name, name).map_err(table_err(&file))?;
-            indexes.push((c.spec.name.clone(), file, w));
-        }
-        let mut members = Vec::with_capacity(group.len());
-        let mut row_groups: Vec<u32> = Vec::new();
-        let mut in_group = (0u32, 0u64);
-        let mut row_offset = 0u64;
-        // Per reward version: each member's return and reward statistics.
-        type PerMember = (Vec<Option<f64>>, Vec<Option<FeatureStats>>);
-        let mut reward_meta: Vec<PerMember> = vec![(Vec::new(), Vec::new()); rewards.len()];
-        for (k, record) in group.iter().enumerate() {
-            let id = record.episode_id;
-            let cols = ds.read_step_columns(id)?;
-            let rows = cols.rows();
-            steps
-                .push(&tables::steps_batch(&m.env, &cols).map_err(table_err(&steps_name))?)
-                .map_err(table_err(&steps_name))?;
-            for ((v, file, w), (returns, stats)) in rewards.iter_mut().zip(&mut reward_meta) {
-                let values: Vec<Option<f64>> = if record.returns.contains_key(v.as_str()) {
-                    let r = ds.read_rewards(id, v)?;
-                    r.into_iter()
-                        .map(Some)
-                        .chain(std::iter::once(None))
-                        .collect()
-                } else {
-                    vec![None; rows]
-                };
-                w.push(&tables::reward_batch(&values).map_err(table_err(file))?)
-                    .map_err(table_err(file))?;
-                returns.push(record.returns.get(v.as_str()).copied());
-                stats.push(record.stats.get(&format!("reward.{v}")).copied());
-            }
-            for (cam, file, w) in &mut indexes {
-                let index = ds.frame_index(id, cam)?;
-                w.push(&tables::frame_index_batch(&index, Some(id)).map_err(table_err(file))?)
-                    .map_err(table_err(file))?;
-            }
-            members.push(ShardMember {
-                episode_id: id,
-                row_offset,
-                rows: rows as u64,
-                source_sha256: manifest::tables_digest(record),
-            });
-            row_offset += rows as u64;
-            // Row groups of whole episodes, the same in every table.
-            in_group = (in_group.0 + 1, in_group.1 + rows as u64);
-            if in_group.1 >= options.row_group_rows || k + 1 == group.len() {
-                steps.end_row_group().map_err(table_err(&steps_name))?;
-                for (_, file, w) in rewards.iter_mut().chain(indexes.iter_mut()) {
-                    w.end_row_group().map_err(table_err(file))?;
-                }
-                row_groups.push(in_group.0);
-                in_group = (0, 0);
-            }
-            if k % 64 == 63 {
-                progress(64);
-            }
-        }
-        let mut files = Vec::new();
-        let mut reward_map = BTreeMap::new();
-        let mut finished: Vec<(String, Vec<u8>)> = vec![(
-            steps_name.clone(),
-            steps.finish().map_err(table_err(&steps_name))?,
-        )];
-        for ((v, file, w), (returns, stats)) in rewards.into_iter().zip(reward_meta) {
-            reward_map.insert(
-                v,
-                ShardReward {
-                    file: file.clone(),
-                    returns,
-                    stats,
-                },
-            );
-            let bytes = w.finish().map_err(table_err(&file))?;
-            finished.push((file, bytes));
-        }
-        for (_, file, w) in indexes {
-            let bytes = w.finish().map_err(table_err(&file))?;
-            finished.push((file, bytes));
-        }
-        for (file, bytes) in finished {
-            let path = staging.join(&file);
-            let bytes = Bytes::from(bytes);
-            files.push(shard::describe_table(&path, &file, &bytes)?);
-            manifest::write_synced(&path, &bytes)?;
-        }
-        files.sort_by(|a, b| a.name.cmp(&b.name));
-        let shard = ShardManifest {
-            format_version: COMPACTED_FORMAT_VERSION,
-            name: name.to_string(),
-            episodes: members,
-            row_groups,
-            files,
-            rewards: reward_map,
-        };
-        let json_path = staging.join(SHARD_FILE);
-        manifest::write_synced(
-            &json_path,
-            &manifest::shard_manifest_json(&json_path, &shard)?,
-        )?;
-        manifest::sync_dir(&staging)?;
-        Ok(shard)
-    })();
+    let result = stage_shard(ds, name, group, options, &staging, &mut *progress);
     let shard = match result {
         Ok(s) => s,
         Err(e) => {
@@ -517,6 +374,165 @@ fn build_shard(
     point_at_shard(ds, writer, name, &pairs)?;
     progress(group.len() as u64 % 64);
     Ok(shard.episodes)
+}
+
+/// Writes shard `name` of `group` into `staging` (created here): every table, fsynced, then
+/// `shard.json`. Returns the shard's manifest.
+fn stage_shard(
+    ds: &Dataset,
+    name: &str,
+    group: &[&CommitRecord],
+    options: &CompactOptions,
+    staging: &Path,
+    progress: &mut dyn FnMut(u64),
+) -> Result<ShardManifest> {
+    let m = ds.manifest();
+    fs::create_dir_all(staging)
+        .map_err(|e| StoreError::io("creating a shard's staging directory", staging, e))?;
+    let table_err = |file: &str| {
+        let path = staging.join(file);
+        move |e: tables::TableError| StoreError::parquet(&path, e)
+    };
+    let versions = member_versions(&m, group);
+    let steps_name = manifest::steps_file().to_string();
+    let mut steps = RowGroupFile::steps(&m.env, name).map_err(table_err(&steps_name))?;
+    let mut rewards: Vec<(String, String, RowGroupFile)> = Vec::new();
+    for v in &versions {
+        let file = manifest::reward_file(&v.name);
+        let w = RowGroupFile::rewards(&v.name, &v.params_sha256, name).map_err(table_err(&file))?;
+        rewards.push((v.name.clone(), file, w));
+    }
+    let mut indexes: Vec<(String, String, RowGroupFile)> = Vec::new();
+    for c in &m.cameras {
+        let file = manifest::frame_index_file(&c.spec.name);
+        let w = RowGroupFile::frame_index(&c.spec.name, name).map_err(table_err(&file))?;
+        indexes.push((c.spec.name.clone(), file, w));
+    }
+    let mut members = Vec::with_capacity(group.len());
+    let mut row_groups: Vec<u32> = Vec::new();
+    let mut in_group = (0u32, 0u64);
+    let mut row_offset = 0u64;
+    // Per reward version: each member's return and reward statistics.
+    type PerMember = (Vec<Option<f64>>, Vec<Option<FeatureStats>>);
+    let mut reward_meta: Vec<PerMember> = vec![(Vec::new(), Vec::new()); rewards.len()];
+    for (k, record) in group.iter().enumerate() {
+        let id = record.episode_id;
+        let cols = ds.read_step_columns(id)?;
+        let rows = cols.rows();
+        steps
+            .push(&tables::steps_batch(&m.env, &cols).map_err(table_err(&steps_name))?)
+            .map_err(table_err(&steps_name))?;
+        for ((v, file, w), (returns, stats)) in rewards.iter_mut().zip(&mut reward_meta) {
+            let values: Vec<Option<f64>> = if record.returns.contains_key(v.as_str()) {
+                let r = ds.read_rewards(id, v)?;
+                r.into_iter()
+                    .map(Some)
+                    .chain(std::iter::once(None))
+                    .collect()
+            } else {
+                vec![None; rows]
+            };
+            w.push(&tables::reward_batch(&values).map_err(table_err(file))?)
+                .map_err(table_err(file))?;
+            returns.push(record.returns.get(v.as_str()).copied());
+            stats.push(record.stats.get(&format!("reward.{v}")).copied());
+        }
+        for (cam, file, w) in &mut indexes {
+            let index = ds.frame_index(id, cam)?;
+            w.push(&tables::frame_index_batch(&index, Some(id)).map_err(table_err(file))?)
+                .map_err(table_err(file))?;
+        }
+        members.push(ShardMember {
+            episode_id: id,
+            row_offset,
+            rows: rows as u64,
+            source_sha256: manifest::tables_digest(record),
+        });
+        row_offset += rows as u64;
+        // Row groups of whole episodes, the same in every table.
+        in_group = (in_group.0 + 1, in_group.1 + rows as u64);
+        if in_group.1 >= options.row_group_rows || k + 1 == group.len() {
+            steps.end_row_group().map_err(table_err(&steps_name))?;
+            for (_, file, w) in rewards.iter_mut().chain(indexes.iter_mut()) {
+                w.end_row_group().map_err(table_err(file))?;
+            }
+            row_groups.push(in_group.0);
+            in_group = (0, 0);
+        }
+        if k % 64 == 63 {
+            progress(64);
+        }
+    }
+    let mut files = Vec::new();
+    let mut reward_map = BTreeMap::new();
+    let mut finished: Vec<(String, Vec<u8>)> = vec![(
+        steps_name.clone(),
+        steps.finish().map_err(table_err(&steps_name))?,
+    )];
+    for ((v, file, w), (returns, stats)) in rewards.into_iter().zip(reward_meta) {
+        reward_map.insert(
+            v,
+            ShardReward {
+                file: file.clone(),
+                returns,
+                stats,
+            },
+        );
+        let bytes = w.finish().map_err(table_err(&file))?;
+        finished.push((file, bytes));
+    }
+    for (_, file, w) in indexes {
+        let bytes = w.finish().map_err(table_err(&file))?;
+        finished.push((file, bytes));
+    }
+    for (file, bytes) in finished {
+        let path = staging.join(&file);
+        let bytes = Bytes::from(bytes);
+        files.push(shard::describe_table(&path, &file, &bytes)?);
+        manifest::write_synced(&path, &bytes)?;
+    }
+    files.sort_by(|a, b| a.name.cmp(&b.name));
+    let shard = ShardManifest {
+        format_version: COMPACTED_FORMAT_VERSION,
+        name: name.to_string(),
+        episodes: members,
+        row_groups,
+        files,
+        rewards: reward_map,
+    };
+    let json_path = staging.join(SHARD_FILE);
+    manifest::write_synced(
+        &json_path,
+        &manifest::shard_manifest_json(&json_path, &shard)?,
+    )?;
+    manifest::sync_dir(staging)?;
+    Ok(shard)
+}
+
+/// The reward versions of any member of `group`, in the manifest's order, then any
+/// unregistered.
+fn member_versions(m: &Manifest, group: &[&CommitRecord]) -> Vec<RewardVersion> {
+    let held: BTreeSet<&str> = group
+        .iter()
+        .flat_map(|r| r.returns.keys().map(String::as_str))
+        .collect();
+    let mut versions: Vec<RewardVersion> = m
+        .reward_versions
+        .iter()
+        .filter(|v| held.contains(v.name.as_str()))
+        .cloned()
+        .collect();
+    let unregistered = held
+        .iter()
+        .filter(|n| !m.reward_versions.iter().any(|v| v.name == **n))
+        .map(|n| RewardVersion {
+            name: n.to_string(),
+            function: String::new(),
+            params: serde_json::Value::Null,
+            params_sha256: String::new(),
+        });
+    versions.extend(unregistered);
+    versions
 }
 
 /// Replaces each member's commit record by one pointing at shard `name`, then deletes the
@@ -557,259 +573,4 @@ fn point_at_shard(
         remove_loose_tables(ds, record, false)?;
     }
     Ok(())
-}
-
-/// A planned write of one reward version into one shard.
-pub(crate) struct ShardRewardPlan {
-    shard_dir: PathBuf,
-    shard: ShardManifest,
-    /// The new reward table (file name and bytes), if its rows change.
-    file: Option<(String, Bytes)>,
-    /// Whether shard.json changes (rows, or members gaining the version).
-    changed: bool,
-    pub(crate) written: usize,
-    pub(crate) unchanged: usize,
-}
-
-/// Plans writing `version` for some members of shard `shard_name` (`(episode id, rewards)`
-/// each): rows of other members are kept as they are. Refuses, before anything is written,
-/// different rewards under an existing version unless `force`.
-pub(crate) fn plan_shard_rewards(
-    dir: &Path,
-    shard_name: &str,
-    version: &RewardVersion,
-    members: &[(u64, &[f64])],
-    force: bool,
-) -> Result<ShardRewardPlan> {
-    let shard_dir = manifest::shards_dir(dir).join(shard_name);
-    let mut shard = manifest::read_shard_manifest(&shard_dir)?;
-    let total: u64 = shard.episodes.iter().map(|m| m.rows).sum();
-    let existing = shard.rewards.get(&version.name).cloned();
-    let mut values: Vec<Option<f64>> = match &existing {
-        Some(r) => {
-            let path = shard_dir.join(&r.file);
-            let entry = shard.file(&r.file).ok_or_else(|| StoreError::BadManifest {
-                path: shard_dir.join(SHARD_FILE),
-                message: format!(
-                    "reward version {} names {}, which is not listed",
-                    version.name, r.file
-                ),
-            })?;
-            let bytes = Bytes::from(
-                fs::read(&path)
-                    .map_err(|e| StoreError::io("reading a shard's reward table", &path, e))?,
-            );
-            shard::check_table(&path, entry, &bytes, &shard)?;
-            let batches = tables::read_batches(bytes, &tables::reward_schema(), None)
-                .map_err(|e| super::reader::schema_or_parquet(&path, e))?;
-            tables::decode_reward_values(&batches).map_err(|e| StoreError::parquet(&path, e))?
-        }
-        None => vec![None; total as usize],
-    };
-    if values.len() as u64 != total {
-        return Err(StoreError::BadManifest {
-            path: shard_dir.join(SHARD_FILE),
-            message: format!(
-                "reward version {} has {} rows for {total} member rows",
-                version.name,
-                values.len()
-            ),
-        });
-    }
-    let n = shard.episodes.len();
-    let mut entry = existing.clone().unwrap_or_else(|| ShardReward {
-        file: String::new(),
-        returns: vec![None; n],
-        stats: vec![None; n],
-    });
-    if entry.returns.len() != n || entry.stats.len() != n {
-        return Err(StoreError::BadManifest {
-            path: shard_dir.join(SHARD_FILE),
-            message: format!(
-                "reward version {} lists {} returns for {n} members",
-                version.name,
-                entry.returns.len()
-            ),
-        });
-    }
-    let mut rows_changed = false;
-    let mut written = 0;
-    let mut unchanged = 0;
-    for &(id, rewards) in members {
-        let i = shard.member(id).ok_or_else(|| StoreError::BadEpisode {
-            episode: id,
-            message: format!("shard {shard_name} does not list this episode"),
-        })?;
-        let m = &shard.episodes[i];
-        if m.rows != rewards.len() as u64 + 1 {
-            return Err(StoreError::BadEpisode {
-                episode: id,
-                message: format!(
-                    "{} rewards for {} rows in shard {shard_name}",
-                    rewards.len(),
-                    m.rows
-                ),
-            });
-        }
-        let range = m.row_offset as usize..(m.row_offset + m.rows) as usize;
-        let new: Vec<Option<f64>> = rewards
-            .iter()
-            .map(|&r| Some(r))
-            .chain(std::iter::once(None))
-            .collect();
-        let same = values[range.clone()]
-            .iter()
-            .zip(&new)
-            .all(|(a, b)| a.map(f64::to_bits) == b.map(f64::to_bits));
-        let listed = entry.returns[i].is_some();
-        if same && listed {
-            unchanged += 1;
-            continue;
-        }
-        if listed && !force {
-            return Err(StoreError::BadEpisode {
-                episode: id,
-                message: format!(
-                    "reward version {:?} already holds different rewards; hint: pass --force to replace it, or --name to store it under another name",
-                    version.name
-                ),
-            });
-        }
-        if !same {
-            values[range].copy_from_slice(&new);
-            rows_changed = true;
-        }
-        let mut stats = FeatureStats::default();
-        for &r in rewards {
-            stats.push(r);
-        }
-        entry.returns[i] = Some(rewards.iter().sum());
-        entry.stats[i] = Some(stats);
-        written += 1;
-    }
-    let file = if rows_changed || (existing.is_none() && written > 0) {
-        let name = next_reward_file(&version.name, existing.as_ref().map(|r| r.file.as_str()));
-        let path = shard_dir.join(&name);
-        let err = |e: tables::TableError| StoreError::parquet(&path, e);
-        let mut w = RowGroupFile::rewards(&version.name, &version.params_sha256, shard_name)
-            .map_err(err)?;
-        let mut member = 0usize;
-        for &count in &shard.row_groups {
-            for m in &shard.episodes[member..member + count as usize] {
-                let range = m.row_offset as usize..(m.row_offset + m.rows) as usize;
-                w.push(&tables::reward_batch(&values[range]).map_err(err)?)
-                    .map_err(err)?;
-            }
-            w.end_row_group().map_err(err)?;
-            member += count as usize;
-        }
-        entry.file = name.clone();
-        Some((name, Bytes::from(w.finish().map_err(err)?)))
-    } else {
-        None
-    };
-    let changed = written > 0;
-    if changed {
-        shard.rewards.insert(version.name.clone(), entry);
-    }
-    Ok(ShardRewardPlan {
-        shard_dir,
-        shard,
-        file,
-        changed,
-        written,
-        unchanged,
-    })
-}
-
-/// `reward-<name>.parquet` for a version's first table in a shard, then
-/// `reward-<name>+<n>.parquet` (`+` is not allowed in reward names, so names never collide).
-fn next_reward_file(version: &str, existing: Option<&str>) -> String {
-    let Some(existing) = existing else {
-        return manifest::reward_file(version);
-    };
-    let stem = format!("reward-{version}+");
-    let n = existing
-        .strip_prefix(&stem)
-        .and_then(|rest| rest.strip_suffix(".parquet"))
-        .and_then(|n| n.parse::<u64>().ok())
-        .unwrap_or(0);
-    format!("{stem}{}.parquet", n + 1)
-}
-
-/// Carries out a plan: the new table under a temporary name, fsynced, renamed into place, then
-/// `shard.json` atomically replaced — the commit point: the members have the new rewards
-/// exactly when it lists them — then the superseded table removed. Returns how many members
-/// gained or changed the version.
-pub(crate) fn write_shard_rewards(plan: ShardRewardPlan) -> Result<usize> {
-    let ShardRewardPlan {
-        shard_dir,
-        mut shard,
-        file,
-        changed,
-        written,
-        ..
-    } = plan;
-    if !changed {
-        return Ok(0);
-    }
-    let mut superseded = None;
-    if let Some((name, bytes)) = file {
-        let tmp = shard_dir.join(format!(".{name}.tmp-{}", std::process::id()));
-        manifest::write_synced(&tmp, &bytes)?;
-        let path = shard_dir.join(&name);
-        fs::rename(&tmp, &path)
-            .map_err(|e| StoreError::io("putting a shard reward table in place", &path, e))?;
-        failpoint("shard-reward-renamed");
-        let entry = shard::describe_table(&path, &name, &bytes)?;
-        let listed: BTreeSet<&str> = shard.rewards.values().map(|r| r.file.as_str()).collect();
-        let old: Vec<String> = shard
-            .files
-            .iter()
-            .filter(|f| f.name.starts_with("reward-") && !listed.contains(f.name.as_str()))
-            .map(|f| f.name.clone())
-            .collect();
-        shard
-            .files
-            .retain(|f| f.name != name && !old.contains(&f.name));
-        shard.files.push(entry);
-        shard.files.sort_by(|a, b| a.name.cmp(&b.name));
-        superseded = Some(old);
-    }
-    shard.format_version = shard.format_version.max(COMPACTED_FORMAT_VERSION);
-    let json_path = shard_dir.join(SHARD_FILE);
-    manifest::write_atomic(
-        &json_path,
-        &manifest::shard_manifest_json(&json_path, &shard)?,
-    )?;
-    failpoint("shard-reward-listed");
-    for old in superseded.unwrap_or_default() {
-        let old_path = shard_dir.join(&old);
-        if let Err(e) = fs::remove_file(&old_path) {
-            tracing::warn!(path = %old_path.display(), error = %e, "could not remove a superseded shard reward table");
-        }
-    }
-    Ok(written)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn reward_file_generations_never_collide_with_names() {
-        assert_eq!(next_reward_file("v2", None), "reward-v2.parquet");
-        assert_eq!(
-            next_reward_file("v2", Some("reward-v2.parquet")),
-            "reward-v2+1.parquet"
-        );
-        assert_eq!(
-            next_reward_file("v2", Some("reward-v2+1.parquet")),
-            "reward-v2+2.parquet"
-        );
-        assert_eq!(
-            next_reward_file("v2.1", Some("reward-v2.1.parquet")),
-            "reward-v2.1+1.parquet"
-        );
-    }
 }
