@@ -627,9 +627,10 @@ impl HybridRun<'_> {
         self.play_rr += 1;
         p.env.step_into(0, &mut p.step)?;
         let id = p.env.episode_id().unwrap_or(0);
-        let offline = matches!(self.plan.mix, MixMode::Batch { .. });
+        // Playback transitions are offline: the second ring's under `--mix batch`, and what
+        // the conservative term (`cql_weight`) applies to either way.
         self.learner
-            .add_step(self.live.len() + index, id, &p.obs, &p.step, offline)?;
+            .add_step(self.live.len() + index, id, &p.obs, &p.step, true)?;
         if p.step.done() {
             p.episode_index += 1;
             p.env

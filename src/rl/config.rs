@@ -112,9 +112,10 @@ pub struct NetConfig {
     pub aux_weight: f64,
     /// Image and mixed modes: the image features are learned from the auxiliary
     /// state-prediction loss alone — the auxiliary head reads the image encoder's output (the
-    /// first hidden layer in image mode, the image branch in mixed mode) and the Q-loss's
-    /// gradient stops there (the reference's `--freeze`). Needs `aux_weight > 0`.
-    #[config(default = false)]
+    /// CNN through one layer of `branch_width`) and the Q-loss's gradient stops there (the
+    /// reference's `--freeze`). Needs `aux_weight > 0`. On by default: it is what
+    /// `pretrain_steps` pre-trains and fixes.
+    #[config(default = true)]
     pub freeze_encoder: bool,
 }
 
@@ -133,9 +134,15 @@ pub struct DdqnConfig {
     #[config(default = 1.0)]
     pub huber_delta: f64,
     /// Weight of the conservative Q-learning term (CQL(H), Kumar et al. 2020) added to the
-    /// loss: `mean(logsumexp_a Q(s, a) − Q(s, a_data))`, which pushes down the actions the
-    /// data does not take — what near-offline learning (α close to 1) overestimates. 0: off.
-    #[config(default = 0.0)]
+    /// loss on offline (playback) transitions: `logsumexp_a Q(s, a) − Q(s, a_data)`, averaged
+    /// over the minibatch, which pushes down the actions the data does not take — what
+    /// near-offline learning (α close to 1) overestimates. Transitions of the learner's own
+    /// environments never carry it, so α = 0 (`hbl train`) is plain DDQN. 0: off.
+    /// 1 by default: at α = 0.96 over a state learner's recorded episodes it holds the state
+    /// learner at 100% greedy success from 15k transitions on (without: 7 of 20 evaluations),
+    /// and it is what makes the pre-trained image learner hold its successes
+    /// (docs/experiments.md §2.0).
+    #[config(default = 1.0)]
     pub cql_weight: f64,
     #[config(default = "OptimizerKind::Adam")]
     pub optimizer: OptimizerKind,
@@ -170,8 +177,9 @@ pub struct DdqnConfig {
     /// over the observations in the replay ring, once `pretrain_after` environment steps are
     /// made. The encoder is then copied into every network and fixed, each observation's
     /// features are computed once and cached, and Q-learning runs on them at the speed of a
-    /// fully connected network. 0: no pre-training (the encoder learns along with Q).
-    #[config(default = 0)]
+    /// fully connected network. 0: no pre-training (the encoder learns along with Q). 2000
+    /// by default: the first image learner to solve needle:two-gates (docs/experiments.md §2.0).
+    #[config(default = 2000)]
     pub pretrain_steps: u64,
     /// Environment steps before pre-training (and so before the first Q update, whatever
     /// `learning_starts` says); the replay ring then holds about as many observations.
@@ -245,6 +253,9 @@ impl DdqnConfig {
         c.n_step = 1;
         c.exploration = ExplorationKind::Ou;
         c.greedy_net = GreedyNet::Online;
+        c.net.freeze_encoder = false;
+        c.pretrain_steps = 0;
+        c.cql_weight = 0.0;
         c.loss = LossKind::Mse;
         c.learning_rate = 5e-5;
         c.grad_clip_norm = 0.0;
@@ -283,7 +294,8 @@ impl DdqnConfig {
     /// Reads the `config.json` a run saved: as `from_json_str`, except that a field the run's
     /// hbl did not know yet takes the value that hbl used — `greedy_net` online, so an older
     /// run's checkpoints and evaluations keep acting with online network 0; no
-    /// `pretrain_steps` and no `net.freeze_encoder`, so its networks keep their structure.
+    /// `pretrain_steps`, no `net.freeze_encoder` (so its networks keep their structure) and no
+    /// `cql_weight`.
     pub fn from_saved_json_str(text: &str) -> Result<Self, RlError> {
         let mut saved: serde_json::Value =
             serde_json::from_str(text).map_err(|e| RlError::Config(format!("not JSON: {e}")))?;
@@ -294,7 +306,13 @@ impl DdqnConfig {
             fields
                 .entry("pretrain_steps")
                 .or_insert_with(|| serde_json::Value::from(0));
-            if let Some(net) = fields.get_mut("net").and_then(|n| n.as_object_mut()) {
+            fields
+                .entry("cql_weight")
+                .or_insert_with(|| serde_json::Value::from(0.0));
+            let net = fields
+                .entry("net")
+                .or_insert_with(|| serde_json::Value::Object(Default::default()));
+            if let Some(net) = net.as_object_mut() {
                 net.entry("freeze_encoder")
                     .or_insert_with(|| serde_json::Value::from(false));
             }
@@ -472,6 +490,7 @@ mod tests {
         // A run saved before `greedy_net` existed acted with online network 0.
         let saved = DdqnConfig::from_saved_json_str(r#"{"gamma": 0.9}"#).expect("saved");
         assert_eq!(saved.greedy_net, GreedyNet::Online);
+        assert!(!saved.net.freeze_encoder && saved.pretrain_steps == 0 && saved.cql_weight == 0.0);
         let default = DdqnConfig::default();
         let again = DdqnConfig::from_saved_json_str(&default.to_json()).expect("saved");
         assert_eq!(again, default);

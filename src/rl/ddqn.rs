@@ -388,11 +388,14 @@ impl StepContext<'_> {
             LossKind::Mse => td.square().mean(),
             LossKind::Huber => huber_loss(td, self.config.huber_delta),
         };
-        if self.config.cql_weight > 0.0 {
-            // logsumexp over actions, shifted by the (constant) row maximum for stability.
+        if self.config.cql_weight > 0.0 && batch.offline.iter().any(|&o| o > 0.0) {
+            // logsumexp over actions, shifted by the (constant) row maximum for stability;
+            // only offline rows count, averaged over the whole batch.
             let max = q.clone().max_dim(1).detach();
             let lse = q.sub(max.clone()).exp().sum_dim(1).log().add(max);
-            let conservative = lse.reshape([b]).sub(q_sa.clone()).mean();
+            let offline =
+                Tensor::<1>::from_data(TensorData::new(batch.offline.clone(), [b]), device);
+            let conservative = lse.reshape([b]).sub(q_sa.clone()).mul(offline).mean();
             q_loss = q_loss.add(conservative.mul_scalar(self.config.cql_weight));
         }
         let (loss, aux_loss) = match aux {
@@ -668,8 +671,9 @@ impl Ddqn {
     }
 
     /// `add_transition` of the step `obs → step` an environment reported (its executed action,
-    /// reward, next observation and end flags); into the offline ring when `offline` (see
-    /// `add_offline_transition`).
+    /// reward, next observation and end flags). `offline`: a step the learner did not act in
+    /// (playback), which goes to the offline ring when there is one
+    /// (`add_offline_transition`) and carries the conservative term (`cql_weight`).
     pub fn add_step(
         &mut self,
         stream: usize,
@@ -696,8 +700,9 @@ impl Ddqn {
         )
     }
 
-    /// `add_transition` into the offline ring (`enable_offline_buffer` first; without it the
-    /// transition goes to the main ring).
+    /// `add_transition` of an offline (playback) transition: into the offline ring
+    /// (`enable_offline_buffer`), or else into the main ring; either way marked
+    /// `Transition::offline`.
     #[allow(clippy::too_many_arguments)]
     pub fn add_offline_transition(
         &mut self,
@@ -711,10 +716,12 @@ impl Ddqn {
         truncated: bool,
     ) -> Result<(), RlError> {
         let Some((ring, _)) = self.offline.as_mut() else {
+            self.replay.set_stream_offline(stream, true);
             return self.add_transition(
                 stream, episode_id, obs, action, reward, next_obs, terminated, truncated,
             );
         };
+        ring.set_stream_offline(stream, true);
         if action as usize >= self.n_actions {
             return Err(RlError::Observation(format!(
                 "action {action} is outside 0..{}",

@@ -6,10 +6,12 @@
 //!   head from the last hidden layer regressing the true state (L2 loss).
 //! - `mixed`: the CNN flattened through one layer of `branch_width`, a state branch of
 //!   `branch_width`, concatenated → hidden… → |A|, with the same auxiliary head.
-//! - With `freeze_encoder` (image and mixed): the auxiliary head reads the encoder's output
-//!   instead — the first hidden layer (image) or the image branch (mixed) — and the Q path a
+//! - With `freeze_encoder` (image and mixed): the CNN flattened through one layer of
+//!   `branch_width` (the image branch, in image mode too) is the encoder; the auxiliary head
+//!   reads its output and the Q path (every hidden layer, as deep as the state network's) a
 //!   detached copy, so the encoder learns from the state loss alone (the reference's
-//!   `--freeze`).
+//!   `--freeze`). `encode` and `q_from_encoded` are the two halves, for a fixed encoder's
+//!   cached features.
 //!
 //! Every hidden block is Linear/Conv → ReLU → norm (LayerNorm by default, or GroupNorm with
 //! one group on convolutions; BatchNorm, which the reference orders the same way, as the
@@ -487,8 +489,16 @@ impl QNet {
                 * cnn_output_side(shape.height_px, &config.cnn_strides)
                 * cnn_output_side(shape.width_px, &config.cnn_strides);
         }
+        let freeze_encoder = config.freeze_encoder && kind.has_image();
         let (image_branch, state_branch, trunk_in) = match kind {
             NetKind::State => (None, None, state_dim),
+            // A frozen image encoder ends in a block of its own, so that the Q path after it
+            // has every hidden layer, as deep as the state network.
+            NetKind::Image if freeze_encoder => (
+                Some(fc_block(rng, features, config.branch_width, norm, device)),
+                None,
+                config.branch_width,
+            ),
             NetKind::Image => (None, None, features),
             NetKind::Mixed => (
                 Some(fc_block(rng, features, config.branch_width, norm, device)),
@@ -503,13 +513,11 @@ impl QNet {
             width = h;
         }
         let q_head = linear(rng, width, n_actions, device);
-        let freeze_encoder = config.freeze_encoder && kind.has_image();
-        // A frozen encoder's output is what the auxiliary head reads: the image branch in mixed
-        // mode, the first hidden layer in image mode.
-        let aux_in = match (freeze_encoder, kind) {
-            (true, NetKind::Mixed) => config.branch_width,
-            (true, _) => config.hidden.first().copied().unwrap_or(width),
-            (false, _) => width,
+        // A frozen encoder's output (the image branch) is what the auxiliary head reads.
+        let aux_in = if freeze_encoder {
+            config.branch_width
+        } else {
+            width
         };
         let aux_head = (kind.has_image() && config.aux_weight > 0.0)
             .then(|| linear(rng, aux_in, state_dim, device));
@@ -559,10 +567,7 @@ impl QNet {
             .flat_map(super::ddqn::module_values)
             .collect();
         if self.freeze_encoder {
-            let block = match self.kind {
-                NetKind::Mixed => self.image_branch.as_ref(),
-                _ => self.hidden.first(),
-            };
+            let block = self.image_branch.as_ref();
             out.extend(block.map(super::ddqn::module_values).unwrap_or_default());
         }
         out
@@ -681,14 +686,9 @@ impl QNet {
         Ok((self.q_head.forward(x), aux))
     }
 
-    /// The block of a frozen encoder after the CNN: the image branch in mixed mode, the first
-    /// hidden layer in image mode.
+    /// The block of a frozen encoder after the CNN: the image branch.
     fn encoder_block(&self, image_features: Tensor<2>) -> Result<Tensor<2>, RlError> {
-        let block = match self.kind {
-            NetKind::Mixed => self.image_branch.as_ref(),
-            _ => self.hidden.first(),
-        };
-        Ok(match block {
+        Ok(match &self.image_branch {
             Some(b) => b.forward(image_features),
             None => image_features,
         })
@@ -700,11 +700,7 @@ impl QNet {
         if !self.freeze_encoder {
             return None;
         }
-        let block = match self.kind {
-            NetKind::Mixed => self.image_branch.as_ref(),
-            _ => self.hidden.first(),
-        };
-        block.map(|b| b.linear.weight.dims()[1])
+        self.image_branch.as_ref().map(|b| b.linear.weight.dims()[1])
     }
 
     /// A frozen encoder's output `[B, encoded_width]` for the images of `input` (what the
@@ -735,18 +731,18 @@ impl QNet {
         encoded: Tensor<2>,
         state: Option<Tensor<2>>,
     ) -> Result<Tensor<2>, RlError> {
-        let (mut x, skip) = match self.kind {
+        let mut x = match self.kind {
             NetKind::Mixed => {
                 let sb = self
                     .state_branch
                     .as_ref()
                     .ok_or_else(|| self.missing("branch"))?;
                 let st = sb.forward(state.ok_or_else(|| self.missing("a state"))?);
-                (Tensor::cat(vec![encoded, st], 1), 0)
+                Tensor::cat(vec![encoded, st], 1)
             }
-            _ => (encoded, 1),
+            _ => encoded,
         };
-        for block in self.hidden.iter().skip(skip) {
+        for block in &self.hidden {
             x = block.forward(x);
         }
         Ok(self.q_head.forward(x))
@@ -759,19 +755,8 @@ impl QNet {
         for (mine, theirs) in self.convs.iter_mut().zip(&source.convs) {
             *mine = polyak_update(mine.clone(), theirs, 1.0);
         }
-        match self.kind {
-            NetKind::Mixed => {
-                if let (Some(mine), Some(theirs)) = (self.image_branch.take(), &source.image_branch)
-                {
-                    self.image_branch = Some(polyak_update(mine, theirs, 1.0));
-                }
-            }
-            _ => {
-                if let (Some(mine), Some(theirs)) = (self.hidden.first_mut(), source.hidden.first())
-                {
-                    *mine = polyak_update(mine.clone(), theirs, 1.0);
-                }
-            }
+        if let (Some(mine), Some(theirs)) = (self.image_branch.take(), &source.image_branch) {
+            self.image_branch = Some(polyak_update(mine, theirs, 1.0));
         }
         if let (Some(mine), Some(theirs)) = (self.aux_head.take(), &source.aux_head) {
             self.aux_head = Some(polyak_update(mine, theirs, 1.0));
@@ -1195,6 +1180,8 @@ mod tests {
         ] {
             let mut c = NetConfig::new();
             c.norm = norm;
+            // Gradients of Q reach the convolutions only through an encoder that is not frozen.
+            c.freeze_encoder = false;
             let shape = ImageShape {
                 channels,
                 height_px: px,
@@ -1325,7 +1312,9 @@ mod tests {
                 height_px: 64,
                 width_px: 64,
             };
-            let c = NetConfig::new();
+            let mut c = NetConfig::new();
+            // Gradients of Q reach the convolutions only through an encoder that is not frozen.
+            c.freeze_encoder = false;
             let net =
                 QNet::new(NetKind::Image, &c, 6, 5, Some(shape), &mut rng, &device).expect("net");
             let b = 32;

@@ -36,6 +36,8 @@ pub struct Transition {
     pub reward: f32,
     /// Factor of the bootstrap value of s′: γ^k, or 0 when the episode terminated.
     pub bootstrap: f32,
+    /// From a stream the learner does not act in (playback): what `cql_weight` is about.
+    pub offline: bool,
 }
 
 const TRANSITION_BYTES: usize = 28;
@@ -53,6 +55,9 @@ struct Stream {
     /// s′ of the stream's last step, when its episode goes on.
     last: Option<u64>,
     pending: VecDeque<Pending>,
+    /// Its transitions are `Transition::offline` (`set_stream_offline`).
+    #[serde(default)]
+    offline: bool,
 }
 
 /// A sampled minibatch, flattened for the networks.
@@ -69,6 +74,8 @@ pub struct Batch {
     pub actions: Vec<u32>,
     pub rewards: Vec<f32>,
     pub bootstraps: Vec<f32>,
+    /// 1 for an offline (playback) transition, 0 for one of the learner's own.
+    pub offline: Vec<f32>,
     /// A fixed encoder's features of s and s′ `[B, width]`, in place of the frames (filled by
     /// the learner from its feature cache; empty otherwise).
     pub encoded: Vec<f32>,
@@ -86,6 +93,7 @@ impl Batch {
         self.actions.extend_from_slice(&other.actions);
         self.rewards.extend_from_slice(&other.rewards);
         self.bootstraps.extend_from_slice(&other.bootstraps);
+        self.offline.extend_from_slice(&other.offline);
         self.encoded.extend_from_slice(&other.encoded);
         self.next_encoded.extend_from_slice(&other.next_encoded);
     }
@@ -342,6 +350,7 @@ impl ReplayBuffer {
                 discount *= gamma;
             }
             let bootstrap = if terminated { 0.0 } else { discount };
+            let offline = self.streams[stream].offline;
             let queue = &mut self.queues[first.net.min(1)];
             queue.push_back(Transition {
                 obs: first.obs,
@@ -349,6 +358,7 @@ impl ReplayBuffer {
                 action: first.action,
                 reward: reward as f32,
                 bootstrap: bootstrap as f32,
+                offline,
             });
             while queue.len() > self.capacity {
                 queue.pop_front();
@@ -487,6 +497,18 @@ impl ReplayBuffer {
         out.actions = transitions.iter().map(|t| t.action).collect();
         out.rewards = transitions.iter().map(|t| t.reward).collect();
         out.bootstraps = transitions.iter().map(|t| t.bootstrap).collect();
+        out.offline = transitions
+            .iter()
+            .map(|t| if t.offline { 1.0 } else { 0.0 })
+            .collect();
+    }
+
+    /// Marks the transitions `stream` produces from now on as offline (playback) or not.
+    pub fn set_stream_offline(&mut self, stream: usize, offline: bool) {
+        if self.streams.len() <= stream {
+            self.streams.resize_with(stream + 1, Stream::default);
+        }
+        self.streams[stream].offline = offline;
     }
 
     /// Writes the frames of the held observations `seqs` into `out` as the networks read
@@ -576,7 +598,9 @@ impl ReplayBuffer {
                 let mut rec = [0u8; TRANSITION_BYTES];
                 rec[0..8].copy_from_slice(&t.obs.to_le_bytes());
                 rec[8..16].copy_from_slice(&t.next_obs.to_le_bytes());
-                rec[16..20].copy_from_slice(&t.action.to_le_bytes());
+                // Actions are below 2^31: the top bit carries `offline` (0 in older files).
+                let action = t.action | (u32::from(t.offline) << 31);
+                rec[16..20].copy_from_slice(&action.to_le_bytes());
                 rec[20..24].copy_from_slice(&t.reward.to_le_bytes());
                 rec[24..28].copy_from_slice(&t.bootstrap.to_le_bytes());
                 w.write_all(&rec).map_err(io)?;
@@ -651,12 +675,14 @@ impl ReplayBuffer {
                     ])
                 };
                 let b4 = |i: usize| [rec[i], rec[i + 1], rec[i + 2], rec[i + 3]];
+                let action = u32::from_le_bytes(b4(16));
                 q.push_back(Transition {
                     obs: u64_at(0),
                     next_obs: u64_at(8),
-                    action: u32::from_le_bytes(b4(16)),
+                    action: action & 0x7fff_ffff,
                     reward: f32::from_le_bytes(b4(20)),
                     bootstrap: f32::from_le_bytes(b4(24)),
+                    offline: action >> 31 == 1,
                 });
             }
         }

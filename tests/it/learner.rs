@@ -169,6 +169,9 @@ fn tiny_config() -> DdqnConfig {
     c.replay_capacity = 5000;
     c.eval_every = 500;
     c.eval_episodes = 3;
+    // Image learners pre-train their encoder (the default) at this scale.
+    c.pretrain_steps = 300;
+    c.pretrain_after = 400;
     c
 }
 
@@ -683,12 +686,15 @@ fn mixed_mode_trains_and_its_checkpoint_acts_on_images() {
     config.net.cnn_strides = vec![2, 1, 2, 1, 1, 1, 1, 1];
     config.net.cnn_max_width = 16;
     config.net.norm = NormKind::Layer;
+    config.pretrain_steps = 20;
+    config.pretrain_after = 100;
     let summary = run(&config, ObsMode::Mixed, &run_dir, 300, false);
     assert!(summary.updates > 0);
     let rows = metrics::read(&run_dir.join(metrics::FILE_NAME)).expect("metrics");
+    // After pre-training the encoder is fixed: Q losses, no auxiliary loss any more.
     assert!(
         rows.iter()
-            .all(|r| r.aux_loss.is_finite() && r.aux_loss > 0.0),
+            .all(|r| r.loss.is_finite() && r.aux_loss == 0.0),
         "{rows:?}"
     );
     let spec = Corridor::new(ObsMode::Mixed).spec.clone();
@@ -832,7 +838,8 @@ fn stereo_and_depth_surgery_runs_train_6_and_4_channel_networks() {
     std::fs::write(
         &cfg,
         r#"{"learning_starts": 64, "train_freq": 8, "batch_size": 16, "eval_every": 200,
-            "eval_episodes": 1, "replay_capacity": 2000,
+            "eval_episodes": 1, "replay_capacity": 2000, "pretrain_steps": 10,
+            "pretrain_after": 100,
             "net": {"hidden": [16], "cnn_base_width": 4, "cnn_max_width": 8}}"#,
     )
     .expect("cfg");
@@ -1061,8 +1068,9 @@ fn the_default_state_learner_solves_needle_two_gates() {
 }
 
 /// Pixels that learn, pinned on a task small enough for CI: an image network (16 px, no state
-/// input) learns the corridor from its frames alone — the agent is a bright column — and its
-/// best evaluation is a greedy policy that solves it from every start.
+/// input) on the default path — encoder pre-trained on the state loss, then fixed, Q learned
+/// on its cached features — learns the corridor from its frames alone (the agent is a bright
+/// column), and its best evaluation is a greedy policy that solves it from every start.
 #[test]
 fn an_image_network_learns_the_corridor_from_frames() {
     let dir = tempfile::tempdir().expect("tmp");
@@ -1073,9 +1081,20 @@ fn an_image_network_learns_the_corridor_from_frames() {
     let summary = run(&config, ObsMode::Image, &run_dir, 2000, false);
     let rows = metrics::read(&run_dir.join(metrics::FILE_NAME)).expect("metrics");
     assert!(summary.first_success_90.is_some(), "{rows:?}");
+    // The default path: no Q update before the encoder is pre-trained at step 400 (training
+    // calls every 2 steps from 400 to 500: 51, not the 151 from `learning_starts` 200, 2
+    // networks each), then a fixed encoder.
+    assert_eq!(rows[0].env_steps, 500);
+    assert!(rows[0].updates <= 102, "Q updates before pre-training: {rows:?}");
     let spec = Corridor::new(ObsMode::Image).spec.clone();
     let mut best = CheckpointPolicy::load_best(&run_dir, &spec).expect("best");
     assert_solves_every_start(&mut best, ObsMode::Image, "the best image network");
+    let last = CheckpointPolicy::load(&run_dir, &spec).expect("last");
+    assert_eq!(
+        best.net().encoder_values(),
+        last.net().encoder_values(),
+        "the encoder is fixed"
+    );
 }
 
 /// Asserts that `policy` finishes the corridor successfully from each of the three starts.
@@ -1322,32 +1341,67 @@ fn a_pretrained_encoder_predicts_held_out_states_and_stays_fixed() {
     );
 }
 
-/// The default image path end to end on the corridor: no Q update before `pretrain_after`
-/// steps, then a pre-trained, fixed encoder and a Q-learner on its cached features that
-/// solves the corridor from every start; `best/` and the last checkpoint carry the same
-/// encoder.
+/// The other image path: no pre-training, the encoder learning along with Q
+/// (`{"pretrain_steps": 0, "net": {"freeze_encoder": false}}`), also learns the corridor.
 #[test]
-fn a_pretrained_fixed_encoder_learns_the_corridor_from_frames() {
+fn an_image_network_without_pretraining_learns_the_corridor_from_frames() {
     let dir = tempfile::tempdir().expect("tmp");
-    let run_dir = dir.path().join("pretrained");
-    let config = pretraining_config(300, 400);
+    let run_dir = dir.path().join("joint");
+    let mut config = pretraining_config(0, 400);
+    config.net.freeze_encoder = false;
     let summary = run(&config, ObsMode::Image, &run_dir, 2000, false);
     let rows = metrics::read(&run_dir.join(metrics::FILE_NAME)).expect("metrics");
     assert!(summary.first_success_90.is_some(), "{rows:?}");
-    // Training calls every 2 steps from step 400 to 500 (51, not the 151 from
-    // `learning_starts` 200), 2 networks each.
-    assert_eq!(rows[0].env_steps, 500);
-    assert!(
-        rows[0].updates <= 102,
-        "Q updates before pre-training: {rows:?}"
-    );
+    // Training calls every 2 steps from `learning_starts` 200 to 500: 151, 2 networks each.
+    assert!(rows[0].updates > 102, "{rows:?}");
     let spec = Corridor::new(ObsMode::Image).spec.clone();
     let mut best = CheckpointPolicy::load_best(&run_dir, &spec).expect("best");
-    assert_solves_every_start(
-        &mut best,
-        ObsMode::Image,
-        "the best pre-trained image network",
-    );
-    let last = CheckpointPolicy::load(&run_dir, &spec).expect("last");
-    assert_eq!(best.net().encoder_values(), last.net().encoder_values());
+    assert_solves_every_start(&mut best, ObsMode::Image, "the best jointly trained network");
+}
+
+/// `cql_weight` acts on playback (offline) transitions only: a learner fed only its own
+/// environments' steps learns exactly as without the term, one fed the same steps as playback
+/// does not — and a saved replay ring keeps which were which.
+#[test]
+fn the_conservative_term_touches_only_offline_transitions() {
+    let mut plain = tiny_config();
+    plain.batch_size = 8;
+    plain.cql_weight = 0.0;
+    let mut cql = plain.clone();
+    cql.cql_weight = 1.0;
+    let spec = Corridor::new(ObsMode::State).spec.clone();
+    let learner = |config: &DdqnConfig, offline: bool| {
+        let mut d = Ddqn::new(config, &spec, NetKind::State, None, 5).expect("learner");
+        let mut env = Corridor::new(ObsMode::State);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for e in 0..10u64 {
+            let mut obs = env.reset(e);
+            loop {
+                let step = env.step(rng.random_range(0..3)).expect("step");
+                d.add_step(0, e, &obs, &step, offline).expect("add");
+                if step.done() {
+                    break;
+                }
+                obs = step.observation;
+            }
+        }
+        for _ in 0..5 {
+            d.update().expect("update");
+        }
+        d
+    };
+    let values = |d: &Ddqn| module_values(d.online(0));
+    assert_eq!(values(&learner(&plain, false)), values(&learner(&cql, false)));
+    assert_eq!(values(&learner(&plain, true)), values(&learner(&plain, false)));
+    assert_ne!(values(&learner(&cql, true)), values(&learner(&plain, true)));
+    let d = learner(&cql, true);
+    let dir = tempfile::tempdir().expect("tmp");
+    let path = dir.path().join("replay.bin");
+    d.replay().save(&path).expect("save");
+    let back = ReplayBuffer::load(&path).expect("load");
+    assert!(back.same_contents(d.replay()));
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut back = back;
+    let ts = back.sample(0, 16, &mut rng).expect("transitions");
+    assert!(ts.iter().all(|t| t.offline && t.action < 3), "{ts:?}");
 }
