@@ -1,18 +1,20 @@
-//! `hbl demo`: the README's main job on a built-in default — curriculum Hybrid Batch Learning
-//! on Needle Master, end to end. Records `needle:two-gates` episodes with an exploring
-//! state-mode policy (OU noise around the expert) and camera frames, verifies every file,
-//! checks that rewards recomputed from stored simulator state equal the live ones, then trains
-//! an image network with α = 0.96 replaying that state-recorded data beside two live
-//! environments, evaluates greedily on live environments, and prints a table and its plot;
-//! last, the same HBL run on the stored state vectors, for comparison. Its two last lines say
-//! plainly whether each run reached 90% greedy success (the exit code is 0 either way: it is
-//! a demo, not a check).
+//! `hbl demo`: the README's main job on a built-in default — the paper's curriculum Hybrid
+//! Batch Learning on Needle Master, end to end. A state-mode learner trains on two live
+//! `needle:two-gates` environments and every one of its training episodes is recorded with
+//! its camera frames (`hbl train --record`: no expert involved); every file is verified, and
+//! rewards recomputed from stored simulator state are checked against the live ones; then an
+//! image network learns from that state-recorded data with α = 0.96 beside two live
+//! environments (its encoder pre-trained on the stored frames and states, then fixed), is
+//! evaluated greedily on live environments, and a table and its plot are printed; last, the
+//! same HBL run on the stored state vectors, for comparison. Its last lines say plainly
+//! whether each run reached 90% greedy success and how it ended (the exit code is 0 either
+//! way: it is a demo, not a check).
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 
-use super::{Outcome, progress, replay_train};
+use super::{Outcome, replay_train};
 use crate::env::{ImageInput, ObsMode};
 use crate::hybrid::ReplayTrainSummary;
 use crate::record::reshape::{self, ReshapePlan};
@@ -26,18 +28,18 @@ pub(crate) struct Args {
     /// Where to write the dataset (a new directory; default: the first free out/demo-N).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Episodes to record.
-    #[arg(long, default_value_t = 300)]
-    episodes: u64,
-    /// Training transitions of the image network (playback and live together).
-    #[arg(long, default_value_t = 20_000)]
-    train_steps: u64,
-    /// Training transitions of the state network (a state step costs about a hundredth of an
-    /// image step; near-offline learning at α = 0.96 first reaches 90% at 30,000–60,000 of
-    /// them, docs/experiments.md §2.0).
+    /// Environment steps of the state learner whose training episodes are recorded (it first
+    /// reaches 90% at 40,000–185,000 steps, docs/experiments.md §2.0).
     #[arg(long, default_value_t = 100_000)]
+    record_steps: u64,
+    /// Training transitions of the image network (playback and live together; its encoder is
+    /// pre-trained after the first 20,000).
+    #[arg(long, default_value_t = 60_000)]
+    train_steps: u64,
+    /// Training transitions of the state network on the same data (α = 0.96).
+    #[arg(long, default_value_t = 60_000)]
     state_steps: u64,
-    /// Environments run in parallel.
+    /// Live environments of each run.
     #[arg(long, default_value_t = 2)]
     workers: usize,
     /// Run seed.
@@ -53,50 +55,25 @@ fn free_dir() -> PathBuf {
 }
 
 pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
-    let out = args.out.unwrap_or_else(free_dir);
-    let plan = RecordPlan {
-        env: "needle:two-gates".into(),
-        size_px: 64,
-        step_size_mm: 1.0,
-        sim_latency_ms: 0,
-        reset_latency_ms: 0,
-        // Exploring but informative: OU noise of σ 0.2 around the expert (σ 0.5, the paper's
-        // training noise, almost never passes both gates).
-        policy: "ou:expert:sigma=0.2".into(),
-        episodes: args.episodes,
-        workers: args.workers,
-        seed: args.seed,
-        cameras: CameraChoice {
-            mono: true,
-            ..CameraChoice::default()
-        },
-        codec: VideoCodec::H264,
-        shard: Default::default(),
-        append: false,
-        out: out.clone(),
-    };
-    let stop = super::stop_flag()?;
-    let bar = progress::bar(plan.episodes, "episodes");
-    tracing::info!(
-        "recording {} episodes of {} with policy {} into {}",
-        plan.episodes,
-        plan.env,
-        plan.policy,
-        out.display()
-    );
-    let rec = record::record(&plan, stop, &|e, _| bar.set_position(e))
-        .context("demo: recording failed")?;
-    bar.finish_and_clear();
+    if args.workers == 0 {
+        bail!("--workers must be at least 1");
+    }
+    let out = args.out.clone().unwrap_or_else(free_dir);
+    let learner = sibling(&out, "learner");
+    let (recorded, record_summary) = record_learner(&args, &out, &learner)?;
     println!(
-        "1. recorded  {} episodes, {} steps at {:.0} steps/s, success {:.0}%, {:.0} bytes/step -> {}",
-        rec.episodes,
-        rec.steps,
-        rec.steps as f64 / rec.elapsed_s.max(1e-9),
-        100.0 * rec.successes as f64 / rec.episodes.max(1) as f64,
-        rec.bytes_written as f64 / rec.steps.max(1) as f64,
+        "1. recorded  {} training episodes of a state learner ({} steps, {:.0}% of them successful, {:.0} s; {}) -> {}",
+        recorded.len(),
+        record_summary.transitions,
+        100.0 * recorded.iter().filter(|e| e.success).count() as f64 / recorded.len().max(1) as f64,
+        record_summary.wall_s,
+        match record_summary.first_success_90 {
+            Some((at, _)) => format!("its greedy policy first at 90% at {} steps", thousands(at)),
+            None => "its greedy policy never at 90%".into(),
+        },
         out.display()
     );
-    if rec.interrupted {
+    if record_summary.interrupted {
         return Ok(Outcome::Interrupted);
     }
     let report = store::verify(&out)?;
@@ -132,26 +109,69 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         v1.episodes,
         v1.steps as f64 / v1.elapsed_s.max(1e-9)
     );
-    train_and_report(&out, args.train_steps, args.state_steps, args.seed)
+    train_and_report(&out, &args)
+}
+
+/// Step 1: a new dataset of 64 px frames (FFV1, lossless, so that playback shows the image
+/// learner what live environments render) and a state learner on live environments whose
+/// every training episode is committed to it. Returns the recorded episodes.
+fn record_learner(
+    args: &Args,
+    out: &Path,
+    learner: &Path,
+) -> anyhow::Result<(Vec<store::CommitRecord>, ReplayTrainSummary)> {
+    let plan = RecordPlan {
+        env: "needle:two-gates".into(),
+        size_px: 64,
+        step_size_mm: 1.0,
+        sim_latency_ms: 0,
+        reset_latency_ms: 0,
+        policy: "train".into(),
+        episodes: 0,
+        workers: args.workers,
+        seed: args.seed,
+        cameras: CameraChoice {
+            mono: true,
+            ..CameraChoice::default()
+        },
+        codec: VideoCodec::Ffv1,
+        shard: Default::default(),
+        append: false,
+        out: out.to_path_buf(),
+    };
+    record::create_dataset(&plan).context("demo: cannot create the dataset")?;
+    tracing::info!(
+        "recording the training episodes of a state learner on {} into {}",
+        plan.env,
+        out.display()
+    );
+    let mut settings = demo_settings(out, learner, ObsMode::State, args.record_steps, args.seed);
+    settings.alpha = 0.0;
+    settings.env = Some(plan.env.clone());
+    settings.playback = 0;
+    settings.live = args.workers;
+    settings.record = true;
+    settings.verb = "demo";
+    let summary =
+        replay_train::run_settings(&settings).context("demo: the recording learner failed")?;
+    let recorded = Dataset::open(out)?.episodes().to_vec();
+    Ok((recorded, summary))
 }
 
 /// Steps 4 and 5: the image and state runs over the dataset at `out`, their table, and the
 /// verdict lines last.
-fn train_and_report(
-    out: &Path,
-    steps: u64,
-    state_steps: u64,
-    seed: u64,
-) -> anyhow::Result<Outcome> {
+fn train_and_report(out: &Path, args: &Args) -> anyhow::Result<Outcome> {
+    let seed = args.seed;
     // 4. Curriculum HBL: an image network learns from the state-recorded data (α = 0.96).
     let run = sibling(out, "run");
-    let image_settings = demo_settings(out, &run, ObsMode::Image, steps, seed);
+    let mut image_settings = demo_settings(out, &run, ObsMode::Image, args.train_steps, seed);
+    image_settings.live = args.workers;
     let image = replay_train::run_settings(&image_settings).context("demo: replay-train failed")?;
-    // The same HBL run from the stored state vectors: the learner and the data at work
-    // without the cost of learning to see (an image network needs far more updates than a
-    // 2-core machine gives in minutes; see docs/experiments.md).
+    // The same HBL run from the stored state vectors: what the image learner would do with
+    // perfect features.
     let state_run = sibling(&run, "state");
-    let state_settings = demo_settings(out, &state_run, ObsMode::State, state_steps, seed);
+    let mut state_settings = demo_settings(out, &state_run, ObsMode::State, args.state_steps, seed);
+    state_settings.live = args.workers;
     let state =
         replay_train::run_settings(&state_settings).context("demo: replay-train (state) failed")?;
     let plot = run.join("curves.png");
@@ -168,7 +188,8 @@ fn train_and_report(
         600,
     )?;
     println!(
-        "4. trained   image network (64x64) on playback of the state-recorded data + 2 live envs:"
+        "4. trained   image network (64x64) on playback of the state-recorded data + {} live envs:",
+        args.workers
     );
     println!(
         "   {:>12} {:>10} {:>10} {:>14} {:>12}",
@@ -205,7 +226,7 @@ fn train_and_report(
     // The verdicts last, so that a miss is not buried above.
     println!();
     println!("{}", verdict("image run (curriculum, 64 px)", &image, &run));
-    println!("{}", verdict("state run", &state, &state_run));
+    println!("{}", verdict("state run (same data)", &state, &state_run));
     println!("plot {}", plot.display());
     Ok(if image.interrupted || state.interrupted {
         Outcome::Interrupted
@@ -232,13 +253,11 @@ fn demo_settings(
     steps: u64,
     seed: u64,
 ) -> replay_train::Settings {
-    // The learner as `hbl train` and `hbl replay-train` run it by default; only evaluation
-    // differs: an evaluation every eighth of the run (at most every 2,500 transitions) draws a
-    // curve of eight or more points, and 10 greedy episodes make "90%" mean 9 of 10 rather
-    // than the default 4 episodes' coarse 75%/100%.
+    // The learner as `hbl train` and `hbl replay-train` run it by default; only the
+    // evaluation schedule differs: every twelfth of the run (at most every 5,000
+    // transitions), a curve of twelve or more points.
     let mut config = DdqnConfig::default();
-    config.eval_every = (steps / 8).clamp(100, 2_500);
-    config.eval_episodes = 10;
+    config.eval_every = (steps / 12).clamp(100, 5_000);
     replay_train::Settings {
         alpha: 0.96,
         data: Some(data.to_path_buf()),

@@ -700,7 +700,9 @@ impl QNet {
         if !self.freeze_encoder {
             return None;
         }
-        self.image_branch.as_ref().map(|b| b.linear.weight.dims()[1])
+        self.image_branch
+            .as_ref()
+            .map(|b| b.linear.weight.dims()[1])
     }
 
     /// A frozen encoder's output `[B, encoded_width]` for the images of `input` (what the

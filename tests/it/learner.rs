@@ -693,8 +693,7 @@ fn mixed_mode_trains_and_its_checkpoint_acts_on_images() {
     let rows = metrics::read(&run_dir.join(metrics::FILE_NAME)).expect("metrics");
     // After pre-training the encoder is fixed: Q losses, no auxiliary loss any more.
     assert!(
-        rows.iter()
-            .all(|r| r.loss.is_finite() && r.aux_loss == 0.0),
+        rows.iter().all(|r| r.loss.is_finite() && r.aux_loss == 0.0),
         "{rows:?}"
     );
     let spec = Corridor::new(ObsMode::Mixed).spec.clone();
@@ -1085,7 +1084,10 @@ fn an_image_network_learns_the_corridor_from_frames() {
     // calls every 2 steps from 400 to 500: 51, not the 151 from `learning_starts` 200, 2
     // networks each), then a fixed encoder.
     assert_eq!(rows[0].env_steps, 500);
-    assert!(rows[0].updates <= 102, "Q updates before pre-training: {rows:?}");
+    assert!(
+        rows[0].updates <= 102,
+        "Q updates before pre-training: {rows:?}"
+    );
     let spec = Corridor::new(ObsMode::Image).spec.clone();
     let mut best = CheckpointPolicy::load_best(&run_dir, &spec).expect("best");
     assert_solves_every_start(&mut best, ObsMode::Image, "the best image network");
@@ -1356,7 +1358,11 @@ fn an_image_network_without_pretraining_learns_the_corridor_from_frames() {
     assert!(rows[0].updates > 102, "{rows:?}");
     let spec = Corridor::new(ObsMode::Image).spec.clone();
     let mut best = CheckpointPolicy::load_best(&run_dir, &spec).expect("best");
-    assert_solves_every_start(&mut best, ObsMode::Image, "the best jointly trained network");
+    assert_solves_every_start(
+        &mut best,
+        ObsMode::Image,
+        "the best jointly trained network",
+    );
 }
 
 /// `cql_weight` acts on playback (offline) transitions only: a learner fed only its own
@@ -1391,8 +1397,14 @@ fn the_conservative_term_touches_only_offline_transitions() {
         d
     };
     let values = |d: &Ddqn| module_values(d.online(0));
-    assert_eq!(values(&learner(&plain, false)), values(&learner(&cql, false)));
-    assert_eq!(values(&learner(&plain, true)), values(&learner(&plain, false)));
+    assert_eq!(
+        values(&learner(&plain, false)),
+        values(&learner(&cql, false))
+    );
+    assert_eq!(
+        values(&learner(&plain, true)),
+        values(&learner(&plain, false))
+    );
     assert_ne!(values(&learner(&cql, true)), values(&learner(&plain, true)));
     let d = learner(&cql, true);
     let dir = tempfile::tempdir().expect("tmp");

@@ -429,8 +429,8 @@ fn the_demo_runs_end_to_end_at_a_small_scale() {
     let out = tmp.path().join("demo");
     let (code, stdout, err) = hbl(&[
         "demo",
-        "--episodes",
-        "12",
+        "--record-steps",
+        "1500",
         "--train-steps",
         "1200",
         "--state-steps",
@@ -440,8 +440,8 @@ fn the_demo_runs_end_to_end_at_a_small_scale() {
     ]);
     assert_eq!(code, 0, "{err}");
     for step in [
-        "1. recorded  12 episodes",
-        "2. verified  12 of 12",
+        "training episodes of a state learner (1500 steps",
+        "2. verified  ",
         "3. reshaped",
         "4. trained",
         "5. trained",
@@ -449,13 +449,25 @@ fn the_demo_runs_end_to_end_at_a_small_scale() {
         assert!(stdout.contains(step), "{step:?} missing from:\n{stdout}");
     }
     assert!(stdout.contains("1200 transitions ("), "{stdout}");
+    // Every episode the state learner recorded is verified.
+    let recorded: u64 = stdout
+        .split("1. recorded  ")
+        .nth(1)
+        .and_then(|r| r.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or(0);
+    assert!(recorded >= 5, "{stdout}");
+    assert!(
+        stdout.contains(&format!("2. verified  {recorded} of {recorded}")),
+        "{stdout}"
+    );
     // The last lines say plainly whether each run reached 90%, then name the plot.
     let last: Vec<&str> = stdout.lines().rev().take(3).collect();
     assert!(
         last[0].starts_with("plot ") && last[0].ends_with("curves.png"),
         "{stdout}"
     );
-    for (line, label) in [(last[2], "image run"), (last[1], "state run")] {
+    for (line, label) in [(last[2], "image run"), (last[1], "state run (same data)")] {
         assert!(
             line.starts_with(label)
                 && line.contains("best greedy success")
