@@ -8,6 +8,7 @@
 mod demo;
 mod env;
 mod export;
+mod hint;
 mod import;
 mod plot;
 mod progress;

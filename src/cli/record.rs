@@ -1,12 +1,14 @@
-//! `hbl record`: runs simulators with a policy and commits every episode to a dataset.
+//! `hbl record`: runs simulators with a policy and commits every episode to a dataset. The
+//! library's refusals get hints here in this verb's flags (`--append`, `--out`, `--shard` …).
 
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 
 use anyhow::Context;
 
-use super::{Outcome, progress};
-use crate::record::{self, CameraChoice, RecordPlan};
+use super::{Outcome, hint, progress};
+use crate::record::{self, CameraChoice, RecordError, RecordPlan};
+use crate::store::StoreError;
 use crate::store::video::VideoCodec;
 
 #[derive(Debug, clap::Args)]
@@ -66,10 +68,10 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         episodes: args.episodes,
         workers: args.workers,
         seed: args.seed,
-        cameras: CameraChoice::parse(&args.cameras)?,
+        cameras: CameraChoice::parse(&args.cameras).context("--cameras")?,
         codec: args.codec,
         shard: match &args.shard {
-            Some(s) => record::parse_shard(s)?,
+            Some(s) => record::parse_shard(s).context("--shard")?,
             None => Default::default(),
         },
         append: args.append,
@@ -86,6 +88,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
             steps as f64 / elapsed
         ));
     })
+    .map_err(with_hint)
     .with_context(|| format!("cannot record into {}", plan.out.display()))?;
     bar.finish_and_clear();
     let rate = summary.steps as f64 / summary.elapsed_s.max(1e-9);
@@ -116,4 +119,25 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         return Ok(Outcome::Interrupted);
     }
     Ok(Outcome::Ok)
+}
+
+/// A refusal of `record::record` with what to pass instead.
+fn with_hint(e: RecordError) -> anyhow::Error {
+    let h = match &e {
+        RecordError::NoEpisodes => Some("pass --episodes 1 or more"),
+        RecordError::NoWorkers => Some("pass --workers 1 or more"),
+        RecordError::CameraMissing { .. } => {
+            Some("choose --cameras among the cameras it renders, or none")
+        }
+        RecordError::AppendMismatch { .. } => Some("record into a new --out"),
+        RecordError::NotADataset { .. } => Some("choose a new or empty --out"),
+        RecordError::Store(StoreError::AlreadyExists { .. }) => {
+            Some("pass --append to add to it, or choose a new --out")
+        }
+        RecordError::Store(StoreError::Locked { .. }) => {
+            Some("record into a separate shard (--shard K/N) and merge later")
+        }
+        _ => None,
+    };
+    hint::with_hint(e, h)
 }

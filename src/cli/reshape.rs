@@ -1,11 +1,15 @@
-//! `hbl reshape`: recomputes rewards from stored simulator state as a new reward version.
+//! `hbl reshape`: recomputes rewards from stored simulator state as a new reward version. The
+//! library's refusals of a version name get hints here in this verb's flags (`--force`,
+//! `--name`).
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 
-use super::{Outcome, progress};
+use super::{Outcome, hint, progress};
+use crate::record::RecordError;
 use crate::record::reshape::{self, ReshapePlan};
+use crate::store::StoreError;
 
 #[derive(Debug, clap::Args)]
 pub(crate) struct Args {
@@ -48,6 +52,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
     };
     let bar = progress::bar(0, "episodes");
     let summary = reshape::reshape(&plan, &|episodes, _steps| bar.set_position(episodes))
+        .map_err(with_hint)
         .with_context(|| format!("cannot reshape {}", plan.dir.display()))?;
     bar.finish_and_clear();
     println!(
@@ -65,4 +70,21 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         summary.mean_return
     );
     Ok(Outcome::Ok)
+}
+
+/// A refusal of `reshape::reshape` with what to pass instead.
+fn with_hint(e: RecordError) -> anyhow::Error {
+    let h = match &e {
+        RecordError::RewardName { .. } | RecordError::LiveRewardFixed { .. } => {
+            Some("choose another --name")
+        }
+        RecordError::RewardParamsDiffer { .. } => {
+            Some("pass --force to replace it, or --name to keep both")
+        }
+        RecordError::Store(StoreError::RewardsDiffer { .. }) => {
+            Some("pass --force to replace them, or --name to store them under another name")
+        }
+        _ => None,
+    };
+    hint::with_hint(e, h)
 }

@@ -6,8 +6,8 @@ use anyhow::Context;
 use clap::Subcommand;
 use serde_json::json;
 
-use super::Outcome;
-use crate::store::{self, Dataset};
+use super::{Outcome, hint};
+use crate::store::{self, Dataset, StoreError};
 
 #[derive(Debug, Subcommand)]
 pub(crate) enum Command {
@@ -106,6 +106,7 @@ pub(crate) fn run(cmd: Command) -> anyhow::Result<Outcome> {
         Command::Merge { mut dirs } => {
             let out = dirs.pop().context("merge needs inputs and an output")?;
             let summary = store::merge(&dirs, &out)
+                .map_err(merge_hint)
                 .with_context(|| format!("cannot merge into {}", out.display()))?;
             println!(
                 "merged {} datasets: {} episodes, {} steps into {}",
@@ -360,4 +361,16 @@ fn stats(dir: &std::path::Path, as_json: bool) -> anyhow::Result<Outcome> {
         );
     }
     Ok(Outcome::Ok)
+}
+
+/// A refusal of `store::merge` with what to do instead. (An output that exists gets no hint:
+/// merging takes no flag that would change that.)
+fn merge_hint(e: StoreError) -> anyhow::Error {
+    let h = match &e {
+        StoreError::DuplicateEpisode { .. } => {
+            Some("record shards with hbl record --shard K/N so their ids differ")
+        }
+        _ => None,
+    };
+    hint::with_hint(e, h)
 }

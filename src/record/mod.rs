@@ -22,7 +22,7 @@ use rayon::prelude::*;
 use crate::env::{Env, EnvError, Observation, Policy, Step, episode_seed, policy_seed};
 use crate::sim::{self, EnvOptions};
 use crate::spec::{CameraKind, CameraSpec};
-use crate::store::video::{CodecProfile, VideoCodec};
+use crate::store::video::{CodecProfile, ProfileError, VideoCodec};
 use crate::store::{
     self, CameraConfig, DatasetConfig, DatasetWriter, RewardVersion, Shard, StoreError,
 };
@@ -50,9 +50,9 @@ impl CameraChoice {
                 "stereo" => c.stereo = true,
                 "depth" => c.depth = true,
                 other => {
-                    return Err(RecordError::Plan(format!(
-                        "--cameras: {other:?} is not one of mono, stereo, depth (or none)"
-                    )));
+                    return Err(RecordError::BadCameraChoice {
+                        word: other.to_string(),
+                    });
                 }
             }
         }
@@ -98,10 +98,77 @@ pub struct RecordSummary {
     pub episode_ids: Vec<u64>,
 }
 
+/// What can go wrong recording or reshaping. Messages name the setting of the plan (the
+/// episode count, the camera choice, the policy), never how a caller spells it, and put paths
+/// last; a command line maps the variants to hints with its own flags.
 #[derive(Debug, thiserror::Error)]
 pub enum RecordError {
     #[error("{0}")]
     Plan(String),
+    #[error("a recording needs at least one episode")]
+    NoEpisodes,
+    #[error("a recording needs at least one worker")]
+    NoWorkers,
+    #[error("camera choice {word:?} is not one of mono, stereo, depth (or none)")]
+    BadCameraChoice { word: String },
+    #[error("{text:?} is not a shard K/N with 0 <= K < N (e.g. 0/4)")]
+    BadShard { text: String },
+    /// The camera choice asks for a camera the environment does not render.
+    #[error("{env} has no {camera} camera to record (it renders: {available})")]
+    CameraMissing {
+        env: String,
+        camera: &'static str,
+        available: String,
+    },
+    #[error(transparent)]
+    Codec(#[from] ProfileError),
+    /// The behaviour policy cannot be made (a checkpoint that does not load, bad noise).
+    #[error("policy {policy}: {source}")]
+    Policy {
+        policy: String,
+        #[source]
+        source: crate::rl::RlError,
+    },
+    /// A checkpoint policy's network reads observations the environment cannot produce.
+    #[error(
+        "policy {policy}: the network reads {mode} mode{stack}, which {env} cannot serve: {source}"
+    )]
+    PolicyInput {
+        policy: String,
+        mode: crate::env::ObsMode,
+        /// Empty or ` with camera stack S`.
+        stack: String,
+        env: String,
+        #[source]
+        source: EnvError,
+    },
+    /// Appending to a dataset recorded with another environment, cameras, shard or reward.
+    #[error("cannot append: the {what} differs from that of the dataset at {path}")]
+    AppendMismatch { what: String, path: PathBuf },
+    /// The output directory holds files but no dataset.
+    #[error("the output directory holds something that is not a dataset: {path}")]
+    NotADataset { path: PathBuf },
+    /// `create_dataset` over an existing dataset.
+    #[error("a learner records into a new dataset, and a dataset already exists at {path}")]
+    LearnerNeedsNewDataset { path: PathBuf },
+    /// `reshape`: a reward version name that is not valid.
+    #[error("{source}")]
+    RewardName {
+        #[source]
+        source: StoreError,
+    },
+    /// `reshape`: the name holds a version made with other parameters, and `force` is off.
+    #[error(
+        "reward version {name:?} already exists with other parameters ({existing}, here {here})"
+    )]
+    RewardParamsDiffer {
+        name: String,
+        existing: String,
+        here: String,
+    },
+    /// `reshape`: the name is the live reward's, whose rewards were recorded with the steps.
+    #[error("{name:?} is the live reward recorded with the episodes and cannot be replaced")]
+    LiveRewardFixed { name: String },
     #[error(transparent)]
     Env(#[from] EnvError),
     #[error(transparent)]
@@ -129,16 +196,14 @@ fn camera_configs(plan: &RecordPlan, env: &dyn Env) -> Result<Vec<CameraConfig>,
             .collect()
     };
     let mut out = Vec::new();
-    let missing = |what: &str| {
-        RecordError::Plan(format!(
-            "--cameras {what}: {} has no {what} camera (it renders: {})",
-            plan.env,
-            available
-                .iter()
-                .map(|c| c.name.as_str())
-                .collect::<Vec<_>>()
-                .join(", ")
-        ))
+    let missing = |camera: &'static str| RecordError::CameraMissing {
+        env: plan.env.clone(),
+        camera,
+        available: available
+            .iter()
+            .map(|c| c.name.as_str())
+            .collect::<Vec<_>>()
+            .join(", "),
     };
     if plan.cameras.mono {
         let mono: Vec<CameraSpec> = available
@@ -179,15 +244,13 @@ fn camera_configs(plan: &RecordPlan, env: &dyn Env) -> Result<Vec<CameraConfig>,
     out.into_iter()
         .map(|spec| {
             let profile = CodecProfile::for_camera(spec.kind, plan.codec);
-            profile
-                .probe()
-                .map_err(|e| RecordError::Plan(format!("--codec {}: {e}", plan.codec)))?;
+            profile.probe()?;
             Ok(CameraConfig { spec, profile })
         })
         .collect()
 }
 
-/// Opens (with `--append`) or creates the output dataset, refusing anything that would
+/// Opens (with `plan.append`) or creates the output dataset, refusing anything that would
 /// change or mix what is already there.
 fn open_output(plan: &RecordPlan, config: DatasetConfig) -> Result<DatasetWriter, RecordError> {
     let out = &plan.out;
@@ -198,11 +261,9 @@ fn open_output(plan: &RecordPlan, config: DatasetConfig) -> Result<DatasetWriter
         }
         let writer = DatasetWriter::open(out)?;
         let m = writer.manifest();
-        let mismatch = |what: &str| {
-            RecordError::Plan(format!(
-                "--append: the {what} differs from the dataset's at {}; hint: record into a new directory",
-                out.display()
-            ))
+        let mismatch = |what: &str| RecordError::AppendMismatch {
+            what: what.to_string(),
+            path: out.clone(),
         };
         if m.env != config.env {
             return Err(mismatch(&format!(
@@ -234,10 +295,7 @@ fn open_output(plan: &RecordPlan, config: DatasetConfig) -> Result<DatasetWriter
             .map(|mut d| d.next().is_some())
             .unwrap_or(true)
     {
-        return Err(RecordError::Plan(format!(
-            "{} holds something that is not a dataset; hint: choose a new or empty directory",
-            out.display()
-        )));
+        return Err(RecordError::NotADataset { path: out.clone() });
     }
     Ok(DatasetWriter::create(out, config)?)
 }
@@ -270,10 +328,9 @@ fn dataset_config(plan: &RecordPlan, env: &dyn Env) -> Result<DatasetConfig, Rec
 /// not empty.
 pub fn create_dataset(plan: &RecordPlan) -> Result<(), RecordError> {
     if plan.out.join(store::manifest::MANIFEST_FILE).exists() {
-        return Err(RecordError::Plan(format!(
-            "a dataset already exists at {}; a learner records into a new one",
-            plan.out.display()
-        )));
+        return Err(RecordError::LearnerNeedsNewDataset {
+            path: plan.out.clone(),
+        });
     }
     let env = sim::make_env_with(&plan.env, &env_options(plan))?;
     let config = dataset_config(plan, env.as_ref())?;
@@ -300,10 +357,10 @@ pub fn record(
     progress: ProgressFn<'_>,
 ) -> Result<RecordSummary, RecordError> {
     if plan.episodes == 0 {
-        return Err(RecordError::Plan("--episodes must be at least 1".into()));
+        return Err(RecordError::NoEpisodes);
     }
     if plan.workers == 0 {
-        return Err(RecordError::Plan("--workers must be at least 1".into()));
+        return Err(RecordError::NoWorkers);
     }
     // Everything that can be refused is checked before the output is touched.
     let mut options = env_options(plan);
@@ -320,16 +377,15 @@ pub fn record(
         if let Some(input) = fed.image_input {
             options.image_input = input;
         }
-        sim::make_env_with(&plan.env, &options).map_err(|e| {
-            RecordError::Plan(format!(
-                "--policy {}: the network reads {} mode{}, which {} cannot serve: {e}",
-                plan.policy,
-                fed.mode,
-                fed.image_input
-                    .map(|i| format!(" with --cameras {i}"))
-                    .unwrap_or_default(),
-                plan.env
-            ))
+        sim::make_env_with(&plan.env, &options).map_err(|source| RecordError::PolicyInput {
+            policy: plan.policy.clone(),
+            mode: fed.mode,
+            stack: fed
+                .image_input
+                .map(|i| format!(" with camera stack {i}"))
+                .unwrap_or_default(),
+            env: plan.env.clone(),
+            source,
         })?;
     }
     let probe_policy = probe_policy.0;
@@ -529,12 +585,15 @@ fn make_policy(
     let Some(run) = run else {
         return Ok((sim::make_policy(name, env, spec)?, None));
     };
-    let policy = crate::rl::CheckpointPolicy::load(std::path::Path::new(run), spec)
-        .map_err(|e| RecordError::Plan(format!("--policy {name}: {e}")))?;
+    let bad = |source| RecordError::Policy {
+        policy: name.to_string(),
+        source,
+    };
+    let policy = crate::rl::CheckpointPolicy::load(std::path::Path::new(run), spec).map_err(bad)?;
     let policy = if noisy {
         policy
             .with_ou(crate::env::OuConfig::default())
-            .map_err(|e| RecordError::Plan(format!("--policy {name}: {e}")))?
+            .map_err(bad)?
     } else {
         policy
     };
@@ -548,10 +607,8 @@ fn make_policy(
 
 /// Parses `K/N` (0-based K < N).
 pub fn parse_shard(text: &str) -> Result<Shard, RecordError> {
-    let bad = || {
-        RecordError::Plan(format!(
-            "--shard {text:?} is not K/N with 0 <= K < N (e.g. 0/4)"
-        ))
+    let bad = || RecordError::BadShard {
+        text: text.to_string(),
     };
     let (k, n) = text.split_once('/').ok_or_else(bad)?;
     let index: u32 = k.trim().parse().map_err(|_| bad())?;

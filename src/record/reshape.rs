@@ -72,7 +72,7 @@ pub fn reshape(
         }
     };
     store::manifest::validate_reward_name(&name)
-        .map_err(|e| RecordError::Plan(format!("--name: {e}")))?;
+        .map_err(|source| RecordError::RewardName { source })?;
     let version = RewardVersion::new(&name, &resolved.function, resolved.params.clone());
     if let Some(existing) = ds
         .manifest()
@@ -82,15 +82,14 @@ pub fn reshape(
         && existing.params_sha256 != version.params_sha256
         && !plan.force
     {
-        return Err(RecordError::Plan(format!(
-            "reward version {name:?} already exists with other parameters ({} {}, here {} {}); hint: pass --force to replace it or --name to keep both",
-            existing.function, existing.params, version.function, version.params
-        )));
+        return Err(RecordError::RewardParamsDiffer {
+            name,
+            existing: format!("{} {}", existing.function, existing.params),
+            here: format!("{} {}", version.function, version.params),
+        });
     }
     if name == ds.manifest().live_reward && existing_differs(&ds, &version) {
-        return Err(RecordError::Plan(format!(
-            "{name:?} is the live reward recorded with the episodes and cannot be replaced; hint: choose another --name"
-        )));
+        return Err(RecordError::LiveRewardFixed { name });
     }
     let writer = DatasetWriter::open(&plan.dir)?;
     let ids: Vec<u64> = ds.episodes().iter().map(|e| e.episode_id).collect();

@@ -1,5 +1,7 @@
 //! The store's typed errors. Every variant names the file, episode or field it is about, so a
-//! user reading `error: …` knows what to look at without a backtrace.
+//! user reading `error: …` knows what to look at without a backtrace. Messages speak of
+//! datasets, episodes and reward versions, never of how a caller spells its options, and put
+//! the path last; a command line adds its own `hint:` naming its own flags.
 
 use std::path::{Path, PathBuf};
 
@@ -18,9 +20,7 @@ pub enum StoreError {
     },
     #[error("no dataset here: {path} has no manifest.json")]
     NotADataset { path: PathBuf },
-    #[error(
-        "a dataset already exists at {path}; hint: pass --append to add to it or choose another directory"
-    )]
+    #[error("a dataset already exists at {path}")]
     AlreadyExists { path: PathBuf },
     #[error("malformed manifest: {message} ({path})")]
     BadManifest { path: PathBuf, message: String },
@@ -32,9 +32,8 @@ pub enum StoreError {
         found: u32,
         supported: u32,
     },
-    #[error(
-        "dataset is being written by another process{holder} ({path}); hint: record into a separate shard (--shard K/N) and merge later"
-    )]
+    /// `holder` is empty or ` (what the lock file says of its holder)`.
+    #[error("dataset is being written by another process{holder}: {path}")]
     Locked { path: PathBuf, holder: String },
     #[error("episode {episode}: {message}")]
     BadEpisode { episode: u64, message: String },
@@ -44,6 +43,17 @@ pub enum StoreError {
         step: u64,
         field: String,
         message: String,
+    },
+    /// Rewards under an existing version name that differ from the stored ones, written
+    /// without `force`.
+    #[error("episode {episode}: reward version {version:?} already holds different rewards")]
+    RewardsDiffer { episode: u64, version: String },
+    /// The same episode id in two datasets being merged.
+    #[error("episode {episode} is in both {first} and {second}")]
+    DuplicateEpisode {
+        episode: u64,
+        first: PathBuf,
+        second: PathBuf,
     },
     #[error("episode {episode} not found in {path}")]
     NoSuchEpisode { path: PathBuf, episode: u64 },

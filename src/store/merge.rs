@@ -80,12 +80,11 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<MergeSummary> {
         }
         for e in ds.episodes() {
             if let Some(other) = owner.insert(e.episode_id, dir) {
-                return Err(StoreError::Config(format!(
-                    "episode {} is in both {} and {}; hint: record shards with --shard K/N so their ids differ",
-                    e.episode_id,
-                    other.display(),
-                    dir.display()
-                )));
+                return Err(StoreError::DuplicateEpisode {
+                    episode: e.episode_id,
+                    first: other.to_path_buf(),
+                    second: dir.clone(),
+                });
             }
         }
     }

@@ -35,11 +35,9 @@ pub struct BatchOutcome {
 /// The refusal of different rewards under an existing version name, for loose and compacted
 /// episodes alike.
 fn refuse_different(episode: u64, version: &str) -> StoreError {
-    StoreError::BadEpisode {
+    StoreError::RewardsDiffer {
         episode,
-        message: format!(
-            "reward version {version:?} already holds different rewards; hint: pass --force to replace it, or --name to store it under another name"
-        ),
+        version: version.to_string(),
     }
 }
 

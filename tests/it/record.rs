@@ -241,7 +241,11 @@ fn shards_merge_into_the_unsharded_run() {
         again.to_str().unwrap(),
     ]);
     assert_eq!(code, 2);
-    assert!(err.contains("is in both"), "{err}");
+    assert!(
+        err.contains("is in both")
+            && err.contains("hint: record shards with hbl record --shard K/N"),
+        "{err}"
+    );
     assert!(!again.exists());
     // Different specs do not merge.
     let other = tmp.path().join("other");
@@ -294,7 +298,20 @@ fn append_adds_episodes_and_refuses_another_spec() {
     let before = step_hashes(&out);
     let (code, _, err) = record(&out, &["--episodes", "2", "--cameras", "mono", "--append"]);
     assert_eq!(code, 2);
-    assert!(err.contains("camera"), "{err}");
+    assert!(
+        err.contains("camera") && err.contains("hint: record into a new --out"),
+        "{err}"
+    );
+    assert_eq!(step_hashes(&out), before, "nothing changed");
+    // A dataset another writer holds: `hbl record` hints at shards (the store names no flag).
+    let held = hbl::store::DatasetWriter::open(&out).unwrap();
+    let (code, _, err) = record(&out, &["--episodes", "2", "--cameras", "none", "--append"]);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("another process") && err.contains("--shard K/N"),
+        "{err}"
+    );
+    drop(held);
     assert_eq!(step_hashes(&out), before, "nothing changed");
 }
 
@@ -334,13 +351,33 @@ fn bad_input_exits_2_and_writes_nothing() {
         assert_eq!(err.matches("error:").count(), 1, "{err}");
         assert!(!out.exists(), "{args:?} wrote {}", out.display());
     }
+    // Counts the library refuses get this verb's flags in the hint.
+    for (args, hint) in [
+        (
+            ["--episodes", "0", "--workers", "1"],
+            "hint: pass --episodes 1 or more",
+        ),
+        (
+            ["--episodes", "1", "--workers", "0"],
+            "hint: pass --workers 1 or more",
+        ),
+    ] {
+        let out = tmp.path().join("counts");
+        let (code, _, err) = record(&out, &args);
+        assert_eq!(code, 2, "{args:?}: {err}");
+        assert!(err.contains(hint), "{args:?}: {err}");
+        assert!(!out.exists(), "{args:?}");
+    }
     // An output directory holding something that is not a dataset.
     let junk = tmp.path().join("junk");
     std::fs::create_dir_all(&junk).unwrap();
     std::fs::write(junk.join("notes.txt"), "mine").unwrap();
     let (code, _, err) = record(&junk, &["--episodes", "1"]);
     assert_eq!(code, 2);
-    assert!(err.contains("not a dataset"), "{err}");
+    assert!(
+        err.contains("not a dataset") && err.contains("hint: choose a new or empty --out"),
+        "{err}"
+    );
     assert_eq!(std::fs::read_dir(&junk).unwrap().count(), 1);
     // A reward version of another task, or none at all.
     let out = tmp.path().join("nm");

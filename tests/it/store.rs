@@ -378,9 +378,10 @@ fn a_second_writer_is_refused_while_the_first_holds_the_dataset() {
     let w = create(&dir, vec![]);
     let e = DatasetWriter::open(&dir).unwrap_err();
     assert!(matches!(e, StoreError::Locked { .. }), "{e}");
+    // The store names no flag; `hbl record` adds the shard hint (tests/it/record.rs).
     assert!(
-        e.to_string().contains("--shard"),
-        "the error hints at shards: {e}"
+        e.to_string().contains("another process") && e.to_string().ends_with(dir.to_str().unwrap()),
+        "the error names the dataset last: {e}"
     );
     drop(w);
     DatasetWriter::open(&dir).expect("free again once the first writer is gone");

@@ -419,7 +419,10 @@ fn reward_versions_are_added_to_shards_idempotently_refused_and_forced() {
             .collect();
         let manifest_json = fs::read(dir.join("manifest.json")).unwrap();
         let e = w.write_rewards_batch(&v4, &other, false).unwrap_err();
-        assert!(e.to_string().contains("--force"), "{e}");
+        assert!(
+            matches!(&e, StoreError::RewardsDiffer { version, .. } if version == "v4"),
+            "{e}"
+        );
         assert_eq!(fs::read(dir.join("manifest.json")).unwrap(), manifest_json);
         let ds = Dataset::open(dir).unwrap();
         for (id, r) in &items {

@@ -55,7 +55,7 @@ impl VideoCodec {
                 "install an FFmpeg built with libx264 (Debian: libavcodec59 from the main archive)"
             }
             VideoCodec::Av1 => {
-                "install an FFmpeg built with libsvtav1 (Debian 12: libavcodec59 with libsvtav1enc1), or record with --codec h264"
+                "install an FFmpeg built with libsvtav1 (Debian 12: libavcodec59 with libsvtav1enc1), or use the h264 codec"
             }
             VideoCodec::Ffv1 => {
                 "FFV1 is part of every FFmpeg build; this FFmpeg is unusually trimmed"
