@@ -6,8 +6,8 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use super::Outcome;
-use crate::export::{self, LeRobotOptions, McapOptions};
+use super::{Outcome, hint};
+use crate::export::{self, ExportError, LeRobotOptions, McapOptions};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub(crate) enum Format {
@@ -57,7 +57,8 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         .episodes
         .as_deref()
         .map(export::parse_episode_list)
-        .transpose()?;
+        .transpose()
+        .context("--episodes")?;
     match args.format {
         Format::Lerobot => {
             let opts = LeRobotOptions {
@@ -68,13 +69,15 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                 video_file_bytes: args.video_file_mb.max(1) << 20,
                 force_reencode: args.reencode,
             };
-            let s = export::export_lerobot(&args.dir, &args.out, &opts).with_context(|| {
-                format!(
-                    "cannot export {} to LeRobot at {}",
-                    args.dir.display(),
-                    args.out.display()
-                )
-            })?;
+            let s = export::export_lerobot(&args.dir, &args.out, &opts)
+                .map_err(|e| with_hint(e, "run hbl reshape, or pick --reward from those"))
+                .with_context(|| {
+                    format!(
+                        "cannot export {} to LeRobot at {}",
+                        args.dir.display(),
+                        args.out.display()
+                    )
+                })?;
             if args.json {
                 println!("{}", serde_json::to_string_pretty(&s)?);
                 return Ok(Outcome::Ok);
@@ -112,13 +115,20 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                         .collect()
                 }),
             };
-            let s = export::export_mcap(&args.dir, &args.out, &opts).with_context(|| {
-                format!(
-                    "cannot export {} to MCAP at {}",
-                    args.dir.display(),
-                    args.out.display()
-                )
-            })?;
+            let s = export::export_mcap(&args.dir, &args.out, &opts)
+                .map_err(|e| {
+                    with_hint(
+                        e,
+                        "run hbl reshape, or list in --reward only versions it has",
+                    )
+                })
+                .with_context(|| {
+                    format!(
+                        "cannot export {} to MCAP at {}",
+                        args.dir.display(),
+                        args.out.display()
+                    )
+                })?;
             if args.json {
                 println!("{}", serde_json::to_string_pretty(&s)?);
                 return Ok(Outcome::Ok);
@@ -150,4 +160,14 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         }
     }
     Ok(Outcome::Ok)
+}
+
+/// An export's refusal with what to do instead: `missing_reward` for a reward version an
+/// episode lacks (the formats take `--reward` differently).
+fn with_hint(e: ExportError, missing_reward: &str) -> anyhow::Error {
+    let h = match &e {
+        ExportError::RewardMissing { .. } => Some(missing_reward),
+        _ => None,
+    };
+    hint::with_hint(e, h)
 }

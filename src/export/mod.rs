@@ -49,6 +49,16 @@ pub enum ExportError {
     /// A request that cannot be carried out (unknown reward version, output not empty, ...).
     #[error("{0}")]
     Plan(String),
+    /// An item of an episode list that is neither an id nor a range `A-B` with `A <= B`.
+    #[error("{part:?} is not an episode id or a range A-B")]
+    BadEpisodeList { part: String },
+    /// The reward version to export is not stored for an episode.
+    #[error("reward version {reward:?} is missing from episode {episode} (it has: {has})")]
+    RewardMissing {
+        reward: String,
+        episode: u64,
+        has: String,
+    },
     #[error("ffmpeg: {context}: {message} ({path})")]
     Ffmpeg {
         path: PathBuf,
@@ -175,7 +185,9 @@ pub(crate) fn clean_output_dir(dir: &Path, created: bool) {
 pub fn parse_episode_list(text: &str) -> Result<Vec<u64>> {
     let mut out = Vec::new();
     for part in text.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-        let bad = || ExportError::Plan(format!("--episodes: {part:?} is not an id or a range A-B"));
+        let bad = || ExportError::BadEpisodeList {
+            part: part.to_string(),
+        };
         match part.split_once('-') {
             Some((a, b)) => {
                 let (a, b): (u64, u64) = (

@@ -489,7 +489,26 @@ fn exports_of_a_damaged_dataset_are_refused_and_write_nothing() {
         out.to_str().unwrap(),
     ]);
     assert_eq!(code, 2);
-    assert!(stderr.contains("\"nope\""), "{stderr}");
+    assert!(
+        stderr.contains("\"nope\"") && stderr.contains("pick --reward from those"),
+        "{stderr}"
+    );
+    assert!(!out.exists());
+    // So is an episode list that does not parse, naming the flag.
+    let (code, _, stderr) = hbl(&[
+        "export",
+        "--format",
+        "lerobot",
+        "--episodes",
+        "3-1",
+        good.to_str().unwrap(),
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 2);
+    assert!(
+        stderr.contains("--episodes") && stderr.contains("\"3-1\""),
+        "{stderr}"
+    );
     assert!(!out.exists());
 }
 

@@ -344,11 +344,11 @@ pub fn export_lerobot(src: &Path, out: &Path, opts: &LeRobotOptions) -> Result<L
         .clone()
         .unwrap_or_else(|| m.live_reward.clone());
     if let Some(e) = episodes.iter().find(|e| !e.returns.contains_key(&reward)) {
-        return Err(ExportError::Plan(format!(
-            "reward version {reward:?} is missing from episode {} (it has: {}); hint: run hbl reshape, or pick --reward from those",
-            e.episode_id,
-            e.returns.keys().cloned().collect::<Vec<_>>().join(", ")
-        )));
+        return Err(ExportError::RewardMissing {
+            reward,
+            episode: e.episode_id,
+            has: e.returns.keys().cloned().collect::<Vec<_>>().join(", "),
+        });
     }
     let (num, den) = m.fps;
     if den == 0 || num % den != 0 {
