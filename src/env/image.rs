@@ -100,10 +100,11 @@ impl ImageInput {
                     .cloned()
                     .ok_or_else(|| missing("depth"))?;
                 if depth.depth_range_mm.is_none() {
-                    return Err(EnvError::InvalidOption(format!(
-                        "--cameras {self}: depth camera {} of {source} records no depth range (it predates them); hint: record it again",
-                        depth.name
-                    )));
+                    return Err(EnvError::NoDepthRange {
+                        input: self,
+                        camera: depth.name,
+                        source_name: source.to_string(),
+                    });
                 }
                 Ok(vec![rgb, depth])
             }
@@ -128,9 +129,9 @@ impl FromStr for ImageInput {
             ["mono"] => Ok(ImageInput::Mono),
             ["stereo"] => Ok(ImageInput::Stereo),
             ["depth", "mono"] => Ok(ImageInput::MonoDepth),
-            _ => Err(EnvError::InvalidOption(format!(
-                "--cameras {s:?} is not one of mono, stereo, mono,depth"
-            ))),
+            _ => Err(EnvError::UnknownCameraStack {
+                text: s.to_string(),
+            }),
         }
     }
 }
@@ -257,7 +258,11 @@ mod tests {
         assert_eq!(counts, vec![3, 6, 4]);
         for bad in ["", "depth", "mono,stereo", "rgb"] {
             let e = bad.parse::<ImageInput>().err().map(|e| e.to_string());
-            assert!(e.unwrap_or_default().contains("--cameras"), "{bad:?}");
+            let e = e.unwrap_or_default();
+            assert!(
+                e.contains("camera stack") && e.contains(bad),
+                "{bad:?}: {e}"
+            );
         }
     }
 

@@ -230,6 +230,17 @@ pub enum EnvError {
         missing: &'static str,
         known: String,
     },
+    #[error("camera stack {text:?} is not one of mono, stereo, mono,depth")]
+    UnknownCameraStack { text: String },
+    /// A depth camera recorded before cameras carried their depth range.
+    #[error(
+        "camera stack {input} needs the depth range of depth camera {camera}, which was recorded before hbl stored them (record it again): {source_name}"
+    )]
+    NoDepthRange {
+        input: ImageInput,
+        camera: String,
+        source_name: String,
+    },
     #[error("unknown camera {name:?} (this environment has: {known})")]
     UnknownCamera { name: String, known: String },
     #[error("frame buffer of {got} bytes for camera {camera}, which needs {want}")]
