@@ -70,7 +70,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                 force_reencode: args.reencode,
             };
             let s = export::export_lerobot(&args.dir, &args.out, &opts)
-                .map_err(|e| with_hint(e, "run hbl reshape, or pick --reward from those"))
+                .map_err(lerobot_hint)
                 .with_context(|| {
                     format!(
                         "cannot export {} to LeRobot at {}",
@@ -115,20 +115,13 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                         .collect()
                 }),
             };
-            let s = export::export_mcap(&args.dir, &args.out, &opts)
-                .map_err(|e| {
-                    with_hint(
-                        e,
-                        "run hbl reshape, or list in --reward only versions it has",
-                    )
-                })
-                .with_context(|| {
-                    format!(
-                        "cannot export {} to MCAP at {}",
-                        args.dir.display(),
-                        args.out.display()
-                    )
-                })?;
+            let s = export::export_mcap(&args.dir, &args.out, &opts).with_context(|| {
+                format!(
+                    "cannot export {} to MCAP at {}",
+                    args.dir.display(),
+                    args.out.display()
+                )
+            })?;
             if args.json {
                 println!("{}", serde_json::to_string_pretty(&s)?);
                 return Ok(Outcome::Ok);
@@ -162,11 +155,10 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
     Ok(Outcome::Ok)
 }
 
-/// An export's refusal with what to do instead: `missing_reward` for a reward version an
-/// episode lacks (the formats take `--reward` differently).
-fn with_hint(e: ExportError, missing_reward: &str) -> anyhow::Error {
+/// A LeRobot export's refusal with what to do instead.
+fn lerobot_hint(e: ExportError) -> anyhow::Error {
     let h = match &e {
-        ExportError::RewardMissing { .. } => Some(missing_reward),
+        ExportError::RewardMissing { .. } => Some("run hbl reshape, or pick --reward from those"),
         _ => None,
     };
     hint::with_hint(e, h)

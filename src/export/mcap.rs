@@ -97,11 +97,10 @@ pub fn export_mcap(src: &Path, out: &Path, opts: &McapOptions) -> Result<McapSum
     };
     for r in &rewards {
         if let Some(e) = episodes.iter().find(|e| !e.returns.contains_key(r)) {
-            return Err(ExportError::RewardMissing {
-                reward: r.clone(),
-                episode: e.episode_id,
-                has: e.returns.keys().cloned().collect::<Vec<_>>().join(", "),
-            });
+            return Err(ExportError::Plan(format!(
+                "reward version {r:?} is missing from episode {}",
+                e.episode_id
+            )));
         }
     }
     if out.exists() {
