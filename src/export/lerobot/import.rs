@@ -418,6 +418,107 @@ fn shape_len(ft: &Value) -> usize {
 /// before `out` is created; on a later failure nothing is left at `out`.
 pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<ImportSummary> {
     let started = Instant::now();
+    let plan = plan_import(src, opts)?;
+    execute_import(plan, out, opts, started)
+}
+
+/// What `meta/info.json` (and hbl's sidecar, when hbl wrote the dataset) say of the source.
+struct SourceInfo {
+    info_path: PathBuf,
+    info: Value,
+    fps: u32,
+    features: serde_json::Map<String, Value>,
+    data_template: String,
+    video_template: String,
+    /// Video features, in the order of the sidecar's cameras when there is one.
+    video_keys: Vec<String>,
+    sidecar: Option<Sidecar>,
+}
+
+/// An import checked against the whole source, before anything is written.
+struct ImportPlan {
+    episodes: Vec<SrcEpisode>,
+    /// Numeric features hbl has no column for, kept in `sim_state` (LeRobot sources only).
+    extras: Vec<String>,
+    cameras: Vec<(CameraSpec, Option<DepthDecode>)>,
+    /// Every source video, opened by the checks.
+    videos: BTreeMap<PathBuf, SrcVideo>,
+    sidecar: Option<Sidecar>,
+    config: DatasetConfig,
+    /// `hbl` or `lerobot`.
+    source: &'static str,
+    notes: Vec<FieldNote>,
+}
+
+/// Reads and checks the source at `src`: its info, episodes table, cameras, every data file
+/// and video, and the spec of the dataset it becomes.
+fn plan_import(src: &Path, opts: &ImportOptions) -> Result<ImportPlan> {
+    let si = read_info(src)?;
+    let (extras, mut notes) = classify_features(&si);
+    let episodes = read_episodes_table(src, &si)?;
+    let (cam_specs, depth_decodes) = camera_specs(&si, &mut notes)?;
+    let (videos, ranges) = check_sources(&episodes, &extras, &cam_specs, &si, opts)?;
+    let (config, source) = match &si.sidecar {
+        Some(sc) => (
+            config_from_sidecar(sc, &cam_specs, &depth_decodes, &mut notes),
+            "hbl",
+        ),
+        None => {
+            let cameras = imported_cameras(&cam_specs, &depth_decodes);
+            let config = config_for_lerobot(src, &si, &extras, cameras, &ranges, opts, &mut notes)?;
+            (config, "lerobot")
+        }
+    };
+    Ok(ImportPlan {
+        episodes,
+        extras,
+        cameras: cam_specs.into_iter().zip(depth_decodes).collect(),
+        videos,
+        sidecar: si.sidecar,
+        config,
+        source,
+        notes,
+    })
+}
+
+/// Creates `out` with the plan's spec and writes every episode; on a failure removes what
+/// it wrote.
+fn execute_import(
+    mut plan: ImportPlan,
+    out: &Path,
+    opts: &ImportOptions,
+    started: Instant,
+) -> Result<ImportSummary> {
+    let existed = out.exists();
+    let writer = DatasetWriter::create(out, plan.config.clone())?;
+    let result = write_import(&writer, &mut plan, opts);
+    drop(writer);
+    match result {
+        Ok((steps, frames)) => {
+            if let Err(e) = crate::store::write_card(out) {
+                tracing::warn!(error = %e, "could not write the dataset card");
+            }
+            Ok(ImportSummary {
+                out: out.to_path_buf(),
+                source: plan.source.into(),
+                episodes: plan.episodes.len(),
+                steps,
+                frames,
+                cameras: plan.cameras.iter().map(|(c, _)| c.name.clone()).collect(),
+                notes: plan.notes,
+                elapsed_s: started.elapsed().as_secs_f64(),
+            })
+        }
+        Err(e) => {
+            crate::export::clean_output_dir(out, !existed);
+            Err(e)
+        }
+    }
+}
+
+/// `meta/info.json`: a v3.x dataset at an integer frame rate with a state and an action
+/// feature; and the sidecar, when hbl wrote the dataset.
+fn read_info(src: &Path) -> Result<SourceInfo> {
     let info_path = src.join("meta/info.json");
     let info_bytes = fs::read(&info_path)
         .map_err(|e| ExportError::io("reading LeRobot's info.json", &info_path, e))?;
@@ -444,6 +545,7 @@ pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<Im
     let features = info
         .get("features")
         .and_then(|v| v.as_object())
+        .cloned()
         .ok_or_else(|| ExportError::bad(&info_path, "no features"))?;
     for required in [OBS_STATE, ACTION] {
         if !features.contains_key(required) {
@@ -455,16 +557,14 @@ pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<Im
             ));
         }
     }
-    let data_template = info
-        .get("data_path")
-        .and_then(|v| v.as_str())
-        .unwrap_or(DATA_PATH)
-        .to_string();
-    let video_template = info
-        .get("video_path")
-        .and_then(|v| v.as_str())
-        .unwrap_or(VIDEO_PATH)
-        .to_string();
+    let template = |key: &str, default: &str| {
+        info.get(key)
+            .and_then(|v| v.as_str())
+            .unwrap_or(default)
+            .to_string()
+    };
+    let data_template = template("data_path", DATA_PATH);
+    let video_template = template("video_path", VIDEO_PATH);
     let mut video_keys: Vec<String> = features
         .iter()
         .filter(|(_, f)| f.get("dtype").and_then(|d| d.as_str()) == Some("video"))
@@ -484,7 +584,21 @@ pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<Im
                 .unwrap_or(usize::MAX)
         });
     }
-    let mut notes = Vec::new();
+    Ok(SourceInfo {
+        info_path,
+        info,
+        fps,
+        features,
+        data_template,
+        video_template,
+        video_keys,
+        sidecar,
+    })
+}
+
+/// The features beyond hbl's own and the videos: numeric ones of a LeRobot source become
+/// extra `sim_state` fields, the rest are noted as not imported.
+fn classify_features(si: &SourceInfo) -> (Vec<String>, Vec<FieldNote>) {
     let known = [
         OBS_STATE,
         ACTION,
@@ -503,12 +617,14 @@ pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<Im
         HBL_SIM,
     ];
     let mut extras = Vec::new();
-    for (k, f) in features {
+    let mut notes = Vec::new();
+    for (k, f) in &si.features {
         let dtype = f.get("dtype").and_then(|d| d.as_str()).unwrap_or("");
         if known.contains(&k.as_str()) || dtype == "video" {
             continue;
         }
-        if matches!(dtype, "float32" | "float64" | "int64" | "int32" | "bool") && sidecar.is_none()
+        if matches!(dtype, "float32" | "float64" | "int64" | "int32" | "bool")
+            && si.sidecar.is_none()
         {
             extras.push(k.clone());
         } else {
@@ -518,8 +634,12 @@ pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<Im
             });
         }
     }
+    (extras, notes)
+}
 
-    // The episodes table.
+/// The episodes table (`meta/episodes/`): each episode's length, data file and video spans,
+/// by episode index.
+fn read_episodes_table(src: &Path, si: &SourceInfo) -> Result<Vec<SrcEpisode>> {
     let ep_files = parquet_files(&src.join("meta/episodes"))?;
     if ep_files.is_empty() {
         return Err(ExportError::bad(
@@ -542,7 +662,7 @@ pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<Im
         let dc = col1("data/chunk_index")?;
         let df = col1("data/file_index")?;
         let mut vids = Vec::new();
-        for k in &video_keys {
+        for k in &si.video_keys {
             vids.push((
                 col1(&format!("videos/{k}/chunk_index"))?,
                 col1(&format!("videos/{k}/file_index"))?,
@@ -554,13 +674,14 @@ pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<Im
             src_eps.push(SrcEpisode {
                 index: idx[r] as u64,
                 length: len[r] as u64,
-                data_path: src.join(fill_path(&data_template, "", dc[r] as u64, df[r] as u64)),
-                videos: video_keys
+                data_path: src.join(fill_path(&si.data_template, "", dc[r] as u64, df[r] as u64)),
+                videos: si
+                    .video_keys
                     .iter()
                     .zip(&vids)
                     .map(|(k, (c, f, from, to))| {
                         (
-                            src.join(fill_path(&video_template, k, c[r] as u64, f[r] as u64)),
+                            src.join(fill_path(&si.video_template, k, c[r] as u64, f[r] as u64)),
                             from[r],
                             to[r],
                         )
@@ -570,98 +691,132 @@ pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<Im
         }
     }
     src_eps.sort_by_key(|e| e.index);
+    Ok(src_eps)
+}
 
-    // Cameras (depth maps are features flagged `is_depth_map`).
+/// The cameras of the video features (depth maps are features flagged `is_depth_map`), with
+/// how each depth camera's values become millimetres (noted in `notes`).
+fn camera_specs(
+    si: &SourceInfo,
+    notes: &mut Vec<FieldNote>,
+) -> Result<(Vec<CameraSpec>, Vec<Option<DepthDecode>>)> {
     let mut cam_specs = Vec::new();
     let mut depth_decodes: Vec<Option<DepthDecode>> = Vec::new();
-    for k in &video_keys {
-        let f = &features[k];
-        let vinfo = f
-            .get("info")
-            .or_else(|| f.get("video_info"))
-            .cloned()
-            .unwrap_or(Value::Null);
-        let flag = |key: &str| vinfo.get(key).and_then(|v| v.as_bool()).unwrap_or(false);
-        let is_depth = flag("is_depth_map") || flag("video.is_depth_map");
-        let shape: Vec<u64> = f
-            .get("shape")
-            .and_then(|s| s.as_array())
-            .map(|a| a.iter().filter_map(|v| v.as_u64()).collect())
-            .unwrap_or_default();
-        let names: Vec<&str> = f
-            .get("names")
-            .and_then(|s| s.as_array())
-            .map(|a| a.iter().filter_map(|v| v.as_str()).collect())
-            .unwrap_or_default();
-        let channels_ok = |c: u64| c == 3 || (is_depth && c == 1);
-        let (h, w) = match (shape.as_slice(), names.first().copied()) {
-            ([c, h, w], Some("channels" | "channel")) if channels_ok(*c) => (*h, *w),
-            ([h, w, c], _) if !is_depth || *c == 1 => (*h, *w),
-            ([h, w], _) if is_depth => (*h, *w),
-            _ => {
-                return Err(ExportError::bad(
-                    &info_path,
-                    format!(
-                        "video feature {k:?} has shape {shape:?}, expected [height, width, 3] (or [height, width, 1] for a depth map)"
-                    ),
-                ));
-            }
-        };
-        let name = sanitize(k.strip_prefix("observation.images.").unwrap_or(k));
-        let spec = if is_depth {
-            CameraSpec {
-                kind: CameraKind::Depth,
-                ..CameraSpec::rgb(&name, w as u32, h as u32)
-            }
-        } else {
-            CameraSpec::rgb(&name, w as u32, h as u32)
-        };
-        spec.validate()
-            .map_err(|m| ExportError::bad(&info_path, format!("video feature {k:?}: {m}")))?;
-        let decode = if is_depth {
-            let hbl = sidecar.as_ref().and_then(|sc| sc.depth.get(&name).copied());
-            let decode = match hbl {
-                Some(m) => DepthDecode::Hbl(m),
-                None => {
-                    let l = LeRobotDepth::from_info(&vinfo);
-                    l.validate().map_err(|m| {
-                        ExportError::bad(&info_path, format!("depth feature {k:?}: {m}"))
-                    })?;
-                    DepthDecode::LeRobot(l)
-                }
-            };
-            notes.push(FieldNote {
-                field: format!("depth map {k}"),
-                placement: format!("depth camera {name}: {}", decode.describe()),
-            });
-            Some(decode)
-        } else {
-            None
-        };
+    for k in &si.video_keys {
+        let (spec, decode) = camera_spec(si, k, notes)?;
         cam_specs.push(spec);
         depth_decodes.push(decode);
     }
-    let profile_of = |spec: &CameraSpec, decode: &Option<DepthDecode>| match decode {
-        Some(d) if spec.kind == CameraKind::Depth => CodecProfile::depth_with_step(d.step_mm()),
-        _ => CodecProfile::h264(),
-    };
+    Ok((cam_specs, depth_decodes))
+}
 
-    // Pre-pass: every file present, every episode's rows and frames where the table says.
+/// The camera of video feature `k`.
+fn camera_spec(
+    si: &SourceInfo,
+    k: &str,
+    notes: &mut Vec<FieldNote>,
+) -> Result<(CameraSpec, Option<DepthDecode>)> {
+    let info_path = &si.info_path;
+    let f = &si.features[k];
+    let vinfo = f
+        .get("info")
+        .or_else(|| f.get("video_info"))
+        .cloned()
+        .unwrap_or(Value::Null);
+    let flag = |key: &str| vinfo.get(key).and_then(|v| v.as_bool()).unwrap_or(false);
+    let is_depth = flag("is_depth_map") || flag("video.is_depth_map");
+    let shape: Vec<u64> = f
+        .get("shape")
+        .and_then(|s| s.as_array())
+        .map(|a| a.iter().filter_map(|v| v.as_u64()).collect())
+        .unwrap_or_default();
+    let names: Vec<&str> = f
+        .get("names")
+        .and_then(|s| s.as_array())
+        .map(|a| a.iter().filter_map(|v| v.as_str()).collect())
+        .unwrap_or_default();
+    let channels_ok = |c: u64| c == 3 || (is_depth && c == 1);
+    let (h, w) = match (shape.as_slice(), names.first().copied()) {
+        ([c, h, w], Some("channels" | "channel")) if channels_ok(*c) => (*h, *w),
+        ([h, w, c], _) if !is_depth || *c == 1 => (*h, *w),
+        ([h, w], _) if is_depth => (*h, *w),
+        _ => {
+            return Err(ExportError::bad(
+                info_path,
+                format!(
+                    "video feature {k:?} has shape {shape:?}, expected [height, width, 3] (or [height, width, 1] for a depth map)"
+                ),
+            ));
+        }
+    };
+    let name = sanitize(k.strip_prefix("observation.images.").unwrap_or(k));
+    let spec = if is_depth {
+        CameraSpec {
+            kind: CameraKind::Depth,
+            ..CameraSpec::rgb(&name, w as u32, h as u32)
+        }
+    } else {
+        CameraSpec::rgb(&name, w as u32, h as u32)
+    };
+    spec.validate()
+        .map_err(|m| ExportError::bad(info_path, format!("video feature {k:?}: {m}")))?;
+    if !is_depth {
+        return Ok((spec, None));
+    }
+    let hbl = si
+        .sidecar
+        .as_ref()
+        .and_then(|sc| sc.depth.get(&name).copied());
+    let decode = match hbl {
+        Some(m) => DepthDecode::Hbl(m),
+        None => {
+            let l = LeRobotDepth::from_info(&vinfo);
+            l.validate()
+                .map_err(|m| ExportError::bad(info_path, format!("depth feature {k:?}: {m}")))?;
+            DepthDecode::LeRobot(l)
+        }
+    };
+    notes.push(FieldNote {
+        field: format!("depth map {k}"),
+        placement: format!("depth camera {name}: {}", decode.describe()),
+    });
+    Ok((spec, Some(decode)))
+}
+
+/// The range of the source's actions and its longest episode, which a LeRobot source's spec
+/// is made from.
+struct ActionRanges {
+    a_min: Vec<f64>,
+    a_max: Vec<f64>,
+    max_len: u64,
+}
+
+/// The pre-pass: every file present, every episode's rows and frames where the table says.
+/// Returns the opened videos.
+fn check_sources(
+    src_eps: &[SrcEpisode],
+    extras: &[String],
+    cam_specs: &[CameraSpec],
+    si: &SourceInfo,
+    opts: &ImportOptions,
+) -> Result<(BTreeMap<PathBuf, SrcVideo>, ActionRanges)> {
     let mut videos: BTreeMap<PathBuf, SrcVideo> = BTreeMap::new();
     let mut cache: Option<DataCache> = None;
-    let a_dim = shape_len(&features[ACTION]);
-    let s_dim = shape_len(&features[OBS_STATE]);
-    let mut a_min = vec![f64::INFINITY; a_dim];
-    let mut a_max = vec![f64::NEG_INFINITY; a_dim];
-    let mut max_len = 1u64;
-    for ep in &src_eps {
+    let a_dim = shape_len(&si.features[ACTION]);
+    let s_dim = shape_len(&si.features[OBS_STATE]);
+    let mut ranges = ActionRanges {
+        a_min: vec![f64::INFINITY; a_dim],
+        a_max: vec![f64::NEG_INFINITY; a_dim],
+        max_len: 1,
+    };
+    for ep in src_eps {
         if ep.length == 0 {
             return Err(ExportError::bad(
                 &ep.data_path,
                 format!("episode {} has no frames", ep.index),
             ));
         }
-        let rows = load_rows(&mut cache, ep, &extras)?;
+        let rows = load_rows(&mut cache, ep, extras)?;
         for (r, (s, a)) in rows.state.iter().zip(&rows.action).enumerate() {
             if s.len() != s_dim || a.len() != a_dim {
                 return Err(ExportError::bad(
@@ -673,221 +828,222 @@ pub fn import_lerobot(src: &Path, out: &Path, opts: &ImportOptions) -> Result<Im
                 ));
             }
             for (i, &v) in a.iter().enumerate() {
-                a_min[i] = a_min[i].min(v);
-                a_max[i] = a_max[i].max(v);
+                ranges.a_min[i] = ranges.a_min[i].min(v);
+                ranges.a_max[i] = ranges.a_max[i].max(v);
             }
         }
-        max_len = max_len.max(ep.length);
-        for ((path, from, to), spec) in ep.videos.iter().zip(&cam_specs) {
-            if !videos.contains_key(path) {
-                videos.insert(
-                    path.clone(),
-                    open_video(path, spec).map_err(|e| match e {
-                        ExportError::BadInput { path, message } => {
-                            ExportError::bad(path, format!("episode {}: {message}", ep.index))
-                        }
-                        other => other,
-                    })?,
-                );
-            }
-            let v = &videos[path];
-            let n = v.frames_between(*from, *to, opts.tolerance_s);
-            if n as u64 != ep.length {
-                return Err(ExportError::bad(
-                    path,
-                    format!(
-                        "episode {} has {} frames but {n} video frames between {from:.4} s and {to:.4} s (camera {})",
-                        ep.index, ep.length, spec.name
-                    ),
-                ));
-            }
-            for &t in &rows.timestamp {
-                v.frame_at(from + t, opts.tolerance_s)?;
-            }
+        ranges.max_len = ranges.max_len.max(ep.length);
+        check_episode_videos(ep, &rows, cam_specs, &mut videos, opts)?;
+    }
+    Ok((videos, ranges))
+}
+
+/// Episode `ep`'s videos: opened once each, as many frames in its span as it has rows, one at
+/// every row's time.
+fn check_episode_videos(
+    ep: &SrcEpisode,
+    rows: &SrcRows,
+    cam_specs: &[CameraSpec],
+    videos: &mut BTreeMap<PathBuf, SrcVideo>,
+    opts: &ImportOptions,
+) -> Result<()> {
+    for ((path, from, to), spec) in ep.videos.iter().zip(cam_specs) {
+        if !videos.contains_key(path) {
+            videos.insert(
+                path.clone(),
+                open_video(path, spec).map_err(|e| match e {
+                    ExportError::BadInput { path, message } => {
+                        ExportError::bad(path, format!("episode {}: {message}", ep.index))
+                    }
+                    other => other,
+                })?,
+            );
+        }
+        let v = &videos[path];
+        let n = v.frames_between(*from, *to, opts.tolerance_s);
+        if n as u64 != ep.length {
+            return Err(ExportError::bad(
+                path,
+                format!(
+                    "episode {} has {} frames but {n} video frames between {from:.4} s and {to:.4} s (camera {})",
+                    ep.index, ep.length, spec.name
+                ),
+            ));
+        }
+        for &t in &rows.timestamp {
+            v.frame_at(from + t, opts.tolerance_s)?;
         }
     }
+    Ok(())
+}
 
-    // The spec of the new dataset.
-    let (config, source) = match &sidecar {
-        Some(sc) => {
-            let mut cams: Vec<CameraConfig> = sc
-                .manifest
-                .cameras
-                .iter()
-                .filter(|c| cam_specs.iter().any(|s| s.name == c.spec.name))
-                .cloned()
-                .collect();
-            if cams.len() != cam_specs.len()
-                || cams.iter().zip(&cam_specs).any(|(c, s)| {
-                    (&c.spec.name, c.spec.kind, c.spec.width_px, c.spec.height_px)
-                        != (&s.name, s.kind, s.width_px, s.height_px)
-                })
-            {
-                cams = cam_specs
-                    .iter()
-                    .zip(&depth_decodes)
-                    .map(|(s, d)| CameraConfig {
-                        spec: s.clone(),
-                        profile: profile_of(s, d),
-                    })
-                    .collect();
-            }
-            let live = sc
-                .manifest
-                .reward_versions
-                .iter()
-                .find(|v| v.name == sc.reward_version)
-                .cloned()
-                .unwrap_or_else(|| {
-                    RewardVersion::new(&sc.reward_version, "lerobot/next.reward", json!({}))
-                });
-            notes.push(FieldNote {
-                field: "environment spec, ids, seeds, policies, flags".into(),
-                placement: format!("restored from {SIDECAR}"),
-            });
-            notes.push(FieldNote {
-                field: format!("reward {}", sc.reward_version),
-                placement: "the live reward version of the new dataset".into(),
-            });
-            (
-                DatasetConfig {
-                    env: sc.manifest.env.clone(),
-                    cameras: cams,
-                    fps: sc.manifest.fps,
-                    shard: Shard::default(),
-                    live_reward: live,
-                },
-                "hbl",
-            )
-        }
-        None => {
-            let max_bins = max_bins_for(a_dim);
-            let bins = opts.action_bins.clamp(1, max_bins.max(1));
-            if bins < opts.action_bins {
-                tracing::warn!(
-                    requested = opts.action_bins,
-                    used = bins,
-                    dims = a_dim,
-                    "fewer action bins so the discrete action count fits in 32 bits"
-                );
-            }
-            let names = feature_names(&features[ACTION], a_dim, "a");
-            let dims = (0..a_dim)
-                .map(|i| ActionDim {
-                    name: names[i].clone(),
-                    bins,
-                    low: a_min[i].min(a_max[i]),
-                    high: a_max[i].max(a_min[i]),
-                })
-                .collect();
-            let mut sim_fields = vec![
-                FieldSpec::new("lerobot_index", DType::F64, 1),
-                FieldSpec::new("lerobot_timestamp_s", DType::F64, 1),
-                FieldSpec::new("lerobot_repeated", DType::Bool, 1),
-            ];
-            for k in &extras {
-                let name = sanitize(k);
-                sim_fields.push(FieldSpec::new(
-                    &name,
-                    DType::F64,
-                    shape_len(&features[k]).max(1) as u32,
-                ));
-                notes.push(FieldNote {
-                    field: k.clone(),
-                    placement: format!("sim_state.{name} (f64)"),
-                });
-            }
-            let robot = info
-                .get("robot_type")
-                .and_then(|v| v.as_str())
-                .filter(|s| !s.is_empty())
-                .map(str::to_string);
-            let dirname = src
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_else(|| "dataset".into());
-            let env = EnvSpec {
-                name: format!("lerobot:{}", robot.unwrap_or(dirname)),
-                version: 1,
-                state_dim: s_dim as u32,
-                state_names: feature_names(&features[OBS_STATE], s_dim, "s"),
-                action: ActionSpec { dims },
-                control_period_ns: 1_000_000_000 / u64::from(fps),
-                max_steps: u32::try_from(max_len).unwrap_or(u32::MAX),
-                sim_state_fields: sim_fields,
-            };
-            env.validate()
-                .map_err(|m| ExportError::bad(&info_path, m))?;
-            notes.push(FieldNote { field: "action (continuous)".into(), placement: format!("stored exactly; action_index = nearest of {bins} bins per dimension over the data's range") });
-            notes.push(FieldNote { field: "final observation".into(), placement: "LeRobot stores none: the last frame is repeated (sim_state.lerobot_repeated = true)".into() });
-            notes.push(FieldNote {
-                field: "next.done".into(),
-                placement: "terminated when the last frame's next.done is true, else truncated"
-                    .into(),
-            });
-            notes.push(FieldNote {
-                field: "index, timestamp".into(),
-                placement: "sim_state.lerobot_index, sim_state.lerobot_timestamp_s".into(),
-            });
-            let cams = cam_specs
-                .iter()
-                .zip(&depth_decodes)
-                .map(|(s, d)| CameraConfig {
-                    spec: s.clone(),
-                    profile: profile_of(s, d),
-                })
-                .collect();
-            let live = RewardVersion::new("lerobot", "lerobot/next.reward", json!({}));
-            (
-                DatasetConfig {
-                    env,
-                    cameras: cams,
-                    fps: (fps, 1),
-                    shard: Shard::default(),
-                    live_reward: live,
-                },
-                "lerobot",
-            )
-        }
+/// The codec profile an imported camera is stored with.
+fn profile_of(spec: &CameraSpec, decode: &Option<DepthDecode>) -> CodecProfile {
+    match decode {
+        Some(d) if spec.kind == CameraKind::Depth => CodecProfile::depth_with_step(d.step_mm()),
+        _ => CodecProfile::h264(),
+    }
+}
+
+/// The cameras of the new dataset, as imported.
+fn imported_cameras(
+    cam_specs: &[CameraSpec],
+    depth_decodes: &[Option<DepthDecode>],
+) -> Vec<CameraConfig> {
+    cam_specs
+        .iter()
+        .zip(depth_decodes)
+        .map(|(s, d)| CameraConfig {
+            spec: s.clone(),
+            profile: profile_of(s, d),
+        })
+        .collect()
+}
+
+/// The spec of a dataset hbl wrote, restored from the sidecar (the cameras as imported when
+/// they are not the sidecar's).
+fn config_from_sidecar(
+    sc: &Sidecar,
+    cam_specs: &[CameraSpec],
+    depth_decodes: &[Option<DepthDecode>],
+    notes: &mut Vec<FieldNote>,
+) -> DatasetConfig {
+    let mut cams: Vec<CameraConfig> = sc
+        .manifest
+        .cameras
+        .iter()
+        .filter(|c| cam_specs.iter().any(|s| s.name == c.spec.name))
+        .cloned()
+        .collect();
+    if cams.len() != cam_specs.len()
+        || cams.iter().zip(cam_specs).any(|(c, s)| {
+            (&c.spec.name, c.spec.kind, c.spec.width_px, c.spec.height_px)
+                != (&s.name, s.kind, s.width_px, s.height_px)
+        })
+    {
+        cams = imported_cameras(cam_specs, depth_decodes);
+    }
+    let live = sc
+        .manifest
+        .reward_versions
+        .iter()
+        .find(|v| v.name == sc.reward_version)
+        .cloned()
+        .unwrap_or_else(|| {
+            RewardVersion::new(&sc.reward_version, "lerobot/next.reward", json!({}))
+        });
+    notes.push(FieldNote {
+        field: "environment spec, ids, seeds, policies, flags".into(),
+        placement: format!("restored from {SIDECAR}"),
+    });
+    notes.push(FieldNote {
+        field: format!("reward {}", sc.reward_version),
+        placement: "the live reward version of the new dataset".into(),
+    });
+    DatasetConfig {
+        env: sc.manifest.env.clone(),
+        cameras: cams,
+        fps: sc.manifest.fps,
+        shard: Shard::default(),
+        live_reward: live,
+    }
+}
+
+/// The spec of a dataset hbl did not write: actions binned over the data's range, LeRobot's
+/// index, timestamp and extra features in `sim_state`.
+fn config_for_lerobot(
+    src: &Path,
+    si: &SourceInfo,
+    extras: &[String],
+    cameras: Vec<CameraConfig>,
+    ranges: &ActionRanges,
+    opts: &ImportOptions,
+    notes: &mut Vec<FieldNote>,
+) -> Result<DatasetConfig> {
+    let features = &si.features;
+    let a_dim = shape_len(&features[ACTION]);
+    let s_dim = shape_len(&features[OBS_STATE]);
+    let max_bins = max_bins_for(a_dim);
+    let bins = opts.action_bins.clamp(1, max_bins.max(1));
+    if bins < opts.action_bins {
+        tracing::warn!(
+            requested = opts.action_bins,
+            used = bins,
+            dims = a_dim,
+            "fewer action bins so the discrete action count fits in 32 bits"
+        );
+    }
+    let names = feature_names(&features[ACTION], a_dim, "a");
+    let (a_min, a_max) = (&ranges.a_min, &ranges.a_max);
+    let dims = (0..a_dim)
+        .map(|i| ActionDim {
+            name: names[i].clone(),
+            bins,
+            low: a_min[i].min(a_max[i]),
+            high: a_max[i].max(a_min[i]),
+        })
+        .collect();
+    let mut sim_fields = vec![
+        FieldSpec::new("lerobot_index", DType::F64, 1),
+        FieldSpec::new("lerobot_timestamp_s", DType::F64, 1),
+        FieldSpec::new("lerobot_repeated", DType::Bool, 1),
+    ];
+    for k in extras {
+        let name = sanitize(k);
+        sim_fields.push(FieldSpec::new(
+            &name,
+            DType::F64,
+            shape_len(&features[k]).max(1) as u32,
+        ));
+        notes.push(FieldNote {
+            field: k.clone(),
+            placement: format!("sim_state.{name} (f64)"),
+        });
+    }
+    let robot = si
+        .info
+        .get("robot_type")
+        .and_then(|v| v.as_str())
+        .filter(|s| !s.is_empty())
+        .map(str::to_string);
+    let dirname = src
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "dataset".into());
+    let env = EnvSpec {
+        name: format!("lerobot:{}", robot.unwrap_or(dirname)),
+        version: 1,
+        state_dim: s_dim as u32,
+        state_names: feature_names(&features[OBS_STATE], s_dim, "s"),
+        action: ActionSpec { dims },
+        control_period_ns: 1_000_000_000 / u64::from(si.fps),
+        max_steps: u32::try_from(ranges.max_len).unwrap_or(u32::MAX),
+        sim_state_fields: sim_fields,
     };
-
-    let existed = out.exists();
-    let writer = DatasetWriter::create(out, config)?;
-    let result = write_import(
-        &writer,
-        &src_eps,
-        &extras,
-        &cam_specs
-            .iter()
-            .cloned()
-            .zip(depth_decodes.iter().copied())
-            .collect::<Vec<_>>(),
-        &mut videos,
-        sidecar.as_ref(),
-        opts,
-    );
-    drop(writer);
-    match result {
-        Ok((steps, frames)) => {
-            if let Err(e) = crate::store::write_card(out) {
-                tracing::warn!(error = %e, "could not write the dataset card");
-            }
-            Ok(ImportSummary {
-                out: out.to_path_buf(),
-                source: source.into(),
-                episodes: src_eps.len(),
-                steps,
-                frames,
-                cameras: cam_specs.iter().map(|c| c.name.clone()).collect(),
-                notes,
-                elapsed_s: started.elapsed().as_secs_f64(),
-            })
-        }
-        Err(e) => {
-            crate::export::clean_output_dir(out, !existed);
-            Err(e)
-        }
-    }
+    env.validate()
+        .map_err(|m| ExportError::bad(&si.info_path, m))?;
+    notes.push(FieldNote { field: "action (continuous)".into(), placement: format!("stored exactly; action_index = nearest of {bins} bins per dimension over the data's range") });
+    notes.push(FieldNote {
+        field: "final observation".into(),
+        placement:
+            "LeRobot stores none: the last frame is repeated (sim_state.lerobot_repeated = true)"
+                .into(),
+    });
+    notes.push(FieldNote {
+        field: "next.done".into(),
+        placement: "terminated when the last frame's next.done is true, else truncated".into(),
+    });
+    notes.push(FieldNote {
+        field: "index, timestamp".into(),
+        placement: "sim_state.lerobot_index, sim_state.lerobot_timestamp_s".into(),
+    });
+    Ok(DatasetConfig {
+        env,
+        cameras,
+        fps: (si.fps, 1),
+        shard: Shard::default(),
+        live_reward: RewardVersion::new("lerobot", "lerobot/next.reward", json!({})),
+    })
 }
 
 /// A decoded frame of one camera, as the writer takes it.
@@ -918,20 +1074,19 @@ fn max_bins_for(dims: usize) -> u32 {
     b
 }
 
+/// Writes every episode of the plan (its videos opened by the checks) through `writer`.
+/// Returns the steps and frames written.
 fn write_import(
     writer: &DatasetWriter,
-    eps: &[SrcEpisode],
-    extras: &[String],
-    cams: &[(CameraSpec, Option<DepthDecode>)],
-    videos: &mut BTreeMap<PathBuf, SrcVideo>,
-    sidecar: Option<&Sidecar>,
+    plan: &mut ImportPlan,
     opts: &ImportOptions,
 ) -> Result<(u64, u64)> {
     let spec = writer.manifest().env.clone();
     let mut cache: Option<DataCache> = None;
     let mut steps = 0u64;
     let mut frames = 0u64;
-    let mut bufs: Vec<FrameBuf> = cams
+    let mut bufs: Vec<FrameBuf> = plan
+        .cameras
         .iter()
         .map(|(c, _)| match c.kind {
             CameraKind::Rgb => FrameBuf::Rgb(vec![0u8; c.frame_bytes()]),
@@ -941,15 +1096,55 @@ fn write_import(
             }
         })
         .collect();
-    for ep in eps {
-        let rows = load_rows(&mut cache, ep, extras)?;
-        let n = rows.state.len();
-        let side = sidecar.and_then(|s| s.episodes.iter().find(|e| e.episode_index == ep.index));
-        let hbl_rows = sidecar.is_some()
+    for ep in &plan.episodes {
+        let rows = load_rows(&mut cache, ep, &plan.extras)?;
+        let side = plan
+            .sidecar
+            .as_ref()
+            .and_then(|s| s.episodes.iter().find(|e| e.episode_index == ep.index));
+        let hbl_rows = plan.sidecar.is_some()
             && rows
                 .hbl_final
                 .as_ref()
                 .is_some_and(|f| f.last() == Some(&1.0));
+        let mut source = EpisodeSource {
+            ep,
+            rows: &rows,
+            hbl_rows,
+            cams: &plan.cameras,
+            videos: &mut plan.videos,
+            tolerance_s: opts.tolerance_s,
+        };
+        let transitions = source.write(writer, &spec, side, &mut bufs)?;
+        steps += transitions as u64;
+        frames += transitions as u64 + 1;
+    }
+    Ok((steps, frames))
+}
+
+/// One source episode being written: its rows, the videos its frames are decoded from, and
+/// whether its rows are hbl's own (written by hbl, the final observation a row of its own).
+struct EpisodeSource<'a> {
+    ep: &'a SrcEpisode,
+    rows: &'a SrcRows,
+    hbl_rows: bool,
+    cams: &'a [(CameraSpec, Option<DepthDecode>)],
+    videos: &'a mut BTreeMap<PathBuf, SrcVideo>,
+    tolerance_s: f64,
+}
+
+impl EpisodeSource<'_> {
+    /// Writes and commits the episode (`side`: its sidecar record, when hbl wrote it).
+    /// Returns its transitions.
+    fn write(
+        &mut self,
+        writer: &DatasetWriter,
+        spec: &EnvSpec,
+        side: Option<&SidecarEpisode>,
+        bufs: &mut [FrameBuf],
+    ) -> Result<usize> {
+        let (ep, rows, hbl_rows) = (self.ep, self.rows, self.hbl_rows);
+        let n = rows.state.len();
         let meta = EpisodeMeta {
             seed: side.map_or(ep.index, |s| s.seed),
             policy: side.map_or_else(|| "lerobot".to_string(), |s| s.policy.clone()),
@@ -960,55 +1155,10 @@ fn write_import(
             _ => Some(ep.index),
         };
         let mut ew = writer.begin_episode(meta, id)?;
-        let mut decode = |r: usize, bufs: &mut Vec<FrameBuf>| -> Result<()> {
-            for (ci, (path, from, _)) in ep.videos.iter().enumerate() {
-                let v = videos
-                    .get_mut(path)
-                    .ok_or_else(|| ExportError::bad(path, "video not opened"))?;
-                let k = v.frame_at(from + rows.timestamp[r], opts.tolerance_s)?;
-                let SrcVideo { reader, index, .. } = v;
-                match (reader, &mut bufs[ci], cams.get(ci).and_then(|(_, d)| *d)) {
-                    (SrcReader::Rgb(reader), FrameBuf::Rgb(buf), _) => {
-                        reader.read_frame_rgb(index, k, buf)?
-                    }
-                    (SrcReader::Depth(reader), FrameBuf::Depth(values, mm), Some(d)) => {
-                        reader.read(k, values)?;
-                        for (m, &v) in mm.iter_mut().zip(values.iter()) {
-                            *m = d.mm(v);
-                        }
-                    }
-                    _ => {
-                        return Err(ExportError::bad(
-                            path,
-                            "camera kind and video kind disagree",
-                        ));
-                    }
-                }
-            }
-            Ok(())
-        };
-        let sim_of = |r: usize, repeated: bool| -> Vec<f64> {
-            if hbl_rows {
-                return rows
-                    .hbl_sim
-                    .as_ref()
-                    .map_or_else(Vec::new, |s| s[r].clone());
-            }
-            let mut v = vec![
-                rows.index[r],
-                rows.timestamp[r],
-                if repeated { 1.0 } else { 0.0 },
-            ];
-            for e in &rows.extras {
-                v.extend_from_slice(&e[r]);
-            }
-            v
-        };
-        let obs_of = |r: usize| -> Vec<f32> { rows.state[r].iter().map(|&v| v as f32).collect() };
-        decode(0, &mut bufs)?;
+        self.decode(0, bufs)?;
         {
             let frames_ref: Vec<Frame> = bufs.iter().map(FrameBuf::frame).collect();
-            ew.reset(&obs_of(0), &sim_of(0, false), &frames_ref)?;
+            ew.reset(&self.obs_of(0), &self.sim_of(0, false), &frames_ref)?;
         }
         let transitions = if hbl_rows { n - 1 } else { n };
         let terminated = match side {
@@ -1022,29 +1172,7 @@ fn write_import(
             }
         };
         for k in 0..transitions {
-            let (action_index, action) = if hbl_rows {
-                let ai = rows.hbl_action_index.as_ref().map_or(0.0, |v| v[k]) as u32;
-                let values = spec.action.values(ai).ok_or_else(|| {
-                    ExportError::bad(
-                        &ep.data_path,
-                        format!("episode {}: action index {ai} out of range", ep.index),
-                    )
-                })?;
-                (ai, values)
-            } else {
-                let bins: Vec<u32> = spec
-                    .action
-                    .dims
-                    .iter()
-                    .zip(&rows.action[k])
-                    .map(|(d, &v)| d.nearest_bin(v))
-                    .collect();
-                let ai = spec
-                    .action
-                    .flatten(&bins)
-                    .ok_or_else(|| ExportError::bad(&ep.data_path, "action bins do not flatten"))?;
-                (ai, rows.action[k].clone())
-            };
+            let (action_index, action) = self.action(spec, k)?;
             let reward = if hbl_rows {
                 rows.hbl_reward.as_ref().map_or(0.0, |v| v[k])
             } else {
@@ -1053,7 +1181,7 @@ fn write_import(
             let next = if k + 1 < n { k + 1 } else { n - 1 };
             let repeated = k + 1 >= n;
             if !repeated {
-                decode(next, &mut bufs)?;
+                self.decode(next, bufs)?;
             }
             let frames_ref: Vec<Frame> = bufs.iter().map(FrameBuf::frame).collect();
             let last = k + 1 == transitions;
@@ -1061,8 +1189,8 @@ fn write_import(
                 action_index,
                 action: &action,
                 reward,
-                observation: &obs_of(next),
-                sim_state: &sim_of(next, repeated),
+                observation: &self.obs_of(next),
+                sim_state: &self.sim_of(next, repeated),
                 frames: &frames_ref,
                 terminated: last && terminated,
                 truncated: last && !terminated,
@@ -1070,8 +1198,92 @@ fn write_import(
         }
         let success = side.map_or(terminated, |s| s.success);
         ew.commit(success)?;
-        steps += transitions as u64;
-        frames += transitions as u64 + 1;
+        Ok(transitions)
     }
-    Ok((steps, frames))
+
+    /// Decodes every camera's frame of row `r` into `bufs`.
+    fn decode(&mut self, r: usize, bufs: &mut [FrameBuf]) -> Result<()> {
+        for (ci, (path, from, _)) in self.ep.videos.iter().enumerate() {
+            let v = self
+                .videos
+                .get_mut(path)
+                .ok_or_else(|| ExportError::bad(path, "video not opened"))?;
+            let k = v.frame_at(from + self.rows.timestamp[r], self.tolerance_s)?;
+            let SrcVideo { reader, index, .. } = v;
+            match (
+                reader,
+                &mut bufs[ci],
+                self.cams.get(ci).and_then(|(_, d)| *d),
+            ) {
+                (SrcReader::Rgb(reader), FrameBuf::Rgb(buf), _) => {
+                    reader.read_frame_rgb(index, k, buf)?
+                }
+                (SrcReader::Depth(reader), FrameBuf::Depth(values, mm), Some(d)) => {
+                    reader.read(k, values)?;
+                    for (m, &v) in mm.iter_mut().zip(values.iter()) {
+                        *m = d.mm(v);
+                    }
+                }
+                _ => {
+                    return Err(ExportError::bad(
+                        path,
+                        "camera kind and video kind disagree",
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The action of transition `k`: hbl's own index, or the nearest bins of the values.
+    fn action(&self, spec: &EnvSpec, k: usize) -> Result<(u32, Vec<f64>)> {
+        let (ep, rows) = (self.ep, self.rows);
+        if self.hbl_rows {
+            let ai = rows.hbl_action_index.as_ref().map_or(0.0, |v| v[k]) as u32;
+            let values = spec.action.values(ai).ok_or_else(|| {
+                ExportError::bad(
+                    &ep.data_path,
+                    format!("episode {}: action index {ai} out of range", ep.index),
+                )
+            })?;
+            return Ok((ai, values));
+        }
+        let bins: Vec<u32> = spec
+            .action
+            .dims
+            .iter()
+            .zip(&rows.action[k])
+            .map(|(d, &v)| d.nearest_bin(v))
+            .collect();
+        let ai = spec
+            .action
+            .flatten(&bins)
+            .ok_or_else(|| ExportError::bad(&ep.data_path, "action bins do not flatten"))?;
+        Ok((ai, rows.action[k].clone()))
+    }
+
+    /// The `sim_state` of row `r`: hbl's own, or LeRobot's index, timestamp, whether the row
+    /// repeats the last frame, and the extra features.
+    fn sim_of(&self, r: usize, repeated: bool) -> Vec<f64> {
+        let rows = self.rows;
+        if self.hbl_rows {
+            return rows
+                .hbl_sim
+                .as_ref()
+                .map_or_else(Vec::new, |s| s[r].clone());
+        }
+        let mut v = vec![
+            rows.index[r],
+            rows.timestamp[r],
+            if repeated { 1.0 } else { 0.0 },
+        ];
+        for e in &rows.extras {
+            v.extend_from_slice(&e[r]);
+        }
+        v
+    }
+
+    fn obs_of(&self, r: usize) -> Vec<f32> {
+        self.rows.state[r].iter().map(|&v| v as f32).collect()
+    }
 }
