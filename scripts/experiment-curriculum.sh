@@ -1,53 +1,62 @@
 #!/usr/bin/env bash
-# Curriculum HBL on Needle Master: an image network trained with alpha = 0.96 playback of
-# state-mode recordings (the expert with OU noise; frames stored whatever the policy saw)
-# against the same image network trained from scratch (alpha = 0, live only), same number of
-# transitions and updates, SEEDS seeds each. Prints, per run, the transitions and live env
-# steps at the first greedy evaluation with >= 90% success (or "-" when none), the best
-# success and return, and the wall time; writes the runs and a plot of their curves under OUT.
-# Usage: scripts/experiment-curriculum.sh [TRANSITIONS] [SIZE_PX] [OUT] [SEEDS] [CODEC]
+# Curriculum HBL as the paper ran it: a state-mode learner trains on two live environments and
+# every training episode is recorded with 64 px frames (hbl train --record, FFV1); then, per
+# seed, an image network learns from that data with alpha = 0.96 beside two live environments
+# (curriculum), against the same image network and defaults on live environments alone
+# (scratch, alpha = 0, SCRATCH transitions). Runs two at a time (one core each). Prints, per
+# run, the transitions and live steps at the first greedy evaluation with >= 90% success ("-"
+# when none), the wall time to it, the best success, the mean of the last three evaluations
+# and the run's wall time; writes the runs and a plot of their curves under OUT.
+# Usage: scripts/experiment-curriculum.sh [TRANSITIONS] [OUT] [SEEDS] [SCRATCH] [ENV] [RECORD_STEPS]
 set -euo pipefail
 cd "$(dirname "$0")/.."
-steps=${1:-40000}
-size=${2:-32}
-out=${3:-out/curriculum}
-seeds=${4:-"1 2 3"}
-codec=${5:-ffv1}
-hbl=target/release/hbl
-cargo build --release --quiet --bin hbl
+steps=${1:-80000}
+out=${2:-out/curriculum}
+seeds=${3:-"1 2 3"}
+scratch=${4:-200000}
+env=${5:-needle:two-gates}
+record_steps=${6:-100000}
+hbl=${HBL:-target/release/hbl}
+# The test build makes target/release/hbl without rebuilding the dependencies.
+[ -n "${HBL:-}" ] || cargo test --release --locked --no-run --quiet 2>/dev/null
 mkdir -p "$out"
-cat > "$out/config.json" <<'JSON'
-{"net": {"norm": "layer"}, "target": "clipped_min", "n_step": 3, "train_freq": 4,
- "batch_size": 32, "eval_every": 5000, "eval_episodes": 10, "learning_starts": 1000}
-JSON
-[ -d "$out/data" ] || "$hbl" -q record --env needle:two-gates --policy ou:expert:sigma=0.2 \
-  --episodes 300 --cameras mono --size "$size" --codec "$codec" --seed 7 --out "$out/data" >/dev/null
-printf '%-12s %5s %16s %12s %13s %12s %8s\n' arm seed transitions_90 live_at_90 best_success best_return wall_s
+if [ ! -d "$out/data" ]; then
+  "$hbl" -q train --env "$env" --mode state --steps "$record_steps" --workers 2 --seed 1 \
+    --out "$out/state" --record "$out/data" --record-codec ffv1 >/dev/null
+fi
 runs=()
+jobs=()
+start() { # NAME ARGS...: one run in the background
+  local run="$out/$1"
+  shift
+  rm -rf "$run"
+  "$hbl" -q replay-train "$@" --mode image --size 64 --config '{"eval_every": 5000}' \
+    --out "$run" >/dev/null &
+  jobs+=($!)
+}
 for seed in $seeds; do
-  for arm in curriculum scratch; do
-    run="$out/$arm-$seed"
-    rm -rf "$run"
-    if [ "$arm" = curriculum ]; then
-      "$hbl" -q replay-train --alpha 0.96 --data "$out/data" --mode image --size "$size" \
-        --steps "$steps" --config "$out/config.json" --seed "$seed" --out "$run" >/dev/null
-    else
-      "$hbl" -q replay-train --alpha 0 --env needle:two-gates --mode image --size "$size" \
-        --steps "$steps" --config "$out/config.json" --seed "$seed" --out "$run" >/dev/null
-    fi
-    python3 - "$run" "$arm" "$seed" <<'PY'
-import csv, sys
-run, arm, seed = sys.argv[1:4]
+  start "curriculum-$seed" --alpha 0.96 --data "$out/data" --steps "$steps" --seed "$seed"
+  runs+=("$out/curriculum-$seed")
+  if [ ${#jobs[@]} -ge 2 ]; then wait "${jobs[@]}"; jobs=(); fi
+done
+start "scratch-1" --alpha 0 --env "$env" --steps "$scratch" --seed 1
+runs+=("$out/scratch-1")
+wait "${jobs[@]}"
+printf '%-14s %16s %12s %10s %6s %7s %8s\n' run transitions_90 live_at_90 wall_to_90 best last3 wall_s
+for run in "${runs[@]}"; do
+  python3 - "$run" <<'PY'
+import csv, json, os, sys
+run = sys.argv[1]
 rows = list(csv.DictReader(open(run + "/hybrid.csv")))
 hit = next((r for r in rows if float(r["eval_success_rate"]) >= 0.9), None)
-best_s = max(float(r["eval_success_rate"]) for r in rows)
-best_r = max(float(r["eval_return_mean"]) for r in rows)
+best = max(float(r["eval_success_rate"]) for r in rows)
+last3 = sum(float(r["eval_success_rate"]) for r in rows[-3:]) / min(3, len(rows))
 t90 = hit["transitions"] if hit else "-"
 l90 = hit["live_steps"] if hit else "-"
-print(f"{arm:<12} {seed:>5} {t90:>16} {l90:>12} {best_s:>13.2f} {best_r:>12.3f} {float(rows[-1]['wall_s']):>8.1f}")
+w90 = f"{float(hit['wall_s']):.1f}" if hit else "-"
+wall = json.load(open(run + "/summary.json"))["wall_s"]
+print(f"{os.path.basename(run):<14} {t90:>16} {l90:>12} {w90:>10} {best:>6.2f} {last3:>7.2f} {wall:>8.1f}")
 PY
-    runs+=("$run")
-  done
 done
-"$hbl" -q plot "${runs[@]}" --out "$out/curriculum.png" >/dev/null
+"$hbl" -q plot "$out/state" "${runs[@]}" --out "$out/curriculum.png" >/dev/null
 echo "plot: $out/curriculum.png"

@@ -139,9 +139,9 @@ pub struct DdqnConfig {
     /// near-offline learning (α close to 1) overestimates. Transitions of the learner's own
     /// environments never carry it, so α = 0 (`hbl train`) is plain DDQN. 0: off.
     /// 1 by default: at α = 0.96 over a state learner's recorded episodes it holds the state
-    /// learner at 100% greedy success from 15k transitions on (without: 7 of 20 evaluations),
-    /// and it is what makes the pre-trained image learner hold its successes
-    /// (docs/experiments.md §2.0).
+    /// learner at 100% greedy success on all 18 evaluations from 15k transitions on (without:
+    /// 6 of 14 after its first), and the pre-trained image learner at 100% on 9 of 14 (without:
+    /// never a success) (docs/experiments.md §2.2).
     #[config(default = 1.0)]
     pub cql_weight: f64,
     #[config(default = "OptimizerKind::Adam")]
@@ -178,7 +178,7 @@ pub struct DdqnConfig {
     /// made. The encoder is then copied into every network and fixed, each observation's
     /// features are computed once and cached, and Q-learning runs on them at the speed of a
     /// fully connected network. 0: no pre-training (the encoder learns along with Q). 2000
-    /// by default: the first image learner to solve needle:two-gates (docs/experiments.md §2.0).
+    /// by default: the first image learner to solve needle:two-gates (docs/experiments.md §2.2).
     #[config(default = 2000)]
     pub pretrain_steps: u64,
     /// Environment steps before pre-training (and so before the first Q update, whatever
