@@ -18,7 +18,7 @@ use super::{Outcome, replay_train};
 use crate::env::{ImageInput, ObsMode};
 use crate::hybrid::ReplayTrainSummary;
 use crate::record::reshape::{self, ReshapePlan};
-use crate::record::{self, CameraChoice, RecordPlan};
+use crate::record::{self, RecordPlan};
 use crate::rl::{DdqnConfig, MetricsRow};
 use crate::store::video::VideoCodec;
 use crate::store::{self, Dataset};
@@ -42,8 +42,10 @@ pub(crate) struct Args {
     /// Live environments of each run.
     #[arg(long, default_value_t = 2)]
     workers: usize,
-    /// Run seed.
-    #[arg(long, default_value_t = 0)]
+    /// Run seed. 1 by default: the image learner can only learn from data holding successful
+    /// episodes, and the recording state learner of seed 0 has none within 100,000 steps
+    /// (its greedy policy first succeeds at 140,000; docs/experiments.md §2.2).
+    #[arg(long, default_value_t = 1)]
     seed: u64,
 }
 
@@ -120,25 +122,7 @@ fn record_learner(
     out: &Path,
     learner: &Path,
 ) -> anyhow::Result<(Vec<store::CommitRecord>, ReplayTrainSummary)> {
-    let plan = RecordPlan {
-        env: "needle:two-gates".into(),
-        size_px: 64,
-        step_size_mm: 1.0,
-        sim_latency_ms: 0,
-        reset_latency_ms: 0,
-        policy: "train".into(),
-        episodes: 0,
-        workers: args.workers,
-        seed: args.seed,
-        cameras: CameraChoice {
-            mono: true,
-            ..CameraChoice::default()
-        },
-        codec: VideoCodec::Ffv1,
-        shard: Default::default(),
-        append: false,
-        out: out.to_path_buf(),
-    };
+    let plan = RecordPlan::for_learner("needle:two-gates", 64, VideoCodec::Ffv1, out);
     record::create_dataset(&plan).context("demo: cannot create the dataset")?;
     tracing::info!(
         "recording the training episodes of a state learner on {} into {}",
@@ -305,12 +289,20 @@ fn verdict(label: &str, s: &ReplayTrainSummary, run: &Path) -> String {
     let last = s.last.as_ref().map_or("-".into(), |r| {
         format!("{:.0}%", 100.0 * r.eval_success_rate)
     });
+    let tail: Vec<f64> = s
+        .evaluations
+        .iter()
+        .rev()
+        .take(3)
+        .map(|e| e.row.eval_success_rate)
+        .collect();
+    let last3 = 100.0 * tail.iter().sum::<f64>() / tail.len().max(1) as f64;
     let reached = match s.first_success_90 {
         Some((at, _)) => format!("reached 90% at {} transitions", thousands(at)),
         None => "did NOT reach 90% (see docs/experiments.md §2)".into(),
     };
     format!(
-        "{label}: best greedy success {:.0}%, last {last} — {reached}  run {}",
+        "{label}: best greedy success {:.0}%, last {last}, mean of the last three {last3:.0}% — {reached}  run {}",
         100.0 * best,
         run.display()
     )

@@ -89,25 +89,8 @@ fn run_recording(args: &Args, dir: &std::path::Path) -> anyhow::Result<Outcome> 
     }
     let config = super::ddqn_config(args.config.as_deref())?;
     let cameras = args.cameras.unwrap_or_default();
-    let dataset = crate::record::RecordPlan {
-        env: env.clone(),
-        size_px: args.record_size,
-        step_size_mm: 1.0,
-        sim_latency_ms: 0,
-        reset_latency_ms: 0,
-        policy: "train".into(),
-        episodes: 0,
-        workers: args.workers,
-        seed: args.seed,
-        cameras: crate::record::CameraChoice {
-            mono: true,
-            ..Default::default()
-        },
-        codec: args.record_codec,
-        shard: Default::default(),
-        append: false,
-        out: dir.to_path_buf(),
-    };
+    let dataset =
+        crate::record::RecordPlan::for_learner(&env, args.record_size, args.record_codec, dir);
     crate::record::create_dataset(&dataset)
         .with_context(|| format!("--record: cannot create {}", dir.display()))?;
     let settings = super::replay_train::Settings {

@@ -12,7 +12,7 @@
 pub mod live;
 pub mod reshape;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Instant;
@@ -340,6 +340,32 @@ pub fn create_dataset(plan: &RecordPlan) -> Result<(), RecordError> {
     };
     open_output(&plan, config)?;
     Ok(())
+}
+
+impl RecordPlan {
+    /// The plan of a dataset a learner records into (`create_dataset`): `env`'s mono camera
+    /// at `size_px` in `codec`, at `out`.
+    pub fn for_learner(env: &str, size_px: u32, codec: VideoCodec, out: &Path) -> Self {
+        Self {
+            env: env.to_string(),
+            size_px,
+            step_size_mm: 1.0,
+            sim_latency_ms: 0,
+            reset_latency_ms: 0,
+            policy: "learner".into(),
+            episodes: 0,
+            workers: 1,
+            seed: 0,
+            cameras: CameraChoice {
+                mono: true,
+                ..CameraChoice::default()
+            },
+            codec,
+            shard: Shard::default(),
+            append: false,
+            out: out.to_path_buf(),
+        }
+    }
 }
 
 /// Ids this run records: `base + j` for `j in 0..episodes`, those of this shard only.

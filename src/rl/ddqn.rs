@@ -54,7 +54,7 @@ pub fn assign_net(episode_id: u64) -> usize {
 pub struct UpdateStats {
     /// Gradient steps taken (0 when no network had data).
     pub updates: u64,
-    /// Q loss (MSE or Huber), before the auxiliary term.
+    /// TD loss (MSE or Huber), without the conservative and auxiliary terms.
     pub loss: f64,
     /// Auxiliary state loss (0 without the head).
     pub aux_loss: f64,
@@ -384,10 +384,11 @@ impl StepContext<'_> {
         let q_sa = q.clone().gather(1, actions).reshape([b]);
         let y = Tensor::<1>::from_data(TensorData::new(y, [b]), device);
         let td = q_sa.clone().sub(y);
-        let mut q_loss = match self.config.loss {
+        let td_loss = match self.config.loss {
             LossKind::Mse => td.square().mean(),
             LossKind::Huber => huber_loss(td, self.config.huber_delta),
         };
+        let mut q_loss = td_loss.clone();
         if self.config.cql_weight > 0.0 && batch.offline.iter().any(|&o| o > 0.0) {
             // logsumexp over actions, shifted by the (constant) row maximum for stability;
             // only offline rows count, averaged over the whole batch.
@@ -425,7 +426,7 @@ impl StepContext<'_> {
         let q_values = tensor_values(q_sa.inner());
         let stats = UpdateStats {
             updates: 1,
-            loss: first(q_loss),
+            loss: first(td_loss),
             aux_loss: aux_loss.map_or(0.0, first),
             q_mean: q_values.iter().map(|&v| f64::from(v)).sum::<f64>() / b.max(1) as f64,
             q_max: q_values
