@@ -58,8 +58,9 @@ pub(crate) struct Args {
     /// Camera side in pixels of the recorded frames (--record).
     #[arg(long, default_value_t = 64, requires = "record")]
     record_size: u32,
-    /// Video codec of the recorded frames (--record): h264, av1 or ffv1 (lossless).
-    #[arg(long, default_value = "h264", requires = "record")]
+    /// Video codec of the recorded frames (--record): ffv1 (lossless, the default: playback
+    /// then shows an image learner exactly what live environments render), h264 or av1.
+    #[arg(long, default_value = "ffv1", requires = "record")]
     record_codec: crate::store::video::VideoCodec,
 }
 
