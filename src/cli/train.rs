@@ -90,6 +90,13 @@ fn run_recording(args: &Args, dir: &std::path::Path) -> anyhow::Result<Outcome> 
     }
     let config = super::ddqn_config(args.config.as_deref())?;
     let cameras = args.cameras.unwrap_or_default();
+    // Refused before the dataset is created, so that a refused run leaves nothing behind.
+    if std::fs::read_dir(&out).is_ok_and(|mut d| d.next().is_some()) {
+        bail!(
+            "--out {} exists and is not empty; hint: choose a new run directory",
+            out.display()
+        );
+    }
     let dataset =
         crate::record::RecordPlan::for_learner(&env, args.record_size, args.record_codec, dir);
     crate::record::create_dataset(&dataset)

@@ -9,7 +9,10 @@
 //!   clipped `max_a min(Q̄_0, Q̄_1)(s′, a)`; both computed by `double_q_targets`.
 //! - Loss MSE or Huber on `Q_i(s, a) − y`, plus `aux_weight ·` mean squared error of the
 //!   auxiliary state head, summed into one backward pass (the paper, not the reference's two
-//!   steps).
+//!   steps), plus `cql_weight ·` the CQL(H) term on playback transitions.
+//! - Image and mixed learners with `pretrain_steps` pre-train the encoder (`pretrain`, called
+//!   by the driver) and then fix it: minibatches carry its cached features
+//!   (`rl::encoder::FeatureCache`) and the steps train the layers after it.
 //! - Target update after each update of network `i`: soft (`θ̄ ← (1−τ)θ̄ + τθ`, on parameters
 //!   *and* BatchNorm running statistics) or hard every `hard_update_period` updates.
 //! - A training call (`update`) samples both networks' minibatches, takes both steps against
@@ -938,7 +941,8 @@ impl Ddqn {
             q_max: f64::NEG_INFINITY,
             ..UpdateStats::default()
         };
-        let parallel = self.kind.has_image();
+        // A fixed encoder leaves fully connected steps, too short for the hand-off to pay.
+        let parallel = self.kind.has_image() && self.fixed.is_none();
         for _ in 0..self.config.updates_per_train {
             let has = [self.sample_batch(0)?, self.sample_batch(1)?];
             let (ctx, optim, batches, online) = self.split();

@@ -221,3 +221,36 @@ impl FeatureCache {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_error_of_an_angle_in_turns_wraps_and_the_rest_does_not() {
+        let device = crate::rl::backend::inference_device();
+        let t = |v: Vec<f32>| Tensor::<2>::from_data(TensorData::new(v, [2, 2]), &device);
+        // Row 0: heading 0.99 vs −0.01 (the same direction), position 0.5 vs 0.4.
+        // Row 1: heading 0.25 vs 0.75 (half a turn apart), position 0.9 vs 0.1.
+        let pred = t(vec![0.99, 0.5, 0.25, 0.9]);
+        let truth = t(vec![-0.01, 0.4, 0.75, 0.1]);
+        let names = [
+            "needle_heading_turns".to_string(),
+            "needle_x_norm".to_string(),
+        ];
+        let periodic = periodic_fields(&names, 2);
+        assert_eq!(periodic, [true, false]);
+        let l2 = aux_l2(pred.clone(), truth.clone(), &periodic)
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("f32")[0];
+        let expected = (0.0 + 0.01 + 0.25 + 0.64) / 4.0;
+        assert!((l2 - expected).abs() < 1e-5, "{l2} vs {expected}");
+        let plain = aux_l2(pred, truth, &[false, false])
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("f32")[0];
+        let expected = (1.0 + 0.01 + 0.25 + 0.64) / 4.0;
+        assert!((plain - expected).abs() < 1e-5, "{plain} vs {expected}");
+    }
+}

@@ -689,4 +689,20 @@ fn train_record_stores_the_state_learners_episodes_for_an_image_learner() {
     );
     assert!(!again.exists(), "no run directory for a refused run");
     assert_eq!(episode_policies(&data), before);
+    // So is a run directory in use, before any dataset is created.
+    let fresh = tmp.path().join("fresh");
+    let (code, _, err) = hbl(&[
+        "train",
+        "--env",
+        "needle:two-gates",
+        "--steps",
+        "500",
+        "--out",
+        run.to_str().unwrap(),
+        "--record",
+        fresh.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("exists and is not empty"), "{err}");
+    assert!(!fresh.exists(), "no dataset for a refused run");
 }
