@@ -126,21 +126,11 @@ fn run_recording(args: &Args, dir: &std::path::Path) -> anyhow::Result<Outcome> 
         verb: "train",
     };
     let summary = super::replay_train::run_settings(&settings)?;
-    let last = summary.last.clone().unwrap_or_default();
-    println!(
-        "trained {} to {} env steps ({} updates) in {:.1} s; last evaluation: success {:.0}%, return {:.3}; {}",
-        settings.out.display(),
-        summary.transitions,
-        summary.updates,
-        summary.wall_s,
-        100.0 * last.eval_success_rate,
-        last.eval_return_mean,
-        match summary.first_success_90 {
-            Some((steps, wall_s)) => format!(
-                "≥90% greedy success first at {steps} env steps ({wall_s:.1} s of training)"
-            ),
-            None => "greedy success never reached 90%".into(),
-        }
+    print_trained(
+        &settings.out,
+        (summary.transitions, None, summary.updates, summary.wall_s),
+        summary.last.as_ref(),
+        summary.first_success_90,
     );
     println!(
         "recorded {} training episodes into {}",
@@ -152,6 +142,29 @@ fn run_recording(args: &Args, dir: &std::path::Path) -> anyhow::Result<Outcome> 
     } else {
         Outcome::Ok
     })
+}
+
+/// The line a training run ends with: steps, (episodes,) updates, wall time, the last
+/// evaluation and the first at 90%.
+fn print_trained(
+    run_dir: &std::path::Path,
+    (steps, episodes, updates, wall_s): (u64, Option<u64>, u64, f64),
+    last: Option<&rl::MetricsRow>,
+    first_90: Option<(u64, f64)>,
+) {
+    let last = last.cloned().unwrap_or_default();
+    let episodes = episodes.map_or(String::new(), |e| format!("{e} episodes, "));
+    println!(
+        "trained {} to {steps} env steps ({episodes}{updates} updates) in {wall_s:.1} s; last evaluation: success {:.0}%, return {:.3}; {}",
+        run_dir.display(),
+        100.0 * last.eval_success_rate,
+        last.eval_return_mean,
+        match first_90 {
+            Some((at, wall_s)) =>
+                format!("≥90% greedy success first at {at} env steps ({wall_s:.1} s of training)"),
+            None => "greedy success never reached 90%".into(),
+        }
+    );
 }
 
 pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
@@ -275,23 +288,19 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         tracing::warn!("cannot draw {}: {e}", curves.display());
     }
     let rate = summary.env_steps as f64 / summary.wall_s.max(1e-9);
-    let last = summary.last.clone().unwrap_or_default();
-    println!(
-        "trained {} to {} env steps ({} episodes, {} updates) in {:.1} s; last evaluation: success {:.0}%, return {:.3}; {}",
-        plan.run_dir.display(),
-        summary.env_steps,
-        summary.episodes,
-        summary.updates,
-        summary.wall_s,
-        100.0 * last.eval_success_rate,
-        last.eval_return_mean,
-        match &summary.first_success_90 {
-            Some(r) => format!(
-                "≥90% greedy success first at {} env steps ({:.1} s of training)",
-                r.env_steps, r.wall_s
-            ),
-            None => "greedy success never reached 90%".into(),
-        }
+    print_trained(
+        &plan.run_dir,
+        (
+            summary.env_steps,
+            Some(summary.episodes),
+            summary.updates,
+            summary.wall_s,
+        ),
+        summary.last.as_ref(),
+        summary
+            .first_success_90
+            .as_ref()
+            .map(|r| (r.env_steps, r.wall_s)),
     );
     tracing::debug!("{rate:.0} env steps/s in this invocation");
     if summary.interrupted {

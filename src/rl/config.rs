@@ -487,6 +487,17 @@ mod tests {
                 .contains("net.freeze_encoder needs net.aux_weight"),
             "{e}"
         );
+        for (bad, field) in [
+            (
+                r#"{"pretrain_steps": 10, "net": {"freeze_encoder": false}}"#,
+                "pretrain_steps 10 needs net.freeze_encoder",
+            ),
+            (r#"{"pretrain_after": 0}"#, "pretrain_after is 0"),
+            (r#"{"cql_weight": -1}"#, "cql_weight -1 is negative"),
+        ] {
+            let e = DdqnConfig::from_json_str(bad).expect_err(bad);
+            assert!(e.to_string().contains(field), "{bad}: {e}");
+        }
         // A run saved before `greedy_net` existed acted with online network 0.
         let saved = DdqnConfig::from_saved_json_str(r#"{"gamma": 0.9}"#).expect("saved");
         assert_eq!(saved.greedy_net, GreedyNet::Online);

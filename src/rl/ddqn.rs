@@ -145,8 +145,10 @@ pub fn module_values<M: Module>(module: &M) -> Vec<f32> {
     c.0
 }
 
-/// `target ← (1 − tau)·target + tau·source` on every float tensor, running statistics included.
-/// Both modules must have the same structure; `source` is read in visit order.
+/// `target ← target + tau·(source − target)` on every float tensor, running statistics
+/// included: `(1 − tau)·target + tau·source`, in the form that leaves a parameter equal in both
+/// bit for bit (a fixed encoder stays fixed); `tau` 1 copies `source` exactly. Both modules
+/// must have the same structure; `source` is read in visit order.
 pub fn polyak_update<M: Module>(target: M, source: &M, tau: f64) -> M {
     struct Collect(Vec<Tensor<1>>);
     impl ModuleVisitor for Collect {
@@ -169,7 +171,11 @@ pub fn polyak_update<M: Module>(target: M, source: &M, tau: f64) -> M {
             param.map(|t| {
                 let dims = t.dims();
                 let src = src.to_device(&t.device()).reshape(dims);
-                t.mul_scalar(1.0 - tau).add(src.mul_scalar(tau))
+                if tau >= 1.0 {
+                    // A copy, exactly (`t + (s − t)` may round away from `s`).
+                    return src;
+                }
+                t.clone().add(src.sub(t).mul_scalar(tau))
             })
         }
     }
@@ -855,13 +861,9 @@ impl Ddqn {
 
     /// Fixes the encoder of online network 0 (the same in all four networks) with empty caches.
     fn fix_encoder(&mut self, width: usize) {
-        let capacity = self.config.replay_capacity;
         self.fixed = Some(FixedEncoder {
             encoder: self.online_valid[0].clone(),
-            caches: [
-                FeatureCache::new(capacity, width),
-                FeatureCache::new(capacity, width),
-            ],
+            caches: [FeatureCache::new(width), FeatureCache::new(width)],
         });
     }
 
@@ -909,10 +911,6 @@ impl Ddqn {
         } else {
             let target = self.target[net].clone();
             self.target[net] = polyak_update(target, &self.online_valid[net], self.config.tau);
-            // (1 − τ)·θ + τ·θ is not θ in floats: a fixed encoder is put back bit for bit.
-            if let Some(fixed) = &self.fixed {
-                self.target[net] = self.target[net].clone().with_encoder_of(&fixed.encoder);
-            }
         }
     }
 

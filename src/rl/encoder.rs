@@ -162,17 +162,14 @@ pub struct FeatureCache {
 }
 
 impl FeatureCache {
-    /// An empty cache for a ring of `capacity` observations and features of `width`.
-    pub fn new(capacity: usize, width: usize) -> Self {
+    /// An empty cache for features of `width`; it takes the size of the ring it first fills
+    /// from, so a ring that is never sampled costs nothing.
+    pub fn new(width: usize) -> Self {
         Self {
             width,
-            values: vec![0.0; capacity * width],
-            seqs: vec![u64::MAX; capacity],
+            values: Vec::new(),
+            seqs: Vec::new(),
         }
-    }
-
-    pub fn width(&self) -> usize {
-        self.width
     }
 
     /// Writes the features of the held observations `seqs` of `ring` into `out`
@@ -185,6 +182,10 @@ impl FeatureCache {
         out: &mut Vec<f32>,
         device: &Device,
     ) -> Result<(), RlError> {
+        if self.seqs.len() != ring.capacity() {
+            self.seqs = vec![u64::MAX; ring.capacity()];
+            self.values = vec![0.0; ring.capacity() * self.width];
+        }
         let mut missing: Vec<u64> = seqs
             .iter()
             .copied()

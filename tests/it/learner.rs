@@ -525,14 +525,19 @@ fn filled_image_learner(config: &DdqnConfig) -> Ddqn {
 }
 
 /// Adds `episodes` whole episodes of `env` under uniformly random actions (episode ids 0, 1,
-/// …, so both networks get data), from a stream seeded with `seed`.
+/// …, so both networks get data), from a stream seeded with `seed`; as playback transitions
+/// when `offline`.
 fn add_random_episodes(d: &mut Ddqn, env: &mut Corridor, episodes: u64, seed: u64) {
+    add_random_steps(d, env, episodes, seed, false);
+}
+
+fn add_random_steps(d: &mut Ddqn, env: &mut Corridor, episodes: u64, seed: u64, offline: bool) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     for e in 0..episodes {
         let mut obs = env.reset(e);
         loop {
             let step = env.step(rng.random_range(0..3)).expect("step");
-            d.add_step(0, e, &obs, &step, false).expect("add");
+            d.add_step(0, e, &obs, &step, offline).expect("add");
             if step.done() {
                 break;
             }
@@ -1246,18 +1251,18 @@ fn pretraining_config(steps: u64, after: u64) -> DdqnConfig {
 }
 
 /// Pre-training (`pretrain_steps`): the auxiliary head of the pre-trained encoder predicts the
-/// agent's position from frames it never trained on; the encoder is then the same in all four
-/// networks and stays so through Q updates, which change the rest; and the whole is identical
-/// on one thread and two.
+/// agent's position in episodes it did not train on (the corridor's frames show only the
+/// cell, so these are cells it saw, reached otherwise); the encoder is then the same in all
+/// four networks and stays so through Q updates, which change the rest; and the whole is
+/// identical on one thread and two.
 #[test]
-fn a_pretrained_encoder_predicts_held_out_states_and_stays_fixed() {
+fn a_pretrained_encoder_predicts_the_state_of_new_episodes_and_stays_fixed() {
     let config = pretraining_config(300, 1);
     let spec = Corridor::new(ObsMode::Image).spec.clone();
     let hw = Some((PX as usize, PX as usize));
     let learn = || {
         let mut d = Ddqn::new(&config, &spec, NetKind::Image, hw, 5).expect("learner");
-        // Trained on starts 0 and 1 only: cells 0..=LEN appear, but the held-out episodes
-        // below start at cell 2 with other step counts and actions.
+        // Trained on starts 0 and 1 only: the episode below starts at cell 2.
         let mut env = Corridor::new(ObsMode::Image);
         let mut rng = ChaCha8Rng::seed_from_u64(4);
         for e in 0..40u64 {
@@ -1282,7 +1287,7 @@ fn a_pretrained_encoder_predicts_held_out_states_and_stays_fixed() {
         stats.aux_loss_last < stats.aux_loss_first,
         "pre-training lowers the auxiliary loss: {stats:?}"
     );
-    // Held-out frames: every cell reached from start 2, position error of the prediction.
+    // A new episode: every cell reached from start 2, position error of the prediction.
     let mut env = Corridor::new(ObsMode::Image);
     let mut held_out = vec![env.reset(2)];
     for a in [2, 2, 0, 2, 2, 2] {
@@ -1302,7 +1307,7 @@ fn a_pretrained_encoder_predicts_held_out_states_and_stays_fixed() {
         .sum::<f32>()
         / held_out.len() as f32;
     // Cells are 1/6 = 0.167 apart: an L2 below 0.005 (RMS 0.07) names the cell.
-    assert!(pos_l2 < 0.005, "position L2 on held-out frames {pos_l2}");
+    assert!(pos_l2 < 0.005, "position L2 on a new episode {pos_l2}");
     let encoder = d.online(0).encoder_values();
     for net in 0..2 {
         assert_eq!(d.online(net).encoder_values(), encoder, "online {net}");
@@ -1378,19 +1383,7 @@ fn the_conservative_term_touches_only_offline_transitions() {
     let spec = Corridor::new(ObsMode::State).spec.clone();
     let learner = |config: &DdqnConfig, offline: bool| {
         let mut d = Ddqn::new(config, &spec, NetKind::State, None, 5).expect("learner");
-        let mut env = Corridor::new(ObsMode::State);
-        let mut rng = ChaCha8Rng::seed_from_u64(3);
-        for e in 0..10u64 {
-            let mut obs = env.reset(e);
-            loop {
-                let step = env.step(rng.random_range(0..3)).expect("step");
-                d.add_step(0, e, &obs, &step, offline).expect("add");
-                if step.done() {
-                    break;
-                }
-                obs = step.observation;
-            }
-        }
+        add_random_steps(&mut d, &mut Corridor::new(ObsMode::State), 10, 3, offline);
         for _ in 0..5 {
             d.update().expect("update");
         }
