@@ -145,10 +145,12 @@ pub fn module_values<M: Module>(module: &M) -> Vec<f32> {
     c.0
 }
 
-/// `target ← target + tau·(source − target)` on every float tensor, running statistics
-/// included: `(1 − tau)·target + tau·source`, in the form that leaves a parameter equal in both
-/// bit for bit (a fixed encoder stays fixed); `tau` 1 copies `source` exactly. Both modules
-/// must have the same structure; `source` is read in visit order.
+/// `target ← (1 − tau)·target + tau·source` on every float tensor, running statistics included;
+/// `tau` 1 copies `source` exactly. Both modules must have the same structure; `source` is
+/// read in visit order. (`(1 − τ)·θ + τ·θ` is not always `θ` in floats: the learner puts a
+/// fixed encoder back after each update. The exact form `θ̄ + τ(θ − θ̄)` was tried: it changes
+/// every run's rounding, and the demo's image run, like a new seed, then missed 90% —
+/// docs/experiments.md §2.2.)
 pub fn polyak_update<M: Module>(target: M, source: &M, tau: f64) -> M {
     struct Collect(Vec<Tensor<1>>);
     impl ModuleVisitor for Collect {
@@ -172,10 +174,10 @@ pub fn polyak_update<M: Module>(target: M, source: &M, tau: f64) -> M {
                 let dims = t.dims();
                 let src = src.to_device(&t.device()).reshape(dims);
                 if tau >= 1.0 {
-                    // A copy, exactly (`t + (s − t)` may round away from `s`).
+                    // A copy, exactly.
                     return src;
                 }
-                t.clone().add(src.sub(t).mul_scalar(tau))
+                t.mul_scalar(1.0 - tau).add(src.mul_scalar(tau))
             })
         }
     }
@@ -820,7 +822,7 @@ impl Ddqn {
     }
 
     /// Pre-trains online network 0's encoder and auxiliary head on the auxiliary loss alone
-    /// (`pretrain_steps` minibatches of the ring's observations), copies them into the other
+    /// (`pretrain_steps` minibatches of the observations of the ring and of the offline ring), copies them into the other
     /// online network and both targets, and fixes the encoder: from now on minibatches carry
     /// cached features and the updates train the layers after the encoder only.
     pub fn pretrain(&mut self) -> Result<PretrainStats, RlError> {
@@ -839,9 +841,11 @@ impl Ddqn {
             self.config.batch_size,
             self.config.learning_rate,
         );
+        let mut rings = vec![&self.replay];
+        rings.extend(self.offline.as_ref().map(|(ring, _)| ring));
         let (model, stats) = encoder::pretrain(
             self.online[0].clone(),
-            &self.replay,
+            &rings,
             &shape,
             settings,
             &mut self.rng,
@@ -911,6 +915,9 @@ impl Ddqn {
         } else {
             let target = self.target[net].clone();
             self.target[net] = polyak_update(target, &self.online_valid[net], self.config.tau);
+            if let Some(fixed) = &self.fixed {
+                self.target[net] = self.target[net].clone().with_encoder_of(&fixed.encoder);
+            }
         }
     }
 

@@ -14,6 +14,7 @@ use std::time::Instant;
 
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
+use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -29,7 +30,7 @@ const ENCODE_CHUNK: usize = 256;
 pub struct PretrainStats {
     /// Minibatch updates made.
     pub steps: u64,
-    /// Observations the ring held, which the minibatches were drawn from.
+    /// Observations the rings held, which the minibatches were drawn from.
     pub observations: usize,
     /// Mean auxiliary L2 loss (state units) over the first and the last tenth of the updates.
     pub aux_loss_first: f64,
@@ -74,10 +75,10 @@ pub fn aux_l2(pred: Tensor<2>, truth: Tensor<2>, periodic: &[bool]) -> Tensor<1>
 
 /// Trains `model`'s encoder and auxiliary head (online network, autodiff device) on the
 /// auxiliary loss alone for `steps` minibatches of `batch_size` observations drawn from
-/// `ring` with `rng`, with a fresh Adam at `learning_rate`; returns the trained network.
+/// `rings` with `rng`, with a fresh Adam at `learning_rate`; returns the trained network.
 pub fn pretrain(
     mut model: QNet,
-    ring: &ReplayBuffer,
+    rings: &[&ReplayBuffer],
     shape: &PretrainShape,
     (steps, batch_size, learning_rate): (u64, usize, f64),
     rng: &mut ChaCha8Rng,
@@ -88,13 +89,34 @@ pub fn pretrain(
     let tenth = (steps / 10).max(1);
     let (mut first, mut last) = (0.0, 0.0);
     let mut frames = Vec::new();
+    let held: Vec<usize> = rings.iter().map(|r| r.observations()).collect();
+    let total = held.iter().sum::<usize>();
+    if total == 0 {
+        return Err(RlError::Config(
+            "pre-training needs observations in the replay ring".into(),
+        ));
+    }
     for step in 0..steps {
+        // Each minibatch from one ring, drawn in proportion to the observations it holds
+        // (`--mix batch` keeps playback in a ring of its own).
+        // (One ring with observations: no draw, so a run without one is unchanged.)
+        let mut pick = if held.iter().filter(|&&n| n > 0).count() > 1 {
+            rng.random_range(0..total)
+        } else {
+            held.iter()
+                .position(|&n| n > 0)
+                .map_or(0, |i| held[..i].iter().sum())
+        };
+        let ring = rings
+            .iter()
+            .zip(&held)
+            .find(|&(_, &n)| {
+                let here = pick < n;
+                pick = pick.saturating_sub(n);
+                here
+            })
+            .map_or(rings[0], |(r, _)| *r);
         let seqs = ring.sample_observations(batch_size, rng);
-        if seqs.is_empty() {
-            return Err(RlError::Config(
-                "pre-training needs observations in the replay ring".into(),
-            ));
-        }
         let b = seqs.len();
         let mut states = Vec::with_capacity(b * shape.state_dim);
         for &seq in &seqs {
@@ -130,7 +152,7 @@ pub fn pretrain(
         model,
         PretrainStats {
             steps,
-            observations: ring.observations(),
+            observations: total,
             aux_loss_first: first,
             aux_loss_last: last,
             wall_s: start.elapsed().as_secs_f64(),

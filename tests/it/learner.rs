@@ -1410,3 +1410,22 @@ fn the_conservative_term_touches_only_offline_transitions() {
     let ts = back.sample(0, 16, &mut rng).expect("transitions");
     assert!(ts.iter().all(|t| t.offline && t.action < 3), "{ts:?}");
 }
+
+/// With `--mix batch` playback lives in a ring of its own, and pre-training draws from it too:
+/// a learner whose every observation is offline pre-trains and fixes its encoder.
+#[test]
+fn pretraining_draws_from_the_offline_ring_of_batch_mixing() {
+    let config = pretraining_config(50, 1);
+    let spec = Corridor::new(ObsMode::Image).spec.clone();
+    let hw = Some((PX as usize, PX as usize));
+    let mut d = Ddqn::new(&config, &spec, NetKind::Image, hw, 5).expect("learner");
+    d.enable_offline_buffer(0.5).expect("offline ring");
+    add_random_steps(&mut d, &mut Corridor::new(ObsMode::Image), 10, 3, true);
+    assert_eq!(d.replay().observations(), 0);
+    let held = d.offline_replay().expect("offline ring").observations();
+    let stats = d.pretrain().expect("pre-training from the offline ring");
+    assert_eq!(stats.observations, held);
+    assert!(d.encoder_fixed());
+    let s = d.update().expect("update");
+    assert!(s.updates == 2 && s.loss.is_finite(), "{s:?}");
+}
