@@ -262,6 +262,7 @@ fn demo_settings(
         record: false,
         mix: replay_train::Mix::Transitions,
         batch_offline_share: None,
+        teacher: None,
         verb: "replay-train",
     }
 }

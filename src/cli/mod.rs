@@ -152,18 +152,37 @@ pub(crate) fn quiet() -> bool {
 /// `--config` of `hbl train` and `hbl replay-train`: inline JSON when the argument, trimmed,
 /// starts with `{`, else the path of a JSON file; any subset of `config.json`'s fields over
 /// the defaults. Without the flag, the defaults.
-pub(crate) fn ddqn_config(arg: Option<&str>) -> anyhow::Result<crate::rl::DdqnConfig> {
+pub(crate) fn ddqn_config(
+    arg: Option<&str>,
+    pretrain_steps: Option<u64>,
+) -> anyhow::Result<crate::rl::DdqnConfig> {
     use anyhow::Context;
-    let Some(arg) = arg else {
-        return Ok(crate::rl::DdqnConfig::default());
-    };
-    if arg.trim_start().starts_with('{') {
-        crate::rl::DdqnConfig::from_json_str(arg)
-            .context("--config: the inline JSON (it starts with `{`) is not a valid config")
-    } else {
+    let mut config = match arg {
+        None => crate::rl::DdqnConfig::default(),
+        Some(arg) if arg.trim_start().starts_with('{') => {
+            crate::rl::DdqnConfig::from_json_str(arg)
+                .context("--config: the inline JSON (it starts with `{`) is not a valid config")?
+        }
         // `from_file`'s error names the file already.
-        crate::rl::DdqnConfig::from_file(std::path::Path::new(arg))
-            .context("--config: cannot read the config file")
+        Some(arg) => crate::rl::DdqnConfig::from_file(std::path::Path::new(arg))
+            .context("--config: cannot read the config file")?,
+    };
+    if let Some(steps) = pretrain_steps {
+        config.pretrain_steps = steps;
+        config
+            .validate()
+            .context("--pretrain-steps: the config refuses it")?;
+    }
+    Ok(config)
+}
+
+/// `--teacher checkpoint:RUN`: the run directory.
+pub(crate) fn teacher_arg(text: &str) -> Result<std::path::PathBuf, String> {
+    match text.strip_prefix("checkpoint:") {
+        Some(dir) if !dir.is_empty() => Ok(std::path::PathBuf::from(dir)),
+        _ => Err(format!(
+            "expected checkpoint:RUN (a state-mode run directory), got `{text}`"
+        )),
     }
 }
 

@@ -92,6 +92,16 @@ pub(crate) struct Args {
     /// Share of each minibatch drawn from playback with `--mix batch` (default: α).
     #[arg(long)]
     batch_offline_share: Option<f64>,
+    /// A state-mode run whose network the image (or mixed) network distils on every
+    /// transition's state, beside the TD loss (`teacher_weight` in the config):
+    /// `checkpoint:RUN`.
+    #[arg(long, value_parser = super::teacher_arg)]
+    teacher: Option<PathBuf>,
+    /// Minibatches of encoder pre-training on the auxiliary state loss (image and mixed
+    /// modes; 0: none, the encoder then learns beside Q-learning); overrides the config's
+    /// `pretrain_steps` (default 6000).
+    #[arg(long)]
+    pretrain_steps: Option<u64>,
 }
 
 /// Which stored episodes are played back (`--only-success`, `--only-policy`,
@@ -132,6 +142,8 @@ pub(crate) struct Settings {
     pub(crate) record: bool,
     pub(crate) mix: Mix,
     pub(crate) batch_offline_share: Option<f64>,
+    /// `--teacher checkpoint:RUN`: the state-mode run the learner distils.
+    pub(crate) teacher: Option<PathBuf>,
     /// The verb whose run records (`--record`): recorded episodes' policy is `VERB:RUN`.
     pub(crate) verb: &'static str,
 }
@@ -167,7 +179,7 @@ impl Args {
             playback: self.playback,
             steps: self.steps,
             out: self.out.clone(),
-            config: super::ddqn_config(self.config.as_deref())?,
+            config: super::ddqn_config(self.config.as_deref(), self.pretrain_steps)?,
             seed: self.seed,
             sim_latency_ms: self.sim_latency_ms,
             eval_workers: self.eval_workers,
@@ -179,6 +191,7 @@ impl Args {
             record: self.record,
             mix: self.mix,
             batch_offline_share: self.batch_offline_share,
+            teacher: self.teacher.clone(),
             verb: "replay-train",
         })
     }
@@ -396,6 +409,7 @@ pub(crate) fn run_settings(s: &Settings) -> anyhow::Result<hybrid::ReplayTrainSu
             seed: s.seed,
             workers: live_n,
             spec,
+            teacher: s.teacher.clone(),
         },
         run_dir: s.out.clone(),
         steps: s.steps,

@@ -62,6 +62,16 @@ pub(crate) struct Args {
     /// then shows an image learner exactly what live environments render), h264 or av1.
     #[arg(long, default_value = "ffv1", requires = "record")]
     record_codec: crate::store::video::VideoCodec,
+    /// A state-mode run whose network the image (or mixed) network distils on every
+    /// transition's state, beside the TD loss (`teacher_weight` in the config):
+    /// `checkpoint:RUN`. A resumed run keeps its teacher.
+    #[arg(long, value_parser = super::teacher_arg, conflicts_with = "resume")]
+    teacher: Option<PathBuf>,
+    /// Minibatches of encoder pre-training on the auxiliary state loss (image and mixed
+    /// modes; 0: none, the encoder then learns beside Q-learning); overrides the config's
+    /// `pretrain_steps` (default 6000).
+    #[arg(long, conflicts_with = "resume")]
+    pretrain_steps: Option<u64>,
 }
 
 fn build_envs(info: &RunInfo, n: usize) -> anyhow::Result<Vec<Box<dyn Env>>> {
@@ -88,7 +98,7 @@ fn run_recording(args: &Args, dir: &std::path::Path) -> anyhow::Result<Outcome> 
     if args.workers == 0 {
         bail!("--workers must be at least 1");
     }
-    let config = super::ddqn_config(args.config.as_deref())?;
+    let config = super::ddqn_config(args.config.as_deref(), args.pretrain_steps)?;
     let cameras = args.cameras.unwrap_or_default();
     // Refused before the dataset is created, so that a refused run leaves nothing behind.
     if std::fs::read_dir(&out).is_ok_and(|mut d| d.next().is_some()) {
@@ -123,6 +133,7 @@ fn run_recording(args: &Args, dir: &std::path::Path) -> anyhow::Result<Outcome> 
         record: true,
         mix: super::replay_train::Mix::Transitions,
         batch_offline_share: None,
+        teacher: args.teacher.clone(),
         verb: "train",
     };
     let summary = super::replay_train::run_settings(&settings)?;
@@ -209,7 +220,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
             if args.workers == 0 {
                 bail!("--workers must be at least 1");
             }
-            let config = super::ddqn_config(args.config.as_deref())?;
+            let config = super::ddqn_config(args.config.as_deref(), args.pretrain_steps)?;
             let image_input = args.cameras.unwrap_or_default();
             if !args.mode.has_image() && image_input != ImageInput::Mono {
                 bail!("--cameras {image_input} needs --mode image or mixed");
@@ -233,6 +244,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                 seed: args.seed,
                 workers: args.workers,
                 spec: probe.spec().clone(),
+                teacher: args.teacher.clone(),
             };
             (
                 TrainPlan {

@@ -803,6 +803,7 @@ pub fn replay_train(
     let kind = NetKind::from_mode(info.mode);
     let mut learner =
         Ddqn::with_image_shape(config, &info.spec, kind, info.image_shape(), info.seed)?;
+    crate::rl::policy::attach_teacher(&mut learner, info)?;
     if let MixMode::Batch { offline_share } = plan.mix {
         learner.enable_offline_buffer(offline_share)?;
     }

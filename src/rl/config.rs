@@ -144,6 +144,12 @@ pub struct DdqnConfig {
     /// never a success) (docs/experiments.md §2.2).
     #[config(default = 1.0)]
     pub cql_weight: f64,
+    /// Weight of the distillation term `mean over rows and actions (Q(o, a) − Q_T(s, a))²`
+    /// when a state-mode teacher is given (`--teacher checkpoint:RUN`): the image network
+    /// learns the teacher's Q-values on the teacher's state inputs of every transition
+    /// (privileged-teacher distillation, docs/experiments.md §2.3). Unused without a teacher.
+    #[config(default = 1.0)]
+    pub teacher_weight: f64,
     #[config(default = "OptimizerKind::Adam")]
     pub optimizer: OptimizerKind,
     #[config(default = 5e-4)]
@@ -177,9 +183,11 @@ pub struct DdqnConfig {
     /// over the observations in the replay ring, once `pretrain_after` environment steps are
     /// made. The encoder is then copied into every network and fixed, each observation's
     /// features are computed once and cached, and Q-learning runs on them at the speed of a
-    /// fully connected network. 0: no pre-training (the encoder learns along with Q). 2000
-    /// by default: the first image learner to solve needle:two-gates (docs/experiments.md §2.2).
-    #[config(default = 2000)]
+    /// fully connected network. 0: no pre-training (the encoder learns along with Q). 6000
+    /// by default: at 2000 the needle's heading is off by 0.12 turn (RMS) and the greedy
+    /// policy does not hold its success; at 6000, 0.07 turn, and it holds
+    /// (docs/experiments.md §2.3).
+    #[config(default = 6000)]
     pub pretrain_steps: u64,
     /// Environment steps before pre-training (and so before the first Q update, whatever
     /// `learning_starts` says); the replay ring then holds about as many observations.
@@ -352,6 +360,9 @@ impl DdqnConfig {
         if !(self.cql_weight.is_finite() && self.cql_weight >= 0.0) {
             return bad(format!("cql_weight {} is negative", self.cql_weight));
         }
+        if !(self.teacher_weight.is_finite() && self.teacher_weight >= 0.0) {
+            return bad(format!("teacher_weight {} is negative", self.teacher_weight));
+        }
         if !(self.huber_delta.is_finite() && self.huber_delta > 0.0) {
             return bad(format!("huber_delta {} is not positive", self.huber_delta));
         }
@@ -494,6 +505,7 @@ mod tests {
             ),
             (r#"{"pretrain_after": 0}"#, "pretrain_after is 0"),
             (r#"{"cql_weight": -1}"#, "cql_weight -1 is negative"),
+            (r#"{"teacher_weight": -1}"#, "teacher_weight -1 is negative"),
         ] {
             let e = DdqnConfig::from_json_str(bad).expect_err(bad);
             assert!(e.to_string().contains(field), "{bad}: {e}");

@@ -230,6 +230,9 @@ pub struct Ddqn {
     /// After `pretrain`: the fixed encoder (inference device) and the features it gave the
     /// observations of the main ring and of the offline ring.
     fixed: Option<FixedEncoder>,
+    /// A state-mode network whose Q-values of each transition's state the online networks
+    /// also learn (`set_teacher`, weight `teacher_weight`); inference device.
+    teacher: Option<QNet>,
 }
 
 /// A pre-trained encoder that no longer changes, and its feature caches.
@@ -296,6 +299,8 @@ struct StepContext<'a> {
     encoded: bool,
     /// State fields that are angles in turns (`encoder::periodic_fields`).
     periodic: &'a [bool],
+    /// The state-mode teacher whose Q-values the step also regresses on (`Ddqn::set_teacher`).
+    teacher: Option<&'a QNet>,
 }
 
 impl StepContext<'_> {
@@ -338,6 +343,32 @@ impl StepContext<'_> {
             )
         });
         Ok((net.q_from_encoded(features, state)?, None))
+    }
+
+    /// The distillation term: the mean over rows and actions of `(q − Q_T(s))²`, with the
+    /// teacher's Q-values of the batch's states (its `.valid()` network, no gradient).
+    fn distillation(
+        &self,
+        teacher: &QNet,
+        q: Tensor<2>,
+        batch: &Batch,
+    ) -> Result<Tensor<1>, RlError> {
+        let b = batch.len;
+        let states = Tensor::from_data(
+            TensorData::new(batch.states.clone(), [b, self.state_dim]),
+            self.infer_device,
+        );
+        let input = NetInput {
+            state: Some(states),
+            image: None,
+            patches: None,
+        };
+        let (teacher_q, _) = teacher.forward(input)?;
+        let teacher_q = Tensor::<2>::from_data(
+            TensorData::new(tensor_values(teacher_q), [b, self.n_actions]),
+            self.train_device,
+        );
+        Ok(q.sub(teacher_q).square().mean())
     }
 
     /// Targets of `batch` for network `net`.
@@ -400,6 +431,12 @@ impl StepContext<'_> {
             LossKind::Huber => huber_loss(td, self.config.huber_delta),
         };
         let mut q_loss = td_loss.clone();
+        if let Some(teacher) = self.teacher
+            && self.config.teacher_weight > 0.0
+        {
+            let distill = self.distillation(teacher, q.clone(), batch)?;
+            q_loss = q_loss.add(distill.mul_scalar(self.config.teacher_weight));
+        }
         if self.config.cql_weight > 0.0 && batch.offline.iter().any(|&o| o > 0.0) {
             // logsumexp over actions, shifted by the (constant) row maximum for stability;
             // only offline rows count, averaged over the whole batch.
@@ -539,6 +576,7 @@ impl Ddqn {
             scratch: Vec::new(),
             periodic: encoder::periodic_fields(&spec.state_names, state_dim),
             fixed: None,
+            teacher: None,
         })
     }
 
@@ -895,6 +933,7 @@ impl Ddqn {
                 target: &self.target,
                 encoded: self.fixed.is_some(),
                 periodic: &self.periodic,
+                teacher: self.teacher.as_ref(),
             },
             &mut self.optim,
             &self.batches,
@@ -919,6 +958,22 @@ impl Ddqn {
                 self.target[net] = self.target[net].clone().with_encoder_of(&fixed.encoder);
             }
         }
+    }
+
+    /// Gives the learner a state-mode teacher (a network on the inference device for this
+    /// learner's spec, as `policy::load_teacher` returns it): every gradient step then adds
+    /// `teacher_weight` times the squared distance of the online Q-values to the teacher's
+    /// Q-values of the same transitions' states. Refuses a teacher that does not read states
+    /// alone.
+    pub fn set_teacher(&mut self, teacher: QNet) -> Result<(), RlError> {
+        if teacher.kind() != NetKind::State {
+            return Err(RlError::Config(format!(
+                "the teacher is a {:?} network; it must be a state-mode one",
+                teacher.kind()
+            )));
+        }
+        self.teacher = Some(teacher);
+        Ok(())
     }
 
     /// One gradient step of network `net` on a fresh minibatch of its own transitions; `None`

@@ -51,6 +51,10 @@ pub struct RunInfo {
     /// Training environments.
     pub workers: usize,
     pub spec: EnvSpec,
+    /// The state-mode run whose network the learner distils (`--teacher checkpoint:RUN`,
+    /// `policy::attach_teacher`); a resumed run reloads it from here.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teacher: Option<PathBuf>,
 }
 
 impl RunInfo {
@@ -439,12 +443,13 @@ impl Driver {
             }
             let s = learner.pretrain()?;
             tracing::info!(
-                "pre-trained the encoder: {} updates over {} observations in {:.1} s, auxiliary L2 {:.5} → {:.5}",
+                "pre-trained the encoder: {} updates over {} observations in {:.1} s, auxiliary L2 {:.5} → {:.5}; RMS error per state field {:.3?}",
                 s.steps,
                 s.observations,
                 s.wall_s,
                 s.aux_loss_first,
-                s.aux_loss_last
+                s.aux_loss_last,
+                s.aux_rms_last
             );
         }
         for _ in 0..due {

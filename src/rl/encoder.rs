@@ -26,7 +26,7 @@ use super::replay::ReplayBuffer;
 const ENCODE_CHUNK: usize = 256;
 
 /// What pre-training did.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct PretrainStats {
     /// Minibatch updates made.
     pub steps: u64,
@@ -35,6 +35,9 @@ pub struct PretrainStats {
     /// Mean auxiliary L2 loss (state units) over the first and the last tenth of the updates.
     pub aux_loss_first: f64,
     pub aux_loss_last: f64,
+    /// Root-mean-square error of each state field over the last tenth (state units; angles
+    /// wrapped as in `aux_l2`).
+    pub aux_rms_last: Vec<f64>,
     pub wall_s: f64,
 }
 
@@ -88,6 +91,7 @@ pub fn pretrain(
     let mut optim: ModuleOptimizer = AdamConfig::new().init();
     let tenth = (steps / 10).max(1);
     let (mut first, mut last) = (0.0, 0.0);
+    let mut field_sq = vec![(0.0, 0usize); shape.state_dim];
     let mut frames = Vec::new();
     let held: Vec<usize> = rings.iter().map(|r| r.observations()).collect();
     let total = held.iter().sum::<usize>();
@@ -128,7 +132,7 @@ pub fn pretrain(
         // that every later step pays to clean up.
         let aux = model.predict_state(input)?;
         let truth = Tensor::<2>::from_data(TensorData::new(states, [b, shape.state_dim]), device);
-        let loss = aux_l2(aux, truth, &shape.periodic);
+        let loss = aux_l2(aux.clone(), truth.clone(), &shape.periodic);
         let value = f64::from(
             loss.clone()
                 .inner()
@@ -144,6 +148,7 @@ pub fn pretrain(
         }
         if step >= steps.saturating_sub(tenth) {
             last += value / tenth as f64;
+            add_squared_errors(&aux, &truth, &shape.periodic, &mut field_sq);
         }
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optim.step(learning_rate, model, grads);
@@ -155,9 +160,42 @@ pub fn pretrain(
             observations: total,
             aux_loss_first: first,
             aux_loss_last: last,
+            aux_rms_last: field_sq
+                .iter()
+                .map(|&(sum, n)| (sum / n.max(1) as f64).sqrt())
+                .collect(),
             wall_s: start.elapsed().as_secs_f64(),
         },
     ))
+}
+
+/// Adds each field's squared (wrapped) prediction error over the rows of `pred` and `truth`
+/// (`[B, D]`) to `sums` (sum, count per field).
+fn add_squared_errors(
+    pred: &Tensor<2>,
+    truth: &Tensor<2>,
+    periodic: &[bool],
+    sums: &mut [(f64, usize)],
+) {
+    let values = |t: &Tensor<2>| {
+        t.clone()
+            .inner()
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap_or_default()
+    };
+    let (p, t) = (values(pred), values(truth));
+    let d = sums.len().max(1);
+    for (i, (a, b)) in p.iter().zip(&t).enumerate() {
+        let mut e = f64::from(a - b);
+        if periodic.get(i % d).copied().unwrap_or(false) {
+            e -= e.round();
+        }
+        if let Some(s) = sums.get_mut(i % d) {
+            s.0 += e * e;
+            s.1 += 1;
+        }
+    }
 }
 
 /// Encoder input of first-layer patches (`[rows, 9·C]` of `image`'s channels).

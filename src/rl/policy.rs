@@ -6,7 +6,8 @@
 //! with other states or actions. It acts greedily (BatchNorm in inference mode), or with the
 //! paper's quantized OU noise around the greedy action (`with_ou`). The observations it is given
 //! must be of the run's mode, image size and camera stack (`mode()`, `image_size_px()`,
-//! `image_input()` say which).
+//! `image_input()` say which). `load_teacher` reads a state-mode run's network as the teacher
+//! of distillation (`Ddqn::set_teacher`).
 
 use std::path::{Path, PathBuf};
 
@@ -15,12 +16,37 @@ use burn::tensor::Device;
 use super::RlError;
 use super::backend;
 use super::config::GreedyNet;
-use super::ddqn::{argmax_rows, load_acting_net};
+use super::ddqn::{Ddqn, argmax_rows, load_acting_net};
 use super::explore::OuNoise;
 use super::nets::{ImageShape, NetKind, QNet, observation_input};
 use super::train::{RunInfo, checkpoint_dir, load_run};
 use crate::env::{ImageInput, ObsMode, Observation, OuConfig, Policy};
 use crate::spec::{ActionSpec, EnvSpec};
+
+/// The acting network of the state-mode run in `run_dir` (its last checkpoint), as the teacher
+/// of a learner for environments of `spec` (`Ddqn::set_teacher`); refuses a run of another
+/// mode or spec, naming the run.
+pub fn load_teacher(run_dir: &Path, spec: &EnvSpec) -> Result<QNet, RlError> {
+    let policy = CheckpointPolicy::load(run_dir, spec)?;
+    if policy.mode() != ObsMode::State {
+        return Err(RlError::Run {
+            path: run_dir.to_path_buf(),
+            message: format!(
+                "is a {} run; a teacher must be a state-mode run",
+                policy.mode()
+            ),
+        });
+    }
+    Ok(policy.net)
+}
+
+/// Gives `learner` the teacher its run names (`RunInfo::teacher`), if any.
+pub fn attach_teacher(learner: &mut Ddqn, info: &RunInfo) -> Result<(), RlError> {
+    match &info.teacher {
+        Some(dir) => learner.set_teacher(load_teacher(dir, &info.spec)?),
+        None => Ok(()),
+    }
+}
 
 /// Greedy (or OU-noised) actions of a trained Q-network.
 pub struct CheckpointPolicy {

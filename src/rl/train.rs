@@ -38,6 +38,7 @@ pub use super::driver::{
 use super::explore::{Explorer, ExplorerState};
 use super::metrics::{self, MetricsRow};
 use super::nets::NetKind;
+use super::policy::attach_teacher;
 use crate::env::{Env, EnvError, Observation, Step, episode_seed, policy_seed, slot_seed};
 use crate::spec::EnvSpec;
 
@@ -261,11 +262,13 @@ fn open_run(
             info,
             "use --resume to continue a run, or a new --out",
         )?;
-        let learner = Ddqn::with_image_shape(config, spec, kind, hw, info.seed)?;
+        let mut learner = Ddqn::with_image_shape(config, spec, kind, hw, info.seed)?;
+        attach_teacher(&mut learner, info)?;
         return Ok((learner, None));
     }
     let ckpt = checkpoint_dir(dir);
-    let learner = Ddqn::load(&ckpt, config, spec, kind, hw)?;
+    let mut learner = Ddqn::load(&ckpt, config, spec, kind, hw)?;
+    attach_teacher(&mut learner, info)?;
     let p = ckpt.join("driver.json");
     let text = std::fs::read_to_string(&p).map_err(|e| RlError::io(&p, e))?;
     let state: DriverState = serde_json::from_str(&text).map_err(|e| RlError::Format {

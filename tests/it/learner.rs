@@ -185,6 +185,7 @@ fn info(mode: ObsMode, seed: u64, workers: usize) -> RunInfo {
         seed,
         workers,
         spec: Corridor::new(mode).spec.clone(),
+        teacher: None,
     }
 }
 
@@ -1428,4 +1429,41 @@ fn pretraining_draws_from_the_offline_ring_of_batch_mixing() {
     assert!(d.encoder_fixed());
     let s = d.update().expect("update");
     assert!(s.updates == 2 && s.loss.is_finite(), "{s:?}");
+}
+
+/// `--teacher`: the distillation term pulls the online Q-values to a state-mode teacher's on
+/// the states of the ring's transitions (here a teacher with random weights, whose Q-values no
+/// TD target would give), and a teacher that reads images is refused.
+#[test]
+fn distillation_pulls_the_q_values_to_the_teachers() {
+    let spec = Corridor::new(ObsMode::State).spec.clone();
+    let mut teacher = Ddqn::new(&tiny_config(), &spec, NetKind::State, None, 9).expect("teacher");
+    let cells: Vec<Observation> = (0..3).map(|s| Corridor::new(ObsMode::State).reset(s)).collect();
+    let wanted = teacher.q_values(&cells).expect("teacher q");
+    let distance_after = |weight: f64| {
+        let mut config = tiny_config();
+        config.teacher_weight = weight;
+        config.cql_weight = 0.0;
+        let mut d = Ddqn::new(&config, &spec, NetKind::State, None, 5).expect("learner");
+        d.set_teacher(teacher.acting_net().clone()).expect("teacher");
+        add_random_steps(&mut d, &mut Corridor::new(ObsMode::State), 20, 3, false);
+        for _ in 0..1000 {
+            d.update().expect("update");
+        }
+        let q = d.q_values(&cells).expect("q");
+        q.iter().zip(&wanted).map(|(a, b)| (a - b).abs()).sum::<f32>() / q.len() as f32
+    };
+    let (without, with) = (distance_after(0.0), distance_after(10.0));
+    assert!(
+        with < 0.2 * without,
+        "mean |Q − Q_teacher| {with} with the term, {without} without"
+    );
+    let image_spec = Corridor::new(ObsMode::Image).spec.clone();
+    let hw = Some((PX as usize, PX as usize));
+    let image_net = Ddqn::new(&tiny_config(), &image_spec, NetKind::Image, hw, 1).expect("image");
+    let mut d = Ddqn::new(&tiny_config(), &spec, NetKind::State, None, 5).expect("learner");
+    let e = d
+        .set_teacher(image_net.acting_net().clone())
+        .expect_err("an image teacher");
+    assert!(e.to_string().contains("must be a state-mode one"), "{e}");
 }
