@@ -1,13 +1,14 @@
-//! `hbl export`: a dataset as LeRobot v3.0 (a directory) or MCAP (one file), for the tools
-//! others already use; prints how each camera went (copied, re-encoded, depth) and what LeRobot
-//! has no place for, depth precision included.
+//! `hbl export`: a dataset as LeRobot v3.0 (a directory), MCAP (one file) or Minari (a
+//! directory), for the tools others already use; prints how each camera went (copied,
+//! re-encoded, depth), what the format has no place for (depth precision included), and for
+//! Minari the spaces, the env id and whether `recover_environment()` can make it.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 
 use super::{Outcome, hint};
-use crate::export::{self, ExportError, LeRobotOptions, McapOptions};
+use crate::export::{self, DataFormat, ExportError, LeRobotOptions, McapOptions, MinariOptions, ObservationMode};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub(crate) enum Format {
@@ -16,6 +17,27 @@ pub(crate) enum Format {
     /// One MCAP file (Foxglove CompressedVideo for RGB, RawImage 16UC1 for depth, JSON
     /// state/action/reward channels).
     Mcap,
+    /// A local Minari dataset directory (data/metadata.json, one Arrow or Parquet file per
+    /// episode), as minari.load_dataset reads it.
+    Minari,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum Observations {
+    /// The state vector (Box float32).
+    State,
+    /// One RGB camera's frames (Box uint8 (h, w, 3)); --camera picks it.
+    Image,
+    /// A Dict of the state and every RGB camera.
+    Dict,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum MinariStorage {
+    /// Arrow IPC files (Minari's arrow storage).
+    Arrow,
+    /// Parquet files (Minari's parquet storage).
+    Parquet,
 }
 
 #[derive(Debug, clap::Args)]
@@ -25,9 +47,9 @@ pub(crate) struct Args {
     format: Format,
     /// The hbl dataset directory.
     dir: PathBuf,
-    /// The output: a new or empty directory (lerobot) or a new file (mcap).
+    /// The output: a new or empty directory (lerobot, minari) or a new file (mcap).
     out: PathBuf,
-    /// Reward version(s) to export: lerobot takes one (default: the live version); mcap takes a
+    /// Reward version(s) to export: lerobot and minari take one (default: the live version); mcap takes a
     /// comma-separated list (default: every version all episodes hold).
     #[arg(long)]
     reward: Option<String>,
@@ -47,6 +69,19 @@ pub(crate) struct Args {
     /// lerobot: size cap of one video file in MiB.
     #[arg(long, default_value_t = 200)]
     video_file_mb: u64,
+    /// minari: the observations (default: the source's spaces for a dataset imported from
+    /// Minari, else state).
+    #[arg(long, value_enum)]
+    observations: Option<Observations>,
+    /// minari: the camera of --observations image (default: the first RGB camera).
+    #[arg(long)]
+    camera: Option<String>,
+    /// minari: the storage (HDF5 is not written).
+    #[arg(long, value_enum, default_value_t = MinariStorage::Arrow)]
+    data_format: MinariStorage,
+    /// minari: the dataset id, (namespace/)name-vN (default: hbl/<OUT's name>-v0).
+    #[arg(long)]
+    dataset_id: Option<String>,
     /// Print the summary as JSON.
     #[arg(long)]
     json: bool,
@@ -151,11 +186,73 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                 s.metadata_records
             );
         }
+        Format::Minari => return minari(&args, episodes),
     }
     Ok(Outcome::Ok)
 }
 
-/// A LeRobot export's refusal with what to do instead.
+fn minari(args: &Args, episodes: Option<Vec<u64>>) -> anyhow::Result<Outcome> {
+    let opts = MinariOptions {
+        reward_version: args.reward.clone(),
+        episodes,
+        observations: args.observations.map(|o| match o {
+            Observations::State => ObservationMode::State,
+            Observations::Image => ObservationMode::Image,
+            Observations::Dict => ObservationMode::Dict,
+        }),
+        camera: args.camera.clone(),
+        data_format: match args.data_format {
+            MinariStorage::Arrow => DataFormat::Arrow,
+            MinariStorage::Parquet => DataFormat::Parquet,
+        },
+        dataset_id: args.dataset_id.clone(),
+    };
+    let s = export::export_minari(&args.dir, &args.out, &opts)
+        .map_err(lerobot_hint)
+        .with_context(|| {
+            format!("cannot export {} to Minari at {}", args.dir.display(), args.out.display())
+        })?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+        return Ok(Outcome::Ok);
+    }
+    println!(
+        "exported {} episodes ({} steps, reward {}) to {} as Minari dataset {} ({} storage) in {:.2} s ({:.0} steps/s): {} bytes, {:.2}x the episodes' {} bytes",
+        s.episodes,
+        s.steps,
+        s.reward_version,
+        s.out.display(),
+        s.dataset_id,
+        s.data_format.name(),
+        s.elapsed_s,
+        s.steps as f64 / s.elapsed_s.max(1e-9),
+        s.bytes,
+        s.bytes as f64 / s.dataset_bytes.max(1) as f64,
+        s.dataset_bytes
+    );
+    println!("observation_space {}", s.observation_space);
+    println!("action_space      {}", s.action_space);
+    println!("infos             {}", if s.infos.is_empty() { "none".to_string() } else { s.infos.join(", ") });
+    println!("env_spec          {}", s.env_id);
+    if !s.recoverable {
+        println!(
+            "note: recover_environment() needs hbl's Python package ({}), which is not built yet; the episodes load without it",
+            export::minari::ENTRY_POINT
+        );
+    }
+    for n in &s.notes {
+        println!("mapped   {} -> {}", n.field, n.placement);
+    }
+    println!(
+        "open it: minari.MinariDataset(\"{}\"), or minari.load_dataset(\"{}\") with it at $MINARI_DATASETS_PATH/{}",
+        s.out.join("data").display(),
+        s.dataset_id,
+        s.dataset_id
+    );
+    Ok(Outcome::Ok)
+}
+
+/// A LeRobot or Minari export's refusal with what to do instead.
 fn lerobot_hint(e: ExportError) -> anyhow::Error {
     let h = match &e {
         ExportError::RewardMissing { .. } => Some("run hbl reshape, or pick --reward from those"),

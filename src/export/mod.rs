@@ -6,7 +6,8 @@
 //! remuxed, never re-encoded when the stored stream allows), each depth camera as
 //! `foxglove.RawImage` `16UC1`, and state, action and reward channels; `depth` is the depth
 //! plumbing both share (LeRobot's lossless 12-bit HEVC depth maps and their mapping to stored
-//! codes); `pack` packs a dataset into one `.tar` and unpacks it with every checksum checked.
+//! codes); `minari` writes and reads local Minari datasets (Arrow or Parquet storage, the
+//! offline-RL format); `pack` packs a dataset into one `.tar` and unpacks it with every checksum checked.
 //! This module uses only `spec` and `store`; it prints nothing (the CLI reports the summaries
 //! it returns).
 
@@ -14,6 +15,7 @@ mod bitstream;
 pub mod depth;
 pub mod lerobot;
 pub mod mcap;
+pub mod minari;
 pub mod pack;
 mod protobuf;
 mod remux;
@@ -27,6 +29,10 @@ pub use lerobot::{
     ImportOptions, ImportSummary, LeRobotOptions, LeRobotSummary, export_lerobot, import_lerobot,
 };
 pub use mcap::{McapOptions, McapSummary, export_mcap};
+pub use minari::{
+    DataFormat, MinariImportOptions, MinariImportSummary, MinariOptions, MinariSummary,
+    ObservationMode, export_minari, import_minari,
+};
 pub use pack::{PackSummary, pack, unpack};
 
 /// Anything that can go wrong exporting, importing, packing or unpacking.
@@ -135,6 +141,18 @@ pub(crate) fn require_verified(dir: &Path) -> Result<()> {
         )));
     }
     Ok(())
+}
+
+/// Refuses an export whose reward version some episode lacks, naming the first.
+pub(crate) fn require_reward(episodes: &[crate::store::CommitRecord], reward: &str) -> Result<()> {
+    match episodes.iter().find(|e| !e.returns.contains_key(reward)) {
+        Some(e) => Err(ExportError::RewardMissing {
+            reward: reward.to_string(),
+            episode: e.episode_id,
+            has: e.returns.keys().cloned().collect::<Vec<_>>().join(", "),
+        }),
+        None => Ok(()),
+    }
 }
 
 /// Creates `dir` for output: it must not exist or be empty. Returns whether it was created (so

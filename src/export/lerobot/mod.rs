@@ -23,6 +23,7 @@ mod export;
 mod import;
 mod meta;
 
+pub(crate) use export::dir_size;
 pub use export::{CameraExport, LeRobotOptions, LeRobotSummary, export_lerobot};
 pub use import::{ImportOptions, ImportSummary, import_lerobot};
 pub use meta::{CODEBASE_VERSION, SIDECAR};
