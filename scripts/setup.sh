@@ -3,7 +3,9 @@
 # a C toolchain (the linker, mimalloc's C sources), FFmpeg's dev libraries (ffmpeg-next links
 # them), clang/libclang (bindgen),
 # pkg-config, the ffmpeg CLI (ffprobe is a test client) and the Python test clients:
-# pyarrow, mcap (MCAP reader) and mcap-protobuf-support (decodes foxglove.CompressedVideo).
+# pyarrow, mcap (MCAP reader), mcap-protobuf-support (decodes foxglove.CompressedVideo) and
+# minari 0.5 with its arrow and create extras (gymnasium, jax for DataCollector) plus pillow,
+# which its Arrow storage imports but its extras do not list.
 # LeRobot itself is not installed: it needs torch, whose PyPI wheels pull ~3 GB of CUDA packages.
 # Idempotent and quiet when everything is present.
 set -euo pipefail
@@ -11,7 +13,8 @@ set -euo pipefail
 apt_pkgs=(gcc libc6-dev pkg-config clang libclang-dev libavcodec-dev libavformat-dev libavutil-dev
           libswscale-dev libswresample-dev ffmpeg procps python3 python3-pip)
 # module=package where the import name differs from the PyPI name.
-py_mods=(pyarrow mcap mcap_protobuf=mcap-protobuf-support)
+py_mods=(pyarrow mcap mcap_protobuf=mcap-protobuf-support "minari=minari[arrow,create]==0.5.*"
+         PIL=pillow "jax=jax[cpu]")
 
 # python3 may come from pyenv rather than Debian: any python3 on PATH with pip will do.
 have_python=false

@@ -8,7 +8,9 @@ use std::path::PathBuf;
 use anyhow::Context;
 
 use super::{Outcome, hint};
-use crate::export::{self, DataFormat, ExportError, LeRobotOptions, McapOptions, MinariOptions, ObservationMode};
+use crate::export::{
+    self, DataFormat, ExportError, LeRobotOptions, McapOptions, MinariOptions, ObservationMode,
+};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub(crate) enum Format {
@@ -210,7 +212,11 @@ fn minari(args: &Args, episodes: Option<Vec<u64>>) -> anyhow::Result<Outcome> {
     let s = export::export_minari(&args.dir, &args.out, &opts)
         .map_err(lerobot_hint)
         .with_context(|| {
-            format!("cannot export {} to Minari at {}", args.dir.display(), args.out.display())
+            format!(
+                "cannot export {} to Minari at {}",
+                args.dir.display(),
+                args.out.display()
+            )
         })?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&s)?);
@@ -232,7 +238,14 @@ fn minari(args: &Args, episodes: Option<Vec<u64>>) -> anyhow::Result<Outcome> {
     );
     println!("observation_space {}", s.observation_space);
     println!("action_space      {}", s.action_space);
-    println!("infos             {}", if s.infos.is_empty() { "none".to_string() } else { s.infos.join(", ") });
+    println!(
+        "infos             {}",
+        if s.infos.is_empty() {
+            "none".to_string()
+        } else {
+            s.infos.join(", ")
+        }
+    );
     println!("env_spec          {}", s.env_id);
     if !s.recoverable {
         println!(

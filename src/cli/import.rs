@@ -104,8 +104,16 @@ fn minari(args: &Args) -> anyhow::Result<Outcome> {
         "imported {} episodes ({} steps, cameras: {}) from {} Minari dataset {} into {} in {:.2} s ({:.0} steps/s)",
         s.episodes,
         s.steps,
-        if s.cameras.is_empty() { "none".to_string() } else { s.cameras.join(", ") },
-        if s.source == "hbl" { "the hbl-written" } else { "the" },
+        if s.cameras.is_empty() {
+            "none".to_string()
+        } else {
+            s.cameras.join(", ")
+        },
+        if s.source == "hbl" {
+            "the hbl-written"
+        } else {
+            "the"
+        },
         s.dataset_id,
         s.out.display(),
         s.elapsed_s,
@@ -115,7 +123,10 @@ fn minari(args: &Args) -> anyhow::Result<Outcome> {
         println!("mapped   {} -> {}", n.field, n.placement);
     }
     if !s.kept_infos.is_empty() {
-        println!("kept beside the dataset (no place in hbl): infos {}", s.kept_infos.join(", "));
+        println!(
+            "kept beside the dataset (no place in hbl): infos {}",
+            s.kept_infos.join(", ")
+        );
     }
     Ok(Outcome::Ok)
 }

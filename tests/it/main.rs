@@ -8,6 +8,7 @@ mod export;
 mod fixtures;
 mod hybrid;
 mod learner;
+mod minari;
 mod needle;
 mod record;
 mod replay_train;

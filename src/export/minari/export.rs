@@ -98,9 +98,15 @@ pub fn export_minari(src: &Path, out: &Path, opts: &MinariOptions) -> Result<Min
     let m = ds.manifest().clone();
     let episodes = crate::export::select_episodes(&ds, opts.episodes.as_deref())?;
     if episodes.is_empty() {
-        return Err(ExportError::Plan(format!("{} has no episodes to export", src.display())));
+        return Err(ExportError::Plan(format!(
+            "{} has no episodes to export",
+            src.display()
+        )));
     }
-    let reward = opts.reward_version.clone().unwrap_or_else(|| m.live_reward.clone());
+    let reward = opts
+        .reward_version
+        .clone()
+        .unwrap_or_else(|| m.live_reward.clone());
     crate::export::require_reward(&episodes, &reward)?;
     let sidecar = read_sidecar(src)?;
     let mut notes = Vec::new();
@@ -129,7 +135,11 @@ pub fn export_minari(src: &Path, out: &Path, opts: &MinariOptions) -> Result<Min
             let dataset_bytes = if episodes.len() == ds.episodes().len() {
                 ds.stored_bytes()?
             } else {
-                episodes.iter().flat_map(|e| e.files.iter()).map(|f| f.size_bytes).sum()
+                episodes
+                    .iter()
+                    .flat_map(|e| e.files.iter())
+                    .map(|f| f.size_bytes)
+                    .sum()
             };
             Ok(MinariSummary {
                 out: out.to_path_buf(),
@@ -170,7 +180,12 @@ fn read_sidecar(src: &Path) -> Result<Option<SourceSidecar>> {
 
 /// The source's space `key` (`observation_space`, `action_space`) kept in a sidecar.
 fn source_space(key: &'static str) -> impl Fn(&SourceSidecar) -> Option<Space> {
-    move |s| s.metadata.get(key).and_then(Value::as_str).and_then(|t| Space::parse(t).ok())
+    move |s| {
+        s.metadata
+            .get(key)
+            .and_then(Value::as_str)
+            .and_then(|t| Space::parse(t).ok())
+    }
 }
 
 /// The observation layout of the export and the mode's word for the env spec.
@@ -187,9 +202,20 @@ fn plan_layout(
         low: vec![f64::NEG_INFINITY; dim],
         high: vec![f64::INFINITY; dim],
     };
-    let rgb: Vec<_> = m.cameras.iter().filter(|c| c.spec.kind == CameraKind::Rgb).collect();
-    for c in m.cameras.iter().filter(|c| c.spec.kind == CameraKind::Depth) {
-        if opts.observations.is_some_and(|o| o != ObservationMode::State) {
+    let rgb: Vec<_> = m
+        .cameras
+        .iter()
+        .filter(|c| c.spec.kind == CameraKind::Rgb)
+        .collect();
+    for c in m
+        .cameras
+        .iter()
+        .filter(|c| c.spec.kind == CameraKind::Depth)
+    {
+        if opts
+            .observations
+            .is_some_and(|o| o != ObservationMode::State)
+        {
             notes.push(FieldNote {
                 field: format!("camera {} (depth)", c.spec.name),
                 placement: "not exported: Minari observations here are RGB images".into(),
@@ -197,18 +223,32 @@ fn plan_layout(
         }
     }
     let image = |c: &crate::store::CameraConfig| Space::image(c.spec.height_px, c.spec.width_px);
-    let camera_part = |c: &crate::store::CameraConfig| Part::Camera { name: c.spec.name.clone() };
+    let camera_part = |c: &crate::store::CameraConfig| Part::Camera {
+        name: c.spec.name.clone(),
+    };
     match opts.observations {
         None => {
             if let Some(layout) = sidecar.and_then(|s| Layout::from_value(&s.layout)) {
                 return Ok((layout, "source"));
             }
             let parts = vec![(None, Part::State { from: 0, len: dim })];
-            Ok((Layout { space: state, parts }, "state"))
+            Ok((
+                Layout {
+                    space: state,
+                    parts,
+                },
+                "state",
+            ))
         }
         Some(ObservationMode::State) => {
             let parts = vec![(None, Part::State { from: 0, len: dim })];
-            Ok((Layout { space: state, parts }, "state"))
+            Ok((
+                Layout {
+                    space: state,
+                    parts,
+                },
+                "state",
+            ))
         }
         Some(ObservationMode::Image) => {
             let c = match &opts.camera {
@@ -219,10 +259,18 @@ fn plan_layout(
                     ))
                 })?,
                 None => rgb.first().ok_or_else(|| {
-                    ExportError::Plan("image observations need an RGB camera; the dataset has none".into())
+                    ExportError::Plan(
+                        "image observations need an RGB camera; the dataset has none".into(),
+                    )
                 })?,
             };
-            Ok((Layout { space: image(c), parts: vec![(None, camera_part(c))] }, "image"))
+            Ok((
+                Layout {
+                    space: image(c),
+                    parts: vec![(None, camera_part(c))],
+                },
+                "image",
+            ))
         }
         Some(ObservationMode::Dict) => {
             // Gymnasium sorts a Dict's keys; so does the layout.
@@ -230,12 +278,19 @@ fn plan_layout(
                 vec![("state".into(), state, Part::State { from: 0, len: dim })];
             for c in &rgb {
                 if c.spec.name == "state" {
-                    return Err(ExportError::Plan("a camera named state clashes with the state key".into()));
+                    return Err(ExportError::Plan(
+                        "a camera named state clashes with the state key".into(),
+                    ));
                 }
                 entries.push((c.spec.name.clone(), image(c), camera_part(c)));
             }
             entries.sort_by(|a, b| a.0.cmp(&b.0));
-            let space = Space::Dict(entries.iter().map(|(k, s, _)| (k.clone(), s.clone())).collect());
+            let space = Space::Dict(
+                entries
+                    .iter()
+                    .map(|(k, s, _)| (k.clone(), s.clone()))
+                    .collect(),
+            );
             let parts = entries.into_iter().map(|(k, _, p)| (Some(k), p)).collect();
             Ok((Layout { space, parts }, "dict"))
         }
@@ -244,7 +299,11 @@ fn plan_layout(
 
 fn names(cams: &[&crate::store::CameraConfig]) -> String {
     let v: Vec<&str> = cams.iter().map(|c| c.spec.name.as_str()).collect();
-    if v.is_empty() { "none".into() } else { v.join(", ") }
+    if v.is_empty() {
+        "none".into()
+    } else {
+        v.join(", ")
+    }
 }
 
 /// An export decided: the dataset, the spaces and where values come from.
@@ -275,14 +334,20 @@ impl Plan<'_> {
             let (batch, keys) = self.episode_batch(e)?;
             info_keys = keys;
             storage::write_batch(&dir, self.format, &batch)?;
-            meta::write_json(&dir.join(meta::METADATA_FILE), &self.episode_metadata(i, e)?)?;
+            meta::write_json(
+                &dir.join(meta::METADATA_FILE),
+                &self.episode_metadata(i, e)?,
+            )?;
             steps += u64::from(e.length);
             tracing::debug!(episode = e.episode_id, minari_id = i, "exported");
         }
         let m = self.ds.manifest();
-        let source_spec = self
-            .sidecar
-            .and_then(|s| s.metadata.get("env_spec").and_then(Value::as_str).map(str::to_string));
+        let source_spec = self.sidecar.and_then(|s| {
+            s.metadata
+                .get("env_spec")
+                .and_then(Value::as_str)
+                .map(str::to_string)
+        });
         let (env_spec, env_id, recoverable) = match source_spec {
             Some(spec) => {
                 let id = serde_json::from_str::<Value>(&spec)
@@ -361,7 +426,11 @@ impl Plan<'_> {
         let actions = storage::encode(&self.action_space, rows, &cols.action).map_err(bad)?;
         let mut r = rewards;
         r.push(0.0);
-        let flag = |on: bool| -> Vec<f64> { (0..rows).map(|k| f64::from(u8::from(on && k + 1 == t))).collect() };
+        let flag = |on: bool| -> Vec<f64> {
+            (0..rows)
+                .map(|k| f64::from(u8::from(on && k + 1 == t)))
+                .collect()
+        };
         let rewards = storage::flat_array(NumType::F64, &r);
         let terminations = storage::flat_array(NumType::Bool, &flag(cols.terminated));
         let truncations = storage::flat_array(NumType::Bool, &flag(cols.truncated));
@@ -410,7 +479,10 @@ impl Plan<'_> {
                             return Err(format!("camera {name} ends after {r} frames"));
                         }
                     }
-                    storage::fixed_list(std::sync::Arc::new(arrow_array::UInt8Array::from(all)), bytes)?
+                    storage::fixed_list(
+                        std::sync::Arc::new(arrow_array::UInt8Array::from(all)),
+                        bytes,
+                    )?
                 }
             };
             match key {
@@ -440,7 +512,11 @@ impl Plan<'_> {
                 continue;
             }
             let values: Vec<f64> = (0..rows)
-                .flat_map(|r| cols.sim_state[r * w + offset..r * w + offset + len].iter().copied())
+                .flat_map(|r| {
+                    cols.sim_state[r * w + offset..r * w + offset + len]
+                        .iter()
+                        .copied()
+                })
                 .collect();
             offset += len;
             let dtype = match f.dtype {
@@ -460,7 +536,9 @@ impl Plan<'_> {
             } else {
                 let list = storage::fixed_list(flat, len)?;
                 let shape: std::collections::HashMap<String, String> =
-                    [("shape".to_string(), len.to_string())].into_iter().collect();
+                    [("shape".to_string(), len.to_string())]
+                        .into_iter()
+                        .collect();
                 let field = Field::new(&key, list.data_type().clone(), true).with_metadata(shape);
                 (list, field)
             };
@@ -468,9 +546,17 @@ impl Plan<'_> {
             arrays.push(array);
         }
         if self.sidecar.is_none() {
-            let index: Vec<f64> = cols.action_index.iter().map(|a| a.map_or(-1.0, f64::from)).collect();
+            let index: Vec<f64> = cols
+                .action_index
+                .iter()
+                .map(|a| a.map_or(-1.0, f64::from))
+                .collect();
             let array = storage::flat_array(NumType::I64, &index);
-            fields.push(Field::new("hbl_action_index", array.data_type().clone(), true));
+            fields.push(Field::new(
+                "hbl_action_index",
+                array.data_type().clone(),
+                true,
+            ));
             arrays.push(array);
         }
         let keys: Vec<String> = fields.iter().map(|f| f.name().clone()).collect();

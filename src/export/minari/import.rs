@@ -45,7 +45,10 @@ pub struct MinariImportOptions {
 
 impl Default for MinariImportOptions {
     fn default() -> Self {
-        MinariImportOptions { action_bins: 21, fps: 30 }
+        MinariImportOptions {
+            action_bins: 21,
+            fps: 30,
+        }
     }
 }
 
@@ -68,9 +71,17 @@ pub struct MinariImportSummary {
 
 /// Imports the Minari dataset at `src` (its directory, holding `data/`, or `data/` itself)
 /// into a new hbl dataset at `out`.
-pub fn import_minari(src: &Path, out: &Path, opts: &MinariImportOptions) -> Result<MinariImportSummary> {
+pub fn import_minari(
+    src: &Path,
+    out: &Path,
+    opts: &MinariImportOptions,
+) -> Result<MinariImportSummary> {
     let started = Instant::now();
-    let data = if src.join("data").is_dir() { src.join("data") } else { src.to_path_buf() };
+    let data = if src.join("data").is_dir() {
+        src.join("data")
+    } else {
+        src.to_path_buf()
+    };
     let source = meta::read_metadata(&data)?;
     let plan = plan_import(&data, &source, opts)?;
     let existed = out.exists();
@@ -84,11 +95,21 @@ pub fn import_minari(src: &Path, out: &Path, opts: &MinariImportOptions) -> Resu
             }
             Ok(MinariImportSummary {
                 out: out.to_path_buf(),
-                source: if source.hbl.is_some() { "hbl" } else { "minari" }.into(),
+                source: if source.hbl.is_some() {
+                    "hbl"
+                } else {
+                    "minari"
+                }
+                .into(),
                 dataset_id: source.dataset_id.clone(),
                 episodes: plan.episodes.len(),
                 steps,
-                cameras: plan.config.cameras.iter().map(|c| c.spec.name.clone()).collect(),
+                cameras: plan
+                    .config
+                    .cameras
+                    .iter()
+                    .map(|c| c.spec.name.clone())
+                    .collect(),
                 notes: plan.notes,
                 kept_infos: plan.kept_infos,
                 elapsed_s: started.elapsed().as_secs_f64(),
@@ -115,14 +136,21 @@ struct ImportPlan<'a> {
     notes: Vec<FieldNote>,
 }
 
-fn plan_import<'a>(data: &Path, source: &'a SourceMeta, opts: &MinariImportOptions) -> Result<ImportPlan<'a>> {
+fn plan_import<'a>(
+    data: &Path,
+    source: &'a SourceMeta,
+    opts: &MinariImportOptions,
+) -> Result<ImportPlan<'a>> {
     let mut episodes = Vec::new();
     for i in 0..source.total_episodes {
         let dir = data.join(i.to_string());
         if !dir.is_dir() {
             return Err(ExportError::bad(
                 &dir,
-                format!("metadata.json lists {} episodes; episode {i} has no directory", source.total_episodes),
+                format!(
+                    "metadata.json lists {} episodes; episode {i} has no directory",
+                    source.total_episodes
+                ),
             ));
         }
         let m = meta::read_episode_metadata(&dir)?;
@@ -136,7 +164,13 @@ fn plan_import<'a>(data: &Path, source: &'a SourceMeta, opts: &MinariImportOptio
     // The infos of the first episode decide the sim-state fields of a dataset hbl did not write.
     let (info_fields, kept_infos, config) = match (&source.hbl, episodes.first()) {
         (Some(_), _) => {
-            let fields = config.env.sim_state_fields.iter().enumerate().map(|(i, f)| (f.name.clone(), i)).collect();
+            let fields = config
+                .env
+                .sim_state_fields
+                .iter()
+                .enumerate()
+                .map(|(i, f)| (f.name.clone(), i))
+                .collect();
             (fields, Vec::new(), config)
         }
         (None, Some((dir, _))) => {
@@ -145,7 +179,16 @@ fn plan_import<'a>(data: &Path, source: &'a SourceMeta, opts: &MinariImportOptio
         }
         (None, None) => (Vec::new(), Vec::new(), config),
     };
-    Ok(ImportPlan { source, format: source.format, episodes, layout, config, info_fields, kept_infos, notes })
+    Ok(ImportPlan {
+        source,
+        format: source.format,
+        episodes,
+        layout,
+        config,
+        info_fields,
+        kept_infos,
+        notes,
+    })
 }
 
 /// The spec and layout of a dataset hbl wrote, from its hbl section.
@@ -172,7 +215,10 @@ fn layout_cameras(layout: &Layout) -> Vec<CameraConfig> {
         .filter_map(|(i, (_, p))| match p {
             Part::Camera { name } => {
                 let (h, w) = layout.part_space(i).rgb_image()?;
-                Some(CameraConfig { spec: CameraSpec::rgb(name, w, h), profile: CodecProfile::ffv1() })
+                Some(CameraConfig {
+                    spec: CameraSpec::rgb(name, w, h),
+                    profile: CodecProfile::ffv1(),
+                })
             }
             Part::State { .. } => None,
         })
@@ -183,7 +229,13 @@ fn layout_cameras(layout: &Layout) -> Vec<CameraConfig> {
 fn field_name(key: &str) -> String {
     let s: String = key
         .chars()
-        .map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '_' })
+        .map(|c| {
+            if c.is_ascii_alphanumeric() {
+                c.to_ascii_lowercase()
+            } else {
+                '_'
+            }
+        })
         .collect();
     if s.is_empty() { "x".into() } else { s }
 }
@@ -191,7 +243,10 @@ fn field_name(key: &str) -> String {
 /// The layout of an observation space hbl did not write: RGB images (even sizes hbl stores)
 /// become cameras, every other part a slice of the state vector.
 fn new_layout(space: &Space, path: &Path) -> Result<Layout> {
-    let is_camera = |s: &Space| s.rgb_image().is_some_and(|(h, w)| CameraSpec::rgb("c", w, h).validate().is_ok());
+    let is_camera = |s: &Space| {
+        s.rgb_image()
+            .is_some_and(|(h, w)| CameraSpec::rgb("c", w, h).validate().is_ok())
+    };
     let mut parts = Vec::new();
     let mut from = 0;
     let entries: Vec<(Option<String>, &Space)> = match space {
@@ -200,18 +255,26 @@ fn new_layout(space: &Space, path: &Path) -> Result<Layout> {
     };
     for (key, s) in entries {
         if is_camera(s) {
-            let name = key.as_deref().map_or_else(|| "image".to_string(), field_name);
+            let name = key
+                .as_deref()
+                .map_or_else(|| "image".to_string(), field_name);
             parts.push((key, Part::Camera { name }));
         } else {
             if matches!(s, Space::Box { dtype, .. } if *dtype == super::space::NumType::U64) {
-                return Err(ExportError::bad(path, "observation_space has a uint64 Box, which hbl's float32 state cannot hold"));
+                return Err(ExportError::bad(
+                    path,
+                    "observation_space has a uint64 Box, which hbl's float32 state cannot hold",
+                ));
             }
             let len = s.flat_len();
             parts.push((key, Part::State { from, len }));
             from += len;
         }
     }
-    Ok(Layout { space: space.clone(), parts })
+    Ok(Layout {
+        space: space.clone(),
+        parts,
+    })
 }
 
 /// The action dimensions of an action space: integer components one bin per value, a
@@ -221,7 +284,12 @@ fn action_dims(space: &Space, bins: u32, path: &Path) -> Result<Vec<ActionDim>> 
         let bins = u32::try_from(n).ok().filter(|&b| b > 0).ok_or_else(|| {
             ExportError::bad(path, format!("action_space has a component of {n} values"))
         })?;
-        Ok(ActionDim { name, bins, low: start as f64, high: (start + n - 1) as f64 })
+        Ok(ActionDim {
+            name,
+            bins,
+            low: start as f64,
+            high: (start + n - 1) as f64,
+        })
     };
     match space {
         Space::Discrete { n, start } => Ok(vec![int_dim("action".into(), *start, *n)?]),
@@ -261,7 +329,14 @@ fn action_dims(space: &Space, bins: u32, path: &Path) -> Result<Vec<ActionDim>> 
 /// The largest bins per dimension for which `dims` dimensions flatten into 32 bits.
 fn bins_cap(dims: usize) -> u32 {
     let cap = (f64::from(u32::MAX)).powf(1.0 / dims.max(1) as f64).floor() as u32;
-    (1..=cap.max(1)).rev().find(|&b| u64::from(b).checked_pow(dims as u32).is_some_and(|n| n <= u64::from(u32::MAX))).unwrap_or(1)
+    (1..=cap.max(1))
+        .rev()
+        .find(|&b| {
+            u64::from(b)
+                .checked_pow(dims as u32)
+                .is_some_and(|n| n <= u64::from(u32::MAX))
+        })
+        .unwrap_or(1)
 }
 
 /// The spec of a dataset hbl did not write.
@@ -277,12 +352,21 @@ fn new_config(
     for (key, part) in &layout.parts {
         if let Part::State { len, .. } = part {
             let base = key.as_deref().map_or_else(|| "s".to_string(), field_name);
-            state_names.extend((0..*len).map(|i| if *len == 1 && key.is_some() { base.clone() } else { format!("{base}{i}") }));
+            state_names.extend((0..*len).map(|i| {
+                if *len == 1 && key.is_some() {
+                    base.clone()
+                } else {
+                    format!("{base}{i}")
+                }
+            }));
         }
     }
     if state_names.is_empty() {
         state_names.push("none".into());
-        notes.push(FieldNote { field: "state".into(), placement: "the observations are images only: a state of one 0".into() });
+        notes.push(FieldNote {
+            field: "state".into(),
+            placement: "the observations are images only: a state of one 0".into(),
+        });
     }
     let box_action = matches!(&source.action_space, Space::Box { .. })
         || matches!(&source.action_space, Space::Dict(s) if s.iter().any(|(_, s)| matches!(s, Space::Box { .. })));
@@ -297,13 +381,37 @@ fn new_config(
             placement: format!("stored exactly; action_index = the nearest of {} bins per dimension over the space's bounds", opts.action_bins.min(cap)),
         });
     }
-    let longest = episodes.iter().filter_map(|(_, m)| m.get("total_steps").and_then(Value::as_u64)).max().unwrap_or(0);
-    let env_spec: Option<Value> = source.raw.get("env_spec").and_then(Value::as_str).and_then(|s| serde_json::from_str(s).ok());
-    let max_steps = env_spec.as_ref().and_then(|v| v.get("max_episode_steps")).and_then(Value::as_u64).unwrap_or(longest).max(longest);
+    let longest = episodes
+        .iter()
+        .filter_map(|(_, m)| m.get("total_steps").and_then(Value::as_u64))
+        .max()
+        .unwrap_or(0);
+    let env_spec: Option<Value> = source
+        .raw
+        .get("env_spec")
+        .and_then(Value::as_str)
+        .and_then(|s| serde_json::from_str(s).ok());
+    let max_steps = env_spec
+        .as_ref()
+        .and_then(|v| v.get("max_episode_steps"))
+        .and_then(Value::as_u64)
+        .unwrap_or(longest)
+        .max(longest);
     let fps = opts.fps.max(1);
-    notes.push(FieldNote { field: "time".into(), placement: format!("Minari stores none: one step every 1/{fps} s") });
-    if let Space::Dict(_) | Space::Box { dtype: super::space::NumType::F64, .. } = &source.observation_space {
-        notes.push(FieldNote { field: "observations".into(), placement: "concatenated into the float32 state vector (float64 values rounded)".into() });
+    notes.push(FieldNote {
+        field: "time".into(),
+        placement: format!("Minari stores none: one step every 1/{fps} s"),
+    });
+    if let Space::Dict(_)
+    | Space::Box {
+        dtype: super::space::NumType::F64,
+        ..
+    } = &source.observation_space
+    {
+        notes.push(FieldNote {
+            field: "observations".into(),
+            placement: "concatenated into the float32 state vector (float64 values rounded)".into(),
+        });
     }
     let env = EnvSpec {
         name: format!("minari:{}", source.dataset_id),
@@ -346,7 +454,11 @@ fn info_mapping(
         let hbl_type = match dtype {
             DataType::Boolean => Some(DType::Bool),
             DataType::Float32 => Some(DType::F32),
-            DataType::Int8 | DataType::Int16 | DataType::Int32 | DataType::UInt8 | DataType::UInt16 => Some(DType::I32),
+            DataType::Int8
+            | DataType::Int16
+            | DataType::Int32
+            | DataType::UInt8
+            | DataType::UInt16 => Some(DType::I32),
             DataType::Float64 | DataType::Int64 | DataType::UInt32 => Some(DType::F64),
             _ => None,
         };
@@ -356,9 +468,15 @@ fn info_mapping(
         }
         match hbl_type {
             Some(t) if len > 0 => {
-                notes.push(FieldNote { field: format!("infos[{:?}]", field.name()), placement: format!("sim_state.{name}") });
+                notes.push(FieldNote {
+                    field: format!("infos[{:?}]", field.name()),
+                    placement: format!("sim_state.{name}"),
+                });
                 mapped.push((field.name().clone(), config.env.sim_state_fields.len()));
-                config.env.sim_state_fields.push(FieldSpec::new(&name, t, len));
+                config
+                    .env
+                    .sim_state_fields
+                    .push(FieldSpec::new(&name, t, len));
             }
             _ => kept.push(field.name().clone()),
         }
@@ -366,7 +484,10 @@ fn info_mapping(
     if !kept.is_empty() {
         notes.push(FieldNote {
             field: format!("infos {}", kept.join(", ")),
-            placement: format!("no place in hbl: kept in {}/infos/<episode>.arrow", meta::SIDECAR_DIR),
+            placement: format!(
+                "no place in hbl: kept in {}/infos/<episode>.arrow",
+                meta::SIDECAR_DIR
+            ),
         });
     }
     (mapped, kept, config)
@@ -394,18 +515,31 @@ impl ImportPlan<'_> {
         let mut steps = 0u64;
         for (i, (dir, m)) in self.episodes.iter().enumerate() {
             let (path, batch) = storage::read_episode(dir, self.format)?;
-            let ep = self.decode(&batch).map_err(|e| ExportError::bad(&path, format!("episode {i}: {e}")))?;
-            let id = m.get("hbl_episode_id").and_then(Value::as_u64).filter(|_| self.source.hbl.is_some()).unwrap_or(i as u64);
+            let ep = self
+                .decode(&batch)
+                .map_err(|e| ExportError::bad(&path, format!("episode {i}: {e}")))?;
+            let id = m
+                .get("hbl_episode_id")
+                .and_then(Value::as_u64)
+                .filter(|_| self.source.hbl.is_some())
+                .unwrap_or(i as u64);
             let meta = EpisodeMeta {
                 seed: m.get("seed").and_then(Value::as_u64).unwrap_or(i as u64),
-                policy: m.get("hbl_policy").and_then(Value::as_str).unwrap_or("minari").to_string(),
+                policy: m
+                    .get("hbl_policy")
+                    .and_then(Value::as_str)
+                    .unwrap_or("minari")
+                    .to_string(),
             };
             let (s, w) = (spec.state_dim as usize, spec.sim_state_len());
             let frames_at = |r: usize| -> Vec<Frame<'_>> {
-                ep.frames.iter().map(|f| {
-                    let n = f.len() / (ep.transitions + 1);
-                    Frame::Rgb(&f[r * n..(r + 1) * n])
-                }).collect()
+                ep.frames
+                    .iter()
+                    .map(|f| {
+                        let n = f.len() / (ep.transitions + 1);
+                        Frame::Rgb(&f[r * n..(r + 1) * n])
+                    })
+                    .collect()
             };
             let mut ew = writer.begin_episode(meta, Some(id))?;
             ew.reset(&ep.state[..s], &ep.sim[..w], &frames_at(0))?;
@@ -415,7 +549,13 @@ impl ImportPlan<'_> {
                 let action_index = match &ep.action_index {
                     Some(ix) => ix[k] as u32,
                     None => {
-                        let bins: Vec<u32> = spec.action.dims.iter().zip(action).map(|(d, &v)| d.nearest_bin(v)).collect();
+                        let bins: Vec<u32> = spec
+                            .action
+                            .dims
+                            .iter()
+                            .zip(action)
+                            .map(|(d, &v)| d.nearest_bin(v))
+                            .collect();
                         spec.action.flatten(&bins).unwrap_or(0)
                     }
                 };
@@ -431,7 +571,10 @@ impl ImportPlan<'_> {
                     truncated: last && !ep.terminated,
                 })?;
             }
-            let success = m.get("hbl_success").and_then(Value::as_bool).unwrap_or(ep.terminated);
+            let success = m
+                .get("hbl_success")
+                .and_then(Value::as_bool)
+                .unwrap_or(ep.terminated);
             ew.commit(success)?;
             self.keep_infos(&batch, i, out)?;
             steps += ep.transitions as u64;
@@ -439,7 +582,10 @@ impl ImportPlan<'_> {
         if steps != self.source.total_steps {
             return Err(ExportError::bad(
                 &self.source.path,
-                format!("total_steps is {}, the episodes hold {steps}", self.source.total_steps),
+                format!(
+                    "total_steps is {}, the episodes hold {steps}",
+                    self.source.total_steps
+                ),
             ));
         }
         if self.source.hbl.is_none() {
@@ -450,7 +596,11 @@ impl ImportPlan<'_> {
 
     /// Decodes one episode's batch.
     fn decode(&self, batch: &RecordBatch) -> Result<SrcEpisode, String> {
-        let col = |name: &str| batch.column_by_name(name).ok_or_else(|| format!("no {name} column"));
+        let col = |name: &str| {
+            batch
+                .column_by_name(name)
+                .ok_or_else(|| format!("no {name} column"))
+        };
         let rows = batch.num_rows();
         if rows < 2 {
             return Err(format!("{rows} rows: an episode needs at least one step"));
@@ -473,7 +623,8 @@ impl ImportPlan<'_> {
             let space = self.layout.part_space(i);
             match part {
                 Part::State { from, len } => {
-                    let v = storage::decode(space, array.as_ref()).map_err(|e| format!("observations: {e}"))?;
+                    let v = storage::decode(space, array.as_ref())
+                        .map_err(|e| format!("observations: {e}"))?;
                     for r in 0..rows {
                         for j in 0..*len {
                             state[r * sdim + from + j] = v[r * len + j] as f32;
@@ -482,14 +633,25 @@ impl ImportPlan<'_> {
                 }
                 Part::Camera { .. } => {
                     let bytes = space.flat_len();
-                    frames.push(storage::decode_image(array.as_ref(), bytes).map_err(|e| format!("observations: {e}"))?);
+                    frames.push(
+                        storage::decode_image(array.as_ref(), bytes)
+                            .map_err(|e| format!("observations: {e}"))?,
+                    );
                 }
             }
         }
-        let mut actions = storage::decode(&self.source.action_space, act_col.as_ref()).map_err(|e| format!("actions: {e}"))?;
+        let mut actions = storage::decode(&self.source.action_space, act_col.as_ref())
+            .map_err(|e| format!("actions: {e}"))?;
         actions.truncate(t * spec.action.dim());
         let flat = |name: &str| -> Result<Vec<f64>, String> {
-            storage::to_f64(col(name)?.as_ref()).ok_or_else(|| format!("{name} of type {} hbl cannot read", col(name).map(|c| c.data_type().to_string()).unwrap_or_default()))
+            storage::to_f64(col(name)?.as_ref()).ok_or_else(|| {
+                format!(
+                    "{name} of type {} hbl cannot read",
+                    col(name)
+                        .map(|c| c.data_type().to_string())
+                        .unwrap_or_default()
+                )
+            })
         };
         let mut rewards = flat("rewards")?;
         rewards.truncate(t);
@@ -497,36 +659,70 @@ impl ImportPlan<'_> {
         if let Some(k) = (0..t - 1).find(|&k| term[k] != 0.0 || trunc[k] != 0.0) {
             return Err(format!("the episode ends at step {k} of {t}"));
         }
-        let infos = batch.column_by_name("infos").and_then(|a| a.as_any().downcast_ref::<StructArray>().cloned());
+        let infos = batch
+            .column_by_name("infos")
+            .and_then(|a| a.as_any().downcast_ref::<StructArray>().cloned());
         let (sim, action_index) = self.sim_rows(infos.as_ref(), rows)?;
-        Ok(SrcEpisode { state, frames, actions, rewards, terminated: term[t - 1] != 0.0, sim, action_index, transitions: t })
+        Ok(SrcEpisode {
+            state,
+            frames,
+            actions,
+            rewards,
+            terminated: term[t - 1] != 0.0,
+            sim,
+            action_index,
+            transitions: t,
+        })
     }
 
     /// The sim-state rows from the mapped infos, and hbl's own action indices when present.
-    fn sim_rows(&self, infos: Option<&StructArray>, rows: usize) -> Result<(Vec<f64>, Option<Vec<f64>>), String> {
+    fn sim_rows(
+        &self,
+        infos: Option<&StructArray>,
+        rows: usize,
+    ) -> Result<(Vec<f64>, Option<Vec<f64>>), String> {
         let fields = &self.config.env.sim_state_fields;
         let w: usize = fields.iter().map(|f| f.len as usize).sum();
         let mut sim = vec![0.0; rows * w];
-        let offsets: Vec<usize> = fields.iter().scan(0, |o, f| { let at = *o; *o += f.len as usize; Some(at) }).collect();
+        let offsets: Vec<usize> = fields
+            .iter()
+            .scan(0, |o, f| {
+                let at = *o;
+                *o += f.len as usize;
+                Some(at)
+            })
+            .collect();
         if self.source.hbl.is_none() {
             for r in 0..rows {
                 sim[r * w] = r as f64;
             }
         }
         for (key, fi) in &self.info_fields {
-            let col = infos.and_then(|s| s.column_by_name(key)).ok_or_else(|| format!("infos have no key {key:?}"))?;
+            let col = infos
+                .and_then(|s| s.column_by_name(key))
+                .ok_or_else(|| format!("infos have no key {key:?}"))?;
             let len = fields[*fi].len as usize;
-            let v = storage::decode_rows(col.as_ref(), len)
-            .ok_or_else(|| format!("infos[{key:?}] of type {} hbl cannot read", col.data_type()))?;
+            let v = storage::decode_rows(col.as_ref(), len).ok_or_else(|| {
+                format!("infos[{key:?}] of type {} hbl cannot read", col.data_type())
+            })?;
             if v.len() != rows * len {
-                return Err(format!("infos[{key:?}] has {} values for {rows} rows", v.len()));
+                return Err(format!(
+                    "infos[{key:?}] has {} values for {rows} rows",
+                    v.len()
+                ));
             }
             for r in 0..rows {
-                sim[r * w + offsets[*fi]..r * w + offsets[*fi] + len].copy_from_slice(&v[r * len..(r + 1) * len]);
+                sim[r * w + offsets[*fi]..r * w + offsets[*fi] + len]
+                    .copy_from_slice(&v[r * len..(r + 1) * len]);
             }
         }
-        let action_index = match (self.source.hbl.is_some(), infos.and_then(|s| s.column_by_name("hbl_action_index"))) {
-            (true, Some(c)) => Some(storage::to_f64(c.as_ref()).ok_or("hbl_action_index is not an integer column")?),
+        let action_index = match (
+            self.source.hbl.is_some(),
+            infos.and_then(|s| s.column_by_name("hbl_action_index")),
+        ) {
+            (true, Some(c)) => Some(
+                storage::to_f64(c.as_ref()).ok_or("hbl_action_index is not an integer column")?,
+            ),
             _ => None,
         };
         Ok((sim, action_index))
@@ -537,7 +733,10 @@ impl ImportPlan<'_> {
         if self.kept_infos.is_empty() {
             return Ok(());
         }
-        let Some(s) = batch.column_by_name("infos").and_then(|a| a.as_any().downcast_ref::<StructArray>()) else {
+        let Some(s) = batch
+            .column_by_name("infos")
+            .and_then(|a| a.as_any().downcast_ref::<StructArray>())
+        else {
             return Ok(());
         };
         let mut columns = Vec::new();
@@ -547,7 +746,8 @@ impl ImportPlan<'_> {
             }
         }
         let arrays: Vec<_> = columns.iter().map(|(_, c)| (*c).clone()).collect();
-        let kept = RecordBatch::try_new(storage::schema_of(&columns), arrays).map_err(|e| ExportError::bad(out, e.to_string()))?;
+        let kept = RecordBatch::try_new(storage::schema_of(&columns), arrays)
+            .map_err(|e| ExportError::bad(out, e.to_string()))?;
         let dir = out.join(meta::SIDECAR_DIR).join("infos");
         let path = storage::write_batch(&dir, DataFormat::Arrow, &kept)?;
         let named = dir.join(format!("{i}.arrow"));
@@ -560,12 +760,18 @@ impl ImportPlan<'_> {
             dataset_id: self.source.dataset_id.clone(),
             metadata: self.source.raw.clone(),
             layout: self.layout.to_value(),
-            info_fields: self.info_fields.iter().map(|(k, i)| (k.clone(), fields[*i].name.clone())).collect(),
+            info_fields: self
+                .info_fields
+                .iter()
+                .map(|(k, i)| (k.clone(), fields[*i].name.clone()))
+                .collect(),
             kept_infos: self.kept_infos.clone(),
         };
         let dir = out.join(meta::SIDECAR_DIR);
-        std::fs::create_dir_all(&dir).map_err(|e| ExportError::io("creating the Minari sidecar", &dir, e))?;
-        let value = serde_json::to_value(&sidecar).map_err(|e| ExportError::bad(&dir, e.to_string()))?;
+        std::fs::create_dir_all(&dir)
+            .map_err(|e| ExportError::io("creating the Minari sidecar", &dir, e))?;
+        let value =
+            serde_json::to_value(&sidecar).map_err(|e| ExportError::bad(&dir, e.to_string()))?;
         meta::write_json(&dir.join(meta::SOURCE_FILE), &value)
     }
 }

@@ -145,7 +145,13 @@ pub fn dataset_id(id: Option<&str>, out: &Path) -> Result<String> {
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_else(|| "dataset".into())
                 .chars()
-                .map(|c| if c.is_alphanumeric() || c == '_' || c == '-' { c } else { '-' })
+                .map(|c| {
+                    if c.is_alphanumeric() || c == '_' || c == '-' {
+                        c
+                    } else {
+                        '-'
+                    }
+                })
                 .collect();
             if has_version(&name) {
                 format!("hbl/{name}")
@@ -154,9 +160,7 @@ pub fn dataset_id(id: Option<&str>, out: &Path) -> Result<String> {
             }
         }
     };
-    let ok_chars = id
-        .chars()
-        .all(|c| c.is_alphanumeric() || "_-/".contains(c));
+    let ok_chars = id.chars().all(|c| c.is_alphanumeric() || "_-/".contains(c));
     if !ok_chars || !has_version(&id) || id.starts_with('/') || id.ends_with('/') {
         return Err(ExportError::Plan(format!(
             "Minari dataset id {id:?} is not of the form (namespace/)name-vN"
@@ -166,8 +170,9 @@ pub fn dataset_id(id: Option<&str>, out: &Path) -> Result<String> {
 }
 
 fn has_version(name: &str) -> bool {
-    name.rsplit_once("-v")
-        .is_some_and(|(head, v)| !head.is_empty() && !v.is_empty() && v.bytes().all(|b| b.is_ascii_digit()))
+    name.rsplit_once("-v").is_some_and(|(head, v)| {
+        !head.is_empty() && !v.is_empty() && v.bytes().all(|b| b.is_ascii_digit())
+    })
 }
 
 /// Writes a JSON value to `path` (compact, as Python's `json.dump` leaves it).
@@ -225,7 +230,10 @@ pub fn read_metadata(data_dir: &Path) -> Result<SourceMeta> {
     };
     let observation_space = space("observation_space")?;
     let action_space = space("action_space")?;
-    let jpeg = raw.get("jpeg_encoding").and_then(Value::as_bool).unwrap_or(true);
+    let jpeg = raw
+        .get("jpeg_encoding")
+        .and_then(Value::as_bool)
+        .unwrap_or(true);
     let has_image = |s: &Space| match s {
         Space::Dict(subs) => subs.iter().any(|(_, s)| is_minari_image(s)),
         s => is_minari_image(s),
@@ -281,7 +289,10 @@ mod tests {
     fn ids_follow_minaris_form() {
         let out = Path::new("/x/needle-two-gates");
         assert_eq!(dataset_id(None, out).unwrap(), "hbl/needle-two-gates-v0");
-        assert_eq!(dataset_id(None, Path::new("/x/run-v3")).unwrap(), "hbl/run-v3");
+        assert_eq!(
+            dataset_id(None, Path::new("/x/run-v3")).unwrap(),
+            "hbl/run-v3"
+        );
         assert_eq!(dataset_id(Some("a/b/c-v1"), out).unwrap(), "a/b/c-v1");
         assert!(dataset_id(Some("no version"), out).is_err());
         let env = crate::spec::EnvSpec {

@@ -154,7 +154,10 @@ impl Space {
             Space::MultiDiscrete { nvec, .. } => format!("MultiDiscrete({nvec:?})"),
             Space::MultiBinary { n } => format!("MultiBinary({n})"),
             Space::Dict(subs) => {
-                let parts: Vec<String> = subs.iter().map(|(k, s)| format!("{k}: {}", s.describe())).collect();
+                let parts: Vec<String> = subs
+                    .iter()
+                    .map(|(k, s)| format!("{k}: {}", s.describe()))
+                    .collect();
                 format!("Dict({})", parts.join(", "))
             }
         }
@@ -257,7 +260,9 @@ impl Space {
                 })
             }
             "Discrete" => Ok(Space::Discrete {
-                n: v.get("n").and_then(Value::as_i64).ok_or("a Discrete space without n")?,
+                n: v.get("n")
+                    .and_then(Value::as_i64)
+                    .ok_or("a Discrete space without n")?,
                 start: v.get("start").and_then(Value::as_i64).unwrap_or(0),
             }),
             "MultiDiscrete" => {
@@ -267,7 +272,9 @@ impl Space {
                     None => vec![0; nvec.len()],
                 };
                 if start.len() != nvec.len() {
-                    return Err("a MultiDiscrete space whose start and nvec differ in length".into());
+                    return Err(
+                        "a MultiDiscrete space whose start and nvec differ in length".into(),
+                    );
                 }
                 Ok(Space::MultiDiscrete {
                     dtype: dtype("int64")?,
@@ -288,7 +295,8 @@ impl Space {
                     .ok_or("a Dict space without subspaces")?;
                 let mut out = Vec::new();
                 for (k, s) in subs {
-                    let sub = Self::from_value(s, false).map_err(|e| format!("{e} (Dict key {k:?})"))?;
+                    let sub =
+                        Self::from_value(s, false).map_err(|e| format!("{e} (Dict key {k:?})"))?;
                     out.push((k.clone(), sub));
                 }
                 Ok(Space::Dict(out))
@@ -414,7 +422,8 @@ mod tests {
         assert_eq!(high[3], f64::INFINITY);
         assert_eq!(s.to_json(), text);
         assert_eq!(Space::parse(&s.to_json()).unwrap(), s);
-        let d = Space::parse(r#"{"type": "Discrete", "dtype": "int64", "start": 0, "n": 2}"#).unwrap();
+        let d =
+            Space::parse(r#"{"type": "Discrete", "dtype": "int64", "start": 0, "n": 2}"#).unwrap();
         assert_eq!(d, Space::Discrete { n: 2, start: 0 });
     }
 
@@ -423,18 +432,39 @@ mod tests {
         let img = Space::image(64, 48);
         assert_eq!(img.rgb_image(), Some((64, 48)));
         assert_eq!(Space::parse(&img.to_json()).unwrap(), img);
+        // Keys in Gymnasium's (sorted) order, as a parsed Dict has them.
         let dict = Space::Dict(vec![
-            ("state".into(), Space::MultiDiscrete { dtype: NumType::I64, nvec: vec![3, 4], start: vec![0, 1] }),
             ("image".into(), img),
+            (
+                "state".into(),
+                Space::MultiDiscrete {
+                    dtype: NumType::I64,
+                    nvec: vec![3, 4],
+                    start: vec![0, 1],
+                },
+            ),
         ]);
         assert_eq!(Space::parse(&dict.to_json()).unwrap(), dict);
         assert_eq!(dict.flat_len(), 2 + 64 * 48 * 3);
-        let text = Space::parse(r#"{"type": "Text", "max_length": 3, "min_length": 1, "charset": "ab"}"#);
+        let text =
+            Space::parse(r#"{"type": "Text", "max_length": 3, "min_length": 1, "charset": "ab"}"#);
         assert_eq!(text.unwrap_err(), "a Text space");
-        let nested = format!(r#"{{"type": "Dict", "subspaces": {{"a": {}}}}}"#, dict.to_json());
+        let nested = format!(
+            r#"{{"type": "Dict", "subspaces": {{"a": {}}}}}"#,
+            dict.to_json()
+        );
         assert!(Space::parse(&nested).unwrap_err().contains("nested"));
         // A key holding the token inside a string stays a string.
-        let k = Space::parse(r#"{"type": "Dict", "subspaces": {"Infinity": {"type": "Discrete", "n": 2}}}"#).unwrap();
-        assert_eq!(k, Space::Dict(vec![("Infinity".into(), Space::Discrete { n: 2, start: 0 })]));
+        let k = Space::parse(
+            r#"{"type": "Dict", "subspaces": {"Infinity": {"type": "Discrete", "n": 2}}}"#,
+        )
+        .unwrap();
+        assert_eq!(
+            k,
+            Space::Dict(vec![(
+                "Infinity".into(),
+                Space::Discrete { n: 2, start: 0 }
+            )])
+        );
     }
 }

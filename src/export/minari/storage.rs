@@ -158,7 +158,11 @@ pub fn to_f64(array: &dyn Array) -> Option<Vec<f64>> {
     try_prim!(UInt32Type);
     try_prim!(UInt64Type);
     if let Some(a) = any.downcast_ref::<BooleanArray>() {
-        return Some((0..a.len()).map(|i| f64::from(u8::from(a.value(i)))).collect());
+        return Some(
+            (0..a.len())
+                .map(|i| f64::from(u8::from(a.value(i))))
+                .collect(),
+        );
     }
     None
 }
@@ -248,7 +252,8 @@ pub fn decode_image(array: &dyn Array, frame_bytes: usize) -> Result<Vec<u8>, St
 
 /// Writes one episode's batch to `dir/<format's file name>`.
 pub fn write_batch(dir: &Path, format: DataFormat, batch: &RecordBatch) -> Result<PathBuf> {
-    fs::create_dir_all(dir).map_err(|e| ExportError::io("creating an episode directory", dir, e))?;
+    fs::create_dir_all(dir)
+        .map_err(|e| ExportError::io("creating an episode directory", dir, e))?;
     let path = dir.join(format.file_name());
     let file = fs::File::create(&path)
         .map_err(|e| ExportError::io("creating an episode file", &path, e))?;
@@ -365,7 +370,10 @@ mod tests {
             start: vec![0, 0],
         };
         let col = encode(&md, 1, &[1.0, 4.0]).unwrap();
-        assert!(matches!(col.data_type(), arrow_schema::DataType::FixedSizeList(_, 2)));
+        assert!(matches!(
+            col.data_type(),
+            arrow_schema::DataType::FixedSizeList(_, 2)
+        ));
         assert_eq!(decode(&md, col.as_ref()).unwrap(), vec![1.0, 4.0]);
         assert!(decode(&Space::MultiBinary { n: 3 }, col.as_ref()).is_err());
     }
