@@ -331,13 +331,12 @@ impl Plan<'_> {
         let mut info_keys = Vec::new();
         for (i, e) in episodes.iter().enumerate() {
             let dir = data.join(i.to_string());
-            let (batch, keys) = self.episode_batch(e)?;
+            let rewards = self.ds.read_rewards(e.episode_id, self.reward)?;
+            let (batch, keys) = self.episode_batch(e, &rewards)?;
             info_keys = keys;
             storage::write_batch(&dir, self.format, &batch)?;
-            meta::write_json(
-                &dir.join(meta::METADATA_FILE),
-                &self.episode_metadata(i, e)?,
-            )?;
+            let metadata = episode_metadata(i, e, &rewards);
+            meta::write_json(&dir.join(meta::METADATA_FILE), &metadata)?;
             steps += u64::from(e.length);
             tracing::debug!(episode = e.episode_id, minari_id = i, "exported");
         }
@@ -391,40 +390,20 @@ impl Plan<'_> {
         Ok((steps, info_keys, env_id, recoverable))
     }
 
-    /// Minari's episode metadata (id, steps, seed, reward statistics) and hbl's own facts.
-    fn episode_metadata(&self, i: usize, e: &CommitRecord) -> Result<Value> {
-        let r = self.ds.read_rewards(e.episode_id, self.reward)?;
-        let n = r.len().max(1) as f64;
-        let sum: f64 = r.iter().sum();
-        let mean = sum / n;
-        let var = r.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
-        let fold = |f: fn(f64, f64) -> f64, init: f64| r.iter().copied().fold(init, f);
-        Ok(json!({
-            "id": i,
-            "total_steps": e.length,
-            "seed": e.seed,
-            "rewards_sum": sum,
-            "rewards_mean": mean,
-            "rewards_std": var.sqrt(),
-            "rewards_max": fold(f64::max, f64::NEG_INFINITY),
-            "rewards_min": fold(f64::min, f64::INFINITY),
-            "hbl_episode_id": e.episode_id,
-            "hbl_policy": e.policy,
-            "hbl_success": e.success,
-        }))
-    }
-
     /// One episode's record batch (`T + 1` rows) and its info keys.
-    fn episode_batch(&self, e: &CommitRecord) -> Result<(RecordBatch, Vec<String>)> {
+    fn episode_batch(
+        &self,
+        e: &CommitRecord,
+        rewards: &[f64],
+    ) -> Result<(RecordBatch, Vec<String>)> {
         let id = e.episode_id;
         let cols = self.ds.read_step_columns(id)?;
-        let rewards = self.ds.read_rewards(id, self.reward)?;
         let rows = cols.rows();
         let t = rows - 1;
         let bad = |m: String| ExportError::Plan(format!("episode {id}: {m}"));
         let observations = self.observations(id, &cols).map_err(bad)?;
         let actions = storage::encode(&self.action_space, rows, &cols.action).map_err(bad)?;
-        let mut r = rewards;
+        let mut r = rewards.to_vec();
         r.push(0.0);
         let flag = |on: bool| -> Vec<f64> {
             (0..rows)
@@ -565,4 +544,26 @@ impl Plan<'_> {
         }
         Ok((storage::struct_array(fields, arrays)?, keys))
     }
+}
+
+/// Minari's episode metadata (id, steps, seed, reward statistics) and hbl's own facts.
+fn episode_metadata(i: usize, e: &CommitRecord, r: &[f64]) -> Value {
+    let n = r.len().max(1) as f64;
+    let sum: f64 = r.iter().sum();
+    let mean = sum / n;
+    let var = r.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
+    let fold = |f: fn(f64, f64) -> f64, init: f64| r.iter().copied().fold(init, f);
+    json!({
+        "id": i,
+        "total_steps": e.length,
+        "seed": e.seed,
+        "rewards_sum": sum,
+        "rewards_mean": mean,
+        "rewards_std": var.sqrt(),
+        "rewards_max": fold(f64::max, f64::NEG_INFINITY),
+        "rewards_min": fold(f64::min, f64::INFINITY),
+        "hbl_episode_id": e.episode_id,
+        "hbl_policy": e.policy,
+        "hbl_success": e.success,
+    })
 }
