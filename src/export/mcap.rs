@@ -78,15 +78,7 @@ const REWARD_SCHEMA: &str = r#"{"type":"object","title":"hbl.Reward","properties
 /// failure the partial file is removed.
 pub fn export_mcap(src: &Path, out: &Path, opts: &McapOptions) -> Result<McapSummary> {
     let started = Instant::now();
-    super::require_verified(src)?;
-    let ds = Dataset::open(src)?;
-    let episodes = super::select_episodes(&ds, opts.episodes.as_deref())?;
-    if episodes.is_empty() {
-        return Err(ExportError::Plan(format!(
-            "{} has no episodes to export",
-            src.display()
-        )));
-    }
+    let (ds, episodes) = super::open_episodes(src, opts.episodes.as_deref())?;
     let rewards: Vec<String> = match &opts.reward_versions {
         Some(v) => v.clone(),
         None => {
@@ -115,17 +107,7 @@ pub fn export_mcap(src: &Path, out: &Path, opts: &McapOptions) -> Result<McapSum
     match result {
         Ok(mut s) => {
             s.bytes = fs::metadata(out).map(|m| m.len()).unwrap_or(0);
-            // The whole dataset's stored bytes (shard tables of a compacted dataset included)
-            // when every episode is exported; otherwise the chosen episodes' own files.
-            s.dataset_bytes = if episodes.len() == ds.episodes().len() {
-                ds.stored_bytes()?
-            } else {
-                episodes
-                    .iter()
-                    .flat_map(|e| e.files.iter())
-                    .map(|f| f.size_bytes)
-                    .sum()
-            };
+            s.dataset_bytes = super::exported_bytes(&ds, &episodes)?;
             s.elapsed_s = started.elapsed().as_secs_f64();
             Ok(s)
         }

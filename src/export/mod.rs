@@ -143,6 +143,57 @@ pub(crate) fn require_verified(dir: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Opens a verified dataset for export with the episodes to export (all, or the listed ones),
+/// refusing an export of no episode.
+pub(crate) fn open_episodes(
+    src: &Path,
+    only: Option<&[u64]>,
+) -> Result<(crate::store::Dataset, Vec<crate::store::CommitRecord>)> {
+    require_verified(src)?;
+    let ds = crate::store::Dataset::open(src)?;
+    let episodes = select_episodes(&ds, only)?;
+    if episodes.is_empty() {
+        return Err(ExportError::Plan(format!(
+            "{} has no episodes to export",
+            src.display()
+        )));
+    }
+    Ok((ds, episodes))
+}
+
+/// The stored bytes an export is compared with: the whole dataset's (shard tables of a
+/// compacted dataset included) when every episode is exported, else the chosen episodes' own
+/// files.
+pub(crate) fn exported_bytes(
+    ds: &crate::store::Dataset,
+    episodes: &[crate::store::CommitRecord],
+) -> Result<u64> {
+    if episodes.len() == ds.episodes().len() {
+        return Ok(ds.stored_bytes()?);
+    }
+    Ok(episodes
+        .iter()
+        .flat_map(|e| e.files.iter())
+        .map(|f| f.size_bytes)
+        .sum())
+}
+
+/// A name of `[a-z0-9_]+` for a foreign key (`observation.images.top` → `observation_images_top`).
+pub(crate) fn field_name(name: &str) -> String {
+    let s: String = name
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() {
+                c.to_ascii_lowercase()
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    let s = s.trim_matches('_').to_string();
+    if s.is_empty() { "x".into() } else { s }
+}
+
 /// Refuses an export whose reward version some episode lacks, naming the first.
 pub(crate) fn require_reward(episodes: &[crate::store::CommitRecord], reward: &str) -> Result<()> {
     match episodes.iter().find(|e| !e.returns.contains_key(reward)) {

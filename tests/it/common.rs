@@ -171,6 +171,25 @@ pub fn hbl(args: &[&str]) -> (i32, String, String) {
     )
 }
 
+/// Runs a Python script with arguments and extra environment variables; panics with its output
+/// unless it succeeds.
+pub fn python_with(env: &[(&str, &Path)], script: &str, args: &[&str]) -> String {
+    let out = std::process::Command::new("python3")
+        .arg("-c")
+        .arg(script)
+        .args(args)
+        .envs(env.iter().map(|(k, v)| (*k, *v)))
+        .output()
+        .expect("run python3 (scripts/setup.sh installs it and the test clients)");
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "python failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
 /// Flips one bit in the middle of a file.
 pub fn flip_bit(path: &Path) {
     let mut bytes = std::fs::read(path).expect("read");

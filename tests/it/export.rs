@@ -26,19 +26,7 @@ fn dataset(dir: &Path, lengths: &[usize]) {
 
 /// Runs a Python script with arguments; panics with its output unless it succeeds.
 fn python(script: &str, args: &[&str]) -> String {
-    let out = Command::new("python3")
-        .arg("-c")
-        .arg(script)
-        .args(args)
-        .output()
-        .expect("run python3 (scripts/setup.sh installs it)");
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(
-        out.status.success(),
-        "python failed:\n{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    stdout
+    crate::common::python_with(&[], script, args)
 }
 
 /// pyarrow + ffprobe check of a LeRobot v3 directory; prints `ok FRAMES`.

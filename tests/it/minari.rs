@@ -6,7 +6,6 @@
 //! nothing written. Without python3 or minari these tests fail, they never skip.
 
 use std::path::Path;
-use std::process::Command;
 
 use hbl::store::Dataset;
 
@@ -15,20 +14,7 @@ use crate::common::hbl;
 /// Runs a Python script with `MINARI_DATASETS_PATH` set; panics with its output unless it
 /// succeeds.
 fn python(minari_root: &Path, script: &str, args: &[&str]) -> String {
-    let out = Command::new("python3")
-        .arg("-c")
-        .arg(script)
-        .args(args)
-        .env("MINARI_DATASETS_PATH", minari_root)
-        .output()
-        .expect("run python3 (scripts/setup.sh installs it and minari)");
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(
-        out.status.success(),
-        "python failed:\n{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    stdout
+    crate::common::python_with(&[("MINARI_DATASETS_PATH", minari_root)], script, args)
 }
 
 fn run_ok(args: &[&str]) -> String {

@@ -329,27 +329,13 @@ impl CameraOut {
 /// nothing is left at `out`.
 pub fn export_lerobot(src: &Path, out: &Path, opts: &LeRobotOptions) -> Result<LeRobotSummary> {
     let started = Instant::now();
-    crate::export::require_verified(src)?;
-    let ds = Dataset::open(src)?;
+    let (ds, episodes) = crate::export::open_episodes(src, opts.episodes.as_deref())?;
     let m = ds.manifest().clone();
-    let episodes = crate::export::select_episodes(&ds, opts.episodes.as_deref())?;
-    if episodes.is_empty() {
-        return Err(ExportError::Plan(format!(
-            "{} has no episodes to export",
-            src.display()
-        )));
-    }
     let reward = opts
         .reward_version
         .clone()
         .unwrap_or_else(|| m.live_reward.clone());
-    if let Some(e) = episodes.iter().find(|e| !e.returns.contains_key(&reward)) {
-        return Err(ExportError::RewardMissing {
-            reward,
-            episode: e.episode_id,
-            has: e.returns.keys().cloned().collect::<Vec<_>>().join(", "),
-        });
-    }
+    crate::export::require_reward(&episodes, &reward)?;
     let (num, den) = m.fps;
     if den == 0 || num % den != 0 {
         return Err(ExportError::Plan(format!(

@@ -371,21 +371,6 @@ impl SrcVideo {
     }
 }
 
-fn sanitize(name: &str) -> String {
-    let s: String = name
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() {
-                c.to_ascii_lowercase()
-            } else {
-                '_'
-            }
-        })
-        .collect();
-    let s = s.trim_matches('_').to_string();
-    if s.is_empty() { "x".into() } else { s }
-}
-
 fn feature_names(ft: &Value, n: usize, prefix: &str) -> Vec<String> {
     let list = match ft.get("names") {
         Some(Value::Array(a)) => a
@@ -749,7 +734,7 @@ fn camera_spec(
             ));
         }
     };
-    let name = sanitize(k.strip_prefix("observation.images.").unwrap_or(k));
+    let name = crate::export::field_name(k.strip_prefix("observation.images.").unwrap_or(k));
     let spec = if is_depth {
         CameraSpec {
             kind: CameraKind::Depth,
@@ -989,7 +974,7 @@ fn config_for_lerobot(
         FieldSpec::new("lerobot_repeated", DType::Bool, 1),
     ];
     for k in extras {
-        let name = sanitize(k);
+        let name = crate::export::field_name(k);
         sim_fields.push(FieldSpec::new(
             &name,
             DType::F64,

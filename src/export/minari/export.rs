@@ -93,16 +93,8 @@ pub struct MinariSummary {
 /// it wrote.
 pub fn export_minari(src: &Path, out: &Path, opts: &MinariOptions) -> Result<MinariSummary> {
     let started = Instant::now();
-    crate::export::require_verified(src)?;
-    let ds = Dataset::open(src)?;
+    let (ds, episodes) = crate::export::open_episodes(src, opts.episodes.as_deref())?;
     let m = ds.manifest().clone();
-    let episodes = crate::export::select_episodes(&ds, opts.episodes.as_deref())?;
-    if episodes.is_empty() {
-        return Err(ExportError::Plan(format!(
-            "{} has no episodes to export",
-            src.display()
-        )));
-    }
     let reward = opts
         .reward_version
         .clone()
@@ -132,15 +124,7 @@ pub fn export_minari(src: &Path, out: &Path, opts: &MinariOptions) -> Result<Min
     };
     match plan.write(&episodes, out, &dataset_id, mode) {
         Ok((steps, infos, env_id, recoverable)) => {
-            let dataset_bytes = if episodes.len() == ds.episodes().len() {
-                ds.stored_bytes()?
-            } else {
-                episodes
-                    .iter()
-                    .flat_map(|e| e.files.iter())
-                    .map(|f| f.size_bytes)
-                    .sum()
-            };
+            let dataset_bytes = crate::export::exported_bytes(&ds, &episodes)?;
             Ok(MinariSummary {
                 out: out.to_path_buf(),
                 dataset_id,
@@ -226,30 +210,16 @@ fn plan_layout(
     let camera_part = |c: &crate::store::CameraConfig| Part::Camera {
         name: c.spec.name.clone(),
     };
+    let state_only = |space| {
+        let parts = vec![(None, Part::State { from: 0, len: dim })];
+        (Layout { space, parts }, "state")
+    };
     match opts.observations {
-        None => {
-            if let Some(layout) = sidecar.and_then(|s| Layout::from_value(&s.layout)) {
-                return Ok((layout, "source"));
-            }
-            let parts = vec![(None, Part::State { from: 0, len: dim })];
-            Ok((
-                Layout {
-                    space: state,
-                    parts,
-                },
-                "state",
-            ))
-        }
-        Some(ObservationMode::State) => {
-            let parts = vec![(None, Part::State { from: 0, len: dim })];
-            Ok((
-                Layout {
-                    space: state,
-                    parts,
-                },
-                "state",
-            ))
-        }
+        None => match sidecar.and_then(|s| Layout::from_value(&s.layout)) {
+            Some(layout) => Ok((layout, "source")),
+            None => Ok(state_only(state)),
+        },
+        Some(ObservationMode::State) => Ok(state_only(state)),
         Some(ObservationMode::Image) => {
             let c = match &opts.camera {
                 Some(name) => rgb.iter().find(|c| &c.spec.name == name).ok_or_else(|| {

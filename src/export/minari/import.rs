@@ -23,7 +23,7 @@ use serde_json::{Value, json};
 use super::meta::{self, HblSection, Layout, Part, SourceMeta, SourceSidecar};
 use super::space::Space;
 use super::storage::{self, DataFormat};
-use crate::export::{ExportError, FieldNote, Result};
+use crate::export::{ExportError, FieldNote, Result, field_name};
 use crate::spec::{ActionDim, ActionSpec, CameraSpec, DType, EnvSpec, FieldSpec};
 use crate::store::video::CodecProfile;
 use crate::store::{
@@ -223,21 +223,6 @@ fn layout_cameras(layout: &Layout) -> Vec<CameraConfig> {
             Part::State { .. } => None,
         })
         .collect()
-}
-
-/// A name of `[a-z0-9_]+` for a Minari key.
-fn field_name(key: &str) -> String {
-    let s: String = key
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() {
-                c.to_ascii_lowercase()
-            } else {
-                '_'
-            }
-        })
-        .collect();
-    if s.is_empty() { "x".into() } else { s }
 }
 
 /// The layout of an observation space hbl did not write: RGB images (even sizes hbl stores)
