@@ -50,6 +50,7 @@ use rand_chacha::ChaCha8Rng;
 
 use hbl::rl::backend;
 use hbl::rl::nets::{batch_norm_rows, column_mean, group_norm_rows};
+use hbl::rl::replay::StepRecord;
 
 /// One timed variant: a name and the closure that runs it once.
 struct Variant<'a> {
@@ -1108,8 +1109,19 @@ fn filled_learner(batch: usize, px: usize) -> hbl::rl::Ddqn {
     let mut o = obs();
     for t in 0..2000u64 {
         let next = obs();
-        d.add_transition(0, 2 * (t / 50), &o, 3, 0.5, &next, t % 50 == 49, false)
-            .expect("add");
+        d.add_transition(
+            0,
+            2 * (t / 50),
+            StepRecord {
+                obs: &o,
+                action: 3,
+                reward: 0.5,
+                next_obs: &next,
+                terminated: t % 50 == 49,
+                truncated: false,
+            },
+        )
+        .expect("add");
         o = next;
     }
     d
@@ -1542,8 +1554,19 @@ fn filled_state_learner(config: &hbl::rl::DdqnConfig) -> hbl::rl::Ddqn {
     let mut o = obs();
     for t in 0..2000u64 {
         let next = obs();
-        d.add_transition(0, 2 * (t / 50), &o, 3, 0.5, &next, t % 50 == 49, false)
-            .expect("add");
+        d.add_transition(
+            0,
+            2 * (t / 50),
+            StepRecord {
+                obs: &o,
+                action: 3,
+                reward: 0.5,
+                next_obs: &next,
+                terminated: t % 50 == 49,
+                truncated: false,
+            },
+        )
+        .expect("add");
         o = next;
     }
     d

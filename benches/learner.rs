@@ -26,6 +26,7 @@ use rand_chacha::ChaCha8Rng;
 
 use hbl::env::{Frame, Observation};
 use hbl::rl::nets::{ImageShape, NetInput, NetKind, QNet};
+use hbl::rl::replay::StepRecord;
 use hbl::rl::{Ddqn, DdqnConfig, backend};
 use hbl::spec::{ActionDim, ActionSpec, EnvSpec};
 
@@ -100,12 +101,14 @@ fn filled_c(
         d.add_transition(
             0,
             (t / 50) as u64,
-            &obs,
-            rng.random_range(0..51),
-            rng.random_range(-1.0..1.0),
-            &next,
-            end,
-            false,
+            StepRecord {
+                obs: &obs,
+                action: rng.random_range(0..51),
+                reward: rng.random_range(-1.0..1.0),
+                next_obs: &next,
+                terminated: end,
+                truncated: false,
+            },
         )
         .expect("add");
         obs = if end {

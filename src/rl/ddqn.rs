@@ -43,7 +43,7 @@ use super::config::{DdqnConfig, GreedyNet, LossKind, OptimizerKind, TargetKind};
 use super::encoder::{self, FeatureCache, PretrainShape, PretrainStats};
 use super::explore::RngState;
 use super::nets::{ImageShape, NetInput, NetKind, QNet, observation_input};
-use super::replay::{Batch, ReplayBuffer};
+use super::replay::{Batch, ReplayBuffer, StepRecord};
 use crate::env::{Observation, Step, derive_seed};
 use crate::spec::EnvSpec;
 
@@ -660,34 +660,25 @@ impl Ddqn {
     /// Stores a transition of `stream` (one per environment) from episode `episode_id`, for the
     /// network `assign_net(episode_id)`. `action` must be the executed action the environment
     /// reported (`Step::action_index`).
-    #[allow(clippy::too_many_arguments)]
     pub fn add_transition(
         &mut self,
         stream: usize,
         episode_id: u64,
-        obs: &Observation,
-        action: u32,
-        reward: f64,
-        next_obs: &Observation,
-        terminated: bool,
-        truncated: bool,
+        step: StepRecord<'_>,
     ) -> Result<(), RlError> {
+        self.check_action(step.action)?;
+        self.replay
+            .add_transition(stream, assign_net(episode_id), step)
+    }
+
+    fn check_action(&self, action: u32) -> Result<(), RlError> {
         if action as usize >= self.n_actions {
             return Err(RlError::Observation(format!(
                 "action {action} is outside 0..{}",
                 self.n_actions
             )));
         }
-        self.replay.add_transition(
-            stream,
-            assign_net(episode_id),
-            obs,
-            action,
-            reward,
-            next_obs,
-            terminated,
-            truncated,
-        )
+        Ok(())
     }
 
     /// Switches to fixed-ratio minibatches (`--mix batch`, as RLPD): a second replay ring of
@@ -732,62 +723,30 @@ impl Ddqn {
         step: &Step,
         offline: bool,
     ) -> Result<(), RlError> {
-        let add = if offline {
-            Self::add_offline_transition
+        let record = StepRecord::of(obs, step);
+        if offline {
+            self.add_offline_transition(stream, episode_id, record)
         } else {
-            Self::add_transition
-        };
-        add(
-            self,
-            stream,
-            episode_id,
-            obs,
-            step.action_index,
-            step.reward,
-            &step.observation,
-            step.terminated,
-            step.truncated,
-        )
+            self.add_transition(stream, episode_id, record)
+        }
     }
 
     /// `add_transition` of an offline (playback) transition: into the offline ring
     /// (`enable_offline_buffer`), or else into the main ring; either way marked
     /// `Transition::offline`.
-    #[allow(clippy::too_many_arguments)]
     pub fn add_offline_transition(
         &mut self,
         stream: usize,
         episode_id: u64,
-        obs: &Observation,
-        action: u32,
-        reward: f64,
-        next_obs: &Observation,
-        terminated: bool,
-        truncated: bool,
+        step: StepRecord<'_>,
     ) -> Result<(), RlError> {
-        let Some((ring, _)) = self.offline.as_mut() else {
-            self.replay.set_stream_offline(stream, true);
-            return self.add_transition(
-                stream, episode_id, obs, action, reward, next_obs, terminated, truncated,
-            );
+        self.check_action(step.action)?;
+        let ring = match self.offline.as_mut() {
+            Some((ring, _)) => ring,
+            None => &mut self.replay,
         };
         ring.set_stream_offline(stream, true);
-        if action as usize >= self.n_actions {
-            return Err(RlError::Observation(format!(
-                "action {action} is outside 0..{}",
-                self.n_actions
-            )));
-        }
-        ring.add_transition(
-            stream,
-            assign_net(episode_id),
-            obs,
-            action,
-            reward,
-            next_obs,
-            terminated,
-            truncated,
-        )
+        ring.add_transition(stream, assign_net(episode_id), step)
     }
 
     /// Samples network `net`'s minibatch into `self.batches[net]`; `false` when it has no
@@ -1278,10 +1237,32 @@ mod tests {
         // (even episode id), 100 of each kind.
         for k in 0..100 {
             learner
-                .add_offline_transition(0, 0, &obs(k), 0, 1.0, &obs(k + 1), false, false)
+                .add_offline_transition(
+                    0,
+                    0,
+                    StepRecord {
+                        obs: &obs(k),
+                        action: 0,
+                        reward: 1.0,
+                        next_obs: &obs(k + 1),
+                        terminated: false,
+                        truncated: false,
+                    },
+                )
                 .unwrap();
             learner
-                .add_transition(1, 0, &obs(k), 0, 0.0, &obs(k + 1), false, false)
+                .add_transition(
+                    1,
+                    0,
+                    StepRecord {
+                        obs: &obs(k),
+                        action: 0,
+                        reward: 0.0,
+                        next_obs: &obs(k + 1),
+                        terminated: false,
+                        truncated: false,
+                    },
+                )
                 .unwrap();
         }
         assert_eq!(learner.offline_replay().map(|r| r.len(0)), Some(100));
@@ -1302,7 +1283,18 @@ mod tests {
         only_offline.enable_offline_buffer(0.25).unwrap();
         for k in 0..10 {
             only_offline
-                .add_offline_transition(0, 0, &obs(k), 0, 1.0, &obs(k + 1), false, false)
+                .add_offline_transition(
+                    0,
+                    0,
+                    StepRecord {
+                        obs: &obs(k),
+                        action: 0,
+                        reward: 1.0,
+                        next_obs: &obs(k + 1),
+                        terminated: false,
+                        truncated: false,
+                    },
+                )
                 .unwrap();
         }
         assert!(only_offline.sample_batch(0).unwrap());

@@ -21,7 +21,34 @@ use serde::{Deserialize, Serialize};
 
 use super::RlError;
 use super::nets::{ImageShape, frames_to_chw, frames_to_patches};
-use crate::env::Observation;
+use crate::env::{Observation, Step};
+
+/// One environment step as the rings take it: `obs --action--> next_obs`, its reward and how
+/// the episode ended there (`terminated`: no bootstrap; `truncated`: bootstrap).
+#[derive(Debug, Clone, Copy)]
+pub struct StepRecord<'a> {
+    pub obs: &'a Observation,
+    /// The executed action (`Step::action_index`).
+    pub action: u32,
+    pub reward: f64,
+    pub next_obs: &'a Observation,
+    pub terminated: bool,
+    pub truncated: bool,
+}
+
+impl<'a> StepRecord<'a> {
+    /// The step `obs → step` an environment reported.
+    pub fn of(obs: &'a Observation, step: &'a Step) -> Self {
+        Self {
+            obs,
+            action: step.action_index,
+            reward: step.reward,
+            next_obs: &step.observation,
+            terminated: step.terminated,
+            truncated: step.truncated,
+        }
+    }
+}
 
 /// A stored transition: observation sequence numbers and what happened between them.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -376,18 +403,20 @@ impl ReplayBuffer {
     /// the action the environment executed (`Step::action_index`). An episode ends at
     /// `terminated` (no bootstrap) or `truncated` (bootstrap); a stream that jumps to an
     /// observation that does not continue it closes its open steps as truncated.
-    #[allow(clippy::too_many_arguments)]
     pub fn add_transition(
         &mut self,
         stream: usize,
         net: usize,
-        obs: &Observation,
-        action: u32,
-        reward: f64,
-        next_obs: &Observation,
-        terminated: bool,
-        truncated: bool,
+        step: StepRecord<'_>,
     ) -> Result<(), RlError> {
+        let StepRecord {
+            obs,
+            action,
+            reward,
+            next_obs,
+            terminated,
+            truncated,
+        } = step;
         if net > 1 {
             return Err(RlError::Config(format!(
                 "network {net} does not exist (0 or 1)"
@@ -746,12 +775,14 @@ mod tests {
             rb.add_transition(
                 0,
                 0,
-                &obs(t as f32, None),
-                t,
-                1.0,
-                &obs(t as f32 + 1.0, None),
-                false,
-                t == 4,
+                StepRecord {
+                    obs: &obs(t as f32, None),
+                    action: t,
+                    reward: 1.0,
+                    next_obs: &obs(t as f32 + 1.0, None),
+                    terminated: false,
+                    truncated: t == 4,
+                },
             )
             .expect("add");
         }
@@ -777,12 +808,14 @@ mod tests {
             rb.add_transition(
                 0,
                 1,
-                &obs(t as f32, None),
-                t as u32,
-                *r,
-                &obs(t as f32 + 1.0, None),
-                t == 3,
-                false,
+                StepRecord {
+                    obs: &obs(t as f32, None),
+                    action: t as u32,
+                    reward: *r,
+                    next_obs: &obs(t as f32 + 1.0, None),
+                    terminated: t == 3,
+                    truncated: false,
+                },
             )
             .expect("add");
         }
@@ -806,8 +839,19 @@ mod tests {
         assert_eq!((q[3].reward, q[3].bootstrap), (8.0, 0.0));
         // A truncated episode bootstraps its tail.
         let mut rb = ReplayBuffer::new(100, 2, None, 0.5, 1).expect("rb");
-        rb.add_transition(0, 0, &obs(0.0, None), 0, 1.0, &obs(1.0, None), false, true)
-            .expect("add");
+        rb.add_transition(
+            0,
+            0,
+            StepRecord {
+                obs: &obs(0.0, None),
+                action: 0,
+                reward: 1.0,
+                next_obs: &obs(1.0, None),
+                terminated: false,
+                truncated: true,
+            },
+        )
+        .expect("add");
         assert_eq!(rb.queues[0][0].bootstrap, 0.5);
     }
 
@@ -828,12 +872,14 @@ mod tests {
                     rb.add_transition(
                         (ep % 3) as usize,
                         (ep % 2) as usize,
-                        &obs_c(v, Some(px), channels),
-                        t,
-                        0.0,
-                        &obs_c(v + 1.0, Some(px), channels),
-                        false,
-                        t == 29,
+                        StepRecord {
+                            obs: &obs_c(v, Some(px), channels),
+                            action: t,
+                            reward: 0.0,
+                            next_obs: &obs_c(v + 1.0, Some(px), channels),
+                            terminated: false,
+                            truncated: t == 29,
+                        },
                     )
                     .expect("add");
                 }
@@ -861,12 +907,14 @@ mod tests {
                 .add_transition(
                     0,
                     0,
-                    &obs_c(0.0, Some(px), 3 + channels % 3 + 1),
-                    0,
-                    0.0,
-                    &obs_c(1.0, Some(px), channels),
-                    false,
-                    false,
+                    StepRecord {
+                        obs: &obs_c(0.0, Some(px), 3 + channels % 3 + 1),
+                        action: 0,
+                        reward: 0.0,
+                        next_obs: &obs_c(1.0, Some(px), channels),
+                        terminated: false,
+                        truncated: false,
+                    },
                 )
                 .err()
                 .map(|e| e.to_string())
@@ -887,12 +935,14 @@ mod tests {
             rb.add_transition(
                 t as usize % 2,
                 t as usize % 2,
-                &obs_c(t as f32, Some(16), 6),
-                t,
-                0.5,
-                &obs_c(t as f32 + 0.5, Some(16), 6),
-                t % 7 == 0,
-                false,
+                StepRecord {
+                    obs: &obs_c(t as f32, Some(16), 6),
+                    action: t,
+                    reward: 0.5,
+                    next_obs: &obs_c(t as f32 + 0.5, Some(16), 6),
+                    terminated: t % 7 == 0,
+                    truncated: false,
+                },
             )
             .expect("add");
         }
@@ -913,12 +963,14 @@ mod tests {
             rb.add_transition(
                 0,
                 0,
-                &obs(0.0, None),
-                0,
-                0.0,
-                &obs(1.0, Some(16)),
-                false,
-                false
+                StepRecord {
+                    obs: &obs(0.0, None),
+                    action: 0,
+                    reward: 0.0,
+                    next_obs: &obs(1.0, Some(16)),
+                    terminated: false,
+                    truncated: false
+                }
             )
             .is_err()
         );
@@ -926,12 +978,14 @@ mod tests {
             rb.add_transition(
                 0,
                 0,
-                &obs(0.0, Some(8)),
-                0,
-                0.0,
-                &obs(1.0, Some(16)),
-                false,
-                false
+                StepRecord {
+                    obs: &obs(0.0, Some(8)),
+                    action: 0,
+                    reward: 0.0,
+                    next_obs: &obs(1.0, Some(16)),
+                    terminated: false,
+                    truncated: false
+                }
             )
             .is_err()
         );
@@ -939,12 +993,14 @@ mod tests {
             rb.add_transition(
                 0,
                 2,
-                &obs(0.0, Some(16)),
-                0,
-                0.0,
-                &obs(1.0, Some(16)),
-                false,
-                false
+                StepRecord {
+                    obs: &obs(0.0, Some(16)),
+                    action: 0,
+                    reward: 0.0,
+                    next_obs: &obs(1.0, Some(16)),
+                    terminated: false,
+                    truncated: false
+                }
             )
             .is_err()
         );

@@ -11,7 +11,7 @@ use hbl::env::{Env, EnvError, Frame, ObsMode, Observation, OuConfig, Policy, Ste
 use hbl::rl::ddqn::module_values;
 use hbl::rl::explore::OuNoise;
 use hbl::rl::nets::NetKind;
-use hbl::rl::replay::{Batch, ReplayBuffer};
+use hbl::rl::replay::{Batch, ReplayBuffer, StepRecord};
 use hbl::rl::{CheckpointPolicy, Ddqn, DdqnConfig, NormKind, RunInfo, TrainPlan, metrics};
 use hbl::spec::{ActionDim, ActionSpec, CameraSpec, DType, EnvSpec, FieldSpec};
 use rand::{Rng, SeedableRng};
@@ -381,12 +381,14 @@ fn each_transition_trains_exactly_the_network_of_its_episode() {
             d.add_transition(
                 (e % 2) as usize,
                 e,
-                &obs,
-                step.action_index,
-                step.reward,
-                &step.observation,
-                false,
-                t == e,
+                StepRecord {
+                    obs: &obs,
+                    action: step.action_index,
+                    reward: step.reward,
+                    next_obs: &step.observation,
+                    terminated: false,
+                    truncated: t == e,
+                },
             )
             .expect("add");
             obs = step.observation;
@@ -397,8 +399,19 @@ fn each_transition_trains_exactly_the_network_of_its_episode() {
     let mut d = Ddqn::new(&config, &spec, NetKind::State, None, 0).expect("learner");
     let obs = env.reset(0);
     let step = env.step(2).expect("step");
-    d.add_transition(0, 1, &obs, 2, step.reward, &step.observation, false, false)
-        .expect("add");
+    d.add_transition(
+        0,
+        1,
+        StepRecord {
+            obs: &obs,
+            action: 2,
+            reward: step.reward,
+            next_obs: &step.observation,
+            terminated: false,
+            truncated: false,
+        },
+    )
+    .expect("add");
     assert!(d.update_net(0).expect("update").is_none());
     assert!(d.update_net(1).expect("update").is_some());
     assert_eq!(d.updates(), [0, 1]);
@@ -499,8 +512,19 @@ fn target_networks_keep_their_own_batchnorm_statistics() {
         let mut obs = env.reset(e);
         for _ in 0..10 {
             let step = env.step(0).expect("step");
-            d2.add_transition(0, 0, &obs, 0, step.reward, &step.observation, false, false)
-                .expect("add");
+            d2.add_transition(
+                0,
+                0,
+                StepRecord {
+                    obs: &obs,
+                    action: 0,
+                    reward: step.reward,
+                    next_obs: &step.observation,
+                    terminated: false,
+                    truncated: false,
+                },
+            )
+            .expect("add");
             obs = step.observation;
         }
     }
@@ -634,12 +658,14 @@ fn replay_ring_of_64px_frames_stays_within_its_memory_bound() {
             rb.add_transition(
                 stream,
                 (e % 2) as usize,
-                &obs,
-                0,
-                0.0,
-                &next,
-                t + 1 == len,
-                false,
+                StepRecord {
+                    obs: &obs,
+                    action: 0,
+                    reward: 0.0,
+                    next_obs: &next,
+                    terminated: t + 1 == len,
+                    truncated: false,
+                },
             )
             .expect("add");
             obs = next;
@@ -1438,20 +1464,27 @@ fn pretraining_draws_from_the_offline_ring_of_batch_mixing() {
 fn distillation_pulls_the_q_values_to_the_teachers() {
     let spec = Corridor::new(ObsMode::State).spec.clone();
     let mut teacher = Ddqn::new(&tiny_config(), &spec, NetKind::State, None, 9).expect("teacher");
-    let cells: Vec<Observation> = (0..3).map(|s| Corridor::new(ObsMode::State).reset(s)).collect();
+    let cells: Vec<Observation> = (0..3)
+        .map(|s| Corridor::new(ObsMode::State).reset(s))
+        .collect();
     let wanted = teacher.q_values(&cells).expect("teacher q");
     let distance_after = |weight: f64| {
         let mut config = tiny_config();
         config.teacher_weight = weight;
         config.cql_weight = 0.0;
         let mut d = Ddqn::new(&config, &spec, NetKind::State, None, 5).expect("learner");
-        d.set_teacher(teacher.acting_net().clone()).expect("teacher");
+        d.set_teacher(teacher.acting_net().clone())
+            .expect("teacher");
         add_random_steps(&mut d, &mut Corridor::new(ObsMode::State), 20, 3, false);
         for _ in 0..1000 {
             d.update().expect("update");
         }
         let q = d.q_values(&cells).expect("q");
-        q.iter().zip(&wanted).map(|(a, b)| (a - b).abs()).sum::<f32>() / q.len() as f32
+        q.iter()
+            .zip(&wanted)
+            .map(|(a, b)| (a - b).abs())
+            .sum::<f32>()
+            / q.len() as f32
     };
     let (without, with) = (distance_after(0.0), distance_after(10.0));
     assert!(
