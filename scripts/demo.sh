@@ -1,8 +1,13 @@
 #!/usr/bin/env bash
 # The main job of the README on a built-in default: installs what is missing, builds hbl and
-# runs `hbl demo` (records a small Needle Master dataset, verifies it and summarises it).
+# runs `hbl demo` (curriculum Hybrid Batch Learning on Needle Master: a state learner's
+# recorded episodes, verified and reshaped, teach an image network; then a state network on
+# the same data). hbl is built by the test command's build (`cargo test --no-run` builds the
+# binary too), so `scripts/test.sh` afterwards compiles nothing again: `cargo build --bin hbl`
+# resolves other features of the dependencies than the test build and would rebuild them.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-cargo build --release --locked --bin hbl
+echo "demo: building hbl (a first build takes about 20 minutes on two cores)" >&2
+cargo test --release --locked --no-run
 exec ./target/release/hbl demo "$@"

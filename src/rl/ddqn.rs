@@ -658,8 +658,8 @@ impl Ddqn {
     }
 
     /// Stores a transition of `stream` (one per environment) from episode `episode_id`, for the
-    /// network `assign_net(episode_id)`. `action` must be the executed action the environment
-    /// reported (`Step::action_index`).
+    /// network `assign_net(episode_id)`. `step.action` must be the executed action the
+    /// environment reported (`Step::action_index`).
     pub fn add_transition(
         &mut self,
         stream: usize,
@@ -671,6 +671,7 @@ impl Ddqn {
             .add_transition(stream, assign_net(episode_id), step)
     }
 
+    /// Refuses an action index outside the action space.
     fn check_action(&self, action: u32) -> Result<(), RlError> {
         if action as usize >= self.n_actions {
             return Err(RlError::Observation(format!(
