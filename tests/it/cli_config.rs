@@ -89,3 +89,57 @@ fn bad_configs_exit_2_naming_the_flag_and_the_file() {
         }
     }
 }
+
+/// `--teacher checkpoint:RUN` and `--pretrain-steps`: a run keeps its teacher in `run.json`
+/// and the pre-training steps in `config.json`; a teacher that is not `checkpoint:RUN`, or a
+/// run that is not state-mode, is refused naming it; `--pretrain-steps` on a config that
+/// cannot pre-train names the flag.
+#[test]
+fn teacher_and_pretrain_steps_flags() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = |name: &str| tmp.path().join(name).to_str().unwrap().to_string();
+    let (teacher, student, image_teacher) = (path("teacher"), path("student"), path("image"));
+    let (bad2, bad3) = (path("bad2"), path("bad3"));
+    let train = |extra: &[&str]| {
+        let mut args = vec!["train", "--env", "needle:two-gates", "--steps", "200"];
+        args.extend(["--workers", "2"]);
+        args.extend(extra);
+        hbl(&args)
+    };
+    let (code, _, err) = train(&["--out", &teacher]);
+    assert_eq!(code, 0, "{err}");
+    let image = ["--mode", "image", "--size", "16"];
+    let with_teacher = format!("checkpoint:{teacher}");
+    let mut args = image.to_vec();
+    args.extend(["--teacher", &with_teacher, "--pretrain-steps", "10"]);
+    args.extend(["--out", &student]);
+    let (code, _, err) = train(&args);
+    assert_eq!(code, 0, "{err}");
+    let info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(tmp.path().join("student/run.json")).unwrap())
+            .unwrap();
+    assert_eq!(info["teacher"], teacher.as_str());
+    assert_eq!(config_json(&tmp.path().join("student"))["pretrain_steps"], 10);
+
+    let (code, _, err) = train(&["--teacher", &teacher, "--out", &path("bad")]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("expected checkpoint:RUN"), "{err}");
+    let mut args = image.to_vec();
+    args.extend(["--out", &image_teacher]);
+    assert_eq!(train(&args).0, 0);
+    let not_state = format!("checkpoint:{image_teacher}");
+    let mut args = image.to_vec();
+    args.extend(["--teacher", &not_state, "--out", &bad2]);
+    let (code, _, err) = train(&args);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains(&image_teacher) && err.contains("a teacher must be a state-mode run"),
+        "{err}"
+    );
+    let config = r#"{"net": {"freeze_encoder": false}, "pretrain_steps": 0}"#;
+    let mut args = image.to_vec();
+    args.extend(["--pretrain-steps", "5", "--config", config, "--out", &bad3]);
+    let (code, _, err) = train(&args);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--pretrain-steps") && err.contains("freeze_encoder"), "{err}");
+}
