@@ -318,6 +318,12 @@ fn verify(dir: &std::path::Path, as_json: bool) -> anyhow::Result<Outcome> {
             report.bytes_checked,
             report.problems.len()
         );
+        for (version, n) in &report.rewards_missing {
+            println!(
+                "note: reward version {version} is missing from {n} of {} episodes; hint: hbl reshape adds it to every episode",
+                report.episodes_checked
+            );
+        }
         if report.leftovers > 0 {
             tracing::info!(
                 count = report.leftovers,

@@ -18,6 +18,9 @@ pub enum StoreError {
         #[source]
         source: std::io::Error,
     },
+    /// A path the dataset lists (or needs) that is a directory, device or FIFO.
+    #[error("not a regular file: {path}")]
+    NotAFile { path: PathBuf },
     #[error("no dataset here: {path} has no manifest.json")]
     NotADataset { path: PathBuf },
     #[error("a dataset already exists at {path}")]

@@ -325,8 +325,7 @@ pub fn shards_dir(dir: &Path) -> PathBuf {
 
 pub fn read_shard_manifest(shard_dir: &Path) -> Result<ShardManifest> {
     let path = shard_dir.join(SHARD_FILE);
-    let bytes =
-        fs::read(&path).map_err(|e| StoreError::io("reading a shard manifest", &path, e))?;
+    let bytes = read_limited(&path, "a shard manifest", MAX_JSON_BYTES)?;
     let m: ShardManifest = serde_json::from_slice(&bytes).map_err(|e| StoreError::BadManifest {
         path: path.clone(),
         message: e.to_string(),
@@ -338,6 +337,9 @@ pub fn read_shard_manifest(shard_dir: &Path) -> Result<ShardManifest> {
             supported: FORMAT_VERSION,
         });
     }
+    check_shard_names(&m)
+        .and_then(|()| check_shard_counts(&m))
+        .map_err(|message| StoreError::BadManifest { path, message })?;
     Ok(m)
 }
 
@@ -378,6 +380,61 @@ pub fn frame_index_file(camera: &str) -> String {
     format!("cam-{camera}.index.parquet")
 }
 
+/// The most bytes a JSON file of a dataset (manifest, commit record, shard manifest) may hold:
+/// far above any real one, and a bound on what a hostile or damaged dataset makes us read.
+pub const MAX_JSON_BYTES: u64 = 256 << 20;
+
+/// A file name read from a commit record or shard manifest must be a plain name inside its own
+/// directory: joined onto that directory it names a file there and nowhere else (no `/`, no
+/// `..`, not absolute, not hidden like the writers' temporary files).
+pub fn check_plain_file_name(name: &str) -> std::result::Result<(), String> {
+    let mut parts = Path::new(name).components();
+    let one_normal =
+        matches!(parts.next(), Some(std::path::Component::Normal(_))) && parts.next().is_none();
+    if one_normal
+        && name.len() <= 255
+        && !name.starts_with('.')
+        && !name.contains(['/', '\\', '\0', ':'])
+    {
+        Ok(())
+    } else {
+        Err(format!(
+            "file name {name:?} is not a plain file name inside its directory"
+        ))
+    }
+}
+
+/// Reads a whole file of at most `limit` bytes (a JSON file of the dataset), refusing anything
+/// that is not a regular file (a device, a FIFO) or is larger, before reading it.
+pub fn read_limited(path: &Path, what: &str, limit: u64) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let f = open_regular(path, what)?;
+    let mut bytes = Vec::new();
+    f.take(limit.saturating_add(1))
+        .read_to_end(&mut bytes)
+        .map_err(|e| StoreError::io(format!("reading {what}"), path, e))?;
+    if bytes.len() as u64 > limit {
+        return Err(StoreError::BadManifest {
+            path: path.to_path_buf(),
+            message: format!("{what} is larger than {limit} bytes"),
+        });
+    }
+    Ok(bytes)
+}
+
+/// Opens a file for reading after checking it is a regular file: a device or FIFO named by a
+/// damaged dataset would otherwise be read without end or block forever.
+fn open_regular(path: &Path, what: &str) -> Result<fs::File> {
+    let meta =
+        fs::metadata(path).map_err(|e| StoreError::io(format!("reading {what}"), path, e))?;
+    if !meta.is_file() {
+        return Err(StoreError::NotAFile {
+            path: path.to_path_buf(),
+        });
+    }
+    fs::File::open(path).map_err(|e| StoreError::io(format!("opening {what}"), path, e))
+}
+
 /// Reward version names become file names: keep them tame.
 pub fn validate_reward_name(name: &str) -> Result<()> {
     let ok = !name.is_empty()
@@ -397,14 +454,14 @@ pub fn validate_reward_name(name: &str) -> Result<()> {
 
 pub fn read_manifest(dir: &Path) -> Result<Manifest> {
     let path = dir.join(MANIFEST_FILE);
-    let bytes = match fs::read(&path) {
+    let bytes = match read_limited(&path, "the manifest", MAX_JSON_BYTES) {
         Ok(b) => b,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+        Err(StoreError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
             return Err(StoreError::NotADataset {
                 path: dir.to_path_buf(),
             });
         }
-        Err(e) => return Err(StoreError::io("reading the manifest", &path, e)),
+        Err(e) => return Err(e),
     };
     // Check the version before the full schema, so a newer format says so instead of
     // failing on a field it added.
@@ -456,7 +513,50 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest> {
             ),
         });
     }
+    check_manifest_names(&manifest).map_err(|message| StoreError::BadManifest {
+        path: path.clone(),
+        message,
+    })?;
+    check_fps(manifest.fps).map_err(|message| StoreError::BadManifest { path, message })?;
     Ok(manifest)
+}
+
+/// The most frames per second a dataset may declare: far above any camera, and low enough that
+/// every consumer's integer types (LeRobot's `i32` fps, a 1/fps time base) hold it.
+pub const MAX_FPS: u32 = 100_000;
+
+/// A frame rate as a rational: both terms positive, at most `MAX_FPS` frames per second.
+pub fn check_fps(fps: (u32, u32)) -> std::result::Result<(), String> {
+    let (num, den) = fps;
+    if num == 0 || den == 0 {
+        return Err(format!("frame rate {num}/{den} is not positive"));
+    }
+    if u64::from(num) > u64::from(den) * u64::from(MAX_FPS) {
+        return Err(format!(
+            "frame rate {num}/{den} is above {MAX_FPS} frames per second"
+        ));
+    }
+    Ok(())
+}
+
+/// Names of the manifest that become file names: reward versions and cameras.
+fn check_manifest_names(manifest: &Manifest) -> std::result::Result<(), String> {
+    let reward_name = |name: &str| validate_reward_name(name).map_err(|e| e.to_string());
+    reward_name(&manifest.live_reward)?;
+    for v in &manifest.reward_versions {
+        reward_name(&v.name)?;
+    }
+    if !manifest
+        .reward_versions
+        .iter()
+        .any(|v| v.name == manifest.live_reward)
+    {
+        return Err(format!(
+            "the live reward version {} is not among the reward versions",
+            manifest.live_reward
+        ));
+    }
+    Ok(())
 }
 
 pub fn write_manifest(dir: &Path, manifest: &Manifest) -> Result<()> {
@@ -469,7 +569,7 @@ pub fn write_manifest(dir: &Path, manifest: &Manifest) -> Result<()> {
 }
 
 pub fn read_commit(path: &Path) -> Result<CommitRecord> {
-    let bytes = fs::read(path).map_err(|e| StoreError::io("reading a commit record", path, e))?;
+    let bytes = read_limited(path, "a commit record", MAX_JSON_BYTES)?;
     parse_commit(path, &bytes)
 }
 
@@ -510,7 +610,102 @@ pub fn parse_commit(path: &Path, bytes: &[u8]) -> Result<CommitRecord> {
             supported: FORMAT_VERSION,
         });
     }
+    check_commit_names(&record).map_err(|message| StoreError::BadManifest {
+        path: path.to_path_buf(),
+        message,
+    })?;
     Ok(record)
+}
+
+/// Every name of a commit record that becomes a path: its files, its reward versions, its shard.
+fn check_commit_names(record: &CommitRecord) -> std::result::Result<(), String> {
+    let mut seen = BTreeSet::new();
+    for f in &record.files {
+        check_plain_file_name(&f.name)?;
+        if !seen.insert(f.name.as_str()) {
+            return Err(format!("file {} is listed twice", f.name));
+        }
+    }
+    for version in record.returns.keys() {
+        validate_reward_name(version).map_err(|e| e.to_string())?;
+    }
+    if let Some(c) = &record.compacted
+        && parse_shard_dir_name(&c.shard).is_none()
+    {
+        return Err(format!(
+            "shard name {:?} is not a shard directory name (shard-NNNNNN)",
+            c.shard
+        ));
+    }
+    Ok(())
+}
+
+/// Every name of a shard manifest that becomes a path: its own, its files', its rewards'.
+fn check_shard_names(m: &ShardManifest) -> std::result::Result<(), String> {
+    if parse_shard_dir_name(&m.name).is_none() {
+        return Err(format!(
+            "shard name {:?} is not a shard directory name (shard-NNNNNN)",
+            m.name
+        ));
+    }
+    let mut seen = BTreeSet::new();
+    for f in &m.files {
+        check_plain_file_name(&f.name)?;
+        if !seen.insert(f.name.as_str()) {
+            return Err(format!("file {} is listed twice", f.name));
+        }
+    }
+    for (version, r) in &m.rewards {
+        validate_reward_name(version).map_err(|e| e.to_string())?;
+        check_plain_file_name(&r.file)?;
+        if m.file(&r.file).is_none() {
+            return Err(format!(
+                "reward version {version} names {}, which is not listed",
+                r.file
+            ));
+        }
+        if r.returns.len() != m.episodes.len() || r.stats.len() != m.episodes.len() {
+            return Err(format!(
+                "reward version {version} lists {} returns and {} statistics for {} members",
+                r.returns.len(),
+                r.stats.len(),
+                m.episodes.len()
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The counts of a shard manifest, with checked arithmetic: members in id order with
+/// contiguous rows (each an episode's `length + 1`, so at most 2^32), row groups that are
+/// non-empty and hold exactly the members.
+fn check_shard_counts(m: &ShardManifest) -> std::result::Result<(), String> {
+    let mut offset = 0u64;
+    for (i, member) in m.episodes.iter().enumerate() {
+        if member.row_offset != offset || member.rows == 0 || member.rows > 1 << 32 {
+            return Err(format!(
+                "member {i} (episode {}) has rows {}+{}, expected to start at {offset}",
+                member.episode_id, member.row_offset, member.rows
+            ));
+        }
+        offset = offset
+            .checked_add(member.rows)
+            .ok_or_else(|| format!("member {i}'s rows overflow"))?;
+        if i > 0 && m.episodes[i - 1].episode_id >= member.episode_id {
+            return Err(format!(
+                "members are not in id order at episode {}",
+                member.episode_id
+            ));
+        }
+    }
+    let members: u64 = m.row_groups.iter().map(|&n| u64::from(n)).sum();
+    if members != m.episodes.len() as u64 || m.row_groups.contains(&0) {
+        return Err(format!(
+            "row groups hold {members} members, the shard lists {}",
+            m.episodes.len()
+        ));
+    }
+    Ok(())
 }
 
 /// Writes `bytes` to `path` so that a crash leaves either the old file or the new one.
@@ -560,9 +755,12 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 
 /// Size and SHA-256 of a file, streamed so memory stays bounded.
 pub fn hash_file(path: &Path) -> Result<(u64, String)> {
-    use std::io::Read;
-    let mut f =
+    let f =
         fs::File::open(path).map_err(|e| StoreError::io("opening a file to hash it", path, e))?;
+    hash_reader(path, f)
+}
+
+fn hash_reader(path: &Path, mut f: impl std::io::Read) -> Result<(u64, String)> {
     let mut hasher = Sha256::new();
     let mut buf = vec![0u8; 1 << 16];
     let mut size = 0u64;
@@ -584,11 +782,40 @@ pub fn hash_file(path: &Path) -> Result<(u64, String)> {
     Ok((size, s))
 }
 
-/// Reads a whole (small) episode file and checks it against its commit-record entry.
+/// Reads a whole (small) episode file and checks it against its commit-record entry. Its size
+/// is checked first, so the read is bounded by the listed size whatever is at the path.
 pub fn read_checked(path: &Path, entry: &FileEntry) -> Result<Vec<u8>> {
-    let bytes = fs::read(path).map_err(|e| StoreError::io("reading an episode file", path, e))?;
+    let bytes = read_listed(path, entry.size_bytes)?;
     check_bytes(path, entry, &bytes)?;
     Ok(bytes)
+}
+
+/// A whole listed file, read no further than its listed size (checked before reading).
+pub fn read_listed(path: &Path, size_bytes: u64) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let f = open_listed(path, size_bytes)?;
+    let mut bytes = Vec::new();
+    f.take(size_bytes.saturating_add(1))
+        .read_to_end(&mut bytes)
+        .map_err(|e| StoreError::io("reading a listed file", path, e))?;
+    Ok(bytes)
+}
+
+/// Opens a listed file after checking it is a regular file of the listed size.
+pub fn open_listed(path: &Path, size_bytes: u64) -> Result<fs::File> {
+    let f = open_regular(path, "a listed file")?;
+    let actual = f
+        .metadata()
+        .map_err(|e| StoreError::io("reading a file's size", path, e))?
+        .len();
+    if actual != size_bytes {
+        return Err(StoreError::Size {
+            path: path.to_path_buf(),
+            expected: size_bytes,
+            actual,
+        });
+    }
+    Ok(f)
 }
 
 pub fn check_bytes(path: &Path, entry: &FileEntry, bytes: &[u8]) -> Result<()> {
@@ -610,9 +837,12 @@ pub fn check_bytes(path: &Path, entry: &FileEntry, bytes: &[u8]) -> Result<()> {
     Ok(())
 }
 
-/// Checks a file on disk against its entry without holding it in memory.
+/// Checks a file on disk against its entry without holding it in memory, reading no more than
+/// one byte past its listed size.
 pub fn check_file(path: &Path, entry: &FileEntry) -> Result<()> {
-    let (size, sha) = hash_file(path)?;
+    use std::io::Read;
+    let f = open_listed(path, entry.size_bytes)?;
+    let (size, sha) = hash_reader(path, f.take(entry.size_bytes.saturating_add(1)))?;
     if size != entry.size_bytes {
         return Err(StoreError::Size {
             path: path.to_path_buf(),

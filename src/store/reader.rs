@@ -419,7 +419,7 @@ impl Dataset {
                     "step table has {} rows of episode {}, the commit record says {} rows of episode {id}",
                     cols.rows(),
                     cols.episode_id,
-                    record.length + 1
+                    u64::from(record.length) + 1
                 ),
             });
         }
@@ -528,7 +528,7 @@ impl Dataset {
                 message: format!(
                     "camera {camera} has {} frames for {} steps",
                     index.len(),
-                    record.length + 1
+                    u64::from(record.length) + 1
                 ),
             });
         }

@@ -142,8 +142,8 @@ impl DatasetWriter {
                 let path = manifest::episodes_dir(self.dir())
                     .join(manifest::episode_dir_name(*id))
                     .join(COMMIT_FILE);
-                let bytes = fs::read(&path)
-                    .map_err(|e| StoreError::io("reading a commit record", &path, e))?;
+                let bytes =
+                    manifest::read_limited(&path, "a commit record", manifest::MAX_JSON_BYTES)?;
                 let head = manifest::parse_commit_head(&path, &bytes)?;
                 Ok((bytes, head))
             })
@@ -308,10 +308,7 @@ fn plan_shard_rewards(
                     version.name, r.file
                 ),
             })?;
-            let bytes = Bytes::from(
-                fs::read(&path)
-                    .map_err(|e| StoreError::io("reading a shard's reward table", &path, e))?,
-            );
+            let bytes = Bytes::from(manifest::read_listed(&path, entry.size_bytes)?);
             shard::check_table(&path, entry, &bytes, &shard)?;
             let batches = tables::read_batches(bytes, &tables::reward_schema(), None)
                 .map_err(|e| schema_or_parquet(&path, e))?;

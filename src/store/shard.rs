@@ -144,19 +144,11 @@ type DecodedKey = (usize, Option<Vec<String>>);
 impl ShardHandle {
     fn open(dir: &Path) -> Result<Self> {
         let path = dir.join(manifest::SHARD_FILE);
+        // Reading checks the counts: the row groups hold exactly the members, whose rows are
+        // contiguous.
         let manifest = manifest::read_shard_manifest(dir)?;
         let manifest_bytes = fs::metadata(&path).map(|m| m.len() as usize).unwrap_or(0);
-        let total: usize = manifest.row_groups.iter().map(|&n| n as usize).sum();
-        if total != manifest.episodes.len() || manifest.row_groups.contains(&0) {
-            return Err(StoreError::BadManifest {
-                path,
-                message: format!(
-                    "row groups hold {total} members, the shard lists {}",
-                    manifest.episodes.len()
-                ),
-            });
-        }
-        let mut group_of = Vec::with_capacity(total);
+        let mut group_of = Vec::with_capacity(manifest.episodes.len());
         let mut group_first_row = Vec::with_capacity(manifest.row_groups.len());
         for (g, &n) in manifest.row_groups.iter().enumerate() {
             group_first_row.push(
@@ -337,9 +329,16 @@ impl ShardHandle {
                 batch
             }
         };
-        let local = (m.row_offset - self.group_first_row[g]) as usize;
-        let rows = m.rows as usize;
-        if local + rows > batch.num_rows() {
+        let local = m.row_offset.checked_sub(self.group_first_row[g]);
+        let end = local.and_then(|l| l.checked_add(m.rows));
+        let (Some(local), Some(end)) = (local, end) else {
+            return Err(StoreError::BadManifest {
+                path: self.dir.join(manifest::SHARD_FILE),
+                message: format!("member {member} starts before its row group {g}"),
+            });
+        };
+        let (local, rows) = (local as usize, m.rows as usize);
+        if end > batch.num_rows() as u64 {
             return Err(StoreError::BadManifest {
                 path: self.dir.join(manifest::SHARD_FILE),
                 message: format!(
@@ -360,10 +359,14 @@ fn check_group_rows(
 ) -> std::result::Result<(), String> {
     let mut member = 0usize;
     for (g, (rg, &n)) in meta.row_groups().iter().zip(&shard.row_groups).enumerate() {
-        let rows: u64 = shard.episodes[member..member + n as usize]
+        let members = member
+            .checked_add(n as usize)
+            .and_then(|end| shard.episodes.get(member..end))
+            .ok_or_else(|| format!("row group {g} of {name} lists members past the last"))?;
+        let rows = members
             .iter()
-            .map(|m| m.rows)
-            .sum();
+            .try_fold(0u64, |acc, m| acc.checked_add(m.rows))
+            .ok_or_else(|| format!("the rows of row group {g} of {name} overflow"))?;
         if rg.num_rows() as u64 != rows {
             return Err(format!(
                 "row group {g} of {name} has {} rows, its {n} members have {rows}",

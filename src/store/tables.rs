@@ -565,7 +565,9 @@ pub fn decode_reward_values(batches: &[RecordBatch]) -> TResult<Vec<Option<f64>>
 
 /// Decodes a reward table into `T` rewards, checking alignment with a `rows`-row step table.
 pub fn decode_rewards(batches: &[RecordBatch], rows: usize) -> TResult<Vec<f64>> {
-    let mut out = Vec::with_capacity(rows);
+    // `rows` comes from a commit record: reserve what the table holds, not what it claims.
+    let held: usize = batches.iter().map(RecordBatch::num_rows).sum();
+    let mut out = Vec::with_capacity(rows.min(held));
     let mut seen = 0usize;
     for batch in batches {
         let step = column::<UInt32Array>(batch, "step_index")?;
