@@ -44,6 +44,12 @@ impl EnvSpec {
         if self.state_dim == 0 {
             return Err(format!("environment {}: state_dim is 0", self.name));
         }
+        if self.control_period_ns == 0 {
+            return Err(format!(
+                "environment {}: control_period_ns is 0 (a step must take time)",
+                self.name
+            ));
+        }
         if !self.state_names.is_empty() && self.state_names.len() != self.state_dim as usize {
             return Err(format!(
                 "environment {}: {} state names for state_dim {}",
@@ -401,6 +407,26 @@ mod tests {
         for k in 0..51 {
             assert_eq!(d.nearest_bin(d.value(k)), k);
         }
+    }
+
+    #[test]
+    fn a_zero_control_period_is_refused() {
+        let mut spec = EnvSpec {
+            name: "test:spec".into(),
+            version: 1,
+            state_dim: 2,
+            state_names: vec![],
+            action: space(),
+            control_period_ns: 1,
+            max_steps: 10,
+            sim_state_fields: vec![FieldSpec::new("x", DType::F64, 1)],
+        };
+        assert_eq!(spec.validate(), Ok(()));
+        spec.control_period_ns = 0;
+        assert_eq!(
+            spec.validate(),
+            Err("environment test:spec: control_period_ns is 0 (a step must take time)".into())
+        );
     }
 
     #[test]

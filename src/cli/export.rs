@@ -70,7 +70,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                 force_reencode: args.reencode,
             };
             let s = export::export_lerobot(&args.dir, &args.out, &opts)
-                .map_err(lerobot_hint)
+                .map_err(export_hint)
                 .with_context(|| {
                     format!(
                         "cannot export {} to LeRobot at {}",
@@ -115,13 +115,15 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                         .collect()
                 }),
             };
-            let s = export::export_mcap(&args.dir, &args.out, &opts).with_context(|| {
-                format!(
-                    "cannot export {} to MCAP at {}",
-                    args.dir.display(),
-                    args.out.display()
-                )
-            })?;
+            let s = export::export_mcap(&args.dir, &args.out, &opts)
+                .map_err(export_hint)
+                .with_context(|| {
+                    format!(
+                        "cannot export {} to MCAP at {}",
+                        args.dir.display(),
+                        args.out.display()
+                    )
+                })?;
             if args.json {
                 println!("{}", serde_json::to_string_pretty(&s)?);
                 return Ok(Outcome::Ok);
@@ -155,10 +157,14 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
     Ok(Outcome::Ok)
 }
 
-/// A LeRobot export's refusal with what to do instead.
-fn lerobot_hint(e: ExportError) -> anyhow::Error {
+/// An export's refusal with what to do instead.
+fn export_hint(e: ExportError) -> anyhow::Error {
     let h = match &e {
         ExportError::RewardMissing { .. } => Some("run hbl reshape, or pick --reward from those"),
+        ExportError::EmptyEpisodeRange { .. }
+        | ExportError::Store(crate::store::StoreError::NoSuchEpisode { .. }) => {
+            Some("hbl store info --json lists the episode ids to pass to --episodes")
+        }
         _ => None,
     };
     hint::with_hint(e, h)

@@ -125,6 +125,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
 fn with_hint(e: RecordError) -> anyhow::Error {
     let h = match &e {
         RecordError::NoEpisodes => Some("pass --episodes 1 or more"),
+        RecordError::TooManyEpisodes { .. } => Some("pass a smaller --episodes"),
         RecordError::NoWorkers => Some("pass --workers 1 or more"),
         RecordError::CameraMissing { .. } => {
             Some("choose --cameras among the cameras it renders, or none")

@@ -31,7 +31,7 @@ use crate::store::{Dataset, manifest};
 #[derive(Debug, Clone, Default)]
 pub struct McapOptions {
     /// Only these episode ids (all when `None`).
-    pub episodes: Option<Vec<u64>>,
+    pub episodes: Option<crate::export::EpisodeList>,
     /// Reward versions to write as channels; every version all chosen episodes hold when `None`.
     pub reward_versions: Option<Vec<String>>,
 }
@@ -80,7 +80,7 @@ pub fn export_mcap(src: &Path, out: &Path, opts: &McapOptions) -> Result<McapSum
     let started = Instant::now();
     super::require_verified(src)?;
     let ds = Dataset::open(src)?;
-    let episodes = super::select_episodes(&ds, opts.episodes.as_deref())?;
+    let episodes = super::select_episodes(&ds, opts.episodes.as_ref())?;
     if episodes.is_empty() {
         return Err(ExportError::Plan(format!(
             "{} has no episodes to export",

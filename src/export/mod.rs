@@ -18,10 +18,11 @@ pub mod pack;
 mod protobuf;
 mod remux;
 
+use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
-use crate::store::StoreError;
 use crate::store::video::VideoError;
+use crate::store::{CommitRecord, Dataset, StoreError};
 
 pub use lerobot::{
     ImportOptions, ImportSummary, LeRobotOptions, LeRobotSummary, export_lerobot, import_lerobot,
@@ -52,6 +53,9 @@ pub enum ExportError {
     /// An item of an episode list that is neither an id nor a range `A-B` with `A <= B`.
     #[error("{part:?} is not an episode id or a range A-B")]
     BadEpisodeList { part: String },
+    /// A range of an episode list that holds no episode of the dataset.
+    #[error("episode range {part} holds no episode of {path}")]
+    EmptyEpisodeRange { part: String, path: PathBuf },
     /// The reward version to export is not stored for an episode.
     #[error("reward version {reward:?} is missing from episode {episode} (it has: {has})")]
     RewardMissing {
@@ -181,40 +185,90 @@ pub(crate) fn clean_output_dir(dir: &Path, created: bool) {
     }
 }
 
-/// Parses an episode list such as `0,3,5-9`.
-pub fn parse_episode_list(text: &str) -> Result<Vec<u64>> {
-    let mut out = Vec::new();
+/// Episode ids as a command line lists them (`0,3,5-9`): single ids, each of which must be
+/// in the dataset, and inclusive ranges, which select the episodes present in them. A range is
+/// never expanded before it meets a dataset, so `0-18446744073709551615` costs nothing.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EpisodeList {
+    parts: Vec<EpisodePart>,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+enum EpisodePart {
+    Id(u64),
+    /// `first..=last`, as written.
+    Range {
+        first: u64,
+        last: u64,
+        text: String,
+    },
+}
+
+/// Parses `0,3,5-9`: ids and inclusive ranges `A-B` with `A <= B`.
+pub fn parse_episode_list(text: &str) -> Result<EpisodeList> {
+    let mut parts = Vec::new();
     for part in text.split(',').map(str::trim).filter(|p| !p.is_empty()) {
         let bad = || ExportError::BadEpisodeList {
             part: part.to_string(),
         };
         match part.split_once('-') {
             Some((a, b)) => {
-                let (a, b): (u64, u64) = (
+                let (first, last): (u64, u64) = (
                     a.trim().parse().map_err(|_| bad())?,
                     b.trim().parse().map_err(|_| bad())?,
                 );
-                if b < a {
+                if last < first {
                     return Err(bad());
                 }
-                out.extend(a..=b);
+                parts.push(EpisodePart::Range {
+                    first,
+                    last,
+                    text: part.to_string(),
+                });
             }
-            None => out.push(part.parse().map_err(|_| bad())?),
+            None => parts.push(EpisodePart::Id(part.parse().map_err(|_| bad())?)),
         }
     }
-    out.sort_unstable();
-    out.dedup();
-    Ok(out)
+    Ok(EpisodeList { parts })
 }
 
-/// The episodes to export: all, or the listed ones (each must exist).
+impl EpisodeList {
+    /// The listed episodes of `ds`, in id order, each once: a listed id must be there (else
+    /// `StoreError::NoSuchEpisode`), a range must hold at least one episode.
+    pub fn resolve<'a>(&self, ds: &'a Dataset) -> Result<Vec<&'a CommitRecord>> {
+        let all = ds.episodes();
+        let mut picked = BTreeSet::new();
+        for part in &self.parts {
+            match part {
+                EpisodePart::Id(id) => {
+                    ds.episode(*id)?;
+                    picked.insert(*id);
+                }
+                EpisodePart::Range { first, last, text } => {
+                    let from = all.partition_point(|e| e.episode_id < *first);
+                    let to = all.partition_point(|e| e.episode_id <= *last);
+                    if from >= to {
+                        return Err(ExportError::EmptyEpisodeRange {
+                            part: text.clone(),
+                            path: ds.dir().to_path_buf(),
+                        });
+                    }
+                    picked.extend(all[from..to].iter().map(|e| e.episode_id));
+                }
+            }
+        }
+        picked.into_iter().map(|id| Ok(ds.episode(id)?)).collect()
+    }
+}
+
+/// The episodes to export: all, or the listed ones.
 pub(crate) fn select_episodes(
-    ds: &crate::store::Dataset,
-    only: Option<&[u64]>,
-) -> Result<Vec<crate::store::CommitRecord>> {
+    ds: &Dataset,
+    only: Option<&EpisodeList>,
+) -> Result<Vec<CommitRecord>> {
     match only {
         None => Ok(ds.episodes().to_vec()),
-        Some(ids) => ids.iter().map(|&id| Ok(ds.episode(id)?.clone())).collect(),
+        Some(list) => Ok(list.resolve(ds)?.into_iter().cloned().collect()),
     }
 }
 
@@ -223,10 +277,24 @@ mod tests {
     use super::*;
 
     #[test]
-    fn episode_lists_parse() {
-        assert_eq!(parse_episode_list("0,3,5-7").unwrap(), vec![0, 3, 5, 6, 7]);
-        assert_eq!(parse_episode_list("2,2").unwrap(), vec![2]);
-        assert!(parse_episode_list("7-5").is_err());
-        assert!(parse_episode_list("x").is_err());
+    fn episode_lists_parse_without_expanding_ranges() {
+        let list = parse_episode_list("0,3,5-7").unwrap();
+        assert_eq!(list.parts.len(), 3);
+        assert_eq!(
+            list.parts[2],
+            EpisodePart::Range {
+                first: 5,
+                last: 7,
+                text: "5-7".into()
+            }
+        );
+        let huge = parse_episode_list("0-18446744073709551615").unwrap();
+        assert_eq!(huge.parts.len(), 1, "a range stays one part");
+        for bad in ["7-5", "x", "1-x", "-3"] {
+            match parse_episode_list(bad) {
+                Err(ExportError::BadEpisodeList { part }) => assert_eq!(part, bad),
+                other => panic!("{bad}: {other:?}"),
+            }
+        }
     }
 }

@@ -107,6 +107,13 @@ pub enum RecordError {
     Plan(String),
     #[error("a recording needs at least one episode")]
     NoEpisodes,
+    /// The run's episode ids (`base` and on) would pass the largest id the store names.
+    #[error("{episodes} episodes from id {base} run past the largest episode id, {max_id}")]
+    TooManyEpisodes {
+        episodes: u64,
+        base: u64,
+        max_id: u64,
+    },
     #[error("a recording needs at least one worker")]
     NoWorkers,
     #[error("camera choice {word:?} is not one of mono, stereo, depth (or none)")]
@@ -368,11 +375,48 @@ impl RecordPlan {
     }
 }
 
-/// Ids this run records: `base + j` for `j in 0..episodes`, those of this shard only.
-fn run_ids(base: u64, episodes: u64, shard: Shard) -> Vec<u64> {
-    (base..base + episodes)
-        .filter(|id| shard.owns(*id))
-        .collect()
+/// The ids a run records: `base + j` for `j in 0..episodes`, those of its shard only, kept as
+/// arithmetic (`first + i·step` for `i < count`) so that a huge episode count costs nothing
+/// until episodes are recorded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct RunIds {
+    first: u64,
+    step: u64,
+    count: u64,
+}
+
+impl RunIds {
+    /// Refuses a run whose ids would pass the store's largest episode id.
+    fn new(base: u64, episodes: u64, shard: Shard) -> Result<Self, RecordError> {
+        let end = base
+            .checked_add(episodes)
+            .filter(|&end| end <= store::manifest::MAX_EPISODE_ID + 1)
+            .ok_or(RecordError::TooManyEpisodes {
+                episodes,
+                base,
+                max_id: store::manifest::MAX_EPISODE_ID,
+            })?;
+        let step = u64::from(shard.count);
+        let k = u64::from(shard.index);
+        // The first id ≥ base that is ≡ k mod step (no overflow: base < 10^12).
+        let first = base + (k + step - base % step) % step;
+        let count = if first >= end {
+            0
+        } else {
+            (end - first).div_ceil(step)
+        };
+        Ok(RunIds { first, step, count })
+    }
+
+    fn id(&self, i: u64) -> u64 {
+        self.first + i * self.step
+    }
+
+    /// The count as an index range's end (ids are below 10^12, so it fits a 64-bit usize;
+    /// elsewhere the run is cut at `usize::MAX` episodes).
+    fn len(&self) -> usize {
+        usize::try_from(self.count).unwrap_or(usize::MAX)
+    }
 }
 
 /// Records `plan.episodes` episodes. Stops early, cleanly, when `stop` becomes true: committed
@@ -388,7 +432,12 @@ pub fn record(
     if plan.workers == 0 {
         return Err(RecordError::NoWorkers);
     }
-    // Everything that can be refused is checked before the output is touched.
+    // Everything that can be refused is checked before the output is touched (an append's
+    // ids, which start past the dataset's, once its writer says where: opening it changes
+    // nothing).
+    if !plan.append {
+        RunIds::new(0, plan.episodes, plan.shard)?;
+    }
     let mut options = env_options(plan);
     let probe_env = sim::make_env_with(&plan.env, &options)?;
     let spec = probe_env.spec().clone();
@@ -423,8 +472,8 @@ pub fn record(
     } else {
         0
     };
-    let ids = run_ids(base, plan.episodes, plan.shard);
-    if ids.is_empty() {
+    let ids = RunIds::new(base, plan.episodes, plan.shard)?;
+    if ids.count == 0 {
         return Err(RecordError::Plan(format!(
             "shard {}/{} gets none of the {} episodes; hint: record more episodes than shards",
             plan.shard.index, plan.shard.count, plan.episodes
@@ -442,38 +491,42 @@ pub fn record(
     let results: Mutex<Vec<(u64, u64, bool, f64, u64)>> = Mutex::new(Vec::new());
     let halt = AtomicBool::new(false);
     pool.install(|| {
-        ids.par_iter().with_max_len(1).for_each_init(
-            || Worker::new(plan, &options, &writer),
-            |worker, &id| {
-                if stop.load(Ordering::Relaxed) || halt.load(Ordering::Relaxed) {
-                    return;
-                }
-                let worker = match worker {
-                    Ok(w) => w,
-                    Err(e) => {
-                        set_error(&first_error, &halt, RecordError::Plan(e.to_string()));
+        (0..ids.len())
+            .into_par_iter()
+            .with_max_len(1)
+            .for_each_init(
+                || Worker::new(plan, &options, &writer),
+                |worker, i| {
+                    let id = ids.id(i as u64);
+                    if stop.load(Ordering::Relaxed) || halt.load(Ordering::Relaxed) {
                         return;
                     }
-                };
-                match worker.episode(&writer, plan.seed, id, stop, &halt) {
-                    Ok(Some(outcome)) => {
-                        lock(&results).push((
-                            id,
-                            outcome.steps,
-                            outcome.success,
-                            outcome.ret,
-                            outcome.bytes,
-                        ));
-                        let e = done_episodes.fetch_add(1, Ordering::Relaxed) + 1;
-                        let s =
-                            done_steps.fetch_add(outcome.steps, Ordering::Relaxed) + outcome.steps;
-                        progress(e, s);
+                    let worker = match worker {
+                        Ok(w) => w,
+                        Err(e) => {
+                            set_error(&first_error, &halt, RecordError::Plan(e.to_string()));
+                            return;
+                        }
+                    };
+                    match worker.episode(&writer, plan.seed, id, stop, &halt) {
+                        Ok(Some(outcome)) => {
+                            lock(&results).push((
+                                id,
+                                outcome.steps,
+                                outcome.success,
+                                outcome.ret,
+                                outcome.bytes,
+                            ));
+                            let e = done_episodes.fetch_add(1, Ordering::Relaxed) + 1;
+                            let s = done_steps.fetch_add(outcome.steps, Ordering::Relaxed)
+                                + outcome.steps;
+                            progress(e, s);
+                        }
+                        Ok(None) => {}
+                        Err(e) => set_error(&first_error, &halt, e),
                     }
-                    Ok(None) => {}
-                    Err(e) => set_error(&first_error, &halt, e),
-                }
-            },
-        );
+                },
+            );
     });
     if let Some(e) = lock(&first_error).take() {
         return Err(e);
@@ -494,7 +547,7 @@ pub fn record(
         },
         bytes_written: results.iter().map(|r| r.4).sum(),
         elapsed_s: started.elapsed().as_secs_f64(),
-        interrupted: n < ids.len() as u64,
+        interrupted: n < ids.count,
         episode_ids: results.iter().map(|r| r.0).collect(),
     })
 }
@@ -655,12 +708,39 @@ mod tests {
         assert!(parse_shard("3/2").is_err());
         assert!(parse_shard("0/0").is_err());
         assert!(parse_shard("x").is_err());
-        let all: Vec<u64> = (0..3)
-            .flat_map(|k| run_ids(0, 10, Shard { index: k, count: 3 }))
-            .collect();
-        let mut sorted = all.clone();
-        sorted.sort_unstable();
-        assert_eq!(sorted, (0..10).collect::<Vec<_>>());
+        for base in [0, 4, 7] {
+            let mut all: Vec<u64> = (0..3)
+                .flat_map(|k| {
+                    let ids = RunIds::new(base, 10, Shard { index: k, count: 3 }).unwrap();
+                    (0..ids.count).map(move |i| ids.id(i))
+                })
+                .collect();
+            assert!(all.iter().all(|id| (base..base + 10).contains(id)));
+            all.sort_unstable();
+            assert_eq!(all, (base..base + 10).collect::<Vec<_>>());
+        }
+    }
+
+    #[test]
+    fn a_run_past_the_largest_episode_id_is_refused_before_anything_is_allocated() {
+        let max = store::manifest::MAX_EPISODE_ID;
+        for (base, episodes) in [(0, u64::MAX), (5, u64::MAX - 4), (max, 2), (1, max + 1)] {
+            match RunIds::new(base, episodes, Shard::default()) {
+                Err(RecordError::TooManyEpisodes {
+                    episodes: e,
+                    base: b,
+                    max_id,
+                }) => assert_eq!((e, b, max_id), (episodes, base, max)),
+                other => panic!("{base}+{episodes}: {other:?}"),
+            }
+        }
+        let last = RunIds::new(max, 1, Shard::default()).unwrap();
+        assert_eq!((last.count, last.id(0)), (1, max));
+        let huge = RunIds::new(0, 100_000_000_000, Shard { index: 1, count: 2 }).unwrap();
+        assert_eq!(
+            (huge.count, huge.id(huge.count - 1)),
+            (50_000_000_000, 99_999_999_999)
+        );
     }
 
     #[test]

@@ -350,6 +350,9 @@ pub fn shard_manifest_json(path: &Path, m: &ShardManifest) -> Result<Vec<u8>> {
     })
 }
 
+/// The largest episode id: its directory name (`ep-` and 12 digits) must parse back.
+pub const MAX_EPISODE_ID: u64 = 999_999_999_999;
+
 /// Directory name of an episode: zero-padded so a listing sorts by id.
 pub fn episode_dir_name(id: u64) -> String {
     format!("ep-{id:012}")

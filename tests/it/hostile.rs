@@ -41,7 +41,8 @@ pub fn hbl_within(limit: Duration, args: &[&str]) -> (i32, String, String) {
 
 const LIMIT: Duration = Duration::from_secs(60);
 
-/// Every file under `dir` with its bytes: equal snapshots mean nothing changed.
+/// Every file under `dir` with its bytes (but the lock file, which names its last holder):
+/// equal snapshots mean nothing stored changed.
 pub fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
     let mut out = BTreeMap::new();
     let mut stack = vec![dir.to_path_buf()];
@@ -51,6 +52,7 @@ pub fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
             let t = entry.file_type().unwrap();
             if t.is_dir() {
                 stack.push(entry.path());
+            } else if entry.file_name() == ".lock" {
             } else if t.is_file() {
                 out.insert(entry.path(), std::fs::read(entry.path()).unwrap());
             } else {
@@ -227,4 +229,321 @@ fn a_file_at_staging_fails_verify_and_names_it() {
     let _ = std::fs::remove_dir_all(dir.join(".staging"));
     std::fs::write(dir.join(".staging"), b"not a directory").unwrap();
     assert_refused(&dir, &dir.join(".staging"), "is not a directory");
+}
+
+// ---- Lengths and sizes that come from input ----
+
+#[test]
+fn export_episode_ranges_are_resolved_against_the_episodes_present() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = fixture(tmp.path(), "v1-tiny");
+    let d = dir.to_str().unwrap();
+    for (i, range) in ["0-18446744073709551615", "0-100000000000", "1-100000000000"]
+        .into_iter()
+        .enumerate()
+    {
+        let out = tmp.path().join(format!("all-{i}.mcap"));
+        let (code, stdout, stderr) = hbl_within(
+            LIMIT,
+            &[
+                "export",
+                "--format",
+                "mcap",
+                "--episodes",
+                range,
+                d,
+                out.to_str().unwrap(),
+            ],
+        );
+        assert_eq!(code, 0, "{stderr}");
+        let n = if i == 2 { 1 } else { 2 };
+        assert!(
+            stdout.starts_with(&format!("exported {n} episodes")),
+            "{range}: {stdout}"
+        );
+    }
+    let out = tmp.path().join("none.mcap");
+    let (code, _, stderr) = hbl_within(
+        LIMIT,
+        &[
+            "export",
+            "--format",
+            "mcap",
+            "--episodes",
+            "5-100000000000",
+            d,
+            out.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(code, 2, "{stderr}");
+    assert!(
+        stderr.contains(&format!(
+            "episode range 5-100000000000 holds no episode of {d}"
+        )),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("hint: hbl store info --json lists the episode ids to pass to --episodes"),
+        "{stderr}"
+    );
+    assert!(!out.exists());
+    // A single id still has to be there.
+    let (code, _, stderr) = hbl_within(
+        LIMIT,
+        &[
+            "export",
+            "--format",
+            "mcap",
+            "--episodes",
+            "0,7",
+            d,
+            out.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(code, 2, "{stderr}");
+    assert!(stderr.contains("episode 7 not found in"), "{stderr}");
+    assert!(!out.exists());
+}
+
+#[test]
+fn record_episode_counts_past_the_largest_id_are_refused_before_anything_is_written() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("ds");
+    let o = out.to_str().unwrap();
+    let base = [
+        "record",
+        "--env",
+        "needle:two-gates",
+        "--size",
+        "32",
+        "--workers",
+        "1",
+    ];
+    let (code, _, stderr) = hbl_within(
+        LIMIT,
+        &[
+            &base[..],
+            &["--episodes", "18446744073709551615", "--out", o],
+        ]
+        .concat(),
+    );
+    assert_eq!(code, 2, "{stderr}");
+    assert!(
+        stderr.contains("18446744073709551615 episodes from id 0 run past the largest episode id, 999999999999; hint: pass a smaller --episodes"),
+        "{stderr}"
+    );
+    assert!(!out.exists(), "a refused record creates nothing");
+
+    let (code, _, stderr) = hbl_within(
+        LIMIT,
+        &[&base[..], &["--episodes", "1", "--out", o]].concat(),
+    );
+    assert_eq!(code, 0, "{stderr}");
+    let before = snapshot(&out);
+    let (code, _, stderr) = hbl_within(
+        LIMIT,
+        &[
+            &base[..],
+            &["--append", "--episodes", "18446744073709551614", "--out", o],
+        ]
+        .concat(),
+    );
+    assert_eq!(code, 2, "{stderr}");
+    assert!(
+        stderr.contains("18446744073709551614 episodes from id 1 run past the largest episode id"),
+        "{stderr}"
+    );
+    let (code, _, stderr) = hbl_within(
+        LIMIT,
+        &[
+            &base[..],
+            &["--append", "--episodes", "1000000000000", "--out", o],
+        ]
+        .concat(),
+    );
+    assert_eq!(code, 2, "{stderr}");
+    assert!(
+        stderr.contains("1000000000000 episodes from id 1 run past the largest episode id"),
+        "{stderr}"
+    );
+    assert_eq!(snapshot(&out), before, "a refused append changes nothing");
+}
+
+#[test]
+fn a_manifest_frame_rate_out_of_range_is_refused_by_name() {
+    for (fps, message) in [
+        (serde_json::json!([0, 1]), "frame rate 0/1 is not positive"),
+        (
+            serde_json::json!([25, 0]),
+            "frame rate 25/0 is not positive",
+        ),
+        (
+            serde_json::json!([2_000_000_000u32, 1]),
+            "frame rate 2000000000/1 is above 100000 frames per second",
+        ),
+    ] {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = fixture(tmp.path(), "v1-tiny");
+        edit_json(&dir.join("manifest.json"), |v| v["fps"] = fps.clone());
+        let before = snapshot(&dir);
+        let (code, out, err) = hbl_within(LIMIT, &["store", "verify", dir.to_str().unwrap()]);
+        assert_eq!(code, 2, "{out}{err}");
+        assert!(err.contains(message), "{err}");
+        assert!(
+            err.contains(&dir.join("manifest.json").display().to_string()),
+            "{err}"
+        );
+        assert_eq!(snapshot(&dir), before);
+    }
+}
+
+/// A LeRobot export of the `v1-tiny` fixture at `tmp/name`.
+fn lerobot_source(tmp: &Path, name: &str) -> PathBuf {
+    let dir = fixture(tmp, "v1-tiny");
+    let src = tmp.join(name);
+    let (code, _, stderr) = hbl_within(
+        LIMIT,
+        &[
+            "export",
+            "--format",
+            "lerobot",
+            dir.to_str().unwrap(),
+            src.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(code, 0, "{stderr}");
+    src
+}
+
+#[test]
+fn lerobot_import_refuses_absurd_sizes_escaping_templates_and_a_corrupt_sidecar() {
+    let tmp = tempfile::tempdir().unwrap();
+    let good = lerobot_source(tmp.path(), "good");
+    type Edit = fn(&Path);
+    let cases: [(&str, &str, Edit); 6] = [
+        (
+            "meta/info.json",
+            "fps is not an integer from 1 to 100000",
+            |src| edit_json(&src.join("meta/info.json"), |v| v["fps"] = 2e9.into()),
+        ),
+        (
+            "meta/info.json",
+            "feature \"observation.state\" has shape [100000000000], above 65536 values",
+            |src| {
+                edit_json(&src.join("meta/info.json"), |v| {
+                    v["features"]["observation.state"]["shape"] =
+                        serde_json::json!([100_000_000_000u64])
+                })
+            },
+        ),
+        (
+            "meta/info.json",
+            "feature \"observation.images.rgb\" has shape [100000000000,32,3]",
+            |src| {
+                edit_json(&src.join("meta/info.json"), |v| {
+                    v["features"]["observation.images.rgb"]["shape"] =
+                        serde_json::json!([100_000_000_000u64, 32, 3])
+                })
+            },
+        ),
+        ("meta/info.json", "which is not inside the dataset", |src| {
+            edit_json(&src.join("meta/info.json"), |v| {
+                v["data_path"] =
+                    "../good/data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet".into()
+            })
+        }),
+        ("meta/info.json", "which is not inside the dataset", |src| {
+            edit_json(&src.join("meta/info.json"), |v| {
+                v["video_path"] = "/etc/{video_key}.mp4".into()
+            })
+        }),
+        (
+            "meta/hbl/manifest.json",
+            "hbl's sidecar does not parse",
+            |src| {
+                std::fs::write(src.join("meta/hbl/manifest.json"), b"{\"hbl_version\": 3").unwrap()
+            },
+        ),
+    ];
+    for (i, (file, message, edit)) in cases.into_iter().enumerate() {
+        let src = tmp.path().join(format!("case-{i}"));
+        copy_dir(&good, &src);
+        edit(&src);
+        let out = tmp.path().join(format!("out-{i}"));
+        let (code, _, stderr) = hbl_within(
+            LIMIT,
+            &[
+                "import",
+                "--format",
+                "lerobot",
+                src.to_str().unwrap(),
+                out.to_str().unwrap(),
+            ],
+        );
+        assert_eq!(code, 2, "case {i}: {stderr}");
+        assert!(stderr.contains(message), "case {i}: {stderr}");
+        assert!(
+            stderr.contains(&src.join(file).display().to_string()),
+            "case {i}: {stderr}"
+        );
+        assert!(!out.exists(), "case {i}: a refused import leaves nothing");
+    }
+}
+
+#[test]
+fn level_files_without_bound_or_with_absurd_coordinates_are_refused() {
+    let (code, _, stderr) = hbl_within(
+        LIMIT,
+        &[
+            "env",
+            "run",
+            "--env",
+            "needle:file=/dev/zero",
+            "--policy",
+            "straight",
+        ],
+    );
+    assert_eq!(code, 2, "{stderr}");
+    assert!(
+        stderr.contains("/dev/zero: not a level file of at most 1048576 bytes"),
+        "{stderr}"
+    );
+    let tmp = tempfile::tempdir().unwrap();
+    let two_gates = repo_root().join("datasets/levels/two-gates.json");
+    let edits: [(&str, fn(&mut serde_json::Value)); 3] = [
+        ("needle start pose", |v| v["needle_start"][0] = 1e308.into()),
+        ("gate 0: centre or angle is off the canvas", |v| {
+            v["gates"][0]["angle_rad"] = 1e308.into()
+        }),
+        ("gate 1: frame has a coordinate off the canvas", |v| {
+            v["gates"][1]["frame_px"][2][1] = (-1e308).into()
+        }),
+    ];
+    for (i, (message, edit)) in edits.into_iter().enumerate() {
+        let level = tmp.path().join(format!("level-{i}.json"));
+        std::fs::copy(&two_gates, &level).unwrap();
+        edit_json(&level, edit);
+        let env = format!("needle:file={}", level.display());
+        let (code, _, stderr) = hbl_within(
+            LIMIT,
+            &["env", "run", "--env", &env, "--policy", "straight"],
+        );
+        assert_eq!(code, 2, "{stderr}");
+        assert!(
+            stderr.contains(&format!("{}: {message}", level.display())),
+            "{stderr}"
+        );
+    }
+    let big = tmp.path().join("big.txt");
+    std::fs::write(&big, vec![b' '; (1 << 20) + 1]).unwrap();
+    let env = format!("needle:file={}", big.display());
+    let (code, _, stderr) = hbl_within(
+        LIMIT,
+        &["env", "run", "--env", &env, "--policy", "straight"],
+    );
+    assert_eq!(code, 2, "{stderr}");
+    assert!(
+        stderr.contains("not a level file of at most 1048576 bytes"),
+        "{stderr}"
+    );
 }

@@ -29,7 +29,7 @@ pub struct LeRobotOptions {
     /// Reward version for `next.reward`; the live version when `None`.
     pub reward_version: Option<String>,
     /// Only these episode ids (all when `None`).
-    pub episodes: Option<Vec<u64>>,
+    pub episodes: Option<crate::export::EpisodeList>,
     /// The task string of every episode; the environment name when `None`.
     pub task: Option<String>,
     /// Start a new data file once one exceeds this many bytes (LeRobot: 100 MB).
@@ -332,7 +332,7 @@ pub fn export_lerobot(src: &Path, out: &Path, opts: &LeRobotOptions) -> Result<L
     crate::export::require_verified(src)?;
     let ds = Dataset::open(src)?;
     let m = ds.manifest().clone();
-    let episodes = crate::export::select_episodes(&ds, opts.episodes.as_deref())?;
+    let episodes = crate::export::select_episodes(&ds, opts.episodes.as_ref())?;
     if episodes.is_empty() {
         return Err(ExportError::Plan(format!(
             "{} has no episodes to export",

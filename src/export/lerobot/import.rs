@@ -407,10 +407,69 @@ fn feature_names(ft: &Value, n: usize, prefix: &str) -> Vec<String> {
     }
 }
 
+/// The most values a vector feature (state, action, an extra field) may hold, and the most
+/// along any one axis of a video feature's shape: far above real robots, and a bound on what
+/// `info.json` makes the import allocate before a row is read.
+const MAX_FEATURE_VALUES: u64 = 1 << 16;
+
+/// The number of values of a feature (`check_shapes` has bounded it).
 fn shape_len(ft: &Value) -> usize {
     ft.get("shape").and_then(|s| s.as_array()).map_or(1, |a| {
-        a.iter().filter_map(|v| v.as_u64()).product::<u64>() as usize
+        a.iter()
+            .filter_map(|v| v.as_u64())
+            .try_fold(1u64, |acc, n| acc.checked_mul(n))
+            .map_or(usize::MAX, |n| usize::try_from(n).unwrap_or(usize::MAX))
     })
+}
+
+/// Every feature's shape: each axis at most `MAX_FEATURE_VALUES`, and a vector feature's
+/// values too, checked before anything is sized by them.
+fn check_shapes(info_path: &Path, features: &serde_json::Map<String, Value>) -> Result<()> {
+    for (k, f) in features {
+        let Some(shape) = f.get("shape").and_then(|s| s.as_array()) else {
+            continue;
+        };
+        let is_video = f.get("dtype").and_then(|d| d.as_str()) == Some("video");
+        let axes: Option<Vec<u64>> = shape.iter().map(Value::as_u64).collect();
+        let values = axes
+            .as_ref()
+            .and_then(|a| a.iter().try_fold(1u64, |acc, &n| acc.checked_mul(n)));
+        let ok = match (&axes, values) {
+            (Some(axes), Some(values)) => {
+                axes.iter().all(|&n| n <= MAX_FEATURE_VALUES)
+                    && (is_video || values <= MAX_FEATURE_VALUES)
+            }
+            _ => false,
+        };
+        if !ok {
+            return Err(ExportError::bad(
+                info_path,
+                format!(
+                    "feature {k:?} has shape {}, above {MAX_FEATURE_VALUES} values (or not a list of sizes)",
+                    Value::Array(shape.clone())
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The most frames per second a source may declare (the store's own bound).
+const MAX_SOURCE_FPS: f64 = crate::store::manifest::MAX_FPS as f64;
+
+/// A file of the source named by one of `info.json`'s path templates: the filled template must
+/// stay inside the source directory (relative, no `..`).
+fn source_file(src: &Path, info_path: &Path, template: &str, rel: String) -> Result<PathBuf> {
+    let inside = Path::new(&rel)
+        .components()
+        .all(|c| matches!(c, std::path::Component::Normal(_)));
+    if !inside || rel.is_empty() {
+        return Err(ExportError::bad(
+            info_path,
+            format!("path template {template:?} gives {rel:?}, which is not inside the dataset"),
+        ));
+    }
+    Ok(src.join(rel))
 }
 
 /// Imports the LeRobot v3.0 dataset at `src` into a new hbl dataset at `out`. Everything is
@@ -520,8 +579,7 @@ fn execute_import(
 /// feature; and the sidecar, when hbl wrote the dataset.
 fn read_info(src: &Path) -> Result<SourceInfo> {
     let info_path = src.join("meta/info.json");
-    let info_bytes = fs::read(&info_path)
-        .map_err(|e| ExportError::io("reading LeRobot's info.json", &info_path, e))?;
+    let info_bytes = read_small(&info_path, "LeRobot's info.json")?;
     let info: Value = serde_json::from_slice(&info_bytes)
         .map_err(|e| ExportError::bad(&info_path, e.to_string()))?;
     let version = info
@@ -539,14 +597,19 @@ fn read_info(src: &Path) -> Result<SourceInfo> {
     let fps = info
         .get("fps")
         .and_then(|v| v.as_f64())
-        .filter(|f| *f > 0.0 && f.fract() == 0.0)
-        .ok_or_else(|| ExportError::bad(&info_path, "fps is not a positive integer"))?
-        as u32;
+        .filter(|f| *f > 0.0 && f.fract() == 0.0 && *f <= MAX_SOURCE_FPS)
+        .ok_or_else(|| {
+            ExportError::bad(
+                &info_path,
+                format!("fps is not an integer from 1 to {MAX_SOURCE_FPS}"),
+            )
+        })? as u32;
     let features = info
         .get("features")
         .and_then(|v| v.as_object())
         .cloned()
         .ok_or_else(|| ExportError::bad(&info_path, "no features"))?;
+    check_shapes(&info_path, &features)?;
     for required in [OBS_STATE, ACTION] {
         if !features.contains_key(required) {
             return Err(ExportError::bad(
@@ -570,10 +633,7 @@ fn read_info(src: &Path) -> Result<SourceInfo> {
         .filter(|(_, f)| f.get("dtype").and_then(|d| d.as_str()) == Some("video"))
         .map(|(k, _)| k.clone())
         .collect();
-    let sidecar: Option<Sidecar> = fs::read(src.join(SIDECAR))
-        .ok()
-        .and_then(|b| serde_json::from_slice(&b).ok())
-        .filter(|_| features.contains_key(HBL_FINAL));
+    let sidecar = read_sidecar(src)?.filter(|_| features.contains_key(HBL_FINAL));
     if let Some(sc) = &sidecar {
         // Frames are handed to the writer in the order of the dataset's cameras.
         video_keys.sort_by_key(|k| {
@@ -594,6 +654,26 @@ fn read_info(src: &Path) -> Result<SourceInfo> {
         video_keys,
         sidecar,
     })
+}
+
+/// hbl's sidecar (`meta/hbl/manifest.json`), when there is one: a sidecar that is there but
+/// does not parse is refused, by name, rather than silently importing without it.
+fn read_sidecar(src: &Path) -> Result<Option<Sidecar>> {
+    let path = src.join(SIDECAR);
+    if !path.exists() {
+        return Ok(None);
+    }
+    let bytes = read_small(&path, "hbl's sidecar")?;
+    let sidecar = serde_json::from_slice(&bytes)
+        .map_err(|e| ExportError::bad(&path, format!("hbl's sidecar does not parse: {e}")))?;
+    Ok(Some(sidecar))
+}
+
+/// A metadata file of the source, refused if it is not a regular file or is past the store's
+/// cap on a JSON file.
+fn read_small(path: &Path, what: &str) -> Result<Vec<u8>> {
+    use crate::store::manifest::{MAX_JSON_BYTES, read_limited};
+    Ok(read_limited(path, what, MAX_JSON_BYTES)?)
 }
 
 /// The features beyond hbl's own and the videos: numeric ones of a LeRobot source become
@@ -674,19 +754,25 @@ fn read_episodes_table(src: &Path, si: &SourceInfo) -> Result<Vec<SrcEpisode>> {
             src_eps.push(SrcEpisode {
                 index: idx[r] as u64,
                 length: len[r] as u64,
-                data_path: src.join(fill_path(&si.data_template, "", dc[r] as u64, df[r] as u64)),
+                data_path: source_file(
+                    src,
+                    &si.info_path,
+                    &si.data_template,
+                    fill_path(&si.data_template, "", dc[r] as u64, df[r] as u64),
+                )?,
                 videos: si
                     .video_keys
                     .iter()
                     .zip(&vids)
                     .map(|(k, (c, f, from, to))| {
-                        (
-                            src.join(fill_path(&si.video_template, k, c[r] as u64, f[r] as u64)),
+                        let rel = fill_path(&si.video_template, k, c[r] as u64, f[r] as u64);
+                        Ok((
+                            source_file(src, &si.info_path, &si.video_template, rel)?,
                             from[r],
                             to[r],
-                        )
+                        ))
                     })
-                    .collect(),
+                    .collect::<Result<_>>()?,
             });
         }
     }

@@ -19,6 +19,10 @@ pub const MAX_GATES: usize = 8;
 
 /// Largest canvas side accepted, in pixels.
 pub const MAX_CANVAS_PX: u32 = 100_000;
+/// The largest level file read (the original game's are under 2 KB).
+pub const MAX_LEVEL_BYTES: u64 = 1 << 20;
+/// The largest angle (start heading, gate angle) a level may give, in radians.
+pub const MAX_ANGLE_RAD: f64 = 1000.0;
 
 /// The built-in two-gate layout, in hbl's level format.
 const TWO_GATES_JSON: &str = include_str!("../../../datasets/levels/two-gates.json");
@@ -118,10 +122,7 @@ impl Level {
     /// original game's `Key: values` text format.
     pub fn load(path: &Path) -> Result<Level, LevelError> {
         let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| LevelError::Io {
-            file: file.clone(),
-            source,
-        })?;
+        let text = read_level_text(path, &file)?;
         let mut level = if text.trim_start().starts_with('{') {
             Level::from_json(&text, &file)?
         } else {
@@ -184,16 +185,24 @@ impl Level {
                 self.gates.len()
             )));
         }
+        // Finite is not enough: 1e308 is finite and makes infinite geometry. Every point lies
+        // within one canvas of the canvas, every angle within a thousand radians.
+        let (w, h) = (self.width(), self.height());
+        let near = |x: f64, y: f64| (-w..=2.0 * w).contains(&x) && (-h..=2.0 * h).contains(&y);
+        let on_canvas = |p: &super::geometry::Point| near(p.x, p.y);
+        let angle = |a: f64| (-MAX_ANGLE_RAD..=MAX_ANGLE_RAD).contains(&a);
         let s = self.start;
-        if !(s.x_px.is_finite() && s.y_up_px.is_finite() && s.heading_rad.is_finite()) {
-            return Err(invalid("needle start pose is not finite".into()));
+        if !(near(s.x_px, s.y_up_px) && angle(s.heading_rad)) {
+            return Err(invalid(format!(
+                "needle start pose ({}, {}, {} rad) is off the canvas or not finite",
+                s.x_px, s.y_up_px, s.heading_rad
+            )));
         }
         for (i, g) in self.gates.iter().enumerate() {
-            if !(g.centre_x_px.is_finite()
-                && g.centre_y_up_px.is_finite()
-                && g.angle_rad.is_finite())
-            {
-                return Err(invalid(format!("gate {i}: centre or angle is not finite")));
+            if !(near(g.centre_x_px, g.centre_y_up_px) && angle(g.angle_rad)) {
+                return Err(invalid(format!(
+                    "gate {i}: centre or angle is off the canvas or not finite"
+                )));
             }
             for (what, poly) in [
                 ("frame", &g.frame),
@@ -206,9 +215,9 @@ impl Level {
                         poly.vertices().len()
                     )));
                 }
-                if !poly.vertices().iter().all(|p| p.is_finite()) {
+                if !poly.vertices().iter().all(on_canvas) {
                     return Err(invalid(format!(
-                        "gate {i}: {what} has a coordinate that is not finite"
+                        "gate {i}: {what} has a coordinate off the canvas or not finite"
                     )));
                 }
             }
@@ -220,12 +229,42 @@ impl Level {
                     s.outline.vertices().len()
                 )));
             }
-            if !s.outline.vertices().iter().all(|p| p.is_finite()) {
-                return Err(invalid(format!("surface {i}: a coordinate is not finite")));
+            if !s.outline.vertices().iter().all(on_canvas) {
+                return Err(invalid(format!(
+                    "surface {i}: a coordinate is off the canvas or not finite"
+                )));
             }
         }
         Ok(())
     }
+}
+
+/// A level file's text: a regular file of at most `MAX_LEVEL_BYTES` (`/dev/zero` or a FIFO is
+/// refused before it is read).
+fn read_level_text(path: &Path, file: &str) -> Result<String, LevelError> {
+    use std::io::Read;
+    let io = |source| LevelError::Io {
+        file: file.to_string(),
+        source,
+    };
+    let too_big = || LevelError::Invalid {
+        file: file.to_string(),
+        message: format!("not a level file of at most {MAX_LEVEL_BYTES} bytes"),
+    };
+    let meta = std::fs::metadata(path).map_err(io)?;
+    if !meta.is_file() || meta.len() > MAX_LEVEL_BYTES {
+        return Err(too_big());
+    }
+    let mut text = String::new();
+    std::fs::File::open(path)
+        .map_err(io)?
+        .take(MAX_LEVEL_BYTES + 1)
+        .read_to_string(&mut text)
+        .map_err(io)?;
+    if text.len() as u64 > MAX_LEVEL_BYTES {
+        return Err(too_big());
+    }
+    Ok(text)
 }
 
 /// serde_json appends " at line L column C"; the line travels separately.

@@ -120,12 +120,7 @@ impl DatasetWriter {
                 config.shard.index, config.shard.count
             )));
         }
-        if config.fps.0 == 0 || config.fps.1 == 0 {
-            return Err(StoreError::Config(format!(
-                "frame rate {}/{} is not positive",
-                config.fps.0, config.fps.1
-            )));
-        }
+        manifest::check_fps(config.fps).map_err(StoreError::Config)?;
         manifest::validate_reward_name(&config.live_reward.name)?;
         if dir.join(manifest::MANIFEST_FILE).exists() {
             return Err(StoreError::AlreadyExists {
@@ -276,6 +271,15 @@ impl DatasetWriter {
                     id
                 }
             };
+            if id > manifest::MAX_EPISODE_ID {
+                return Err(StoreError::BadEpisode {
+                    episode: id,
+                    message: format!(
+                        "id is past the largest episode id, {}",
+                        manifest::MAX_EPISODE_ID
+                    ),
+                });
+            }
             ids.in_flight.insert(id);
             if id >= ids.next {
                 ids.next = id + u64::from(manifest.shard.count);
