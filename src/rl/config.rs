@@ -361,20 +361,42 @@ impl DdqnConfig {
                 self.grad_clip_norm
             ));
         }
-        if self.batch_size == 0 {
-            return bad("batch_size is 0".into());
-        }
         if self.train_freq == 0 {
             return bad("train_freq is 0".into());
         }
-        if self.n_step == 0 || self.n_step > 64 {
-            return bad(format!("n_step {} is outside 1..=64", self.n_step));
-        }
-        if self.replay_capacity < 2 {
-            return bad(format!(
-                "replay_capacity {} is below 2",
-                self.replay_capacity
-            ));
+        for (name, value, min, max) in [
+            ("batch_size", self.batch_size, 1, MAX_BATCH_SIZE),
+            (
+                "updates_per_train",
+                self.updates_per_train,
+                0,
+                MAX_UPDATES_PER_TRAIN,
+            ),
+            ("n_step", self.n_step, 1, MAX_N_STEP),
+            (
+                "replay_capacity",
+                self.replay_capacity,
+                2,
+                MAX_REPLAY_CAPACITY,
+            ),
+            ("eval_episodes", self.eval_episodes, 0, MAX_EVAL_EPISODES),
+            (
+                "train_stats_window",
+                self.train_stats_window,
+                0,
+                MAX_STATS_WINDOW,
+            ),
+            ("net.branch_width", self.net.branch_width, 1, MAX_WIDTH),
+            (
+                "net.cnn_max_width",
+                self.net.cnn_max_width,
+                1,
+                MAX_CNN_WIDTH,
+            ),
+        ] {
+            if !(min..=max).contains(&value) {
+                return bad(format!("{name} {value} is outside {min}..={max}"));
+            }
         }
         if self.eval_every == 0 {
             return bad("eval_every is 0".into());
@@ -396,6 +418,12 @@ impl DdqnConfig {
         let net = &self.net;
         if net.hidden.contains(&0) {
             return bad("net.hidden has a zero width".into());
+        }
+        if net.hidden.len() > MAX_HIDDEN_LAYERS || net.hidden.iter().any(|&w| w > MAX_WIDTH) {
+            return bad(format!(
+                "net.hidden {:?} must be at most {MAX_HIDDEN_LAYERS} widths of at most {MAX_WIDTH}",
+                net.hidden
+            ));
         }
         if net.cnn_strides.len() != 8 || net.cnn_strides.iter().any(|&s| s == 0 || s > 4) {
             return bad(format!(
@@ -429,8 +457,71 @@ impl DdqnConfig {
         if self.pretrain_steps > 0 && self.pretrain_after == 0 {
             return bad("pretrain_after is 0: pre-training needs observations".into());
         }
+        for (field, bytes) in self.memory_floor() {
+            check_memory(field, bytes)?;
+        }
         Ok(())
     }
+
+    /// What the config needs in memory whatever the environment, by the field that sizes it:
+    /// the networks' parameters (four networks, each with its gradient and Adam's two
+    /// moments), and the replay ring's transition records (two queues of up to a ring's worth
+    /// each) with at least one state value per observation.
+    fn memory_floor(&self) -> [(&'static str, u128); 3] {
+        let net = &self.net;
+        let widths: Vec<u128> = net.hidden.iter().map(|&w| w as u128).collect();
+        let fc: u128 = widths.windows(2).map(|p| p[0] * p[1]).sum::<u128>()
+            + (net.branch_width as u128).pow(2);
+        let (mut cnn, mut c) = (0u128, 3u128);
+        let mut out = net.cnn_base_width as u128;
+        for _ in 0..8 {
+            cnn += 9 * c * out;
+            c = out;
+            out = (out * 2).min(net.cnn_max_width as u128);
+        }
+        let per_param = 4 * 4 * 4;
+        let transition = 2 * std::mem::size_of::<super::replay::Transition>() as u128 + 4;
+        [
+            ("net.hidden", fc * per_param),
+            ("net.cnn_max_width", cnn * per_param),
+            ("replay_capacity", self.replay_capacity as u128 * transition),
+        ]
+    }
+}
+
+/// Upper bounds of the size fields: far above any run, and low enough that no count's
+/// arithmetic overflows and `check_memory` is what refuses a config too big for the machine.
+pub const MAX_BATCH_SIZE: usize = 1 << 16;
+pub const MAX_UPDATES_PER_TRAIN: usize = 1 << 10;
+pub const MAX_N_STEP: usize = 64;
+pub const MAX_REPLAY_CAPACITY: usize = 1 << 30;
+pub const MAX_EVAL_EPISODES: usize = 1 << 20;
+pub const MAX_STATS_WINDOW: usize = 1 << 24;
+pub const MAX_WIDTH: usize = 1 << 16;
+pub const MAX_CNN_WIDTH: usize = 1 << 12;
+pub const MAX_HIDDEN_LAYERS: usize = 16;
+
+/// Refuses `bytes` of memory sized by `field` when they exceed this machine's memory (where
+/// it can be read: `/proc/meminfo` on Linux; elsewhere nothing is refused).
+pub(crate) fn check_memory(field: &str, bytes: u128) -> Result<(), RlError> {
+    match machine_memory_bytes() {
+        Some(total) if bytes > u128::from(total) => Err(RlError::Config(format!(
+            "{field} needs about {:.1} GiB, above this machine's {:.1} GiB of memory",
+            bytes as f64 / GIB,
+            total as f64 / GIB
+        ))),
+        _ => Ok(()),
+    }
+}
+
+const GIB: f64 = (1u64 << 30) as f64;
+
+/// Total memory of this machine (`MemTotal` of `/proc/meminfo`), when it can be read.
+fn machine_memory_bytes() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemTotal:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    kib.checked_mul(1024)
 }
 
 /// Overwrites `base` with `over`, refusing keys `base` does not have.
@@ -497,6 +588,42 @@ mod tests {
         ] {
             let e = DdqnConfig::from_json_str(bad).expect_err(bad);
             assert!(e.to_string().contains(field), "{bad}: {e}");
+        }
+        for (bad, field) in [
+            (
+                r#"{"replay_capacity": 18446744073709551615}"#,
+                "replay_capacity 18446744073709551615 is outside 2..=1073741824",
+            ),
+            (
+                r#"{"batch_size": 1000000000000}"#,
+                "batch_size 1000000000000 is outside 1..=65536",
+            ),
+            (r#"{"n_step": 65}"#, "n_step 65 is outside 1..=64"),
+            (
+                r#"{"updates_per_train": 100000}"#,
+                "updates_per_train 100000 is outside 0..=1024",
+            ),
+            (
+                r#"{"net": {"hidden": [100000, 50]}}"#,
+                "net.hidden [100000, 50] must be at most 16 widths of at most 65536",
+            ),
+            (
+                r#"{"net": {"cnn_max_width": 100000}}"#,
+                "net.cnn_max_width 100000 is outside 1..=4096",
+            ),
+        ] {
+            let e = DdqnConfig::from_json_str(bad).expect_err(bad);
+            assert!(matches!(&e, RlError::Config(m) if m == field), "{bad}: {e}");
+        }
+        // A config whose networks alone need more than any machine has, named by its field.
+        if machine_memory_bytes().is_some() {
+            let wide = format!(r#"{{"net": {{"hidden": {:?}}}}}"#, [65536; 16]);
+            let e = DdqnConfig::from_json_str(&wide).expect_err(&wide);
+            assert!(
+                e.to_string()
+                    .contains("net.hidden needs about 3840.0 GiB, above this machine's"),
+                "{e}"
+            );
         }
         // A run saved before `greedy_net` existed acted with online network 0.
         let saved = DdqnConfig::from_saved_json_str(r#"{"gamma": 0.9}"#).expect("saved");

@@ -119,6 +119,95 @@ struct Header {
 
 const MAGIC: &[u8; 8] = b"HBLRPL01";
 
+impl Header {
+    /// Checks a loaded header before anything is sized by it: the shapes within the config's
+    /// bounds, the ring's lengths exactly what `written` observations fill, and the file exactly
+    /// as long as they say (so a damaged header cannot make `load` allocate more than the file
+    /// holds). Returns the frame channels and bytes per frame.
+    fn check(&self, file_len: u64, header_len: u64) -> Result<(usize, usize), String> {
+        let (h, w) = (self.frame_height_px, self.frame_width_px);
+        let channels = if h == 0 || w == 0 {
+            0
+        } else {
+            self.frame_channels
+        };
+        if h > MAX_FRAME_SIDE_PX || w > MAX_FRAME_SIDE_PX || channels > MAX_FRAME_CHANNELS {
+            return Err(format!(
+                "frames of {w}×{h} px and {channels} channels (at most {MAX_FRAME_SIDE_PX} px and {MAX_FRAME_CHANNELS})"
+            ));
+        }
+        let frame_bytes = h * w * channels;
+        if !(2..=super::config::MAX_REPLAY_CAPACITY).contains(&self.capacity)
+            || !(1..=super::config::MAX_N_STEP).contains(&self.n_step)
+            || self.state_dim > MAX_STATE_DIM
+            || !(self.gamma.is_finite() && (0.0..=1.0).contains(&self.gamma))
+        {
+            return Err(format!(
+                "capacity {}, n_step {}, state_dim {} or gamma {} out of range",
+                self.capacity, self.n_step, self.state_dim, self.gamma
+            ));
+        }
+        let held = self.written.min(self.capacity as u64);
+        let want = |per: usize| held.checked_mul(per as u64);
+        if want(self.state_dim) != Some(self.states_len as u64)
+            || want(frame_bytes) != Some(self.frames_len as u64)
+        {
+            return Err(format!(
+                "{} state values and {} frame bytes for {held} observations",
+                self.states_len, self.frames_len
+            ));
+        }
+        let transitions = (self.queue_lens[0] as u64).checked_add(self.queue_lens[1] as u64);
+        let expected = transitions
+            .and_then(|t| t.checked_mul(TRANSITION_BYTES as u64))
+            .and_then(|t| t.checked_add((self.states_len as u64).checked_mul(4)?))
+            .and_then(|t| t.checked_add(self.frames_len as u64))
+            .and_then(|t| t.checked_add(16 + header_len));
+        if expected != Some(file_len) {
+            return Err(format!(
+                "the header describes {} bytes, the file has {file_len}",
+                expected.map_or("more than 2^64".to_string(), |n| n.to_string())
+            ));
+        }
+        Ok((channels, frame_bytes))
+    }
+}
+
+/// The widest frame side and most channels a replay file may hold (far above any camera stack).
+const MAX_FRAME_SIDE_PX: usize = 8192;
+const MAX_FRAME_CHANNELS: usize = 16;
+/// The longest state vector a replay file may hold.
+const MAX_STATE_DIM: usize = 1 << 20;
+
+/// Every sequence number a loaded buffer refers to is one it wrote, and every pending step
+/// names one of the two networks.
+fn check_indices(
+    written: u64,
+    queues: &[VecDeque<Transition>; 2],
+    streams: &[Stream],
+) -> Result<(), String> {
+    for (net, q) in queues.iter().enumerate() {
+        if let Some(t) = q
+            .iter()
+            .find(|t| t.obs >= written || t.next_obs >= written || t.next_obs < t.obs)
+        {
+            return Err(format!(
+                "a transition of network {net} joins observations {} and {}, of {written} written",
+                t.obs, t.next_obs
+            ));
+        }
+    }
+    for (i, s) in streams.iter().enumerate() {
+        let bad_last = s.last.is_some_and(|l| l >= written);
+        if bad_last || s.pending.iter().any(|p| p.obs >= written || p.net > 1) {
+            return Err(format!(
+                "stream {i} refers to an observation past the {written} written, or to a network past 1"
+            ));
+        }
+    }
+    Ok(())
+}
+
 fn rgb_channels() -> usize {
     3
 }
@@ -187,6 +276,11 @@ impl ReplayBuffer {
             )));
         }
         let (h, w, c) = frames.map_or((0, 0, 0), |s| (s.height_px, s.width_px, s.channels));
+        // What the ring holds once full, refused up front rather than met hours into a run.
+        let per_obs = state_dim as u128 * 4
+            + (h * w * c) as u128
+            + 2 * std::mem::size_of::<Transition>() as u128;
+        super::config::check_memory("replay_capacity", capacity as u128 * per_obs)?;
         Ok(Self {
             state_dim,
             frame_hw: (h, w),
@@ -620,7 +714,9 @@ impl ReplayBuffer {
             path: path.to_path_buf(),
             message: m,
         };
-        let mut r = BufReader::new(std::fs::File::open(path).map_err(io)?);
+        let file = std::fs::File::open(path).map_err(io)?;
+        let file_len = file.metadata().map_err(io)?.len();
+        let mut r = BufReader::new(file);
         let mut magic = [0u8; 8];
         r.read_exact(&mut magic).map_err(io)?;
         if &magic != MAGIC {
@@ -635,18 +731,9 @@ impl ReplayBuffer {
         let mut json = vec![0u8; len];
         r.read_exact(&mut json).map_err(io)?;
         let h: Header = serde_json::from_slice(&json).map_err(|e| bad(e.to_string()))?;
-        let frame_channels = if h.frame_height_px * h.frame_width_px == 0 {
-            0
-        } else {
-            h.frame_channels
-        };
-        let frame_bytes = h.frame_height_px * h.frame_width_px * frame_channels;
-        if h.capacity < 2
-            || h.states_len > h.capacity * h.state_dim
-            || h.frames_len > h.capacity * frame_bytes
-        {
-            return Err(bad("inconsistent header".into()));
-        }
+        let (frame_channels, frame_bytes) = h
+            .check(file_len, len as u64)
+            .map_err(|m| bad(format!("damaged replay checkpoint: {m}")))?;
         let mut raw = vec![0u8; h.states_len * 4];
         r.read_exact(&mut raw).map_err(io)?;
         let states: Vec<f32> = raw
@@ -686,6 +773,8 @@ impl ReplayBuffer {
                 });
             }
         }
+        check_indices(h.written, &queues, &h.streams)
+            .map_err(|m| bad(format!("damaged replay checkpoint: {m}")))?;
         Ok(Self {
             state_dim: h.state_dim,
             frame_hw: (h.frame_height_px, h.frame_width_px),
@@ -904,6 +993,99 @@ mod tests {
         let mut r1 = ChaCha8Rng::seed_from_u64(1);
         let mut r2 = ChaCha8Rng::seed_from_u64(1);
         assert_eq!(rb.sample(0, 32, &mut r1), back.sample(0, 32, &mut r2));
+    }
+
+    /// Rewrites the JSON header of a saved replay file with `edit` (the payload stays).
+    fn edit_header(path: &Path, edit: impl FnOnce(&mut serde_json::Value)) {
+        let bytes = std::fs::read(path).expect("read");
+        let len = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes")) as usize;
+        let mut header: serde_json::Value =
+            serde_json::from_slice(&bytes[16..16 + len]).expect("header");
+        edit(&mut header);
+        let json = serde_json::to_vec(&header).expect("json");
+        let mut out = bytes[..8].to_vec();
+        out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+        out.extend_from_slice(&json);
+        out.extend_from_slice(&bytes[16 + len..]);
+        std::fs::write(path, out).expect("write");
+    }
+
+    #[test]
+    fn a_damaged_checkpoint_header_is_refused_by_name_before_allocating() {
+        let mut rb = ReplayBuffer::new(8, 2, Some((16, 16)), 0.9, 2).expect("rb");
+        for t in 0..12u32 {
+            let (o, o2) = (obs(t as f32, Some(16)), obs(t as f32 + 0.5, Some(16)));
+            rb.add_transition(0, t as usize % 2, &o, t, 0.5, &o2, t % 5 == 4, false)
+                .expect("add");
+        }
+        let dir = tempfile::tempdir().expect("tmp");
+        let good = dir.path().join("good.bin");
+        rb.save(&good).expect("save");
+        type Edit = fn(&mut serde_json::Value);
+        let cases: [(&str, Edit); 7] = [
+            ("capacity 18446744073709551615", |h| {
+                h["capacity"] = u64::MAX.into()
+            }),
+            ("frames of 1000000000000×16 px", |h| {
+                h["frame_width_px"] = 1_000_000_000_000u64.into()
+            }),
+            ("state values and", |h| {
+                h["states_len"] = (1u64 << 40).into()
+            }),
+            ("state values and", |h| h["written"] = 3.into()),
+            ("the header describes", |h| {
+                h["queue_lens"][0] = (1u64 << 50).into()
+            }),
+            ("stream 0 refers to an observation past", |h| {
+                h["streams"][0]["last"] = 1_000_000.into()
+            }),
+            (
+                "stream 0 refers to",
+                |h| {
+                    h["streams"][0]["pending"] =
+                        serde_json::json!([{"obs": 0, "action": 0, "reward": 0.0, "net": 7}])
+                },
+            ),
+        ];
+        for (i, (message, edit)) in cases.into_iter().enumerate() {
+            let path = dir.path().join(format!("case-{i}.bin"));
+            std::fs::copy(&good, &path).expect("copy");
+            edit_header(&path, edit);
+            match ReplayBuffer::load(&path) {
+                Err(RlError::Format {
+                    path: p,
+                    message: m,
+                }) => {
+                    assert_eq!(p, path);
+                    assert!(m.starts_with("damaged replay checkpoint: "), "{m}");
+                    assert!(m.contains(message), "case {i}: {m}");
+                }
+                other => panic!("case {i}: {other:?}"),
+            }
+        }
+        // A transition that points past what was written, and a truncated file.
+        let path = dir.path().join("index.bin");
+        let mut bytes = std::fs::read(&good).expect("read");
+        let n = bytes.len();
+        bytes[n - TRANSITION_BYTES..n - TRANSITION_BYTES + 8]
+            .copy_from_slice(&1000u64.to_le_bytes());
+        std::fs::write(&path, &bytes).expect("write");
+        let e = ReplayBuffer::load(&path).expect_err("index");
+        assert!(e.to_string().contains("joins observations 1000 and"), "{e}");
+        std::fs::write(&path, &bytes[..n - 1]).expect("write");
+        let e = ReplayBuffer::load(&path).expect_err("truncated");
+        assert!(e.to_string().contains("the header describes"), "{e}");
+        assert!(ReplayBuffer::load(&good).expect("good").same_contents(&rb));
+    }
+
+    #[test]
+    fn a_ring_bigger_than_the_machine_is_refused_by_its_field() {
+        if super::super::config::check_memory("x", u128::MAX).is_ok() {
+            return; // no /proc/meminfo here: nothing to compare with
+        }
+        let e = ReplayBuffer::new(1 << 30, 1 << 20, Some((64, 64)), 0.9, 1).expect_err("huge");
+        assert!(e.to_string().contains("replay_capacity needs about"), "{e}");
+        assert!(e.to_string().contains("above this machine's"), "{e}");
     }
 
     #[test]

@@ -547,3 +547,47 @@ fn level_files_without_bound_or_with_absurd_coordinates_are_refused() {
         "{stderr}"
     );
 }
+
+// ---- Training configs ----
+
+#[test]
+fn absurd_training_configs_exit_2_naming_the_field_before_a_run_starts() {
+    let tmp = tempfile::tempdir().unwrap();
+    for (i, (config, message)) in [
+        (
+            r#"{"replay_capacity": 18446744073709551615}"#,
+            "replay_capacity 18446744073709551615 is outside 2..=1073741824",
+        ),
+        (
+            r#"{"batch_size": 1000000000000}"#,
+            "batch_size 1000000000000 is outside 1..=65536",
+        ),
+        (
+            r#"{"net": {"hidden": [1000000]}}"#,
+            "net.hidden [1000000] must be at most 16 widths of at most 65536",
+        ),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let run = tmp.path().join(format!("run-{i}"));
+        let (code, _, stderr) = hbl_within(
+            LIMIT,
+            &[
+                "train",
+                "--env",
+                "needle:two-gates",
+                "--steps",
+                "10",
+                "--config",
+                config,
+                "--out",
+                run.to_str().unwrap(),
+            ],
+        );
+        assert_eq!(code, 2, "{stderr}");
+        assert!(stderr.contains("--config"), "{stderr}");
+        assert!(stderr.contains(message), "{stderr}");
+        assert!(!run.exists(), "a refused config starts no run");
+    }
+}
