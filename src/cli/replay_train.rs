@@ -332,6 +332,10 @@ fn record_live(s: &Settings) -> anyhow::Result<Option<hybrid::RecordLive>> {
 /// runs it; shared with `hbl demo`.
 pub(crate) fn run_settings(s: &Settings) -> anyhow::Result<hybrid::ReplayTrainSummary> {
     let mix = check_settings(s)?;
+    // With --record, the writer's lock before the dataset is read: an episode another writer
+    // commits in between would otherwise miss from playback, or a reward version registered
+    // in between from what the live episodes store.
+    let record = record_live(s)?;
     let data = match &s.data {
         Some(d) => {
             Some(Arc::new(Dataset::open(d).with_context(|| {
@@ -358,7 +362,6 @@ pub(crate) fn run_settings(s: &Settings) -> anyhow::Result<hybrid::ReplayTrainSu
         (true, false, Some(px)) => px,
         _ => s.size,
     };
-    let record = record_live(s)?;
     let live_options = EnvOptions {
         mode: s.mode,
         image_size_px: live_px,

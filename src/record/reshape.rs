@@ -53,6 +53,9 @@ pub fn reshape(
     progress: super::ProgressFn<'_>,
 ) -> Result<ReshapeSummary, RecordError> {
     let started = Instant::now();
+    // The lock first, then the read: a writer that commits episodes after our snapshot would
+    // leave them without the version registered below.
+    let writer = DatasetWriter::open(&plan.dir)?;
     let ds = Dataset::open(&plan.dir)?;
     if let Some((path, why)) = ds.damaged().first() {
         return Err(RecordError::Plan(format!(
@@ -91,7 +94,6 @@ pub fn reshape(
     if name == ds.manifest().live_reward && existing_differs(&ds, &version) {
         return Err(RecordError::LiveRewardFixed { name });
     }
-    let writer = DatasetWriter::open(&plan.dir)?;
     let ids: Vec<u64> = ds.episodes().iter().map(|e| e.episode_id).collect();
     let mut summary = ReshapeSummary {
         name: name.clone(),

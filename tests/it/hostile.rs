@@ -591,3 +591,138 @@ fn absurd_training_configs_exit_2_naming_the_field_before_a_run_starts() {
         assert!(!run.exists(), "a refused config starts no run");
     }
 }
+
+// ---- Concurrent writers ----
+
+/// Whether a writer that lost a race said so (exit 2; the holder is named when its lock file
+/// already says who it is).
+fn lost_to_the_lock(code: i32, stderr: &str) -> bool {
+    code == 2 && stderr.contains("dataset is being written by another process")
+}
+
+#[test]
+fn record_append_reshape_and_compact_racing_leave_every_episode_with_every_reward_version() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("ds");
+    let d = dir.to_str().unwrap().to_string();
+    let record = |append: bool| {
+        let mut args = vec![
+            "record",
+            "--env",
+            "needle:two-gates",
+            "--episodes",
+            "2",
+            "--size",
+            "32",
+            "--workers",
+            "1",
+            "--out",
+            &d,
+        ];
+        if append {
+            args.push("--append");
+        }
+        args.iter().map(|s| s.to_string()).collect::<Vec<_>>()
+    };
+    let run = |args: &[String]| {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        hbl_within(LIMIT, &args)
+    };
+    let (code, _, stderr) = run(&record(false));
+    assert_eq!(code, 0, "{stderr}");
+    let reshape: Vec<String> = ["reshape", "--reward", "v2", &d].map(String::from).to_vec();
+    let compact: Vec<String> = ["store", "compact", &d].map(String::from).to_vec();
+    let mut finished = [0usize; 3];
+    for round in 0..6 {
+        let jobs = [record(true), reshape.clone(), compact.clone()];
+        let results: Vec<(i32, String, String)> = std::thread::scope(|s| {
+            let handles: Vec<_> = jobs.iter().map(|a| s.spawn(|| run(a))).collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        for (i, (code, _, stderr)) in results.iter().enumerate() {
+            assert!(
+                *code == 0 || lost_to_the_lock(*code, stderr),
+                "round {round}, {:?}: exit {code}: {stderr}",
+                jobs[i]
+            );
+            finished[i] += usize::from(*code == 0);
+        }
+        // Whatever won, the dataset is whole and serves every version it lists.
+        let (code, out, err) = hbl_within(LIMIT, &["store", "verify", &d, "--json"]);
+        assert_eq!(code, 0, "round {round}: {out}{err}");
+        let report: serde_json::Value = serde_json::from_str(&out).unwrap();
+        assert_eq!(
+            report["rewards_missing"],
+            serde_json::json!({}),
+            "round {round}: {out}"
+        );
+        let ds = hbl::store::Dataset::open(&dir).unwrap();
+        let versions: Vec<&str> = ds
+            .manifest()
+            .reward_versions
+            .iter()
+            .map(|v| v.name.as_str())
+            .collect();
+        for e in ds.episodes() {
+            for v in &versions {
+                assert!(
+                    e.returns.contains_key(*v),
+                    "round {round}: episode {} lacks {v}",
+                    e.episode_id
+                );
+                ds.read_rewards(e.episode_id, v).unwrap();
+            }
+        }
+    }
+    assert!(
+        finished[0] > 0 && finished[1] > 0,
+        "each writer won at least once: {finished:?}"
+    );
+}
+
+#[test]
+fn the_lock_names_its_holder_by_pid_and_host() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("ds");
+    let w = crate::common::create(&dir, vec![]);
+    let lock = std::fs::read_to_string(dir.join(".lock")).unwrap();
+    let pid = format!("pid {} on ", std::process::id());
+    assert!(lock.starts_with(&pid), "{lock}");
+    assert!(lock.len() > pid.len(), "the host is named: {lock}");
+    let (code, _, stderr) =
+        hbl_within(LIMIT, &["reshape", "--reward", "v2", dir.to_str().unwrap()]);
+    assert_eq!(code, 2, "{stderr}");
+    assert!(
+        stderr.contains(&format!("being written by another process ({lock})")),
+        "{stderr}"
+    );
+    drop(w);
+}
+
+#[test]
+fn datasets_created_at_once_in_one_directory_leave_one_dataset() {
+    use hbl::store::{DatasetWriter, StoreError};
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("ds");
+    let outcomes: Vec<Result<DatasetWriter, StoreError>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..8)
+            .map(|_| s.spawn(|| DatasetWriter::create(&dir, crate::common::config(vec![]))))
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let mut created = 0;
+    for o in &outcomes {
+        match o {
+            Ok(_) => created += 1,
+            Err(StoreError::AlreadyExists { path } | StoreError::Locked { path, .. }) => {
+                assert_eq!(path, &dir)
+            }
+            Err(StoreError::Config(m)) => assert!(m.contains("exists and is not empty"), "{m}"),
+            Err(e) => panic!("{e}"),
+        }
+    }
+    assert_eq!(created, 1, "exactly one creator wins");
+    drop(outcomes);
+    let report = hbl::store::verify(&dir).unwrap();
+    assert!(report.is_ok(), "{:?}", report.problems);
+}

@@ -122,22 +122,13 @@ impl DatasetWriter {
         }
         manifest::check_fps(config.fps).map_err(StoreError::Config)?;
         manifest::validate_reward_name(&config.live_reward.name)?;
-        if dir.join(manifest::MANIFEST_FILE).exists() {
-            return Err(StoreError::AlreadyExists {
-                path: dir.to_path_buf(),
-            });
-        }
-        if let Ok(mut entries) = fs::read_dir(dir)
-            && entries.next().is_some()
-        {
-            return Err(StoreError::Config(format!(
-                "{} exists and is not empty; hint: choose a new directory",
-                dir.display()
-            )));
-        }
+        // Checked before the lock, so that a directory in use gains no lock file, and again
+        // under it: another creator may have finished in between.
+        refuse_occupied(dir, false)?;
         fs::create_dir_all(dir)
             .map_err(|e| StoreError::io("creating the dataset directory", dir, e))?;
         let lock = acquire_lock(dir)?;
+        refuse_occupied(dir, true)?;
         for sub in [EPISODES_DIR, STAGING_DIR, DELETED_DIR] {
             let p = dir.join(sub);
             fs::create_dir_all(&p)
@@ -474,6 +465,30 @@ fn next_in_shard(from: u64, shard: Shard) -> u64 {
     if base >= from { base } else { base + n }
 }
 
+/// Refuses a directory that holds a dataset, or anything at all but (`locked`: once we hold
+/// it) the lock file.
+fn refuse_occupied(dir: &Path, locked: bool) -> Result<()> {
+    if dir.join(manifest::MANIFEST_FILE).exists() {
+        return Err(StoreError::AlreadyExists {
+            path: dir.to_path_buf(),
+        });
+    }
+    if let Ok(entries) = fs::read_dir(dir)
+        && entries
+            .flatten()
+            .any(|e| !(locked && e.file_name() == LOCK_FILE))
+    {
+        return Err(StoreError::Config(format!(
+            "{} exists and is not empty; hint: choose a new directory",
+            dir.display()
+        )));
+    }
+    Ok(())
+}
+
+/// Takes the dataset's write lock: an advisory OS lock on `.lock` (`flock` on Linux), released
+/// when the file is closed, also by a crash. The file then says who holds it (`pid N on HOST`),
+/// for the message another writer gets; the lock itself is the OS's, not the file's text.
 fn acquire_lock(dir: &Path) -> Result<fs::File> {
     use std::io::{Read, Seek, Write};
     let path = dir.join(LOCK_FILE);
@@ -504,10 +519,24 @@ fn acquire_lock(dir: &Path) -> Result<fs::File> {
             return Err(StoreError::io("locking the dataset", &path, e));
         }
     }
-    let _ = f.set_len(0);
+    // Overwrite, then cut: a writer refused meanwhile reads an old holder or the new one,
+    // never an empty file (it may still find none in a lock file created a moment ago).
+    let holder = format!("pid {} on {}", std::process::id(), host_name());
     let _ = f.seek(std::io::SeekFrom::Start(0));
-    let _ = write!(f, "pid {}", std::process::id());
+    let _ = f.write_all(holder.as_bytes());
+    let _ = f.set_len(holder.len() as u64);
     Ok(f)
+}
+
+/// This machine's name, for the lock file (`unknown host` where it cannot be read).
+fn host_name() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .or_else(|| std::env::var("COMPUTERNAME").ok())
+        .map(|h| h.trim().to_string())
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "unknown host".into())
 }
 
 fn random_id() -> String {
