@@ -574,6 +574,90 @@ fn vec_env_slots_match_single_env_runs() {
     assert!(venv.step(&[0, 0]).is_err(), "wrong action count");
 }
 
+/// Runs a level file as an environment with the expert to the end of an episode, and renders.
+fn run_level_with_the_expert(path: &Path) {
+    let name = format!("needle:file={}", path.display());
+    let options = EnvOptions {
+        image_size_px: 64,
+        ..EnvOptions::default()
+    };
+    let mut env = make_env_with(&name, &options).expect("env");
+    let spec = env.spec().clone();
+    let mut expert = make_policy("expert", &name, &spec).expect("expert");
+    let mut obs = env.reset(0);
+    loop {
+        let s = env.step(expert.act(&obs)).expect("step");
+        let done = s.done();
+        obs = s.observation;
+        if done {
+            break;
+        }
+    }
+    let mut frame = vec![0u8; 64 * 64 * 3];
+    env.render("rgb", &mut frame).expect("render");
+}
+
+/// Level files in the original game's text format, written for these tests
+/// (`datasets/levels/original/`), so that a plain clone tests the importer.
+#[test]
+fn importer_reads_the_committed_original_format_levels() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/levels/original");
+    let load = |name: &str| {
+        let path = dir.join(name);
+        let level = Level::load(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        run_level_with_the_expert(&path);
+        level
+    };
+    let empty = load("empty.txt");
+    assert_eq!((empty.width_px, empty.height_px), (640, 480));
+    assert!(empty.gates.is_empty() && empty.surfaces.is_empty());
+    assert_eq!(empty.name, "empty", "a text level is named after its file");
+
+    let tilted = load("tilted.txt");
+    assert_eq!((tilted.width_px, tilted.height_px), (1280, 720));
+    assert_eq!(tilted.gates.len(), 1);
+    let g = &tilted.gates[0];
+    assert!(close(g.centre_x_px, 640.0) && close(g.centre_y_up_px, 360.0));
+    assert!(
+        close(g.angle_rad, -FRAC_PI_4),
+        "file angle -π/4 is state angle -π/4"
+    );
+    let mean_y = |p: &hbl::sim::needle::geometry::Polygon| {
+        p.vertices().iter().map(|v| v.y).sum::<f64>() / p.vertices().len() as f64
+    };
+    assert!(
+        mean_y(&g.top_cap) > mean_y(&g.bottom_cap),
+        "caps ordered by screen y"
+    );
+    assert_eq!(tilted.surfaces.len(), 2);
+    assert!(!tilted.surfaces[0].deep && tilted.surfaces[1].deep);
+    // Surface y is from the bottom in the file, screen y in the level.
+    assert!(close(
+        tilted.surfaces[1].outline.vertices()[2].y,
+        720.0 - 300.0
+    ));
+
+    let mut two = load("two-gates.txt");
+    two.name = "two-gates".into();
+    assert_eq!(
+        two,
+        Level::two_gates().expect("built-in"),
+        "needle:two-gates in the text format"
+    );
+
+    // A damaged copy names the file and line.
+    let tmp = tempfile::tempdir().unwrap();
+    let bad = tmp.path().join("bad.txt");
+    let text = std::fs::read_to_string(dir.join("tilted.txt")).unwrap();
+    std::fs::write(&bad, text.replace("GateY: 473.1371", "GateY: x")).unwrap();
+    let e = Level::load(&bad).expect_err("damaged");
+    assert!(
+        e.to_string()
+            .starts_with(&format!("{}:5: GateY value 1", bad.display())),
+        "{e}"
+    );
+}
+
 #[test]
 fn importer_reads_every_shared_level() {
     let Some(dir) = shared_levels() else { return };
@@ -597,25 +681,7 @@ fn importer_reads_every_shared_level() {
             assert!(g.angle_rad > -PI / 2.0 - 1e-9 && g.angle_rad <= PI / 2.0 + 1e-9);
         }
         // Every level runs as an environment, with the expert, and renders.
-        let name = format!("needle:file={}", path.display());
-        let options = EnvOptions {
-            image_size_px: 64,
-            ..EnvOptions::default()
-        };
-        let mut env = make_env_with(&name, &options).expect("env");
-        let spec = env.spec().clone();
-        let mut expert = make_policy("expert", &name, &spec).expect("expert");
-        let mut obs = env.reset(0);
-        loop {
-            let s = env.step(expert.act(&obs)).expect("step");
-            let done = s.done();
-            obs = s.observation;
-            if done {
-                break;
-            }
-        }
-        let mut frame = vec![0u8; 64 * 64 * 3];
-        env.render("rgb", &mut frame).expect("render");
+        run_level_with_the_expert(&path);
         seen += 1;
     }
     assert_eq!(seen, 21);

@@ -146,7 +146,9 @@ fn mean_abs(a: &[u8], b: &[u8]) -> f64 {
         / a.len() as f64
 }
 
-fn ffprobe_frames(path: &Path) -> Option<u64> {
+/// Frames ffprobe decodes from `path`. ffprobe is a test client `scripts/setup.sh` installs:
+/// a missing or failing one fails the test, never stands in for a count.
+fn ffprobe_frames(path: &Path) -> u64 {
     let out = Command::new("ffprobe")
         .args([
             "-v",
@@ -160,8 +162,26 @@ fn ffprobe_frames(path: &Path) -> Option<u64> {
         .args(["-of", "csv=p=0"])
         .arg(path)
         .output()
-        .ok()?;
-    String::from_utf8_lossy(&out.stdout).trim().parse().ok()
+        .expect("ffprobe runs (scripts/setup.sh installs it)");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "ffprobe {}: {}",
+        path.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    text.trim()
+        .parse()
+        .unwrap_or_else(|_| panic!("ffprobe {}: not a frame count: {text:?}", path.display()))
+}
+
+/// AV1 is part of the set-up (`scripts/setup.sh` installs an FFmpeg with libsvtav1): a build
+/// without it fails the AV1 tests instead of skipping them.
+fn require_av1() {
+    assert!(
+        VideoCodec::Av1.is_available(),
+        "libsvtav1 is not in the linked FFmpeg; run scripts/setup.sh"
+    );
 }
 
 fn check_index_shape(index: &[FrameIndexEntry], n: usize, gop: u32) {
@@ -368,13 +388,8 @@ fn quantize_depth_handles_edges() {
 }
 
 #[test]
-fn av1_round_trip_or_skip() {
-    if !VideoCodec::Av1.is_available() {
-        tracing::warn!("av1 test skipped: libsvtav1 is not in the linked FFmpeg");
-        let err = CodecProfile::av1().probe().unwrap_err();
-        assert!(err.to_string().contains("libsvtav1"), "{err}");
-        return;
-    }
+fn av1_round_trip() {
+    require_av1();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("cam.mp4");
     let camera = cam(128, 96);
@@ -387,7 +402,7 @@ fn av1_round_trip_or_skip() {
         let p = psnr(a, b);
         assert!(p > 28.0, "frame {k}: PSNR {p:.1} dB");
     }
-    assert_eq!(ffprobe_frames(&path).unwrap_or(23), 23);
+    assert_eq!(ffprobe_frames(&path), 23);
 }
 
 /// Reads every frame at random (shuffled, backwards, forwards, repeated) and compares with the
@@ -498,12 +513,11 @@ fn index_keyframes_follow_the_gop() {
         let index = write_rgb(&path, &camera, &CodecProfile::h264().with_gop(gop), &frames);
         check_index_shape(&index, 41, gop);
     }
-    if VideoCodec::Av1.is_available() {
-        let path = dir.path().join("av1.mp4");
-        let camera = cam(64, 64);
-        let index = write_rgb(&path, &camera, &CodecProfile::av1().with_gop(8), &frames);
-        check_index_shape(&index, 41, 8);
-    }
+    require_av1();
+    let path = dir.path().join("av1.mp4");
+    let camera = cam(64, 64);
+    let index = write_rgb(&path, &camera, &CodecProfile::av1().with_gop(8), &frames);
+    check_index_shape(&index, 41, 8);
 }
 
 #[test]
@@ -652,23 +666,21 @@ fn wrong_frame_length_and_kind_are_errors() {
 
 #[test]
 fn ffprobe_counts_the_frames_pushed() {
-    if Command::new("ffprobe").arg("-version").output().is_err() {
-        tracing::warn!("ffprobe test skipped: ffprobe is not installed");
-        return;
-    }
+    require_av1();
     let dir = tempfile::tempdir().unwrap();
     let camera = cam(64, 64);
     let frames: Vec<_> = (0..27).map(|t| needle_frame(64, 64, t)).collect();
-    let mut profiles = vec![CodecProfile::h264(), CodecProfile::ffv1()];
-    if VideoCodec::Av1.is_available() {
-        profiles.push(CodecProfile::av1());
-    }
+    let profiles = [
+        CodecProfile::h264(),
+        CodecProfile::ffv1(),
+        CodecProfile::av1(),
+    ];
     for (i, profile) in profiles.iter().enumerate() {
         let path = dir
             .path()
             .join(format!("v{i}.{}", profile.file_extension()));
         write_rgb(&path, &camera, profile, &frames);
-        assert_eq!(ffprobe_frames(&path), Some(27), "{}", profile.summary());
+        assert_eq!(ffprobe_frames(&path), 27, "{}", profile.summary());
         assert_eq!(count_frames(&path).unwrap(), 27);
     }
     let dpath = dir.path().join("depth.mkv");
@@ -678,7 +690,7 @@ fn ffprobe_counts_the_frames_pushed() {
         w.push_depth(&vec![t as f32 * 10.0; 64 * 48]).unwrap();
     }
     w.finish().unwrap();
-    assert_eq!(ffprobe_frames(&dpath), Some(27));
+    assert_eq!(ffprobe_frames(&dpath), 27);
 }
 
 #[test]
