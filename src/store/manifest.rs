@@ -154,7 +154,8 @@ pub struct CommitRecord {
     pub terminated: bool,
     pub truncated: bool,
     pub success: bool,
-    /// Undiscounted return per reward version.
+    /// Undiscounted return per reward version (`"inf"` where finite rewards overflow).
+    #[serde(with = "super::stats::non_finite_map")]
     pub returns: BTreeMap<String, f64>,
     /// Frames per camera (always `length + 1`).
     pub frames: BTreeMap<String, u32>,
@@ -228,6 +229,7 @@ pub struct ShardReward {
     pub file: String,
     /// Per member: its undiscounted return, or null where the member lacks the version (its
     /// rows are then null).
+    #[serde(with = "super::stats::non_finite_opt_vec")]
     pub returns: Vec<Option<f64>>,
     /// Per member: statistics of its rewards (the `reward.<name>` feature), null where absent.
     pub stats: Vec<Option<FeatureStats>>,

@@ -27,7 +27,7 @@ pub struct FeatureStats {
 
 /// JSON has no infinities: values that overflow (or the empty min/max) are written as the
 /// strings `"inf"`, `"-inf"`, `"nan"` so a commit record always parses back to what it held.
-mod non_finite {
+pub(crate) mod non_finite {
     use serde::{Deserialize, Deserializer, Serializer};
 
     pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
@@ -61,6 +61,48 @@ mod non_finite {
                 ))),
             },
         }
+    }
+}
+
+/// A number that may not be finite, in `non_finite`'s JSON form.
+#[derive(Serialize, Deserialize)]
+#[serde(transparent)]
+struct AnyF64(#[serde(with = "non_finite")] f64);
+
+/// `non_finite` for a map of numbers (an episode's returns: finite rewards may sum past
+/// `f64::MAX`, and such a record must still parse back).
+pub(crate) mod non_finite_map {
+    use std::collections::BTreeMap;
+
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    use super::AnyF64;
+
+    pub fn serialize<S: Serializer>(m: &BTreeMap<String, f64>, s: S) -> Result<S::Ok, S::Error> {
+        let wrapped: BTreeMap<&String, AnyF64> = m.iter().map(|(k, v)| (k, AnyF64(*v))).collect();
+        wrapped.serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<BTreeMap<String, f64>, D::Error> {
+        let wrapped = BTreeMap::<String, AnyF64>::deserialize(d)?;
+        Ok(wrapped.into_iter().map(|(k, v)| (k, v.0)).collect())
+    }
+}
+
+/// `non_finite` for a list of optional numbers (a shard's per-member returns).
+pub(crate) mod non_finite_opt_vec {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    use super::AnyF64;
+
+    pub fn serialize<S: Serializer>(v: &[Option<f64>], s: S) -> Result<S::Ok, S::Error> {
+        let wrapped: Vec<Option<AnyF64>> = v.iter().map(|x| x.map(AnyF64)).collect();
+        wrapped.serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Option<f64>>, D::Error> {
+        let wrapped = Vec::<Option<AnyF64>>::deserialize(d)?;
+        Ok(wrapped.into_iter().map(|x| x.map(|v| v.0)).collect())
     }
 }
 

@@ -346,7 +346,8 @@ fn ids_are_stable_deletes_never_renumber_and_ids_are_never_reused() {
             },
             Some(1)
         )
-        .is_err(),
+        .err()
+        .is_some_and(|e| matches!(&e, StoreError::BadEpisode { episode: 1, message } if message == "id is already taken")),
         "a deleted id is not reused"
     );
     assert!(
@@ -357,7 +358,8 @@ fn ids_are_stable_deletes_never_renumber_and_ids_are_never_reused() {
             },
             Some(2)
         )
-        .is_err(),
+        .err()
+        .is_some_and(|e| matches!(&e, StoreError::BadEpisode { episode: 2, message } if message == "id is already taken")),
         "a committed id is not reused"
     );
     let explicit = write_episode(&w, Some(10), 2, true);
@@ -409,7 +411,8 @@ fn shards_use_disjoint_ids() {
                 },
                 Some(u64::from(k) + 1)
             )
-            .is_err()
+            .err()
+            .is_some_and(|e| matches!(&e, StoreError::BadEpisode { message, .. } if message.contains("does not belong to shard")))
         );
         assert_eq!(
             w.append_base_id(),
@@ -540,7 +543,10 @@ fn damaged_commit_record_and_manifest_are_reported() {
         "{e}"
     );
     assert!(
-        DatasetWriter::open(&dir).is_err(),
+        matches!(
+            DatasetWriter::open(&dir),
+            Err(StoreError::NewerFormat { found: 99, .. })
+        ),
         "a writer refuses a newer format too"
     );
 
@@ -585,12 +591,16 @@ fn reward_versions_are_added_beside_the_steps_without_rewriting_them() {
         "the same rewards again change nothing"
     );
     assert!(
-        w.write_rewards(0, &v2, &[0.0; 5], false).is_err(),
+        matches!(
+            w.write_rewards(0, &v2, &[0.0; 5], false),
+            Err(StoreError::RewardsDiffer { episode: 0, ref version }) if version == "v2"
+        ),
         "different rewards under a name need force"
     );
+    let e = w.write_rewards(0, &v2, &[0.0; 4], true).unwrap_err();
     assert!(
-        w.write_rewards(0, &v2, &[0.0; 4], true).is_err(),
-        "length must match"
+        matches!(&e, StoreError::BadEpisode { episode: 0, message } if message.contains("4 rewards for an episode of 5 steps")),
+        "length must match: {e}"
     );
     w.register_reward_version(v2).unwrap();
     drop(w);
@@ -702,7 +712,10 @@ fn unlisted_reward_tables_are_leftovers_other_unlisted_files_are_problems() {
     assert!(report.is_ok(), "{:?}", report.problems);
     assert_eq!(report.leftovers, 1);
     assert!(
-        Dataset::open(&dir).unwrap().read_rewards(0, "v9").is_err(),
+        matches!(
+            Dataset::open(&dir).unwrap().read_rewards(0, "v9"),
+            Err(StoreError::NoSuchReward { episode: 0, ref name, .. }) if name == "v9"
+        ),
         "an unlisted table is not a reward version"
     );
     fs::write(ep.join("notes.txt"), "stray").unwrap();

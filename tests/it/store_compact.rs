@@ -599,7 +599,10 @@ fn deletes_of_shard_members_keep_ids_and_emptied_shards_go() {
     let report = verify(&dir).unwrap();
     assert!(report.is_ok(), "{:?}", report.problems);
     let ds = Dataset::open(&dir).unwrap();
-    assert!(ds.episode(first_ids[0]).is_err());
+    assert!(matches!(
+        ds.episode(first_ids[0]),
+        Err(StoreError::NoSuchEpisode { episode, .. }) if episode == first_ids[0]
+    ));
     let reference = snapshots(&loose);
     for (id, snap) in snapshots(&dir) {
         assert_eq!(snap, reference[&id], "episode {id}");
