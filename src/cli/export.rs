@@ -31,7 +31,8 @@ pub(crate) struct Args {
     /// comma-separated list (default: every version all episodes hold).
     #[arg(long)]
     reward: Option<String>,
-    /// Only these episode ids, e.g. `0,3,5-9`.
+    /// Only these episodes, e.g. `0,3,5-9`: a listed id must be in the dataset, a range takes
+    /// the episodes in it (at least one).
     #[arg(long)]
     episodes: Option<String>,
     /// lerobot: the task string of every episode (default: the environment name).

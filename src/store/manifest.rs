@@ -544,7 +544,8 @@ pub fn check_fps(fps: (u32, u32)) -> std::result::Result<(), String> {
     Ok(())
 }
 
-/// Names of the manifest that become file names: reward versions and cameras.
+/// Names of the manifest that become file names: the reward versions (camera names are
+/// `CameraSpec::validate`'s identifiers), the live one among them.
 fn check_manifest_names(manifest: &Manifest) -> std::result::Result<(), String> {
     let reward_name = |name: &str| validate_reward_name(name).map_err(|e| e.to_string());
     reward_name(&manifest.live_reward)?;

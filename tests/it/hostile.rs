@@ -340,32 +340,15 @@ fn record_episode_counts_past_the_largest_id_are_refused_before_anything_is_writ
     );
     assert_eq!(code, 0, "{stderr}");
     let before = snapshot(&out);
-    let (code, _, stderr) = hbl_within(
-        LIMIT,
-        &[
-            &base[..],
-            &["--append", "--episodes", "18446744073709551614", "--out", o],
-        ]
-        .concat(),
-    );
-    assert_eq!(code, 2, "{stderr}");
-    assert!(
-        stderr.contains("18446744073709551614 episodes from id 1 run past the largest episode id"),
-        "{stderr}"
-    );
-    let (code, _, stderr) = hbl_within(
-        LIMIT,
-        &[
-            &base[..],
-            &["--append", "--episodes", "1000000000000", "--out", o],
-        ]
-        .concat(),
-    );
-    assert_eq!(code, 2, "{stderr}");
-    assert!(
-        stderr.contains("1000000000000 episodes from id 1 run past the largest episode id"),
-        "{stderr}"
-    );
+    for episodes in ["18446744073709551614", "1000000000000"] {
+        let (code, _, stderr) = hbl_within(
+            LIMIT,
+            &[&base[..], &["--append", "--episodes", episodes, "--out", o]].concat(),
+        );
+        assert_eq!(code, 2, "{stderr}");
+        let message = format!("{episodes} episodes from id 1 run past the largest episode id");
+        assert!(stderr.contains(&message), "{stderr}");
+    }
     assert_eq!(snapshot(&out), before, "a refused append changes nothing");
 }
 
