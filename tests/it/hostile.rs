@@ -709,3 +709,56 @@ fn datasets_created_at_once_in_one_directory_leave_one_dataset() {
     let report = hbl::store::verify(&dir).unwrap();
     assert!(report.is_ok(), "{:?}", report.problems);
 }
+
+#[test]
+fn a_damaged_replay_checkpoint_is_refused_on_resume_naming_the_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let r = run.to_str().unwrap();
+    let config = r#"{"learning_starts": 50, "eval_every": 100, "eval_episodes": 1}"#;
+    let (code, _, stderr) = hbl_within(
+        LIMIT,
+        &[
+            "-q",
+            "train",
+            "--env",
+            "needle:two-gates",
+            "--steps",
+            "100",
+            "--workers",
+            "1",
+            "--config",
+            config,
+            "--out",
+            r,
+        ],
+    );
+    assert_eq!(code, 0, "{stderr}");
+    let replay = run.join("checkpoint/replay.bin");
+    // The header claims a ring far larger than the file holds.
+    let bytes = std::fs::read(&replay).unwrap();
+    let len = u64::from_le_bytes(bytes[8..16].try_into().unwrap()) as usize;
+    let mut header: serde_json::Value = serde_json::from_slice(&bytes[16..16 + len]).unwrap();
+    header["states_len"] = (1u64 << 40).into();
+    let json = serde_json::to_vec(&header).unwrap();
+    let mut out = bytes[..8].to_vec();
+    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    out.extend_from_slice(&json);
+    out.extend_from_slice(&bytes[16 + len..]);
+    std::fs::write(&replay, out).unwrap();
+    let before = snapshot(&run);
+    let (code, _, stderr) = hbl_within(LIMIT, &["-q", "train", "--steps", "200", "--resume", r]);
+    assert_eq!(code, 2, "{stderr}");
+    assert!(
+        stderr.contains(&format!(
+            "{}: damaged replay checkpoint: ",
+            replay.display()
+        )),
+        "{stderr}"
+    );
+    assert_eq!(
+        snapshot(&run),
+        before,
+        "a refused resume changes nothing in the run"
+    );
+}
