@@ -6,6 +6,7 @@ mod common;
 mod env_cli;
 mod export;
 mod fixtures;
+mod fuzz;
 mod hostile;
 mod hybrid;
 mod learner;
