@@ -380,20 +380,17 @@ fn a_manifest_frame_rate_out_of_range_is_refused_by_name() {
     }
 }
 
+/// `hbl VERB --format lerobot FROM TO` (VERB: export or import).
+fn lerobot(verb: &str, from: &Path, to: &Path) -> (i32, String, String) {
+    let (from, to) = (from.to_str().unwrap(), to.to_str().unwrap());
+    hbl_within(LIMIT, &[verb, "--format", "lerobot", from, to])
+}
+
 /// A LeRobot export of the `v1-tiny` fixture at `tmp/name`.
 fn lerobot_source(tmp: &Path, name: &str) -> PathBuf {
     let dir = fixture(tmp, "v1-tiny");
     let src = tmp.join(name);
-    let (code, _, stderr) = hbl_within(
-        LIMIT,
-        &[
-            "export",
-            "--format",
-            "lerobot",
-            dir.to_str().unwrap(),
-            src.to_str().unwrap(),
-        ],
-    );
+    let (code, _, stderr) = lerobot("export", &dir, &src);
     assert_eq!(code, 0, "{stderr}");
     src
 }
@@ -453,16 +450,7 @@ fn lerobot_import_refuses_absurd_sizes_escaping_templates_and_a_corrupt_sidecar(
         copy_dir(&good, &src);
         edit(&src);
         let out = tmp.path().join(format!("out-{i}"));
-        let (code, _, stderr) = hbl_within(
-            LIMIT,
-            &[
-                "import",
-                "--format",
-                "lerobot",
-                src.to_str().unwrap(),
-                out.to_str().unwrap(),
-            ],
-        );
+        let (code, _, stderr) = lerobot("import", &src, &out);
         assert_eq!(code, 2, "case {i}: {stderr}");
         assert!(stderr.contains(message), "case {i}: {stderr}");
         assert!(
