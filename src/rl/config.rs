@@ -464,9 +464,10 @@ impl DdqnConfig {
     }
 
     /// What the config needs in memory whatever the environment, by the field that sizes it:
-    /// the networks' parameters (four networks, each with its gradient and Adam's two
-    /// moments), and the replay ring's transition records (two queues of up to a ring's worth
-    /// each) with at least one state value per observation.
+    /// the networks' parameters (two online networks, each with its gradient and Adam's two
+    /// moments, and their two targets: 10 `f32` a parameter; the convolutions counted also for
+    /// a state learner, which has none), and the replay ring's transition records (two queues
+    /// of up to a ring's worth each) with at least one state value per observation.
     fn memory_floor(&self) -> [(&'static str, u128); 3] {
         let net = &self.net;
         let widths: Vec<u128> = net.hidden.iter().map(|&w| w as u128).collect();
@@ -479,7 +480,7 @@ impl DdqnConfig {
             c = out;
             out = (out * 2).min(net.cnn_max_width as u128);
         }
-        let per_param = 4 * 4 * 4;
+        let per_param = (2 * 4 + 2) * 4;
         let transition = 2 * std::mem::size_of::<super::replay::Transition>() as u128 + 4;
         [
             ("net.hidden", fc * per_param),
@@ -621,7 +622,7 @@ mod tests {
             let e = DdqnConfig::from_json_str(&wide).expect_err(&wide);
             assert!(
                 e.to_string()
-                    .contains("net.hidden needs about 3840.0 GiB, above this machine's"),
+                    .contains("net.hidden needs about 2400.0 GiB, above this machine's"),
                 "{e}"
             );
         }
