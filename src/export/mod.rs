@@ -6,7 +6,8 @@
 //! remuxed, never re-encoded when the stored stream allows), each depth camera as
 //! `foxglove.RawImage` `16UC1`, and state, action and reward channels; `depth` is the depth
 //! plumbing both share (LeRobot's lossless 12-bit HEVC depth maps and their mapping to stored
-//! codes); `pack` packs a dataset into one `.tar` and unpacks it with every checksum checked.
+//! codes); `minari` writes and reads local Minari datasets (Arrow or Parquet storage, the
+//! offline-RL format); `pack` packs a dataset into one `.tar` and unpacks it with every checksum checked.
 //! This module uses only `spec` and `store`; it prints nothing (the CLI reports the summaries
 //! it returns).
 
@@ -14,6 +15,7 @@ mod bitstream;
 pub mod depth;
 pub mod lerobot;
 pub mod mcap;
+pub mod minari;
 pub mod pack;
 mod protobuf;
 mod remux;
@@ -28,6 +30,10 @@ pub use lerobot::{
     ImportOptions, ImportSummary, LeRobotOptions, LeRobotSummary, export_lerobot, import_lerobot,
 };
 pub use mcap::{McapOptions, McapSummary, export_mcap};
+pub use minari::{
+    DataFormat, MinariImportOptions, MinariImportSummary, MinariOptions, MinariSummary,
+    ObservationMode, export_minari, import_minari,
+};
 pub use pack::{PackSummary, pack, unpack};
 
 /// Anything that can go wrong exporting, importing, packing or unpacking.
@@ -139,6 +145,69 @@ pub(crate) fn require_verified(dir: &Path) -> Result<()> {
         )));
     }
     Ok(())
+}
+
+/// Opens a verified dataset for export with the episodes to export (all, or the listed ones),
+/// refusing an export of no episode.
+pub(crate) fn open_episodes(
+    src: &Path,
+    only: Option<&EpisodeList>,
+) -> Result<(crate::store::Dataset, Vec<crate::store::CommitRecord>)> {
+    require_verified(src)?;
+    let ds = crate::store::Dataset::open(src)?;
+    let episodes = select_episodes(&ds, only)?;
+    if episodes.is_empty() {
+        return Err(ExportError::Plan(format!(
+            "{} has no episodes to export",
+            src.display()
+        )));
+    }
+    Ok((ds, episodes))
+}
+
+/// The stored bytes an export is compared with: the whole dataset's (shard tables of a
+/// compacted dataset included) when every episode is exported, else the chosen episodes' own
+/// files.
+pub(crate) fn exported_bytes(
+    ds: &crate::store::Dataset,
+    episodes: &[crate::store::CommitRecord],
+) -> Result<u64> {
+    if episodes.len() == ds.episodes().len() {
+        return Ok(ds.stored_bytes()?);
+    }
+    Ok(episodes
+        .iter()
+        .flat_map(|e| e.files.iter())
+        .map(|f| f.size_bytes)
+        .sum())
+}
+
+/// A name of `[a-z0-9_]+` for a foreign key (`observation.images.top` → `observation_images_top`).
+pub(crate) fn field_name(name: &str) -> String {
+    let s: String = name
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() {
+                c.to_ascii_lowercase()
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    let s = s.trim_matches('_').to_string();
+    if s.is_empty() { "x".into() } else { s }
+}
+
+/// Refuses an export whose reward version some episode lacks, naming the first.
+pub(crate) fn require_reward(episodes: &[crate::store::CommitRecord], reward: &str) -> Result<()> {
+    match episodes.iter().find(|e| !e.returns.contains_key(reward)) {
+        Some(e) => Err(ExportError::RewardMissing {
+            reward: reward.to_string(),
+            episode: e.episode_id,
+            has: e.returns.keys().cloned().collect::<Vec<_>>().join(", "),
+        }),
+        None => Ok(()),
+    }
 }
 
 /// Creates `dir` for output: it must not exist or be empty. Returns whether it was created (so

@@ -43,7 +43,7 @@ use super::config::{DdqnConfig, GreedyNet, LossKind, OptimizerKind, TargetKind};
 use super::encoder::{self, FeatureCache, PretrainShape, PretrainStats};
 use super::explore::RngState;
 use super::nets::{ImageShape, NetInput, NetKind, QNet, observation_input};
-use super::replay::{Batch, ReplayBuffer};
+use super::replay::{Batch, ReplayBuffer, StepRecord};
 use crate::env::{Observation, Step, derive_seed};
 use crate::spec::EnvSpec;
 
@@ -230,6 +230,9 @@ pub struct Ddqn {
     /// After `pretrain`: the fixed encoder (inference device) and the features it gave the
     /// observations of the main ring and of the offline ring.
     fixed: Option<FixedEncoder>,
+    /// A state-mode network whose Q-values of each transition's state the online networks
+    /// also learn (`set_teacher`, weight `teacher_weight`); inference device.
+    teacher: Option<QNet>,
 }
 
 /// A pre-trained encoder that no longer changes, and its feature caches.
@@ -296,6 +299,8 @@ struct StepContext<'a> {
     encoded: bool,
     /// State fields that are angles in turns (`encoder::periodic_fields`).
     periodic: &'a [bool],
+    /// The state-mode teacher whose Q-values the step also regresses on (`Ddqn::set_teacher`).
+    teacher: Option<&'a QNet>,
 }
 
 impl StepContext<'_> {
@@ -338,6 +343,32 @@ impl StepContext<'_> {
             )
         });
         Ok((net.q_from_encoded(features, state)?, None))
+    }
+
+    /// The distillation term: the mean over rows and actions of `(q − Q_T(s))²`, with the
+    /// teacher's Q-values of the batch's states (its `.valid()` network, no gradient).
+    fn distillation(
+        &self,
+        teacher: &QNet,
+        q: Tensor<2>,
+        batch: &Batch,
+    ) -> Result<Tensor<1>, RlError> {
+        let b = batch.len;
+        let states = Tensor::from_data(
+            TensorData::new(batch.states.clone(), [b, self.state_dim]),
+            self.infer_device,
+        );
+        let input = NetInput {
+            state: Some(states),
+            image: None,
+            patches: None,
+        };
+        let (teacher_q, _) = teacher.forward(input)?;
+        let teacher_q = Tensor::<2>::from_data(
+            TensorData::new(tensor_values(teacher_q), [b, self.n_actions]),
+            self.train_device,
+        );
+        Ok(q.sub(teacher_q).square().mean())
     }
 
     /// Targets of `batch` for network `net`.
@@ -400,6 +431,12 @@ impl StepContext<'_> {
             LossKind::Huber => huber_loss(td, self.config.huber_delta),
         };
         let mut q_loss = td_loss.clone();
+        if let Some(teacher) = self.teacher
+            && self.config.teacher_weight > 0.0
+        {
+            let distill = self.distillation(teacher, q.clone(), batch)?;
+            q_loss = q_loss.add(distill.mul_scalar(self.config.teacher_weight));
+        }
         if self.config.cql_weight > 0.0 && batch.offline.iter().any(|&o| o > 0.0) {
             // logsumexp over actions, shifted by the (constant) row maximum for stability;
             // only offline rows count, averaged over the whole batch.
@@ -539,6 +576,7 @@ impl Ddqn {
             scratch: Vec::new(),
             periodic: encoder::periodic_fields(&spec.state_names, state_dim),
             fixed: None,
+            teacher: None,
         })
     }
 
@@ -622,34 +660,25 @@ impl Ddqn {
     /// Stores a transition of `stream` (one per environment) from episode `episode_id`, for the
     /// network `assign_net(episode_id)`. `action` must be the executed action the environment
     /// reported (`Step::action_index`).
-    #[allow(clippy::too_many_arguments)]
     pub fn add_transition(
         &mut self,
         stream: usize,
         episode_id: u64,
-        obs: &Observation,
-        action: u32,
-        reward: f64,
-        next_obs: &Observation,
-        terminated: bool,
-        truncated: bool,
+        step: StepRecord<'_>,
     ) -> Result<(), RlError> {
+        self.check_action(step.action)?;
+        self.replay
+            .add_transition(stream, assign_net(episode_id), step)
+    }
+
+    fn check_action(&self, action: u32) -> Result<(), RlError> {
         if action as usize >= self.n_actions {
             return Err(RlError::Observation(format!(
                 "action {action} is outside 0..{}",
                 self.n_actions
             )));
         }
-        self.replay.add_transition(
-            stream,
-            assign_net(episode_id),
-            obs,
-            action,
-            reward,
-            next_obs,
-            terminated,
-            truncated,
-        )
+        Ok(())
     }
 
     /// Switches to fixed-ratio minibatches (`--mix batch`, as RLPD): a second replay ring of
@@ -694,62 +723,30 @@ impl Ddqn {
         step: &Step,
         offline: bool,
     ) -> Result<(), RlError> {
-        let add = if offline {
-            Self::add_offline_transition
+        let record = StepRecord::of(obs, step);
+        if offline {
+            self.add_offline_transition(stream, episode_id, record)
         } else {
-            Self::add_transition
-        };
-        add(
-            self,
-            stream,
-            episode_id,
-            obs,
-            step.action_index,
-            step.reward,
-            &step.observation,
-            step.terminated,
-            step.truncated,
-        )
+            self.add_transition(stream, episode_id, record)
+        }
     }
 
     /// `add_transition` of an offline (playback) transition: into the offline ring
     /// (`enable_offline_buffer`), or else into the main ring; either way marked
     /// `Transition::offline`.
-    #[allow(clippy::too_many_arguments)]
     pub fn add_offline_transition(
         &mut self,
         stream: usize,
         episode_id: u64,
-        obs: &Observation,
-        action: u32,
-        reward: f64,
-        next_obs: &Observation,
-        terminated: bool,
-        truncated: bool,
+        step: StepRecord<'_>,
     ) -> Result<(), RlError> {
-        let Some((ring, _)) = self.offline.as_mut() else {
-            self.replay.set_stream_offline(stream, true);
-            return self.add_transition(
-                stream, episode_id, obs, action, reward, next_obs, terminated, truncated,
-            );
+        self.check_action(step.action)?;
+        let ring = match self.offline.as_mut() {
+            Some((ring, _)) => ring,
+            None => &mut self.replay,
         };
         ring.set_stream_offline(stream, true);
-        if action as usize >= self.n_actions {
-            return Err(RlError::Observation(format!(
-                "action {action} is outside 0..{}",
-                self.n_actions
-            )));
-        }
-        ring.add_transition(
-            stream,
-            assign_net(episode_id),
-            obs,
-            action,
-            reward,
-            next_obs,
-            terminated,
-            truncated,
-        )
+        ring.add_transition(stream, assign_net(episode_id), step)
     }
 
     /// Samples network `net`'s minibatch into `self.batches[net]`; `false` when it has no
@@ -895,6 +892,7 @@ impl Ddqn {
                 target: &self.target,
                 encoded: self.fixed.is_some(),
                 periodic: &self.periodic,
+                teacher: self.teacher.as_ref(),
             },
             &mut self.optim,
             &self.batches,
@@ -919,6 +917,22 @@ impl Ddqn {
                 self.target[net] = self.target[net].clone().with_encoder_of(&fixed.encoder);
             }
         }
+    }
+
+    /// Gives the learner a state-mode teacher (a network on the inference device for this
+    /// learner's spec, as `policy::load_teacher` returns it): every gradient step then adds
+    /// `teacher_weight` times the squared distance of the online Q-values to the teacher's
+    /// Q-values of the same transitions' states. Refuses a teacher that does not read states
+    /// alone.
+    pub fn set_teacher(&mut self, teacher: QNet) -> Result<(), RlError> {
+        if teacher.kind() != NetKind::State {
+            return Err(RlError::Config(format!(
+                "the teacher is a {:?} network; it must be a state-mode one",
+                teacher.kind()
+            )));
+        }
+        self.teacher = Some(teacher);
+        Ok(())
     }
 
     /// One gradient step of network `net` on a fresh minibatch of its own transitions; `None`
@@ -1223,10 +1237,32 @@ mod tests {
         // (even episode id), 100 of each kind.
         for k in 0..100 {
             learner
-                .add_offline_transition(0, 0, &obs(k), 0, 1.0, &obs(k + 1), false, false)
+                .add_offline_transition(
+                    0,
+                    0,
+                    StepRecord {
+                        obs: &obs(k),
+                        action: 0,
+                        reward: 1.0,
+                        next_obs: &obs(k + 1),
+                        terminated: false,
+                        truncated: false,
+                    },
+                )
                 .unwrap();
             learner
-                .add_transition(1, 0, &obs(k), 0, 0.0, &obs(k + 1), false, false)
+                .add_transition(
+                    1,
+                    0,
+                    StepRecord {
+                        obs: &obs(k),
+                        action: 0,
+                        reward: 0.0,
+                        next_obs: &obs(k + 1),
+                        terminated: false,
+                        truncated: false,
+                    },
+                )
                 .unwrap();
         }
         assert_eq!(learner.offline_replay().map(|r| r.len(0)), Some(100));
@@ -1247,7 +1283,18 @@ mod tests {
         only_offline.enable_offline_buffer(0.25).unwrap();
         for k in 0..10 {
             only_offline
-                .add_offline_transition(0, 0, &obs(k), 0, 1.0, &obs(k + 1), false, false)
+                .add_offline_transition(
+                    0,
+                    0,
+                    StepRecord {
+                        obs: &obs(k),
+                        action: 0,
+                        reward: 1.0,
+                        next_obs: &obs(k + 1),
+                        terminated: false,
+                        truncated: false,
+                    },
+                )
                 .unwrap();
         }
         assert!(only_offline.sample_batch(0).unwrap());

@@ -236,17 +236,16 @@ fn replay_file() -> PathBuf {
         };
         let mut rb = hbl::rl::replay::ReplayBuffer::new(6, 2, Some((8, 8)), 0.9, 2).unwrap();
         for t in 0..9u32 {
-            rb.add_transition(
-                0,
-                t as usize % 2,
-                &obs(t as f32),
-                t,
-                0.5,
-                &obs(t as f32 + 0.5),
-                t % 4 == 3,
-                false,
-            )
-            .unwrap();
+            let (o, o2) = (obs(t as f32), obs(t as f32 + 0.5));
+            let step = hbl::rl::replay::StepRecord {
+                obs: &o,
+                action: t,
+                reward: 0.5,
+                next_obs: &o2,
+                terminated: t % 4 == 3,
+                truncated: false,
+            };
+            rb.add_transition(0, t as usize % 2, step).unwrap();
         }
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("replay.bin");

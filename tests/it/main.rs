@@ -10,6 +10,7 @@ mod fuzz;
 mod hostile;
 mod hybrid;
 mod learner;
+mod minari;
 mod needle;
 mod record;
 mod replay_train;
