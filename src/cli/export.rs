@@ -55,7 +55,8 @@ pub(crate) struct Args {
     /// comma-separated list (default: every version all episodes hold).
     #[arg(long)]
     reward: Option<String>,
-    /// Only these episode ids, e.g. `0,3,5-9`.
+    /// Only these episodes, e.g. `0,3,5-9`: a listed id must be in the dataset, a range takes
+    /// the episodes in it (at least one).
     #[arg(long)]
     episodes: Option<String>,
     /// lerobot: the task string of every episode (default: the environment name).
@@ -107,7 +108,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                 force_reencode: args.reencode,
             };
             let s = export::export_lerobot(&args.dir, &args.out, &opts)
-                .map_err(lerobot_hint)
+                .map_err(export_hint)
                 .with_context(|| {
                     format!(
                         "cannot export {} to LeRobot at {}",
@@ -152,13 +153,15 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                         .collect()
                 }),
             };
-            let s = export::export_mcap(&args.dir, &args.out, &opts).with_context(|| {
-                format!(
-                    "cannot export {} to MCAP at {}",
-                    args.dir.display(),
-                    args.out.display()
-                )
-            })?;
+            let s = export::export_mcap(&args.dir, &args.out, &opts)
+                .map_err(export_hint)
+                .with_context(|| {
+                    format!(
+                        "cannot export {} to MCAP at {}",
+                        args.dir.display(),
+                        args.out.display()
+                    )
+                })?;
             if args.json {
                 println!("{}", serde_json::to_string_pretty(&s)?);
                 return Ok(Outcome::Ok);
@@ -193,7 +196,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
     Ok(Outcome::Ok)
 }
 
-fn minari(args: &Args, episodes: Option<Vec<u64>>) -> anyhow::Result<Outcome> {
+fn minari(args: &Args, episodes: Option<export::EpisodeList>) -> anyhow::Result<Outcome> {
     let opts = MinariOptions {
         reward_version: args.reward.clone(),
         episodes,
@@ -210,7 +213,7 @@ fn minari(args: &Args, episodes: Option<Vec<u64>>) -> anyhow::Result<Outcome> {
         dataset_id: args.dataset_id.clone(),
     };
     let s = export::export_minari(&args.dir, &args.out, &opts)
-        .map_err(lerobot_hint)
+        .map_err(export_hint)
         .with_context(|| {
             format!(
                 "cannot export {} to Minari at {}",
@@ -265,10 +268,14 @@ fn minari(args: &Args, episodes: Option<Vec<u64>>) -> anyhow::Result<Outcome> {
     Ok(Outcome::Ok)
 }
 
-/// A LeRobot or Minari export's refusal with what to do instead.
-fn lerobot_hint(e: ExportError) -> anyhow::Error {
+/// An export's refusal with what to do instead.
+fn export_hint(e: ExportError) -> anyhow::Error {
     let h = match &e {
         ExportError::RewardMissing { .. } => Some("run hbl reshape, or pick --reward from those"),
+        ExportError::EmptyEpisodeRange { .. }
+        | ExportError::Store(crate::store::StoreError::NoSuchEpisode { .. }) => {
+            Some("hbl store info --json lists the episode ids to pass to --episodes")
+        }
         _ => None,
     };
     hint::with_hint(e, h)

@@ -159,10 +159,8 @@ pub(crate) fn ddqn_config(
     use anyhow::Context;
     let mut config = match arg {
         None => crate::rl::DdqnConfig::default(),
-        Some(arg) if arg.trim_start().starts_with('{') => {
-            crate::rl::DdqnConfig::from_json_str(arg)
-                .context("--config: the inline JSON (it starts with `{`) is not a valid config")?
-        }
+        Some(arg) if arg.trim_start().starts_with('{') => crate::rl::DdqnConfig::from_json_str(arg)
+            .context("--config: the inline JSON (it starts with `{`) is not a valid config")?,
         // `from_file`'s error names the file already.
         Some(arg) => crate::rl::DdqnConfig::from_file(std::path::Path::new(arg))
             .context("--config: cannot read the config file")?,

@@ -31,7 +31,7 @@ use crate::store::{Dataset, manifest};
 #[derive(Debug, Clone, Default)]
 pub struct McapOptions {
     /// Only these episode ids (all when `None`).
-    pub episodes: Option<Vec<u64>>,
+    pub episodes: Option<crate::export::EpisodeList>,
     /// Reward versions to write as channels; every version all chosen episodes hold when `None`.
     pub reward_versions: Option<Vec<String>>,
 }
@@ -78,7 +78,7 @@ const REWARD_SCHEMA: &str = r#"{"type":"object","title":"hbl.Reward","properties
 /// failure the partial file is removed.
 pub fn export_mcap(src: &Path, out: &Path, opts: &McapOptions) -> Result<McapSummary> {
     let started = Instant::now();
-    let (ds, episodes) = super::open_episodes(src, opts.episodes.as_deref())?;
+    let (ds, episodes) = super::open_episodes(src, opts.episodes.as_ref())?;
     let rewards: Vec<String> = match &opts.reward_versions {
         Some(v) => v.clone(),
         None => {

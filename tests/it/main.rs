@@ -6,6 +6,8 @@ mod common;
 mod env_cli;
 mod export;
 mod fixtures;
+mod fuzz;
+mod hostile;
 mod hybrid;
 mod learner;
 mod minari;

@@ -29,7 +29,7 @@ pub struct LeRobotOptions {
     /// Reward version for `next.reward`; the live version when `None`.
     pub reward_version: Option<String>,
     /// Only these episode ids (all when `None`).
-    pub episodes: Option<Vec<u64>>,
+    pub episodes: Option<crate::export::EpisodeList>,
     /// The task string of every episode; the environment name when `None`.
     pub task: Option<String>,
     /// Start a new data file once one exceeds this many bytes (LeRobot: 100 MB).
@@ -329,7 +329,7 @@ impl CameraOut {
 /// nothing is left at `out`.
 pub fn export_lerobot(src: &Path, out: &Path, opts: &LeRobotOptions) -> Result<LeRobotSummary> {
     let started = Instant::now();
-    let (ds, episodes) = crate::export::open_episodes(src, opts.episodes.as_deref())?;
+    let (ds, episodes) = crate::export::open_episodes(src, opts.episodes.as_ref())?;
     let m = ds.manifest().clone();
     let reward = opts
         .reward_version

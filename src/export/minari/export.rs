@@ -41,7 +41,7 @@ pub struct MinariOptions {
     /// Reward version for `rewards`; the live version when `None`.
     pub reward_version: Option<String>,
     /// Only these episode ids (all when `None`).
-    pub episodes: Option<Vec<u64>>,
+    pub episodes: Option<crate::export::EpisodeList>,
     /// The observation mode; `None`: the source's spaces for a dataset imported from Minari,
     /// else the state.
     pub observations: Option<ObservationMode>,
@@ -93,7 +93,7 @@ pub struct MinariSummary {
 /// it wrote.
 pub fn export_minari(src: &Path, out: &Path, opts: &MinariOptions) -> Result<MinariSummary> {
     let started = Instant::now();
-    let (ds, episodes) = crate::export::open_episodes(src, opts.episodes.as_deref())?;
+    let (ds, episodes) = crate::export::open_episodes(src, opts.episodes.as_ref())?;
     let m = ds.manifest().clone();
     let reward = opts
         .reward_version
