@@ -23,7 +23,7 @@ use super::RecordError;
 /// One reward version of the dataset with its bound function.
 struct VersionFn {
     version: RewardVersion,
-    reward: sim::needle::reward::BoundFlatReward,
+    reward: sim::params::BoundFlatReward,
     /// Rewards of the episode being recorded.
     rewards: Vec<f64>,
 }

@@ -3,9 +3,10 @@
 //!
 //! This module also holds the registries that turn names into things: environments
 //! (`make_env("needle:two-gates", mode)`), behaviour policies (`make_policy("ou:expert", ..)`)
-//! and reward functions over stored flat records (`reward_fn("needle:…", "v1")`, or with
-//! parameters `resolve_reward("needle:…", "v1", Some(&params))`). Names are
-//! `task:variant`; today the only task is `needle`.
+//! and reward functions over stored flat records (`resolve_reward("needle:…", "v1",
+//! Some(&params))`, read from each simulator's one reward table, `needle::reward::REWARDS`
+//! and `surgery::reward::rewards(task)`). Names are `task:variant`; the tasks are `needle`
+//! and `surgery`.
 
 pub mod needle;
 pub mod params;
@@ -311,33 +312,6 @@ pub fn make_policy(
     }
 }
 
-/// The reward function `version` of the task of environment `env_name`, over stored flat
-/// sim-state records: `f(previous record, record, executed action)`.
-pub fn reward_fn(env_name: &str, version: &str) -> Result<needle::FlatRewardFn, EnvError> {
-    let task = env_name.split(':').next().unwrap_or_default();
-    if task == "surgery" {
-        let t = surgery::Task::from_env_name(env_name)?;
-        return surgery::reward::flat_reward_fn(t, version).ok_or_else(|| {
-            EnvError::UnknownReward {
-                task: env_name.into(),
-                version: version.into(),
-                known: surgery::reward::REWARD_VERSIONS.join(", "),
-            }
-        });
-    }
-    if task != "needle" {
-        return Err(EnvError::UnknownEnv {
-            name: env_name.into(),
-            known: known_envs(),
-        });
-    }
-    needle::reward::flat_reward_fn(version).ok_or_else(|| EnvError::UnknownReward {
-        task: task.into(),
-        version: version.into(),
-        known: needle::reward::REWARD_VERSIONS.join(", "),
-    })
-}
-
 /// A reward version resolved for stored records, as `hbl reshape` uses it.
 pub struct ResolvedReward {
     /// `task/version`, e.g. `needle/v1`.
@@ -345,7 +319,7 @@ pub struct ResolvedReward {
     /// The parameters in force that differ from the function's defaults (`{}` for none).
     pub params: serde_json::Value,
     /// `reward(previous record, record, executed action)` over flat sim-state records.
-    pub reward: needle::reward::BoundFlatReward,
+    pub reward: params::BoundFlatReward,
 }
 
 impl std::fmt::Debug for ResolvedReward {
@@ -366,25 +340,27 @@ pub fn resolve_reward(
     version: &str,
     params: Option<&serde_json::Value>,
 ) -> Result<ResolvedReward, EnvError> {
-    let task = env_name.split(':').next().unwrap_or_default();
-    if task == "surgery" {
-        let t = surgery::Task::from_env_name(env_name)?;
-        let (params, reward) = surgery::reward::resolve(t, version, params)?;
-        return Ok(ResolvedReward {
-            function: format!("{}/{version}", env_name.replace(':', "-")),
-            params,
-            reward,
-        });
-    }
-    if task != "needle" {
-        return Err(EnvError::UnknownEnv {
-            name: env_name.into(),
-            known: known_envs(),
-        });
-    }
-    let (params, reward) = needle::reward::resolve(version, params)?;
+    let (function, (params, reward)) = match env_name.split(':').next().unwrap_or_default() {
+        "surgery" => {
+            let task = surgery::Task::from_env_name(env_name)?;
+            (
+                format!("{}/{version}", env_name.replace(':', "-")),
+                surgery::reward::resolve(task, version, params)?,
+            )
+        }
+        "needle" => (
+            format!("needle/{version}"),
+            needle::reward::resolve(version, params)?,
+        ),
+        _ => {
+            return Err(EnvError::UnknownEnv {
+                name: env_name.into(),
+                known: known_envs(),
+            });
+        }
+    };
     Ok(ResolvedReward {
-        function: format!("{task}/{version}"),
+        function,
         params,
         reward,
     })
@@ -448,7 +424,6 @@ mod tests {
 
     #[test]
     fn reward_registry() {
-        assert!(reward_fn("needle:two-gates", "v1").is_ok());
         let resolved = resolve_reward("needle:two-gates", "v1", None).expect("v1");
         assert_eq!(
             (resolved.function.as_str(), &resolved.params),
@@ -458,7 +433,7 @@ mod tests {
         assert!(
             resolve_reward("needle:random", "v1", Some(&serde_json::json!({"nope": 1}))).is_err()
         );
-        assert!(reward_fn("needle:random", "v7").is_err());
-        assert!(reward_fn("reach:x", "v1").is_err());
+        assert!(resolve_reward("needle:random", "v7", None).is_err());
+        assert!(resolve_reward("needle:random", "v2", None).is_ok());
     }
 }

@@ -10,7 +10,7 @@ use hbl::env::{
     Env, EnvError, ObsMode, Policy, UniformRandomPolicy, VecEnv, episode_seed, policy_seed,
 };
 use hbl::sim::needle::{GateEvent, Level, LevelSource, NeedleEnv, NeedleOptions, Record};
-use hbl::sim::{EnvOptions, make_env, make_env_with, make_needle_env, make_policy, reward_fn};
+use hbl::sim::{EnvOptions, make_env, make_env_with, make_needle_env, make_policy, resolve_reward};
 
 const STRAIGHT: u32 = 25;
 const FULL_RIGHT: u32 = 50;
@@ -329,7 +329,9 @@ fn stored_records_reproduce_live_rewards_bit_for_bit() {
         ("needle:random", "v1"),
         ("needle:two-gates", "v2"),
     ] {
-        let flat = reward_fn(name, version).expect("registered");
+        let flat = resolve_reward(name, version, None)
+            .expect("registered")
+            .reward;
         let options = EnvOptions {
             reward_version: version.into(),
             ..EnvOptions::default()

@@ -96,8 +96,8 @@ fn surgery_envs_are_registered_with_their_spaces_and_cameras() {
         );
         assert!(sim::make_policy("expert", name, e.spec()).is_ok());
         assert!(sim::make_policy("ou:expert", name, e.spec()).is_ok());
-        assert!(sim::reward_fn(name, "v1").is_ok());
-        assert!(sim::reward_fn(name, "v9").is_err());
+        assert!(sim::resolve_reward(name, "v1", None).is_ok());
+        assert!(sim::resolve_reward(name, "v9", None).is_err());
     }
     // The needle registry keeps working, and its env has no auxiliary target.
     assert!(

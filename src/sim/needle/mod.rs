@@ -38,7 +38,7 @@ pub use expert::{ExpertConfig, NeedleExpert};
 pub use level::{Level, LevelError};
 pub use random_level::RandomLevelConfig;
 pub use record::{GateEvent, GateStatus, Record};
-pub use reward::{FlatRewardFn, RewardFn};
+pub use reward::RewardFn;
 
 /// Version of the needle dynamics and record layout (`EnvSpec::version`).
 pub const NEEDLE_ENV_VERSION: u32 = 1;
@@ -159,7 +159,7 @@ impl NeedleEnv {
                 .image_input
                 .select(std::slice::from_ref(&camera), name)?;
         }
-        let reward = reward::reward_fn_or_err(&options.reward_version)?;
+        let reward = reward::entry(&options.reward_version)?.live;
         let sim = NeedleSim::new(source.template());
         let current = sim.record();
         Ok(Self {

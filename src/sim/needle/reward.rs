@@ -7,44 +7,33 @@
 //! This file does not simulate, store or decode anything (see `record`).
 
 use crate::env::EnvError;
-use crate::sim::params::overrides;
+use crate::sim::params::{self, RewardEntry, RewardParams};
 
 use super::record::{GateEvent, Record};
 
 /// A reward over (previous record, record, executed action).
 pub type RewardFn = fn(&Record, &Record, &[f64]) -> f64;
 
-/// The same over flat stored records; fails when a record does not decode.
-pub type FlatRewardFn = fn(&[f64], &[f64], &[f64]) -> Result<f64, EnvError>;
+/// The reward versions of Needle Master, oldest first: the one table the live environment,
+/// `hbl reshape` and playback read.
+pub const REWARDS: &[RewardEntry<Record>] = &[
+    RewardEntry {
+        version: "v1",
+        description: "the reference: gate bonuses, progress to the gate, time and tissue penalties",
+        live: reward_v1,
+        resolve: params::bind::<V1Params>,
+    },
+    RewardEntry {
+        version: "v2",
+        description: "sparse gate, tissue and time terms with potential-based shaping",
+        live: reward_v2,
+        resolve: params::bind::<V2Params>,
+    },
+];
 
-/// Known reward versions, oldest first.
-pub const REWARD_VERSIONS: &[&str] = &["v1", "v2"];
-
-/// The reward function of a version.
-pub fn reward_fn(version: &str) -> Option<RewardFn> {
-    match version {
-        "v1" => Some(reward_v1),
-        "v2" => Some(reward_v2),
-        _ => None,
-    }
-}
-
-/// The flat-record form of a version, for stored records.
-pub fn flat_reward_fn(version: &str) -> Option<FlatRewardFn> {
-    match version {
-        "v1" => Some(reward_v1_flat),
-        "v2" => Some(reward_v2_flat),
-        _ => None,
-    }
-}
-
-/// `reward_fn`, or an error listing the known versions.
-pub fn reward_fn_or_err(version: &str) -> Result<RewardFn, EnvError> {
-    reward_fn(version).ok_or_else(|| EnvError::UnknownReward {
-        task: "needle".into(),
-        version: version.into(),
-        known: REWARD_VERSIONS.join(", "),
-    })
+/// The table entry of a version, or an error listing the known versions.
+pub fn entry(version: &str) -> Result<&'static RewardEntry<Record>, EnvError> {
+    params::find(REWARDS, "needle", version)
 }
 
 /// Whether the episode ends in the state of `record` (spec §2.7 with live tissue): no gate
@@ -96,9 +85,22 @@ impl V1Params {
         damage_limit_penalty: -20.0,
         divisor: 10.0,
     };
+}
+
+impl RewardParams for V1Params {
+    type Record = Record;
+    const DEFAULTS: Self = V1Params::REFERENCE;
+
+    fn decode(values: &[f64]) -> Result<Record, EnvError> {
+        Record::from_values(values)
+    }
+
+    fn reward(&self, prev: &Record, record: &Record, action: &[f64]) -> f64 {
+        reward_v1_with(self, prev, record, action)
+    }
 
     /// Rejects non-finite constants and zero divisors.
-    pub fn validate(&self) -> Result<(), EnvError> {
+    fn validate(&self) -> Result<(), EnvError> {
         let all = [
             ("pass_bonus", self.pass_bonus),
             ("fail_bonus", self.fail_bonus),
@@ -184,18 +186,6 @@ pub fn reward_v1_with(p: &V1Params, prev: &Record, record: &Record, _action: &[f
     reward / p.divisor
 }
 
-fn reward_v1_flat(prev: &[f64], record: &[f64], action: &[f64]) -> Result<f64, EnvError> {
-    Ok(reward_v1(
-        &Record::from_values(prev)?,
-        &Record::from_values(record)?,
-        action,
-    ))
-}
-
-/// A reward over flat stored records with its parameters bound.
-pub type BoundFlatReward =
-    Box<dyn Fn(&[f64], &[f64], &[f64]) -> Result<f64, EnvError> + Send + Sync>;
-
 /// The constants of reward `v2`, all overridable by `hbl reshape` parameters.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -232,8 +222,22 @@ impl V2Params {
         discount: 0.99,
         scale: 0.1,
     };
+}
 
-    pub fn validate(&self) -> Result<(), EnvError> {
+impl RewardParams for V2Params {
+    type Record = Record;
+    const DEFAULTS: Self = V2Params::DEFAULT;
+
+    fn decode(values: &[f64]) -> Result<Record, EnvError> {
+        Record::from_values(values)
+    }
+
+    fn reward(&self, prev: &Record, record: &Record, action: &[f64]) -> f64 {
+        reward_v2_with(self, prev, record, action)
+    }
+
+    /// Rejects non-finite constants, a non-positive potential scale and γ outside [0, 1].
+    fn validate(&self) -> Result<(), EnvError> {
         let all = [
             ("gate_pass", self.gate_pass),
             ("gate_fail", self.gate_fail),
@@ -316,14 +320,6 @@ pub fn reward_v2_with(p: &V2Params, prev: &Record, record: &Record, _action: &[f
     reward * p.scale
 }
 
-fn reward_v2_flat(prev: &[f64], record: &[f64], action: &[f64]) -> Result<f64, EnvError> {
-    Ok(reward_v2(
-        &Record::from_values(prev)?,
-        &Record::from_values(record)?,
-        action,
-    ))
-}
-
 /// Reward `version` with parameter overrides (a JSON object of `V1Params` or `V2Params`
 /// fields; unknown keys are errors), bound over flat records. Also returns the overrides that
 /// differ from the defaults, canonically (`{}` when none), so that equal functions hash
@@ -331,38 +327,8 @@ fn reward_v2_flat(prev: &[f64], record: &[f64], action: &[f64]) -> Result<f64, E
 pub fn resolve(
     version: &str,
     params: Option<&serde_json::Value>,
-) -> Result<(serde_json::Value, BoundFlatReward), EnvError> {
-    match version {
-        "v1" => {
-            let (p, changed) = overrides(version, params, V1Params::REFERENCE, V1Params::validate)?;
-            let reward: BoundFlatReward = Box::new(move |prev, record, action| {
-                Ok(reward_v1_with(
-                    &p,
-                    &Record::from_values(prev)?,
-                    &Record::from_values(record)?,
-                    action,
-                ))
-            });
-            Ok((changed, reward))
-        }
-        "v2" => {
-            let (p, changed) = overrides(version, params, V2Params::DEFAULT, V2Params::validate)?;
-            let reward: BoundFlatReward = Box::new(move |prev, record, action| {
-                Ok(reward_v2_with(
-                    &p,
-                    &Record::from_values(prev)?,
-                    &Record::from_values(record)?,
-                    action,
-                ))
-            });
-            Ok((changed, reward))
-        }
-        _ => Err(EnvError::UnknownReward {
-            task: "needle".into(),
-            version: version.into(),
-            known: REWARD_VERSIONS.join(", "),
-        }),
-    }
+) -> Result<params::Resolved, EnvError> {
+    (entry(version)?.resolve)(version, params)
 }
 
 #[cfg(test)]
@@ -543,11 +509,11 @@ mod tests {
 
     #[test]
     fn registry_knows_v1_and_v2() {
-        assert!(reward_fn("v1").is_some() && flat_reward_fn("v1").is_some());
-        assert!(reward_fn("v2").is_some() && flat_reward_fn("v2").is_some());
-        assert!(reward_fn("v3").is_none());
+        let versions: Vec<&str> = REWARDS.iter().map(|e| e.version).collect();
+        assert_eq!(versions, ["v1", "v2"]);
+        assert!(entry("v1").is_ok() && entry("v2").is_ok());
         assert!(
-            reward_fn_or_err("v9")
+            entry("v9")
                 .err()
                 .map(|e| e.to_string())
                 .unwrap_or_default()

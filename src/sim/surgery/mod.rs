@@ -368,7 +368,7 @@ impl SurgeryEnv {
         } else {
             Vec::new()
         };
-        let reward = reward::reward_fn_or_err(task, &options.reward_version)?;
+        let reward = reward::entry(task, &options.reward_version)?.live;
         let start_roll_rad = entry_roll_rad();
         let command = Command {
             centre_mm: DVec3::new(0.0, 0.0, 10.0),

@@ -15,7 +15,7 @@
 //! hands to the store, so `hbl reshape` reproduces live rewards bit for bit.
 
 use crate::env::EnvError;
-use crate::sim::params::overrides;
+use crate::sim::params::{self, RewardEntry, RewardParams};
 
 use super::Task;
 use super::record::{PHASE_EXITED, PHASE_INSERTED, PHASE_OUTSIDE, Record};
@@ -23,15 +23,35 @@ use super::record::{PHASE_EXITED, PHASE_INSERTED, PHASE_OUTSIDE, Record};
 /// A reward over (previous record, record, executed action).
 pub type RewardFn = fn(&Record, &Record, &[f64]) -> f64;
 
-/// The same over flat stored records; fails when a record does not decode.
-pub type FlatRewardFn = fn(&[f64], &[f64], &[f64]) -> Result<f64, EnvError>;
+/// The reward versions of reach, oldest first.
+pub const REACH_REWARDS: &[RewardEntry<Record>] = &[RewardEntry {
+    version: "v1",
+    description: "paper eq. 1: progress to the target, view, drop, penetration and time penalties",
+    live: reach_v1,
+    resolve: params::bind::<ReachV1Params>,
+}];
 
-/// A reward over flat stored records with its parameters bound.
-pub type BoundFlatReward =
-    Box<dyn Fn(&[f64], &[f64], &[f64]) -> Result<f64, EnvError> + Send + Sync>;
+/// The reward versions of suture, oldest first.
+pub const SUTURE_REWARDS: &[RewardEntry<Record>] = &[RewardEntry {
+    version: "v1",
+    description: "paper eq. 2: phase bonuses, per-phase progress, view, damage, drop, time",
+    live: suture_v1,
+    resolve: params::bind::<SutureV1Params>,
+}];
 
-/// Known reward versions, oldest first.
-pub const REWARD_VERSIONS: &[&str] = &["v1"];
+/// The one table of a task's reward versions that the live environment, `hbl reshape` and
+/// playback read.
+pub fn rewards(task: Task) -> &'static [RewardEntry<Record>] {
+    match task {
+        Task::Reach => REACH_REWARDS,
+        Task::Suture => SUTURE_REWARDS,
+    }
+}
+
+/// The table entry of a task's version, or an error listing the known versions.
+pub fn entry(task: Task, version: &str) -> Result<&'static RewardEntry<Record>, EnvError> {
+    params::find(rewards(task), "surgery", version)
+}
 
 fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
@@ -75,8 +95,22 @@ impl ReachV1Params {
         distance_unit_mm: 10.0,
         success_bonus: 0.0,
     };
+}
 
-    pub fn validate(&self) -> Result<(), EnvError> {
+impl RewardParams for ReachV1Params {
+    type Record = Record;
+    const DEFAULTS: Self = ReachV1Params::PAPER;
+
+    fn decode(values: &[f64]) -> Result<Record, EnvError> {
+        Record::from_values(values)
+    }
+
+    fn reward(&self, prev: &Record, record: &Record, action: &[f64]) -> f64 {
+        reach_v1_with(self, prev, record, action)
+    }
+
+    /// Rejects non-finite constants and a non-positive distance unit.
+    fn validate(&self) -> Result<(), EnvError> {
         check_finite(
             "v1",
             &[
@@ -137,8 +171,22 @@ impl SutureV1Params {
         eta: 0.001,
         distance_unit_mm: 10.0,
     };
+}
 
-    pub fn validate(&self) -> Result<(), EnvError> {
+impl RewardParams for SutureV1Params {
+    type Record = Record;
+    const DEFAULTS: Self = SutureV1Params::PAPER;
+
+    fn decode(values: &[f64]) -> Result<Record, EnvError> {
+        Record::from_values(values)
+    }
+
+    fn reward(&self, prev: &Record, record: &Record, action: &[f64]) -> f64 {
+        suture_v1_with(self, prev, record, action)
+    }
+
+    /// Rejects non-finite constants, a non-positive distance unit and a blend outside [0, 1].
+    fn validate(&self) -> Result<(), EnvError> {
         check_finite(
             "v1",
             &[
@@ -242,53 +290,6 @@ pub fn terminated(task: Task, prev: &Record, record: &Record) -> bool {
     }
 }
 
-/// The live reward function of a task's version.
-pub fn reward_fn(task: Task, version: &str) -> Option<RewardFn> {
-    match (task, version) {
-        (Task::Reach, "v1") => Some(reach_v1),
-        (Task::Suture, "v1") => Some(suture_v1),
-        _ => None,
-    }
-}
-
-fn unknown(version: &str) -> EnvError {
-    EnvError::UnknownReward {
-        task: "surgery".into(),
-        version: version.into(),
-        known: REWARD_VERSIONS.join(", "),
-    }
-}
-
-/// `reward_fn`, or an error listing the known versions.
-pub fn reward_fn_or_err(task: Task, version: &str) -> Result<RewardFn, EnvError> {
-    reward_fn(task, version).ok_or_else(|| unknown(version))
-}
-
-fn reach_v1_flat(prev: &[f64], record: &[f64], action: &[f64]) -> Result<f64, EnvError> {
-    Ok(reach_v1(
-        &Record::from_values(prev)?,
-        &Record::from_values(record)?,
-        action,
-    ))
-}
-
-fn suture_v1_flat(prev: &[f64], record: &[f64], action: &[f64]) -> Result<f64, EnvError> {
-    Ok(suture_v1(
-        &Record::from_values(prev)?,
-        &Record::from_values(record)?,
-        action,
-    ))
-}
-
-/// The flat-record form of a version, for stored records.
-pub fn flat_reward_fn(task: Task, version: &str) -> Option<FlatRewardFn> {
-    match (task, version) {
-        (Task::Reach, "v1") => Some(reach_v1_flat),
-        (Task::Suture, "v1") => Some(suture_v1_flat),
-        _ => None,
-    }
-}
-
 /// Reward `version` of `task` with parameter overrides (a JSON object of `ReachV1Params` or
 /// `SutureV1Params` fields; unknown keys are errors), bound over flat records, and the
 /// overrides that differ from the defaults (`{}` when none). Without overrides the function is
@@ -297,46 +298,8 @@ pub fn resolve(
     task: Task,
     version: &str,
     params: Option<&serde_json::Value>,
-) -> Result<(serde_json::Value, BoundFlatReward), EnvError> {
-    if version != "v1" {
-        return Err(unknown(version));
-    }
-    match task {
-        Task::Reach => {
-            let (p, changed) = overrides(
-                version,
-                params,
-                ReachV1Params::PAPER,
-                ReachV1Params::validate,
-            )?;
-            let reward: BoundFlatReward = Box::new(move |prev, record, action| {
-                Ok(reach_v1_with(
-                    &p,
-                    &Record::from_values(prev)?,
-                    &Record::from_values(record)?,
-                    action,
-                ))
-            });
-            Ok((changed, reward))
-        }
-        Task::Suture => {
-            let (p, changed) = overrides(
-                version,
-                params,
-                SutureV1Params::PAPER,
-                SutureV1Params::validate,
-            )?;
-            let reward: BoundFlatReward = Box::new(move |prev, record, action| {
-                Ok(suture_v1_with(
-                    &p,
-                    &Record::from_values(prev)?,
-                    &Record::from_values(record)?,
-                    action,
-                ))
-            });
-            Ok((changed, reward))
-        }
-    }
+) -> Result<params::Resolved, EnvError> {
+    (entry(task, version)?.resolve)(version, params)
 }
 
 #[cfg(test)]
@@ -440,13 +403,8 @@ mod tests {
         for task in [Task::Reach, Task::Suture] {
             let (changed, f) = resolve(task, "v1", None).expect("v1");
             assert_eq!(changed, serde_json::json!({}));
-            let live = reward_fn(task, "v1").expect("live")(&prev, &r, &[]);
+            let live = (entry(task, "v1").expect("live").live)(&prev, &r, &[]);
             assert_eq!(f(&a, &b, &[]).expect("decodes").to_bits(), live.to_bits());
-            let flat = flat_reward_fn(task, "v1").expect("flat");
-            assert_eq!(
-                flat(&a, &b, &[]).expect("decodes").to_bits(),
-                live.to_bits()
-            );
             let (changed, f) =
                 resolve(task, "v1", Some(&serde_json::json!({"eta": 1.0}))).expect("eta");
             assert_eq!(changed, serde_json::json!({"eta": 1.0}));
