@@ -159,17 +159,16 @@ impl CameraOut {
     /// Appends episode `id` (of `rows` frames) to the current file, sampling image statistics
     /// when `sample_stats`, and starts a new file past the size cap. Returns the episode's
     /// video reference: (key, chunk, file, from_timestamp, to_timestamp).
-    #[allow(clippy::too_many_arguments)]
     fn write_episode(
         &mut self,
-        ds: &Dataset,
+        job: &Job,
         id: u64,
         rows: usize,
         sample_stats: bool,
-        fps: u32,
-        out: &Path,
-        opts: &LeRobotOptions,
     ) -> Result<(String, u64, u64, f64, f64)> {
+        let Job {
+            ds, fps, out, opts, ..
+        } = *job;
         let cfg = ds.camera(&self.name)?.clone();
         self.open_sink(fps, out)?;
         let t = rows - 1;
@@ -344,7 +343,14 @@ pub fn export_lerobot(src: &Path, out: &Path, opts: &LeRobotOptions) -> Result<L
     }
     let fps = num / den;
     let created = crate::export::create_output_dir(out)?;
-    let result = export_into(&ds, &episodes, &reward, fps, out, opts);
+    let job = Job {
+        ds: &ds,
+        reward: &reward,
+        fps,
+        out,
+        opts,
+    };
+    let result = export_into(&job, &episodes);
     match result {
         Ok(mut summary) => {
             summary.elapsed_s = started.elapsed().as_secs_f64();
@@ -702,14 +708,25 @@ struct Written {
     frames: u64,
 }
 
-fn export_into(
-    ds: &Dataset,
-    episodes: &[CommitRecord],
-    reward: &str,
+/// What every step of one export reads: the source dataset, the reward version exported, the
+/// frame rate, the output directory and the options.
+#[derive(Clone, Copy)]
+struct Job<'a> {
+    ds: &'a Dataset,
+    reward: &'a str,
     fps: u32,
-    out: &Path,
-    opts: &LeRobotOptions,
-) -> Result<LeRobotSummary> {
+    out: &'a Path,
+    opts: &'a LeRobotOptions,
+}
+
+fn export_into(job: &Job, episodes: &[CommitRecord]) -> Result<LeRobotSummary> {
+    let Job {
+        ds,
+        reward,
+        fps,
+        out,
+        opts,
+    } = *job;
     let m = ds.manifest();
     let ids: Vec<u64> = episodes.iter().map(|e| e.episode_id).collect();
     let facts = m
@@ -719,7 +736,7 @@ fn export_into(
         .collect::<Result<Vec<_>>>()?;
     let plan = plan_export(m, reward, opts, &facts);
     let mut cameras: Vec<CameraOut> = plan.cameras.iter().map(CameraOut::new).collect();
-    let written = write_episodes(ds, episodes, reward, fps, &plan, &mut cameras, out, opts)?;
+    let written = write_episodes(job, episodes, &plan, &mut cameras)?;
 
     // meta/episodes, meta/tasks, meta/stats.json, meta/info.json, the sidecar.
     let camera_keys: Vec<String> = cameras.iter().map(|c| c.key.clone()).collect();
@@ -738,16 +755,7 @@ fn export_into(
         stats_json.insert(cam.key.clone(), cam.stats.to_image_json());
     }
     write_json(&out.join("meta/stats.json"), &Value::Object(stats_json))?;
-    write_info(
-        ds,
-        &plan,
-        &cameras,
-        episodes.len(),
-        written.frames,
-        fps,
-        out,
-        opts,
-    )?;
+    write_info(job, &plan, &cameras, episodes.len(), written.frames)?;
     let sidecar = Sidecar {
         hbl_version: env!("CARGO_PKG_VERSION").into(),
         reward_version: reward.to_string(),
@@ -779,17 +787,19 @@ fn export_into(
 }
 
 /// Writes every episode's frames into the data files and its camera streams into the videos.
-#[allow(clippy::too_many_arguments)]
 fn write_episodes(
-    ds: &Dataset,
+    job: &Job,
     episodes: &[CommitRecord],
-    reward: &str,
-    fps: u32,
     plan: &ExportPlan,
     cameras: &mut [CameraOut],
-    out: &Path,
-    opts: &LeRobotOptions,
 ) -> Result<Written> {
+    let Job {
+        ds,
+        reward,
+        fps,
+        out,
+        opts,
+    } = *job;
     let mut data = DataFiles {
         writer: None,
         file_index: 0,
@@ -813,7 +823,7 @@ fn write_episodes(
         let mut video_refs = Vec::with_capacity(cameras.len());
         for cam in cameras.iter_mut() {
             let sample_stats = pos % stats_every == 0;
-            video_refs.push(cam.write_episode(ds, id, rows, sample_stats, fps, out, opts)?);
+            video_refs.push(cam.write_episode(job, id, rows, sample_stats)?);
         }
         for (k, v) in &ep_stats {
             stats.entry(k).or_default().merge(v);
@@ -956,17 +966,16 @@ fn frame_batch(
 
 /// `meta/info.json`: the features (cameras first, then the frame table's columns) and the
 /// dataset's totals and layout.
-#[allow(clippy::too_many_arguments)]
 fn write_info(
-    ds: &Dataset,
+    job: &Job,
     plan: &ExportPlan,
     cameras: &[CameraOut],
     episodes: usize,
     frames: u64,
-    fps: u32,
-    out: &Path,
-    opts: &LeRobotOptions,
 ) -> Result<()> {
+    let Job {
+        ds, fps, out, opts, ..
+    } = *job;
     let (s, a, w) = (plan.s, plan.a, plan.w);
     let mut features = serde_json::Map::new();
     for cam in cameras {
