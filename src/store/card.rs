@@ -63,26 +63,21 @@ fn seeds_text(seeds: &[u64]) -> String {
     }
 }
 
+/// The card's text, section by section (writing into a `String` cannot fail, so the
+/// `fmt::Result`s are dropped).
 fn render(ds: &Dataset, license: &str) -> String {
-    let m = ds.manifest();
-    let env = &m.env;
-    let eps = ds.episodes();
-    let steps = ds.total_steps();
-    let successes = eps.iter().filter(|e| e.success).count();
-    let terminated = eps.iter().filter(|e| e.terminated).count();
-    let truncated = eps.iter().filter(|e| e.truncated).count();
-    let bytes: u64 = ds.stored_bytes().unwrap_or_else(|_| {
-        eps.iter()
-            .flat_map(|e| e.files.iter())
-            .map(|f| f.size_bytes)
-            .sum()
-    });
-    let mut policies: BTreeMap<&str, usize> = BTreeMap::new();
-    for e in eps {
-        *policies.entry(e.policy.as_str()).or_default() += 1;
-    }
-    let seeds: Vec<u64> = eps.iter().map(|e| e.seed).collect();
     let mut s = String::new();
+    front_matter(&mut s, ds.manifest(), license);
+    environment(&mut s, ds.manifest());
+    contents(&mut s, ds);
+    rewards(&mut s, ds);
+    cameras(&mut s, ds.manifest());
+    provenance(&mut s, ds.manifest());
+    s
+}
+
+/// The YAML front matter, the title and the paragraph on what the directory is.
+fn front_matter(s: &mut String, m: &manifest::Manifest, license: &str) {
     let _ = writeln!(s, "---");
     let _ = writeln!(s, "license: {license}");
     let _ = writeln!(s, "tags: [hbl, reinforcement-learning, surgical-robotics]");
@@ -90,7 +85,7 @@ fn render(ds: &Dataset, license: &str) -> String {
     let _ = writeln!(s, "dataset_id: {}", m.dataset_id);
     let _ = writeln!(s, "---");
     let _ = writeln!(s);
-    let _ = writeln!(s, "# {} — hbl dataset", env.name);
+    let _ = writeln!(s, "# {} — hbl dataset", m.env.name);
     let _ = writeln!(s);
     let _ = writeln!(
         s,
@@ -105,6 +100,11 @@ fn render(ds: &Dataset, license: &str) -> String {
         s,
         "`hbl store verify .`; this card is rewritten by `hbl record`, `hbl reshape`, `hbl store merge` and `hbl store compact`."
     );
+}
+
+/// `## Environment`: name, spaces, control period and simulator state.
+fn environment(s: &mut String, m: &manifest::Manifest) {
+    let env = &m.env;
     let _ = writeln!(s);
     let _ = writeln!(s, "## Environment");
     let _ = writeln!(s);
@@ -164,6 +164,26 @@ fn render(ds: &Dataset, license: &str) -> String {
     if m.shard.count > 1 {
         let _ = writeln!(s, "- shard: {}/{}", m.shard.index, m.shard.count);
     }
+}
+
+/// `## Contents`: episode and step counts, bytes, policies, seeds and the episode-id range.
+fn contents(s: &mut String, ds: &Dataset) {
+    let eps = ds.episodes();
+    let steps = ds.total_steps();
+    let successes = eps.iter().filter(|e| e.success).count();
+    let terminated = eps.iter().filter(|e| e.terminated).count();
+    let truncated = eps.iter().filter(|e| e.truncated).count();
+    let bytes: u64 = ds.stored_bytes().unwrap_or_else(|_| {
+        eps.iter()
+            .flat_map(|e| e.files.iter())
+            .map(|f| f.size_bytes)
+            .sum()
+    });
+    let mut policies: BTreeMap<&str, usize> = BTreeMap::new();
+    for e in eps {
+        *policies.entry(e.policy.as_str()).or_default() += 1;
+    }
+    let seeds: Vec<u64> = eps.iter().map(|e| e.seed).collect();
     let _ = writeln!(s);
     let _ = writeln!(s, "## Contents");
     let _ = writeln!(s);
@@ -197,6 +217,12 @@ fn render(ds: &Dataset, license: &str) -> String {
             first.episode_id, last.episode_id
         );
     }
+}
+
+/// `## Reward versions`: one table row per version with its episodes and mean return.
+fn rewards(s: &mut String, ds: &Dataset) {
+    let m = ds.manifest();
+    let eps = ds.episodes();
     let _ = writeln!(s);
     let _ = writeln!(s, "## Reward versions");
     let _ = writeln!(s);
@@ -229,6 +255,10 @@ fn render(ds: &Dataset, license: &str) -> String {
             returns.len()
         );
     }
+}
+
+/// `## Cameras`: kind, size and codec of each camera.
+fn cameras(s: &mut String, m: &manifest::Manifest) {
     let _ = writeln!(s);
     let _ = writeln!(s, "## Cameras");
     let _ = writeln!(s);
@@ -246,6 +276,10 @@ fn render(ds: &Dataset, license: &str) -> String {
             c.profile.summary()
         );
     }
+}
+
+/// `## How it was made`: the command line of every run that wrote the dataset.
+fn provenance(s: &mut String, m: &manifest::Manifest) {
     let _ = writeln!(s);
     let _ = writeln!(s, "## How it was made");
     let _ = writeln!(s);
@@ -258,7 +292,6 @@ fn render(ds: &Dataset, license: &str) -> String {
             p.command_line.join(" ")
         );
     }
-    s
 }
 
 fn fps_text(fps: (u32, u32)) -> String {
