@@ -130,6 +130,9 @@ struct CameraPlan {
     depth: Option<(u32, u32)>,
 }
 
+/// The MCAP writer of one export.
+type McapWriter = ::mcap::Writer<BufWriter<fs::File>>;
+
 /// The RawImage encoding of depth frames: 16-bit unsigned, one channel, little-endian.
 const DEPTH_ENCODING: &str = "16UC1";
 
@@ -148,6 +151,150 @@ fn write_file(
         .library(format!("hbl {}", env!("CARGO_PKG_VERSION")))
         .create(BufWriter::with_capacity(1 << 20, file))
         .map_err(|e| mcap_err(out, e))?;
+    let (mut cameras, reports) = add_camera_channels(&mut w, m, out)?;
+    let no_meta = BTreeMap::new();
+    let state_schema = w
+        .add_schema("hbl.State", "jsonschema", STATE_SCHEMA.as_bytes())
+        .map_err(|e| mcap_err(out, e))?;
+    let action_schema = w
+        .add_schema("hbl.Action", "jsonschema", ACTION_SCHEMA.as_bytes())
+        .map_err(|e| mcap_err(out, e))?;
+    let reward_schema = w
+        .add_schema("hbl.Reward", "jsonschema", REWARD_SCHEMA.as_bytes())
+        .map_err(|e| mcap_err(out, e))?;
+    let state_ch = w
+        .add_channel(state_schema, "/state", "json", &no_meta)
+        .map_err(|e| mcap_err(out, e))?;
+    let action_ch = w
+        .add_channel(action_schema, "/action", "json", &no_meta)
+        .map_err(|e| mcap_err(out, e))?;
+    let mut reward_chs = Vec::new();
+    for r in rewards {
+        reward_chs.push((
+            r.clone(),
+            w.add_channel(reward_schema, &format!("/reward/{r}"), "json", &no_meta)
+                .map_err(|e| mcap_err(out, e))?,
+        ));
+    }
+    w.write_metadata(&Metadata {
+        name: "hbl.dataset".into(),
+        metadata: dataset_metadata(m, episodes.len(), rewards),
+    })
+    .map_err(|e| mcap_err(out, e))?;
+
+    let mut counts: BTreeMap<String, u64> = BTreeMap::new();
+    let mut seq = (0u32, 0u32, vec![0u32; reward_chs.len()]);
+    let mut start_ns: u64 = 0;
+    let period = env.control_period_ns;
+    let mut steps = 0u64;
+    let mut metadata_records = 1u64;
+    let sim_fields = &env.sim_state_fields;
+    let (s_dim, a_dim, w_dim) = (
+        env.state_dim as usize,
+        env.action.dim(),
+        env.sim_state_len(),
+    );
+    for record in episodes {
+        let id = record.episode_id;
+        let cols = ds.read_step_columns(id)?;
+        let reward_values: Vec<Vec<f64>> = rewards
+            .iter()
+            .map(|r| ds.read_rewards(id, r))
+            .collect::<std::result::Result<_, _>>()?;
+        let rows = cols.rows();
+        let t = rows - 1;
+        // Each camera's frames as self-contained CompressedVideo payloads.
+        let mut camera_frames: Vec<Vec<Vec<u8>>> = Vec::with_capacity(cameras.len());
+        for cam in &cameras {
+            camera_frames.push(episode_frames(ds, record, cam, rows, out)?);
+        }
+        let end_ns = start_ns + cols.time_ns[t] as u64;
+        w.write_metadata(&Metadata {
+            name: "hbl.episode".into(),
+            metadata: episode_metadata(record, start_ns, end_ns),
+        })
+        .map_err(|e| mcap_err(out, e))?;
+        metadata_records += 1;
+        for k in 0..rows {
+            let time = start_ns + cols.time_ns[k] as u64;
+            for (cam, frames) in cameras.iter_mut().zip(&camera_frames) {
+                let data = match cam.depth {
+                    Some((width, height)) => protobuf::raw_image(
+                        time,
+                        &protobuf::RawImage {
+                            frame_id: &cam.name,
+                            width,
+                            height,
+                            encoding: DEPTH_ENCODING,
+                            step: width * 2,
+                            data: &frames[k],
+                        },
+                    ),
+                    None => protobuf::compressed_video(time, &cam.name, &frames[k], cam.format),
+                };
+                w.write_to_known_channel(
+                    &MessageHeader {
+                        channel_id: cam.channel,
+                        sequence: cam.sequence,
+                        log_time: time,
+                        publish_time: time,
+                    },
+                    &data,
+                )
+                .map_err(|e| mcap_err(out, e))?;
+                cam.sequence += 1;
+                *counts.entry(cam.topic.clone()).or_default() += 1;
+            }
+            let sim = sim_state_json(sim_fields, &cols.sim_state[k * w_dim..(k + 1) * w_dim]);
+            let state = json!({
+                "episode_id": id, "step": k, "time_ns": cols.time_ns[k],
+                "observation": &cols.observation[k * s_dim..(k + 1) * s_dim], "sim_state": sim,
+            });
+            write_json(&mut w, out, state_ch, &mut seq.0, time, &state)?;
+            *counts.entry("/state".into()).or_default() += 1;
+            if k < t {
+                let action = json!({
+                    "episode_id": id, "step": k, "action_index": cols.action_index[k],
+                    "action": &cols.action[k * a_dim..(k + 1) * a_dim],
+                });
+                write_json(&mut w, out, action_ch, &mut seq.1, time, &action)?;
+                *counts.entry("/action".into()).or_default() += 1;
+                for (j, (name, ch)) in reward_chs.iter().enumerate() {
+                    let msg = json!({
+                        "episode_id": id, "step": k, "reward": reward_values[j][k],
+                        "terminated": k + 1 == t && cols.terminated, "truncated": k + 1 == t && cols.truncated,
+                    });
+                    write_json(&mut w, out, *ch, &mut seq.2[j], time, &msg)?;
+                    *counts.entry(format!("/reward/{name}")).or_default() += 1;
+                }
+            }
+        }
+        steps += t as u64;
+        start_ns = end_ns + period;
+    }
+    w.finish().map_err(|e| mcap_err(out, e))?;
+    drop(w);
+    Ok(McapSummary {
+        out: out.to_path_buf(),
+        episodes: episodes.len(),
+        steps,
+        messages: counts,
+        cameras: reports,
+        metadata_records,
+        bytes: 0,
+        dataset_bytes: 0,
+        elapsed_s: 0.0,
+    })
+}
+
+/// One channel per camera (schemas added on first use, the compressed-video one first):
+/// depth cameras as RawImage, RGB as CompressedVideo copied when the stored stream is H.264 or
+/// AV1 in MP4 and re-encoded to H.264 otherwise. Returns the cameras' plans and reports.
+fn add_camera_channels(
+    w: &mut McapWriter,
+    m: &manifest::Manifest,
+    out: &Path,
+) -> Result<(Vec<CameraPlan>, Vec<McapCamera>)> {
     let video_schema = w
         .add_schema(
             "foxglove.CompressedVideo",
@@ -155,7 +302,6 @@ fn write_file(
             &protobuf::compressed_video_descriptor_set(),
         )
         .map_err(|e| mcap_err(out, e))?;
-    let no_meta = BTreeMap::new();
     let mut cameras = Vec::new();
     let mut reports = Vec::new();
     let mut image_schema = None;
@@ -247,29 +393,16 @@ fn write_file(
             depth: None,
         });
     }
-    let state_schema = w
-        .add_schema("hbl.State", "jsonschema", STATE_SCHEMA.as_bytes())
-        .map_err(|e| mcap_err(out, e))?;
-    let action_schema = w
-        .add_schema("hbl.Action", "jsonschema", ACTION_SCHEMA.as_bytes())
-        .map_err(|e| mcap_err(out, e))?;
-    let reward_schema = w
-        .add_schema("hbl.Reward", "jsonschema", REWARD_SCHEMA.as_bytes())
-        .map_err(|e| mcap_err(out, e))?;
-    let state_ch = w
-        .add_channel(state_schema, "/state", "json", &no_meta)
-        .map_err(|e| mcap_err(out, e))?;
-    let action_ch = w
-        .add_channel(action_schema, "/action", "json", &no_meta)
-        .map_err(|e| mcap_err(out, e))?;
-    let mut reward_chs = Vec::new();
-    for r in rewards {
-        reward_chs.push((
-            r.clone(),
-            w.add_channel(reward_schema, &format!("/reward/{r}"), "json", &no_meta)
-                .map_err(|e| mcap_err(out, e))?,
-        ));
-    }
+    Ok((cameras, reports))
+}
+
+/// The `hbl.dataset` Metadata record: the dataset's identity, timing, counts and manifest.
+fn dataset_metadata(
+    m: &manifest::Manifest,
+    episodes: usize,
+    rewards: &[String],
+) -> BTreeMap<String, String> {
+    let env = &m.env;
     let mut dataset_meta = BTreeMap::new();
     dataset_meta.insert("dataset_id".to_string(), m.dataset_id.clone());
     dataset_meta.insert("env".to_string(), env.name.clone());
@@ -279,198 +412,121 @@ fn write_file(
         "control_period_ns".to_string(),
         env.control_period_ns.to_string(),
     );
-    dataset_meta.insert("episodes".to_string(), episodes.len().to_string());
+    dataset_meta.insert("episodes".to_string(), episodes.to_string());
     dataset_meta.insert("reward_versions".to_string(), rewards.join(","));
     dataset_meta.insert(
         "manifest".to_string(),
         serde_json::to_string(m).unwrap_or_default(),
     );
-    w.write_metadata(&Metadata {
-        name: "hbl.dataset".into(),
-        metadata: dataset_meta,
-    })
-    .map_err(|e| mcap_err(out, e))?;
+    dataset_meta
+}
 
-    let mut counts: BTreeMap<String, u64> = BTreeMap::new();
-    let mut seq = (0u32, 0u32, vec![0u32; reward_chs.len()]);
-    let mut start_ns: u64 = 0;
-    let period = env.control_period_ns;
-    let mut steps = 0u64;
-    let mut metadata_records = 1u64;
-    let sim_fields = &env.sim_state_fields;
-    let (s_dim, a_dim, w_dim) = (
-        env.state_dim as usize,
-        env.action.dim(),
-        env.sim_state_len(),
-    );
-    for record in episodes {
-        let id = record.episode_id;
-        let cols = ds.read_step_columns(id)?;
-        let reward_values: Vec<Vec<f64>> = rewards
-            .iter()
-            .map(|r| ds.read_rewards(id, r))
-            .collect::<std::result::Result<_, _>>()?;
-        let rows = cols.rows();
-        let t = rows - 1;
-        // Each camera's frames as self-contained CompressedVideo payloads.
-        let mut camera_frames: Vec<Vec<Vec<u8>>> = Vec::with_capacity(cameras.len());
-        for cam in &cameras {
-            if cam.depth.is_some() {
-                let mut frames = Vec::with_capacity(rows);
-                depth::for_each_code_frame(ds, id, &cam.name, |_, codes| {
-                    let mut bytes = Vec::with_capacity(codes.len() * 2);
-                    for c in codes {
-                        bytes.extend_from_slice(&c.to_le_bytes());
-                    }
-                    frames.push(bytes);
-                    Ok(())
-                })?;
-                if frames.len() != rows {
-                    return Err(ExportError::bad(
-                        ds.episode_dir(id).join(&cam.file_name),
-                        format!("{} depth frames for {rows} steps", frames.len()),
-                    ));
-                }
-                camera_frames.push(frames);
-                continue;
+/// Camera `cam`'s frames of one episode as message payloads: depth frames as their 16-bit
+/// codes, video frames as self-contained CompressedVideo samples; one per step.
+fn episode_frames(
+    ds: &Dataset,
+    record: &crate::store::CommitRecord,
+    cam: &CameraPlan,
+    rows: usize,
+    out: &Path,
+) -> Result<Vec<Vec<u8>>> {
+    let id = record.episode_id;
+    if cam.depth.is_some() {
+        let mut frames = Vec::with_capacity(rows);
+        depth::for_each_code_frame(ds, id, &cam.name, |_, codes| {
+            let mut bytes = Vec::with_capacity(codes.len() * 2);
+            for c in codes {
+                bytes.extend_from_slice(&c.to_le_bytes());
             }
-            let (bytes, index, path) = if cam.reencode {
-                reencode_episode(ds, id, &cam.name, out)?
-            } else {
-                let path = ds.episode_dir(id).join(&cam.file_name);
-                let entry = record
-                    .file(&cam.file_name)
-                    .ok_or_else(|| ExportError::bad(&path, "not listed in the commit record"))?;
-                let bytes = manifest::read_checked(&path, entry)?;
-                (bytes, ds.frame_index(id, &cam.name)?, path)
-            };
-            let config = bitstream::codec_config(&path, &bytes)?;
-            let mut frames = Vec::with_capacity(index.len());
-            for e in &index {
-                let start = usize::try_from(e.byte_offset)
-                    .map_err(|_| ExportError::bad(&path, "offset overflow"))?;
-                let end = start + e.size_bytes as usize;
-                let sample = bytes.get(start..end).ok_or_else(|| {
-                    ExportError::bad(
-                        &path,
-                        format!("frame {} lies past the end of the file", e.frame),
-                    )
-                })?;
-                frames.push(bitstream::to_foxglove_frame(
-                    &path, &config, sample, e.keyframe, e.frame,
-                )?);
-            }
-            if frames.len() != rows {
-                return Err(ExportError::bad(
-                    &path,
-                    format!("{} frames for {rows} steps", frames.len()),
-                ));
-            }
-            camera_frames.push(frames);
+            frames.push(bytes);
+            Ok(())
+        })?;
+        if frames.len() != rows {
+            return Err(ExportError::bad(
+                ds.episode_dir(id).join(&cam.file_name),
+                format!("{} depth frames for {rows} steps", frames.len()),
+            ));
         }
-        let end_ns = start_ns + cols.time_ns[t] as u64;
-        let mut meta = BTreeMap::new();
-        meta.insert("episode_id".to_string(), id.to_string());
-        meta.insert("seed".to_string(), record.seed.to_string());
-        meta.insert("policy".to_string(), record.policy.clone());
-        meta.insert("length".to_string(), record.length.to_string());
-        meta.insert("terminated".to_string(), record.terminated.to_string());
-        meta.insert("truncated".to_string(), record.truncated.to_string());
-        meta.insert("success".to_string(), record.success.to_string());
-        meta.insert("start_time_ns".to_string(), start_ns.to_string());
-        meta.insert("end_time_ns".to_string(), end_ns.to_string());
-        for (r, ret) in &record.returns {
-            meta.insert(format!("return.{r}"), ret.to_string());
-        }
-        w.write_metadata(&Metadata {
-            name: "hbl.episode".into(),
-            metadata: meta,
-        })
-        .map_err(|e| mcap_err(out, e))?;
-        metadata_records += 1;
-        for k in 0..rows {
-            let time = start_ns + cols.time_ns[k] as u64;
-            for (cam, frames) in cameras.iter_mut().zip(&camera_frames) {
-                let data = match cam.depth {
-                    Some((width, height)) => protobuf::raw_image(
-                        time,
-                        &protobuf::RawImage {
-                            frame_id: &cam.name,
-                            width,
-                            height,
-                            encoding: DEPTH_ENCODING,
-                            step: width * 2,
-                            data: &frames[k],
-                        },
-                    ),
-                    None => protobuf::compressed_video(time, &cam.name, &frames[k], cam.format),
-                };
-                w.write_to_known_channel(
-                    &MessageHeader {
-                        channel_id: cam.channel,
-                        sequence: cam.sequence,
-                        log_time: time,
-                        publish_time: time,
-                    },
-                    &data,
-                )
-                .map_err(|e| mcap_err(out, e))?;
-                cam.sequence += 1;
-                *counts.entry(cam.topic.clone()).or_default() += 1;
-            }
-            let mut sim = serde_json::Map::new();
-            let mut off = 0;
-            for f in sim_fields {
-                let vals = &cols.sim_state[k * w_dim + off..k * w_dim + off + f.len as usize];
-                sim.insert(
-                    f.name.clone(),
-                    if f.len == 1 {
-                        json!(vals[0])
-                    } else {
-                        json!(vals)
-                    },
-                );
-                off += f.len as usize;
-            }
-            let state = json!({
-                "episode_id": id, "step": k, "time_ns": cols.time_ns[k],
-                "observation": &cols.observation[k * s_dim..(k + 1) * s_dim], "sim_state": sim,
-            });
-            write_json(&mut w, out, state_ch, &mut seq.0, time, &state)?;
-            *counts.entry("/state".into()).or_default() += 1;
-            if k < t {
-                let action = json!({
-                    "episode_id": id, "step": k, "action_index": cols.action_index[k],
-                    "action": &cols.action[k * a_dim..(k + 1) * a_dim],
-                });
-                write_json(&mut w, out, action_ch, &mut seq.1, time, &action)?;
-                *counts.entry("/action".into()).or_default() += 1;
-                for (j, (name, ch)) in reward_chs.iter().enumerate() {
-                    let msg = json!({
-                        "episode_id": id, "step": k, "reward": reward_values[j][k],
-                        "terminated": k + 1 == t && cols.terminated, "truncated": k + 1 == t && cols.truncated,
-                    });
-                    write_json(&mut w, out, *ch, &mut seq.2[j], time, &msg)?;
-                    *counts.entry(format!("/reward/{name}")).or_default() += 1;
-                }
-            }
-        }
-        steps += t as u64;
-        start_ns = end_ns + period;
+        return Ok(frames);
     }
-    w.finish().map_err(|e| mcap_err(out, e))?;
-    drop(w);
-    Ok(McapSummary {
-        out: out.to_path_buf(),
-        episodes: episodes.len(),
-        steps,
-        messages: counts,
-        cameras: reports,
-        metadata_records,
-        bytes: 0,
-        dataset_bytes: 0,
-        elapsed_s: 0.0,
-    })
+    let (bytes, index, path) = if cam.reencode {
+        reencode_episode(ds, id, &cam.name, out)?
+    } else {
+        let path = ds.episode_dir(id).join(&cam.file_name);
+        let entry = record
+            .file(&cam.file_name)
+            .ok_or_else(|| ExportError::bad(&path, "not listed in the commit record"))?;
+        let bytes = manifest::read_checked(&path, entry)?;
+        (bytes, ds.frame_index(id, &cam.name)?, path)
+    };
+    let config = bitstream::codec_config(&path, &bytes)?;
+    let mut frames = Vec::with_capacity(index.len());
+    for e in &index {
+        let start = usize::try_from(e.byte_offset)
+            .map_err(|_| ExportError::bad(&path, "offset overflow"))?;
+        let end = start + e.size_bytes as usize;
+        let sample = bytes.get(start..end).ok_or_else(|| {
+            ExportError::bad(
+                &path,
+                format!("frame {} lies past the end of the file", e.frame),
+            )
+        })?;
+        frames.push(bitstream::to_foxglove_frame(
+            &path, &config, sample, e.keyframe, e.frame,
+        )?);
+    }
+    if frames.len() != rows {
+        return Err(ExportError::bad(
+            &path,
+            format!("{} frames for {rows} steps", frames.len()),
+        ));
+    }
+    Ok(frames)
+}
+
+/// The `hbl.episode` Metadata record: the commit record's facts and the episode's span on the
+/// file's timeline.
+fn episode_metadata(
+    record: &crate::store::CommitRecord,
+    start_ns: u64,
+    end_ns: u64,
+) -> BTreeMap<String, String> {
+    let mut meta = BTreeMap::new();
+    meta.insert("episode_id".to_string(), record.episode_id.to_string());
+    meta.insert("seed".to_string(), record.seed.to_string());
+    meta.insert("policy".to_string(), record.policy.clone());
+    meta.insert("length".to_string(), record.length.to_string());
+    meta.insert("terminated".to_string(), record.terminated.to_string());
+    meta.insert("truncated".to_string(), record.truncated.to_string());
+    meta.insert("success".to_string(), record.success.to_string());
+    meta.insert("start_time_ns".to_string(), start_ns.to_string());
+    meta.insert("end_time_ns".to_string(), end_ns.to_string());
+    for (r, ret) in &record.returns {
+        meta.insert(format!("return.{r}"), ret.to_string());
+    }
+    meta
+}
+
+/// One step's simulator state as a JSON object of its fields (scalars unwrapped).
+fn sim_state_json(
+    fields: &[crate::spec::FieldSpec],
+    values: &[f64],
+) -> serde_json::Map<String, serde_json::Value> {
+    let mut sim = serde_json::Map::new();
+    let mut off = 0;
+    for f in fields {
+        let vals = &values[off..off + f.len as usize];
+        sim.insert(
+            f.name.clone(),
+            if f.len == 1 {
+                json!(vals[0])
+            } else {
+                json!(vals)
+            },
+        );
+        off += f.len as usize;
+    }
+    sim
 }
 
 fn write_json<W: std::io::Write + std::io::Seek>(
