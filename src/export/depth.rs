@@ -7,7 +7,9 @@
 //!   `v` stands for stored code `min_code + v·k` — and encodes them losslessly as HEVC Rext
 //!   `gray12le` in MP4 ([`DepthVideoWriter`]: libx265 `lossless=1`, every frame intra). When a
 //!   camera's codes span at most 4096 values, `k = 1` and the export is exact; otherwise every
-//!   12-bit step is `k` stored steps and depth is kept to within `⌊k/2⌋·step` mm.
+//!   12-bit step is `k` stored steps and depth is kept to within `⌊k/2⌋·step` mm, which the
+//!   export states. The mapping is described in LeRobot's own terms (`video.depth_min/max`,
+//!   `use_log: false`) and exactly in the sidecar.
 //!   Every file is decoded again after writing and compared value for value with what was
 //!   encoded ([`check_lossless`]): libx265's inter-coded lossless mode is not always lossless
 //!   (seen with x265 3.5 at small sizes), which is why every frame is intra.
