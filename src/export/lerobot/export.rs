@@ -793,13 +793,6 @@ fn write_episodes(
     plan: &ExportPlan,
     cameras: &mut [CameraOut],
 ) -> Result<Written> {
-    let Job {
-        ds,
-        reward,
-        fps,
-        out,
-        opts,
-    } = *job;
     let mut data = DataFiles {
         writer: None,
         file_index: 0,
@@ -813,12 +806,12 @@ fn write_episodes(
 
     for (pos, record) in episodes.iter().enumerate() {
         let id = record.episode_id;
-        let cols = ds.read_step_columns(id)?;
-        let rewards = ds.read_rewards(id, reward)?;
+        let cols = job.ds.read_step_columns(id)?;
+        let rewards = job.ds.read_rewards(id, job.reward)?;
         let rows = cols.rows();
-        let (batch, ep_stats) = frame_batch(plan, &cols, &rewards, pos, id, global_index, fps)?;
+        let (batch, ep_stats) = frame_batch(plan, &cols, &rewards, pos, id, global_index, job.fps)?;
         let (data_chunk, data_file) =
-            data.write(out, &batch, &plan.schema, opts.data_file_bytes)?;
+            data.write(job.out, &batch, &plan.schema, job.opts.data_file_bytes)?;
         // Videos.
         let mut video_refs = Vec::with_capacity(cameras.len());
         for cam in cameras.iter_mut() {
@@ -853,7 +846,7 @@ fn write_episodes(
     }
     data.close()?;
     for cam in cameras.iter_mut() {
-        cam.close(ds)?;
+        cam.close(job.ds)?;
     }
     Ok(Written {
         ep_rows,
