@@ -48,19 +48,23 @@ pub fn find<'a, R>(
         })
 }
 
+/// A simulator-state record as the store keeps it: flat values in field order.
+pub trait FlatRecord: Sized {
+    /// Decodes a flat stored record.
+    fn decode(values: &[f64]) -> Result<Self, EnvError>;
+}
+
 /// A reward's overridable constants: their defaults, their validation, the record they are
 /// read from and the reward they parameterise.
 pub trait RewardParams:
     serde::Serialize + serde::de::DeserializeOwned + Copy + Send + Sync + 'static
 {
     /// The simulator-state record the reward reads.
-    type Record;
+    type Record: FlatRecord;
     /// The constants of the live reward.
     const DEFAULTS: Self;
     /// Rejects constants the reward cannot use.
     fn validate(&self) -> Result<(), EnvError>;
-    /// Decodes a flat stored record.
-    fn decode(values: &[f64]) -> Result<Self::Record, EnvError>;
     /// The reward with these constants.
     fn reward(&self, prev: &Self::Record, record: &Self::Record, action: &[f64]) -> f64;
 }
@@ -74,7 +78,11 @@ pub fn bind<P: RewardParams>(
 ) -> Result<Resolved, EnvError> {
     let (p, changed) = overrides::<P>(version, params)?;
     let reward: BoundFlatReward = Box::new(move |prev, record, action| {
-        Ok(p.reward(&P::decode(prev)?, &P::decode(record)?, action))
+        Ok(p.reward(
+            &P::Record::decode(prev)?,
+            &P::Record::decode(record)?,
+            action,
+        ))
     });
     Ok((changed, reward))
 }

@@ -7,7 +7,7 @@
 //! This file does not simulate, store or decode anything (see `record`).
 
 use crate::env::EnvError;
-use crate::sim::params::{self, RewardEntry, RewardParams};
+use crate::sim::params::{self, FlatRecord, RewardEntry, RewardParams};
 
 use super::record::{GateEvent, Record};
 
@@ -34,6 +34,12 @@ pub const REWARDS: &[RewardEntry<Record>] = &[
 /// The table entry of a version, or an error listing the known versions.
 pub fn entry(version: &str) -> Result<&'static RewardEntry<Record>, EnvError> {
     params::find(REWARDS, "needle", version)
+}
+
+impl FlatRecord for Record {
+    fn decode(values: &[f64]) -> Result<Record, EnvError> {
+        Record::from_values(values)
+    }
 }
 
 /// Whether the episode ends in the state of `record` (spec §2.7 with live tissue): no gate
@@ -90,10 +96,6 @@ impl V1Params {
 impl RewardParams for V1Params {
     type Record = Record;
     const DEFAULTS: Self = V1Params::REFERENCE;
-
-    fn decode(values: &[f64]) -> Result<Record, EnvError> {
-        Record::from_values(values)
-    }
 
     fn reward(&self, prev: &Record, record: &Record, action: &[f64]) -> f64 {
         reward_v1_with(self, prev, record, action)
@@ -227,10 +229,6 @@ impl V2Params {
 impl RewardParams for V2Params {
     type Record = Record;
     const DEFAULTS: Self = V2Params::DEFAULT;
-
-    fn decode(values: &[f64]) -> Result<Record, EnvError> {
-        Record::from_values(values)
-    }
 
     fn reward(&self, prev: &Record, record: &Record, action: &[f64]) -> f64 {
         reward_v2_with(self, prev, record, action)

@@ -15,7 +15,7 @@
 //! hands to the store, so `hbl reshape` reproduces live rewards bit for bit.
 
 use crate::env::EnvError;
-use crate::sim::params::{self, RewardEntry, RewardParams};
+use crate::sim::params::{self, FlatRecord, RewardEntry, RewardParams};
 
 use super::Task;
 use super::record::{PHASE_EXITED, PHASE_INSERTED, PHASE_OUTSIDE, Record};
@@ -51,6 +51,12 @@ pub fn rewards(task: Task) -> &'static [RewardEntry<Record>] {
 /// The table entry of a task's version, or an error listing the known versions.
 pub fn entry(task: Task, version: &str) -> Result<&'static RewardEntry<Record>, EnvError> {
     params::find(rewards(task), "surgery", version)
+}
+
+impl FlatRecord for Record {
+    fn decode(values: &[f64]) -> Result<Record, EnvError> {
+        Record::from_values(values)
+    }
 }
 
 fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -100,10 +106,6 @@ impl ReachV1Params {
 impl RewardParams for ReachV1Params {
     type Record = Record;
     const DEFAULTS: Self = ReachV1Params::PAPER;
-
-    fn decode(values: &[f64]) -> Result<Record, EnvError> {
-        Record::from_values(values)
-    }
 
     fn reward(&self, prev: &Record, record: &Record, action: &[f64]) -> f64 {
         reach_v1_with(self, prev, record, action)
@@ -176,10 +178,6 @@ impl SutureV1Params {
 impl RewardParams for SutureV1Params {
     type Record = Record;
     const DEFAULTS: Self = SutureV1Params::PAPER;
-
-    fn decode(values: &[f64]) -> Result<Record, EnvError> {
-        Record::from_values(values)
-    }
 
     fn reward(&self, prev: &Record, record: &Record, action: &[f64]) -> f64 {
         suture_v1_with(self, prev, record, action)
