@@ -13,8 +13,9 @@ pub type BoundFlatReward =
 /// Overrides in canonical form (`{}` when none) and the reward they parameterise.
 pub type Resolved = (serde_json::Value, BoundFlatReward);
 
-/// One version of a simulator's reward: every caller (the live environment, `hbl reshape`,
-/// the recorder's extra versions, playback) finds the version's functions here.
+/// One version of a simulator's reward: every caller (the live environment, and through
+/// `sim::resolve_reward` `hbl reshape` and the recorder's other versions) finds the version's
+/// functions here.
 #[derive(Debug, Clone, Copy)]
 pub struct RewardEntry<R: 'static> {
     /// The version name, e.g. `v1`.

@@ -15,7 +15,7 @@ use super::record::{GateEvent, Record};
 pub type RewardFn = fn(&Record, &Record, &[f64]) -> f64;
 
 /// The reward versions of Needle Master, oldest first: the one table the live environment,
-/// `hbl reshape` and playback read.
+/// `hbl reshape` and the recorder read.
 pub const REWARDS: &[RewardEntry<Record>] = &[
     RewardEntry {
         version: "v1",

@@ -40,7 +40,7 @@ pub const SUTURE_REWARDS: &[RewardEntry<Record>] = &[RewardEntry {
 }];
 
 /// The one table of a task's reward versions that the live environment, `hbl reshape` and
-/// playback read.
+/// the recorder read.
 pub fn rewards(task: Task) -> &'static [RewardEntry<Record>] {
     match task {
         Task::Reach => REACH_REWARDS,
