@@ -234,6 +234,22 @@ fn with_hint(e: SettingsError) -> anyhow::Error {
     anyhow!("{e}; hint: {hint}")
 }
 
+/// The flag that fixes a `--record` refusal, where one does.
+fn record_hint(e: &crate::record::RecordError) -> Option<String> {
+    use crate::record::RecordError;
+    match e {
+        RecordError::LiveCameraSize { stored_px, .. } => Some(format!(
+            "pass --size {} to render the live environment as the dataset stores it",
+            stored_px.0
+        )),
+        RecordError::LiveEnvMismatch { .. } => Some(
+            "--record adds to --data, which must hold the live environment's episodes (--env)"
+                .into(),
+        ),
+        _ => None,
+    }
+}
+
 /// Live environments the run builds: none for pure batch.
 fn live_count(s: &Settings) -> usize {
     if s.alpha >= 1.0 { 0 } else { s.live }
@@ -440,6 +456,10 @@ pub(crate) fn run_settings(s: &Settings) -> anyhow::Result<hybrid::ReplayTrainSu
     })
     .map_err(|e| match e {
         hybrid::HybridError::Settings(e) => with_hint(e),
+        hybrid::HybridError::Record(e) => {
+            let hint = record_hint(&e);
+            super::hint::with_hint(e, hint.as_deref())
+        }
         e => anyhow::Error::new(e),
     })
     .with_context(|| format!("replay-train into {} failed", s.out.display()))?;

@@ -48,15 +48,13 @@ impl LiveRecorder {
     /// its stored size, and reward versions the registry cannot recompute.
     pub fn new(writer: &DatasetWriter, env: &dyn Env, policy: &str) -> Result<Self, RecordError> {
         let m = writer.manifest();
-        let dir = writer.dir().display().to_string();
+        let dataset = writer.dir().to_path_buf();
         if env.spec() != &m.env {
-            return Err(RecordError::Plan(format!(
-                "--record: the live environment ({} v{}) is not the one {dir} holds ({} v{})",
-                env.spec().name,
-                env.spec().version,
-                m.env.name,
-                m.env.version
-            )));
+            return Err(RecordError::LiveEnvMismatch {
+                live: format!("{} v{}", env.spec().name, env.spec().version),
+                stored: format!("{} v{}", m.env.name, m.env.version),
+                dataset: dataset.clone(),
+            });
         }
         let mut cameras = Vec::with_capacity(m.cameras.len());
         for c in &m.cameras {
@@ -64,21 +62,18 @@ impl LiveRecorder {
             match live {
                 Some(l) if l.same_frames(&c.spec) => cameras.push(c.spec.clone()),
                 Some(l) => {
-                    return Err(RecordError::Plan(format!(
-                        "--record: {dir} stores camera {} at {}×{} px, the live environment renders it at {}×{}; hint: train with --size {}",
-                        c.spec.name,
-                        c.spec.width_px,
-                        c.spec.height_px,
-                        l.width_px,
-                        l.height_px,
-                        c.spec.width_px
-                    )));
+                    return Err(RecordError::LiveCameraSize {
+                        camera: c.spec.name.clone(),
+                        stored_px: (c.spec.width_px, c.spec.height_px),
+                        live_px: (l.width_px, l.height_px),
+                        dataset: dataset.clone(),
+                    });
                 }
                 None => {
-                    return Err(RecordError::Plan(format!(
-                        "--record: {dir} stores camera {}, which the live environment does not render",
-                        c.spec.name
-                    )));
+                    return Err(RecordError::LiveCameraMissing {
+                        camera: c.spec.name.clone(),
+                        dataset: dataset.clone(),
+                    });
                 }
             }
         }
@@ -88,10 +83,12 @@ impl LiveRecorder {
             let resolved = sim::resolve_reward(&m.env.name, registry, Some(&v.params))?;
             let check = RewardVersion::new(&v.name, &resolved.function, resolved.params.clone());
             if check.params_sha256 != v.params_sha256 {
-                return Err(RecordError::Plan(format!(
-                    "--record: reward version {} of {dir} ({} {}) cannot be recomputed by this hbl (it resolves to {} {})",
-                    v.name, v.function, v.params, resolved.function, resolved.params
-                )));
+                return Err(RecordError::RewardNotRecomputable {
+                    version: v.name.clone(),
+                    stored: format!("{} {}", v.function, v.params),
+                    resolved: format!("{} {}", resolved.function, resolved.params),
+                    dataset: dataset.clone(),
+                });
             }
             versions.push(VersionFn {
                 version: v.clone(),
@@ -104,8 +101,9 @@ impl LiveRecorder {
             .position(|v| v.version.name == m.live_reward)
             .ok_or_else(|| {
                 RecordError::Plan(format!(
-                    "{dir}: live reward {} is not registered",
-                    m.live_reward
+                    "live reward {} is not registered: {}",
+                    m.live_reward,
+                    dataset.display()
                 ))
             })?;
         Ok(Self {

@@ -105,6 +105,32 @@ pub struct RecordSummary {
 pub enum RecordError {
     #[error("{0}")]
     Plan(String),
+    /// Recording live episodes into a dataset of another environment.
+    #[error("the live environment ({live}) is not the one the dataset holds ({stored}): {}", dataset.display())]
+    LiveEnvMismatch {
+        live: String,
+        stored: String,
+        dataset: PathBuf,
+    },
+    /// The live environment renders a stored camera at another size.
+    #[error("the dataset stores camera {camera} at {}×{} px, the live environment renders it at {}×{}: {}", stored_px.0, stored_px.1, live_px.0, live_px.1, dataset.display())]
+    LiveCameraSize {
+        camera: String,
+        stored_px: (u32, u32),
+        live_px: (u32, u32),
+        dataset: PathBuf,
+    },
+    /// The live environment does not render a stored camera.
+    #[error("the dataset stores camera {camera}, which the live environment does not render: {}", dataset.display())]
+    LiveCameraMissing { camera: String, dataset: PathBuf },
+    /// A stored reward version resolves to other parameters in this hbl.
+    #[error("reward version {version} of the dataset ({stored}) cannot be recomputed by this hbl (it resolves to {resolved}): {}", dataset.display())]
+    RewardNotRecomputable {
+        version: String,
+        stored: String,
+        resolved: String,
+        dataset: PathBuf,
+    },
     #[error("a recording needs at least one episode")]
     NoEpisodes,
     /// The run's episode ids (`base` and on) would pass the largest id the store names.
