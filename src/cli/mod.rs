@@ -174,6 +174,25 @@ pub(crate) fn ddqn_config(
     Ok(config)
 }
 
+/// An environment's error with the command line's hint, where one helps: the reshape that
+/// computes a missing reward version, the flag that picks another camera stack.
+pub(crate) fn env_error(e: crate::env::EnvError) -> anyhow::Error {
+    use crate::env::EnvError;
+    let hint = match &e {
+        EnvError::MissingRewardVersion {
+            version, dataset, ..
+        } => Some(format!(
+            "compute it with hbl reshape --reward {version} {}",
+            dataset.display()
+        )),
+        EnvError::MissingCamera { input, .. } => Some(format!(
+            "--cameras {input} needs that camera: record the data with hbl record --cameras {input}, or pass another --cameras"
+        )),
+        _ => None,
+    };
+    hint::with_hint(e, hint.as_deref())
+}
+
 /// `--teacher checkpoint:RUN`: the run directory.
 pub(crate) fn teacher_arg(text: &str) -> Result<std::path::PathBuf, String> {
     match text.strip_prefix("checkpoint:") {

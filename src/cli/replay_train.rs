@@ -406,6 +406,7 @@ pub(crate) fn run_settings(s: &Settings) -> anyhow::Result<hybrid::ReplayTrainSu
         (0..n)
             .map(|_| {
                 sim::make_env_with(&env, o)
+                    .map_err(super::env_error)
                     .with_context(|| format!("cannot build environment {env}"))
             })
             .collect()
@@ -459,6 +460,10 @@ pub(crate) fn run_settings(s: &Settings) -> anyhow::Result<hybrid::ReplayTrainSu
         hybrid::HybridError::Record(e) => {
             let hint = record_hint(&e);
             super::hint::with_hint(e, hint.as_deref())
+        }
+        hybrid::HybridError::Env(e) => super::env_error(e),
+        hybrid::HybridError::Rl(e @ rl::RlError::RunDirNotEmpty { .. }) => {
+            super::hint::with_hint(e, Some("choose a new --out"))
         }
         e => anyhow::Error::new(e),
     })

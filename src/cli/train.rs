@@ -84,6 +84,7 @@ fn build_envs(info: &RunInfo, n: usize) -> anyhow::Result<Vec<Box<dyn Env>>> {
     (0..n)
         .map(|_| {
             sim::make_env_with(&info.env, &options)
+                .map_err(super::env_error)
                 .with_context(|| format!("cannot build environment {}", info.env))
         })
         .collect()
@@ -234,6 +235,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                     ..EnvOptions::default()
                 },
             )
+            .map_err(super::env_error)
             .with_context(|| format!("cannot build environment {env}"))?;
             let info = RunInfo {
                 format_version: rl::train::RUN_FORMAT_VERSION,
@@ -286,6 +288,11 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                 row.eval_return_mean
             ));
         }
+    })
+    .map_err(|e| {
+        let hint = matches!(e, rl::RlError::RunDirNotEmpty { .. })
+            .then_some("use --resume to continue a run, or a new --out");
+        super::hint::with_hint(e, hint)
     })
     .with_context(|| format!("training {} failed", plan.run_dir.display()))?;
     bar.finish_and_clear();

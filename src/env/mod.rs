@@ -223,12 +223,20 @@ pub enum EnvError {
     ActionOutOfRange { index: u32, n_actions: u32 },
     #[error("the episode has ended or was never started: call reset before step")]
     NeedsReset,
-    #[error("--cameras {input}: {source_name} has no {missing} camera (it has: {known})")]
+    #[error("camera stack {input}: {source_name} has no {missing} camera (it has: {known})")]
     MissingCamera {
         input: ImageInput,
         source_name: String,
         missing: &'static str,
         known: String,
+    },
+    /// A stored episode lacks the reward version asked for.
+    #[error("episode {episode} has no reward version {version:?} (it has: {has}): {}", dataset.display())]
+    MissingRewardVersion {
+        episode: u64,
+        version: String,
+        has: String,
+        dataset: std::path::PathBuf,
     },
     #[error("camera stack {text:?} is not one of mono, stereo, mono,depth")]
     UnknownCameraStack { text: String },

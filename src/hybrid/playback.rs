@@ -95,14 +95,12 @@ impl PlaybackEnv {
         for &id in &ids {
             let e = dataset.episode(id).map_err(|e| invalid(e.to_string()))?;
             if !e.returns.contains_key(&options.reward_version) {
-                return Err(invalid(format!(
-                    "episode {id} of {} has no reward version {:?} (it has: {}); hint: hbl reshape --reward {} {}",
-                    dataset.dir().display(),
-                    options.reward_version,
-                    e.returns.keys().cloned().collect::<Vec<_>>().join(", "),
-                    options.reward_version,
-                    dataset.dir().display()
-                )));
+                return Err(EnvError::MissingRewardVersion {
+                    episode: id,
+                    version: options.reward_version.clone(),
+                    has: e.returns.keys().cloned().collect::<Vec<_>>().join(", "),
+                    dataset: dataset.dir().to_path_buf(),
+                });
             }
         }
         let stored: Vec<CameraSpec> = dataset
@@ -115,24 +113,7 @@ impl PlaybackEnv {
             let source = format!("dataset {}", dataset.dir().display());
             options
                 .image_input
-                .select(&stored, &source)
-                .map_err(|e| match e {
-                    EnvError::MissingCamera {
-                        input,
-                        missing,
-                        known,
-                        ..
-                    } => invalid(format!(
-                        "{} mode with --cameras {input} needs {missing} camera frames, and {source} stores {}; hint: record it with hbl record --cameras {input}",
-                        options.mode,
-                        if known.is_empty() {
-                            "none".to_string()
-                        } else {
-                            format!("only {known}")
-                        },
-                    )),
-                    other => other,
-                })?
+                .select(&stored, &source)?
         } else {
             Vec::new()
         };

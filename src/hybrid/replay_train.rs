@@ -798,7 +798,7 @@ pub fn replay_train(
     let mut play = playback_slots(plan)?;
     let (recorders, master) = live_recorders(plan, &live_envs)?;
     let dir = plan.run_dir.as_path();
-    create_run_dir(dir, config, info, "choose a new --out")?;
+    create_run_dir(dir, config, info)?;
     let csv = HybridCsv::create(dir)?;
     let kind = NetKind::from_mode(info.mode);
     let mut learner =

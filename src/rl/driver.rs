@@ -106,20 +106,17 @@ pub fn load_run(run_dir: &Path) -> Result<(RunInfo, DdqnConfig), RlError> {
 }
 
 /// Creates a new run directory holding `config.json`, `run.json` and an empty `metrics.csv`;
-/// refuses a directory that exists and is not empty, with `hint` in the message.
-pub fn create_run_dir(
-    dir: &Path,
-    config: &DdqnConfig,
-    info: &RunInfo,
-    hint: &str,
-) -> Result<(), RlError> {
+/// refuses a directory that exists and is not empty (`RlError::RunDirNotEmpty`).
+pub fn create_run_dir(dir: &Path, config: &DdqnConfig, info: &RunInfo) -> Result<(), RlError> {
     if dir.exists()
         && std::fs::read_dir(dir)
             .map_err(|e| RlError::io(dir, e))?
             .next()
             .is_some()
     {
-        return Err(run_err(dir, format!("exists and is not empty ({hint})")));
+        return Err(RlError::RunDirNotEmpty {
+            path: dir.to_path_buf(),
+        });
     }
     std::fs::create_dir_all(dir).map_err(|e| RlError::io(dir, e))?;
     let config_path = dir.join("config.json");

@@ -113,6 +113,9 @@ pub enum RlError {
         path: std::path::PathBuf,
         message: String,
     },
+    /// A new run's directory already holds something.
+    #[error("the run directory exists and is not empty: {}", path.display())]
+    RunDirNotEmpty { path: std::path::PathBuf },
     #[error("run directory {path}: {message}")]
     Run {
         path: std::path::PathBuf,

@@ -256,12 +256,7 @@ fn open_run(
     let kind = NetKind::from_mode(info.mode);
     let hw = info.image_shape();
     if !plan.resume {
-        create_run_dir(
-            dir,
-            config,
-            info,
-            "use --resume to continue a run, or a new --out",
-        )?;
+        create_run_dir(dir, config, info)?;
         let mut learner = Ddqn::with_image_shape(config, spec, kind, hw, info.seed)?;
         attach_teacher(&mut learner, info)?;
         return Ok((learner, None));

@@ -5,7 +5,7 @@ use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
-use hbl::env::{Env, ObsMode, Observation, Step};
+use hbl::env::{Env, EnvError, ImageInput, ObsMode, Observation, Step};
 use hbl::hybrid::{PlaybackEnv, PlaybackOptions};
 use hbl::record::{CameraChoice, RecordPlan, record};
 use hbl::store::Dataset;
@@ -158,11 +158,17 @@ fn playback_refuses_missing_reward_versions_and_frames() {
     )
     .err()
     .unwrap();
-    assert!(e.to_string().contains("hbl reshape --reward v7"), "{e}");
+    assert!(
+        matches!(&e, EnvError::MissingRewardVersion { episode: 0, version, .. } if version == "v7"),
+        "{e}"
+    );
     let e = PlaybackEnv::new(ds, options(ObsMode::Image, 64))
         .err()
         .unwrap();
-    assert!(e.to_string().contains("--cameras mono"), "{e}");
+    assert!(
+        matches!(&e, EnvError::MissingCamera { input: ImageInput::Mono, .. }),
+        "{e}"
+    );
 }
 
 fn record_surgery(out: &Path, episodes: u64, cameras: &str) {
@@ -310,8 +316,8 @@ fn playback_refuses_a_dataset_without_the_cameras_of_the_stack() {
     let ds = Arc::new(Dataset::open(&dir).unwrap());
     assert!(PlaybackEnv::new(ds.clone(), options(ObsMode::Image, 32)).is_ok());
     for (input, needs) in [
-        (ImageInput::Stereo, "needs left and right RGB camera frames"),
-        (ImageInput::MonoDepth, "needs depth camera frames"),
+        (ImageInput::Stereo, "has no left and right RGB camera"),
+        (ImageInput::MonoDepth, "has no depth camera"),
     ] {
         let e = PlaybackEnv::new(
             ds.clone(),
@@ -325,10 +331,8 @@ fn playback_refuses_a_dataset_without_the_cameras_of_the_stack() {
         .to_string();
         assert!(
             e.contains(needs)
-                && e.contains("only rgb")
-                && e.contains(&format!(
-                    "hint: record it with hbl record --cameras {input}"
-                )),
+                && e.contains("(it has: rgb)")
+                && e.contains(&format!("camera stack {input}")),
             "{e}"
         );
     }
@@ -355,7 +359,7 @@ fn replay_train_passes_cameras_to_playback() {
     record_surgery(&data, 1, "mono");
     let hbl = env!("CARGO_BIN_EXE_hbl");
     for (mode, want) in [
-        ("image", "hint: record it with hbl record --cameras stereo"),
+        ("image", "record the data with hbl record --cameras stereo"),
         ("state", "--cameras stereo needs --mode image or mixed"),
     ] {
         let out_dir = tmp.path().join(format!("run-{mode}"));

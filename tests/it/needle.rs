@@ -776,7 +776,7 @@ fn needle_refuses_stereo_and_depth_stacks() {
                 .map(|e| e.to_string())
                 .unwrap_or_default();
             assert!(
-                e.contains(&format!("--cameras {input}")) && e.contains("(it has: rgb)"),
+                e.contains(&format!("camera stack {input}")) && e.contains("(it has: rgb)"),
                 "{e}"
             );
         }
