@@ -284,7 +284,9 @@ mod tests {
             .map(|e| e.to_string())
             .unwrap_or_default();
         assert!(
-            e.contains("camera stack stereo") && e.contains("needle:two-gates") && e.contains("rgb"),
+            e.contains("camera stack stereo")
+                && e.contains("needle:two-gates")
+                && e.contains("rgb"),
             "{e}"
         );
         let mut old = cams.clone();

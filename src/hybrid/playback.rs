@@ -111,9 +111,7 @@ impl PlaybackEnv {
             .collect();
         let stack = if options.mode.has_image() {
             let source = format!("dataset {}", dataset.dir().display());
-            options
-                .image_input
-                .select(&stored, &source)?
+            options.image_input.select(&stored, &source)?
         } else {
             Vec::new()
         };

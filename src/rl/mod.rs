@@ -66,14 +66,20 @@ pub mod backend {
 
     /// Device for inference forwards (acting, targets): no autodiff, BatchNorm in inference mode.
     #[cfg(feature = "tch")]
-    #[allow(deprecated, reason = "burn 0.22 deprecates LibTorch; kept only to measure it")]
+    #[allow(
+        deprecated,
+        reason = "burn 0.22 deprecates LibTorch; kept only to measure it"
+    )]
     pub fn inference_device() -> Device {
         Device::libtorch()
     }
 
     /// Device for inference forwards (acting, targets): no autodiff, BatchNorm in inference mode.
     #[cfg(all(feature = "ndarray", not(feature = "tch")))]
-    #[allow(deprecated, reason = "burn 0.22 deprecates NdArray; kept only to measure it")]
+    #[allow(
+        deprecated,
+        reason = "burn 0.22 deprecates NdArray; kept only to measure it"
+    )]
     pub fn inference_device() -> Device {
         Device::ndarray()
     }

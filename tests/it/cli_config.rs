@@ -119,7 +119,10 @@ fn teacher_and_pretrain_steps_flags() {
         serde_json::from_slice(&std::fs::read(tmp.path().join("student/run.json")).unwrap())
             .unwrap();
     assert_eq!(info["teacher"], teacher.as_str());
-    assert_eq!(config_json(&tmp.path().join("student"))["pretrain_steps"], 10);
+    assert_eq!(
+        config_json(&tmp.path().join("student"))["pretrain_steps"],
+        10
+    );
 
     let (code, _, err) = train(&["--teacher", &teacher, "--out", &path("bad")]);
     assert_eq!(code, 2, "{err}");
@@ -141,5 +144,8 @@ fn teacher_and_pretrain_steps_flags() {
     args.extend(["--pretrain-steps", "5", "--config", config, "--out", &bad3]);
     let (code, _, err) = train(&args);
     assert_eq!(code, 2, "{err}");
-    assert!(err.contains("--pretrain-steps") && err.contains("freeze_encoder"), "{err}");
+    assert!(
+        err.contains("--pretrain-steps") && err.contains("freeze_encoder"),
+        "{err}"
+    );
 }

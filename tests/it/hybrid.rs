@@ -166,7 +166,13 @@ fn playback_refuses_missing_reward_versions_and_frames() {
         .err()
         .unwrap();
     assert!(
-        matches!(&e, EnvError::MissingCamera { input: ImageInput::Mono, .. }),
+        matches!(
+            &e,
+            EnvError::MissingCamera {
+                input: ImageInput::Mono,
+                ..
+            }
+        ),
         "{e}"
     );
 }

@@ -1092,7 +1092,10 @@ pub(crate) fn dir_size(dir: &Path) -> u64 {
 
 #[cfg(test)]
 mod tests {
-    #![allow(clippy::unwrap_used, reason = "a test fails loudly where its fixture breaks")]
+    #![allow(
+        clippy::unwrap_used,
+        reason = "a test fails loudly where its fixture breaks"
+    )]
 
     use super::*;
 

@@ -1,7 +1,10 @@
 //! Tests of the video layer: round trips per codec, random access against sequential decode,
 //! the index against the GOP, damaged files, and frame counts checked by ffprobe.
 
-#![allow(clippy::unwrap_used, reason = "a test fails loudly where its fixture breaks")]
+#![allow(
+    clippy::unwrap_used,
+    reason = "a test fails loudly where its fixture breaks"
+)]
 
 use std::path::Path;
 use std::process::Command;
