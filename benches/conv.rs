@@ -1097,7 +1097,7 @@ fn filled_learner(batch: usize, px: usize) -> hbl::rl::Ddqn {
     let kind = hbl::rl::NetKind::Image;
     let mut d = hbl::rl::Ddqn::new(&config, &spec, kind, Some((px, px)), 1).expect("learner");
     let mut rng = ChaCha8Rng::seed_from_u64(2);
-    let mut obs = || Observation {
+    let obs = || Observation {
         state: (0..6).map(|_| rng.random_range(-1.0..1.0)).collect(),
         image: Some(Frame {
             width_px: px as u32,
@@ -1106,24 +1106,7 @@ fn filled_learner(batch: usize, px: usize) -> hbl::rl::Ddqn {
             pixels: (0..px * px * 3).map(|_| rng.random()).collect(),
         }),
     };
-    let mut o = obs();
-    for t in 0..2000u64 {
-        let next = obs();
-        d.add_transition(
-            0,
-            2 * (t / 50),
-            StepRecord {
-                obs: &o,
-                action: 3,
-                reward: 0.5,
-                next_obs: &next,
-                terminated: t % 50 == 49,
-                truncated: false,
-            },
-        )
-        .expect("add");
-        o = next;
-    }
+    add_synthetic_steps(&mut d, obs);
     d
 }
 
@@ -1542,33 +1525,34 @@ fn net(batch: usize, px: usize) {
 }
 
 /// A state-network learner of `config` whose replay holds 2,000 random transitions.
+/// 2,000 steps of `obs()` observations (action 3, reward 0.5, episodes of 50) into `d`.
+fn add_synthetic_steps(d: &mut hbl::rl::Ddqn, mut obs: impl FnMut() -> hbl::env::Observation) {
+    let mut o = obs();
+    for t in 0..2000u64 {
+        let next = obs();
+        let step = StepRecord {
+            obs: &o,
+            action: 3,
+            reward: 0.5,
+            next_obs: &next,
+            terminated: t % 50 == 49,
+            truncated: false,
+        };
+        d.add_transition(0, 2 * (t / 50), step).expect("add");
+        o = next;
+    }
+}
+
 fn filled_state_learner(config: &hbl::rl::DdqnConfig) -> hbl::rl::Ddqn {
     use hbl::env::Observation;
     let mut d = hbl::rl::Ddqn::new(config, &bench_spec(), hbl::rl::NetKind::State, None, 1)
         .expect("learner");
     let mut rng = ChaCha8Rng::seed_from_u64(2);
-    let mut obs = || Observation {
+    let obs = || Observation {
         state: (0..6).map(|_| rng.random_range(-1.0..1.0)).collect(),
         image: None,
     };
-    let mut o = obs();
-    for t in 0..2000u64 {
-        let next = obs();
-        d.add_transition(
-            0,
-            2 * (t / 50),
-            StepRecord {
-                obs: &o,
-                action: 3,
-                reward: 0.5,
-                next_obs: &next,
-                terminated: t % 50 == 49,
-                truncated: false,
-            },
-        )
-        .expect("add");
-        o = next;
-    }
+    add_synthetic_steps(&mut d, obs);
     d
 }
 

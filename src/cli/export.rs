@@ -116,8 +116,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                         args.out.display()
                     )
                 })?;
-            if args.json {
-                println!("{}", serde_json::to_string_pretty(&s)?);
+            if super::print_json(args.json, &s)? {
                 return Ok(Outcome::Ok);
             }
             println!(
@@ -162,8 +161,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                         args.out.display()
                     )
                 })?;
-            if args.json {
-                println!("{}", serde_json::to_string_pretty(&s)?);
+            if super::print_json(args.json, &s)? {
                 return Ok(Outcome::Ok);
             }
             println!(
@@ -221,8 +219,7 @@ fn minari(args: &Args, episodes: Option<export::EpisodeList>) -> anyhow::Result<
                 args.out.display()
             )
         })?;
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&s)?);
+    if super::print_json(args.json, &s)? {
         return Ok(Outcome::Ok);
     }
     println!(

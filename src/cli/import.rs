@@ -55,8 +55,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
             args.out.display()
         )
     })?;
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&s)?);
+    if super::print_json(args.json, &s)? {
         return Ok(Outcome::Ok);
     }
     println!(
@@ -96,8 +95,7 @@ fn minari(args: &Args) -> anyhow::Result<Outcome> {
             args.out.display()
         )
     })?;
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&s)?);
+    if super::print_json(args.json, &s)? {
         return Ok(Outcome::Ok);
     }
     println!(

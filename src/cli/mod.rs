@@ -193,6 +193,15 @@ pub(crate) fn env_error(e: crate::env::EnvError) -> anyhow::Error {
     hint::with_hint(e, hint.as_deref())
 }
 
+/// `--json`: prints `summary` as pretty JSON and returns true, the verb then printing nothing
+/// else; false without the flag.
+pub(crate) fn print_json<T: serde::Serialize>(json: bool, summary: &T) -> anyhow::Result<bool> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(summary)?);
+    }
+    Ok(json)
+}
+
 /// `--teacher checkpoint:RUN`: the run directory.
 pub(crate) fn teacher_arg(text: &str) -> Result<std::path::PathBuf, String> {
     match text.strip_prefix("checkpoint:") {

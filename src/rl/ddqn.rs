@@ -1207,6 +1207,18 @@ mod tests {
         assert_eq!(argmax_rows(&[1.0, 3.0, 3.0, 0.0, 0.0, 0.0], 3), vec![1, 0]);
     }
 
+    /// A step in mid-episode: action 0, `reward`, no end.
+    fn mid_step<'a>(obs: &'a Observation, reward: f64, next: &'a Observation) -> StepRecord<'a> {
+        StepRecord {
+            obs,
+            action: 0,
+            reward,
+            next_obs: next,
+            terminated: false,
+            truncated: false,
+        }
+    }
+
     #[test]
     fn batch_mix_draws_the_offline_share_of_every_minibatch() {
         let spec = EnvSpec {
@@ -1238,32 +1250,10 @@ mod tests {
         // (even episode id), 100 of each kind.
         for k in 0..100 {
             learner
-                .add_offline_transition(
-                    0,
-                    0,
-                    StepRecord {
-                        obs: &obs(k),
-                        action: 0,
-                        reward: 1.0,
-                        next_obs: &obs(k + 1),
-                        terminated: false,
-                        truncated: false,
-                    },
-                )
+                .add_offline_transition(0, 0, mid_step(&obs(k), 1.0, &obs(k + 1)))
                 .unwrap();
             learner
-                .add_transition(
-                    1,
-                    0,
-                    StepRecord {
-                        obs: &obs(k),
-                        action: 0,
-                        reward: 0.0,
-                        next_obs: &obs(k + 1),
-                        terminated: false,
-                        truncated: false,
-                    },
-                )
+                .add_transition(1, 0, mid_step(&obs(k), 0.0, &obs(k + 1)))
                 .unwrap();
         }
         assert_eq!(learner.offline_replay().map(|r| r.len(0)), Some(100));
@@ -1284,18 +1274,7 @@ mod tests {
         only_offline.enable_offline_buffer(0.25).unwrap();
         for k in 0..10 {
             only_offline
-                .add_offline_transition(
-                    0,
-                    0,
-                    StepRecord {
-                        obs: &obs(k),
-                        action: 0,
-                        reward: 1.0,
-                        next_obs: &obs(k + 1),
-                        terminated: false,
-                        truncated: false,
-                    },
-                )
+                .add_offline_transition(0, 0, mid_step(&obs(k), 1.0, &obs(k + 1)))
                 .unwrap();
         }
         assert!(only_offline.sample_batch(0).unwrap());

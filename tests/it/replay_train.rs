@@ -356,6 +356,30 @@ fn record_is_refused_when_the_live_camera_cannot_match_the_dataset() {
     ]);
     assert_eq!(code, 2);
     assert!(err.contains("--record needs --data"), "{err}");
+    // Live episodes of another environment are refused by the recorder, with the hint.
+    let (code, _, err) = hbl(&[
+        "replay-train",
+        "--alpha",
+        "0",
+        "--data",
+        data.to_str().unwrap(),
+        "--env",
+        "needle:random",
+        "--record",
+        "--steps",
+        "100",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("the live environment (needle:random")
+            && err.contains("is not the one the dataset holds (needle:two-gates")
+            && err.contains("hint: --record adds to --data"),
+        "{err}"
+    );
+    assert!(!run.exists(), "nothing written");
+    assert_eq!(episode_policies(&data), before);
 }
 
 #[test]
