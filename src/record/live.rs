@@ -243,3 +243,106 @@ impl LiveRecorder {
         Ok(manifest::read_commit(&path)?)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::{EnvError, ObsMode, Observation};
+    use crate::record::{RecordPlan, create_dataset};
+    use crate::sim::EnvOptions;
+    use crate::spec::EnvSpec;
+    use crate::store::video::VideoCodec;
+
+    /// A live environment that renders no camera: Needle Master with its camera list hidden.
+    struct Blind(Box<dyn Env>);
+
+    impl Env for Blind {
+        fn spec(&self) -> &EnvSpec {
+            self.0.spec()
+        }
+        fn cameras(&self) -> &[CameraSpec] {
+            &[]
+        }
+        fn mode(&self) -> ObsMode {
+            self.0.mode()
+        }
+        fn reward_version(&self) -> &str {
+            self.0.reward_version()
+        }
+        fn reset_into(&mut self, seed: u64, observation: &mut Observation) {
+            self.0.reset_into(seed, observation)
+        }
+        fn step_into(&mut self, action_index: u32, out: &mut Step) -> Result<(), EnvError> {
+            self.0.step_into(action_index, out)
+        }
+        fn sim_state(&self, out: &mut Vec<f64>) {
+            self.0.sim_state(out)
+        }
+        fn render(&mut self, camera: &str, out: &mut [u8]) -> Result<(), EnvError> {
+            self.0.render(camera, out)
+        }
+    }
+
+    /// An empty learner dataset of Needle Master with a 32 px mono camera, and a live
+    /// environment that renders that camera as stored.
+    fn dataset(dir: &std::path::Path) -> (DatasetWriter, Box<dyn Env>) {
+        let plan = RecordPlan::for_learner("needle:two-gates", 32, VideoCodec::Ffv1, dir);
+        create_dataset(&plan).expect("create");
+        let options = EnvOptions {
+            mode: ObsMode::Image,
+            image_size_px: 32,
+            ..EnvOptions::default()
+        };
+        let env = sim::make_env_with("needle:two-gates", &options).expect("env");
+        (DatasetWriter::open(dir).expect("open"), env)
+    }
+
+    #[test]
+    fn a_live_environment_without_a_stored_camera_is_refused_by_name() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("nm");
+        let (writer, env) = dataset(&dir);
+        let camera = writer.manifest().cameras[0].spec.name.clone();
+        assert!(LiveRecorder::new(&writer, env.as_ref(), "test").is_ok());
+        match LiveRecorder::new(&writer, &Blind(env), "test") {
+            Err(e @ RecordError::LiveCameraMissing { .. }) => {
+                let text = e.to_string();
+                assert!(text.contains(&format!("camera {camera}")), "{text}");
+                assert!(text.ends_with(&dir.display().to_string()), "path last: {text}");
+            }
+            Err(other) => panic!("another error: {other}"),
+            Ok(_) => panic!("a blind environment was accepted"),
+        }
+    }
+
+    #[test]
+    fn a_reward_version_this_registry_resolves_otherwise_is_refused_by_name() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("nm");
+        let (writer, env) = dataset(&dir);
+        drop(writer);
+        // A consistent manifest entry (its hash matches its function and parameters) that
+        // names a function this hbl's registry resolves to another one.
+        let path = dir.join(manifest::MANIFEST_FILE);
+        let mut json: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+        let stored = &mut json["reward_versions"][0];
+        let name = stored["name"].as_str().unwrap().to_string();
+        let renamed = RewardVersion::new(&name, "legacy/v1", stored["params"].clone());
+        *stored = serde_json::to_value(&renamed).unwrap();
+        std::fs::write(&path, serde_json::to_vec_pretty(&json).unwrap()).unwrap();
+        let writer = DatasetWriter::open(&dir).expect("open");
+        match LiveRecorder::new(&writer, env.as_ref(), "test") {
+            Err(e @ RecordError::RewardNotRecomputable { .. }) => {
+                let text = e.to_string();
+                assert!(
+                    text.contains(&format!("reward version {name}")) && text.contains("legacy/v1"),
+                    "{text}"
+                );
+                assert!(text.ends_with(&dir.display().to_string()), "path last: {text}");
+            }
+            Err(other) => panic!("another error: {other}"),
+            Ok(_) => panic!("an unrecomputable reward version was accepted"),
+        }
+    }
+}

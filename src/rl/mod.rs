@@ -103,18 +103,18 @@ pub enum RlError {
     Config(String),
     #[error("observation does not fit the network: {0}")]
     Observation(String),
-    #[error("{path}: {source}")]
+    #[error("{source} ({path})")]
     Io {
         path: std::path::PathBuf,
         #[source]
         source: std::io::Error,
     },
-    #[error("{path}: {message}")]
+    #[error("{message} ({path})")]
     Format {
         path: std::path::PathBuf,
         message: String,
     },
-    #[error("{path}: cannot save or load burn record: {message}")]
+    #[error("cannot save or load burn record: {message} ({path})")]
     Record {
         path: std::path::PathBuf,
         message: String,
@@ -122,7 +122,7 @@ pub enum RlError {
     /// A new run's directory already holds something.
     #[error("the run directory exists and is not empty: {}", path.display())]
     RunDirNotEmpty { path: std::path::PathBuf },
-    #[error("run directory {path}: {message}")]
+    #[error("run directory: {message} ({path})")]
     Run {
         path: std::path::PathBuf,
         message: String,

@@ -738,10 +738,8 @@ fn a_damaged_replay_checkpoint_is_refused_on_resume_naming_the_file() {
     let (code, _, stderr) = hbl_within(LIMIT, &["-q", "train", "--steps", "200", "--resume", r]);
     assert_eq!(code, 2, "{stderr}");
     assert!(
-        stderr.contains(&format!(
-            "{}: damaged replay checkpoint: ",
-            replay.display()
-        )),
+        stderr.contains("damaged replay checkpoint: ")
+            && stderr.contains(&format!("({})", replay.display())),
         "{stderr}"
     );
     assert_eq!(

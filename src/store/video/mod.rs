@@ -54,7 +54,7 @@ pub const DEPTH_MAX_CODE: u16 = u16::MAX;
 /// Anything that goes wrong writing or reading a video file. Every variant names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum VideoError {
-    #[error("{path}: {source}")]
+    #[error("{source} ({path})")]
     Profile {
         path: PathBuf,
         #[source]
@@ -96,13 +96,13 @@ pub enum VideoError {
         frame: u32,
         len: usize,
     },
-    #[error("{path} is damaged or inconsistent: {reason}")]
+    #[error("damaged or inconsistent: {reason} ({path})")]
     Corrupt { path: PathBuf, reason: String },
-    #[error("{path}: FFmpeg needs a UTF-8 path without NUL bytes")]
+    #[error("FFmpeg needs a UTF-8 path without NUL bytes: {path}")]
     UnusablePath { path: PathBuf },
-    #[error("{path}: no frame was pushed; a video needs at least one frame")]
+    #[error("no frame was pushed; a video needs at least one frame ({path})")]
     NoFrames { path: PathBuf },
-    #[error("{path}: the writer failed earlier ({reason}) and accepts no more frames")]
+    #[error("the writer failed earlier ({reason}) and accepts no more frames ({path})")]
     Poisoned { path: PathBuf, reason: String },
 }
 
