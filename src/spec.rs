@@ -30,6 +30,11 @@ pub struct EnvSpec {
     pub sim_state_fields: Vec<FieldSpec>,
 }
 
+/// The longest simulated step a spec may declare, ns (one hour): a step's timestamp is
+/// `row · control_period_ns` in i64 nanoseconds, and a frame rate below one frame an hour is
+/// no robot's.
+pub const MAX_CONTROL_PERIOD_NS: u64 = 3_600_000_000_000;
+
 impl EnvSpec {
     /// Number of `f64` slots a flat simulator-state record of this spec occupies.
     pub fn sim_state_len(&self) -> usize {
@@ -48,6 +53,12 @@ impl EnvSpec {
             return Err(format!(
                 "environment {}: control_period_ns is 0 (a step must take time)",
                 self.name
+            ));
+        }
+        if self.control_period_ns > MAX_CONTROL_PERIOD_NS {
+            return Err(format!(
+                "environment {}: control_period_ns {} is over an hour ({MAX_CONTROL_PERIOD_NS})",
+                self.name, self.control_period_ns
             ));
         }
         if !self.state_names.is_empty() && self.state_names.len() != self.state_dim as usize {
@@ -410,7 +421,7 @@ mod tests {
     }
 
     #[test]
-    fn a_zero_control_period_is_refused() {
+    fn a_zero_or_absurd_control_period_is_refused() {
         let mut spec = EnvSpec {
             name: "test:spec".into(),
             version: 1,
@@ -426,6 +437,16 @@ mod tests {
         assert_eq!(
             spec.validate(),
             Err("environment test:spec: control_period_ns is 0 (a step must take time)".into())
+        );
+        spec.control_period_ns = MAX_CONTROL_PERIOD_NS;
+        assert_eq!(spec.validate(), Ok(()));
+        spec.control_period_ns = u64::MAX;
+        assert_eq!(
+            spec.validate(),
+            Err(format!(
+                "environment test:spec: control_period_ns {} is over an hour (3600000000000)",
+                u64::MAX
+            ))
         );
     }
 

@@ -21,6 +21,11 @@ pub enum StoreError {
     /// A path the dataset lists (or needs) that is a directory, device or FIFO.
     #[error("not a regular file: {path}")]
     NotAFile { path: PathBuf },
+    /// The dataset's `.staging` is a file, link or device: no writer can stage an episode.
+    #[error(
+        "the staging area is not a directory (writers stage episodes there; remove it if nothing else uses it): {path}"
+    )]
+    StagingNotADirectory { path: PathBuf },
     #[error("no dataset here: {path} has no manifest.json")]
     NotADataset { path: PathBuf },
     #[error("a dataset already exists at {path}")]

@@ -429,7 +429,7 @@ pub fn read_limited(path: &Path, what: &str, limit: u64) -> Result<Vec<u8>> {
 
 /// Opens a file for reading after checking it is a regular file: a device or FIFO named by a
 /// damaged dataset would otherwise be read without end or block forever.
-fn open_regular(path: &Path, what: &str) -> Result<fs::File> {
+pub(crate) fn open_regular(path: &Path, what: &str) -> Result<fs::File> {
     let meta =
         fs::metadata(path).map_err(|e| StoreError::io(format!("reading {what}"), path, e))?;
     if !meta.is_file() {

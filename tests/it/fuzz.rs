@@ -4,7 +4,8 @@
 //! bytes replaced by something hostile. Whatever the mutation, the parser answers with a
 //! result: a panic (or abort) fails the test, and proptest keeps the input that did it in
 //! `tests/proptest-regressions/`. By default a bounded smoke run (200 cases a test);
-//! `HBL_FUZZ_CASES` sets a longer one. Not yet the coverage-guided harness issue 15 asks for.
+//! `HBL_FUZZ_CASES` sets a longer one. `tests/fuzz-corpus.jsonl` holds a fixed sample of
+//! inputs of every target, replayed on every run. Not coverage-guided.
 
 use std::path::{Path, PathBuf};
 
@@ -112,6 +113,138 @@ fn cases() -> u32 {
         .unwrap_or(200)
 }
 
+/// One fuzz input of any target: what proptest draws, and a line of the committed corpus
+/// (`tests/fuzz-corpus.jsonl`, replayed by `the_committed_corpus_reads_without_panic`).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "target", rename_all = "snake_case")]
+enum Case {
+    /// `DATASET_FILES[file]` with its `pick`-th JSON place replaced by `with`.
+    Dataset {
+        file: usize,
+        pick: usize,
+        with: serde_json::Value,
+    },
+    /// The default training config with one place replaced.
+    Config {
+        pick: usize,
+        with: serde_json::Value,
+    },
+    /// `datasets/levels/two-gates.json` with one place replaced.
+    JsonLevel {
+        pick: usize,
+        with: serde_json::Value,
+    },
+    /// An original-format level of `datasets/levels/original/` with one token replaced.
+    OriginalLevel {
+        file: usize,
+        pick: usize,
+        with: String,
+    },
+    /// The saved replay ring with byte `at` set to `byte`, or cut there.
+    Replay { at: usize, byte: u8, cut: bool },
+}
+
+/// Feeds `case` to its parser; a panic fails the test, and so does a parser that accepts
+/// something it must not (an insane config, unbounded geometry).
+fn run(case: &Case) -> Result<(), TestCaseError> {
+    keep(case);
+    match case {
+        Case::Dataset { file, pick, with } => {
+            let (fixture, rel) = DATASET_FILES[*file % DATASET_FILES.len()];
+            let tmp = tempfile::tempdir().unwrap();
+            let dir = tmp.path().join(fixture);
+            copy_dir(&repo_root().join("datasets/fixtures").join(fixture), &dir);
+            let path = dir.join(rel);
+            let mutated = mutate(&read_json(&path), *pick, with.clone());
+            std::fs::write(&path, serde_json::to_vec(&mutated).unwrap()).unwrap();
+            read_everything(&dir);
+        }
+        Case::Config { pick, with } => {
+            let default: serde_json::Value =
+                serde_json::from_str(&hbl::rl::config::DdqnConfig::default().to_json()).unwrap();
+            let text = mutate(&default, *pick, with.clone()).to_string();
+            if let Ok(c) = hbl::rl::config::DdqnConfig::from_json_str(&text) {
+                prop_assert!(c.validate().is_ok());
+                prop_assert!(c.replay_capacity <= hbl::rl::config::MAX_REPLAY_CAPACITY);
+                prop_assert!(c.batch_size <= hbl::rl::config::MAX_BATCH_SIZE);
+            }
+        }
+        Case::JsonLevel { pick, with } => {
+            let level = read_json(&repo_root().join("datasets/levels/two-gates.json"));
+            let text = mutate(&level, *pick, with.clone()).to_string();
+            if let Ok(l) = hbl::sim::needle::Level::from_json(&text, "fuzz.json") {
+                let (w, h) = (l.width(), l.height());
+                prop_assert!(l.start.x_px.abs() <= 2.0 * w && l.start.y_up_px.abs() <= 2.0 * h);
+            }
+        }
+        Case::OriginalLevel { file, pick, with } => {
+            let name = ORIGINAL_LEVELS[*file % ORIGINAL_LEVELS.len()];
+            let path = repo_root().join("datasets/levels/original").join(name);
+            let text = std::fs::read_to_string(path).unwrap();
+            // Replace one token (a run between separators) with the hostile one.
+            let tokens: Vec<&str> = text.split_inclusive([',', ':', '\n']).collect();
+            let i = pick % tokens.len();
+            let mut mutated = String::new();
+            for (k, t) in tokens.iter().enumerate() {
+                if k == i {
+                    let sep = t.chars().last().filter(|c| [',', ':', '\n'].contains(c));
+                    mutated.push_str(with);
+                    mutated.extend(sep);
+                } else {
+                    mutated.push_str(t);
+                }
+            }
+            if let Ok(l) = hbl::sim::needle::import::parse_original(&mutated, name) {
+                prop_assert!(l.validate(name).is_ok() || l.gates.len() <= 8);
+            }
+        }
+        Case::Replay { at, byte, cut } => {
+            let path = replay_file();
+            let mut bytes = std::fs::read(&path).unwrap();
+            let i = at % bytes.len();
+            if *cut {
+                bytes.truncate(i);
+            } else {
+                bytes[i] = *byte;
+            }
+            let tmp = tempfile::tempdir().unwrap();
+            let p = tmp.path().join("replay.bin");
+            std::fs::write(&p, &bytes).unwrap();
+            if let Ok(mut rb) = hbl::rl::replay::ReplayBuffer::load(&p) {
+                // A buffer that loads is one a learner can sample from.
+                use rand::SeedableRng;
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+                for net in 0..2 {
+                    if let Some(ts) = rb.sample(net, 8, &mut rng) {
+                        let mut batch = hbl::rl::replay::Batch::default();
+                        rb.fill_batch(&ts, &mut batch);
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+const ORIGINAL_LEVELS: [&str; 3] = ["empty.txt", "tilted.txt", "two-gates.txt"];
+
+/// With `HBL_FUZZ_CORPUS_OUT=FILE`, appends every case run to FILE as a JSON line: how the
+/// committed corpus was drawn (`HBL_FUZZ_CASES=60 HBL_FUZZ_CORPUS_OUT=tests/fuzz-corpus.jsonl
+/// PROPTEST_RNG_SEED=15 cargo test --release --locked --test it fuzz:: -- --skip corpus
+/// --test-threads 1`, into an empty FILE).
+fn keep(case: &Case) {
+    use std::io::Write;
+    let Ok(out) = std::env::var("HBL_FUZZ_CORPUS_OUT") else {
+        return;
+    };
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(out)
+        .unwrap();
+    writeln!(f, "{}", serde_json::to_string(case).unwrap()).unwrap();
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: cases(), .. ProptestConfig::default() })]
 
@@ -121,14 +254,7 @@ proptest! {
         pick in any::<usize>(),
         with in hostile_value(),
     ) {
-        let (fixture, rel) = DATASET_FILES[file];
-        let tmp = tempfile::tempdir().unwrap();
-        let dir = tmp.path().join(fixture);
-        copy_dir(&repo_root().join("datasets/fixtures").join(fixture), &dir);
-        let path = dir.join(rel);
-        let mutated = mutate(&read_json(&path), pick, with);
-        std::fs::write(&path, serde_json::to_vec(&mutated).unwrap()).unwrap();
-        read_everything(&dir);
+        run(&Case::Dataset { file, pick, with })?;
     }
 
     #[test]
@@ -136,14 +262,7 @@ proptest! {
         pick in any::<usize>(),
         with in hostile_value(),
     ) {
-        let default: serde_json::Value =
-            serde_json::from_str(&hbl::rl::config::DdqnConfig::default().to_json()).unwrap();
-        let text = mutate(&default, pick, with).to_string();
-        if let Ok(c) = hbl::rl::config::DdqnConfig::from_json_str(&text) {
-            prop_assert!(c.validate().is_ok());
-            prop_assert!(c.replay_capacity <= hbl::rl::config::MAX_REPLAY_CAPACITY);
-            prop_assert!(c.batch_size <= hbl::rl::config::MAX_BATCH_SIZE);
-        }
+        run(&Case::Config { pick, with })?;
     }
 
     #[test]
@@ -151,17 +270,12 @@ proptest! {
         pick in any::<usize>(),
         with in hostile_value(),
     ) {
-        let level = read_json(&repo_root().join("datasets/levels/two-gates.json"));
-        let text = mutate(&level, pick, with).to_string();
-        if let Ok(l) = hbl::sim::needle::Level::from_json(&text, "fuzz.json") {
-            let (w, h) = (l.width(), l.height());
-            prop_assert!(l.start.x_px.abs() <= 2.0 * w && l.start.y_up_px.abs() <= 2.0 * h);
-        }
+        run(&Case::JsonLevel { pick, with })?;
     }
 
     #[test]
     fn original_levels_with_one_hostile_token_are_refused_or_bounded(
-        file in 0..3usize,
+        file in 0..ORIGINAL_LEVELS.len(),
         pick in any::<usize>(),
         with in prop_oneof![
             Just("1e308".to_string()), Just("-1e308".to_string()), Just("NaN".to_string()),
@@ -169,24 +283,7 @@ proptest! {
             Just("x:y".to_string()), Just("\n".to_string()), "[ -~]{0,8}",
         ],
     ) {
-        let name = ["empty.txt", "tilted.txt", "two-gates.txt"][file];
-        let text = std::fs::read_to_string(repo_root().join("datasets/levels/original").join(name)).unwrap();
-        // Replace one token (a run between separators) with the hostile one.
-        let tokens: Vec<&str> = text.split_inclusive([',', ':', '\n']).collect();
-        let i = pick % tokens.len();
-        let mut mutated = String::new();
-        for (k, t) in tokens.iter().enumerate() {
-            if k == i {
-                let sep = t.chars().last().filter(|c| [',', ':', '\n'].contains(c));
-                mutated.push_str(&with);
-                mutated.extend(sep);
-            } else {
-                mutated.push_str(t);
-            }
-        }
-        if let Ok(l) = hbl::sim::needle::import::parse_original(&mutated, name) {
-            prop_assert!(l.validate(name).is_ok() || l.gates.len() <= 8);
-        }
+        run(&Case::OriginalLevel { file, pick, with })?;
     }
 
     #[test]
@@ -195,29 +292,32 @@ proptest! {
         byte in any::<u8>(),
         cut in any::<bool>(),
     ) {
-        let path = replay_file();
-        let mut bytes = std::fs::read(&path).unwrap();
-        let i = at % bytes.len();
-        if cut {
-            bytes.truncate(i);
-        } else {
-            bytes[i] = byte;
-        }
-        let tmp = tempfile::tempdir().unwrap();
-        let p = tmp.path().join("replay.bin");
-        std::fs::write(&p, &bytes).unwrap();
-        if let Ok(mut rb) = hbl::rl::replay::ReplayBuffer::load(&p) {
-            // A buffer that loads is one a learner can sample from.
-            use rand::SeedableRng;
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-            for net in 0..2 {
-                if let Some(ts) = rb.sample(net, 8, &mut rng) {
-                    let mut batch = hbl::rl::replay::Batch::default();
-                    rb.fill_batch(&ts, &mut batch);
-                }
-            }
+        run(&Case::Replay { at, byte, cut })?;
+    }
+}
+
+/// The committed corpus (`tests/fuzz-corpus.jsonl`): inputs of every target drawn once with a
+/// fixed seed, replayed exactly on every run, beside the fresh draws above.
+#[test]
+fn the_committed_corpus_reads_without_panic() {
+    let path = repo_root().join("tests/fuzz-corpus.jsonl");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let mut per_target = std::collections::BTreeMap::new();
+    for (n, line) in text.lines().enumerate() {
+        let case: Case = serde_json::from_str(line)
+            .unwrap_or_else(|e| panic!("{}:{}: {e}", path.display(), n + 1));
+        let target = line.split('"').nth(3).unwrap_or_default().to_string();
+        *per_target.entry(target).or_insert(0usize) += 1;
+        if let Err(e) = run(&case) {
+            panic!("{}:{}: {e} ({line})", path.display(), n + 1);
         }
     }
+    assert_eq!(
+        per_target.len(),
+        5,
+        "every target has cases: {per_target:?}"
+    );
+    assert!(per_target.values().all(|&n| n >= 50), "{per_target:?}");
 }
 
 /// A small saved replay ring with frames, n-step queues of both networks and open streams.

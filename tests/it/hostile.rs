@@ -229,6 +229,16 @@ fn a_file_at_staging_fails_verify_and_names_it() {
     let _ = std::fs::remove_dir_all(dir.join(".staging"));
     std::fs::write(dir.join(".staging"), b"not a directory").unwrap();
     assert_refused(&dir, &dir.join(".staging"), "is not a directory");
+    // Every writer refuses it by name before writing anything.
+    let before = snapshot(&dir);
+    let (code, _, err) = hbl_within(LIMIT, &["reshape", "--reward", "v2", dir.to_str().unwrap()]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("the staging area is not a directory")
+            && err.contains(&dir.join(".staging").display().to_string()),
+        "{err}"
+    );
+    assert_eq!(snapshot(&dir), before, "a refused writer changes nothing");
 }
 
 // ---- Lengths and sizes that come from input ----

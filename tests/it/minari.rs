@@ -341,6 +341,40 @@ fn bad_minari_input_is_refused_naming_it_and_writes_nothing() {
             "data/metadata.json",
         ],
     );
+    // Hostile input: a device where a file should be is not read, and a space whose size
+    // overflows is refused before anything is allocated.
+    #[cfg(unix)]
+    refused(
+        "device-metadata",
+        &|data| {
+            std::fs::remove_file(data.join("metadata.json")).unwrap();
+            std::os::unix::fs::symlink("/dev/zero", data.join("metadata.json")).unwrap();
+        },
+        &["not a regular file", "data/metadata.json"],
+    );
+    #[cfg(unix)]
+    refused(
+        "device-episode",
+        &|data| {
+            std::fs::remove_file(data.join("0/part-0.arrow")).unwrap();
+            std::os::unix::fs::symlink("/dev/zero", data.join("0/part-0.arrow")).unwrap();
+        },
+        &["not a regular file", "0/part-0.arrow"],
+    );
+    refused(
+        "huge-space",
+        &|data| {
+            let p = data.join("metadata.json");
+            let mut m: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(&p).unwrap()).unwrap();
+            m["observation_space"] = r#"{"type": "Box", "dtype": "float32", "shape": [4294967296, 4294967296], "low": [], "high": []}"#.into();
+            std::fs::write(&p, m.to_string()).unwrap();
+        },
+        &[
+            "a Box space of shape [4294967296, 4294967296], too many values",
+            "metadata.json",
+        ],
+    );
     // An export that cannot be written leaves nothing either.
     let (code, _, stderr) = hbl(&[
         "export",

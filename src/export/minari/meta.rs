@@ -16,6 +16,7 @@ use super::space::Space;
 use super::storage::DataFormat;
 use crate::export::{ExportError, Result};
 use crate::spec::EnvSpec;
+use crate::store::manifest::{MAX_JSON_BYTES, read_limited};
 
 pub const METADATA_FILE: &str = "metadata.json";
 /// The Minari release whose layout this module writes (and whose datasets it was checked on).
@@ -199,8 +200,7 @@ pub struct SourceMeta {
 /// serialised and of kinds hbl has a place for.
 pub fn read_metadata(data_dir: &Path) -> Result<SourceMeta> {
     let path = data_dir.join(METADATA_FILE);
-    let bytes = fs::read(&path)
-        .map_err(|e| ExportError::io("reading the Minari dataset's metadata", &path, e))?;
+    let bytes = read_limited(&path, "the Minari dataset's metadata", MAX_JSON_BYTES)?;
     let raw: Value =
         serde_json::from_slice(&bytes).map_err(|e| ExportError::bad(&path, e.to_string()))?;
     let bad = |m: String| ExportError::bad(&path, m);
@@ -274,11 +274,11 @@ fn is_minari_image(s: &Space) -> bool {
 /// One episode's `metadata.json` (`{}` when it has none).
 pub fn read_episode_metadata(dir: &Path) -> Result<Value> {
     let path = dir.join(METADATA_FILE);
-    match fs::read(&path) {
-        Ok(b) => serde_json::from_slice(&b).map_err(|e| ExportError::bad(&path, e.to_string())),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(json!({})),
-        Err(e) => Err(ExportError::io("reading an episode's metadata", &path, e)),
+    if fs::symlink_metadata(&path).is_err() {
+        return Ok(json!({}));
     }
+    let bytes = read_limited(&path, "an episode's metadata", MAX_JSON_BYTES)?;
+    serde_json::from_slice(&bytes).map_err(|e| ExportError::bad(&path, e.to_string()))
 }
 
 #[cfg(test)]

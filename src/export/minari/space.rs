@@ -239,7 +239,10 @@ impl Space {
                     .and_then(Value::as_array)
                     .and_then(|a| a.iter().map(|x| x.as_u64().map(|n| n as usize)).collect())
                     .ok_or("a Box space without a shape")?;
-                let n: usize = shape.iter().product();
+                let n = shape
+                    .iter()
+                    .try_fold(1usize, |n, &d| n.checked_mul(d))
+                    .ok_or_else(|| format!("a Box space of shape {shape:?}, too many values"))?;
                 let mut bounds = [Vec::new(), Vec::new()];
                 for (key, out) in ["low", "high"].iter().zip(bounds.iter_mut()) {
                     flatten_numbers(v.get(*key).unwrap_or(&Value::Null), out)

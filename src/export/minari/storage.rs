@@ -306,7 +306,14 @@ pub fn read_episode(dir: &Path, format: DataFormat) -> Result<(PathBuf, RecordBa
             ),
         ));
     };
-    let bytes = fs::read(path).map_err(|e| ExportError::io("reading an episode file", path, e))?;
+    // A regular file only (a link to a device would be read without end); its size bounds
+    // the read.
+    let mut bytes = Vec::new();
+    std::io::Read::read_to_end(
+        &mut crate::store::manifest::open_regular(path, "an episode file")?,
+        &mut bytes,
+    )
+    .map_err(|e| ExportError::io("reading an episode file", path, e))?;
     let bad = |e: &dyn std::fmt::Display| {
         ExportError::bad(path, format!("not a readable {} file: {e}", format.name()))
     };

@@ -170,7 +170,12 @@ impl DatasetWriter {
         let lock = acquire_lock(dir)?;
         let manifest = manifest::read_manifest(dir)?;
         let staging = dir.join(STAGING_DIR);
-        if staging.exists() {
+        let staged = match fs::symlink_metadata(&staging) {
+            Ok(m) if m.is_dir() => true,
+            Ok(_) => return Err(StoreError::StagingNotADirectory { path: staging }),
+            Err(_) => false,
+        };
+        if staged {
             for entry in fs::read_dir(&staging)
                 .map_err(|e| StoreError::io("listing staging", &staging, e))?
             {
