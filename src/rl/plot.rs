@@ -158,8 +158,30 @@ pub fn plot_runs(
         path: out.to_path_buf(),
         message: format!("cannot draw: {m}"),
     };
-    let root = BitMapBackend::new(out, (width_px, height_px)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| fail(e.to_string()))?;
+    // Drawn into an RGB buffer and encoded with the `image` crate hbl already uses (plotters'
+    // own encoder would pull a second, older `image` into the build).
+    let mut rgb = vec![0u8; width_px as usize * height_px as usize * 3];
+    draw_panels(runs, &mut rgb, (width_px, height_px), text).map_err(fail)?;
+    image::save_buffer(
+        out,
+        &rgb,
+        width_px,
+        height_px,
+        image::ExtendedColorType::Rgb8,
+    )
+    .map_err(|e| fail(e.to_string()))
+}
+
+/// The four panels of `plot_runs` into `rgb` (RGB24, `size` px).
+fn draw_panels(
+    runs: &[(String, Vec<MetricsRow>)],
+    rgb: &mut [u8],
+    size: (u32, u32),
+    text: bool,
+) -> Result<(), String> {
+    let fail = |e: &dyn std::fmt::Display| e.to_string();
+    let root = BitMapBackend::with_buffer(rgb, size).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| fail(&e))?;
     let panels = root.split_evenly((2, 2));
     let pick = |f: fn(&MetricsRow) -> f64| -> Vec<Series<'_>> {
         runs.iter()
@@ -176,25 +198,21 @@ pub fn plot_runs(
         "greedy success rate",
         &pick(|r| r.eval_success_rate),
         text,
-    )
-    .map_err(fail)?;
+    )?;
     draw_panel(
         &panels[1],
         "greedy return",
         &pick(|r| r.eval_return_mean),
         text,
-    )
-    .map_err(fail)?;
+    )?;
     draw_panel(
         &panels[2],
         "training return (recent episodes)",
         &pick(|r| r.train_return_mean),
         text,
-    )
-    .map_err(fail)?;
-    draw_panel(&panels[3], "TD loss", &pick(|r| r.loss), text).map_err(fail)?;
-    root.present().map_err(|e| fail(e.to_string()))?;
-    Ok(())
+    )?;
+    draw_panel(&panels[3], "TD loss", &pick(|r| r.loss), text)?;
+    root.present().map_err(|e| fail(&e))
 }
 
 #[cfg(test)]
