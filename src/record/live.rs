@@ -308,7 +308,10 @@ mod tests {
             Err(e @ RecordError::LiveCameraMissing { .. }) => {
                 let text = e.to_string();
                 assert!(text.contains(&format!("camera {camera}")), "{text}");
-                assert!(text.ends_with(&dir.display().to_string()), "path last: {text}");
+                assert!(
+                    text.ends_with(&dir.display().to_string()),
+                    "path last: {text}"
+                );
             }
             Err(other) => panic!("another error: {other}"),
             Ok(_) => panic!("a blind environment was accepted"),
@@ -339,7 +342,10 @@ mod tests {
                     text.contains(&format!("reward version {name}")) && text.contains("legacy/v1"),
                     "{text}"
                 );
-                assert!(text.ends_with(&dir.display().to_string()), "path last: {text}");
+                assert!(
+                    text.ends_with(&dir.display().to_string()),
+                    "path last: {text}"
+                );
             }
             Err(other) => panic!("another error: {other}"),
             Ok(_) => panic!("an unrecomputable reward version was accepted"),
