@@ -122,7 +122,12 @@ fn record_learner(
     out: &Path,
     learner: &Path,
 ) -> anyhow::Result<(Vec<store::CommitRecord>, ReplayTrainSummary)> {
-    let plan = RecordPlan::for_learner("needle:two-gates", 64, VideoCodec::Ffv1, out);
+    let plan = RecordPlan::for_learner(
+        "needle:two-gates",
+        (crate::record::CameraChoice::MONO, 64),
+        VideoCodec::Ffv1,
+        out,
+    );
     record::create_dataset(&plan).context("demo: cannot create the dataset")?;
     tracing::info!(
         "recording the training episodes of a state learner on {} into {}",

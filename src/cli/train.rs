@@ -48,13 +48,17 @@ pub(crate) struct Args {
     /// Continue the run in this directory from its last checkpoint, up to --steps.
     #[arg(long, conflicts_with_all = ["out", "config"])]
     resume: Option<PathBuf>,
-    /// Record every training episode, with the frames of the environment's mono camera at
-    /// --record-size px, into this new dataset (the curriculum's data: a state learner's
+    /// Record every training episode, with the frames of the environment's cameras
+    /// (--record-cameras) at --record-size px, into this new dataset (the curriculum's data: a state learner's
     /// episodes for an image learner to replay). The run then steps its environments as `hbl
     /// replay-train --alpha 0 --record` does, each in its own thread, so its numbers differ
     /// from a run without --record of the same seed.
     #[arg(long, conflicts_with = "resume")]
     record: Option<PathBuf>,
+    /// Cameras of the recorded frames (--record): mono, stereo, depth, a list of them or none,
+    /// as `hbl record --cameras` (stereo and depth: surgery tasks only).
+    #[arg(long, default_value = "mono", requires = "record")]
+    record_cameras: String,
     /// Camera side in pixels of the recorded frames (--record).
     #[arg(long, default_value_t = 64, requires = "record")]
     record_size: u32,
@@ -108,8 +112,14 @@ fn run_recording(args: &Args, dir: &std::path::Path) -> anyhow::Result<Outcome> 
             out.display()
         );
     }
-    let dataset =
-        crate::record::RecordPlan::for_learner(&env, args.record_size, args.record_codec, dir);
+    let record_cameras =
+        crate::record::CameraChoice::parse(&args.record_cameras).context("--record-cameras")?;
+    let dataset = crate::record::RecordPlan::for_learner(
+        &env,
+        (record_cameras, args.record_size),
+        args.record_codec,
+        dir,
+    );
     crate::record::create_dataset(&dataset)
         .with_context(|| format!("--record: cannot create {}", dir.display()))?;
     let settings = super::replay_train::Settings {

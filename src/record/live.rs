@@ -286,7 +286,12 @@ mod tests {
     /// An empty learner dataset of Needle Master with a 32 px mono camera, and a live
     /// environment that renders that camera as stored.
     fn dataset(dir: &std::path::Path) -> (DatasetWriter, Box<dyn Env>) {
-        let plan = RecordPlan::for_learner("needle:two-gates", 32, VideoCodec::Ffv1, dir);
+        let plan = RecordPlan::for_learner(
+            "needle:two-gates",
+            (crate::record::CameraChoice::MONO, 32),
+            VideoCodec::Ffv1,
+            dir,
+        );
         create_dataset(&plan).expect("create");
         let options = EnvOptions {
             mode: ObsMode::Image,

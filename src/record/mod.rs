@@ -38,6 +38,13 @@ pub struct CameraChoice {
 }
 
 impl CameraChoice {
+    /// The first RGB camera alone.
+    pub const MONO: CameraChoice = CameraChoice {
+        mono: true,
+        stereo: false,
+        depth: false,
+    };
+
     /// Parses `mono,stereo,depth` (any subset) or `none`.
     pub fn parse(text: &str) -> Result<Self, RecordError> {
         let mut c = CameraChoice::default();
@@ -376,9 +383,14 @@ pub fn create_dataset(plan: &RecordPlan) -> Result<(), RecordError> {
 }
 
 impl RecordPlan {
-    /// The plan of a dataset a learner records into (`create_dataset`): `env`'s mono camera
+    /// The plan of a dataset a learner records into (`create_dataset`): `env`'s `cameras`
     /// at `size_px` in `codec`, at `out`.
-    pub fn for_learner(env: &str, size_px: u32, codec: VideoCodec, out: &Path) -> Self {
+    pub fn for_learner(
+        env: &str,
+        (cameras, size_px): (CameraChoice, u32),
+        codec: VideoCodec,
+        out: &Path,
+    ) -> Self {
         Self {
             env: env.to_string(),
             size_px,
@@ -389,10 +401,7 @@ impl RecordPlan {
             episodes: 0,
             workers: 1,
             seed: 0,
-            cameras: CameraChoice {
-                mono: true,
-                ..CameraChoice::default()
-            },
+            cameras,
             codec,
             shard: Shard::default(),
             append: false,

@@ -628,6 +628,83 @@ fn settings_are_refused_before_the_dataset_is_opened_or_locked() {
 /// their frames — the curriculum's data — that verifies and that an image learner then replays;
 /// an existing dataset is refused by name and left as it was.
 #[test]
+fn train_record_stores_the_chosen_cameras_and_refuses_one_the_task_lacks() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = config(tmp.path());
+    let train = |env: &str, cameras: &str, name: &str| {
+        let data = tmp.path().join(format!("{name}-data"));
+        let out = hbl(&[
+            "train",
+            "--env",
+            env,
+            "--steps",
+            "300",
+            "--workers",
+            "1",
+            "--config",
+            &cfg,
+            "--out",
+            tmp.path().join(name).to_str().unwrap(),
+            "--record",
+            data.to_str().unwrap(),
+            "--record-size",
+            "32",
+            "--record-cameras",
+            cameras,
+        ]);
+        (out, data)
+    };
+    let ((code, _, err), data) = train("surgery:reach", "stereo", "stereo");
+    assert_eq!(code, 0, "{err}");
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(data.join("manifest.json")).unwrap()).unwrap();
+    let names: Vec<&str> = manifest["cameras"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["left", "right"], "{manifest}");
+    let (code, out, err) = hbl(&["store", "verify", data.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}{err}");
+    // An image learner reads them as a stereo stack.
+    let (code, _, err) = hbl(&[
+        "replay-train",
+        "--alpha",
+        "1",
+        "--data",
+        data.to_str().unwrap(),
+        "--mode",
+        "image",
+        "--size",
+        "32",
+        "--cameras",
+        "stereo",
+        "--steps",
+        "200",
+        "--pretrain-steps",
+        "20",
+        "--config",
+        &cfg,
+        "--out",
+        tmp.path().join("image").to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    // Needle Master has no stereo pair: refused, naming the flag, and nothing is left.
+    let ((code, _, err), data) = train("needle:two-gates", "stereo", "needle");
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--record"), "{err}");
+    assert!(err.contains("stereo"), "{err}");
+    assert!(!data.exists(), "no dataset from a refused run");
+    let ((code, _, err), _) = train("needle:two-gates", "thermal", "thermal");
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("--record-cameras") && err.contains("thermal"),
+        "{err}"
+    );
+}
+
+#[test]
 fn train_record_stores_the_state_learners_episodes_for_an_image_learner() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("learned");
