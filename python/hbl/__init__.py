@@ -1,0 +1,20 @@
+"""hbl from Python: hbl's simulators as Gymnasium environments, and hbl's episode store as
+pyarrow tables and numpy frames.
+
+    import hbl
+    env = hbl.make("needle:two-gates", obs="state")          # a gymnasium.Env
+    obs, info = env.reset(seed=0)                              # episode 0 of `hbl env run --seed 0`
+    ds = hbl.Dataset("data/nm")                                # a dataset `hbl record` wrote
+    ds.episodes(), ds.steps(0), ds.frames(0, "rgb", 0, 10)     # pyarrow, pyarrow, numpy
+
+The simulation and decoding run in Rust (the extension module ``hbl._hbl``, built from this
+repository with maturin); this package only shapes their results for Gymnasium and numpy.
+"""
+
+from ._hbl import HblError, environments, episode_seed
+from .dataset import Dataset
+from .env import HblEnv, _register, gym_id, make
+
+_register()
+
+__all__ = ["Dataset", "HblEnv", "HblError", "environments", "episode_seed", "gym_id", "make"]

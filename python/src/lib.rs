@@ -1,0 +1,40 @@
+//! `hbl._hbl`: the Rust half of the `hbl` Python package.
+//!
+//! It exposes two raw classes that the Python half (`python/hbl/`) wraps: `RawEnv`, one of
+//! hbl's registered environments (`hbl::sim::make_env_with`) stepped without the GIL, and
+//! `RawDataset`, an open episode store (`hbl::store::Dataset`) whose tables leave as Arrow
+//! record-batch streams through the Arrow C stream interface (`ArrowStream`, read by
+//! `pyarrow.table`) and whose frames are decoded here into `bytearray`s that numpy views
+//! without a copy. Spaces, info dictionaries and numpy shapes are the Python half's business;
+//! nothing here imports numpy or pyarrow. Errors become Python exceptions whose message names
+//! the argument at fault (`error`).
+
+mod dataset;
+mod env;
+mod error;
+
+use pyo3::prelude::*;
+
+/// Seed of episode `episode` of a run seeded `seed`, as `hbl env run --seed` and `hbl record
+/// --seed` derive it.
+#[pyfunction]
+fn episode_seed(seed: u64, episode: u64) -> u64 {
+    hbl::env::episode_seed(seed, episode)
+}
+
+/// Every registered environment name pattern, as `hbl env list` prints them.
+#[pyfunction]
+fn environments() -> Vec<&'static str> {
+    hbl::sim::ENVIRONMENTS.iter().map(|e| e.name).collect()
+}
+
+#[pymodule]
+fn _hbl(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("HblError", m.py().get_type::<error::HblError>())?;
+    m.add_class::<env::RawEnv>()?;
+    m.add_class::<dataset::RawDataset>()?;
+    m.add_class::<dataset::ArrowStream>()?;
+    m.add_function(wrap_pyfunction!(episode_seed, m)?)?;
+    m.add_function(wrap_pyfunction!(environments, m)?)?;
+    Ok(())
+}
