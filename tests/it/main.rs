@@ -12,6 +12,7 @@ mod hybrid;
 mod learner;
 mod minari;
 mod needle;
+mod python;
 mod record;
 mod replay_train;
 mod store;
