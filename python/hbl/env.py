@@ -14,6 +14,7 @@ the run seed from `self.np_random`.
 from __future__ import annotations
 
 import json
+import re
 from typing import Any
 
 import gymnasium as gym
@@ -188,17 +189,21 @@ class HblEnv(gym.Env):
 _BUILT_IN = ["needle:two-gates", "needle:random", "surgery:reach", "surgery:suture"]
 
 
-def gym_id(env_id: str) -> str:
-    """The Gymnasium id of an hbl environment name: `needle:two-gates` is
-    `hbl/needle-two-gates-v0` (registered on import, so `gymnasium.make` builds it too)."""
-    base = env_id.split("=", 1)[0].replace(":", "-")
-    return f"hbl/{base}-v0"
+def gym_id(env_id: str, version: int | None = None) -> str:
+    """The Gymnasium id of an hbl environment, as `hbl export --format minari` names it in a
+    dataset's env spec: `needle:two-gates` is `hbl/needle-two-gates-v1` (characters outside
+    `[A-Za-z0-9_.-]` become `-`; the version is the `EnvSpec`'s). The built-in ones are
+    registered on import, so `gymnasium.make("hbl/needle-two-gates-v1", obs="image")` works."""
+    if version is None:
+        version = json.loads(_hbl.RawEnv(env_id).spec_json)["version"]
+    return f"hbl/{re.sub(r'[^A-Za-z0-9_.-]', '-', env_id)}-v{version}"
 
 
 def _register() -> None:
     for name in _BUILT_IN:
-        if gym_id(name) not in gym.registry:
-            gym.register(id=gym_id(name), entry_point="hbl.env:HblEnv", kwargs={"env_id": name})
+        gid = gym_id(name)
+        if gid not in gym.registry:
+            gym.register(id=gid, entry_point="hbl.env:HblEnv", kwargs={"env_id": name})
 
 
 def make(env_id: str, obs: str = "state", **kwargs) -> HblEnv:
@@ -213,7 +218,7 @@ def make(env_id: str, obs: str = "state", **kwargs) -> HblEnv:
     env = HblEnv(env_id, obs=obs, **kwargs)
     # The spec Gymnasium's tools rebuild the environment from (check_env, wrappers' repr).
     env.spec = gym.envs.registration.EnvSpec(
-        id=gym_id(env_id),
+        id=gym_id(env_id, env.hbl_spec["version"]),
         entry_point="hbl.env:HblEnv",
         kwargs={"env_id": env_id, "obs": obs, **kwargs},
     )

@@ -63,9 +63,9 @@ for env_id, mode, cameras in CASES:
     checked += 1
     print(f"check_env ok: {env_id} obs={mode} cameras={cameras}")
 
-via_gym = gym.make("hbl/needle-two-gates-v0", obs="image", size=SIZE)
+via_gym = gym.make("hbl/needle-two-gates-v1", obs="image", size=SIZE)
 assert via_gym.observation_space.shape == (SIZE, SIZE, 3), via_gym.observation_space
-assert hbl.gym_id("surgery:suture") == "hbl/surgery-suture-v0"
+assert hbl.make("surgery:suture").spec.id == "hbl/surgery-suture-v1"
 expect(ValueError, "unknown environment", hbl.make, "needle:nope")
 expect(ValueError, "make(obs=...)", hbl.make, "needle:two-gates", obs="rgb")
 expect(ValueError, "make(cameras=...)", hbl.make, "needle:two-gates", obs="image", cameras="tri")
