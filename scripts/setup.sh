@@ -8,7 +8,8 @@
 # which its Arrow storage imports but its extras do not list; numpy and gymnasium (which minari
 # brings already) for hbl's own Python package, and maturin, which builds it (see the end).
 # LeRobot itself is not installed: it needs torch, whose PyPI wheels pull ~3 GB of CUDA packages.
-# Last, it builds hbl's Python package (python/) and installs it for that python3.
+# Last, it builds hbl's Python package (python/) and installs it for that python3
+# (scripts/python-package.sh).
 # Idempotent and quiet when everything is present and the package is up to date.
 set -euo pipefail
 
@@ -57,39 +58,5 @@ if ! command -v cargo >/dev/null 2>&1; then
   exit 2
 fi
 
-# hbl's Python package (python/: the crate hbl-py and the package hbl): built with maturin
-# into target/python-wheel and installed with pip whenever anything it is built from changed
-# since the last install, or it does not import, so that the Python tests of `cargo test`
-# exercise the sources as they are after an edit of src/ (a rebuild then compiles what cargo
-# test compiles next anyway: both share one build of the hbl library). What it is built from:
-# the Rust and Python sources, the file src/ includes, the manifests, the lock file and the
-# interpreter.
-pip_install() {
-  python3 -m pip install -q --disable-pip-version-check "$@" >/dev/null 2>&1 ||
-    python3 -m pip install -q --disable-pip-version-check --user --break-system-packages "$@" >/dev/null
-}
-cd "$(dirname "$0")/.."
-wheel_dir=target/python-wheel
-stamp="$wheel_dir/installed.sha256"
-inputs=$({
-  find src python/src python/hbl -type f \( -name '*.rs' -o -name '*.py' \) -print0 | sort -z |
-    xargs -0 sha256sum
-  sha256sum Cargo.toml Cargo.lock python/Cargo.toml python/pyproject.toml datasets/levels/two-gates.json
-  python3 -c 'import sys; print(sys.executable, sys.version)'
-} | sha256sum | cut -d' ' -f1)
-if [ "$(cat "$stamp" 2>/dev/null)" != "$inputs" ] || ! python3 -c 'import hbl._hbl' >/dev/null 2>&1; then
-  echo "setup: building and installing the python package hbl (python/, maturin --release)" >&2
-  rm -rf "$wheel_dir"
-  mkdir -p "$wheel_dir"
-  # --auditwheel skip: a wheel for this machine, linking its FFmpeg, not one to publish.
-  if ! python3 -m maturin build --release --locked -m python/Cargo.toml -o "$wheel_dir" \
-      --auditwheel skip >"$wheel_dir/build.log" 2>&1; then
-    tail -n 40 "$wheel_dir/build.log" >&2
-    echo "setup: building the python package failed (log: $wheel_dir/build.log)" >&2
-    exit 2
-  fi
-  wheels=("$wheel_dir"/hbl-*.whl)
-  pip_install --no-deps --force-reinstall "${wheels[0]}"
-  python3 -c 'import hbl._hbl' || { echo "setup: the installed python package hbl does not import" >&2; exit 2; }
-  echo "$inputs" >"$stamp"
-fi
+# hbl's Python package (python/), built and installed when its sources changed.
+bash "$(dirname "$0")/python-package.sh"

@@ -3,8 +3,9 @@
 //! mode, a Python loop against `hbl env run --json` on the same seed, and `hbl.Dataset` read
 //! with pyarrow against the store's files and hbl's own frame decoder. The scripts live in
 //! `python/tests/`; each test fails, never skips, when python3, gymnasium, pyarrow or the
-//! package is missing. One more test keeps the package's build sharing the test build's
-//! compiled dependencies (CI builds both).
+//! package is missing, and when the installed package is older than the sources. One more
+//! test keeps the package's build sharing the test build's compiled dependencies (CI builds
+//! both).
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -14,6 +15,22 @@ use crate::common::{copy_dir, hbl, python_with, repo_root};
 const CHECK_ENVS: &str = include_str!("../../python/tests/check_envs.py");
 const CHECK_CLI: &str = include_str!("../../python/tests/check_cli.py");
 const CHECK_DATASET: &str = include_str!("../../python/tests/check_dataset.py");
+
+/// The other tests exercise the installed package: it must be the one these sources build
+/// (scripts/setup.sh, which scripts/test.sh runs first, rebuilds it after any edit).
+#[test]
+fn installed_package_is_built_from_these_sources() {
+    let out = std::process::Command::new("bash")
+        .arg(repo_root().join("scripts/python-package.sh"))
+        .arg("--check")
+        .output()
+        .expect("run bash");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
 
 #[test]
 fn every_environment_and_mode_passes_check_env() {
