@@ -1,6 +1,7 @@
 """hbl.Dataset reads what the store holds. Arguments: a dataset `hbl record` wrote (loose),
-a compacted copy of it, and a file to write episode 0's decoded camera frames to (raw
-uint8, for tests/it/python.rs to compare with hbl's own decoder). Checks: the episode table
+a compacted copy of it, a file to write episode 0's decoded camera frames to (raw uint8, for
+tests/it/python.rs to compare with hbl's own decoder), a dataset with a depth camera, and a
+file for its episode 0's depth frames (raw native float32 millimetres). Checks: the episode table
 against every commit.json; each step and reward table equal to pyarrow's own read of the
 episode's Parquet files, and the compacted copy's equal to the loose ones; frames' shape,
 dtype and ranges; errors naming their argument."""
@@ -15,7 +16,7 @@ import pyarrow.parquet as pq
 
 import hbl
 
-loose_dir, compact_dir, frames_out = sys.argv[1], sys.argv[2], sys.argv[3]
+loose_dir, compact_dir, frames_out, depth_dir, depth_out = sys.argv[1:6]
 ds = hbl.Dataset(loose_dir)
 compacted = hbl.Dataset(compact_dir)
 ids = ds.episode_ids()
@@ -68,6 +69,17 @@ assert all(r["shard"] for r in compacted_rows), compacted_rows
 assert [{k: v for k, v in r.items() if k != "shard"} for r in compacted_rows] == [
     {k: v for k, v in r.items() if k != "shard"} for r in rows
 ]
+
+depth_ds = hbl.Dataset(depth_dir)
+assert depth_ds.cameras == ["rgb", "depth"], depth_ds.cameras
+depth_cam = depth_ds.manifest["cameras"][1]
+depth = depth_ds.frames(0, "depth")
+length = depth_ds.episodes().column("length")[0].as_py()
+assert depth.dtype == np.float32 and depth.shape == (length + 1, depth_cam["height_px"], depth_cam["width_px"])
+assert np.isfinite(depth).all() and depth.min() > 0, (depth.min(), depth.max())
+assert np.array_equal(depth_ds.frames(0, "depth", 1, 4), depth[1:4])
+with open(depth_out, "wb") as f:
+    f.write(depth.tobytes())
 
 
 def expect(exc, needles, fn, *args):

@@ -118,11 +118,32 @@ fn dataset_reads_equal_the_store_loose_and_compacted() {
     copy_dir(&loose, &compacted);
     let (code, _, stderr) = hbl(&["store", "compact", compacted.to_str().unwrap(), "-q"]);
     assert_eq!(code, 0, "{stderr}");
+    let depth_dir = tmp.path().join("depth");
+    let (code, _, stderr) = hbl(&[
+        "record",
+        "--env",
+        "surgery:reach",
+        "--policy",
+        "random",
+        "--episodes",
+        "1",
+        "--cameras",
+        "mono,depth",
+        "--size",
+        "32",
+        "--out",
+        depth_dir.to_str().unwrap(),
+        "-q",
+    ]);
+    assert_eq!(code, 0, "{stderr}");
     let frames = tmp.path().join("frames.bin");
+    let depth = tmp.path().join("depth.bin");
     let args = [
         loose_s,
         compacted.to_str().unwrap(),
         frames.to_str().unwrap(),
+        depth_dir.to_str().unwrap(),
+        depth.to_str().unwrap(),
     ];
     let out = python_with(&[], CHECK_DATASET, &args);
     assert!(
@@ -133,6 +154,25 @@ fn dataset_reads_equal_the_store_loose_and_compacted() {
         std::fs::read(&frames).unwrap(),
         rust_frames(&loose, 0, "rgb")
     );
+    assert_eq!(
+        std::fs::read(&depth).unwrap(),
+        rust_depth(&depth_dir, 0, "depth")
+    );
+}
+
+/// Every depth frame (mm) of one camera of one episode, decoded by hbl in Rust, as native
+/// bytes.
+fn rust_depth(dir: &Path, episode: u64, camera: &str) -> Vec<u8> {
+    let ds = hbl::store::Dataset::open(dir).unwrap();
+    let mut reader = ds.frames(episode, camera).unwrap();
+    let spec = reader.camera().spec.clone();
+    let mut frame = vec![0f32; spec.width_px as usize * spec.height_px as usize];
+    let mut all = Vec::new();
+    while reader.next_depth(&mut frame).unwrap() {
+        all.extend(frame.iter().flat_map(|v| v.to_ne_bytes()));
+    }
+    assert_eq!(all.len(), reader.len() * frame.len() * 4);
+    all
 }
 
 /// Every frame of one camera of one episode, decoded by hbl's reader in Rust.
