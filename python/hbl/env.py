@@ -172,7 +172,8 @@ class HblEnv(gym.Env):
         return self.render_camera()
 
     def render_camera(self, camera: str | None = None) -> np.ndarray:
-        """The current state drawn by `camera` (default: the first) as `(h, w, 3)` uint8 RGB."""
+        """The current state drawn by `camera` (default: the first): `(h, w, 3)` uint8 RGB, or
+        `(h, w)` float32 millimetres for a depth camera."""
         spec = self.cameras[0] if camera is None else next(
             (c for c in self.cameras if c["name"] == camera), None
         )
@@ -180,7 +181,10 @@ class HblEnv(gym.Env):
             names = ", ".join(c["name"] for c in self.cameras)
             raise ValueError(f"render_camera(camera=...): no camera {camera!r} (this environment has: {names})")
         pixels = self._raw.render(spec["name"])
-        return np.frombuffer(pixels, dtype=np.uint8).reshape(spec["height_px"], spec["width_px"], 3)
+        h, w = spec["height_px"], spec["width_px"]
+        if spec["kind"] == "depth":
+            return np.frombuffer(pixels, dtype="<f4").astype(np.float32).reshape(h, w)
+        return np.frombuffer(pixels, dtype=np.uint8).reshape(h, w, 3)
 
     def __repr__(self) -> str:
         return f"<HblEnv {self.env_id} obs={self.obs_mode}>"

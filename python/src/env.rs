@@ -180,7 +180,8 @@ impl RawEnv {
         Ok(record)
     }
 
-    /// Draws the current state with `camera` (default: the first) as RGB24 bytes.
+    /// Draws the current state with `camera` (default: the first): RGB24 bytes, or for a depth
+    /// camera little-endian `f32` millimetres.
     #[pyo3(signature = (camera = None))]
     fn render<'py>(
         &self,
@@ -208,7 +209,7 @@ impl RawEnv {
                 ),
             ));
         };
-        let mut pixels = vec![0u8; spec.width_px as usize * spec.height_px as usize * 3];
+        let mut pixels = vec![0u8; spec.frame_bytes()];
         py.detach(|| inner.env.render(&spec.name, &mut pixels))
             .map_err(|e| env_error("render", &e))?;
         Ok(PyByteArray::new(py, &pixels))

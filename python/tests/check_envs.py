@@ -63,6 +63,16 @@ for env_id, mode, cameras in CASES:
     checked += 1
     print(f"check_env ok: {env_id} obs={mode} cameras={cameras}")
 
+surgery = hbl.make("surgery:reach", size=SIZE)
+surgery.reset(seed=3)
+for cam in surgery.cameras:
+    drawn = surgery.render_camera(cam["name"])
+    if cam["kind"] == "depth":
+        assert drawn.shape == (SIZE, SIZE) and drawn.dtype == np.float32, drawn.shape
+        assert np.isfinite(drawn).all() and drawn.min() > 0, (drawn.min(), drawn.max())
+    else:
+        assert drawn.shape == (SIZE, SIZE, 3) and drawn.dtype == np.uint8, drawn.shape
+expect(ValueError, "no camera 'nope'", surgery.render_camera, "nope")
 via_gym = gym.make("hbl/needle-two-gates-v1", obs="image", size=SIZE)
 assert via_gym.observation_space.shape == (SIZE, SIZE, 3), via_gym.observation_space
 assert hbl.make("surgery:suture").spec.id == "hbl/surgery-suture-v1"
