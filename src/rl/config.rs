@@ -189,6 +189,12 @@ pub struct DdqnConfig {
     /// (docs/experiments.md §2.3).
     #[config(default = 6000)]
     pub pretrain_steps: u64,
+    /// Pre-train each minibatch as two halves at once, one a core, their gradients summed: the
+    /// minibatch's gradient up to rounding, 1.8× as fast on two cores (docs/experiments.md
+    /// §2.3). Off by default: the rounding makes a seed another draw, and on the demo's seed
+    /// that draw's image policy did not succeed in 60,000 transitions where the default's does.
+    #[config(default = false)]
+    pub pretrain_halves: bool,
     /// Environment steps before pre-training (and so before the first Q update, whatever
     /// `learning_starts` says); the replay ring then holds about as many observations.
     #[config(default = 20000)]

@@ -834,11 +834,12 @@ impl Ddqn {
             image,
             periodic: self.periodic.clone(),
         };
-        let settings = (
-            self.config.pretrain_steps,
-            self.config.batch_size,
-            self.config.learning_rate,
-        );
+        let settings = encoder::PretrainSettings {
+            steps: self.config.pretrain_steps,
+            batch_size: self.config.batch_size,
+            learning_rate: self.config.learning_rate,
+            halves: self.config.pretrain_halves,
+        };
         let mut rings = vec![&self.replay];
         rings.extend(self.offline.as_ref().map(|(ring, _)| ring));
         let (model, stats) = encoder::pretrain(

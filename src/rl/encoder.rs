@@ -1,18 +1,19 @@
 //! A pre-trained, fixed image encoder and the features it caches (`DdqnConfig::pretrain_steps`).
 //!
-//! Every stored observation carries its simulator state, so the image encoder of a network
-//! with a frozen encoder (`NetConfig::freeze_encoder`: the CNN and the block after it, read by
-//! the auxiliary head) can be trained on the auxiliary state loss alone before any Q-learning:
-//! `pretrain` does that over observations drawn from the replay ring. The learner then copies
-//! the encoder into all four networks and never changes it again, so an observation's features
-//! are a function of its frame alone: `FeatureCache` computes them once per observation the
-//! minibatches draw (in batches, on the inference device) and keeps them beside the ring, slot
-//! for slot, until the ring overwrites the observation. Q-learning then runs the networks
-//! after the encoder only (`QNet::q_from_encoded`), at the cost of a fully connected network.
+//! Every stored observation carries its simulator state, so the image encoder of a network with a
+//! frozen encoder (`NetConfig::freeze_encoder`: the CNN and the block after it, read by the
+//! auxiliary head) can be trained on the auxiliary state loss alone before any Q-learning:
+//! `pretrain` does that over observations drawn from the replay ring (with `pretrain_halves`, each
+//! minibatch as two halves at once on two cores, their gradients summed). The learner copies the
+//! encoder into all four networks and never changes it again, so an observation's features are a
+//! function of its frame alone: `FeatureCache` computes them once per observation the minibatches
+//! draw (in batches, on the inference device) and keeps them beside the ring, slot for slot, until
+//! the ring overwrites the observation. Q-learning then runs the networks after the encoder only
+//! (`QNet::q_from_encoded`), at the cost of a fully connected network.
 
 use std::time::Instant;
 
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{AdamConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -39,6 +40,16 @@ pub struct PretrainStats {
     /// wrapped as in `aux_l2`).
     pub aux_rms_last: Vec<f64>,
     pub wall_s: f64,
+}
+
+/// How long and how `pretrain` trains.
+#[derive(Debug, Clone, Copy)]
+pub struct PretrainSettings {
+    pub steps: u64,
+    pub batch_size: usize,
+    pub learning_rate: f64,
+    /// Each minibatch as two halves at once (`DdqnConfig::pretrain_halves`).
+    pub halves: bool,
 }
 
 /// Shapes of the network being pre-trained.
@@ -83,16 +94,21 @@ pub fn pretrain(
     mut model: QNet,
     rings: &[&ReplayBuffer],
     shape: &PretrainShape,
-    (steps, batch_size, learning_rate): (u64, usize, f64),
+    settings: PretrainSettings,
     rng: &mut ChaCha8Rng,
     device: &Device,
 ) -> Result<(QNet, PretrainStats), RlError> {
+    let PretrainSettings {
+        steps,
+        batch_size,
+        learning_rate,
+        halves,
+    } = settings;
     let start = Instant::now();
     let mut optim: ModuleOptimizer = AdamConfig::new().init();
     let tenth = (steps / 10).max(1);
     let (mut first, mut last) = (0.0, 0.0);
     let mut field_sq = vec![(0.0, 0usize); shape.state_dim];
-    let mut frames = Vec::new();
     let held: Vec<usize> = rings.iter().map(|r| r.observations()).collect();
     let total = held.iter().sum::<usize>();
     if total == 0 {
@@ -121,37 +137,35 @@ pub fn pretrain(
             })
             .map_or(rings[0], |(r, _)| *r);
         let seqs = ring.sample_observations(batch_size, rng);
-        let b = seqs.len();
-        let mut states = Vec::with_capacity(b * shape.state_dim);
-        for &seq in &seqs {
-            states.extend_from_slice(ring.state_of(seq).unwrap_or_default());
+        let part = |net: &QNet, seqs: &[u64]| half_step(net, ring, seqs, batch_size, shape, device);
+        let (ha, hb) = if halves {
+            // Two halves of the minibatch on the two cores: each half's loss is weighted by
+            // its share of the minibatch, so the halves' gradients sum to the minibatch's (the
+            // network normalises per observation; nothing couples the rows). Always two
+            // halves, in this order, whatever the thread count, so a seed fixes the result.
+            // The second half runs on a twin of the network (`QNet::aux_twin`).
+            let (a, b) = seqs.split_at(seqs.len() / 2);
+            let twin = model.aux_twin(device);
+            rayon::join(|| part(&model, a), || part(&twin, b))
+        } else {
+            (part(&model, &seqs), Ok(None))
+        };
+        let mut accumulated = GradientsAccumulator::<QNet>::new();
+        let mut value = 0.0;
+        for h in [ha?, hb?].into_iter().flatten() {
+            value += h.loss;
+            if step >= steps.saturating_sub(tenth) {
+                add_squared_errors(&h.pred, &h.truth, &shape.periodic, &mut field_sq);
+            }
+            accumulated.accumulate(&model, h.grads);
         }
-        ring.frames_of(&seqs, &mut frames);
-        let input = patches_input(&shape.image, std::mem::take(&mut frames), device);
-        // Only the auxiliary path: an unused Q output would leave orphaned autodiff nodes
-        // that every later step pays to clean up.
-        let aux = model.predict_state(input)?;
-        let truth = Tensor::<2>::from_data(TensorData::new(states, [b, shape.state_dim]), device);
-        let loss = aux_l2(aux.clone(), truth.clone(), &shape.periodic);
-        let value = f64::from(
-            loss.clone()
-                .inner()
-                .into_data()
-                .try_into_vec::<f32>()
-                .unwrap_or_default()
-                .first()
-                .copied()
-                .unwrap_or(f32::NAN),
-        );
         if step < tenth {
             first += value / tenth as f64;
         }
         if step >= steps.saturating_sub(tenth) {
             last += value / tenth as f64;
-            add_squared_errors(&aux, &truth, &shape.periodic, &mut field_sq);
         }
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
-        model = optim.step(learning_rate, model, grads);
+        model = optim.step(learning_rate, model, accumulated.grads());
     }
     Ok((
         model,
@@ -167,6 +181,62 @@ pub fn pretrain(
             wall_s: start.elapsed().as_secs_f64(),
         },
     ))
+}
+
+/// A part of a pre-training minibatch (all of it, or one of its halves).
+struct HalfStep {
+    grads: GradientsParams,
+    /// The part's loss, weighted by its share of the minibatch.
+    loss: f64,
+    pred: Tensor<2>,
+    truth: Tensor<2>,
+}
+
+/// The auxiliary loss of `model` on the held observations `seqs` of `ring`, weighted by
+/// `seqs.len() / batch_size`, and its gradients; none for an empty half.
+fn half_step(
+    model: &QNet,
+    ring: &ReplayBuffer,
+    seqs: &[u64],
+    batch_size: usize,
+    shape: &PretrainShape,
+    device: &Device,
+) -> Result<Option<HalfStep>, RlError> {
+    let b = seqs.len();
+    if b == 0 {
+        return Ok(None);
+    }
+    let mut states = Vec::with_capacity(b * shape.state_dim);
+    for &seq in seqs {
+        states.extend_from_slice(ring.state_of(seq).unwrap_or_default());
+    }
+    let mut frames = Vec::new();
+    ring.frames_of(seqs, &mut frames);
+    let input = patches_input(&shape.image, frames, device);
+    // Only the auxiliary path: an unused Q output would leave orphaned autodiff nodes
+    // that every later step pays to clean up.
+    let pred = model.predict_state(input)?;
+    let truth = Tensor::<2>::from_data(TensorData::new(states, [b, shape.state_dim]), device);
+    let mut loss = aux_l2(pred.clone(), truth.clone(), &shape.periodic);
+    if b < batch_size {
+        loss = loss.mul_scalar(b as f64 / batch_size as f64);
+    }
+    let value = f64::from(
+        loss.clone()
+            .inner()
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap_or_default()
+            .first()
+            .copied()
+            .unwrap_or(f32::NAN),
+    );
+    Ok(Some(HalfStep {
+        grads: GradientsParams::from_grads(loss.backward(), model),
+        loss: value,
+        pred,
+        truth,
+    }))
 }
 
 /// Adds each field's squared (wrapped) prediction error over the rows of `pred` and `truth`

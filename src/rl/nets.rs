@@ -752,6 +752,22 @@ impl QNet {
 
     /// This network with the frozen encoder (CNN and the block after it) and auxiliary head of
     /// `source`, a network of the same structure on any device.
+    /// A copy for a second thread's pass of the auxiliary loss (`encoder::pretrain`): the
+    /// encoder and the auxiliary head forked (the same parameters and ids, as leaves of a graph
+    /// of their own: one backward pass consumes its whole graph), the rest without gradients,
+    /// so that the pass leaves no unconsumed leaves in the autodiff graph for later steps to
+    /// clean up.
+    pub fn aux_twin(&self, device: &Device) -> QNet {
+        let mut twin = self.clone();
+        twin.convs = twin.convs.into_iter().map(|c| c.fork(device)).collect();
+        twin.image_branch = twin.image_branch.map(|b| b.fork(device));
+        twin.aux_head = twin.aux_head.map(|h| h.fork(device));
+        twin.state_branch = twin.state_branch.map(Module::no_grad);
+        twin.hidden = twin.hidden.into_iter().map(Module::no_grad).collect();
+        twin.q_head = twin.q_head.no_grad();
+        twin
+    }
+
     pub fn with_encoder_of(mut self, source: &QNet) -> QNet {
         use super::ddqn::polyak_update;
         for (mine, theirs) in self.convs.iter_mut().zip(&source.convs) {

@@ -1287,8 +1287,8 @@ fn a_pretrained_encoder_predicts_the_state_of_new_episodes_and_stays_fixed() {
     let config = pretraining_config(300, 1);
     let spec = Corridor::new(ObsMode::Image).spec.clone();
     let hw = Some((PX as usize, PX as usize));
-    let learn = || {
-        let mut d = Ddqn::new(&config, &spec, NetKind::Image, hw, 5).expect("learner");
+    let learn_with = |config: &DdqnConfig| {
+        let mut d = Ddqn::new(config, &spec, NetKind::Image, hw, 5).expect("learner");
         // Trained on starts 0 and 1 only: the episode below starts at cell 2.
         let mut env = Corridor::new(ObsMode::Image);
         let mut rng = ChaCha8Rng::seed_from_u64(4);
@@ -1308,6 +1308,7 @@ fn a_pretrained_encoder_predicts_the_state_of_new_episodes_and_stays_fixed() {
         assert!(d.encoder_fixed() && !d.needs_pretraining());
         (d, stats)
     };
+    let learn = || learn_with(&config);
     let (mut d, stats) = learn();
     assert_eq!(stats.steps, 300);
     assert!(
@@ -1373,6 +1374,32 @@ fn a_pretrained_encoder_predicts_the_state_of_new_episodes_and_stays_fixed() {
         in_pool(1) == in_pool(2),
         "1 and 2 threads must agree bit for bit"
     );
+    // Each minibatch as two halves at once (`pretrain_halves`): as good a pre-training, the
+    // same for 1 and 2 threads, and not the sequential one's rounding.
+    let mut halves = config.clone();
+    halves.pretrain_halves = true;
+    let halves_in_pool = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("pool")
+            .install(|| {
+                let (d, stats) = learn_with(&halves);
+                (d.online(0).encoder_values(), stats)
+            })
+    };
+    let (one, stats_one) = halves_in_pool(1);
+    let (two, stats_two) = halves_in_pool(2);
+    assert!(one == two && stats_one.aux_loss_last == stats_two.aux_loss_last);
+    assert!(
+        stats_one.aux_loss_last < stats_one.aux_loss_first * 0.5,
+        "{stats_one:?}"
+    );
+    assert!(
+        (stats_one.aux_loss_last - stats.aux_loss_last).abs() < stats.aux_loss_last,
+        "halves {stats_one:?} against one batch {stats:?}"
+    );
+    assert_ne!(one, encoder, "another rounding than one batch's");
 }
 
 /// The other image path: no pre-training, the encoder learning along with Q
