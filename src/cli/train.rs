@@ -49,10 +49,10 @@ pub(crate) struct Args {
     #[arg(long, conflicts_with_all = ["out", "config"])]
     resume: Option<PathBuf>,
     /// Record every training episode, with the frames of the environment's cameras
-    /// (--record-cameras) at --record-size px, into this new dataset (the curriculum's data: a state learner's
-    /// episodes for an image learner to replay). The run then steps its environments as `hbl
-    /// replay-train --alpha 0 --record` does, each in its own thread, so its numbers differ
-    /// from a run without --record of the same seed.
+    /// (--record-cameras) at --record-size px, into this new dataset (the curriculum's data: a
+    /// state learner's episodes for an image learner to replay). The run then steps its
+    /// environments as `hbl replay-train --alpha 0 --record` does, each in its own thread, so
+    /// its numbers differ from a run without --record of the same seed.
     #[arg(long, conflicts_with = "resume")]
     record: Option<PathBuf>,
     /// Cameras of the recorded frames (--record): mono, stereo, depth, a list of them or none,
