@@ -281,7 +281,14 @@ fn learns_the_corridor_in_seconds_and_the_checkpoint_acts_greedily() {
     assert!(noisy.act(&Corridor::new(ObsMode::State).reset(0)) < 3);
     let mut other = spec.clone();
     other.state_dim = 3;
-    assert!(CheckpointPolicy::load(&run_dir, &other).is_err());
+    let Err(e) = CheckpointPolicy::load(&run_dir, &other) else {
+        panic!("a policy acted in an environment of another shape");
+    };
+    let e = e.to_string();
+    assert!(
+        e.contains("2 states") && e.contains("cannot act in") && e.contains("3 states"),
+        "{e}"
+    );
 }
 
 #[test]

@@ -573,7 +573,11 @@ fn vec_env_slots_match_single_env_runs() {
             assert_eq!(&o, s.next_observation());
         }
     }
-    assert!(venv.step(&[0, 0]).is_err(), "wrong action count");
+    match venv.step(&[0, 0]) {
+        Err(EnvError::InvalidOption(m)) => assert!(m.contains("2 actions for"), "{m}"),
+        Err(other) => panic!("wrong action count: another error {other}"),
+        Ok(_) => panic!("wrong action count accepted"),
+    }
 }
 
 /// Runs a level file as an environment with the expert to the end of an episode, and renders.

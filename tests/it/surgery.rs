@@ -8,7 +8,7 @@ use std::io::Write;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use hbl::env::{Env, ObsMode, Observation, Step, episode_seed, policy_seed};
+use hbl::env::{Env, EnvError, ObsMode, Observation, Step, episode_seed, policy_seed};
 use hbl::sim::surgery::record::{PHASE_EXITED, PHASE_INSERTED, PHASE_OUTSIDE};
 use hbl::sim::surgery::{self, Record, SurgeryEnv, SurgeryOptions, Task};
 use hbl::sim::{self, EnvOptions};
@@ -97,7 +97,11 @@ fn surgery_envs_are_registered_with_their_spaces_and_cameras() {
         assert!(sim::make_policy("expert", name, e.spec()).is_ok());
         assert!(sim::make_policy("ou:expert", name, e.spec()).is_ok());
         assert!(sim::resolve_reward(name, "v1", None).is_ok());
-        assert!(sim::resolve_reward(name, "v9", None).is_err());
+        match sim::resolve_reward(name, "v9", None) {
+            Err(EnvError::UnknownReward { version, .. }) => assert_eq!(version, "v9"),
+            Err(other) => panic!("{name} v9: another error {other}"),
+            Ok(_) => panic!("{name} resolved reward v9"),
+        }
     }
     // The needle registry keeps working, and its env has no auxiliary target.
     assert!(
@@ -273,7 +277,10 @@ fn pressing_the_needle_flat_into_the_tissue_dents_it_and_drops_the_needle() {
             .nth(1)
             .is_some_and(|s| s.reward > last.reward)
     );
-    assert!(e.step(0).is_err(), "the episode is over");
+    assert!(
+        matches!(e.step(0), Err(EnvError::NeedsReset)),
+        "the episode is over"
+    );
 }
 
 #[test]
@@ -599,7 +606,10 @@ fn bad_input_is_a_clear_error() {
     ));
     assert!(m.contains("v7") && m.contains("v1"), "{m}");
     let mut e = env(Task::Reach);
-    assert!(e.step(0).is_err(), "step before reset");
+    assert!(
+        matches!(e.step(0), Err(EnvError::NeedsReset)),
+        "step before reset"
+    );
     e.reset(0);
     let mut buf = vec![0u8; 224 * 224 * 3];
     let m = e
@@ -609,13 +619,19 @@ fn bad_input_is_a_clear_error() {
         .unwrap_or_default();
     assert!(m.contains("stereo") && m.contains("left"), "{m}");
     assert!(
-        e.render("depth", &mut buf).is_err(),
+        matches!(e.render("depth", &mut buf), Err(EnvError::FrameSize { .. })),
         "depth needs 4 bytes per pixel"
     );
-    assert!(e.step(27).is_err());
+    assert!(matches!(
+        e.step(27),
+        Err(EnvError::ActionOutOfRange { index: 27, .. })
+    ));
     // The recorder's camera modes find what they need.
     assert!(hbl::record::CameraChoice::parse("mono,stereo,depth").is_ok());
-    assert!(hbl::record::CameraChoice::parse("quad").is_err());
+    assert!(matches!(
+        hbl::record::CameraChoice::parse("quad"),
+        Err(hbl::record::RecordError::BadCameraChoice { word }) if word == "quad"
+    ));
 }
 
 #[derive(Clone, Default)]
@@ -667,7 +683,10 @@ fn non_finite_physics_truncates_the_episode_with_a_logged_reason() {
         text.contains("non-finite") && text.contains("surgery:suture"),
         "{text}"
     );
-    assert!(e.step(0).is_err(), "the episode is over");
+    assert!(
+        matches!(e.step(0), Err(EnvError::NeedsReset)),
+        "the episode is over"
+    );
     let mut obs = Observation::default();
     e.reset_into(1, &mut obs);
     assert!(e.step(0).is_ok(), "a reset recovers");
