@@ -8,6 +8,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-echo "demo: building hbl (a first build takes about 20 minutes on two cores)" >&2
+echo "demo: building hbl (after the set-up built the library for the Python package, about a minute and a half)" >&2
 cargo test --release --locked --no-run
 exec ./target/release/hbl demo "$@"

@@ -33,7 +33,7 @@ pip_install() {
     python3 -m pip install -q --disable-pip-version-check --user --break-system-packages "$@" >/dev/null
 }
 
-echo "setup: building and installing the python package hbl (python/, maturin --release)" >&2
+echo "setup: building and installing the python package hbl (python/, maturin --release; the first build compiles hbl and its dependencies: about 12 minutes on two cores)" >&2
 rm -rf "$wheel_dir"
 mkdir -p "$wheel_dir"
 # --auditwheel skip: a wheel for this machine, linking its FFmpeg, not one to publish.
