@@ -137,7 +137,7 @@ pub fn pretrain(
             })
             .map_or(rings[0], |(r, _)| *r);
         let seqs = ring.sample_observations(batch_size, rng);
-        let part = |net: &QNet, seqs: &[u64]| half_step(net, ring, seqs, batch_size, shape, device);
+        let part = |net: &QNet, seqs: &[u64]| part_step(net, ring, seqs, batch_size, shape, device);
         let (ha, hb) = if halves {
             // Two halves of the minibatch on the two cores: each half's loss is weighted by
             // its share of the minibatch, so the halves' gradients sum to the minibatch's (the
@@ -184,7 +184,7 @@ pub fn pretrain(
 }
 
 /// A part of a pre-training minibatch (all of it, or one of its halves).
-struct HalfStep {
+struct PartStep {
     grads: GradientsParams,
     /// The part's loss, weighted by its share of the minibatch.
     loss: f64,
@@ -194,14 +194,14 @@ struct HalfStep {
 
 /// The auxiliary loss of `model` on the held observations `seqs` of `ring`, weighted by
 /// `seqs.len() / batch_size`, and its gradients; none for an empty half.
-fn half_step(
+fn part_step(
     model: &QNet,
     ring: &ReplayBuffer,
     seqs: &[u64],
     batch_size: usize,
     shape: &PretrainShape,
     device: &Device,
-) -> Result<Option<HalfStep>, RlError> {
+) -> Result<Option<PartStep>, RlError> {
     let b = seqs.len();
     if b == 0 {
         return Ok(None);
@@ -231,7 +231,7 @@ fn half_step(
             .copied()
             .unwrap_or(f32::NAN),
     );
-    Ok(Some(HalfStep {
+    Ok(Some(PartStep {
         grads: GradientsParams::from_grads(loss.backward(), model),
         loss: value,
         pred,

@@ -589,11 +589,7 @@ fn the_two_networks_steps_give_the_same_result_on_one_thread_two_threads_or_in_t
     config.net.cnn_max_width = 16;
     config.batch_size = 8;
     let run = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .expect("pool");
-        pool.install(|| {
+        in_threads(threads, || {
             let mut d = filled_image_learner(&config);
             let mut stats = Vec::new();
             for _ in 0..3 {
@@ -1272,6 +1268,15 @@ fn the_target_network_is_the_greedy_policy() {
     assert_ne!(q0, t0);
 }
 
+/// `f` run in a rayon pool of `threads` threads.
+fn in_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("pool")
+        .install(f)
+}
+
 /// A config whose image learner pre-trains its encoder on the auxiliary loss alone once
 /// `after` environment steps are in the ring, then fixes it.
 fn pretraining_config(steps: u64, after: u64) -> DdqnConfig {
@@ -1367,15 +1372,11 @@ fn a_pretrained_encoder_predicts_the_state_of_new_episodes_and_stays_fixed() {
     }
     assert_ne!(module_values(d.online(0)), before, "the Q layers learned");
     let in_pool = |threads: usize| {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .expect("pool")
-            .install(|| {
-                let (mut d, stats) = learn();
-                d.update().expect("update");
-                (module_values(d.target(0)), stats.aux_loss_last)
-            })
+        in_threads(threads, || {
+            let (mut d, stats) = learn();
+            d.update().expect("update");
+            (module_values(d.target(0)), stats.aux_loss_last)
+        })
     };
     assert!(
         in_pool(1) == in_pool(2),
@@ -1386,14 +1387,10 @@ fn a_pretrained_encoder_predicts_the_state_of_new_episodes_and_stays_fixed() {
     let mut halves = config.clone();
     halves.pretrain_halves = true;
     let halves_in_pool = |threads: usize| {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .expect("pool")
-            .install(|| {
-                let (d, stats) = learn_with(&halves);
-                (d.online(0).encoder_values(), stats)
-            })
+        in_threads(threads, || {
+            let (d, stats) = learn_with(&halves);
+            (d.online(0).encoder_values(), stats)
+        })
     };
     let (one, stats_one) = halves_in_pool(1);
     let (two, stats_two) = halves_in_pool(2);
