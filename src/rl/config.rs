@@ -195,6 +195,12 @@ pub struct DdqnConfig {
     /// that draw's image policy did not succeed in 60,000 transitions where the default's does.
     #[config(default = false)]
     pub pretrain_halves: bool,
+    /// The newest share of the ring's observations that pre-training does not train on but
+    /// measures its auxiliary error on at the end (`PretrainStats::holdout_rms`): frames of
+    /// episodes it never saw, so a fit that only memorises shows. 0 (the default) trains on
+    /// all of them; at most 0.5.
+    #[config(default = 0.0)]
+    pub pretrain_holdout: f64,
     /// Environment steps before pre-training (and so before the first Q update, whatever
     /// `learning_starts` says); the replay ring then holds about as many observations.
     #[config(default = 20000)]
@@ -474,6 +480,12 @@ impl DdqnConfig {
                 self.pretrain_steps
             ));
         }
+        if !(0.0..=0.5).contains(&self.pretrain_holdout) {
+            return bad(format!(
+                "pretrain_holdout {} is not a share in [0, 0.5]",
+                self.pretrain_holdout
+            ));
+        }
         if self.pretrain_steps > 0 && self.pretrain_after == 0 {
             return bad("pretrain_after is 0: pre-training needs observations".into());
         }
@@ -600,6 +612,10 @@ mod tests {
             "{e}"
         );
         for (bad, field) in [
+            (
+                r#"{"pretrain_holdout": 0.9}"#,
+                "pretrain_holdout 0.9 is not a share in [0, 0.5]",
+            ),
             (
                 r#"{"pretrain_steps": 10, "net": {"freeze_encoder": false}}"#,
                 "pretrain_steps 10 needs net.freeze_encoder",

@@ -839,6 +839,7 @@ impl Ddqn {
             batch_size: self.config.batch_size,
             learning_rate: self.config.learning_rate,
             halves: self.config.pretrain_halves,
+            holdout: self.config.pretrain_holdout,
         };
         let mut rings = vec![&self.replay];
         rings.extend(self.offline.as_ref().map(|(ring, _)| ring));

@@ -448,6 +448,13 @@ impl Driver {
                 s.aux_loss_last,
                 s.aux_rms_last
             );
+            if s.holdout_observations > 0 {
+                tracing::info!(
+                    "held out {} of the newest observations from pre-training: RMS error per state field on them {:.3?}",
+                    s.holdout_observations,
+                    s.holdout_rms
+                );
+            }
         }
         for _ in 0..due {
             let s = learner.update()?;

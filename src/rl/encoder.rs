@@ -13,6 +13,7 @@
 
 use std::time::Instant;
 
+use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
@@ -39,6 +40,10 @@ pub struct PretrainStats {
     /// Root-mean-square error of each state field over the last tenth (state units; angles
     /// wrapped as in `aux_l2`).
     pub aux_rms_last: Vec<f64>,
+    /// Observations held out (`DdqnConfig::pretrain_holdout`: the newest of each ring), and
+    /// each field's RMS error on them after the last update (empty when none were).
+    pub holdout_observations: usize,
+    pub holdout_rms: Vec<f64>,
     pub wall_s: f64,
 }
 
@@ -50,6 +55,8 @@ pub struct PretrainSettings {
     pub learning_rate: f64,
     /// Each minibatch as two halves at once (`DdqnConfig::pretrain_halves`).
     pub halves: bool,
+    /// The newest share of each ring's observations, measured but not trained on.
+    pub holdout: f64,
 }
 
 /// Shapes of the network being pre-trained.
@@ -103,13 +110,20 @@ pub fn pretrain(
         batch_size,
         learning_rate,
         halves,
+        holdout,
     } = settings;
     let start = Instant::now();
     let mut optim: ModuleOptimizer = AdamConfig::new().init();
     let tenth = (steps / 10).max(1);
     let (mut first, mut last) = (0.0, 0.0);
     let mut field_sq = vec![(0.0, 0usize); shape.state_dim];
-    let held: Vec<usize> = rings.iter().map(|r| r.observations()).collect();
+    // The newest `holdout` share of each ring is left out of training (measured at the end);
+    // `held` is what the minibatches draw from.
+    let all: Vec<usize> = rings.iter().map(|r| r.observations()).collect();
+    let held: Vec<usize> = all
+        .iter()
+        .map(|&n| n - (n as f64 * holdout).floor() as usize)
+        .collect();
     let total = held.iter().sum::<usize>();
     if total == 0 {
         return Err(RlError::Config(
@@ -127,16 +141,16 @@ pub fn pretrain(
                 .position(|&n| n > 0)
                 .map_or(0, |i| held[..i].iter().sum())
         };
-        let ring = rings
+        let ring_index = held
             .iter()
-            .zip(&held)
-            .find(|&(_, &n)| {
+            .position(|&n| {
                 let here = pick < n;
                 pick = pick.saturating_sub(n);
                 here
             })
-            .map_or(rings[0], |(r, _)| *r);
-        let seqs = ring.sample_observations(batch_size, rng);
+            .unwrap_or(0);
+        let ring = rings[ring_index];
+        let seqs = ring.sample_oldest_observations(batch_size, held[ring_index], rng);
         let part = |net: &QNet, seqs: &[u64]| part_step(net, ring, seqs, batch_size, shape, device);
         let (ha, hb) = if halves {
             // Two halves of the minibatch on the two cores: each half's loss is weighted by
@@ -167,11 +181,23 @@ pub fn pretrain(
         }
         model = optim.step(learning_rate, model, accumulated.grads());
     }
+    let holdout_seqs: Vec<(usize, Vec<u64>)> = rings
+        .iter()
+        .zip(all.iter().zip(&held))
+        .enumerate()
+        .map(|(i, (ring, (&n, &kept)))| {
+            let first = ring.written() - n as u64;
+            (i, (first + kept as u64..first + n as u64).collect())
+        })
+        .collect();
+    let holdout_rms = holdout_errors(&model, rings, &holdout_seqs, shape)?;
     Ok((
         model,
         PretrainStats {
             steps,
             observations: total,
+            holdout_observations: all.iter().sum::<usize>() - total,
+            holdout_rms,
             aux_loss_first: first,
             aux_loss_last: last,
             aux_rms_last: field_sq
@@ -181,6 +207,44 @@ pub fn pretrain(
             wall_s: start.elapsed().as_secs_f64(),
         },
     ))
+}
+
+/// Each field's RMS error (wrapped as in `aux_l2`) of `model`'s state prediction on the held-out
+/// observations `seqs` (ring index, sequence numbers), on the inference device; empty when
+/// there are none.
+fn holdout_errors(
+    model: &QNet,
+    rings: &[&ReplayBuffer],
+    seqs: &[(usize, Vec<u64>)],
+    shape: &PretrainShape,
+) -> Result<Vec<f64>, RlError> {
+    if seqs.iter().all(|(_, s)| s.is_empty()) {
+        return Ok(Vec::new());
+    }
+    let device = super::backend::inference_device();
+    let valid = model.valid();
+    let mut field_sq = vec![(0.0, 0usize); shape.state_dim];
+    let mut frames = Vec::new();
+    for (ring, seqs) in seqs {
+        for chunk in seqs.chunks(ENCODE_CHUNK) {
+            let mut states = Vec::with_capacity(chunk.len() * shape.state_dim);
+            for &seq in chunk {
+                states.extend_from_slice(rings[*ring].state_of(seq).unwrap_or_default());
+            }
+            rings[*ring].frames_of(chunk, &mut frames);
+            let input = patches_input(&shape.image, std::mem::take(&mut frames), &device);
+            let pred = valid.predict_state(input)?;
+            let truth = Tensor::<2>::from_data(
+                TensorData::new(states, [chunk.len(), shape.state_dim]),
+                &device,
+            );
+            add_squared_errors(&pred, &truth, &shape.periodic, &mut field_sq);
+        }
+    }
+    Ok(field_sq
+        .iter()
+        .map(|&(sum, n)| (sum / n.max(1) as f64).sqrt())
+        .collect())
 }
 
 /// A part of a pre-training minibatch (all of it, or one of its halves).

@@ -660,15 +660,22 @@ impl ReplayBuffer {
         }
     }
 
-    /// Draws `n` held observations uniformly with replacement (sequence numbers), or none
-    /// when the ring is empty.
-    pub fn sample_observations(&self, n: usize, rng: &mut ChaCha8Rng) -> Vec<u64> {
+    /// Draws `n` sequence numbers uniformly with replacement from the oldest `oldest` held
+    /// observations (all of them when `oldest` is at least as many), or none when there are
+    /// none.
+    pub fn sample_oldest_observations(
+        &self,
+        n: usize,
+        oldest: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<u64> {
         let held = self.observations() as u64;
-        if held == 0 {
+        let kept = held.min(oldest as u64);
+        if kept == 0 {
             return Vec::new();
         }
         let first = self.written - held;
-        (0..n).map(|_| first + rng.random_range(0..held)).collect()
+        (0..n).map(|_| first + rng.random_range(0..kept)).collect()
     }
 
     /// Slot of a held observation in the ring (`seq % capacity`), for caches kept beside it.

@@ -1406,6 +1406,49 @@ fn a_pretrained_encoder_predicts_the_state_of_new_episodes_and_stays_fixed() {
     assert_ne!(one, encoder, "another rounding than one batch's");
 }
 
+/// `pretrain_holdout`: the newest share of the ring is measured, not trained on. The last
+/// episodes start at cell 2 (the earlier ones at 0 and 1), so what is held out is frames of
+/// new episodes; their position error stays below the cell spacing, and with no hold-out
+/// nothing is measured.
+#[test]
+fn pretraining_measures_its_error_on_the_held_out_newest_observations() {
+    let spec = Corridor::new(ObsMode::Image).spec.clone();
+    let hw = Some((PX as usize, PX as usize));
+    let pretrain = |holdout: f64| {
+        let mut config = pretraining_config(300, 1);
+        config.pretrain_holdout = holdout;
+        let mut d = Ddqn::new(&config, &spec, NetKind::Image, hw, 5).expect("learner");
+        let mut env = Corridor::new(ObsMode::Image);
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        for e in 0..50u64 {
+            let mut obs = env.reset(if e < 40 { e % 2 } else { 2 });
+            loop {
+                let step = env.step(rng.random_range(0..3)).expect("step");
+                d.add_step(0, e, &obs, &step, false).expect("add");
+                if step.done() {
+                    break;
+                }
+                obs = step.observation;
+            }
+        }
+        d.pretrain().expect("pretrain")
+    };
+    let stats = pretrain(0.0);
+    assert!(
+        stats.holdout_observations == 0 && stats.holdout_rms.is_empty(),
+        "{stats:?}"
+    );
+    let stats = pretrain(0.2);
+    let held = stats.observations + stats.holdout_observations;
+    assert_eq!(
+        stats.holdout_observations,
+        (held as f64 * 0.2).floor() as usize
+    );
+    assert_eq!(stats.holdout_rms.len(), spec.state_dim as usize);
+    // Cells are 1/6 = 0.167 apart: an RMS error below 0.07 names the cell.
+    assert!(stats.holdout_rms[0] < 0.07, "{stats:?}");
+}
+
 /// The other image path: no pre-training, the encoder learning along with Q
 /// (`{"pretrain_steps": 0, "net": {"freeze_encoder": false}}`), also learns the corridor.
 #[test]
