@@ -201,6 +201,11 @@ pub struct DdqnConfig {
     /// all of them; at most 0.5.
     #[config(default = 0.0)]
     pub pretrain_holdout: f64,
+    /// Pre-training's learning rate at its last update, as a share of `learning_rate`: a
+    /// cosine from `learning_rate` down to this share over `pretrain_steps`. 1 (the default)
+    /// keeps it constant.
+    #[config(default = 1.0)]
+    pub pretrain_lr_end: f64,
     /// Environment steps before pre-training (and so before the first Q update, whatever
     /// `learning_starts` says); the replay ring then holds about as many observations.
     #[config(default = 20000)]
@@ -486,6 +491,12 @@ impl DdqnConfig {
                 self.pretrain_holdout
             ));
         }
+        if !(self.pretrain_lr_end > 0.0 && self.pretrain_lr_end <= 1.0) {
+            return bad(format!(
+                "pretrain_lr_end {} is not a share in (0, 1]",
+                self.pretrain_lr_end
+            ));
+        }
         if self.pretrain_steps > 0 && self.pretrain_after == 0 {
             return bad("pretrain_after is 0: pre-training needs observations".into());
         }
@@ -615,6 +626,10 @@ mod tests {
             (
                 r#"{"pretrain_holdout": 0.9}"#,
                 "pretrain_holdout 0.9 is not a share in [0, 0.5]",
+            ),
+            (
+                r#"{"pretrain_lr_end": 0}"#,
+                "pretrain_lr_end 0 is not a share in (0, 1]",
             ),
             (
                 r#"{"pretrain_steps": 10, "net": {"freeze_encoder": false}}"#,

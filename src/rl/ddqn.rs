@@ -840,6 +840,7 @@ impl Ddqn {
             learning_rate: self.config.learning_rate,
             halves: self.config.pretrain_halves,
             holdout: self.config.pretrain_holdout,
+            lr_end: self.config.pretrain_lr_end,
         };
         let mut rings = vec![&self.replay];
         rings.extend(self.offline.as_ref().map(|(ring, _)| ring));

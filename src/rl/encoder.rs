@@ -57,6 +57,22 @@ pub struct PretrainSettings {
     pub halves: bool,
     /// The newest share of each ring's observations, measured but not trained on.
     pub holdout: f64,
+    /// The learning rate at the last update as a share of `learning_rate` (cosine; 1:
+    /// constant).
+    pub lr_end: f64,
+}
+
+impl PretrainSettings {
+    /// The learning rate of update `step`: a cosine from `learning_rate` at step 0 to
+    /// `learning_rate · lr_end` at the last one, exactly `learning_rate` when `lr_end` is 1.
+    pub fn learning_rate_at(&self, step: u64) -> f64 {
+        if self.lr_end >= 1.0 {
+            return self.learning_rate;
+        }
+        let progress = step as f64 / self.steps.saturating_sub(1).max(1) as f64;
+        let cosine = 0.5 * (1.0 + (std::f64::consts::PI * progress.min(1.0)).cos());
+        self.learning_rate * (self.lr_end + (1.0 - self.lr_end) * cosine)
+    }
 }
 
 /// Shapes of the network being pre-trained.
@@ -96,7 +112,8 @@ pub fn aux_l2(pred: Tensor<2>, truth: Tensor<2>, periodic: &[bool]) -> Tensor<1>
 
 /// Trains `model`'s encoder and auxiliary head (online network, autodiff device) on the
 /// auxiliary loss alone for `steps` minibatches of `batch_size` observations drawn from
-/// `rings` with `rng`, with a fresh Adam at `learning_rate`; returns the trained network.
+/// `rings` with `rng`, with a fresh Adam at `settings.learning_rate_at` each update; returns
+/// the trained network.
 pub fn pretrain(
     mut model: QNet,
     rings: &[&ReplayBuffer],
@@ -108,9 +125,9 @@ pub fn pretrain(
     let PretrainSettings {
         steps,
         batch_size,
-        learning_rate,
         halves,
         holdout,
+        ..
     } = settings;
     let start = Instant::now();
     let mut optim: ModuleOptimizer = AdamConfig::new().init();
@@ -179,7 +196,7 @@ pub fn pretrain(
         if step >= steps.saturating_sub(tenth) {
             last += value / tenth as f64;
         }
-        model = optim.step(learning_rate, model, accumulated.grads());
+        model = optim.step(settings.learning_rate_at(step), model, accumulated.grads());
     }
     let holdout_seqs: Vec<(usize, Vec<u64>)> = rings
         .iter()
@@ -420,6 +437,29 @@ impl FeatureCache {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_pretraining_learning_rate_falls_on_a_cosine_to_its_end_share() {
+        let at = |lr_end: f64, step: u64| {
+            PretrainSettings {
+                steps: 101,
+                batch_size: 8,
+                learning_rate: 1e-3,
+                halves: false,
+                holdout: 0.0,
+                lr_end,
+            }
+            .learning_rate_at(step)
+        };
+        assert!((0..101).all(|s| at(1.0, s) == 1e-3), "constant at share 1");
+        assert!((at(0.1, 0) - 1e-3).abs() < 1e-12);
+        assert!((at(0.1, 50) - 0.55e-3).abs() < 1e-12, "half-way: the mean");
+        assert!((at(0.1, 100) - 1e-4).abs() < 1e-12);
+        assert!(
+            (1..101).all(|s| at(0.1, s) < at(0.1, s - 1)),
+            "falls at every step"
+        );
+    }
 
     #[test]
     fn the_error_of_an_angle_in_turns_wraps_and_the_rest_does_not() {
