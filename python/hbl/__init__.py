@@ -4,6 +4,7 @@ pyarrow tables and numpy frames.
     import hbl
     env = hbl.make("needle:two-gates", obs="state")          # a gymnasium.Env
     obs, info = env.reset(seed=0)                              # episode 0 of `hbl env run --seed 0`
+    envs = hbl.make_vec("needle:two-gates", num_envs=256)     # a gymnasium.vector.VectorEnv
     ds = hbl.Dataset("data/nm")                                # a dataset `hbl record` wrote
     ds.episodes(), ds.steps(0), ds.frames(0, "rgb", 0, 10)     # pyarrow, pyarrow, numpy
 
@@ -14,7 +15,18 @@ repository with maturin); this package only shapes their results for Gymnasium a
 from ._hbl import HblError, environments, episode_seed
 from .dataset import Dataset
 from .env import HblEnv, _register, gym_id, make
+from .vector import HblVectorEnv, make_vec
 
 _register()
 
-__all__ = ["Dataset", "HblEnv", "HblError", "environments", "episode_seed", "gym_id", "make"]
+__all__ = [
+    "Dataset",
+    "HblEnv",
+    "HblError",
+    "HblVectorEnv",
+    "environments",
+    "episode_seed",
+    "gym_id",
+    "make",
+    "make_vec",
+]

@@ -26,6 +26,30 @@ from . import _hbl
 _U64 = 2**64
 
 
+def observation_space(hbl_spec: dict, cameras: list, mode: str, channels: int) -> spaces.Space:
+    """The observation space of one environment of `hbl_spec` in observation mode `mode`: a
+    float32 state `Box`, a uint8 `(h, w, channels)` image `Box` of the first camera's size, or
+    a `Dict` of both (`image`, `state`)."""
+    state = spaces.Box(low=-np.inf, high=np.inf, shape=(hbl_spec["state_dim"],), dtype=np.float32)
+    if mode == "state":
+        return state
+    cam = cameras[0]
+    image = spaces.Box(
+        low=0, high=255, shape=(cam["height_px"], cam["width_px"], channels), dtype=np.uint8
+    )
+    if mode == "image":
+        return image
+    return spaces.Dict({"image": image, "state": state})
+
+
+def n_actions(hbl_spec: dict) -> int:
+    """The number of flat discrete actions: the product of every action dimension's bins."""
+    n = 1
+    for d in hbl_spec["action"]["dims"]:
+        n *= d["bins"]
+    return n
+
+
 class HblEnv(gym.Env):
     """A built-in hbl environment (build it with `hbl.make`)."""
 
@@ -67,30 +91,15 @@ class HblEnv(gym.Env):
         self._fields = [
             (f["name"], f["dtype"], f["len"]) for f in self.hbl_spec["sim_state_fields"]
         ]
-        n_actions = 1
-        for d in self.hbl_spec["action"]["dims"]:
-            n_actions *= d["bins"]
-        self.action_space = spaces.Discrete(n_actions)
+        self.action_space = spaces.Discrete(n_actions(self.hbl_spec))
         self.observation_space = self._observation_space()
         self._run_seed: int | None = None
         self._episode = 0
 
     def _observation_space(self) -> spaces.Space:
-        state = spaces.Box(
-            low=-np.inf, high=np.inf, shape=(self.hbl_spec["state_dim"],), dtype=np.float32
+        return observation_space(
+            self.hbl_spec, self.cameras, self.obs_mode, self._raw.image_channels
         )
-        if self.obs_mode == "state":
-            return state
-        cam = self.cameras[0]
-        image = spaces.Box(
-            low=0,
-            high=255,
-            shape=(cam["height_px"], cam["width_px"], self._raw.image_channels),
-            dtype=np.uint8,
-        )
-        if self.obs_mode == "image":
-            return image
-        return spaces.Dict({"image": image, "state": state})
 
     def _observation(self, state, image):
         s = np.asarray(state, dtype=np.float32)
@@ -197,7 +206,9 @@ def gym_id(env_id: str, version: int | None = None) -> str:
     """The Gymnasium id of an hbl environment, as `hbl export --format minari` names it in a
     dataset's env spec: `needle:two-gates` is `hbl/needle-two-gates-v1` (characters outside
     `[A-Za-z0-9_.-]` become `-`; the version is the `EnvSpec`'s). The built-in ones are
-    registered on import, so `gymnasium.make("hbl/needle-two-gates-v1", obs="image")` works."""
+    registered on import, so `gymnasium.make("hbl/needle-two-gates-v1", obs="image")` works, and
+    `gymnasium.make_vec(id, num_envs=N)` builds `hbl.make_vec`'s vector environment
+    (`vectorization_mode="sync"`: Gymnasium's `SyncVectorEnv` over `hbl.make`)."""
     if version is None:
         version = json.loads(_hbl.RawEnv(env_id).spec_json)["version"]
     return f"hbl/{re.sub(r'[^A-Za-z0-9_.-]', '-', env_id)}-v{version}"
@@ -207,7 +218,12 @@ def _register() -> None:
     for name in _BUILT_IN:
         gid = gym_id(name)
         if gid not in gym.registry:
-            gym.register(id=gid, entry_point="hbl.env:HblEnv", kwargs={"env_id": name})
+            gym.register(
+                id=gid,
+                entry_point="hbl.env:HblEnv",
+                vector_entry_point="hbl.vector:HblVectorEnv",
+                kwargs={"env_id": name},
+            )
 
 
 def make(env_id: str, obs: str = "state", **kwargs) -> HblEnv:

@@ -1,17 +1,19 @@
 //! `hbl._hbl`: the Rust half of the `hbl` Python package.
 //!
-//! It exposes two raw classes that the Python half (`python/hbl/`) wraps: `RawEnv`, one of
-//! hbl's registered environments (`hbl::sim::make_env_with`) stepped without the GIL, and
-//! `RawDataset`, an open episode store (`hbl::store::Dataset`) whose tables leave as Arrow
-//! record-batch streams through the Arrow C stream interface (`ArrowStream`, read by
-//! `pyarrow.table`) and whose frames are decoded here into `bytearray`s that numpy views
-//! without a copy. Spaces, info dictionaries and numpy shapes are the Python half's business;
-//! nothing here imports numpy or pyarrow. Errors become Python exceptions whose message names
-//! the argument at fault (`error`).
+//! It exposes three raw classes that the Python half (`python/hbl/`) wraps: `RawEnv`, one of
+//! hbl's registered environments (`hbl::sim::make_env_with`) stepped without the GIL,
+//! `RawVecEnv` (`vec_env`), N of them stepped together across rayon threads into batched
+//! numpy arrays through the buffer protocol, and `RawDataset`, an open episode store
+//! (`hbl::store::Dataset`) whose tables leave as Arrow record-batch streams through the Arrow
+//! C stream interface (`ArrowStream`, read by `pyarrow.table`) and whose frames are decoded
+//! here into `bytearray`s that numpy views without a copy. Spaces, info dictionaries and numpy
+//! shapes are the Python half's business; nothing here imports numpy or pyarrow. Errors become
+//! Python exceptions whose message names the argument at fault (`error`).
 
 mod dataset;
 mod env;
 mod error;
+mod vec_env;
 
 use pyo3::prelude::*;
 
@@ -32,6 +34,7 @@ fn environments() -> Vec<&'static str> {
 fn _hbl(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("HblError", m.py().get_type::<error::HblError>())?;
     m.add_class::<env::RawEnv>()?;
+    m.add_class::<vec_env::RawVecEnv>()?;
     m.add_class::<dataset::RawDataset>()?;
     m.add_class::<dataset::ArrowStream>()?;
     m.add_function(wrap_pyfunction!(episode_seed, m)?)?;
