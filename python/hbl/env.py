@@ -150,7 +150,9 @@ class HblEnv(gym.Env):
         episode_seed = _hbl.episode_seed(self._run_seed, self._episode)
         state, image = self._raw.reset(episode_seed)
         info = {
-            "episode_seed": episode_seed,
+            # A numpy uint64, so SyncVectorEnv batches it (a Python int over 2**63 overflows
+            # the int64 array it would make).
+            "episode_seed": np.uint64(episode_seed),
             "episode": self._episode,
             "sim_state": self.sim_state(),
         }
