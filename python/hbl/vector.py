@@ -143,7 +143,7 @@ class HblVectorEnv(gym.vector.VectorEnv):
             "_episode_index": mask,
         }
 
-    def _seeds(self, seed) -> list[int | None]:
+    def _checked_seeds(self, seed) -> list[int | None]:
         n = self.num_envs
         if seed is None:
             seeds: list[int | None] = [None] * n
@@ -162,9 +162,12 @@ class HblVectorEnv(gym.vector.VectorEnv):
             raise ValueError(
                 f"reset(seed=...): {seed!r} is not None, an int or a list of {n} ints or Nones"
             )
+        return seeds
+
+    def _drawn_seeds(self, seeds: list[int | None]) -> list[int | None]:
         # A sub-environment never seeded draws its run seed from the vector's np_random, as
         # hbl.make draws it from its own.
-        for i in range(n):
+        for i in range(self.num_envs):
             if seeds[i] is None and not self._seeded[i]:
                 seeds[i] = int(self.np_random.integers(0, 2**63))
         return seeds
@@ -174,8 +177,9 @@ class HblVectorEnv(gym.vector.VectorEnv):
         empty (hbl's environments take none)."""
         if options:
             raise ValueError(f"reset(options=...): hbl environments take no reset options, got {sorted(options)}")
+        explicit = self._checked_seeds(seed)
         super().reset(seed=int(seed) if isinstance(seed, (int, np.integer)) else None)
-        seeds = self._seeds(seed)
+        seeds = self._drawn_seeds(explicit)
         self._raw.reset(seeds)
         self._seeded[:] = True
         return self._observations(), self._info()
