@@ -1,32 +1,37 @@
 #!/usr/bin/env bash
 # Installs the system packages hbl needs to build and test on Debian 12:
 # a C toolchain (the linker, mimalloc's C sources), FFmpeg's dev libraries (ffmpeg-next links
-# them), clang/libclang (bindgen),
-# pkg-config, the ffmpeg CLI (ffprobe is a test client) and the Python test clients:
-# pyarrow, mcap (MCAP reader), mcap-protobuf-support (decodes foxglove.CompressedVideo) and
-# minari 0.5 with its arrow and create extras (gymnasium, jax for DataCollector) plus pillow,
-# which its Arrow storage imports but its extras do not list; numpy and gymnasium (which minari
-# brings already) for hbl's own Python package, and maturin, which builds it (see the end).
-# LeRobot itself is not installed: it needs torch, whose PyPI wheels pull ~3 GB of CUDA packages.
-# Last, it builds hbl's Python package (python/) and installs it for that python3
+# them), clang/libclang (bindgen), pkg-config, the ffmpeg CLI (ffprobe is a test client) and
+# python3 with venv and pip. Then the project's test virtualenv, .venv in the repository
+# (python3 -m venv), with the Python test clients: pyarrow, mcap (MCAP reader),
+# mcap-protobuf-support (decodes foxglove.CompressedVideo), minari 0.5 with its arrow and
+# create extras (gymnasium, jax for DataCollector) plus pillow, which its Arrow storage imports
+# but its extras do not list; numpy and gymnasium (which minari brings already) for hbl's own
+# Python package, maturin, which builds it, pytest, which runs python/tests, and DuckDB and
+# Polars, which read a dataset's Parquet files with SQL. Every test that runs Python runs
+# .venv/bin/python. LeRobot itself is not installed: it needs torch, whose PyPI wheels pull
+# ~3 GB of CUDA packages.
+# Last, it builds hbl's Python package (python/) and installs it into .venv
 # (scripts/python-package.sh).
 # Idempotent and quiet when everything is present and the package is up to date.
 set -euo pipefail
+cd "$(dirname "$0")/.."
 
 apt_pkgs=(gcc libc6-dev pkg-config clang libclang-dev libavcodec-dev libavformat-dev libavutil-dev
-          libswscale-dev libswresample-dev ffmpeg procps python3 python3-pip)
+          libswscale-dev libswresample-dev ffmpeg procps python3 python3-pip python3-venv)
 # module=package where the import name differs from the PyPI name.
 py_mods=(pyarrow mcap mcap_protobuf=mcap-protobuf-support "minari=minari[arrow,create]==0.5.*"
-         PIL=pillow "jax=jax[cpu]" numpy gymnasium "maturin=maturin>=1.16,<2")
+         PIL=pillow "jax=jax[cpu]" numpy gymnasium "maturin=maturin>=1.16,<2" pytest duckdb polars)
 
-# python3 may come from pyenv rather than Debian: any python3 on PATH with pip will do.
+# python3 may come from pyenv rather than Debian: any python3 on PATH that makes virtualenvs
+# with pip (venv and ensurepip) will do.
 have_python=false
-if command -v python3 >/dev/null 2>&1 && python3 -m pip --version >/dev/null 2>&1; then
+if command -v python3 >/dev/null 2>&1 && python3 -c 'import venv, ensurepip' >/dev/null 2>&1; then
   have_python=true
 fi
 filtered=()
 for p in "${apt_pkgs[@]}"; do
-  if $have_python && { [ "$p" = python3 ] || [ "$p" = python3-pip ]; }; then
+  if $have_python && { [ "$p" = python3 ] || [ "$p" = python3-pip ] || [ "$p" = python3-venv ]; }; then
     continue
   fi
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || filtered+=("$p")
@@ -41,17 +46,23 @@ if [ ${#filtered[@]} -gt 0 ]; then
   $sudo_cmd apt-get install -y -qq --no-install-recommends "${filtered[@]}" >/dev/null
 fi
 
+# The test virtualenv: made again if it does not run (its python3 was moved or removed).
+if ! .venv/bin/python -c 'import sys' >/dev/null 2>&1; then
+  echo "setup: creating the virtualenv .venv" >&2
+  rm -rf .venv
+  python3 -m venv .venv
+fi
+missing=()
 for entry in "${py_mods[@]}"; do
   m="${entry%%=*}"
   pkg="${entry#*=}"
-  if ! python3 -c "import $m" >/dev/null 2>&1; then
-    echo "setup: installing python module $m ($pkg)" >&2
-    # Debian's own python3 refuses pip installs outside a venv (PEP 668): test clients only,
-    # so install them for the user in that case.
-    python3 -m pip install -q --disable-pip-version-check "$pkg" >/dev/null 2>&1 ||
-      python3 -m pip install -q --disable-pip-version-check --user --break-system-packages "$pkg" >/dev/null
-  fi
+  .venv/bin/python -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('$m') is None)" ||
+    missing+=("$pkg")
 done
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "setup: installing into .venv: ${missing[*]}" >&2
+  .venv/bin/python -m pip install -q --disable-pip-version-check "${missing[@]}" >/dev/null
+fi
 
 if ! command -v cargo >/dev/null 2>&1; then
   echo "setup: cargo not found; install Rust 1.95 (rustup) first" >&2

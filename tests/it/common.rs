@@ -3,7 +3,7 @@
 
 #![allow(dead_code)]
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use hbl::spec::{ActionDim, ActionSpec, CameraSpec, DType, EnvSpec, FieldSpec};
 use hbl::store::video::CodecProfile;
@@ -171,16 +171,22 @@ pub fn hbl(args: &[&str]) -> (i32, String, String) {
     )
 }
 
+/// The project's test virtualenv's Python (`.venv`, which `scripts/setup.sh` makes and fills
+/// with the test clients and hbl's Python package).
+pub fn python_bin() -> PathBuf {
+    repo_root().join(".venv/bin/python")
+}
+
 /// Runs a Python script with arguments and extra environment variables; panics with its output
 /// unless it succeeds.
 pub fn python_with(env: &[(&str, &Path)], script: &str, args: &[&str]) -> String {
-    let out = std::process::Command::new("python3")
+    let out = std::process::Command::new(python_bin())
         .arg("-c")
         .arg(script)
         .args(args)
         .envs(env.iter().map(|(k, v)| (*k, *v)))
         .output()
-        .expect("run python3 (scripts/setup.sh installs it and the test clients)");
+        .expect("run .venv/bin/python (scripts/setup.sh makes the virtualenv and installs the test clients)");
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(
         out.status.success(),

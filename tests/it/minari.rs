@@ -2,8 +2,9 @@
 //! `scripts/setup.sh`): `minari.load_dataset` reads our export with the same observations,
 //! actions, rewards, terminations and truncations as the store; a dataset written by
 //! `minari.DataCollector` over Gymnasium's `CartPole-v1` comes back through import → export
-//! equal, its env spec included; bad input is refused naming it, exit 2,
-//! nothing written. Without python3 or minari these tests fail, they never skip.
+//! equal, its env spec included; bad input is refused naming it, exit 2, nothing written.
+//! Without the virtualenv `.venv` (scripts/setup.sh) or minari in it these tests fail, they
+//! never skip.
 
 use std::path::Path;
 

@@ -644,12 +644,12 @@ i = pq.read_table(ep + "/cam-rgb.index.parquet")
 assert i.num_rows == 10 and i.column("keyframe").to_pylist()[0] is True
 print("pyarrow ok", t.num_rows)
 "#;
-    let out = std::process::Command::new("python3")
+    let out = std::process::Command::new(crate::common::python_bin())
         .arg("-c")
         .arg(script)
         .arg(&ep)
         .output()
-        .expect("python3 runs");
+        .expect(".venv/bin/python runs");
     assert!(
         out.status.success(),
         "pyarrow: {}",

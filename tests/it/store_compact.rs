@@ -372,12 +372,12 @@ for name in sorted(os.listdir(root)):
     total += rows
 print("pyarrow ok", total)
 "#;
-    let out = Command::new("python3")
+    let out = Command::new(crate::common::python_bin())
         .arg("-c")
         .arg(script)
         .arg(dir.join("shards"))
         .output()
-        .expect("python3 runs");
+        .expect(".venv/bin/python runs");
     assert!(
         out.status.success(),
         "pyarrow: {}",
