@@ -1,20 +1,16 @@
-//! The `hbl` Python package (`python/`, built and installed by `scripts/setup.sh`) against
-//! the real clients: Gymnasium's `check_env` on every built-in environment and observation
-//! mode, a Python loop against `hbl env run --json` on the same seed, and `hbl.Dataset` read
-//! with pyarrow against the store's files and hbl's own frame decoder. The scripts live in
-//! `python/tests/`; each test fails, never skips, when python3, gymnasium, pyarrow or the
-//! package is missing, and when the installed package is older than the sources. One more
-//! test keeps the package's build sharing the test build's compiled dependencies (CI builds
-//! both).
+//! The `hbl` Python package (`python/`, built and installed into the virtualenv `.venv` by
+//! `scripts/setup.sh`) from the Rust side: the installed package must be the one these sources
+//! build, its frames must be hbl's own decoder's byte for byte, and its build must share the
+//! test build's compiled dependencies (CI builds both). Everything else about the package —
+//! Gymnasium's `check_env`, `make_vec`, the CLI equality, `hbl.Dataset` with pyarrow, SQL with
+//! DuckDB and Polars, the learning smoke test — is pytest's (`python/tests`, which
+//! scripts/test.sh runs after `cargo test`). Each test fails, never skips, when `.venv`, a
+//! client or the package is missing.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use crate::common::{copy_dir, hbl, python_with, repo_root};
-
-const CHECK_ENVS: &str = include_str!("../../python/tests/check_envs.py");
-const CHECK_CLI: &str = include_str!("../../python/tests/check_cli.py");
-const CHECK_DATASET: &str = include_str!("../../python/tests/check_dataset.py");
 
 /// The other tests exercise the installed package: it must be the one these sources build
 /// (scripts/setup.sh, which scripts/test.sh runs first, rebuilds it after any edit).
@@ -32,71 +28,30 @@ fn installed_package_is_built_from_these_sources() {
     );
 }
 
-#[test]
-fn every_environment_and_mode_passes_check_env() {
-    let out = python_with(&[], CHECK_ENVS, &["32"]);
-    for env in [
-        "needle:two-gates",
-        "needle:random",
-        "surgery:reach",
-        "surgery:suture",
-    ] {
-        for mode in ["state", "image", "mixed"] {
-            let line = format!("check_env ok: {env} obs={mode} cameras=mono");
-            assert!(out.contains(&line), "no {line:?} in:\n{out}");
-        }
-    }
-    assert!(out.contains("14 environments checked"), "{out}");
-}
-
-/// Runs `hbl env run --json` and the Python replay of its actions on the same seed.
-fn python_equals_cli(env: &str, policy: &str, seed: u64, mode: &str, size: u32, episodes: u32) {
-    let (seed, size, episodes) = (seed.to_string(), size.to_string(), episodes.to_string());
-    let (code, stdout, stderr) = hbl(&[
-        "env",
-        "run",
-        "--env",
-        env,
-        "--policy",
-        policy,
-        "--seed",
-        &seed,
-        "--mode",
-        mode,
-        "--size",
-        &size,
-        "--episodes",
-        &episodes,
-        "--json",
-    ]);
-    assert_eq!(code, 0, "{stderr}");
-    let tmp = tempfile::tempdir().unwrap();
-    let lines = tmp.path().join("cli.jsonl");
-    std::fs::write(&lines, &stdout).unwrap();
-    let steps = stdout.lines().filter(|l| l.contains("\"step\"")).count();
-    assert!(steps > 0, "{stdout}");
-    let out = python_with(
+/// Decodes episode 0's frames of `camera` of the dataset at `dir` with hbl.Dataset in Python
+/// and returns their raw bytes (uint8 RGB, or native float32 millimetres for depth).
+fn python_frames(dir: &Path, camera: &str, out: &Path) -> Vec<u8> {
+    let script = "import sys, hbl\n\
+        ds = hbl.Dataset(sys.argv[1])\n\
+        frames = ds.frames(0, sys.argv[2])\n\
+        open(sys.argv[3], 'wb').write(frames.tobytes())\n\
+        print(frames.shape, frames.dtype)";
+    let printed = python_with(
         &[],
-        CHECK_CLI,
-        &[lines.to_str().unwrap(), env, &seed, mode, &size],
+        script,
+        &[dir.to_str().unwrap(), camera, out.to_str().unwrap()],
     );
-    let want = format!("{steps} steps of {episodes} episodes equal the CLI's");
-    assert!(out.contains(&want), "{want:?} not in {out}");
+    assert!(printed.contains('('), "{printed}");
+    std::fs::read(out).unwrap()
 }
 
+/// hbl.Dataset's frames are hbl's own decoder's, byte for byte: RGB from a loose and a
+/// compacted copy, depth millimetres. (The rest of the package's tests are pytest's:
+/// python/tests, run by scripts/test.sh.)
 #[test]
-fn python_loop_equals_env_run_on_the_same_seed() {
-    python_equals_cli("needle:two-gates", "expert", 5, "state", 64, 2);
-    python_equals_cli("needle:random", "random", 9, "image", 32, 3);
-    python_equals_cli("surgery:reach", "expert", 3, "mixed", 32, 1);
-    python_equals_cli("surgery:suture", "random", 1, "state", 32, 1);
-}
-
-#[test]
-fn dataset_reads_equal_the_store_loose_and_compacted() {
+fn python_frames_equal_hbls_decoder_loose_and_compacted() {
     let tmp = tempfile::tempdir().unwrap();
     let loose = tmp.path().join("loose");
-    let loose_s = loose.to_str().unwrap();
     let (code, _, stderr) = hbl(&[
         "record",
         "--env",
@@ -104,13 +59,13 @@ fn dataset_reads_equal_the_store_loose_and_compacted() {
         "--policy",
         "random",
         "--episodes",
-        "2",
+        "1",
         "--cameras",
         "mono",
         "--size",
         "32",
         "--out",
-        loose_s,
+        loose.to_str().unwrap(),
         "-q",
     ]);
     assert_eq!(code, 0, "{stderr}");
@@ -136,26 +91,13 @@ fn dataset_reads_equal_the_store_loose_and_compacted() {
         "-q",
     ]);
     assert_eq!(code, 0, "{stderr}");
-    let frames = tmp.path().join("frames.bin");
-    let depth = tmp.path().join("depth.bin");
-    let args = [
-        loose_s,
-        compacted.to_str().unwrap(),
-        frames.to_str().unwrap(),
-        depth_dir.to_str().unwrap(),
-        depth.to_str().unwrap(),
-    ];
-    let out = python_with(&[], CHECK_DATASET, &args);
-    assert!(
-        out.contains("2 episodes read equal to the store, loose and compacted"),
-        "{out}"
-    );
+    let rgb = rust_frames(&loose, 0, "rgb");
+    assert!(!rgb.is_empty());
+    let out = tmp.path().join("frames.bin");
+    assert_eq!(python_frames(&loose, "rgb", &out), rgb);
+    assert_eq!(python_frames(&compacted, "rgb", &out), rgb);
     assert_eq!(
-        std::fs::read(&frames).unwrap(),
-        rust_frames(&loose, 0, "rgb")
-    );
-    assert_eq!(
-        std::fs::read(&depth).unwrap(),
+        python_frames(&depth_dir, "depth", &out),
         rust_depth(&depth_dir, 0, "depth")
     );
 }
