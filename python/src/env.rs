@@ -7,10 +7,11 @@
 //! spec and cameras cross once, as JSON (`spec_json`, `cameras_json`). `reset` and `step` run
 //! with the GIL released, so other Python threads go on while a simulator steps.
 
-use std::sync::{Mutex, MutexGuard};
+use std::sync::{Mutex, MutexGuard, TryLockError};
 
 use hbl::env::{Env, ImageInput, ObsMode, Observation, Step};
 use hbl::sim::{self, EnvOptions};
+use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
 use pyo3::types::PyByteArray;
 
@@ -49,10 +50,18 @@ type StepOut<'py> = (
 );
 
 impl RawEnv {
+    /// The state, or an error when another thread is inside a call: waiting for the lock
+    /// while holding the GIL would deadlock with that call, which takes the GIL back to
+    /// return.
     fn lock(&self) -> PyResult<MutexGuard<'_, Inner>> {
-        self.inner
-            .lock()
-            .map_err(|_| internal("env", "a previous call panicked; make a new environment"))
+        self.inner.try_lock().map_err(|e| match e {
+            TryLockError::WouldBlock => PyRuntimeError::new_err(
+                "another thread is inside a call on this environment: use one per thread",
+            ),
+            TryLockError::Poisoned(_) => {
+                internal("env", "a previous call panicked; make a new environment")
+            }
+        })
     }
 }
 

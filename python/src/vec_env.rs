@@ -14,7 +14,7 @@
 //! `episode_seed(s_i, k)`, as `hbl env run --seed s_i` does, so results depend on the seeds
 //! only, whatever the thread count.
 
-use std::sync::{Mutex, MutexGuard};
+use std::sync::{Mutex, MutexGuard, TryLockError};
 
 use hbl::env::{Env, EnvError, ImageInput, ObsMode, Observation, Step, episode_seed};
 use hbl::sim::{self, EnvOptions};
@@ -363,10 +363,19 @@ impl Outputs {
 }
 
 impl RawVecEnv {
+    /// The state, or an error when another thread is inside a call: waiting for the lock
+    /// while holding the GIL would deadlock with that call, which takes the GIL back to
+    /// return.
     fn lock(&self) -> PyResult<MutexGuard<'_, Inner>> {
-        self.inner
-            .lock()
-            .map_err(|_| internal("vector env", "a previous call panicked; make a new one"))
+        self.inner.try_lock().map_err(|e| match e {
+            TryLockError::WouldBlock => PyRuntimeError::new_err(
+                "another thread is inside a call on this vector environment: use one per thread",
+            ),
+            TryLockError::Poisoned(_) => internal(
+                "vector env",
+                "a previous call panicked; make a new vector environment",
+            ),
+        })
     }
 
     /// Runs `op` over every sub-environment without the GIL, then copies the results into the

@@ -282,3 +282,37 @@ def test_errors_name_their_argument():
         hbl.make_vec("needle:two-gates", num_envs=2, obs="rgb")
     with pytest.raises(ValueError, match="unknown environment"):
         hbl.make_vec("needle:nope", num_envs=2)
+
+
+
+CONCURRENT = """
+import sys, threading, time, numpy as np, hbl
+if sys.argv[1] == "vector":
+    env, action = hbl.make_vec("surgery:reach", num_envs=2, sim_latency_ms=400), np.zeros(2, dtype=np.int64)
+else:
+    env, action = hbl.make("surgery:reach", sim_latency_ms=400), 0
+env.reset(seed=0)
+worker = threading.Thread(target=env.step, args=(action,))
+worker.start()
+time.sleep(0.1)  # the worker is inside step, without the GIL
+try:
+    env.step(action)
+    print("no error")
+except RuntimeError as e:
+    print("refused:", e)
+worker.join()
+env.step(action)  # free again
+print("done")
+"""
+
+
+@pytest.mark.parametrize("kind", ["vector", "single"])
+def test_a_second_thread_is_refused_not_deadlocked(kind):
+    # Waiting for the lock while holding the GIL would deadlock with the call inside, which
+    # takes the GIL back to return; the second call is refused instead (hbl.make too).
+    out = subprocess.run(
+        [sys.executable, "-c", CONCURRENT, kind], capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    assert "refused: another thread is inside a call" in out.stdout, out.stdout
+    assert "done" in out.stdout, out.stdout
