@@ -1,17 +1,22 @@
 """SQL over a dataset's Parquet files, with the real clients: DuckDB and Polars read the step
 and reward tables directly, loose and compacted, and their per-episode sums equal the rewards
-hbl.Dataset reads (and the episode table's returns).
+hbl.Dataset reads (and the episode table's returns); hbl.Dataset.sql gives the same through
+views over the committed tables, also where a glob over the files goes wrong.
 
 A reward table has no episode_id column: it is aligned row for row with the step table beside
 it (an episode's directory when loose, its shard's when compacted), whose episode_id column
 says which episode each row belongs to. So the queries join each reward file to the step file
 in the same directory on the row number, which works for either layout and a mix of both."""
 
+import shutil
+
 import duckdb
 import polars as pl
+import pyarrow as pa
 import pytest
 
 import hbl
+from conftest import run_hbl
 
 # The queries of README's "SQL over a dataset", as written there.
 DUCKDB_RETURNS = """
@@ -85,3 +90,63 @@ def test_duckdb_counts_steps(datasets, layout):
         f"select episode_id, count(*) from '{root}/**/steps.parquet' group by 1 order by 1"
     ).fetchall()
     assert dict(rows) == want, (layout, rows)
+
+
+SQL_RETURNS = "select episode_id, sum(reward) from rewards group by 1 order by 1"
+
+
+@pytest.mark.parametrize("layout", ["loose", "compacted"])
+def test_dataset_sql_views(datasets, layout):
+    root = datasets[layout]
+    ds = hbl.Dataset(root)
+    out = ds.sql(SQL_RETURNS)
+    assert isinstance(out, pa.Table)
+    check([tuple(r.values()) for r in out.to_pylist()], dataset_returns(root))
+    # Every stored step row, with the rewards aligned to it (the last of an episode null).
+    steps = ds.sql("select episode_id, step_index, observation from steps order by 1, 2")
+    want = pa.concat_tables([ds.steps(e).select(["episode_id", "step_index", "observation"]) for e in ds.episode_ids()])
+    # DuckDB's types are its own (a list for a fixed-size list, nullable columns): values.
+    assert steps.to_pylist() == want.to_pylist()
+    joined = ds.sql(
+        "select count(*) as rows, count(reward) as rewards, sum(e.length) filter (where s.step_index = 0) as lengths "
+        "from steps s join rewards r using (episode_id, step_index) join episodes e using (episode_id)"
+    ).to_pylist()[0]
+    assert joined["rows"] == steps.num_rows and joined["rewards"] == joined["lengths"] == steps.num_rows - len(ds)
+
+
+def test_dataset_sql_reads_a_replaced_reward_version_under_its_shard_name(datasets, tmp_path):
+    root = tmp_path / "reshaped"
+    shutil.copytree(datasets["compacted"], root)
+    run_hbl("reshape", "--reward", "v2", str(root), "-q")
+    params = tmp_path / "params.toml"
+    params.write_text("pass_bonus = 5.0\n")
+    run_hbl("reshape", "--reward", "v1", "--params", str(params), "--name", "v2", "--force", str(root), "-q")
+    ds = hbl.Dataset(root)
+    want = {}
+    for e in ds.episode_ids():
+        values = ds.rewards(e, "v2").column("reward").to_pylist()
+        want[e] = sum(values[:-1])
+    check([tuple(r.values()) for r in ds.sql(SQL_RETURNS, reward="v2").to_pylist()], want)
+    # The replacement is a shard table of another name: a glob for reward-v2.parquet misses it.
+    assert not list(root.glob("**/reward-v2.parquet"))
+
+
+def test_dataset_sql_ignores_the_leftovers_of_an_interrupted_compaction(datasets, tmp_path):
+    # A killed `hbl store compact` can leave an episode's loose tables beside the commit
+    # record that already points at its shard: a glob counts that episode twice.
+    root = tmp_path / "leftovers"
+    shutil.copytree(datasets["compacted"], root)
+    for name in ("steps.parquet", "reward-v1.parquet"):
+        shutil.copy(datasets["loose"] / "episodes/ep-000000000000" / name, root / "episodes/ep-000000000000" / name)
+    want = dataset_returns(root)
+    globbed = dict(duckdb.sql(DUCKDB_RETURNS.format(root=root)).fetchall())
+    assert globbed[0] == pytest.approx(2 * want[0]), (globbed, want)
+    check([tuple(r.values()) for r in hbl.Dataset(root).sql(SQL_RETURNS).to_pylist()], want)
+
+
+def test_dataset_sql_errors_name_their_argument(datasets):
+    ds = hbl.Dataset(datasets["loose"])
+    with pytest.raises(ValueError, match=r"Dataset.sql\(reward='v9'\): no such reward version \(this dataset has: v1\)"):
+        ds.sql("select 1", reward="v9")
+    with pytest.raises(duckdb.Error, match="nope"):
+        ds.sql("select * from nope")
