@@ -147,7 +147,7 @@ class Dataset:
         """Per committed episode, where its step rows and its `version` reward rows are:
         (absolute file, episode id, first row, end row) for `steps` and `rewards`."""
         root = os.path.abspath(self.path)
-        shards: dict[str, dict] = {}
+        shards: dict[str, tuple[dict, dict]] = {}
         out: dict[str, list] = {"steps": [], "rewards": []}
         for row in episodes.select(["episode_id", "length", "shard", f"return_{version}"]).to_pylist():
             e, shard = row["episode_id"], row["shard"]
@@ -158,9 +158,11 @@ class Dataset:
             else:
                 if shard not in shards:
                     with open(os.path.join(root, "shards", shard, "shard.json")) as f:
-                        shards[shard] = json.load(f)
-                manifest = shards[shard]
-                member = next((m for m in manifest["episodes"] if m["episode_id"] == e), None)
+                        manifest = json.load(f)
+                    members = {m["episode_id"]: m for m in manifest["episodes"]}
+                    shards[shard] = (manifest, members)
+                manifest, members = shards[shard]
+                member = members.get(e)
                 if member is None:
                     raise _hbl.HblError(
                         f"Dataset.sql: episode {e}'s commit record points at {shard}, whose "
