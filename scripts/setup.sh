@@ -70,4 +70,4 @@ if ! command -v cargo >/dev/null 2>&1; then
 fi
 
 # hbl's Python package (python/), built and installed when its sources changed.
-bash "$(dirname "$0")/python-package.sh"
+bash scripts/python-package.sh
