@@ -73,9 +73,15 @@ pub(crate) struct Args {
     /// Evaluation environments.
     #[arg(long, default_value_t = 2)]
     eval_workers: usize,
-    /// Play back only successful episodes.
-    #[arg(long)]
+    /// Play back only successful episodes, and refuse a dataset without one. (By default
+    /// playback draws the successful episodes when the dataset holds any, else all of them.)
+    #[arg(long, conflicts_with = "all_episodes")]
     only_success: bool,
+    /// Play back every stored episode, failed ones too (the default plays back the successful
+    /// ones when there are any: a learning recorder's failures hold near-offline learning
+    /// back, docs/experiments.md §2.4).
+    #[arg(long)]
+    all_episodes: bool,
     /// Play back only episodes recorded by this policy (as `hbl store info --json` names it).
     #[arg(long)]
     only_policy: Option<String>,
@@ -104,19 +110,36 @@ pub(crate) struct Args {
     pretrain_steps: Option<u64>,
 }
 
-/// Which stored episodes are played back (`--only-success`, `--only-policy`,
-/// `--episode-range`); the default plays back all of them.
+/// Which stored episodes are played back (`--only-success`, `--all-episodes`,
+/// `--only-policy`, `--episode-range`); the default plays back the successful ones of those
+/// the other filters pass, or all of them when none succeeded.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct PlaybackFilter {
-    pub(crate) only_success: bool,
+    pub(crate) outcome: PlaybackOutcome,
     pub(crate) only_policy: Option<String>,
     /// Episode ids FIRST..END (END exclusive).
     pub(crate) episode_range: Option<Range<u64>>,
 }
 
+/// Which outcomes of stored episodes playback draws.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub(crate) enum PlaybackOutcome {
+    /// The successful episodes, or all when none succeeded (the default). Near-offline
+    /// learning over a learning recorder's data does better on its successes alone
+    /// (docs/experiments.md §2.4).
+    #[default]
+    SuccessfulIfAny,
+    /// Only successful episodes; none is an error (`--only-success`).
+    Successful,
+    /// Every episode (`--all-episodes`).
+    All,
+}
+
 impl PlaybackFilter {
     fn is_empty(&self) -> bool {
-        !self.only_success && self.only_policy.is_none() && self.episode_range.is_none()
+        self.outcome == PlaybackOutcome::All
+            && self.only_policy.is_none()
+            && self.episode_range.is_none()
     }
 }
 
@@ -184,7 +207,13 @@ impl Args {
             sim_latency_ms: self.sim_latency_ms,
             eval_workers: self.eval_workers,
             filter: PlaybackFilter {
-                only_success: self.only_success,
+                outcome: if self.only_success {
+                    PlaybackOutcome::Successful
+                } else if self.all_episodes {
+                    PlaybackOutcome::All
+                } else {
+                    PlaybackOutcome::SuccessfulIfAny
+                },
                 only_policy: self.only_policy.clone(),
                 episode_range: self.episode_range.as_deref().map(parse_range).transpose()?,
             },
@@ -197,20 +226,54 @@ impl Args {
     }
 }
 
-/// The episode ids of `data` that pass the filters, or `None` when no filter is given.
+/// The episode ids of `data` that pass the filters, or `None` for all of them.
 fn filtered_episodes(filter: &PlaybackFilter, data: &Dataset) -> anyhow::Result<Option<Vec<u64>>> {
     if filter.is_empty() {
         return Ok(None);
     }
     let range = filter.episode_range.clone().unwrap_or(0..u64::MAX);
-    let ids: Vec<u64> = data
+    let passing: Vec<_> = data
         .episodes()
         .iter()
-        .filter(|e| !filter.only_success || e.success)
         .filter(|e| filter.only_policy.as_ref().is_none_or(|p| &e.policy == p))
         .filter(|e| range.contains(&e.episode_id))
-        .map(|e| e.episode_id)
         .collect();
+    let successful = || passing.iter().filter(|e| e.success).map(|e| e.episode_id);
+    let others_empty = filter.only_policy.is_none() && filter.episode_range.is_none();
+    let ids: Vec<u64> = match filter.outcome {
+        PlaybackOutcome::All => passing.iter().map(|e| e.episode_id).collect(),
+        PlaybackOutcome::Successful => successful().collect(),
+        PlaybackOutcome::SuccessfulIfAny => {
+            let ids: Vec<u64> = successful().collect();
+            if !ids.is_empty() {
+                tracing::info!(
+                    "playing back the {} successful of {} episodes of {} (--all-episodes plays back every one)",
+                    ids.len(),
+                    passing.len(),
+                    data.dir().display()
+                );
+                ids
+            } else if others_empty {
+                if !passing.is_empty() {
+                    tracing::warn!(
+                        "no episode of {} succeeded: playing back all {} of them",
+                        data.dir().display(),
+                        passing.len()
+                    );
+                }
+                return Ok(None);
+            } else {
+                passing.iter().map(|e| e.episode_id).collect()
+            }
+        }
+    };
+    if ids.is_empty() && filter.outcome == PlaybackOutcome::Successful && !passing.is_empty() {
+        bail!(
+            "none of the {} episodes of {} that pass the other filters succeeded (--only-success); --all-episodes plays back failed ones too",
+            passing.len(),
+            data.dir().display()
+        );
+    }
     if ids.is_empty() {
         bail!(
             "no episode of {} passes the playback filters",
@@ -340,7 +403,7 @@ fn record_live(s: &Settings) -> anyhow::Result<Option<hybrid::RecordLive>> {
         .with_context(|| format!("--record: cannot open {} for writing", dir.display()))?;
     let joins = if s.filter.only_policy.is_some() || s.filter.episode_range.is_some() {
         hybrid::RecordJoin::Never
-    } else if s.filter.only_success {
+    } else if s.filter.outcome == PlaybackOutcome::Successful {
         hybrid::RecordJoin::Successful
     } else {
         hybrid::RecordJoin::All
@@ -364,7 +427,7 @@ pub(crate) fn run_settings(s: &Settings) -> anyhow::Result<hybrid::ReplayTrainSu
     // With --record, the writer's lock before the dataset is read: an episode another writer
     // commits in between would otherwise miss from playback, or a reward version registered
     // in between from what the live episodes store.
-    let record = record_live(s)?;
+    let mut record = record_live(s)?;
     let data = match &s.data {
         Some(d) => {
             Some(Arc::new(Dataset::open(d).with_context(|| {
@@ -373,10 +436,20 @@ pub(crate) fn run_settings(s: &Settings) -> anyhow::Result<hybrid::ReplayTrainSu
         }
         None => None,
     };
+    // (At α = 0 nothing is played back, so nothing is filtered.)
     let episodes = match &data {
-        Some(d) => filtered_episodes(&s.filter, d)?,
-        None => None,
+        Some(d) if s.alpha > 0.0 => filtered_episodes(&s.filter, d)?,
+        _ => None,
     };
+    // By default recorded episodes join playback as the stored ones were drawn: only the
+    // successful ones when playback draws those, every one when it fell back to all.
+    if let Some(r) = record.as_mut()
+        && s.filter.outcome == PlaybackOutcome::SuccessfulIfAny
+        && episodes.is_some()
+        && r.joins == hybrid::RecordJoin::All
+    {
+        r.joins = hybrid::RecordJoin::Successful;
+    }
     let env = match (&s.env, &data) {
         (Some(e), _) => e.clone(),
         (None, Some(d)) => d.manifest().env.name.clone(),

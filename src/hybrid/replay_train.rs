@@ -137,7 +137,7 @@ pub struct RecordLive {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RecordJoin {
     All,
-    /// Only successful ones (`--only-success`).
+    /// Only successful ones (when playback draws the successful stored ones).
     Successful,
     /// None (playback is restricted to listed episodes).
     Never,
@@ -162,6 +162,9 @@ pub struct ReplayTrainSummary {
     /// Live episodes committed to the dataset (`--record`), and how many joined playback.
     pub recorded_episodes: u64,
     pub recorded_joined: u64,
+    /// Stored episodes playback drew from at the start (the plan's `episodes`, or the whole
+    /// dataset); 0 without playback.
+    pub playback_pool: u64,
     pub mix: Option<MixMode>,
     pub interrupted: bool,
     /// Every evaluation of the run, in order, with the playback share at that point (what
@@ -762,6 +765,12 @@ impl HybridRun<'_> {
         }
         let dir = self.plan.run_dir.as_path();
         summary.mix = Some(self.plan.mix);
+        summary.playback_pool = match (&self.plan.episodes, &self.plan.data) {
+            _ if self.plan.alpha <= 0.0 => 0,
+            (Some(ids), _) => ids.len() as u64,
+            (None, Some(data)) => data.episodes().len() as u64,
+            (None, None) => 0,
+        };
         self.learner.save(&checkpoint_dir(dir))?;
         summary.transitions = self.driver.env_steps();
         summary.alpha_realised = self.mixer.realised();

@@ -807,3 +807,105 @@ fn train_record_stores_the_state_learners_episodes_for_an_image_learner() {
     assert!(err.contains("exists and is not empty"), "{err}");
     assert!(!fresh.exists(), "no dataset for a refused run");
 }
+
+/// How many stored episodes of `data` succeeded, and how many there are.
+fn successes(data: &Path) -> (u64, u64) {
+    let mut n = (0, 0);
+    for entry in std::fs::read_dir(data.join("episodes")).unwrap() {
+        let commit = entry.unwrap().path().join("commit.json");
+        let v: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&commit).unwrap()).unwrap();
+        n.0 += u64::from(v["success"].as_bool().unwrap());
+        n.1 += 1;
+    }
+    n
+}
+
+/// Playback draws the successful episodes by default, every one with `--all-episodes`, and
+/// all of them (with a warning) from data where none succeeded; `--only-success` refuses such
+/// data, naming it, and the two flags together are refused.
+#[test]
+fn playback_draws_the_successful_episodes_unless_told_otherwise() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = config(tmp.path());
+    let record_with = |out: &Path, policy: &str, episodes: &str| {
+        let (code, _, err) = hbl(&[
+            "record",
+            "--env",
+            "needle:two-gates",
+            "--policy",
+            policy,
+            "--episodes",
+            episodes,
+            "--seed",
+            "3",
+            "--cameras",
+            "none",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert_eq!(code, 0, "{err}");
+    };
+    let mixed = tmp.path().join("mixed");
+    record_with(&mixed, "ou:expert:sigma=0.2", "24");
+    let (won, all) = successes(&mixed);
+    assert!(0 < won && won < all, "{won} of {all} succeeded");
+    let failed = tmp.path().join("failed");
+    record_with(&failed, "random", "6");
+    assert_eq!(successes(&failed), (0, 6));
+    let run = |data: &Path, name: &str, extra: &[&str]| {
+        let out = tmp.path().join(name);
+        let mut args = vec![
+            "replay-train",
+            "--alpha",
+            "1",
+            "--data",
+            data.to_str().unwrap(),
+            "--mode",
+            "state",
+            "--steps",
+            "300",
+            "--config",
+            &cfg,
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        let (code, _, err) = hbl(&args);
+        let pool = std::fs::read(out.join("summary.json")).ok().map(|b| {
+            let v: serde_json::Value = serde_json::from_slice(&b).unwrap();
+            v["playback_pool"].as_u64().unwrap()
+        });
+        (code, pool, err)
+    };
+    let (code, pool, err) = run(&mixed, "default", &[]);
+    assert_eq!((code, pool), (0, Some(won)), "{err}");
+    assert!(
+        err.contains(&format!(
+            "playing back the {won} successful of {all} episodes"
+        )),
+        "{err}"
+    );
+    let (code, pool, err) = run(&mixed, "all", &["--all-episodes"]);
+    assert_eq!((code, pool), (0, Some(all)), "{err}");
+    let (code, pool, err) = run(&mixed, "only", &["--only-success"]);
+    assert_eq!((code, pool), (0, Some(won)), "{err}");
+    let (code, pool, err) = run(&failed, "fallback", &[]);
+    assert_eq!((code, pool), (0, Some(6)), "{err}");
+    assert!(
+        err.contains("succeeded: playing back all 6 of them"),
+        "{err}"
+    );
+    let (code, pool, err) = run(&failed, "refused", &["--only-success"]);
+    assert_eq!((code, pool), (2, None), "{err}");
+    assert!(
+        err.contains(&format!(
+            "none of the 6 episodes of {} that pass the other filters succeeded (--only-success)",
+            failed.display()
+        )),
+        "{err}"
+    );
+    let (code, pool, err) = run(&mixed, "both", &["--only-success", "--all-episodes"]);
+    assert_eq!((code, pool), (2, None), "{err}");
+    assert!(err.contains("cannot be used with"), "{err}");
+}
