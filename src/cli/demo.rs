@@ -176,10 +176,37 @@ fn train_and_report(out: &Path, args: &Args) -> anyhow::Result<Outcome> {
         900,
         600,
     )?;
-    println!(
-        "4. trained   image network (64x64) on playback of the state-recorded data + {} live envs:",
-        args.workers
-    );
+    print_training(args.workers, &image, &state, out)?;
+    // The verdicts last, so that a miss is not buried above.
+    println!();
+    println!("{}", verdict("image run (curriculum, 64 px)", &image, &run));
+    println!("{}", verdict("state run (same data)", &state, &state_run));
+    println!("plot {}", plot.display());
+    Ok(if image.interrupted || state.interrupted {
+        Outcome::Interrupted
+    } else {
+        Outcome::Ok
+    })
+}
+
+/// Steps 4 and 5 of the demo's output: the image run's evaluations and both runs' totals.
+fn print_training(
+    workers: usize,
+    image: &ReplayTrainSummary,
+    state: &ReplayTrainSummary,
+    out: &Path,
+) -> anyhow::Result<()> {
+    let ds = Dataset::open(out)?;
+    let recorded = ds.episodes().len();
+    let played = if image.playback_pool < recorded as u64 {
+        format!(
+            "the {} successful of the {recorded} state-recorded episodes",
+            image.playback_pool
+        )
+    } else {
+        format!("all {recorded} state-recorded episodes")
+    };
+    println!("4. trained   image network (64x64) on playback of {played} + {workers} live envs:");
     println!(
         "   {:>12} {:>10} {:>10} {:>14} {:>12}",
         "transitions", "alpha", "updates", "eval success", "wall s"
@@ -206,22 +233,8 @@ fn train_and_report(out: &Path, args: &Args) -> anyhow::Result<Outcome> {
         "5. trained   state network on the same data: {} transitions, alpha {:.3}, {:.0} s",
         state.transitions, state.alpha_realised, state.wall_s
     );
-    let ds = Dataset::open(out)?;
-    println!(
-        "   dataset {} ({} episodes)",
-        out.display(),
-        ds.episodes().len()
-    );
-    // The verdicts last, so that a miss is not buried above.
-    println!();
-    println!("{}", verdict("image run (curriculum, 64 px)", &image, &run));
-    println!("{}", verdict("state run (same data)", &state, &state_run));
-    println!("plot {}", plot.display());
-    Ok(if image.interrupted || state.interrupted {
-        Outcome::Interrupted
-    } else {
-        Outcome::Ok
-    })
+    println!("   dataset {} ({recorded} episodes)", out.display());
+    Ok(())
 }
 
 /// `out`'s sibling `NAME-suffix` (`out/demo-1` → `out/demo-1-run`).

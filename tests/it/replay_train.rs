@@ -485,6 +485,15 @@ fn the_demo_runs_end_to_end_at_a_small_scale() {
         stdout.contains(&format!("2. verified  {recorded} of {recorded}")),
         "{stdout}"
     );
+    // Step 4 says what playback drew: the successful episodes, or all when none succeeded.
+    assert!(
+        stdout.contains(&format!(
+            "on playback of all {recorded} state-recorded episodes"
+        )) || stdout.contains(&format!(
+            "successful of the {recorded} state-recorded episodes"
+        )),
+        "{stdout}"
+    );
     // The last lines say plainly whether each run reached 90%, then name the plot.
     let last: Vec<&str> = stdout.lines().rev().take(3).collect();
     assert!(
