@@ -7,6 +7,8 @@ pyarrow tables and numpy frames.
     envs = hbl.make_vec("needle:two-gates", num_envs=256)     # a gymnasium.vector.VectorEnv
     ds = hbl.Dataset("data/nm")                                # a dataset `hbl record` wrote
     ds.episodes(), ds.steps(0), ds.frames(0, "rgb", 0, 10)     # pyarrow, pyarrow, numpy
+    for obs, action, reward, next_obs, terminated in ds.transitions(seed=0): ...
+    rec = hbl.RecordEpisodes(gymnasium.make("CartPole-v1"), "data/cartpole")  # any env, recorded
 
 The simulation and decoding run in Rust (the extension module ``hbl._hbl``, built from this
 repository with maturin); this package only shapes their results for Gymnasium and numpy.
@@ -16,11 +18,14 @@ from ._hbl import HblError, environments, episode_seed
 from .dataset import Dataset
 from .env import HblEnv, _register, gym_id, make
 from .vector import HblVectorEnv, make_vec
+from .writer import DatasetWriter, Episode, RecordEpisodes, spec_from_env
 
 _register()
 
 __all__ = [
     "Dataset",
+    "DatasetWriter",
+    "Episode",
     "HblEnv",
     "HblError",
     "HblVectorEnv",
@@ -29,4 +34,6 @@ __all__ = [
     "gym_id",
     "make",
     "make_vec",
+    "RecordEpisodes",
+    "spec_from_env",
 ]

@@ -1,12 +1,14 @@
 //! `hbl._hbl`: the Rust half of the `hbl` Python package.
 //!
-//! It exposes three raw classes that the Python half (`python/hbl/`) wraps: `RawEnv`, one of
+//! It exposes four raw classes that the Python half (`python/hbl/`) wraps: `RawEnv`, one of
 //! hbl's registered environments (`hbl::sim::make_env_with`) stepped without the GIL,
 //! `RawVecEnv` (`vec_env`), N of them stepped together across rayon threads into batched
 //! numpy arrays through the buffer protocol, and `RawDataset`, an open episode store
 //! (`hbl::store::Dataset`) whose tables leave as Arrow record-batch streams through the Arrow
 //! C stream interface (`ArrowStream`, read by `pyarrow.table`) and whose frames are decoded
-//! here into `bytearray`s that numpy views without a copy. Spaces, info dictionaries and numpy
+//! here into `bytearray`s that numpy views without a copy, and `RawDatasetWriter` (`writer`), a
+//! new dataset that episodes of any environment are written into through hbl's own store
+//! writer (`RawEpisodeWriter`, one per episode). Spaces, info dictionaries and numpy
 //! shapes are the Python half's business; nothing here imports numpy or pyarrow. Errors become
 //! Python exceptions whose message names the argument at fault (`error`).
 
@@ -14,6 +16,7 @@ mod dataset;
 mod env;
 mod error;
 mod vec_env;
+mod writer;
 
 use pyo3::prelude::*;
 
@@ -37,6 +40,8 @@ fn _hbl(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<vec_env::RawVecEnv>()?;
     m.add_class::<dataset::RawDataset>()?;
     m.add_class::<dataset::ArrowStream>()?;
+    m.add_class::<writer::RawDatasetWriter>()?;
+    m.add_class::<writer::RawEpisodeWriter>()?;
     m.add_function(wrap_pyfunction!(episode_seed, m)?)?;
     m.add_function(wrap_pyfunction!(environments, m)?)?;
     Ok(())
