@@ -79,6 +79,45 @@ class Dataset:
         shape = (n, h, w, channels) if dtype == "uint8" else (n, h, w)
         return np.frombuffer(pixels, dtype=dtype).reshape(shape)
 
+    def transitions(
+        self,
+        seed: int = 0,
+        shuffle: bool = True,
+        reward: str | None = None,
+        action: str = "index",
+        camera: str | None = None,
+        episodes: list[int] | None = None,
+    ) -> Transitions:
+        """Every transition of the committed episodes (or of `episodes`) as a `Transitions`
+        sequence of numpy tuples `(obs, action, reward, next_obs, terminated)`: the float32
+        state before and after, the action taken (`action="index"`: its flat int64 index;
+        `"vector"`: the float64 executed action), reward version `reward` (default: the live
+        one) and whether the transition terminated the episode (a truncating one did not).
+        With `camera`, each tuple also holds that camera's uint8 frames of both rows
+        (`frame, next_frame`), decoded once here and kept in memory.
+
+        It has `__len__` and `__getitem__` (so a `torch.utils.data.DataLoader` takes it as a
+        map-style dataset, its sampler shuffling) and `__iter__`, which visits every transition
+        once in an order drawn from `seed` and the number of iterations so far (`shuffle=False`:
+        stored order). This package never imports torch."""
+        if action not in ("index", "vector"):
+            raise ValueError(f"Dataset.transitions(action={action!r}): must be 'index' or 'vector'")
+        version = self.manifest["live_reward"] if reward is None else reward
+        if version not in self.reward_versions:
+            raise ValueError(
+                f"Dataset.transitions(reward={version!r}): no such reward version "
+                f"(this dataset has: {', '.join(self.reward_versions)})"
+            )
+        if camera is not None and camera not in self.cameras:
+            raise ValueError(
+                f"Dataset.transitions(camera={camera!r}): no such camera "
+                f"(this dataset has: {', '.join(self.cameras) or 'none'})"
+            )
+        if int(seed) < 0:
+            raise ValueError(f"Dataset.transitions(seed={seed}): seeds are not negative")
+        ids = self.episode_ids() if episodes is None else [_episode_id(e) for e in episodes]
+        return Transitions(self, ids, version, action, camera, int(seed), bool(shuffle))
+
     def sql(self, query: str, reward: str | None = None):
         """Runs SQL `query` with DuckDB (in a connection of its own, in memory) over this
         dataset's committed tables and returns the result as a `pyarrow.Table` (None for a
@@ -178,6 +217,91 @@ class Dataset:
 
     def __repr__(self) -> str:
         return f"<hbl.Dataset {self.path}: {len(self)} episodes of {self.spec['name']}>"
+
+
+class Transitions:
+    """The transitions of some episodes of a dataset (see `Dataset.transitions`): a sequence of
+    `(obs, action, reward, next_obs, terminated[, frame, next_frame])` numpy tuples. The
+    columns are also attributes (`obs`, `actions`, `rewards`, `next_obs`, `terminated`,
+    `episode_id`, `step_index`), one row per transition in stored order."""
+
+    def __init__(self, ds: Dataset, ids: list[int], version: str, action: str, camera, seed: int, shuffle: bool):
+        ended = {
+            row["episode_id"]: row["terminated"]
+            for row in ds.episodes().select(["episode_id", "terminated"]).to_pylist()
+        }
+        cols: dict[str, list] = {k: [] for k in ("obs", "next", "act", "rew", "term", "ep", "step")}
+        self._frames: list[np.ndarray] = []
+        self._frame_row: list[np.ndarray] = []
+        d = ds.spec["state_dim"]
+        for e in ids:
+            if e not in ended:
+                raise ValueError(f"Dataset.transitions(episodes): no committed episode {e} in {ds.path}")
+            steps = ds.steps(e)
+            n = steps.num_rows - 1
+            state = steps.column("observation").combine_chunks().flatten().to_numpy().reshape(n + 1, d)
+            cols["obs"].append(state[:-1])
+            cols["next"].append(state[1:])
+            if action == "index":
+                cols["act"].append(steps.column("action_index").slice(0, n).to_numpy().astype(np.int64))
+            else:
+                a = steps.column("action").slice(0, n).combine_chunks().flatten().to_numpy()
+                cols["act"].append(a.reshape(n, -1).astype(np.float64))
+            cols["rew"].append(ds.rewards(e, version).column("reward").slice(0, n).to_numpy().astype(np.float64))
+            term = np.zeros(n, dtype=bool)
+            if n > 0:
+                term[-1] = bool(ended[e])
+            cols["term"].append(term)
+            cols["ep"].append(np.full(n, e, dtype=np.uint64))
+            cols["step"].append(np.arange(n, dtype=np.int64))
+            if camera is not None:
+                self._frame_row.append(np.full(n, len(self._frames), dtype=np.int64))
+                self._frames.append(ds.frames(e, camera))
+        empty_act = np.zeros((0,) if action == "index" else (0, len(ds.spec["action"]["dims"])))
+        cat = lambda k, empty: np.concatenate(cols[k]) if cols[k] else empty  # noqa: E731
+        self.obs = cat("obs", np.zeros((0, d), np.float32))
+        self.next_obs = cat("next", np.zeros((0, d), np.float32))
+        self.actions = cat("act", empty_act)
+        self.rewards = cat("rew", np.zeros(0))
+        self.terminated = cat("term", np.zeros(0, bool))
+        self.episode_id = cat("ep", np.zeros(0, np.uint64))
+        self.step_index = cat("step", np.zeros(0, np.int64))
+        self._which = np.concatenate(self._frame_row) if self._frame_row else np.zeros(0, np.int64)
+        self.camera = camera
+        self.seed = seed
+        self.shuffle = shuffle
+        self._epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.rewards)
+
+    def __getitem__(self, i: int) -> tuple:
+        n = len(self)
+        i = int(i)
+        if not -n <= i < n:
+            raise IndexError(f"Transitions[{i}]: there are {n} transitions")
+        i %= n
+        out = (self.obs[i], self.actions[i], self.rewards[i], self.next_obs[i], self.terminated[i])
+        if self.camera is None:
+            return out
+        frames, k = self._frames[self._which[i]], self.step_index[i]
+        return (*out, frames[k], frames[k + 1])
+
+    def order(self, epoch: int) -> np.ndarray:
+        """The indices iteration `epoch` (0, 1, ...) visits: a permutation drawn from
+        `(seed, epoch)`, or stored order without shuffling."""
+        if not self.shuffle:
+            return np.arange(len(self))
+        return np.random.default_rng([self.seed, epoch]).permutation(len(self))
+
+    def __iter__(self):
+        order = self.order(self._epoch)
+        self._epoch += 1
+        for i in order:
+            yield self[i]
+
+    def __repr__(self) -> str:
+        return f"<hbl.Transitions: {len(self)} transitions>"
 
 
 def _ranged_view(name: str, rows: list, columns: str) -> str:
