@@ -75,14 +75,14 @@ def test_recorded_episodes_read_back_exactly(tmp_path, env_id, episodes):
 def test_reshape_and_replay_train_refuse_a_foreign_env_naming_it(tmp_path):
     out = tmp_path / "data"
     record("CartPole-v1", out, 2, seed=0)
-    for args in (
-        ["reshape", "--reward", "v2", str(out)],
-        ["replay-train", "--alpha", "1", "--mode", "state", "--data", str(out), "--steps", "500",
-         "--out", str(tmp_path / "run")],
+    for args, why in (
+        (["reshape", "--reward", "v2", str(out)], "has no registered reward function"),
+        (["replay-train", "--alpha", "1", "--mode", "state", "--data", str(out), "--steps", "500",
+          "--out", str(tmp_path / "run")], "explores and evaluates on live hbl environments"),
     ):
         p = subprocess.run([hbl_bin(), *args], capture_output=True, text=True)
-        assert p.returncode != 0, (args, p.stdout)
-        assert 'unknown environment "gym:CartPole-v1"' in p.stderr, p.stderr
+        assert p.returncode == 2, (args, p.returncode, p.stdout, p.stderr)
+        assert 'unknown environment "gym:CartPole-v1"' in p.stderr and why in p.stderr, p.stderr
         assert "Traceback" not in p.stderr and "panicked" not in p.stderr, p.stderr
     # The dataset is unchanged by the refusals.
     assert "ok: 2 of 2 episodes intact" in run_hbl("store", "verify", str(out))

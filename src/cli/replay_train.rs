@@ -480,7 +480,15 @@ pub(crate) fn run_settings(s: &Settings) -> anyhow::Result<hybrid::ReplayTrainSu
             .map(|_| {
                 sim::make_env_with(&env, o)
                     .map_err(super::env_error)
-                    .with_context(|| format!("cannot build environment {env}"))
+                    .with_context(|| {
+                        if env.starts_with("gym:") {
+                            format!(
+                                "cannot build environment {env} (replay-train explores and evaluates on live hbl environments, which a gym: dataset recorded from Python with hbl.RecordEpisodes or hbl.DatasetWriter has none of: read it with hbl.Dataset(...).transitions() instead)"
+                            )
+                        } else {
+                            format!("cannot build environment {env}")
+                        }
+                    })
             })
             .collect()
     };

@@ -7,6 +7,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 
 use super::{Outcome, hint, progress};
+use crate::env::EnvError;
 use crate::record::RecordError;
 use crate::record::reshape::{self, ReshapePlan};
 use crate::store::StoreError;
@@ -84,6 +85,9 @@ fn with_hint(e: RecordError) -> anyhow::Error {
         RecordError::Store(StoreError::RewardsDiffer { .. }) => {
             Some("pass --force to replace them, or --name to store them under another name")
         }
+        RecordError::Env(EnvError::UnknownEnv { name, .. }) if name.starts_with("gym:") => Some(
+            "a gym: dataset (recorded from Python: hbl.RecordEpisodes, hbl.DatasetWriter) has no registered reward function to recompute its rewards from; it keeps the rewards the environment gave (version live)",
+        ),
         _ => None,
     };
     hint::with_hint(e, h)
