@@ -81,3 +81,17 @@ def test_transitions_carry_frames_of_both_rows(tmp_path):
     for i in range(len(t)):
         obs, action, reward, next_obs, term, frame, next_frame = t[i]
         assert np.array_equal(frame, decoded[i]) and np.array_equal(next_frame, decoded[i + 1])
+
+
+def test_transitions_of_a_recorded_hbl_dataset_match_its_tables_loose_and_compacted(datasets):
+    loose = hbl.Dataset(datasets["loose"]).transitions(shuffle=False)
+    compacted = hbl.Dataset(datasets["compacted"]).transitions(shuffle=False)
+    ds = hbl.Dataset(datasets["loose"])
+    rows = sum(ds.steps(e).num_rows - 1 for e in ds.episode_ids())
+    assert len(loose) == len(compacted) == rows > 0
+    for name in ("obs", "actions", "rewards", "next_obs", "terminated", "episode_id", "step_index"):
+        assert np.array_equal(getattr(loose, name), getattr(compacted, name)), name
+    e = ds.episode_ids()[0]
+    n = ds.steps(e).num_rows - 1
+    assert loose.rewards[:n].tolist() == ds.rewards(e).column("reward").to_pylist()[:-1]
+    assert loose.actions[:n].tolist() == ds.steps(e).column("action_index").to_pylist()[:-1]
