@@ -125,7 +125,11 @@ def spec_from_env(
         name = f"gym:{env_id}"
     if fps is None:
         fps = (getattr(env, "metadata", None) or {}).get("render_fps") or 30
-    if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+    try:
+        fps = float(fps)
+    except (TypeError, ValueError):
+        fps = math.nan
+    if not (math.isfinite(fps) and fps > 0):
         raise ValueError(f"{where}(fps={fps!r}): must be a positive number of steps per second")
     max_steps = getattr(gym_spec, "max_episode_steps", None) if gym_spec is not None else None
     return {

@@ -313,3 +313,32 @@ def test_a_box_action_space_is_recorded_with_bins(tmp_path):
             action_space = spaces.Box(-np.inf, np.inf, (1,))
 
         hbl.spec_from_env(Free(), action_bins=3)
+
+
+def test_spec_from_env_maps_spaces_timing_and_limits(tmp_path):
+    spec = hbl.spec_from_env(gym.make("CartPole-v1"))
+    assert spec["name"] == "gym:CartPole-v1" and spec["state_dim"] == 4
+    assert spec["action"] == {"dims": [{"name": "action", "bins": 2, "low": 0.0, "high": 1.0}]}
+    assert (spec["control_period_ns"], spec["max_steps"]) == (20_000_000, 500)  # render_fps 50
+    assert spec["sim_state_fields"] == [{"name": "gym_step", "dtype": "i32", "len": 1}]
+    assert hbl.spec_from_env(gym.make("CartPole-v1"), fps=np.int64(25))["control_period_ns"] == 40_000_000
+    with pytest.raises(ValueError, match=r"fps=0.0\): must be a positive number"):
+        hbl.spec_from_env(gym.make("CartPole-v1"), fps=0)
+
+    class Grid(gym.Env):
+        observation_space = spaces.Box(0, 1, (2, 3), np.float32)
+        action_space = spaces.MultiDiscrete([3, 2], start=[-1, 0])
+
+    g = hbl.spec_from_env(Grid(), name="my:grid")
+    assert g["name"] == "my:grid" and g["state_dim"] == 6 and g["max_steps"] == 2**32 - 1
+    assert g["action"]["dims"] == [
+        {"name": "action_0", "bins": 3, "low": -1.0, "high": 1.0},
+        {"name": "action_1", "bins": 2, "low": 0.0, "high": 1.0},
+    ]
+    with hbl.DatasetWriter(tmp_path / "grid", g) as w:
+        with w.episode(seed=2) as ep:
+            x = np.zeros((2, 3), np.float32)
+            ep.add_step(x, np.array([1, 0]), 0.5, True, False, x + 1)  # bins (2, 0): index 2*2+0
+        ds = hbl.Dataset(w.path)
+        assert ds.steps(ep.id).column("action_index").to_pylist() == [4, None]
+        assert ds.steps(ep.id).column("action").to_pylist()[0] == [1.0, 0.0]
