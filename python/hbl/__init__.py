@@ -29,11 +29,11 @@ __all__ = [
     "HblEnv",
     "HblError",
     "HblVectorEnv",
+    "RecordEpisodes",
     "environments",
     "episode_seed",
     "gym_id",
     "make",
     "make_vec",
-    "RecordEpisodes",
     "spec_from_env",
 ]

@@ -3,7 +3,7 @@
 //! It exposes four raw classes that the Python half (`python/hbl/`) wraps: `RawEnv`, one of
 //! hbl's registered environments (`hbl::sim::make_env_with`) stepped without the GIL,
 //! `RawVecEnv` (`vec_env`), N of them stepped together across rayon threads into batched
-//! numpy arrays through the buffer protocol, and `RawDataset`, an open episode store
+//! numpy arrays through the buffer protocol, `RawDataset`, an open episode store
 //! (`hbl::store::Dataset`) whose tables leave as Arrow record-batch streams through the Arrow
 //! C stream interface (`ArrowStream`, read by `pyarrow.table`) and whose frames are decoded
 //! here into `bytearray`s that numpy views without a copy, and `RawDatasetWriter` (`writer`), a
