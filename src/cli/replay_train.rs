@@ -79,7 +79,7 @@ pub(crate) struct Args {
     only_success: bool,
     /// Play back every stored episode, failed ones too (the default plays back the successful
     /// ones when there are any: a learning recorder's failures hold near-offline learning
-    /// back, docs/experiments.md §2.4).
+    /// back, docs/experiments.md §2.5).
     #[arg(long)]
     all_episodes: bool,
     /// Play back only episodes recorded by this policy (as `hbl store info --json` names it).
@@ -126,7 +126,7 @@ pub(crate) struct PlaybackFilter {
 pub(crate) enum PlaybackOutcome {
     /// The successful episodes, or all when none succeeded (the default). Near-offline
     /// learning over a learning recorder's data does better on its successes alone
-    /// (docs/experiments.md §2.4).
+    /// (docs/experiments.md §2.5).
     #[default]
     SuccessfulIfAny,
     /// Only successful episodes; none is an error (`--only-success`).
