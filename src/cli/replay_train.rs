@@ -136,10 +136,13 @@ pub(crate) enum PlaybackOutcome {
 }
 
 impl PlaybackFilter {
+    /// Whether `--only-policy` or `--episode-range` restricts playback.
+    fn restricts_ids(&self) -> bool {
+        self.only_policy.is_some() || self.episode_range.is_some()
+    }
+
     fn is_empty(&self) -> bool {
-        self.outcome == PlaybackOutcome::All
-            && self.only_policy.is_none()
-            && self.episode_range.is_none()
+        self.outcome == PlaybackOutcome::All && !self.restricts_ids()
     }
 }
 
@@ -239,7 +242,6 @@ fn filtered_episodes(filter: &PlaybackFilter, data: &Dataset) -> anyhow::Result<
         .filter(|e| range.contains(&e.episode_id))
         .collect();
     let successful = || passing.iter().filter(|e| e.success).map(|e| e.episode_id);
-    let others_empty = filter.only_policy.is_none() && filter.episode_range.is_none();
     let ids: Vec<u64> = match filter.outcome {
         PlaybackOutcome::All => passing.iter().map(|e| e.episode_id).collect(),
         PlaybackOutcome::Successful => successful().collect(),
@@ -253,7 +255,7 @@ fn filtered_episodes(filter: &PlaybackFilter, data: &Dataset) -> anyhow::Result<
                     data.dir().display()
                 );
                 ids
-            } else if others_empty {
+            } else if !filter.restricts_ids() {
                 if !passing.is_empty() {
                     tracing::warn!(
                         "no episode of {} succeeded: playing back all {} of them",
@@ -401,7 +403,7 @@ fn record_live(s: &Settings) -> anyhow::Result<Option<hybrid::RecordLive>> {
     let dir = s.data.as_deref().context("--record needs --data")?;
     let writer = crate::store::DatasetWriter::open(dir)
         .with_context(|| format!("--record: cannot open {} for writing", dir.display()))?;
-    let joins = if s.filter.only_policy.is_some() || s.filter.episode_range.is_some() {
+    let joins = if s.filter.restricts_ids() {
         hybrid::RecordJoin::Never
     } else if s.filter.outcome == PlaybackOutcome::Successful {
         hybrid::RecordJoin::Successful

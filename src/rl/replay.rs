@@ -897,6 +897,37 @@ mod tests {
     }
 
     #[test]
+    fn observation_draws_stay_among_the_oldest_asked_for() {
+        let mut rb = ReplayBuffer::new(8, 2, None, 0.9, 1).expect("rb");
+        for t in 0..12 {
+            let step = StepRecord {
+                obs: &obs(t as f32, None),
+                action: 0,
+                reward: 0.0,
+                next_obs: &obs(t as f32 + 1.0, None),
+                terminated: false,
+                truncated: false,
+            };
+            rb.add_transition(0, 0, step).expect("add");
+        }
+        // 13 observations written, the newest 8 held: sequence numbers 5..13.
+        let first = rb.written() - rb.observations() as u64;
+        assert_eq!((first, rb.observations()), (5, 8));
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let oldest = rb.sample_oldest_observations(400, 3, &mut rng);
+        assert!(oldest.iter().all(|&s| (5..8).contains(&s)), "{oldest:?}");
+        assert!(
+            (5..8).all(|s| oldest.contains(&s)),
+            "each of the three drawn"
+        );
+        // Asking for more than are held draws from all of them, as many as held.
+        let all = rb.sample_oldest_observations(400, 100, &mut rng);
+        assert!(all.iter().all(|&s| (5..13).contains(&s)));
+        assert!((5..13).all(|s| all.contains(&s)));
+        assert!(rb.sample_oldest_observations(4, 0, &mut rng).is_empty());
+    }
+
+    #[test]
     fn n_step_returns_and_terminal_masks() {
         let mut rb = ReplayBuffer::new(100, 2, None, 0.5, 3).expect("rb");
         // Rewards 1, 2, 4, 8, terminating on the 4th step.

@@ -905,6 +905,9 @@ fn playback_draws_the_successful_episodes_unless_told_otherwise() {
         err.contains("succeeded: playing back all 6 of them"),
         "{err}"
     );
+    // With --episode-range too, the fallback is the failed episodes in the range.
+    let (code, pool, err) = run(&failed, "ranged", &["--episode-range", "0..3"]);
+    assert_eq!((code, pool), (0, Some(3)), "{err}");
     let (code, pool, err) = run(&failed, "refused", &["--only-success"]);
     assert_eq!((code, pool), (2, None), "{err}");
     assert!(
@@ -917,4 +920,43 @@ fn playback_draws_the_successful_episodes_unless_told_otherwise() {
     let (code, pool, err) = run(&mixed, "both", &["--only-success", "--all-episodes"]);
     assert_eq!((code, pool), (2, None), "{err}");
     assert!(err.contains("cannot be used with"), "{err}");
+    // Live episodes recorded with --record join playback by the same rule: only the
+    // successful ones where playback draws the successful stored ones.
+    let out = tmp.path().join("rec");
+    let (code, _, err) = hbl(&[
+        "replay-train",
+        "--alpha",
+        "0.5",
+        "--data",
+        mixed.to_str().unwrap(),
+        "--mode",
+        "state",
+        "--steps",
+        "1200",
+        "--config",
+        &cfg,
+        "--record",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    let recorded = summary["recorded_episodes"].as_u64().unwrap();
+    let mut live_won = 0;
+    for entry in std::fs::read_dir(mixed.join("episodes")).unwrap() {
+        let commit = entry.unwrap().path().join("commit.json");
+        let v: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&commit).unwrap()).unwrap();
+        live_won += u64::from(v["policy"] == "replay-train:rec" && v["success"] == true);
+    }
+    assert!(
+        live_won < recorded,
+        "a failed live episode to keep out: {summary}"
+    );
+    assert_eq!(
+        summary["recorded_joined"].as_u64(),
+        Some(live_won),
+        "{summary}"
+    );
 }
