@@ -6,9 +6,12 @@
 //! with its dents, pad walls and table, targets as discs on the surface, needle as a tube
 //! along its arc, jaws as boxes, shaft as a prism), flat-shaded with one fixed light (so dents
 //! show through their slopes), then projected per camera and filled with edge functions at
-//! pixel centres, keeping the nearest `1/z`. No anti-aliasing, no threads, no randomness: the
-//! same state always gives the same bytes. Depth is the camera-frame `z` in mm written as
-//! little-endian `f32`, [`BACKGROUND_DEPTH_MM`] where nothing is hit.
+//! sample centres, keeping the nearest `1/z`. Below 256 px a side each pixel is the mean of a
+//! grid of up to 4 × 4 samples (`samples_per_side`), as a camera's pixel integrates the light
+//! over its area, so that objects a few pixels wide move the image smoothly. No threads, no
+//! randomness: the same state always gives the same bytes. Depth is the camera-frame `z` in mm
+//! of the sample nearest each pixel's centre, written as little-endian `f32`,
+//! [`BACKGROUND_DEPTH_MM`] where nothing is hit.
 
 use rapier3d::glamx::{DQuat, DVec3};
 
@@ -256,12 +259,25 @@ pub enum Output<'a> {
     Depth(&'a mut [u8]),
 }
 
-/// The rasteriser and its buffers (one size).
+/// Samples per pixel side for an image of `width_px × height_px`: a camera's pixel integrates
+/// the light over its area, so a small object (a 1.2 mm target is about two pixels wide at
+/// 64 px) shifts the image smoothly as it moves, where one sample at the pixel centre would
+/// snap it to whole pixels and hide where in the pixel it is. Up to 4 × 4 samples below
+/// 256 px a side, one from 256 px up.
+pub fn samples_per_side(width_px: usize, height_px: usize) -> usize {
+    (256 / width_px.max(height_px).max(1)).clamp(1, 4)
+}
+
+/// The rasteriser and its buffers (one size). It rasterises `samples_per_side`² samples per
+/// pixel; a pixel's colour is their mean, its depth that of the sample nearest its centre.
 #[derive(Debug)]
 pub struct Renderer {
+    /// The output image's size, px.
     width: usize,
     height: usize,
-    /// `1/z` of the nearest surface per pixel (0 for none).
+    /// Samples per pixel side (`samples_per_side`); the buffers below are per sample.
+    samples: usize,
+    /// `1/z` of the nearest surface per sample (0 for none).
     inv_z: Vec<f32>,
     colour: Vec<[u8; 3]>,
     screen: Vec<[f32; 3]>,
@@ -274,11 +290,14 @@ pub struct Renderer {
 impl Renderer {
     pub fn new(width_px: u32, height_px: u32) -> Renderer {
         let (w, h) = (width_px as usize, height_px as usize);
+        let samples = samples_per_side(w, h);
+        let n = w * h * samples * samples;
         Renderer {
             width: w,
             height: h,
-            inv_z: vec![0.0; w * h],
-            colour: vec![BACKGROUND_RGB; w * h],
+            samples,
+            inv_z: vec![0.0; n],
+            colour: vec![BACKGROUND_RGB; n],
             screen: Vec::new(),
             mesh: Mesh::default(),
             mesh_version: None,
@@ -297,14 +316,37 @@ impl Renderer {
             self.rasterise(eye);
             self.filled = Some((version, eye));
         }
+        let (k, w) = (self.samples, self.width);
+        let row = w * k;
+        // The first sample of pixel i's k × k block.
+        let block = |i: usize| (i / w) * k * row + (i % w) * k;
         match out {
-            Output::Rgb(buf) => {
+            Output::Rgb(buf) if k == 1 => {
                 for (px, c) in buf.chunks_exact_mut(3).zip(&self.colour) {
                     px.copy_from_slice(c);
                 }
             }
+            Output::Rgb(buf) => {
+                let n = (k * k) as u32;
+                for (i, px) in buf.chunks_exact_mut(3).enumerate() {
+                    let first = block(i);
+                    let mut sum = [0u32; 3];
+                    for sy in 0..k {
+                        let start = first + sy * row;
+                        for c in &self.colour[start..start + k] {
+                            for (s, &v) in sum.iter_mut().zip(c) {
+                                *s += u32::from(v);
+                            }
+                        }
+                    }
+                    for (p, s) in px.iter_mut().zip(sum) {
+                        *p = ((s + n / 2) / n) as u8;
+                    }
+                }
+            }
             Output::Depth(buf) => {
-                for (px, &iz) in buf.chunks_exact_mut(4).zip(&self.inv_z) {
+                for (i, px) in buf.chunks_exact_mut(4).enumerate() {
+                    let iz = self.inv_z[block(i) + (k / 2) * row + k / 2];
                     let d = if iz > 0.0 {
                         1.0 / iz
                     } else {
@@ -316,8 +358,11 @@ impl Renderer {
         }
     }
 
+    /// Fills the per-sample buffers: the scene as a camera of `samples` times the output's
+    /// size sees it.
     fn rasterise(&mut self, eye: Eye) {
-        let cam = Camera::endoscope(eye, self.width as u32, self.height as u32);
+        let (width, height) = (self.width * self.samples, self.height * self.samples);
+        let cam = Camera::endoscope(eye, width as u32, height as u32);
         self.inv_z.fill(0.0);
         self.colour.fill(BACKGROUND_RGB);
         self.screen.clear();
@@ -332,7 +377,7 @@ impl Renderer {
             };
             self.screen.push(s);
         }
-        let (w, h) = (self.width as f32, self.height as f32);
+        let (w, h) = (width as f32, height as f32);
         for (tri, &colour) in self.mesh.tris.iter().zip(&self.mesh.colours) {
             let [a, b, c] = tri.map(|i| self.screen[i as usize]);
             if a[2] <= 0.0 || b[2] <= 0.0 || c[2] <= 0.0 {
@@ -350,9 +395,9 @@ impl Renderer {
                 continue;
             }
             let x0 = (min_x - 0.5).ceil().max(0.0) as usize;
-            let x1 = ((max_x - 0.5).floor() as isize).min(self.width as isize - 1);
+            let x1 = ((max_x - 0.5).floor() as isize).min(width as isize - 1);
             let y0 = (min_y - 0.5).ceil().max(0.0) as usize;
-            let y1 = ((max_y - 0.5).floor() as isize).min(self.height as isize - 1);
+            let y1 = ((max_y - 0.5).floor() as isize).min(height as isize - 1);
             if x1 < x0 as isize || y1 < y0 as isize {
                 continue;
             }
@@ -375,7 +420,7 @@ impl Renderer {
                 let mut e0 = a0 * px0 + b0 * py + c0;
                 let mut e1 = a1 * px0 + b1 * py + c1;
                 let mut e2 = a2 * px0 + b2 * py + c2;
-                let row = y * self.width;
+                let row = y * width;
                 for x in x0..=x1 {
                     // A hair of overlap, so that rounding never opens a crack between
                     // neighbours (the z test settles the shared pixels).
@@ -392,6 +437,69 @@ impl Renderer {
                     e2 += a2;
                 }
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::tissue::{Tissue, TissueParams};
+    use super::*;
+
+    /// The mean x (px) of the image weighted by how much each pixel differs from `base`: with
+    /// pixels the mean of their samples, linear in the share of a pixel an object covers.
+    fn change_centroid_x(rgb: &[u8], base: &[u8], width: usize) -> f64 {
+        let (mut sum, mut mass) = (0.0, 0.0);
+        for (i, (px, b)) in rgb.chunks_exact(3).zip(base.chunks_exact(3)).enumerate() {
+            let w: f64 = px
+                .iter()
+                .zip(b)
+                .map(|(&p, &q)| f64::from(p.abs_diff(q)))
+                .sum();
+            sum += w * (i % width) as f64;
+            mass += w;
+        }
+        sum / mass
+    }
+
+    #[test]
+    fn a_target_moved_by_a_fraction_of_a_pixel_moves_the_image() {
+        let tissue = Tissue::new(TissueParams::default());
+        let size = 64;
+        assert_eq!(samples_per_side(size, size), 4);
+        assert_eq!(samples_per_side(224, 224), 1);
+        let mut renderer = Renderer::new(size as u32, size as u32);
+        // The needle far to the side; the target stepped by 0.3 mm, about a quarter of a pixel.
+        let needle = NeedlePose {
+            centre_mm: DVec3::new(400.0, 0.0, 100.0),
+            rotation: DQuat::IDENTITY,
+        };
+        let mut draw = |version: u64, targets: &[([f64; 3], [u8; 3])]| {
+            let view = SceneView {
+                tissue: &tissue,
+                needle,
+                jaws_mm: needle.centre_mm,
+                jaws_rotation: DQuat::IDENTITY,
+                targets,
+            };
+            let mut rgb = vec![0u8; size * size * 3];
+            renderer.render(&view, version, Eye::Centre, Output::Rgb(&mut rgb));
+            rgb
+        };
+        let base = draw(0, &[]);
+        let centroids: Vec<f64> = (0..8)
+            .map(|step| {
+                let rgb = draw(1 + step, &[([0.3 * step as f64, 0.0, 0.0], INGRESS_RGB)]);
+                change_centroid_x(&rgb, &base, size)
+            })
+            .collect();
+        let direction = (centroids[7] - centroids[0]).signum();
+        for pair in centroids.windows(2) {
+            let moved = (pair[1] - pair[0]) * direction;
+            assert!(
+                moved > 0.1 && moved < 0.4,
+                "the target's image moves by {moved:.3} px for 0.3 mm: {centroids:?}"
+            );
         }
     }
 }
