@@ -223,18 +223,28 @@ fn datasets_that_cannot_serve_the_run_are_refused_before_anything_is_written() {
     }
 }
 
+/// Every episode's commit record of the loose dataset at `data`.
+fn commits(data: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_dir(data.join("episodes"))
+        .unwrap()
+        .map(|entry| {
+            let commit = entry.unwrap().path().join("commit.json");
+            serde_json::from_slice(&std::fs::read(&commit).unwrap()).unwrap()
+        })
+        .collect()
+}
+
 fn episode_policies(data: &Path) -> Vec<(u64, String, u64)> {
-    let mut out = Vec::new();
-    for entry in std::fs::read_dir(data.join("episodes")).unwrap() {
-        let commit = entry.unwrap().path().join("commit.json");
-        let v: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(&commit).unwrap()).unwrap();
-        out.push((
-            v["episode_id"].as_u64().unwrap(),
-            v["policy"].as_str().unwrap().to_string(),
-            v["frames"]["rgb"].as_u64().unwrap_or(0),
-        ));
-    }
+    let mut out: Vec<_> = commits(data)
+        .iter()
+        .map(|v| {
+            (
+                v["episode_id"].as_u64().unwrap(),
+                v["policy"].as_str().unwrap().to_string(),
+                v["frames"]["rgb"].as_u64().unwrap_or(0),
+            )
+        })
+        .collect();
     out.sort();
     out
 }
@@ -819,15 +829,12 @@ fn train_record_stores_the_state_learners_episodes_for_an_image_learner() {
 
 /// How many stored episodes of `data` succeeded, and how many there are.
 fn successes(data: &Path) -> (u64, u64) {
-    let mut n = (0, 0);
-    for entry in std::fs::read_dir(data.join("episodes")).unwrap() {
-        let commit = entry.unwrap().path().join("commit.json");
-        let v: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(&commit).unwrap()).unwrap();
-        n.0 += u64::from(v["success"].as_bool().unwrap());
-        n.1 += 1;
-    }
-    n
+    let all = commits(data);
+    let won = all
+        .iter()
+        .filter(|v| v["success"].as_bool().unwrap())
+        .count();
+    (won as u64, all.len() as u64)
 }
 
 /// Playback draws the successful episodes by default, every one with `--all-episodes`, and
@@ -862,18 +869,19 @@ fn playback_draws_the_successful_episodes_unless_told_otherwise() {
     let failed = tmp.path().join("failed");
     record_with(&failed, "random", "6");
     assert_eq!(successes(&failed), (0, 6));
-    let run = |data: &Path, name: &str, extra: &[&str]| {
+    // A state-mode run at `alpha` for `steps` transitions: exit code, summary, stderr.
+    let train = |data: &Path, name: &str, alpha: &str, steps: &str, extra: &[&str]| {
         let out = tmp.path().join(name);
         let mut args = vec![
             "replay-train",
             "--alpha",
-            "1",
+            alpha,
             "--data",
             data.to_str().unwrap(),
             "--mode",
             "state",
             "--steps",
-            "300",
+            steps,
             "--config",
             &cfg,
             "--out",
@@ -881,10 +889,15 @@ fn playback_draws_the_successful_episodes_unless_told_otherwise() {
         ];
         args.extend_from_slice(extra);
         let (code, _, err) = hbl(&args);
-        let pool = std::fs::read(out.join("summary.json")).ok().map(|b| {
-            let v: serde_json::Value = serde_json::from_slice(&b).unwrap();
-            v["playback_pool"].as_u64().unwrap()
-        });
+        let summary = std::fs::read(out.join("summary.json"))
+            .ok()
+            .map(|b| serde_json::from_slice::<serde_json::Value>(&b).unwrap());
+        (code, summary, err)
+    };
+    // Playback alone: exit code, the playback pool's size, stderr.
+    let run = |data: &Path, name: &str, extra: &[&str]| {
+        let (code, summary, err) = train(data, name, "1", "300", extra);
+        let pool = summary.map(|v| v["playback_pool"].as_u64().unwrap());
         (code, pool, err)
     };
     let (code, pool, err) = run(&mixed, "default", &[]);
@@ -922,34 +935,14 @@ fn playback_draws_the_successful_episodes_unless_told_otherwise() {
     assert!(err.contains("cannot be used with"), "{err}");
     // Live episodes recorded with --record join playback by the same rule: only the
     // successful ones where playback draws the successful stored ones.
-    let out = tmp.path().join("rec");
-    let (code, _, err) = hbl(&[
-        "replay-train",
-        "--alpha",
-        "0.5",
-        "--data",
-        mixed.to_str().unwrap(),
-        "--mode",
-        "state",
-        "--steps",
-        "1200",
-        "--config",
-        &cfg,
-        "--record",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let (code, summary, err) = train(&mixed, "rec", "0.5", "1200", &["--record"]);
     assert_eq!(code, 0, "{err}");
-    let summary: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    let summary = summary.expect("summary.json");
     let recorded = summary["recorded_episodes"].as_u64().unwrap();
-    let mut live_won = 0;
-    for entry in std::fs::read_dir(mixed.join("episodes")).unwrap() {
-        let commit = entry.unwrap().path().join("commit.json");
-        let v: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(&commit).unwrap()).unwrap();
-        live_won += u64::from(v["policy"] == "replay-train:rec" && v["success"] == true);
-    }
+    let live_won = commits(&mixed)
+        .iter()
+        .filter(|v| v["policy"] == "replay-train:rec" && v["success"] == true)
+        .count() as u64;
     assert!(
         live_won < recorded,
         "a failed live episode to keep out: {summary}"
