@@ -151,18 +151,27 @@ pub(crate) fn quiet() -> bool {
 
 /// `--config` of `hbl train` and `hbl replay-train`: inline JSON when the argument, trimmed,
 /// starts with `{`, else the path of a JSON file; any subset of `config.json`'s fields over
-/// the defaults. Without the flag, the defaults.
+/// the defaults, which for image and mixed modes are the environment's
+/// (`DdqnConfig::image_defaults_for`). Without the flag, the defaults.
 pub(crate) fn ddqn_config(
     arg: Option<&str>,
     pretrain_steps: Option<u64>,
+    env: Option<&str>,
+    mode: crate::env::ObsMode,
 ) -> anyhow::Result<crate::rl::DdqnConfig> {
     use anyhow::Context;
+    let base = match env {
+        Some(env) if mode.has_image() => crate::rl::DdqnConfig::image_defaults_for(env),
+        _ => crate::rl::DdqnConfig::default(),
+    };
     let mut config = match arg {
-        None => crate::rl::DdqnConfig::default(),
-        Some(arg) if arg.trim_start().starts_with('{') => crate::rl::DdqnConfig::from_json_str(arg)
+        None => base,
+        Some(arg) if arg.trim_start().starts_with('{') => base
+            .with_json(arg)
             .context("--config: the inline JSON (it starts with `{`) is not a valid config")?,
-        // `from_file`'s error names the file already.
-        Some(arg) => crate::rl::DdqnConfig::from_file(std::path::Path::new(arg))
+        // `with_file`'s error names the file already.
+        Some(arg) => base
+            .with_file(std::path::Path::new(arg))
             .context("--config: cannot read the config file")?,
     };
     if let Some(steps) = pretrain_steps {

@@ -105,7 +105,7 @@ pub(crate) struct Args {
     teacher: Option<PathBuf>,
     /// Minibatches of encoder pre-training on the auxiliary state loss (image and mixed
     /// modes; 0: none, the encoder then learns beside Q-learning); overrides the config's
-    /// `pretrain_steps` (default 6000).
+    /// `pretrain_steps` (default 6000; 24000 for the surgery environments).
     #[arg(long)]
     pretrain_steps: Option<u64>,
 }
@@ -191,7 +191,20 @@ fn parse_range(text: &str) -> anyhow::Result<Range<u64>> {
 }
 
 impl Args {
-    /// The typed settings the flags say (reads `--config`; opens nothing else).
+    /// The environment whose image defaults the config starts from: `--env`, else the
+    /// dataset's, read from its manifest (where that cannot be read, opening the dataset
+    /// says why).
+    fn config_env(&self) -> Option<String> {
+        self.env.clone().or_else(|| {
+            let dir = self.data.as_deref()?;
+            crate::store::manifest::read_manifest(dir)
+                .ok()
+                .map(|m| m.env.name)
+        })
+    }
+
+    /// The typed settings the flags say (reads `--config` and the dataset's manifest; opens
+    /// nothing else).
     fn settings(&self) -> anyhow::Result<Settings> {
         Ok(Settings {
             alpha: self.alpha,
@@ -205,7 +218,12 @@ impl Args {
             playback: self.playback,
             steps: self.steps,
             out: self.out.clone(),
-            config: super::ddqn_config(self.config.as_deref(), self.pretrain_steps)?,
+            config: super::ddqn_config(
+                self.config.as_deref(),
+                self.pretrain_steps,
+                self.config_env().as_deref(),
+                self.mode,
+            )?,
             seed: self.seed,
             sim_latency_ms: self.sim_latency_ms,
             eval_workers: self.eval_workers,

@@ -73,7 +73,7 @@ pub(crate) struct Args {
     teacher: Option<PathBuf>,
     /// Minibatches of encoder pre-training on the auxiliary state loss (image and mixed
     /// modes; 0: none, the encoder then learns beside Q-learning); overrides the config's
-    /// `pretrain_steps` (default 6000).
+    /// `pretrain_steps` (default 6000; 24000 for the surgery environments).
     #[arg(long, conflicts_with = "resume")]
     pretrain_steps: Option<u64>,
 }
@@ -103,7 +103,12 @@ fn run_recording(args: &Args, dir: &std::path::Path) -> anyhow::Result<Outcome> 
     if args.workers == 0 {
         bail!("--workers must be at least 1");
     }
-    let config = super::ddqn_config(args.config.as_deref(), args.pretrain_steps)?;
+    let config = super::ddqn_config(
+        args.config.as_deref(),
+        args.pretrain_steps,
+        Some(&env),
+        args.mode,
+    )?;
     let cameras = args.cameras.unwrap_or_default();
     // Refused before the dataset is created, so that a refused run leaves nothing behind.
     if std::fs::read_dir(&out).is_ok_and(|mut d| d.next().is_some()) {
@@ -231,7 +236,12 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
             if args.workers == 0 {
                 bail!("--workers must be at least 1");
             }
-            let config = super::ddqn_config(args.config.as_deref(), args.pretrain_steps)?;
+            let config = super::ddqn_config(
+                args.config.as_deref(),
+                args.pretrain_steps,
+                Some(&env),
+                args.mode,
+            )?;
             let image_input = args.cameras.unwrap_or_default();
             if !args.mode.has_image() && image_input != ImageInput::Mono {
                 bail!("--cameras {image_input} needs --mode image or mixed");

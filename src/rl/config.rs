@@ -294,12 +294,45 @@ impl DdqnConfig {
         c
     }
 
+    /// The defaults for a learner that reads images of a 3D surgery scene: the encoder is
+    /// pre-trained on 80,000 observations for 24,000 updates (two-core halves, the learning
+    /// rate falling to a tenth, 5% of the observations held out to report the error on), four
+    /// times the budget of `Self::default()`. At 64 px the reach target is about two pixels
+    /// wide; with the default budget the curriculum peaks at 45% greedy success on
+    /// `surgery:reach`, with this one it reaches 90% on 3 of 3 seeds and holds 0.80–0.97 over
+    /// the last three evaluations (docs/experiments.md §2.6). State mode never pre-trains, so
+    /// these fields change nothing there.
+    pub fn fine_pretraining(mut self) -> Self {
+        self.pretrain_after = 80_000;
+        self.pretrain_steps = 24_000;
+        self.pretrain_halves = true;
+        self.pretrain_lr_end = 0.1;
+        self.pretrain_holdout = 0.05;
+        self
+    }
+
+    /// The defaults for a learner that reads environment `env`'s images (image and mixed
+    /// modes): the surgery scenes' targets are a millimetre or two, a couple of pixels at
+    /// 64 px, and their encoder needs four times the default pre-training to place them
+    /// (`fine_pretraining`); Needle Master's gates and needle read at the default budget.
+    pub fn image_defaults_for(env: &str) -> Self {
+        if env.starts_with("surgery:") {
+            Self::default().fine_pretraining()
+        } else {
+            Self::default()
+        }
+    }
+
     /// Reads a (possibly partial) JSON config over the defaults; unknown fields are errors.
     pub fn from_json_str(text: &str) -> Result<Self, RlError> {
+        Self::default().with_json(text)
+    }
+
+    /// Reads a (possibly partial) JSON config over this one; unknown fields are errors.
+    pub fn with_json(&self, text: &str) -> Result<Self, RlError> {
         let overrides: serde_json::Value =
             serde_json::from_str(text).map_err(|e| RlError::Config(format!("not JSON: {e}")))?;
-        let mut merged =
-            serde_json::to_value(Self::default()).map_err(|e| RlError::Config(e.to_string()))?;
+        let mut merged = serde_json::to_value(self).map_err(|e| RlError::Config(e.to_string()))?;
         merge_known(&mut merged, &overrides, "")?;
         let config: Self =
             serde_json::from_value(merged).map_err(|e| RlError::Config(e.to_string()))?;
@@ -309,8 +342,13 @@ impl DdqnConfig {
 
     /// Reads a config file (see `from_json_str`).
     pub fn from_file(path: &std::path::Path) -> Result<Self, RlError> {
+        Self::default().with_file(path)
+    }
+
+    /// Reads a config file over this one (see `with_json`).
+    pub fn with_file(&self, path: &std::path::Path) -> Result<Self, RlError> {
         let text = std::fs::read_to_string(path).map_err(|e| RlError::io(path, e))?;
-        Self::from_json_str(&text).map_err(|e| RlError::Format {
+        self.with_json(&text).map_err(|e| RlError::Format {
             path: path.to_path_buf(),
             message: e.to_string(),
         })

@@ -149,3 +149,108 @@ fn teacher_and_pretrain_steps_flags() {
         "{err}"
     );
 }
+
+/// The defaults an image learner starts from are its environment's: a surgery scene's encoder
+/// pre-trains four times as long as Needle Master's (`DdqnConfig::fine_pretraining`), whether
+/// `--env` names the environment or the dataset does; state mode keeps the plain defaults;
+/// `--config` and then `--pretrain-steps` override field by field.
+#[test]
+fn image_runs_start_from_their_environments_defaults_and_flags_override_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("reach-data");
+    let (code, _, err) = hbl(&[
+        "record",
+        "--env",
+        "surgery:reach",
+        "--policy",
+        "random",
+        "--episodes",
+        "1",
+        "--size",
+        "16",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let data = data.to_str().unwrap().to_string();
+    // (arguments, pretrain_after, pretrain_steps, pretrain_halves)
+    let cases: [(&[&str], u64, u64, bool); 6] = [
+        (
+            &["--env", "surgery:reach", "--mode", "image"],
+            80_000,
+            24_000,
+            true,
+        ),
+        (&["--data", &data, "--mode", "image"], 80_000, 24_000, true),
+        (&["--data", &data, "--mode", "mixed"], 80_000, 24_000, true),
+        (&["--data", &data, "--mode", "state"], 20_000, 6_000, false),
+        (
+            &["--env", "needle:two-gates", "--mode", "image"],
+            20_000,
+            6_000,
+            false,
+        ),
+        (
+            &[
+                "--data",
+                &data,
+                "--mode",
+                "image",
+                "--config",
+                r#"{"pretrain_after": 3000, "pretrain_halves": false}"#,
+                "--pretrain-steps",
+                "7",
+            ],
+            3_000,
+            7,
+            false,
+        ),
+    ];
+    for (i, (flags, after, steps, halves)) in cases.into_iter().enumerate() {
+        let run = tmp.path().join(format!("run{i}"));
+        let mut args = vec![
+            "replay-train",
+            "--alpha",
+            "0",
+            "--size",
+            "16",
+            "--steps",
+            "40",
+            "--out",
+            run.to_str().unwrap(),
+        ];
+        args.extend(flags);
+        let (code, _, err) = hbl(&args);
+        assert_eq!(code, 0, "{flags:?}: {err}");
+        let c = config_json(&run);
+        assert_eq!(
+            (
+                &c["pretrain_after"],
+                &c["pretrain_steps"],
+                &c["pretrain_halves"]
+            ),
+            (&after.into(), &steps.into(), &halves.into()),
+            "{flags:?}"
+        );
+    }
+    // `hbl train` reads the same defaults.
+    let run = tmp.path().join("train");
+    let (code, _, err) = hbl(&[
+        "train",
+        "--env",
+        "surgery:reach",
+        "--mode",
+        "image",
+        "--size",
+        "16",
+        "--steps",
+        "40",
+        "--workers",
+        "1",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(config_json(&run)["pretrain_steps"], 24_000);
+    assert_eq!(config_json(&run)["pretrain_lr_end"], 0.1);
+}
