@@ -8,7 +8,8 @@ flat index of hbl's discrete action bins); the observation space is a float32 `B
 Seeding follows `hbl env run`: `reset(seed=S)` starts episode 0 of run seed S, and every
 `reset()` after it the next episode of that run, each simulator reset with
 `hbl.episode_seed(S, k)` (in `info["episode_seed"]`); a first `reset()` without a seed draws
-the run seed from `self.np_random`.
+the run seed from `self.np_random`. `reset(options={"episode_seed": E})` resets the simulator
+with E itself (a stored episode's `seed`), to replay that episode.
 """
 
 from __future__ import annotations
@@ -147,7 +148,15 @@ class HblEnv(gym.Env):
             self._run_seed, self._episode = int(self.np_random.integers(0, 2**63)), 0
         else:
             self._episode += 1
-        episode_seed = _hbl.episode_seed(self._run_seed, self._episode)
+        if options and "episode_seed" in options:
+            # A stored episode's own simulator seed (its `seed` in the episode table).
+            episode_seed = int(options["episode_seed"])
+            if not 0 <= episode_seed < _U64:
+                raise ValueError(
+                    f"reset(options={{'episode_seed': ...}}): {episode_seed} is not in 0..2**64"
+                )
+        else:
+            episode_seed = _hbl.episode_seed(self._run_seed, self._episode)
         state, image = self._raw.reset(episode_seed)
         info = {
             # A numpy uint64, so SyncVectorEnv batches it (a Python int over 2**63 overflows

@@ -100,3 +100,70 @@ def test_bad_arguments_name_themselves(exc, needle, kwargs):
 def test_step_before_reset_is_refused():
     with pytest.raises(RuntimeError, match="reset"):
         hbl.make("needle:two-gates").step(0)
+
+
+def test_reset_with_an_episode_seed_replays_that_episode():
+    env = hbl.make("surgery:reach", obs="state")
+    obs, info = env.reset(seed=5)
+    again, info2 = env.reset(options={"episode_seed": int(info["episode_seed"])})
+    assert np.array_equal(obs, again) and info2["episode_seed"] == info["episode_seed"]
+    other, _ = env.reset(options={"episode_seed": int(info["episode_seed"]) + 1})
+    assert not np.array_equal(obs, other)
+    with pytest.raises(ValueError, match="episode_seed"):
+        env.reset(options={"episode_seed": -1})
+
+
+@pytest.mark.parametrize(
+    "env_id,observations,cameras",
+    [
+        ("needle:two-gates", "state", []),
+        ("needle:two-gates", "image", ["rgb"]),
+        ("surgery:reach", "dict", ["left", "rgb", "right"]),
+    ],
+)
+def test_the_minari_entry_point_has_the_exports_spaces(env_id, observations, cameras):
+    from hbl import minari_env
+
+    # As Minari's recover_environment() builds it: gymnasium.make over the exported env spec.
+    spec = gym.envs.registration.EnvSpec(
+        id="hbl/test-minari-v0",
+        entry_point="hbl.minari_env:make",
+        kwargs={"env": env_id, "observations": observations, "cameras": cameras, "size": SIZE},
+    )
+    env = gym.make(spec, render_mode="rgb_array").unwrapped
+    assert isinstance(env, minari_env.MinariEnv)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env)
+    unexpected = [str(w.message) for w in caught if "infinity" not in str(w.message)]
+    assert not unexpected, unexpected
+    assert isinstance(env.action_space, gym.spaces.Box) and env.action_space.dtype == np.float64
+    dims = env.hbl_spec["action"]["dims"]
+    assert env.action_space.shape == (len(dims),)
+    obs, _ = env.reset(seed=3)
+    if observations == "dict":
+        assert sorted(obs) == sorted(["state"] + cameras)
+        assert all(obs[c].shape == (SIZE, SIZE, 3) for c in cameras)
+    # A discrete action's executed values, moved by less than half a bin, step that action.
+    plain = hbl.make(env_id, obs="state")
+    plain.reset(seed=3)
+    width = np.array([(d["high"] - d["low"]) / (d["bins"] - 1) for d in dims])
+    for index, shift in ((1, 0.4), (plain.action_space.n - 2, -0.4)):
+        state, r_plain, *_, info = plain.step(index)
+        low, high = env.action_space.low, env.action_space.high
+        obs, r, *_ = env.step(np.clip(info["executed_action"] + shift * width, low, high))
+        got = obs if observations == "state" else obs.get("state") if observations == "dict" else None
+        assert r == r_plain
+        if got is not None:
+            assert np.array_equal(got, state), index
+    with pytest.raises(ValueError, match="not in"):
+        env.step(env.action_space.high * 2)
+
+
+def test_the_minari_entry_point_refuses_what_it_cannot_build():
+    from hbl import minari_env
+
+    with pytest.raises(ValueError, match="no RGB camera 'thermal'"):
+        minari_env.make("surgery:reach", observations="image", cameras=["thermal"])
+    with pytest.raises(ValueError, match="observations"):
+        minari_env.make("needle:two-gates", observations="source")

@@ -247,11 +247,22 @@ fn minari(args: &Args, episodes: Option<export::EpisodeList>) -> anyhow::Result<
         }
     );
     println!("env_spec          {}", s.env_id);
-    if !s.recoverable {
-        println!(
-            "note: recover_environment() needs hbl's Python package ({}), which is not built yet; the episodes load without it",
-            export::minari::ENTRY_POINT
-        );
+    if !s.source_env_spec {
+        let options = crate::sim::EnvOptions {
+            reward_version: s.reward_version.clone(),
+            ..crate::sim::EnvOptions::default()
+        };
+        match crate::sim::make_env_with(&s.env, &options) {
+            Ok(_) => println!(
+                "recover_environment() builds {} with the export's spaces through hbl's Python package ({})",
+                s.env,
+                export::minari::ENTRY_POINT
+            ),
+            Err(e) => println!(
+                "note: recover_environment() cannot build {} with reward {}: {e}; the episodes load without it",
+                s.env, s.reward_version
+            ),
+        }
     }
     for n in &s.notes {
         println!("mapped   {} -> {}", n.field, n.placement);

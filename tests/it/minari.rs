@@ -44,6 +44,7 @@ fn expected(ds_dir: &Path, out: &Path) {
             "terminated": c.terminated,
             "truncated": c.truncated,
             "action_index": c.action_index.iter().map(|x| x.map_or(-1, i64::from)).collect::<Vec<_>>(),
+            "seed": e.seed,
         }));
         for cam in &m.cameras {
             let mut r = ds.frames(e.episode_id, &cam.spec.name).unwrap();
@@ -89,11 +90,39 @@ for i, (ep, e) in enumerate(zip(ds.iterate_episodes(), exp)):
     assert ep.infos["hbl_action_index"].tolist() == e["action_index"], i
     assert ep.infos["step"].tolist() == list(range(t + 1)), ep.infos["step"]
 assert ds.env_spec.id.startswith("hbl/needle-two-gates-v"), ds.env_spec
-try:
-    ds.recover_environment()
-    raise SystemExit("recover_environment() made an environment without hbl's Python package")
-except ModuleNotFoundError:
-    pass
+# The recovered environment has the export's spaces and replays every stored episode from its
+# seed with the stored (executed) actions: the same states, rewards and ending; its live frames
+# are the stored ones up to the stored video's lossy coding.
+env = ds.recover_environment()
+assert env.observation_space == ds.observation_space, (env.observation_space, ds.observation_space)
+assert env.action_space == ds.action_space, (env.action_space, ds.action_space)
+for i, e in enumerate(exp):
+    t = len(e["rewards"])
+    obs, _ = env.reset(options={"episode_seed": e["seed"]})
+    seen, rewards, ends = [obs], [], None
+    for a in e["actions"]:
+        obs, r, term, trunc, _ = env.step(np.array(a))
+        seen.append(obs)
+        rewards.append(r)
+        ends = (term, trunc)
+    assert ends == (e["terminated"], e["truncated"]), (i, ends)
+    assert rewards == e["rewards"], i
+    if mode != "image":
+        states = np.array([o["state"] if mode == "dict" else o for o in seen])
+        assert states.dtype == np.float32 and np.array_equal(states, np.array(e["state"], dtype=np.float32)), i
+    if mode != "state":
+        live = np.array([o["rgb"] if mode == "dict" else o for o in seen])
+        stored = np.frombuffer((exp_dir / f"frames-{i}-rgb.bin").read_bytes(), dtype=np.uint8)
+        err = np.abs(live.reshape(-1).astype(np.int16) - stored.astype(np.int16)).mean()
+        space = env.observation_space["rgb"] if mode == "dict" else env.observation_space
+        assert live.dtype == np.uint8 and live.shape == (t + 1,) + space.shape, live.shape
+        # (H.264 at 32 px: about 3 levels of 255 on average here.)
+        assert err < 5.0, (i, err)
+    try:
+        env.step(np.array([7.0]))
+        raise SystemExit("an action outside the Box was taken")
+    except ValueError as x:
+        assert "not in" in str(x), x
 print("ok", ds.total_episodes, ds.total_steps)
 "#;
 
@@ -134,7 +163,8 @@ fn minari_load_dataset_reads_our_export_in_every_observation_mode() {
             &id,
         ]);
         assert!(
-            stdout.contains("recover_environment() needs hbl's Python package"),
+            stdout.contains("recover_environment() builds needle:two-gates")
+                && stdout.contains("hbl.minari_env:make"),
             "{stdout}"
         );
         assert!(stdout.contains(&format!("({format} storage)")), "{stdout}");

@@ -79,8 +79,12 @@ pub struct MinariSummary {
     pub action_space: String,
     /// The Gymnasium environment id the env spec names.
     pub env_id: String,
-    /// Whether `recover_environment()` can make the environment today.
-    pub recoverable: bool,
+    /// The env spec is the source's own (a dataset hbl imported from Minari): what
+    /// `recover_environment()` makes is the source's environment. Otherwise it names
+    /// `meta::ENTRY_POINT` over the hbl environment `env`.
+    pub source_env_spec: bool,
+    /// The hbl environment the episodes were recorded in.
+    pub env: String,
     pub infos: Vec<String>,
     pub notes: Vec<FieldNote>,
     pub bytes: u64,
@@ -123,7 +127,7 @@ pub fn export_minari(src: &Path, out: &Path, opts: &MinariOptions) -> Result<Min
         sidecar: sidecar.as_ref(),
     };
     match plan.write(&episodes, out, &dataset_id, mode) {
-        Ok((steps, infos, env_id, recoverable)) => {
+        Ok((steps, infos, env_id, source_env_spec)) => {
             let dataset_bytes = crate::export::exported_bytes(&ds, &episodes)?;
             Ok(MinariSummary {
                 out: out.to_path_buf(),
@@ -135,7 +139,8 @@ pub fn export_minari(src: &Path, out: &Path, opts: &MinariOptions) -> Result<Min
                 observation_space: plan.layout.space.describe(),
                 action_space: plan.action_space.describe(),
                 env_id,
-                recoverable,
+                source_env_spec,
+                env: m.env.name.clone(),
                 infos,
                 notes,
                 bytes: crate::export::lerobot::dir_size(out),
@@ -288,7 +293,7 @@ struct Plan<'a> {
 
 impl Plan<'_> {
     /// Writes every episode, then the dataset metadata. Returns the steps, the info keys, the
-    /// env id and whether the environment can be recovered.
+    /// env id and whether the env spec is the source's own.
     fn write(
         &self,
         episodes: &[CommitRecord],
@@ -317,7 +322,7 @@ impl Plan<'_> {
                 .and_then(Value::as_str)
                 .map(str::to_string)
         });
-        let (env_spec, env_id, recoverable) = match source_spec {
+        let (env_spec, env_id, source_env_spec) = match source_spec {
             Some(spec) => {
                 let id = serde_json::from_str::<Value>(&spec)
                     .ok()
@@ -325,11 +330,27 @@ impl Plan<'_> {
                     .unwrap_or_default();
                 (spec, id, true)
             }
-            None => (
-                meta::env_spec_json(&m.env, mode, self.reward),
-                meta::gym_env_id(&m.env),
-                false,
-            ),
+            None => {
+                let cameras: Vec<&str> = self
+                    .layout
+                    .parts
+                    .iter()
+                    .filter_map(|(_, p)| match p {
+                        Part::Camera { name } => Some(name.as_str()),
+                        Part::State { .. } => None,
+                    })
+                    .collect();
+                let size_px = m
+                    .cameras
+                    .iter()
+                    .find(|c| cameras.contains(&c.spec.name.as_str()))
+                    .map_or(64, |c| c.spec.width_px);
+                (
+                    meta::env_spec_json(&m.env, mode, self.reward, &cameras, size_px),
+                    meta::gym_env_id(&m.env),
+                    false,
+                )
+            }
         };
         let policies: std::collections::BTreeSet<&str> =
             episodes.iter().map(|e| e.policy.as_str()).collect();
@@ -357,7 +378,7 @@ impl Plan<'_> {
             "hbl": hbl,
         });
         meta::write_json(&data.join(meta::METADATA_FILE), &metadata)?;
-        Ok((steps, info_keys, env_id, recoverable))
+        Ok((steps, info_keys, env_id, source_env_spec))
     }
 
     /// One episode's record batch (`T + 1` rows) and its info keys.

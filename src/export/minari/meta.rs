@@ -24,8 +24,9 @@ pub const MINARI_VERSION: &str = "0.5.4";
 /// The directory of an imported hbl dataset that keeps what hbl has no place for.
 pub const SIDECAR_DIR: &str = "minari";
 pub const SOURCE_FILE: &str = "source.json";
-/// The Python entry point an exported env spec names (the package does not exist yet).
-pub const ENTRY_POINT: &str = "hbl.gym:make";
+/// The Python entry point an exported env spec names: `make` in hbl's Python package
+/// (`python/hbl/minari_env.py`), which builds the environment with the export's spaces.
+pub const ENTRY_POINT: &str = "hbl.minari_env:make";
 
 /// Which part of an observation a layout entry is.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -118,8 +119,16 @@ pub fn gym_env_id(env: &EnvSpec) -> String {
     format!("hbl/{name}-v{}", env.version)
 }
 
-/// The `env_spec` text of an exported hbl dataset (Gymnasium's `EnvSpec.to_json`).
-pub fn env_spec_json(env: &EnvSpec, observations: &str, reward: &str) -> String {
+/// The `env_spec` text of an exported hbl dataset (Gymnasium's `EnvSpec.to_json`); its kwargs
+/// are `ENTRY_POINT`'s: the environment, the observation mode, the reward version, and the
+/// exported cameras with their side in px.
+pub fn env_spec_json(
+    env: &EnvSpec,
+    observations: &str,
+    reward: &str,
+    cameras: &[&str],
+    size_px: u32,
+) -> String {
     json!({
         "id": gym_env_id(env),
         "entry_point": ENTRY_POINT,
@@ -128,7 +137,13 @@ pub fn env_spec_json(env: &EnvSpec, observations: &str, reward: &str) -> String 
         "max_episode_steps": env.max_steps,
         "order_enforce": true,
         "disable_env_checker": false,
-        "kwargs": {"env": env.name, "observations": observations, "reward": reward},
+        "kwargs": {
+            "env": env.name,
+            "observations": observations,
+            "reward": reward,
+            "cameras": cameras,
+            "size": size_px,
+        },
         "additional_wrappers": [],
         "vector_entry_point": null,
     })
