@@ -67,7 +67,7 @@ fn main() {
     if wants("steps") {
         for task in [Task::Reach, Task::Suture] {
             let mut env = SurgeryEnv::new(task, &SurgeryOptions::default()).expect("env");
-            let spec = hbl::sim::surgery::action_spec(task);
+            let spec = hbl::sim::surgery::action_spec(task, 1.0);
             let mut expert = SurgeryExpert::new(task, &spec, SurgeryExpertConfig::default());
             let (rate, len, _) = run(&mut env, &mut expert, |_| Duration::ZERO);
             println!(
@@ -92,7 +92,7 @@ fn main() {
             },
         )
         .expect("env");
-        let spec = hbl::sim::surgery::action_spec(Task::Suture);
+        let spec = hbl::sim::surgery::action_spec(Task::Suture, 1.0);
         let mut expert = SurgeryExpert::new(Task::Suture, &spec, SurgeryExpertConfig::default());
         let mut left = vec![0u8; (size * size * 3) as usize];
         let mut right = left.clone();
@@ -123,7 +123,7 @@ fn main() {
                 ..SurgeryOptions::default()
             };
             let mut env = SurgeryEnv::new(Task::Suture, &options).expect("env");
-            let spec = hbl::sim::surgery::action_spec(Task::Suture);
+            let spec = hbl::sim::surgery::action_spec(Task::Suture, 1.0);
             let mut expert =
                 SurgeryExpert::new(Task::Suture, &spec, SurgeryExpertConfig::default());
             let (rate, _, _) = run(&mut env, &mut expert, |_| Duration::ZERO);

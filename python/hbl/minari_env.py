@@ -11,7 +11,8 @@ were recorded in, with the export's own spaces rather than `hbl.make`'s:
 
 The env spec's kwargs say which: `env` (hbl's name), `observations`, `reward` (the reward
 version the export carries; the environment computes it live, so it must be one that hbl
-computes live), `cameras` (the exported camera names) and `size` (their side in px). Exports
+computes live), `cameras` (the exported camera names), `size` (their side in px) and, for a
+surgery environment, `step_mm` (its step size: the range of the translation actions). Exports
 made before `cameras` and `size` were written name no camera: state observations only.
 
 `reset(seed=S)` starts episode 0 of run seed S, as `hbl.make`'s environments do;
@@ -70,6 +71,7 @@ class MinariEnv(gym.Env):
         reward: str = "v1",
         cameras: list[str] | None = None,
         size: int = 64,
+        step_mm: float = 1.0,
         render_mode: str | None = None,
     ):
         if observations not in ("state", "image", "dict"):
@@ -80,7 +82,9 @@ class MinariEnv(gym.Env):
         cameras = list(cameras or [])
         if observations == "image" and len(cameras) != 1:
             raise ValueError(f"make(observations='image') needs one camera, got {cameras!r}")
-        inner = HblEnv(env, obs="state", size=size, reward=reward, render_mode=render_mode)
+        inner = HblEnv(
+            env, obs="state", size=size, reward=reward, step_mm=step_mm, render_mode=render_mode
+        )
         self._env = inner
         self.render_mode = render_mode
         self.metadata = inner.metadata

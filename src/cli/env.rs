@@ -56,7 +56,7 @@ pub(crate) struct RunArgs {
     /// Print JSON lines instead of a table.
     #[arg(long)]
     json: bool,
-    /// Surgery: translation per unit action, mm.
+    /// Surgery: the translation step, mm (the action range: executed translations are mm).
     #[arg(long, default_value_t = 1.0)]
     step_mm: f64,
     /// Surgery: wall-clock sleep per step, ms (the paper's simulator: 600).
@@ -109,7 +109,7 @@ fn list() -> anyhow::Result<Outcome> {
         spec.max_steps
     )?;
     for task in [sim::surgery::Task::Reach, sim::surgery::Task::Suture] {
-        let spec = sim::surgery::env_spec(task);
+        let spec = sim::surgery::env_spec(task, 1.0);
         writeln!(
             out,
             "  ({}: state {} floats, {} actions, at most {} steps, cameras rgb left right depth)",

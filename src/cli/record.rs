@@ -43,7 +43,8 @@ pub(crate) struct Args {
     /// Record shard K of N (0-based): ids ≡ K mod N, to be joined by `hbl store merge`.
     #[arg(long)]
     shard: Option<String>,
-    /// Surgery: translation per unit action in mm.
+    /// Surgery: the translation step in mm; the dataset's action range records it (the
+    /// executed translations are millimetres), so an append needs the same step.
     #[arg(long, default_value_t = 1.0)]
     step_mm: f64,
     /// Injected wall-clock latency per live step in ms (emulates a slow simulator).

@@ -491,6 +491,13 @@ pub(crate) fn run_settings(s: &Settings) -> anyhow::Result<hybrid::ReplayTrainSu
         sim_latency_ms: s.sim_latency_ms,
         ..EnvOptions::default()
     };
+    // Live environments move as the dataset's episodes did (a surgery dataset's step size).
+    let live_options = match &data {
+        Some(d) if d.manifest().env.name == env => {
+            sim::options_for_recorded(&d.manifest().env, live_options)
+        }
+        _ => live_options,
+    };
     let eval_options = EnvOptions {
         sim_latency_ms: 0,
         ..live_options.clone()

@@ -420,6 +420,15 @@ fn check_live_envs(
     Ok(())
 }
 
+/// An action space in words: `dx[-1, 1]×3 dy[-1, 1]×3` (each dimension's range and bins).
+fn describe_actions(a: &crate::spec::ActionSpec) -> String {
+    a.dims
+        .iter()
+        .map(|d| format!("{}[{}, {}]×{}", d.name, d.low, d.high, d.bins))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
 /// The playback environments (none when α = 0); refused, before anything is written, when
 /// the dataset cannot serve the run.
 fn playback_slots(plan: &ReplayTrainPlan) -> Result<Vec<PlaySlot>, HybridError> {
@@ -431,14 +440,14 @@ fn playback_slots(plan: &ReplayTrainPlan) -> Result<Vec<PlaySlot>, HybridError> 
     let m = &data.manifest().env;
     if m.name != spec.name || m.state_dim != spec.state_dim || m.action != spec.action {
         return Err(HybridError::Plan(format!(
-            "dataset {} holds {} ({} states, {} actions), the run trains {} ({} states, {} actions)",
+            "dataset {} holds {} ({} states, actions {}), the run trains {} ({} states, actions {})",
             data.dir().display(),
             m.name,
             m.state_dim,
-            m.action.n_actions(),
+            describe_actions(&m.action),
             spec.name,
             spec.state_dim,
-            spec.action.n_actions()
+            describe_actions(&spec.action)
         )));
     }
     (0..plan.playback_envs.max(1))

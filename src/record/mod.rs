@@ -221,6 +221,9 @@ pub type ProgressFn<'a> = &'a (dyn Fn(u64, u64) + Sync);
 fn env_options(plan: &RecordPlan) -> EnvOptions {
     EnvOptions {
         image_size_px: plan.size_px,
+        step_size_mm: plan.step_size_mm,
+        sim_latency_ms: plan.sim_latency_ms,
+        reset_latency_ms: plan.reset_latency_ms,
         ..EnvOptions::default()
     }
 }

@@ -88,6 +88,20 @@ pub const ENVIRONMENTS: &[EnvEntry] = &[
     },
 ];
 
+/// `options` with what makes environment `spec.name` produce the spec a dataset recorded: a
+/// surgery dataset's translation range is its step size (`surgery::action_spec`), so live
+/// environments beside its playback move as its episodes did. (Datasets recorded before the
+/// range carried the step size say ±1 mm whatever it was.)
+pub fn options_for_recorded(spec: &EnvSpec, options: EnvOptions) -> EnvOptions {
+    match spec.action.dims.first() {
+        Some(d) if spec.name.starts_with("surgery:") => EnvOptions {
+            step_size_mm: d.high,
+            ..options
+        },
+        _ => options,
+    }
+}
+
 /// Every behaviour-policy name pattern `make_policy` accepts.
 pub const POLICIES: &[EnvEntry] = &[
     EnvEntry {

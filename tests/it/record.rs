@@ -541,3 +541,45 @@ fn surgery_tasks_record_with_stereo_and_depth_and_reshape_v1_exactly() {
         );
     }
 }
+
+/// `--sim-latency-ms` and `--reset-latency-ms` reach the recording environments (they
+/// emulate a slow simulator; the paper's took 600 ms a step): a run takes at least its steps'
+/// and resets' latency (one worker: they add up).
+#[test]
+fn simulator_latency_options_slow_the_recording() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("slow");
+    let started = std::time::Instant::now();
+    let (code, stdout, err) = hbl(&[
+        "record",
+        "--env",
+        "needle:two-gates",
+        "--policy",
+        "straight",
+        "--episodes",
+        "2",
+        "--workers",
+        "1",
+        "--cameras",
+        "none",
+        "--sim-latency-ms",
+        "10",
+        "--reset-latency-ms",
+        "200",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let elapsed_ms = started.elapsed().as_millis() as u64;
+    assert_eq!(code, 0, "{err}");
+    let steps: u64 = ::hbl::store::Dataset::open(&out)
+        .unwrap()
+        .episodes()
+        .iter()
+        .map(|e| u64::from(e.length))
+        .sum();
+    assert!(steps > 0, "{stdout}");
+    assert!(
+        elapsed_ms >= steps * 10 + 2 * 200,
+        "{steps} steps and 2 resets in {elapsed_ms} ms"
+    );
+}

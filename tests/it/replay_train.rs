@@ -953,3 +953,84 @@ fn playback_draws_the_successful_episodes_unless_told_otherwise() {
         "{summary}"
     );
 }
+
+/// A surgery dataset recorded at another step size says so in its spec (the translation
+/// actions' range is the step in mm, and the stored executed actions are millimetres): an
+/// append at the default step is refused and leaves it as it was, and replay-train's live
+/// environments move as its episodes did.
+#[test]
+fn a_surgery_datasets_step_size_is_kept_by_append_and_live_environments() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("half");
+    let rec = |extra: &[&str]| {
+        let mut args = vec![
+            "record",
+            "--env",
+            "surgery:reach",
+            "--policy",
+            "random",
+            "--episodes",
+            "2",
+            "--cameras",
+            "none",
+            "--out",
+            data.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        hbl(&args)
+    };
+    let (code, _, err) = rec(&["--step-mm", "0.5"]);
+    assert_eq!(code, 0, "{err}");
+    let ds = ::hbl::store::Dataset::open(&data).unwrap();
+    let dims = &ds.manifest().env.action.dims;
+    assert!(
+        dims.iter().all(|d| (d.low, d.high) == (-0.5, 0.5)),
+        "{dims:?}"
+    );
+    let cols = ds.read_step_columns(ds.episodes()[0].episode_id).unwrap();
+    let moved: Vec<f64> = cols
+        .action
+        .iter()
+        .copied()
+        .filter(|a| a.is_finite())
+        .collect();
+    assert!(!moved.is_empty() && moved.iter().all(|a| [-0.5, 0.0, 0.5].contains(a)));
+    assert!(
+        moved.contains(&0.5),
+        "a random policy steps +0.5 mm somewhere: {moved:?}"
+    );
+    // At the default step, an append is refused; nothing is added.
+    let (code, _, err) = rec(&["--append"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("cannot append"), "{err}");
+    assert_eq!(
+        ::hbl::store::Dataset::open(&data).unwrap().episodes().len(),
+        2
+    );
+    let (code, _, err) = rec(&["--append", "--step-mm", "0.5"]);
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(
+        ::hbl::store::Dataset::open(&data).unwrap().episodes().len(),
+        4
+    );
+    // Live environments beside its playback step 0.5 mm too.
+    let run = tmp.path().join("run");
+    let (code, _, err) = hbl(&[
+        "replay-train",
+        "--alpha",
+        "0.5",
+        "--data",
+        data.to_str().unwrap(),
+        "--all-episodes",
+        "--steps",
+        "300",
+        "--config",
+        &config(tmp.path()),
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("run.json")).unwrap()).unwrap();
+    assert_eq!(info["spec"]["action"]["dims"][0]["high"], 0.5, "{info}");
+}

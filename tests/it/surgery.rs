@@ -20,7 +20,7 @@ fn env(task: Task) -> SurgeryEnv {
 
 /// The flat action index of per-dimension values in {−1, 0, +1}.
 fn action(task: Task, values: &[f64]) -> u32 {
-    let spec = surgery::action_spec(task);
+    let spec = surgery::action_spec(task, 1.0);
     let bins: Vec<u32> = spec
         .dims
         .iter()

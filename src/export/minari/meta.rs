@@ -120,8 +120,8 @@ pub fn gym_env_id(env: &EnvSpec) -> String {
 }
 
 /// The `env_spec` text of an exported hbl dataset (Gymnasium's `EnvSpec.to_json`); its kwargs
-/// are `ENTRY_POINT`'s: the environment, the observation mode, the reward version, and the
-/// exported cameras with their side in px.
+/// are `ENTRY_POINT`'s: the environment, the observation mode, the reward version, the
+/// exported cameras with their side in px, and a surgery environment's step size.
 pub fn env_spec_json(
     env: &EnvSpec,
     observations: &str,
@@ -129,6 +129,19 @@ pub fn env_spec_json(
     cameras: &[&str],
     size_px: u32,
 ) -> String {
+    let mut kwargs = json!({
+        "env": env.name,
+        "observations": observations,
+        "reward": reward,
+        "cameras": cameras,
+        "size": size_px,
+    });
+    // A surgery environment's translation range is its step size in mm.
+    if env.name.starts_with("surgery:")
+        && let Some(d) = env.action.dims.first()
+    {
+        kwargs["step_mm"] = json!(d.high);
+    }
     json!({
         "id": gym_env_id(env),
         "entry_point": ENTRY_POINT,
@@ -137,13 +150,7 @@ pub fn env_spec_json(
         "max_episode_steps": env.max_steps,
         "order_enforce": true,
         "disable_env_checker": false,
-        "kwargs": {
-            "env": env.name,
-            "observations": observations,
-            "reward": reward,
-            "cameras": cameras,
-            "size": size_px,
-        },
+        "kwargs": kwargs,
         "additional_wrappers": [],
         "vector_entry_point": null,
     })

@@ -9,7 +9,7 @@
 //!
 //! Tasks: `surgery:reach` — the needle starts held at a fixed pose, a target is drawn
 //! uniformly over the tissue surface from the episode seed, the tip must come within 2 mm;
-//! 27 actions (x, y, z steps of −1, 0, +1 × `step_mm`). `surgery:suture` — the needle starts
+//! 27 actions (x, y, z steps of −`step_mm`, 0, +`step_mm`, executed values in mm). `surgery:suture` — the needle starts
 //! 5 mm above the ingress target (±1 mm in x and y from the seed); the tip must pierce at the
 //! ingress and leave through the egress 8 mm away; 81 actions (the reach ones × a roll of −1,
 //! 0, +1 × `rotation_step_rad` about the needle's arc axis, which drives the tip along its
@@ -233,8 +233,10 @@ impl SurgeryOptions {
     }
 }
 
-/// The action space of a task: `dx`, `dy`, `dz` (and `droll` for suture), 3 bins over [−1, 1].
-pub fn action_spec(task: Task) -> ActionSpec {
+/// The action space of a task: `dx`, `dy`, `dz`, 3 bins over [−`step_mm`, `step_mm`] — the
+/// executed values are the translation in mm, so a dataset's spec records the step size it
+/// was recorded with — and for suture `droll`, 3 bins over [−1, 1] (× the rotation step).
+pub fn action_spec(task: Task, step_mm: f64) -> ActionSpec {
     let names: &[&str] = match task {
         Task::Reach => &["dx", "dy", "dz"],
         Task::Suture => &["dx", "dy", "dz", "droll"],
@@ -242,11 +244,14 @@ pub fn action_spec(task: Task) -> ActionSpec {
     ActionSpec {
         dims: names
             .iter()
-            .map(|n| ActionDim {
-                name: (*n).into(),
-                bins: 3,
-                low: -1.0,
-                high: 1.0,
+            .map(|n| {
+                let half = if *n == "droll" { 1.0 } else { step_mm };
+                ActionDim {
+                    name: (*n).into(),
+                    bins: 3,
+                    low: -half,
+                    high: half,
+                }
             })
             .collect(),
     }
@@ -275,14 +280,14 @@ pub fn state_names() -> Vec<String> {
     names
 }
 
-/// The spec of a surgery task.
-pub fn env_spec(task: Task) -> EnvSpec {
+/// The spec of a surgery task at a step size (mm per translation step; 1 by default).
+pub fn env_spec(task: Task, step_mm: f64) -> EnvSpec {
     EnvSpec {
         name: task.env_name().into(),
         version: SURGERY_ENV_VERSION,
         state_dim: STATE_DIM as u32,
         state_names: state_names(),
-        action: action_spec(task),
+        action: action_spec(task, step_mm),
         control_period_ns: CONTROL_PERIOD_NS,
         max_steps: MAX_STEPS,
         sim_state_fields: Record::fields(),
@@ -357,7 +362,7 @@ impl SurgeryEnv {
     /// An environment for `task`; call `reset` before stepping.
     pub fn new(task: Task, options: &SurgeryOptions) -> Result<SurgeryEnv, EnvError> {
         options.validate()?;
-        let spec = env_spec(task);
+        let spec = env_spec(task, options.step_mm);
         spec.validate().map_err(EnvError::InvalidOption)?;
         let cameras = cameras(options.image_size_px);
         for c in &cameras {
@@ -803,9 +808,9 @@ impl Env for SurgeryEnv {
         out.action_index = action_index;
 
         let from = self.command;
-        let step = self.options.step_mm;
+        // The executed translation values are millimetres (`action_spec`).
         let to = Command {
-            centre_mm: from.centre_mm + DVec3::new(a[0], a[1], a[2]) * step,
+            centre_mm: from.centre_mm + DVec3::new(a[0], a[1], a[2]),
             roll_rad: from.roll_rad + a[3] * self.options.rotation_step_rad,
         };
         let phys = self.scene.advance(from, to, self.channel.as_ref());
