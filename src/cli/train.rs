@@ -78,6 +78,18 @@ pub(crate) struct Args {
     pretrain_steps: Option<u64>,
 }
 
+impl Args {
+    /// `--config` and `--pretrain-steps` over the defaults of `env` in `--mode`.
+    fn ddqn_config(&self, env: &str) -> anyhow::Result<rl::DdqnConfig> {
+        super::ddqn_config(
+            self.config.as_deref(),
+            self.pretrain_steps,
+            Some(env),
+            self.mode,
+        )
+    }
+}
+
 fn build_envs(info: &RunInfo, n: usize) -> anyhow::Result<Vec<Box<dyn Env>>> {
     let options = EnvOptions {
         mode: info.mode,
@@ -103,12 +115,7 @@ fn run_recording(args: &Args, dir: &std::path::Path) -> anyhow::Result<Outcome> 
     if args.workers == 0 {
         bail!("--workers must be at least 1");
     }
-    let config = super::ddqn_config(
-        args.config.as_deref(),
-        args.pretrain_steps,
-        Some(&env),
-        args.mode,
-    )?;
+    let config = args.ddqn_config(&env)?;
     let cameras = args.cameras.unwrap_or_default();
     // Refused before the dataset is created, so that a refused run leaves nothing behind.
     if std::fs::read_dir(&out).is_ok_and(|mut d| d.next().is_some()) {
@@ -236,12 +243,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
             if args.workers == 0 {
                 bail!("--workers must be at least 1");
             }
-            let config = super::ddqn_config(
-                args.config.as_deref(),
-                args.pretrain_steps,
-                Some(&env),
-                args.mode,
-            )?;
+            let config = args.ddqn_config(&env)?;
             let image_input = args.cameras.unwrap_or_default();
             if !args.mode.has_image() && image_input != ImageInput::Mono {
                 bail!("--cameras {image_input} needs --mode image or mixed");
