@@ -13,7 +13,8 @@ The env spec's kwargs say which: `env` (hbl's name), `observations`, `reward` (t
 version the export carries; the environment computes it live, so it must be one that hbl
 computes live), `cameras` (the exported camera names), `size` (their side in px) and, for a
 surgery environment, `step_mm` (its step size: the range of the translation actions). Exports
-made before `cameras` and `size` were written name no camera: state observations only.
+made before this module existed name the entry point `hbl.gym:make`, which never did: export
+them again.
 
 `reset(seed=S)` starts episode 0 of run seed S, as `hbl.make`'s environments do;
 `reset(options={"episode_seed": E})` resets the simulator with seed E itself, the `seed` of
