@@ -23,7 +23,6 @@ an exported episode's metadata, so a stored episode can be replayed step for ste
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import gymnasium as gym
@@ -31,33 +30,6 @@ import numpy as np
 from gymnasium import spaces
 
 from .env import HblEnv
-
-
-def _bins(dims: list, action) -> list[int]:
-    """Each dimension's nearest bin to the executed value, clamped to the range (as
-    `ActionDim::nearest_bin`: the scaled value rounded half away from zero)."""
-    out = []
-    for d, v in zip(dims, np.asarray(action, dtype=np.float64).reshape(-1)):
-        n = d["bins"]
-        if n <= 1 or not np.isfinite(v):
-            out.append(0)
-            continue
-        t = min(max((float(v) - d["low"]) / (d["high"] - d["low"]), 0.0), 1.0)
-        x = t * (n - 1)
-        k = math.floor(x)
-        # Rust's f64::round: halves away from zero (x ≥ 0 here), unlike Python's round.
-        if x - k >= 0.5:
-            k += 1
-        out.append(min(k, n - 1))
-    return out
-
-
-def _flat(dims: list, bins: list[int]) -> int:
-    """The flat action index of per-dimension bins (the first dimension most significant)."""
-    index = 0
-    for d, k in zip(dims, bins):
-        index = index * d["bins"] + k
-    return index
 
 
 class MinariEnv(gym.Env):
@@ -98,10 +70,10 @@ class MinariEnv(gym.Env):
                 raise ValueError(f"make(cameras=...): {env} has no RGB camera {name!r} (it has: {rgb})")
         self._mode = observations
         self._cameras = cameras
-        self._dims = inner.hbl_spec["action"]["dims"]
+        dims = inner.hbl_spec["action"]["dims"]
         self.action_space = spaces.Box(
-            low=np.array([d["low"] for d in self._dims], dtype=np.float64),
-            high=np.array([d["high"] for d in self._dims], dtype=np.float64),
+            low=np.array([d["low"] for d in dims], dtype=np.float64),
+            high=np.array([d["high"] for d in dims], dtype=np.float64),
             dtype=np.float64,
         )
         image = {
@@ -137,7 +109,8 @@ class MinariEnv(gym.Env):
     def step(self, action):
         if not self.action_space.contains(np.asarray(action, dtype=np.float64)):
             raise ValueError(f"step(action=...): {action!r} is not in {self.action_space}")
-        index = _flat(self._dims, _bins(self._dims, action))
+        # hbl's own rule for a value's bin (`ActionDim::nearest_bin`), in Rust.
+        index = self._env._raw.action_index([float(v) for v in np.asarray(action).reshape(-1)])
         obs, reward, terminated, truncated, info = self._env.step(index)
         return self._observation(obs), reward, terminated, truncated, info
 

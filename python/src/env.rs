@@ -182,6 +182,32 @@ impl RawEnv {
         ))
     }
 
+    /// The flat discrete action whose bins are nearest to executed values, one per action
+    /// dimension (`ActionDim::nearest_bin`, then `ActionSpec::flatten`, as the store maps them).
+    fn action_index(&self, values: Vec<f64>) -> PyResult<u32> {
+        let guard = self.lock()?;
+        let action = &guard.env.spec().action;
+        if values.len() != action.dim() {
+            return Err(value_error(
+                "action_index(values=...)",
+                format!(
+                    "{} values for {} action dimensions",
+                    values.len(),
+                    action.dim()
+                ),
+            ));
+        }
+        let bins: Vec<u32> = action
+            .dims
+            .iter()
+            .zip(&values)
+            .map(|(d, &v)| d.nearest_bin(v))
+            .collect();
+        action
+            .flatten(&bins)
+            .ok_or_else(|| internal("action_index", "a nearest bin is out of range"))
+    }
+
     /// The flat sim-state record of the current state, in `sim_state_fields` order.
     fn sim_state(&self) -> PyResult<Vec<f64>> {
         let mut record = Vec::new();
