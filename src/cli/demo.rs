@@ -281,6 +281,7 @@ fn demo_settings(
         mix: replay_train::Mix::Transitions,
         batch_offline_share: None,
         teacher: None,
+        encoder: None,
         verb: "replay-train",
     }
 }

@@ -213,11 +213,19 @@ pub(crate) fn print_json<T: serde::Serialize>(json: bool, summary: &T) -> anyhow
 
 /// `--teacher checkpoint:RUN`: the run directory.
 pub(crate) fn teacher_arg(text: &str) -> Result<std::path::PathBuf, String> {
+    checkpoint_arg(text, "a state-mode run directory")
+}
+
+/// `--encoder checkpoint:RUN`: the run directory.
+pub(crate) fn encoder_arg(text: &str) -> Result<std::path::PathBuf, String> {
+    checkpoint_arg(text, "an image or mixed run directory")
+}
+
+/// `checkpoint:RUN`: the run directory; `what` says which kind of run the error asks for.
+fn checkpoint_arg(text: &str, what: &str) -> Result<std::path::PathBuf, String> {
     match text.strip_prefix("checkpoint:") {
         Some(dir) if !dir.is_empty() => Ok(std::path::PathBuf::from(dir)),
-        _ => Err(format!(
-            "expected checkpoint:RUN (a state-mode run directory), got `{text}`"
-        )),
+        _ => Err(format!("expected checkpoint:RUN ({what}), got `{text}`")),
     }
 }
 

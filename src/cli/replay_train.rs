@@ -103,6 +103,11 @@ pub(crate) struct Args {
     /// `checkpoint:RUN`.
     #[arg(long, value_parser = super::teacher_arg)]
     teacher: Option<PathBuf>,
+    /// An image or mixed run whose pre-trained encoder this run starts from, fixed, instead
+    /// of pre-training its own: `checkpoint:RUN` (the same mode, image size, cameras and
+    /// encoder layout). Q-learning then starts at `learning_starts`.
+    #[arg(long, value_parser = super::encoder_arg)]
+    encoder: Option<PathBuf>,
     /// Minibatches of encoder pre-training on the auxiliary state loss (image and mixed
     /// modes; 0: none, the encoder then learns beside Q-learning); overrides the config's
     /// `pretrain_steps` (default 6000; 24000 for the surgery environments).
@@ -170,6 +175,8 @@ pub(crate) struct Settings {
     pub(crate) batch_offline_share: Option<f64>,
     /// `--teacher checkpoint:RUN`: the state-mode run the learner distils.
     pub(crate) teacher: Option<PathBuf>,
+    /// `--encoder checkpoint:RUN`: the run whose pre-trained encoder the learner starts from.
+    pub(crate) encoder: Option<PathBuf>,
     /// The verb whose run records (`--record`): recorded episodes' policy is `VERB:RUN`.
     pub(crate) verb: &'static str,
 }
@@ -242,6 +249,7 @@ impl Args {
             mix: self.mix,
             batch_offline_share: self.batch_offline_share,
             teacher: self.teacher.clone(),
+            encoder: self.encoder.clone(),
             verb: "replay-train",
         })
     }
@@ -538,6 +546,7 @@ pub(crate) fn run_settings(s: &Settings) -> anyhow::Result<hybrid::ReplayTrainSu
             workers: live_n,
             spec,
             teacher: s.teacher.clone(),
+            encoder: s.encoder.clone(),
         },
         run_dir: s.out.clone(),
         steps: s.steps,

@@ -71,6 +71,11 @@ pub(crate) struct Args {
     /// `checkpoint:RUN`. A resumed run keeps its teacher.
     #[arg(long, value_parser = super::teacher_arg, conflicts_with = "resume")]
     teacher: Option<PathBuf>,
+    /// An image or mixed run whose pre-trained encoder this run starts from, fixed, instead
+    /// of pre-training its own: `checkpoint:RUN` (the same mode, image size, cameras and
+    /// encoder layout). Q-learning then starts at `learning_starts`. A resumed run keeps it.
+    #[arg(long, value_parser = super::encoder_arg, conflicts_with = "resume")]
+    encoder: Option<PathBuf>,
     /// Minibatches of encoder pre-training on the auxiliary state loss (image and mixed
     /// modes; 0: none, the encoder then learns beside Q-learning); overrides the config's
     /// `pretrain_steps` (default 6000; 24000 for the surgery environments).
@@ -157,6 +162,7 @@ fn run_recording(args: &Args, dir: &std::path::Path) -> anyhow::Result<Outcome> 
         mix: super::replay_train::Mix::Transitions,
         batch_offline_share: None,
         teacher: args.teacher.clone(),
+        encoder: args.encoder.clone(),
         verb: "train",
     };
     let summary = super::replay_train::run_settings(&settings)?;
@@ -269,6 +275,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
                 workers: args.workers,
                 spec: probe.spec().clone(),
                 teacher: args.teacher.clone(),
+                encoder: args.encoder.clone(),
             };
             (
                 TrainPlan {

@@ -816,12 +816,14 @@ pub fn replay_train(
     let mut play = playback_slots(plan)?;
     let (recorders, master) = live_recorders(plan, &live_envs)?;
     let dir = plan.run_dir.as_path();
-    create_run_dir(dir, config, info)?;
-    let csv = HybridCsv::create(dir)?;
     let kind = NetKind::from_mode(info.mode);
     let mut learner =
         Ddqn::with_image_shape(config, &info.spec, kind, info.image_shape(), info.seed)?;
+    // The teacher and the encoder are read first: a run refused for them leaves no directory.
     crate::rl::policy::attach_teacher(&mut learner, info)?;
+    crate::rl::policy::attach_encoder(&mut learner, info)?;
+    create_run_dir(dir, config, info)?;
+    let csv = HybridCsv::create(dir)?;
     if let MixMode::Batch { offline_share } = plan.mix {
         learner.enable_offline_buffer(offline_share)?;
     }

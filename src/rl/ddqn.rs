@@ -864,6 +864,42 @@ impl Ddqn {
         Ok(stats)
     }
 
+    /// Installs the encoder and auxiliary head of `source` — another run's pre-trained, fixed
+    /// encoder (`policy::load_encoder`) — in all four networks and fixes it, in place of
+    /// `pretrain`: Q-learning then runs on its features from the first update. Refuses a
+    /// learner without a frozen encoder, one whose encoder is fixed already, and a source of
+    /// another encoder width.
+    pub fn use_encoder(&mut self, source: &QNet) -> Result<(), RlError> {
+        let Some(width) = self.online[0].encoded_width() else {
+            return Err(RlError::Config(
+                "a pre-trained encoder needs an image or mixed network with a frozen encoder \
+                 (net.freeze_encoder)"
+                    .into(),
+            ));
+        };
+        if self.fixed.is_some() {
+            return Err(RlError::Config("the encoder is fixed already".into()));
+        }
+        if source.kind() != self.kind || source.encoded_width() != Some(width) {
+            return Err(RlError::Config(format!(
+                "the pre-trained encoder is a {:?} network's of width {:?}; this learner is a \
+                 {:?} network with an encoder of width {width}",
+                source.kind(),
+                source.encoded_width(),
+                self.kind
+            )));
+        }
+        for i in 0..2 {
+            self.online[i] = self.online[i].clone().with_encoder_of(source);
+            self.online_valid[i] = self.online[i].valid();
+        }
+        for t in &mut self.target {
+            *t = t.clone().with_encoder_of(source);
+        }
+        self.fix_encoder(width);
+        Ok(())
+    }
+
     /// Fixes the encoder of online network 0 (the same in all four networks) with empty caches.
     fn fix_encoder(&mut self, width: usize) {
         self.fixed = Some(FixedEncoder {
@@ -1136,6 +1172,18 @@ impl Ddqn {
         }
         Ok(me)
     }
+}
+
+/// Whether the learner saved in checkpoint directory `dir` had its encoder pre-trained and
+/// fixed (its `learner.json`).
+pub fn checkpoint_encoder_fixed(dir: &Path) -> Result<bool, RlError> {
+    let p = dir.join("learner.json");
+    let text = std::fs::read_to_string(&p).map_err(|e| RlError::io(&p, e))?;
+    let state: LearnerState = serde_json::from_str(&text).map_err(|e| RlError::Format {
+        path: p.clone(),
+        message: e.to_string(),
+    })?;
+    Ok(state.encoder_fixed)
 }
 
 /// Loads the acting network `file` (`q0.bpk`, or `target0.bpk` of a checkpoint whose greedy

@@ -55,6 +55,11 @@ pub struct RunInfo {
     /// `policy::attach_teacher`); a resumed run reloads it from here.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub teacher: Option<PathBuf>,
+    /// The image or mixed run whose pre-trained, fixed encoder the learner starts from
+    /// instead of pre-training its own (`--encoder checkpoint:RUN`, `policy::attach_encoder`);
+    /// a run resumed before its encoder was fixed reloads it from here.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub encoder: Option<PathBuf>,
 }
 
 impl RunInfo {

@@ -7,7 +7,8 @@
 //! paper's quantized OU noise around the greedy action (`with_ou`). The observations it is given
 //! must be of the run's mode, image size and camera stack (`mode()`, `image_size_px()`,
 //! `image_input()` say which). `load_teacher` reads a state-mode run's network as the teacher
-//! of distillation (`Ddqn::set_teacher`).
+//! of distillation (`Ddqn::set_teacher`), and `load_encoder` an image run's pre-trained encoder
+//! for another run to start from (`Ddqn::use_encoder`).
 
 use std::path::{Path, PathBuf};
 
@@ -15,8 +16,8 @@ use burn::tensor::Device;
 
 use super::RlError;
 use super::backend;
-use super::config::GreedyNet;
-use super::ddqn::{Ddqn, argmax_rows, load_acting_net};
+use super::config::{GreedyNet, NetConfig};
+use super::ddqn::{Ddqn, argmax_rows, checkpoint_encoder_fixed, load_acting_net};
 use super::explore::OuNoise;
 use super::nets::{ImageShape, NetKind, QNet, observation_input};
 use super::train::{RunInfo, checkpoint_dir, load_run};
@@ -45,6 +46,69 @@ pub fn attach_teacher(learner: &mut Ddqn, info: &RunInfo) -> Result<(), RlError>
     match &info.teacher {
         Some(dir) => learner.set_teacher(load_teacher(dir, &info.spec)?),
         None => Ok(()),
+    }
+}
+
+/// The pre-trained, fixed encoder of the image or mixed run in `run_dir` (the acting network
+/// of its last checkpoint, whose encoder and auxiliary head `Ddqn::use_encoder` takes), for a
+/// run described by `info` with network layout `net`. Refuses, naming the run, one of another
+/// spec, mode, image size or camera stack, one whose encoder is laid out otherwise, and one
+/// whose encoder was never pre-trained.
+pub fn load_encoder(run_dir: &Path, info: &RunInfo, net: &NetConfig) -> Result<QNet, RlError> {
+    let refuse = |message: String| RlError::Run {
+        path: run_dir.to_path_buf(),
+        message,
+    };
+    let (source, config) = load_run(run_dir)?;
+    if (source.mode, source.image_size_px, source.image_input)
+        != (info.mode, info.image_size_px, info.image_input)
+    {
+        return Err(refuse(format!(
+            "is a {} run on {} px {} frames; this run is {} on {} px {}",
+            source.mode,
+            source.image_size_px,
+            source.image_input,
+            info.mode,
+            info.image_size_px,
+            info.image_input
+        )));
+    }
+    let layout = |n: &NetConfig| {
+        format!(
+            "cnn_base_width {}, cnn_max_width {}, cnn_strides {:?}, branch_width {}, norm {:?}",
+            n.cnn_base_width, n.cnn_max_width, n.cnn_strides, n.branch_width, n.norm
+        )
+    };
+    if layout(&config.net) != layout(net) {
+        return Err(refuse(format!(
+            "its encoder ({}) is laid out otherwise than this run's ({})",
+            layout(&config.net),
+            layout(net)
+        )));
+    }
+    if !checkpoint_encoder_fixed(&checkpoint_dir(run_dir))? {
+        return Err(refuse(
+            "its encoder was never pre-trained and fixed (pretrain_steps, net.freeze_encoder)"
+                .into(),
+        ));
+    }
+    Ok(CheckpointPolicy::load(run_dir, &info.spec)?.net)
+}
+
+/// Gives `learner` the pre-trained encoder its run names (`RunInfo::encoder`), unless its
+/// encoder is fixed already (a resumed run's).
+pub fn attach_encoder(learner: &mut Ddqn, info: &RunInfo) -> Result<(), RlError> {
+    match &info.encoder {
+        Some(dir) if !learner.encoder_fixed() => {
+            let encoder = load_encoder(dir, info, &learner.config().net)?;
+            learner.use_encoder(&encoder)?;
+            tracing::info!(
+                "Q-learning on the pre-trained encoder of {} (no pre-training)",
+                dir.display()
+            );
+            Ok(())
+        }
+        _ => Ok(()),
     }
 }
 

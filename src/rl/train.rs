@@ -38,7 +38,7 @@ pub use super::driver::{
 use super::explore::{Explorer, ExplorerState};
 use super::metrics::{self, MetricsRow};
 use super::nets::NetKind;
-use super::policy::attach_teacher;
+use super::policy::{attach_encoder, attach_teacher};
 use crate::env::{Env, EnvError, Observation, Step, episode_seed, policy_seed, slot_seed};
 use crate::spec::EnvSpec;
 
@@ -256,14 +256,17 @@ fn open_run(
     let kind = NetKind::from_mode(info.mode);
     let hw = info.image_shape();
     if !plan.resume {
-        create_run_dir(dir, config, info)?;
+        // The teacher and the encoder are read first: a run refused for them leaves no directory.
         let mut learner = Ddqn::with_image_shape(config, spec, kind, hw, info.seed)?;
         attach_teacher(&mut learner, info)?;
+        attach_encoder(&mut learner, info)?;
+        create_run_dir(dir, config, info)?;
         return Ok((learner, None));
     }
     let ckpt = checkpoint_dir(dir);
     let mut learner = Ddqn::load(&ckpt, config, spec, kind, hw)?;
     attach_teacher(&mut learner, info)?;
+    attach_encoder(&mut learner, info)?;
     let p = ckpt.join("driver.json");
     let text = std::fs::read_to_string(&p).map_err(|e| RlError::io(&p, e))?;
     let state: DriverState = serde_json::from_str(&text).map_err(|e| RlError::Format {

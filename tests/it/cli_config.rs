@@ -150,6 +150,78 @@ fn teacher_and_pretrain_steps_flags() {
     );
 }
 
+/// `--encoder checkpoint:RUN` on `hbl train` and `hbl replay-train`: a run keeps the encoder's
+/// run in `run.json` and says that it does not pre-train; a value that is not
+/// `checkpoint:RUN`, or a state-mode run, is refused naming it, and no run directory is made.
+#[test]
+fn encoder_flag_starts_a_run_from_another_runs_encoder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = |name: &str| tmp.path().join(name).to_str().unwrap().to_string();
+    let common = ["--env", "needle:two-gates", "--steps", "200"];
+    let image = ["--mode", "image", "--size", "16"];
+    let run = |verb: &str, extra: &[&str]| {
+        let mut args = vec![verb];
+        args.extend(common);
+        args.extend(match verb {
+            "train" => ["--workers", "2"],
+            _ => ["--alpha", "0"],
+        });
+        args.extend(extra);
+        hbl(&args)
+    };
+    let source = path("source");
+    let mut args = image.to_vec();
+    args.extend([
+        "--pretrain-steps",
+        "10",
+        "--config",
+        r#"{"pretrain_after": 100}"#,
+    ]);
+    args.extend(["--out", &source]);
+    let (code, _, err) = run("train", &args);
+    assert_eq!(code, 0, "{err}");
+    let from = format!("checkpoint:{source}");
+    for verb in ["train", "replay-train"] {
+        let out = path(&format!("{verb}-reuse"));
+        let mut args = image.to_vec();
+        args.extend(["--encoder", &from, "--out", &out]);
+        let (code, _, err) = run(verb, &args);
+        assert_eq!(code, 0, "{verb}: {err}");
+        assert!(
+            err.contains("Q-learning on the pre-trained encoder of") && err.contains(&source),
+            "{verb}: {err}"
+        );
+        let info: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(tmp.path().join(&out).join("run.json")).unwrap())
+                .unwrap();
+        assert_eq!(info["encoder"], source.as_str(), "{verb}");
+    }
+
+    let bad = path("bad");
+    let mut args = image.to_vec();
+    args.extend(["--encoder", &source, "--out", &bad]);
+    let (code, _, err) = run("train", &args);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("expected checkpoint:RUN (an image or mixed run directory)"),
+        "{err}"
+    );
+    let state = path("state");
+    assert_eq!(run("train", &["--out", &state]).0, 0);
+    let from_state = format!("checkpoint:{state}");
+    for verb in ["train", "replay-train"] {
+        let mut args = image.to_vec();
+        args.extend(["--encoder", &from_state, "--out", &bad]);
+        let (code, _, err) = run(verb, &args);
+        assert_ne!(code, 0, "{verb}: {err}");
+        assert!(
+            err.contains(&state) && err.contains("is a state run"),
+            "{verb}: {err}"
+        );
+        assert!(!std::path::Path::new(&bad).exists(), "{verb} made {bad}");
+    }
+}
+
 /// The defaults an image learner starts from are its environment's: a surgery scene's encoder
 /// pre-trains four times as long as Needle Master's (`DdqnConfig::fine_pretraining`), whether
 /// `--env` names the environment or the dataset does; state mode keeps the plain defaults;

@@ -186,6 +186,7 @@ fn info(mode: ObsMode, seed: u64, workers: usize) -> RunInfo {
         workers,
         spec: Corridor::new(mode).spec.clone(),
         teacher: None,
+        encoder: None,
     }
 }
 
@@ -1132,6 +1133,76 @@ fn an_image_network_learns_the_corridor_from_frames() {
         last.net().encoder_values(),
         "the encoder is fixed"
     );
+}
+
+/// `--encoder checkpoint:RUN`: a run that starts from another run's pre-trained encoder
+/// never pre-trains, Q-learns from `learning_starts`, keeps that encoder bit for bit and
+/// learns the corridor. A state run, a run with another encoder layout and a run whose encoder
+/// was never pre-trained are refused, naming the run, before any run directory is made.
+#[test]
+fn a_run_starts_from_another_runs_pretrained_encoder() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let config = pretraining_config(300, 400);
+    let source = dir.path().join("source");
+    run(&config, ObsMode::Image, &source, 600, false);
+    let spec = Corridor::new(ObsMode::Image).spec.clone();
+    let encoder = CheckpointPolicy::load(&source, &spec)
+        .expect("source")
+        .net()
+        .encoder_values();
+    let start = |config: &DdqnConfig, from: &Path, out: &Path, steps: u64| {
+        let mut info = info(ObsMode::Image, 8, 2);
+        info.encoder = Some(from.to_path_buf());
+        let plan = TrainPlan {
+            config: config.clone(),
+            info,
+            run_dir: out.to_path_buf(),
+            steps,
+            resume: false,
+        };
+        hbl::rl::train(
+            &plan,
+            envs(2, ObsMode::Image),
+            envs(3, ObsMode::Image),
+            &AtomicBool::new(false),
+            &mut |_| {},
+        )
+    };
+    let reuse = dir.path().join("reuse");
+    let summary = start(&config, &source, &reuse, 2000).expect("train on the encoder");
+    let rows = metrics::read(&reuse.join(metrics::FILE_NAME)).expect("metrics");
+    assert!(summary.first_success_90.is_some(), "{rows:?}");
+    // Training calls every 2 steps from `learning_starts` 200 to 500 (151, 2 networks
+    // each), where a run that pre-trains at 400 makes at most 102 updates by then.
+    assert!(rows[0].updates > 102, "Q updates from the start: {rows:?}");
+    let last = CheckpointPolicy::load(&reuse, &spec).expect("last");
+    assert_eq!(
+        last.net().encoder_values(),
+        encoder,
+        "the source's encoder, fixed"
+    );
+
+    let refused = |config: &DdqnConfig, from: &Path, what: &str| {
+        let out = dir.path().join("refused");
+        let err = match start(config, from, &out, 100) {
+            Ok(_) => panic!("{} accepted as an encoder", from.display()),
+            Err(e) => e.to_string(),
+        };
+        assert!(
+            err.contains(&from.display().to_string()) && err.contains(what),
+            "{err}"
+        );
+        assert!(!out.exists(), "a refused run leaves no directory");
+    };
+    let state = dir.path().join("state");
+    run(&tiny_config(), ObsMode::State, &state, 300, false);
+    refused(&config, &state, "is a state run on 16 px mono frames");
+    let mut narrow = config.clone();
+    narrow.net.cnn_max_width = 8;
+    refused(&narrow, &source, "cnn_max_width 16");
+    let early = dir.path().join("early");
+    run(&config, ObsMode::Image, &early, 300, false);
+    refused(&config, &early, "never pre-trained");
 }
 
 /// Asserts that `policy` finishes the corridor successfully from each of the three starts.
