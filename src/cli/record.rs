@@ -124,6 +124,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
 
 /// A refusal of `record::record` with what to pass instead.
 fn with_hint(e: RecordError) -> anyhow::Error {
+    let size;
     let h = match &e {
         RecordError::NoEpisodes => Some("pass --episodes 1 or more"),
         RecordError::TooManyEpisodes { .. } => Some("pass a smaller --episodes"),
@@ -132,6 +133,10 @@ fn with_hint(e: RecordError) -> anyhow::Error {
             Some("choose --cameras among the cameras it renders, or none")
         }
         RecordError::AppendMismatch { .. } => Some("record into a new --out"),
+        RecordError::PolicySize { policy_px, .. } => {
+            size = format!("pass --size {policy_px}, or --cameras none");
+            Some(size.as_str())
+        }
         RecordError::NotADataset { .. } => Some("choose a new or empty --out"),
         RecordError::Store(StoreError::AlreadyExists { .. }) => {
             Some("pass --append to add to it, or choose a new --out")

@@ -182,6 +182,16 @@ pub enum RecordError {
         #[source]
         source: EnvError,
     },
+    /// A checkpoint policy reads frames of another size than the dataset would store: one
+    /// camera size serves both.
+    #[error(
+        "policy {policy}: the network reads {policy_px} px frames, the dataset would store its cameras at {size_px} px, and the environment renders one size for both"
+    )]
+    PolicySize {
+        policy: String,
+        policy_px: u32,
+        size_px: u32,
+    },
     /// Appending to a dataset recorded with another environment, cameras, shard or reward.
     #[error("cannot append: the {what} differs from that of the dataset at {path}")]
     AppendMismatch { what: String, path: PathBuf },
@@ -480,6 +490,7 @@ pub fn record(
     let probe_env = sim::make_env_with(&plan.env, &options)?;
     let spec = probe_env.spec().clone();
     let probe_policy = make_policy(&plan.policy, &plan.env, &spec)?;
+    let policy_px = probe_policy.1.as_ref().and_then(|fed| fed.image_size_px);
     if let Some(fed) = probe_policy.1 {
         // A trained network acts on what it was trained on: its mode, image size and camera
         // stack; an environment that cannot show it those is refused here.
@@ -503,6 +514,16 @@ pub fn record(
     }
     let probe_policy = probe_policy.0;
     let config = dataset_config(plan, probe_env.as_ref())?;
+    if let Some(policy_px) = policy_px
+        && policy_px != plan.size_px
+        && !config.cameras.is_empty()
+    {
+        return Err(RecordError::PolicySize {
+            policy: plan.policy.clone(),
+            policy_px,
+            size_px: plan.size_px,
+        });
+    }
     drop(probe_policy);
     let writer = open_output(plan, config)?;
     let base = if plan.append {

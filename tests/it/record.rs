@@ -583,3 +583,53 @@ fn simulator_latency_options_slow_the_recording() {
         "{steps} steps and 2 resets in {elapsed_ms} ms"
     );
 }
+
+/// `hbl record --policy checkpoint:RUN` of an image run whose frames are another size than
+/// `--size` (one camera size serves the network and the dataset): refused before anything is
+/// written, naming the size to pass; at that size it records.
+#[test]
+fn a_checkpoint_policy_of_another_frame_size_is_refused_before_the_dataset_is_made() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = |name: &str| tmp.path().join(name).to_str().unwrap().to_string();
+    let run = path("image-run");
+    let (code, _, err) = hbl(&[
+        "train",
+        "--env",
+        "needle:two-gates",
+        "--mode",
+        "image",
+        "--size",
+        "16",
+        "--steps",
+        "100",
+        "--out",
+        &run,
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let policy = format!("checkpoint:{run}");
+    let record = |size: Option<&str>, out: &str| {
+        let mut args = vec!["record", "--env", "needle:two-gates", "--policy", &policy];
+        args.extend(["--episodes", "1", "--out", out]);
+        if let Some(size) = size {
+            args.extend(["--size", size]);
+        }
+        hbl(&args)
+    };
+    let refused = path("refused");
+    let (code, _, err) = record(None, &refused);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("reads 16 px frames")
+            && err.contains("at 224 px")
+            && err.contains("pass --size 16"),
+        "{err}"
+    );
+    assert!(
+        !std::path::Path::new(&refused).exists(),
+        "{refused} was made"
+    );
+    let data = path("data");
+    let (code, out, err) = record(Some("16"), &data);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("recorded 1 episodes"), "{out}");
+}
