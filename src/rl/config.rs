@@ -117,13 +117,6 @@ pub struct NetConfig {
     /// `pretrain_steps` pre-trains and fixes.
     #[config(default = true)]
     pub freeze_encoder: bool,
-    /// With a frozen encoder: the Q path reads the auxiliary head's state prediction beside
-    /// the encoder's features, so Q-learning starts from estimated states (positions in the
-    /// state's own units) as a state network does, where the features alone leave it to learn
-    /// that mapping again from the TD signal. Needs `freeze_encoder` and `aux_weight > 0`; it
-    /// changes the layers after the encoder only, so a pre-trained encoder serves either.
-    #[config(default = false)]
-    pub q_reads_prediction: bool,
 }
 
 /// All hyperparameters of DDQN training.
@@ -522,13 +515,6 @@ impl DdqnConfig {
         if net.freeze_encoder && net.aux_weight <= 0.0 {
             return bad(
                 "net.freeze_encoder needs net.aux_weight > 0 (the encoder learns from it)".into(),
-            );
-        }
-        if net.q_reads_prediction && !(net.freeze_encoder && net.aux_weight > 0.0) {
-            return bad(
-                "net.q_reads_prediction needs net.freeze_encoder and net.aux_weight > 0 (the \
-                 prediction is the frozen encoder's auxiliary head's)"
-                    .into(),
             );
         }
         if self.pretrain_steps > 0 && !net.freeze_encoder {

@@ -867,8 +867,8 @@ impl Ddqn {
     /// Installs the encoder and auxiliary head of `source` — another run's pre-trained, fixed
     /// encoder (`policy::load_encoder`) — in all four networks and fixes it, in place of
     /// `pretrain`: Q-learning then runs on its features from the first update. Refuses a
-    /// learner without a frozen encoder, one whose encoder is fixed already, and a source whose
-    /// encoder has another size (`net.q_reads_prediction` may differ: it is after the encoder).
+    /// learner without a frozen encoder, one whose encoder is fixed already, and a source of
+    /// another encoder width.
     pub fn use_encoder(&mut self, source: &QNet) -> Result<(), RlError> {
         let Some(width) = self.online[0].encoded_width() else {
             return Err(RlError::Config(
@@ -880,15 +880,12 @@ impl Ddqn {
         if self.fixed.is_some() {
             return Err(RlError::Config("the encoder is fixed already".into()));
         }
-        let (theirs, mine) = (
-            source.encoder_values().len(),
-            self.online[0].encoder_values().len(),
-        );
-        if source.kind() != self.kind || theirs != mine {
+        if source.kind() != self.kind || source.encoded_width() != Some(width) {
             return Err(RlError::Config(format!(
-                "the pre-trained encoder is a {:?} network's of {theirs} parameters; this \
-                 learner is a {:?} network whose encoder has {mine}",
+                "the pre-trained encoder is a {:?} network's of width {:?}; this learner is a \
+                 {:?} network with an encoder of width {width}",
                 source.kind(),
+                source.encoded_width(),
                 self.kind
             )));
         }

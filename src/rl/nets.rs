@@ -11,8 +11,7 @@
 //!   reads its output and the Q path (every hidden layer, as deep as the state network's) a
 //!   detached copy, so the encoder learns from the state loss alone (the reference's
 //!   `--freeze`). `encode` and `q_from_encoded` are the two halves, for a fixed encoder's
-//!   cached features. With `q_reads_prediction` the encoder's output also carries the
-//!   auxiliary head's state prediction, which the Q path then reads beside the features.
+//!   cached features.
 //!
 //! Every hidden block is Linear/Conv → ReLU → norm (LayerNorm by default, or GroupNorm with
 //! one group on convolutions; BatchNorm, which the reference orders the same way, as the
@@ -370,10 +369,6 @@ pub struct QNet {
     /// (`NetConfig::freeze_encoder`).
     #[module(skip)]
     freeze_encoder: bool,
-    /// A frozen encoder's output carries the auxiliary head's prediction after its features
-    /// (`NetConfig::q_reads_prediction`), for the Q path to read.
-    #[module(skip)]
-    q_reads_prediction: bool,
 }
 
 /// PyTorch's default initialisation of a layer with `fan_in` inputs.
@@ -495,9 +490,6 @@ impl QNet {
                 * cnn_output_side(shape.width_px, &config.cnn_strides);
         }
         let freeze_encoder = config.freeze_encoder && kind.has_image();
-        let with_aux = kind.has_image() && config.aux_weight > 0.0;
-        let q_reads_prediction = freeze_encoder && with_aux && config.q_reads_prediction;
-        let prediction = if q_reads_prediction { state_dim } else { 0 };
         let (image_branch, state_branch, trunk_in) = match kind {
             NetKind::State => (None, None, state_dim),
             // A frozen image encoder ends in a block of its own, so that the Q path after it
@@ -505,13 +497,13 @@ impl QNet {
             NetKind::Image if freeze_encoder => (
                 Some(fc_block(rng, features, config.branch_width, norm, device)),
                 None,
-                config.branch_width + prediction,
+                config.branch_width,
             ),
             NetKind::Image => (None, None, features),
             NetKind::Mixed => (
                 Some(fc_block(rng, features, config.branch_width, norm, device)),
                 Some(fc_block(rng, state_dim, config.branch_width, norm, device)),
-                2 * config.branch_width + prediction,
+                2 * config.branch_width,
             ),
         };
         let mut hidden = Vec::new();
@@ -527,7 +519,8 @@ impl QNet {
         } else {
             width
         };
-        let aux_head = with_aux.then(|| linear(rng, aux_in, state_dim, device));
+        let aux_head = (kind.has_image() && config.aux_weight > 0.0)
+            .then(|| linear(rng, aux_in, state_dim, device));
         Ok(Self {
             convs,
             image_branch,
@@ -539,7 +532,6 @@ impl QNet {
             image: if kind.has_image() { image } else { None },
             first_stride: config.cnn_strides.first().copied().unwrap_or(1),
             freeze_encoder,
-            q_reads_prediction,
         })
     }
 
@@ -671,13 +663,8 @@ impl QNet {
         if self.freeze_encoder {
             // The auxiliary prediction of the encoder's output, which the Q path then reads
             // detached.
-            let features =
-                self.encoder_block(image_features.ok_or_else(|| missing("an image"))?)?;
-            let aux = self.aux_head.as_ref().map(|h| h.forward(features.clone()));
-            let encoded = match (&aux, self.q_reads_prediction) {
-                (Some(pred), true) => Tensor::cat(vec![features, pred.clone()], 1),
-                _ => features,
-            };
+            let encoded = self.encoder_block(image_features.ok_or_else(|| missing("an image"))?)?;
+            let aux = self.aux_head.as_ref().map(|h| h.forward(encoded.clone()));
             return Ok((self.q_from_encoded(encoded.detach(), state)?, aux));
         }
         let mut x = match self.kind {
@@ -713,31 +700,14 @@ impl QNet {
         if !self.freeze_encoder {
             return None;
         }
-        let prediction = match (&self.aux_head, self.q_reads_prediction) {
-            (Some(head), true) => head.weight.dims()[1],
-            _ => 0,
-        };
         self.image_branch
             .as_ref()
-            .map(|b| b.linear.weight.dims()[1] + prediction)
+            .map(|b| b.linear.weight.dims()[1])
     }
 
-    /// A frozen encoder's output `[B, encoded_width]` for the images of `input`, what the Q
-    /// path reads detached: its features, then (`q_reads_prediction`) the auxiliary head's
-    /// prediction of them.
+    /// A frozen encoder's output `[B, encoded_width]` for the images of `input` (what the
+    /// auxiliary head reads and the Q path reads detached).
     pub fn encode(&self, input: NetInput) -> Result<Tensor<2>, RlError> {
-        let features = self.encoder_features(input)?;
-        match (&self.aux_head, self.q_reads_prediction) {
-            (Some(head), true) => {
-                let pred = head.forward(features.clone());
-                Ok(Tensor::cat(vec![features, pred], 1))
-            }
-            _ => Ok(features),
-        }
-    }
-
-    /// A frozen encoder's features `[B, branch_width]`: what the auxiliary head reads.
-    fn encoder_features(&self, input: NetInput) -> Result<Tensor<2>, RlError> {
         if !self.freeze_encoder {
             return Err(RlError::Config(
                 "only a network with a frozen encoder has encoded features".into(),
@@ -747,13 +717,13 @@ impl QNet {
         self.encoder_block(features)
     }
 
-    /// The auxiliary head's state prediction `[B, state_dim]` from a frozen encoder's features,
+    /// The auxiliary head's state prediction `[B, state_dim]` from a frozen encoder's output,
     /// computing nothing of the Q path (what pre-training trains).
     pub fn predict_state(&self, input: NetInput) -> Result<Tensor<2>, RlError> {
         let head = self.aux_head.as_ref().ok_or_else(|| {
             RlError::Config("only a network with an auxiliary head predicts the state".into())
         })?;
-        Ok(head.forward(self.encoder_features(input)?))
+        Ok(head.forward(self.encode(input)?))
     }
 
     /// Q-values `[B, |A|]` of a frozen encoder's output (`encode`) and, in mixed mode, the
@@ -1017,64 +987,6 @@ mod tests {
             let (q, aux) = net.forward(input).expect("forward");
             assert_eq!(q.dims(), [5, 51]);
             assert_eq!(aux.map(|a| a.dims()), kind.has_image().then_some([5, 6]));
-        }
-    }
-
-    /// `q_reads_prediction`: a frozen encoder's output is its features and then the auxiliary
-    /// head's prediction, the Q path reads both, and the whole forward equals its two halves.
-    #[test]
-    fn a_q_path_that_reads_the_prediction_gets_it_after_the_features() {
-        let device = crate::rl::backend::inference_device();
-        let shape = ImageShape {
-            channels: 3,
-            height_px: 16,
-            width_px: 16,
-        };
-        for kind in [NetKind::Image, NetKind::Mixed] {
-            let mut rng = ChaCha8Rng::seed_from_u64(3);
-            let mut c = NetConfig::new();
-            c.q_reads_prediction = true;
-            let net = QNet::new(kind, &c, 6, 5, Some(shape), &mut rng, &device).expect("net");
-            assert_eq!(net.encoded_width(), Some(c.branch_width + 6));
-            let input = || NetInput {
-                state: Some(random_tensor(
-                    &mut ChaCha8Rng::seed_from_u64(8),
-                    [4, 6],
-                    -1.0,
-                    &device,
-                )),
-                image: Some(random_tensor(
-                    &mut ChaCha8Rng::seed_from_u64(9),
-                    [4, 3, 16, 16],
-                    0.0,
-                    &device,
-                )),
-                patches: None,
-            };
-            let encoded = net.encode(input()).expect("encode");
-            assert_eq!(encoded.dims(), [4, c.branch_width + 6]);
-            let pred = values(net.predict_state(input()).expect("predict"));
-            let tail: Vec<f32> = values(encoded.clone())
-                .chunks(c.branch_width + 6)
-                .flat_map(|row| row[c.branch_width..].to_vec())
-                .collect();
-            assert_eq!(tail, pred, "{kind:?}: the prediction follows the features");
-            let (q, aux) = net.forward(input()).expect("forward");
-            assert_eq!(values(aux.expect("aux")), pred);
-            let halves = net.q_from_encoded(encoded, input().state).expect("q");
-            assert_eq!(values(q), values(halves), "{kind:?}: forward = its halves");
-            // The encoder is the plain layout's: the flag adds inputs after it, nothing in it.
-            let plain = QNet::new(
-                kind,
-                &NetConfig::new(),
-                6,
-                5,
-                Some(shape),
-                &mut rng,
-                &device,
-            )
-            .expect("plain");
-            assert_eq!(plain.encoder_values().len(), net.encoder_values().len());
         }
     }
 

@@ -1137,7 +1137,7 @@ fn an_image_network_learns_the_corridor_from_frames() {
 
 /// `--encoder checkpoint:RUN`: a run that starts from another run's pre-trained encoder
 /// never pre-trains, Q-learns from `learning_starts`, keeps that encoder bit for bit and
-/// learns the corridor, with or without the encoder's state prediction in the Q path. A state run, a run with another encoder layout and a run whose encoder
+/// learns the corridor. A state run, a run with another encoder layout and a run whose encoder
 /// was never pre-trained are refused, naming the run, before any run directory is made.
 #[test]
 fn a_run_starts_from_another_runs_pretrained_encoder() {
@@ -1168,28 +1168,19 @@ fn a_run_starts_from_another_runs_pretrained_encoder() {
             &mut |_| {},
         )
     };
-    // The same encoder serves a Q path that also reads its state prediction
-    // (`net.q_reads_prediction`: layers after the encoder only).
-    let mut reads_prediction = config.clone();
-    reads_prediction.net.q_reads_prediction = true;
-    for (name, config) in [("reuse", &config), ("reuse-prediction", &reads_prediction)] {
-        let reuse = dir.path().join(name);
-        let summary = start(config, &source, &reuse, 2000).expect("train on the encoder");
-        let rows = metrics::read(&reuse.join(metrics::FILE_NAME)).expect("metrics");
-        assert!(summary.first_success_90.is_some(), "{name}: {rows:?}");
-        // Training calls every 2 steps from `learning_starts` 200 to 500 (151, 2 networks
-        // each), where a run that pre-trains at 400 makes at most 102 updates by then.
-        assert!(
-            rows[0].updates > 102,
-            "{name}: Q updates from the start: {rows:?}"
-        );
-        let last = CheckpointPolicy::load(&reuse, &spec).expect("last");
-        assert_eq!(
-            last.net().encoder_values(),
-            encoder,
-            "{name}: the source's encoder, fixed"
-        );
-    }
+    let reuse = dir.path().join("reuse");
+    let summary = start(&config, &source, &reuse, 2000).expect("train on the encoder");
+    let rows = metrics::read(&reuse.join(metrics::FILE_NAME)).expect("metrics");
+    assert!(summary.first_success_90.is_some(), "{rows:?}");
+    // Training calls every 2 steps from `learning_starts` 200 to 500 (151, 2 networks
+    // each), where a run that pre-trains at 400 makes at most 102 updates by then.
+    assert!(rows[0].updates > 102, "Q updates from the start: {rows:?}");
+    let last = CheckpointPolicy::load(&reuse, &spec).expect("last");
+    assert_eq!(
+        last.net().encoder_values(),
+        encoder,
+        "the source's encoder, fixed"
+    );
 
     let refused = |config: &DdqnConfig, from: &Path, what: &str| {
         let out = dir.path().join("refused");
