@@ -26,7 +26,7 @@
 //! training an online network never moves them (tested).
 
 use std::borrow::Borrow;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use burn::grad_clipping::GradientClippingConfig;
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
@@ -1101,12 +1101,7 @@ impl Ddqn {
         kind: NetKind,
         image: Option<ImageShape>,
     ) -> Result<Self, RlError> {
-        let p = dir.join("learner.json");
-        let text = std::fs::read_to_string(&p).map_err(|e| RlError::io(&p, e))?;
-        let state: LearnerState = serde_json::from_str(&text).map_err(|e| RlError::Format {
-            path: p.clone(),
-            message: e.to_string(),
-        })?;
+        let (p, state) = read_learner_state(dir)?;
         let mut me = Self::with_image_shape(config, spec, kind, image, 0)?;
         if state.kind != kind
             || state.state_dim != me.state_dim
@@ -1177,13 +1172,18 @@ impl Ddqn {
 /// Whether the learner saved in checkpoint directory `dir` had its encoder pre-trained and
 /// fixed (its `learner.json`).
 pub fn checkpoint_encoder_fixed(dir: &Path) -> Result<bool, RlError> {
+    Ok(read_learner_state(dir)?.1.encoder_fixed)
+}
+
+/// The path and contents of checkpoint directory `dir`'s `learner.json`.
+fn read_learner_state(dir: &Path) -> Result<(PathBuf, LearnerState), RlError> {
     let p = dir.join("learner.json");
     let text = std::fs::read_to_string(&p).map_err(|e| RlError::io(&p, e))?;
-    let state: LearnerState = serde_json::from_str(&text).map_err(|e| RlError::Format {
+    let state = serde_json::from_str(&text).map_err(|e| RlError::Format {
         path: p.clone(),
         message: e.to_string(),
     })?;
-    Ok(state.encoder_fixed)
+    Ok((p, state))
 }
 
 /// Loads the acting network `file` (`q0.bpk`, or `target0.bpk` of a checkpoint whose greedy
