@@ -73,7 +73,8 @@ pub(crate) struct Args {
     teacher: Option<PathBuf>,
     /// An image or mixed run whose pre-trained encoder this run starts from, fixed, instead
     /// of pre-training its own: `checkpoint:RUN` (the same mode, image size, cameras and
-    /// encoder layout). Q-learning then starts at `learning_starts`. A resumed run keeps it.
+    /// encoder layout). Q-learning then starts at `learning_starts`. A resumed run keeps it
+    /// (its checkpoints hold the encoder).
     #[arg(long, value_parser = super::encoder_arg, conflicts_with = "resume")]
     encoder: Option<PathBuf>,
     /// Minibatches of encoder pre-training on the auxiliary state loss (image and mixed

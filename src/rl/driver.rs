@@ -57,7 +57,8 @@ pub struct RunInfo {
     pub teacher: Option<PathBuf>,
     /// The image or mixed run whose pre-trained, fixed encoder the learner starts from
     /// instead of pre-training its own (`--encoder checkpoint:RUN`, `policy::attach_encoder`);
-    /// a run resumed before its encoder was fixed reloads it from here.
+    /// the encoder is fixed from the first step, so every checkpoint holds it and a resumed
+    /// run does not read this run again.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub encoder: Option<PathBuf>,
 }
