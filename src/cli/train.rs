@@ -138,6 +138,7 @@ fn run_recording(args: &Args, dir: &std::path::Path) -> anyhow::Result<Outcome> 
         args.record_codec,
         dir,
     );
+    let existed = dir.exists();
     crate::record::create_dataset(&dataset)
         .with_context(|| format!("--record: cannot create {}", dir.display()))?;
     let settings = super::replay_train::Settings {
@@ -166,7 +167,9 @@ fn run_recording(args: &Args, dir: &std::path::Path) -> anyhow::Result<Outcome> 
         encoder: args.encoder.clone(),
         verb: "train",
     };
-    let summary = super::replay_train::run_settings(&settings)?;
+    let summary = super::replay_train::run_settings(&settings).inspect_err(|_| {
+        discard_unused_dataset(dir, existed);
+    })?;
     print_trained(
         &settings.out,
         (summary.transitions, None, summary.updates, summary.wall_s),
@@ -183,6 +186,34 @@ fn run_recording(args: &Args, dir: &std::path::Path) -> anyhow::Result<Outcome> 
     } else {
         Outcome::Ok
     })
+}
+
+/// Removes the dataset `create_dataset` made in `dir` when the run failed or was refused
+/// before committing an episode to it, so that a refused `--record` run leaves nothing behind;
+/// `existed`: `dir` was there before (empty: `create_dataset` refuses anything else), and is
+/// kept, emptied.
+fn discard_unused_dataset(dir: &std::path::Path, existed: bool) {
+    let unused = crate::store::Dataset::open(dir).is_ok_and(|d| d.episodes().is_empty());
+    if !unused {
+        return;
+    }
+    let removed = if existed {
+        std::fs::read_dir(dir).and_then(|entries| {
+            entries.into_iter().try_for_each(|entry| {
+                let path = entry?.path();
+                if path.is_dir() {
+                    std::fs::remove_dir_all(path)
+                } else {
+                    std::fs::remove_file(path)
+                }
+            })
+        })
+    } else {
+        std::fs::remove_dir_all(dir)
+    };
+    if let Err(e) = removed {
+        tracing::warn!("cannot remove the unused dataset {}: {e}", dir.display());
+    }
 }
 
 /// The line a training run ends with: steps, (episodes,) updates, wall time, the last

@@ -152,7 +152,8 @@ fn teacher_and_pretrain_steps_flags() {
 
 /// `--encoder checkpoint:RUN` on `hbl train` and `hbl replay-train`: a run keeps the encoder's
 /// run in `run.json` and says that it does not pre-train; a value that is not
-/// `checkpoint:RUN`, or a state-mode run, is refused naming it, and no run directory is made.
+/// `checkpoint:RUN`, or a state-mode run, is refused naming it, and no run directory (nor a
+/// `--record` dataset) is left.
 #[test]
 fn encoder_flag_starts_a_run_from_another_runs_encoder() {
     let tmp = tempfile::tempdir().unwrap();
@@ -220,6 +221,18 @@ fn encoder_flag_starts_a_run_from_another_runs_encoder() {
         );
         assert!(!std::path::Path::new(&bad).exists(), "{verb} made {bad}");
     }
+    // `hbl train --record` makes its dataset first; a refused run removes it again.
+    let data = path("record-data");
+    let mut args = image.to_vec();
+    args.extend(["--record-size", "16", "--record", &data]);
+    args.extend(["--encoder", &from_state, "--out", &bad]);
+    let (code, _, err) = run("train", &args);
+    assert_ne!(code, 0, "{err}");
+    assert!(err.contains("is a state run"), "{err}");
+    assert!(
+        !std::path::Path::new(&data).exists() && !std::path::Path::new(&bad).exists(),
+        "a refused recording run left {data} or {bad}"
+    );
 }
 
 /// The defaults an image learner starts from are its environment's: a surgery scene's encoder
