@@ -855,12 +855,7 @@ impl Ddqn {
         self.online[0] = model;
         self.online_valid[0] = self.online[0].valid();
         let source = self.online_valid[0].clone();
-        self.online[1] = self.online[1].clone().with_encoder_of(&source);
-        self.online_valid[1] = self.online[1].valid();
-        for t in &mut self.target {
-            *t = t.clone().with_encoder_of(&source);
-        }
-        self.fix_encoder(width);
+        self.install_encoder(&source, 1, width);
         Ok(stats)
     }
 
@@ -889,7 +884,15 @@ impl Ddqn {
                 self.kind
             )));
         }
-        for i in 0..2 {
+        self.install_encoder(source, 0, width);
+        Ok(())
+    }
+
+    /// Copies the encoder and auxiliary head of `source` into the online networks from
+    /// `first_online` on and into both targets, then fixes it (`pretrain` trained online network
+    /// 0's in place; `use_encoder` brings another run's).
+    fn install_encoder(&mut self, source: &QNet, first_online: usize, width: usize) {
+        for i in first_online..self.online.len() {
             self.online[i] = self.online[i].clone().with_encoder_of(source);
             self.online_valid[i] = self.online[i].valid();
         }
@@ -897,7 +900,6 @@ impl Ddqn {
             *t = t.clone().with_encoder_of(source);
         }
         self.fix_encoder(width);
-        Ok(())
     }
 
     /// Fixes the encoder of online network 0 (the same in all four networks) with empty caches.

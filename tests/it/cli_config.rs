@@ -233,6 +233,12 @@ fn encoder_flag_starts_a_run_from_another_runs_encoder() {
         !std::path::Path::new(&data).exists() && !std::path::Path::new(&bad).exists(),
         "a refused recording run left {data} or {bad}"
     );
+    // A --record directory that was there (empty) before stays, emptied.
+    std::fs::create_dir(&data).unwrap();
+    let (code, _, err) = run("train", &args);
+    assert_ne!(code, 0, "{err}");
+    let left: Vec<_> = std::fs::read_dir(&data).unwrap().collect();
+    assert!(left.is_empty(), "{data} holds {left:?}");
 }
 
 /// The defaults an image learner starts from are its environment's: a surgery scene's encoder

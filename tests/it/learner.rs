@@ -1181,6 +1181,26 @@ fn a_run_starts_from_another_runs_pretrained_encoder() {
         encoder,
         "the source's encoder, fixed"
     );
+    // `Ddqn::use_encoder` itself refuses a fixed encoder and a learner without one.
+    let hw = Some((PX as usize, PX as usize));
+    let mut learner = Ddqn::new(&config, &spec, NetKind::Image, hw, 3).expect("learner");
+    let source_net = CheckpointPolicy::load(&source, &spec).expect("source");
+    learner
+        .use_encoder(source_net.net())
+        .expect("use the encoder");
+    assert!(learner.encoder_fixed() && !learner.needs_pretraining());
+    let err = learner
+        .use_encoder(source_net.net())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("the encoder is fixed already"), "{err}");
+    let state_spec = Corridor::new(ObsMode::State).spec.clone();
+    let mut state = Ddqn::new(&tiny_config(), &state_spec, NetKind::State, None, 3).expect("state");
+    let err = state.use_encoder(source_net.net()).unwrap_err().to_string();
+    assert!(
+        err.contains("needs an image or mixed network with a frozen encoder"),
+        "{err}"
+    );
 
     let refused = |config: &DdqnConfig, from: &Path, what: &str| {
         let out = dir.path().join("refused");

@@ -586,7 +586,7 @@ fn simulator_latency_options_slow_the_recording() {
 
 /// `hbl record --policy checkpoint:RUN` of an image run whose frames are another size than
 /// `--size` (one camera size serves the network and the dataset): refused before anything is
-/// written, naming the size to pass; at that size it records.
+/// written, naming the size to pass; at that size, or storing no camera, it records.
 #[test]
 fn a_checkpoint_policy_of_another_frame_size_is_refused_before_the_dataset_is_made() {
     let tmp = tempfile::tempdir().unwrap();
@@ -607,16 +607,14 @@ fn a_checkpoint_policy_of_another_frame_size_is_refused_before_the_dataset_is_ma
     ]);
     assert_eq!(code, 0, "{err}");
     let policy = format!("checkpoint:{run}");
-    let record = |size: Option<&str>, out: &str| {
+    let record = |extra: &[&str], out: &str| {
         let mut args = vec!["record", "--env", "needle:two-gates", "--policy", &policy];
         args.extend(["--episodes", "1", "--out", out]);
-        if let Some(size) = size {
-            args.extend(["--size", size]);
-        }
+        args.extend(extra);
         hbl(&args)
     };
     let refused = path("refused");
-    let (code, _, err) = record(None, &refused);
+    let (code, _, err) = record(&[], &refused);
     assert_eq!(code, 2, "{err}");
     assert!(
         err.contains("reads 16 px frames")
@@ -628,8 +626,14 @@ fn a_checkpoint_policy_of_another_frame_size_is_refused_before_the_dataset_is_ma
         !std::path::Path::new(&refused).exists(),
         "{refused} was made"
     );
-    let data = path("data");
-    let (code, out, err) = record(Some("16"), &data);
-    assert_eq!(code, 0, "{err}");
-    assert!(out.contains("recorded 1 episodes"), "{out}");
+    // At the frames' size it records; with no camera stored, any --size does.
+    for (extra, name) in [
+        (&["--size", "16"][..], "data"),
+        (&["--cameras", "none"], "no-frames"),
+    ] {
+        let data = path(name);
+        let (code, out, err) = record(extra, &data);
+        assert_eq!(code, 0, "{extra:?}: {err}");
+        assert!(out.contains("recorded 1 episodes"), "{extra:?}: {out}");
+    }
 }
