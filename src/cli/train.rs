@@ -79,7 +79,7 @@ pub(crate) struct Args {
     encoder: Option<PathBuf>,
     /// Minibatches of encoder pre-training on the auxiliary state loss (image and mixed
     /// modes; 0: none, the encoder then learns beside Q-learning); overrides the config's
-    /// `pretrain_steps` (default 6000; 24000 for the surgery environments).
+    /// `pretrain_steps` (default 12000; 24000 for the surgery environments).
     #[arg(long, conflicts_with = "resume")]
     pretrain_steps: Option<u64>,
 }

@@ -183,17 +183,20 @@ pub struct DdqnConfig {
     /// over the observations in the replay ring, once `pretrain_after` environment steps are
     /// made. The encoder is then copied into every network and fixed, each observation's
     /// features are computed once and cached, and Q-learning runs on them at the speed of a
-    /// fully connected network. 0: no pre-training (the encoder learns along with Q). 6000
-    /// by default: at 2000 the needle's heading is off by 0.12 turn (RMS) and the greedy
-    /// policy does not hold its success; at 6000, 0.07 turn, and it holds
-    /// (docs/experiments.md §2.3).
-    #[config(default = 6000)]
+    /// fully connected network. 0: no pre-training (the encoder learns along with Q). 12,000
+    /// by default, with `pretrain_halves` and `pretrain_lr_end` 0.1: at 2000 the needle's
+    /// heading is off by 0.12 turn (RMS) and the greedy policy does not hold its success; at
+    /// 6000, 0.035–0.086 turn, and it holds on some recordings but not on others; at 12,000
+    /// with the learning rate falling to a tenth, 0.012 turn, and it holds on those too
+    /// (docs/experiments.md §2.3, §2.9).
+    #[config(default = 12000)]
     pub pretrain_steps: u64,
     /// Pre-train each minibatch as two halves at once, one a core, their gradients summed: the
     /// minibatch's gradient up to rounding, 1.8× as fast on two cores (docs/experiments.md
-    /// §2.3). Off by default: the rounding makes a seed another draw, and on the demo's seed
-    /// that draw's image policy did not succeed in 60,000 transitions where the default's does.
-    #[config(default = false)]
+    /// §2.3), and the same for any thread count. On by default, which pays for twice the
+    /// updates in the time of 6,000 on one core; the rounding makes a seed another draw than
+    /// with it off.
+    #[config(default = true)]
     pub pretrain_halves: bool,
     /// The newest share of the ring's observations that pre-training does not train on but
     /// measures its auxiliary error on at the end (`PretrainStats::holdout_rms`): frames of
@@ -202,9 +205,11 @@ pub struct DdqnConfig {
     #[config(default = 0.0)]
     pub pretrain_holdout: f64,
     /// Pre-training's learning rate at its last update, as a share of `learning_rate`: a
-    /// cosine from `learning_rate` down to this share over `pretrain_steps`. 1 (the default)
-    /// keeps it constant.
-    #[config(default = 1.0)]
+    /// cosine from `learning_rate` down to this share over `pretrain_steps` (1 keeps it
+    /// constant). A tenth by default: the falling rate settles the fit, and the auxiliary
+    /// error after 12,000 updates is a seventh of that after 6,000 at a constant rate
+    /// (docs/experiments.md §2.9).
+    #[config(default = 0.1)]
     pub pretrain_lr_end: f64,
     /// Environment steps before pre-training (and so before the first Q update, whatever
     /// `learning_starts` says); the replay ring then holds about as many observations.
@@ -296,10 +301,10 @@ impl DdqnConfig {
 
     /// The defaults for a learner that reads images of a 3D surgery scene: the encoder is
     /// pre-trained on 80,000 observations for 24,000 updates (two-core halves, the learning
-    /// rate falling to a tenth, 5% of the observations held out to report the error on), four
-    /// times the budget of `Self::default()`. At 64 px the reach target is about two pixels
-    /// wide; with the default budget the curriculum peaks at 45% greedy success on
-    /// `surgery:reach`, with this one it reaches 90% on 3 of 3 seeds and holds 0.80–0.97 over
+    /// rate falling to a tenth, 5% of the observations held out to report the error on), twice
+    /// the updates of `Self::default()` on four times the observations. At 64 px the reach
+    /// target is about two pixels wide; with 6,000 updates on 20,000 observations the
+    /// curriculum peaks at 45% greedy success on `surgery:reach`, with this one it reaches 90% on 3 of 3 seeds and holds 0.80–0.97 over
     /// the last three evaluations (docs/experiments.md §2.6). State mode never pre-trains, so
     /// these fields change nothing there.
     pub fn fine_pretraining(mut self) -> Self {
@@ -313,8 +318,9 @@ impl DdqnConfig {
 
     /// The defaults for a learner that reads environment `env`'s images (image and mixed
     /// modes): the surgery scenes' targets are a millimetre or two, a couple of pixels at
-    /// 64 px, and their encoder needs four times the default pre-training to place them
-    /// (`fine_pretraining`); Needle Master's gates and needle read at the default budget.
+    /// 64 px, and their encoder needs four times the observations and twice the updates of the
+    /// default pre-training to place them (`fine_pretraining`); Needle Master's gates and
+    /// needle read at the default budget.
     pub fn image_defaults_for(env: &str) -> Self {
         if env.starts_with("surgery:") {
             Self::default().fine_pretraining()

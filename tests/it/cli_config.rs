@@ -274,12 +274,12 @@ fn image_runs_start_from_their_environments_defaults_and_flags_override_them() {
         ),
         (&["--data", &data, "--mode", "image"], 80_000, 24_000, true),
         (&["--data", &data, "--mode", "mixed"], 80_000, 24_000, true),
-        (&["--data", &data, "--mode", "state"], 20_000, 6_000, false),
+        (&["--data", &data, "--mode", "state"], 20_000, 12_000, true),
         (
             &["--env", "needle:two-gates", "--mode", "image"],
             20_000,
-            6_000,
-            false,
+            12_000,
+            true,
         ),
         (
             &[

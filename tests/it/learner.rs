@@ -1387,7 +1387,9 @@ fn pretraining_config(steps: u64, after: u64) -> DdqnConfig {
 /// identical on one thread and two.
 #[test]
 fn a_pretrained_encoder_predicts_the_state_of_new_episodes_and_stays_fixed() {
-    let config = pretraining_config(300, 1);
+    // One minibatch at a time first (the halves, the default, are compared with it below).
+    let mut config = pretraining_config(300, 1);
+    config.pretrain_halves = false;
     let spec = Corridor::new(ObsMode::Image).spec.clone();
     let hw = Some((PX as usize, PX as usize));
     let learn_with = |config: &DdqnConfig| {
