@@ -60,6 +60,12 @@ pub fn load_encoder(run_dir: &Path, info: &RunInfo, net: &NetConfig) -> Result<Q
         message,
     };
     let (source, config) = load_run(run_dir)?;
+    if !source.mode.has_image() {
+        return Err(refuse(format!(
+            "is a {} run: it has no image encoder; this run is {} on {} px {}",
+            source.mode, info.mode, info.image_size_px, info.image_input
+        )));
+    }
     if (source.mode, source.image_size_px, source.image_input)
         != (info.mode, info.image_size_px, info.image_input)
     {

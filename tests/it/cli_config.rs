@@ -216,7 +216,7 @@ fn encoder_flag_starts_a_run_from_another_runs_encoder() {
         let (code, _, err) = run(verb, &args);
         assert_ne!(code, 0, "{verb}: {err}");
         assert!(
-            err.contains(&state) && err.contains("is a state run"),
+            err.contains(&state) && err.contains("is a state run: it has no image encoder"),
             "{verb}: {err}"
         );
         assert!(!std::path::Path::new(&bad).exists(), "{verb} made {bad}");
