@@ -186,8 +186,9 @@ pub struct DdqnConfig {
     /// fully connected network. 0: no pre-training (the encoder learns along with Q). 12,000
     /// by default, with `pretrain_halves` and `pretrain_lr_end` 0.1: at 2000 the needle's
     /// heading is off by 0.12 turn (RMS) and the greedy policy does not hold its success; at
-    /// 6000, 0.035–0.086 turn, and it holds on some recordings but not on others; at 12,000
-    /// with the learning rate falling to a tenth, 0.012 turn, and it holds on those too
+    /// 6000, 0.035–0.086 turn, and it holds on some recordings but not on others (on this AMD
+    /// machine's demo data, 13 of 24 evaluations at 100% over three seeds); at 12,000 with the
+    /// learning rate falling to a tenth, 0.012–0.020 turn, and 21 of 24 on that data
     /// (docs/experiments.md §2.3, §2.9).
     #[config(default = 12000)]
     pub pretrain_steps: u64,
@@ -206,9 +207,10 @@ pub struct DdqnConfig {
     pub pretrain_holdout: f64,
     /// Pre-training's learning rate at its last update, as a share of `learning_rate`: a
     /// cosine from `learning_rate` down to this share over `pretrain_steps` (1 keeps it
-    /// constant). A tenth by default: the falling rate settles the fit, and the auxiliary
-    /// error after 12,000 updates is a seventh of that after 6,000 at a constant rate
-    /// (docs/experiments.md §2.9).
+    /// constant). A tenth by default: after 12,000 updates a constant rate leaves three times
+    /// the auxiliary error, and the two together leave a seventh of that after 6,000 at a
+    /// constant rate (at 6,000 the falling rate alone does not help; docs/experiments.md
+    /// §2.9).
     #[config(default = 0.1)]
     pub pretrain_lr_end: f64,
     /// Environment steps before pre-training (and so before the first Q update, whatever
@@ -304,9 +306,10 @@ impl DdqnConfig {
     /// rate falling to a tenth, 5% of the observations held out to report the error on), twice
     /// the updates of `Self::default()` on four times the observations. At 64 px the reach
     /// target is about two pixels wide; with 6,000 updates on 20,000 observations the
-    /// curriculum peaks at 45% greedy success on `surgery:reach`, with this one it reaches 90% on 3 of 3 seeds and holds 0.80–0.97 over
-    /// the last three evaluations (docs/experiments.md §2.6). State mode never pre-trains, so
-    /// these fields change nothing there.
+    /// curriculum peaks at 45% greedy success on `surgery:reach`, with this one it reaches 90%
+    /// on 3 of 3 seeds and holds 0.80–0.97 over the last three evaluations
+    /// (docs/experiments.md §2.6). State mode never pre-trains, so these fields change nothing
+    /// there.
     pub fn fine_pretraining(mut self) -> Self {
         self.pretrain_after = 80_000;
         self.pretrain_steps = 24_000;
