@@ -1216,7 +1216,7 @@ fn a_run_starts_from_another_runs_pretrained_encoder() {
     };
     let state = dir.path().join("state");
     run(&tiny_config(), ObsMode::State, &state, 300, false);
-    refused(&config, &state, "is a state run on 16 px mono frames");
+    refused(&config, &state, "is a state run: it has no image encoder");
     let mut narrow = config.clone();
     narrow.net.cnn_max_width = 8;
     refused(&narrow, &source, "cnn_max_width 16");
