@@ -16,7 +16,7 @@ use burn::tensor::Device;
 
 use super::RlError;
 use super::backend;
-use super::config::{GreedyNet, NetConfig};
+use super::config::{DdqnConfig, GreedyNet, NetConfig};
 use super::ddqn::{Ddqn, argmax_rows, checkpoint_encoder_fixed, load_acting_net};
 use super::explore::OuNoise;
 use super::nets::{ImageShape, NetKind, QNet, observation_input};
@@ -98,7 +98,8 @@ pub fn load_encoder(run_dir: &Path, info: &RunInfo, net: &NetConfig) -> Result<Q
                 .into(),
         ));
     }
-    Ok(CheckpointPolicy::load(run_dir, &info.spec)?.net)
+    let checkpoint = checkpoint_dir(run_dir);
+    Ok(CheckpointPolicy::from_run(run_dir, &checkpoint, &info.spec, false, source, config)?.net)
 }
 
 /// Gives `learner` the pre-trained encoder its run names (`RunInfo::encoder`), unless its
@@ -151,6 +152,18 @@ impl CheckpointPolicy {
         acting_only: bool,
     ) -> Result<Self, RlError> {
         let (info, config) = load_run(run_dir)?;
+        Self::from_run(run_dir, net_dir, spec, acting_only, info, config)
+    }
+
+    /// `load_from` with the run's `run.json` and `config.json` read already (`load_run`).
+    fn from_run(
+        run_dir: &Path,
+        net_dir: &Path,
+        spec: &EnvSpec,
+        acting_only: bool,
+        info: RunInfo,
+        config: DdqnConfig,
+    ) -> Result<Self, RlError> {
         if info.spec.state_dim != spec.state_dim || info.spec.action != spec.action {
             return Err(RlError::Run {
                 path: run_dir.to_path_buf(),

@@ -214,7 +214,7 @@ fn encoder_flag_starts_a_run_from_another_runs_encoder() {
         let mut args = image.to_vec();
         args.extend(["--encoder", &from_state, "--out", &bad]);
         let (code, _, err) = run(verb, &args);
-        assert_ne!(code, 0, "{verb}: {err}");
+        assert_eq!(code, 2, "{verb}: {err}");
         assert!(
             err.contains(&state) && err.contains("is a state run: it has no image encoder"),
             "{verb}: {err}"
@@ -227,8 +227,11 @@ fn encoder_flag_starts_a_run_from_another_runs_encoder() {
     args.extend(["--record-size", "16", "--record", &data]);
     args.extend(["--encoder", &from_state, "--out", &bad]);
     let (code, _, err) = run("train", &args);
-    assert_ne!(code, 0, "{err}");
-    assert!(err.contains("is a state run"), "{err}");
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("is a state run: it has no image encoder"),
+        "{err}"
+    );
     assert!(
         !std::path::Path::new(&data).exists() && !std::path::Path::new(&bad).exists(),
         "a refused recording run left {data} or {bad}"
@@ -236,7 +239,7 @@ fn encoder_flag_starts_a_run_from_another_runs_encoder() {
     // A --record directory that was there (empty) before stays, emptied.
     std::fs::create_dir(&data).unwrap();
     let (code, _, err) = run("train", &args);
-    assert_ne!(code, 0, "{err}");
+    assert_eq!(code, 2, "{err}");
     let left: Vec<_> = std::fs::read_dir(&data).unwrap().collect();
     assert!(left.is_empty(), "{data} holds {left:?}");
 }
