@@ -614,11 +614,23 @@ fn record_append_reshape_and_compact_racing_leave_every_episode_with_every_rewar
     let reshape: Vec<String> = ["reshape", "--reward", "v2", &d].map(String::from).to_vec();
     let compact: Vec<String> = ["store", "compact", &d].map(String::from).to_vec();
     let mut finished = [0usize; 3];
-    for round in 0..6 {
+    // Six rounds at least; more (up to 18) until the recorder and the reshaper have each won
+    // once, for which of three racing processes takes the lock is up to the scheduler. Each
+    // round starts them in another order.
+    let mut round = 0;
+    while round < 6 || ((finished[0] == 0 || finished[1] == 0) && round < 18) {
         let jobs = [record(true), reshape.clone(), compact.clone()];
-        let results: Vec<(i32, String, String)> = std::thread::scope(|s| {
-            let handles: Vec<_> = jobs.iter().map(|a| s.spawn(|| run(a))).collect();
-            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        let order: Vec<usize> = (0..3).map(|k| (k + round) % 3).collect();
+        let mut results: Vec<(i32, String, String)> = vec![Default::default(); 3];
+        let (jobs_ref, run_ref) = (&jobs, &run);
+        std::thread::scope(|s| {
+            let handles: Vec<_> = order
+                .iter()
+                .map(|&i| (i, s.spawn(move || run_ref(&jobs_ref[i]))))
+                .collect();
+            for (i, h) in handles {
+                results[i] = h.join().unwrap();
+            }
         });
         for (i, (code, _, stderr)) in results.iter().enumerate() {
             assert!(
@@ -654,10 +666,11 @@ fn record_append_reshape_and_compact_racing_leave_every_episode_with_every_rewar
                 ds.read_rewards(e.episode_id, v).unwrap();
             }
         }
+        round += 1;
     }
     assert!(
         finished[0] > 0 && finished[1] > 0,
-        "each writer won at least once: {finished:?}"
+        "the recorder and the reshaper each won at least once in {round} rounds: {finished:?}"
     );
 }
 
