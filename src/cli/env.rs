@@ -14,7 +14,7 @@ use clap::Subcommand;
 use serde_json::{Map, Value, json};
 
 use super::Outcome;
-use crate::env::{Env, ObsMode, Observation, Policy, episode_seed, policy_seed};
+use crate::env::{Env, ObsMode, Observation, Policy, episode_seed, policy_seed, write_png_rgb8};
 use crate::sim::{self, EnvOptions};
 use crate::spec::{DType, EnvSpec};
 
@@ -440,7 +440,7 @@ fn render(args: &RenderArgs) -> anyhow::Result<Outcome> {
     let (w, h) = (camera.width_px, camera.height_px);
     match kind {
         ImageKind::Png => {
-            image::save_buffer(&args.out, &frame, w, h, image::ExtendedColorType::Rgb8)
+            write_png_rgb8(&args.out, &frame, w, h)
                 .with_context(|| format!("cannot write {}", args.out.display()))?;
             tracing::info!("wrote {} ({w}x{h})", args.out.display());
         }
@@ -464,24 +464,25 @@ fn write_gif(
     h: u32,
     period_ns: u64,
 ) -> anyhow::Result<()> {
-    use image::codecs::gif::{GifEncoder, Repeat};
-    let file = File::create(path)?;
-    let mut encoder = GifEncoder::new_with_speed(BufWriter::new(file), 10);
-    encoder.set_repeat(Repeat::Infinite)?;
-    let delay_ms = u32::try_from(period_ns / 1_000_000).unwrap_or(200).max(20);
+    let (w, h) = (
+        u16::try_from(w).context("a GIF is at most 65535 px wide")?,
+        u16::try_from(h).context("a GIF is at most 65535 px high")?,
+    );
+    let file = BufWriter::new(File::create(path)?);
+    let mut encoder = gif::Encoder::new(file, w, h, &[])?;
+    encoder.set_repeat(gif::Repeat::Infinite)?;
+    // GIF delays are in hundredths of a second; 2 (20 ms) is the shortest viewers honour.
+    let delay_cs = u16::try_from(period_ns / 10_000_000)
+        .unwrap_or(u16::MAX)
+        .max(2);
     for rgb in frames {
-        let rgba: Vec<u8> = rgb
-            .chunks_exact(3)
-            .flat_map(|p| [p[0], p[1], p[2], 255])
-            .collect();
-        let buffer = image::RgbaImage::from_raw(w, h, rgba)
-            .context("frame size does not match the camera")?;
-        encoder.encode_frame(image::Frame::from_parts(
-            buffer,
-            0,
-            0,
-            image::Delay::from_numer_denom_ms(delay_ms, 1),
-        ))?;
+        if rgb.len() != usize::from(w) * usize::from(h) * 3 {
+            bail!("frame size does not match the camera");
+        }
+        // Speed 10 of 1–30: NeuQuant's palette quality against encoding time.
+        let mut frame = gif::Frame::from_rgb_speed(w, h, rgb, 10);
+        frame.delay = delay_cs;
+        encoder.write_frame(&frame)?;
     }
     Ok(())
 }

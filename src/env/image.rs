@@ -1,7 +1,8 @@
 //! Image observations made of several cameras: the camera-stack choice `ImageInput` (`mono`,
 //! `stereo`, `mono,depth` — the words of `hbl record --cameras`), the one depth-to-`u8`
 //! quantisation every producer of image observations uses (`depth_to_u8`), and the pixel
-//! helpers that build a stack (`interleave`) and resize one (`resize_hwc`).
+//! helpers that build a stack (`interleave`), resize one (`resize_hwc`) and write an RGB
+//! picture as PNG (`write_png_rgb8`, for `hbl env render` and the learning-curve plots).
 //!
 //! Layout of a stacked image (`Frame`): `u8`, row-major, channels interleaved per pixel (HWC),
 //! the cameras in the order `ImageInput::select` returns them — mono `[r, g, b]`, stereo
@@ -11,6 +12,9 @@
 //! with the dataset, so live environments and playback quantise alike.
 
 use std::fmt;
+use std::fs::File;
+use std::io::{self, BufWriter};
+use std::path::Path;
 use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
@@ -334,4 +338,24 @@ mod tests {
         assert_eq!(out.len(), 32);
         assert_eq!(&out[0..4], &[0, 100, 0, 100]);
     }
+}
+
+/// Writes `rgb` (RGB24, row-major, `width_px` × `height_px`) to `path` as an 8-bit RGB PNG.
+pub fn write_png_rgb8(path: &Path, rgb: &[u8], width_px: u32, height_px: u32) -> io::Result<()> {
+    let expected = width_px as usize * height_px as usize * 3;
+    if rgb.len() != expected {
+        return Err(io::Error::new(
+            io::ErrorKind::InvalidInput,
+            format!(
+                "an RGB picture of {width_px}x{height_px} px has {expected} bytes, not {}",
+                rgb.len()
+            ),
+        ));
+    }
+    let mut encoder = png::Encoder::new(BufWriter::new(File::create(path)?), width_px, height_px);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header().map_err(io::Error::other)?;
+    writer.write_image_data(rgb).map_err(io::Error::other)?;
+    writer.finish().map_err(io::Error::other)
 }

@@ -17,7 +17,7 @@ use std::str::FromStr;
 
 use crate::spec::{CameraSpec, EnvSpec};
 
-pub use image::{ImageInput, depth_to_u8};
+pub use image::{ImageInput, depth_to_u8, write_png_rgb8};
 pub use latency::Latency;
 pub use policy::{ConstantPolicy, OuConfig, OuNoise, OuNoisePolicy, Policy, UniformRandomPolicy};
 pub use vec_env::{VecEnv, VecStep, slot_seed};

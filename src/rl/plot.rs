@@ -13,6 +13,7 @@ use plotters::prelude::*;
 
 use super::RlError;
 use super::metrics::MetricsRow;
+use crate::env::write_png_rgb8;
 
 const FONT_PATHS: &[&str] = &[
     "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
@@ -158,18 +159,11 @@ pub fn plot_runs(
         path: out.to_path_buf(),
         message: format!("cannot draw: {m}"),
     };
-    // Drawn into an RGB buffer and encoded with the `image` crate hbl already uses (plotters'
-    // own encoder would pull a second, older `image` into the build).
+    // Drawn into an RGB buffer and encoded with the `png` crate (plotters' own encoder would
+    // pull the `image` crate and its colour-management stack into the build).
     let mut rgb = vec![0u8; width_px as usize * height_px as usize * 3];
     draw_panels(runs, &mut rgb, (width_px, height_px), text).map_err(fail)?;
-    image::save_buffer(
-        out,
-        &rgb,
-        width_px,
-        height_px,
-        image::ExtendedColorType::Rgb8,
-    )
-    .map_err(|e| fail(e.to_string()))
+    write_png_rgb8(out, &rgb, width_px, height_px).map_err(|e| fail(e.to_string()))
 }
 
 /// The four panels of `plot_runs` into `rgb` (RGB24, `size` px).

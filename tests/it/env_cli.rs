@@ -277,12 +277,17 @@ fn render_writes_png_and_gif() {
         "64",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let img = image::open(&png).expect("png decodes").to_rgb8();
-    assert_eq!(img.dimensions(), (64, 64));
+    // Pillow reads what hbl wrote: the size, the mode and a known pixel.
+    let png_read = crate::common::python_with(
+        &[],
+        "import sys; from PIL import Image; im = Image.open(sys.argv[1]); \
+         print(im.format, im.mode, im.size, im.getpixel((0, 63)))",
+        &[&png.display().to_string()],
+    );
     assert_eq!(
-        img.get_pixel(0, 63).0,
-        [99, 153, 174],
-        "background in the bottom-left corner"
+        png_read.trim(),
+        "PNG RGB (64, 64) (99, 153, 174)",
+        "a 64 px RGB PNG whose bottom-left corner is the background"
     );
 
     let gif = dir.path().join("episode.gif");
@@ -299,8 +304,15 @@ fn render_writes_png_and_gif() {
         "32",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let bytes = std::fs::read(&gif).expect("gif");
-    assert!(bytes.starts_with(b"GIF89a"));
+    // One frame per step plus the first, each shown for the control period (needle: 200 ms),
+    // looping for ever.
+    let gif_read = crate::common::python_with(
+        &[],
+        "import sys; from PIL import Image; im = Image.open(sys.argv[1]); \
+         print(im.format, im.size, im.n_frames > 1, im.info['duration'], im.info['loop'])",
+        &[&gif.display().to_string()],
+    );
+    assert_eq!(gif_read.trim(), "GIF (32, 32) True 200 0");
 
     let bad = dir.path().join("x.bmp").display().to_string();
     fails_with(
