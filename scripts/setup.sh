@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Installs the system packages hbl needs to build and test on Debian 12:
 # a C toolchain (the linker, mimalloc's C sources), FFmpeg's dev libraries (ffmpeg-next links
-# them), clang/libclang (bindgen), pkg-config, the ffmpeg CLI (ffprobe is a test client) and
+# them), libzstd-dev (Parquet's and MCAP's zstd links it), clang/libclang (bindgen), pkg-config, the ffmpeg CLI (ffprobe is a test client) and
 # python3 with venv and pip. Then the project's test virtualenv, .venv in the repository
 # (python3 -m venv), with the Python test clients: pyarrow, mcap (MCAP reader),
 # mcap-protobuf-support (decodes foxglove.CompressedVideo), minari 0.5 with its arrow and
@@ -18,7 +18,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 apt_pkgs=(gcc libc6-dev pkg-config clang libclang-dev libavcodec-dev libavformat-dev libavutil-dev
-          libswscale-dev libswresample-dev ffmpeg procps python3 python3-pip python3-venv)
+          libswscale-dev libswresample-dev libzstd-dev ffmpeg procps python3 python3-pip python3-venv)
 # module=package where the import name differs from the PyPI name.
 py_mods=(pyarrow mcap mcap_protobuf=mcap-protobuf-support "minari=minari[arrow,create]==0.5.*"
          PIL=pillow "jax=jax[cpu]" numpy gymnasium "maturin=maturin>=1.16,<2" pytest duckdb polars)
