@@ -17,8 +17,8 @@ scratch=${4:-200000}
 env=${5:-needle:two-gates}
 record_steps=${6:-100000}
 hbl=${HBL:-target/release/hbl}
-# The test build makes target/release/hbl without rebuilding the dependencies.
-[ -n "${HBL:-}" ] || cargo test --release --locked --no-run --quiet 2>/dev/null
+# The binary's build shares the test build's dependencies (tests/it/build.rs).
+[ -n "${HBL:-}" ] || cargo build --release --locked --quiet 2>/dev/null
 mkdir -p "$out"
 if [ ! -d "$out/data" ]; then
   "$hbl" -q train --env "$env" --mode state --steps "$record_steps" --workers 2 --seed 1 \

@@ -1,6 +1,7 @@
 //! Integration tests: one binary, one module per area.
 
 mod architecture;
+mod build;
 mod cli_config;
 mod common;
 mod env_cli;

@@ -1,13 +1,12 @@
 //! The `hbl` Python package (`python/`, built and installed into the virtualenv `.venv` by
 //! `scripts/setup.sh`) from the Rust side: the installed package must be the one these sources
-//! build, its frames must be hbl's own decoder's byte for byte, and its build must share the
-//! test build's compiled dependencies (CI builds both). Everything else about the package —
+//! build, and its frames must be hbl's own decoder's byte for byte (that its build shares the
+//! test build's compiled dependencies is `build.rs`'s). Everything else about the package —
 //! Gymnasium's `check_env`, `make_vec`, the CLI equality, `hbl.Dataset` with pyarrow, SQL with
 //! DuckDB and Polars, the learning smoke test — is pytest's (`python/tests`, which
 //! scripts/test.sh runs after `cargo test`). Each test fails, never skips, when `.venv`, a
 //! client or the package is missing.
 
-use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use crate::common::{copy_dir, hbl, python_with, repo_root};
@@ -129,69 +128,4 @@ fn rust_frames(dir: &Path, episode: u64, camera: &str) -> Vec<u8> {
     }
     assert_eq!(all.len(), reader.len() * frame.len());
     all
-}
-
-/// The feature sets of every crate `cargo tree` resolves for `args`, by crate (a crate built
-/// both for build scripts or proc macros and for the target may have two).
-fn resolved_features(args: &[&str]) -> BTreeMap<String, BTreeSet<String>> {
-    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-    let out = std::process::Command::new(cargo)
-        .current_dir(repo_root())
-        .args([
-            "tree",
-            "--locked",
-            "--offline",
-            "--prefix",
-            "none",
-            "--no-dedupe",
-        ])
-        .args(["--format", "{p}|{f}"])
-        .args(args)
-        .output()
-        .expect("run cargo tree");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let mut map: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
-    for (krate, features) in String::from_utf8_lossy(&out.stdout)
-        .lines()
-        .filter_map(|l| l.split_once('|'))
-    {
-        let krate = krate.trim_end_matches(" (*)").to_string();
-        map.entry(krate).or_default().insert(features.to_string());
-    }
-    map
-}
-
-/// `scripts/setup.sh` builds the package before `cargo test` runs: both builds compile the
-/// hbl library and its dependency tree once only if every crate they share resolves with the
-/// same features (python/Cargo.toml pins those the test build's dev-dependencies change):
-/// every feature set the package's build needs of a shared crate is one the test build has.
-#[test]
-fn python_crate_resolves_shared_crates_like_the_test_build() {
-    let test_build = resolved_features(&["-p", "hbl", "-e", "normal,build,dev"]);
-    let python = resolved_features(&["-p", "hbl-py", "-e", "normal,build"]);
-    let mut differ = Vec::new();
-    for (krate, sets) in &python {
-        let Some(test_sets) = test_build.get(krate) else {
-            continue;
-        };
-        for features in sets.difference(test_sets) {
-            differ.push(format!(
-                "{krate}: hbl-py needs [{features}], the test build has {test_sets:?}"
-            ));
-        }
-    }
-    let shared = python
-        .keys()
-        .filter(|k| test_build.contains_key(*k))
-        .count();
-    assert!(shared > 100, "only {shared} shared crates: {python:?}");
-    assert!(
-        differ.is_empty(),
-        "pin these features in python/Cargo.toml:\n{}",
-        differ.join("\n")
-    );
 }
