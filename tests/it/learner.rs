@@ -828,7 +828,14 @@ fn hbl_train_and_plot_on_needle() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    assert!(std::fs::read(&png).expect("png").starts_with(b"\x89PNG"));
+    // Pillow reads the plot: an RGB PNG of the default 1200×900 px, not one colour.
+    let read = crate::common::python_with(
+        &[],
+        "import sys; from PIL import Image; im = Image.open(sys.argv[1]); \
+         print(im.format, im.mode, im.size, len(im.getcolors(1 << 24)) > 2)",
+        &[&png.display().to_string()],
+    );
+    assert_eq!(read.trim(), "PNG RGB (1200, 900) True");
     // Refusals: an existing run without --resume, an unknown config field.
     let out = std::process::Command::new(hbl)
         .args([
