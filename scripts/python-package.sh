@@ -35,12 +35,26 @@ if [ ! -x "$python" ]; then
   exit 2
 fi
 
-echo "setup: building the python package hbl (python/, maturin --release) and installing it into .venv (the first build compiles hbl and its dependencies: about 12 minutes on two cores)" >&2
+echo "setup: building the python package hbl (python/, maturin --release) and installing it into .venv (a first build compiles hbl and its dependencies, about 10 minutes on two cores, unless scripts/demo.sh built them already)" >&2
 rm -rf "$wheel_dir"
 mkdir -p "$wheel_dir"
 # --auditwheel skip: a wheel for this machine, linking its FFmpeg, not one to publish.
-if ! "$python" -m maturin build --release --locked -m python/Cargo.toml -o "$wheel_dir" \
-    -i "$python" --auditwheel skip >"$wheel_dir/build.log" 2>&1; then
+"$python" -m maturin build --release --locked -m python/Cargo.toml -o "$wheel_dir" \
+  -i "$python" --auditwheel skip >"$wheel_dir/build.log" 2>&1 &
+build_pid=$!
+# A line a minute while it builds, naming the crate cargo is at, so a long first build is
+# not taken for a hang.
+started=$SECONDS
+next_report_s=60
+while kill -0 "$build_pid" 2>/dev/null; do
+  sleep 2
+  if ((SECONDS - started >= next_report_s)); then
+    at=$({ grep -a 'Compiling' "$wheel_dir/build.log" || true; } | tail -n 1 | sed 's/^ *//')
+    echo "setup: still building the python package ($((next_report_s / 60)) min): ${at:-resolving}" >&2
+    next_report_s=$((next_report_s + 60))
+  fi
+done
+if ! wait "$build_pid"; then
   tail -n 40 "$wheel_dir/build.log" >&2
   echo "setup: building the python package failed (log: $wheel_dir/build.log)" >&2
   exit 2
