@@ -230,6 +230,26 @@ pub fn resize_hwc(
     }
 }
 
+/// Writes `rgb` (RGB24, row-major, `width_px` × `height_px`) to `path` as an 8-bit RGB PNG.
+pub fn write_png_rgb8(path: &Path, rgb: &[u8], width_px: u32, height_px: u32) -> io::Result<()> {
+    let expected = width_px as usize * height_px as usize * 3;
+    if rgb.len() != expected {
+        return Err(io::Error::new(
+            io::ErrorKind::InvalidInput,
+            format!(
+                "an RGB picture of {width_px}x{height_px} px has {expected} bytes, not {}",
+                rgb.len()
+            ),
+        ));
+    }
+    let mut encoder = png::Encoder::new(BufWriter::new(File::create(path)?), width_px, height_px);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header().map_err(io::Error::other)?;
+    writer.write_image_data(rgb).map_err(io::Error::other)?;
+    writer.finish().map_err(io::Error::other)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -338,24 +358,4 @@ mod tests {
         assert_eq!(out.len(), 32);
         assert_eq!(&out[0..4], &[0, 100, 0, 100]);
     }
-}
-
-/// Writes `rgb` (RGB24, row-major, `width_px` × `height_px`) to `path` as an 8-bit RGB PNG.
-pub fn write_png_rgb8(path: &Path, rgb: &[u8], width_px: u32, height_px: u32) -> io::Result<()> {
-    let expected = width_px as usize * height_px as usize * 3;
-    if rgb.len() != expected {
-        return Err(io::Error::new(
-            io::ErrorKind::InvalidInput,
-            format!(
-                "an RGB picture of {width_px}x{height_px} px has {expected} bytes, not {}",
-                rgb.len()
-            ),
-        ));
-    }
-    let mut encoder = png::Encoder::new(BufWriter::new(File::create(path)?), width_px, height_px);
-    encoder.set_color(png::ColorType::Rgb);
-    encoder.set_depth(png::BitDepth::Eight);
-    let mut writer = encoder.write_header().map_err(io::Error::other)?;
-    writer.write_image_data(rgb).map_err(io::Error::other)?;
-    writer.finish().map_err(io::Error::other)
 }

@@ -304,8 +304,7 @@ fn render_writes_png_and_gif() {
         "32",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    // One frame per step plus the first, each shown for the control period (needle: 200 ms),
-    // looping for ever.
+    // Several frames, each shown for the control period (needle: 200 ms), looping for ever.
     let gif_read = crate::common::python_with(
         &[],
         "import sys; from PIL import Image; im = Image.open(sys.argv[1]); \
