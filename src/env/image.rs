@@ -358,4 +358,30 @@ mod tests {
         assert_eq!(out.len(), 32);
         assert_eq!(&out[0..4], &[0, 100, 0, 100]);
     }
+
+    #[test]
+    fn write_png_rgb8_round_trips_and_refuses_a_buffer_of_the_wrong_size() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("a.png");
+        let rgb: Vec<u8> = (0..3 * 2 * 3).map(|v| v as u8 * 10).collect();
+        write_png_rgb8(&path, &rgb, 3, 2).expect("write");
+        let decoder = png::Decoder::new(std::io::BufReader::new(File::open(&path).expect("open")));
+        let mut reader = decoder.read_info().expect("png header");
+        let mut back = vec![0u8; reader.output_buffer_size().expect("size")];
+        let frame = reader.next_frame(&mut back).expect("png data");
+        assert_eq!(
+            (frame.width, frame.height, frame.color_type, frame.bit_depth),
+            (3, 2, png::ColorType::Rgb, png::BitDepth::Eight)
+        );
+        assert_eq!(&back[..frame.buffer_size()], &rgb[..]);
+
+        let short = dir.path().join("short.png");
+        let err = write_png_rgb8(&short, &rgb[1..], 3, 2).expect_err("one byte short");
+        assert_eq!(err.kind(), io::ErrorKind::InvalidInput);
+        assert_eq!(
+            err.to_string(),
+            "an RGB picture of 3x2 px has 18 bytes, not 17"
+        );
+        assert!(!short.exists(), "nothing is written for a refused buffer");
+    }
 }
