@@ -61,7 +61,7 @@ class Dataset:
 
     def rewards(self, episode: int, version: str | None = None):
         """Reward version `version` (default: the live one) of `episode` as a `pyarrow.Table` of
-        `step_index`, `reward`, aligned with the steps as stored: row k holds the reward of the
+        `episode_id`, `step_index`, `reward`, aligned with the steps as stored: row k holds the reward of the
         transition k -> k + 1, the last row (the final observation) null."""
         import pyarrow as pa
 
@@ -132,10 +132,11 @@ class Dataset:
 
         DuckDB reads the Parquet files itself (lazily, only the columns and rows the query
         needs), from where each episode's commit record says its tables are, loose or in a
-        shard: unlike a glob over the directory, this gives reward rows their episode, reads
-        a reward version under whatever name a shard lists it, and never counts the leftovers
-        of an interrupted `hbl store compact` twice. The files are not checked against their
-        SHA-256 here, as hbl's own readers check them (`hbl store verify` does).
+        shard: unlike a glob over the directory, this reads a reward version under whatever
+        name a shard lists it, never counts the leftovers of an interrupted `hbl store
+        compact` twice, and gives their episode to the rows of reward tables written before
+        format version 3 (which have no `episode_id` column). The files are not checked
+        against their SHA-256 here, as hbl's own readers check them (`hbl store verify` does).
         """
         try:
             import duckdb
@@ -311,7 +312,8 @@ def _ranged_view(name: str, rows: list, columns: str) -> str:
     listed = ", ".join("'" + f.replace("'", "''") + "'" for f in files)
     return (
         f"create view {name} as select {columns} "
-        f"from read_parquet([{listed}], filename = true, file_row_number = true) f "
+        # By name: a reward table written before format version 3 has no episode_id column.
+        f"from read_parquet([{listed}], filename = true, file_row_number = true, union_by_name = true) f "
         f"join _hbl_{name}_ranges r on f.filename = r.file "
         f"and f.file_row_number >= r.row_start and f.file_row_number < r.row_stop"
     )

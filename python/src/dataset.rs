@@ -114,14 +114,21 @@ impl RawDataset {
         Ok(ArrowStream::new(schema, batches))
     }
 
-    /// Reward version `version` of `episode` (`step_index`, `reward`), as stored: `length + 1`
-    /// rows, the last one null.
+    /// Reward version `version` of `episode` (`episode_id`, `step_index`, `reward`), as this
+    /// hbl stores it: `length + 1` rows, aligned with the steps (row k holds the reward of the
+    /// transition k → k + 1), the last one null.
     fn rewards(&self, py: Python<'_>, episode: u64, version: &str) -> PyResult<ArrowStream> {
         let context = format!("Dataset.rewards(episode={episode}, version={version:?})");
         let rewards = py
             .detach(|| self.ds.read_rewards(episode, version))
             .map_err(|e| store_error(&context, &e))?;
-        let batch = reward_table(&rewards).map_err(|e| internal(&context, e))?;
+        let values: Vec<Option<f64>> = rewards
+            .iter()
+            .map(|&r| Some(r))
+            .chain(std::iter::once(None))
+            .collect();
+        let batch = hbl::store::tables::reward_batch(episode, &values)
+            .map_err(|e| internal(&context, e))?;
         Ok(ArrowStream::new(batch.schema(), vec![batch]))
     }
 
@@ -289,26 +296,4 @@ fn episode_table(ds: &Dataset) -> Result<RecordBatch, arrow_schema::ArrowError> 
     fields.push(Field::new("shard", DataType::Utf8, true));
     columns.push(Arc::new(shard.finish()));
     RecordBatch::try_new(Arc::new(Schema::new(fields)), columns)
-}
-
-/// One reward version of one episode as stored: aligned with the step table, row k holds the
-/// reward of the transition k → k + 1 (null on the last row, which has none).
-fn reward_table(rewards: &[f64]) -> Result<RecordBatch, arrow_schema::ArrowError> {
-    let rows = rewards.len() + 1;
-    let mut step = UInt32Builder::with_capacity(rows);
-    let mut reward = Float64Builder::with_capacity(rows);
-    for k in 0..rows {
-        let k32 = u32::try_from(k)
-            .map_err(|_| arrow_schema::ArrowError::InvalidArgumentError(format!("{rows} rows")))?;
-        step.append_value(k32);
-        reward.append_option(rewards.get(k).copied());
-    }
-    let schema = Schema::new(vec![
-        Field::new("step_index", DataType::UInt32, false),
-        Field::new("reward", DataType::Float64, true),
-    ]);
-    RecordBatch::try_new(
-        Arc::new(schema),
-        vec![Arc::new(step.finish()), Arc::new(reward.finish())],
-    )
 }

@@ -3,10 +3,12 @@ and reward tables directly, loose and compacted, and their per-episode sums equa
 hbl.Dataset reads (and the episode table's returns); hbl.Dataset.sql gives the same through
 views over the committed tables, also where a glob over the files goes wrong.
 
-A reward table has no episode_id column: it is aligned row for row with the step table beside
-it (an episode's directory when loose, its shard's when compacted), whose episode_id column
-says which episode each row belongs to. So the queries join each reward file to the step file
-in the same directory on the row number, which works for either layout and a mix of both."""
+Since format version 3 every row of a reward table names its episode (`episode_id`), so one
+line of DuckDB or Polars over a glob of `reward-v1.parquet` sums rewards per episode. Reward
+tables written before version 3 have no episode_id column: they are aligned row for row with
+the step table beside them (an episode's directory when loose, its shard's when compacted),
+whose episode_id column says which episode each row belongs to. The join of each reward file
+to the step file in the same directory on the row number works on either, and on a mix."""
 
 import shutil
 
@@ -26,6 +28,10 @@ join read_parquet('{root}/**/reward-v1.parquet', filename = true, file_row_numbe
   on parse_dirpath(s.filename) = parse_dirpath(r.filename) and s.file_row_number = r.file_row_number
 group by 1 order by 1
 """
+
+
+# The issue's one line, as README's "SQL over a dataset" gives it.
+DUCKDB_ONE_LINE = "select episode_id, sum(reward) from '{root}/**/reward-v1.parquet' group by 1 order by 1"
 
 
 def polars_returns(root):
@@ -73,6 +79,63 @@ def test_duckdb_sums_rewards_by_episode(datasets, layout):
     has_shards = (root / "shards").is_dir()
     assert has_shards == (layout == "compacted")
     check(duckdb.sql(DUCKDB_RETURNS.format(root=root)).fetchall(), dataset_returns(root))
+
+
+@pytest.mark.parametrize("layout", ["loose", "compacted"])
+def test_one_line_of_duckdb_or_polars_sums_rewards_by_episode(datasets, layout):
+    root = datasets[layout]
+    want = dataset_returns(root)
+    check(duckdb.sql(DUCKDB_ONE_LINE.format(root=root)).fetchall(), want)
+    rows = (
+        pl.scan_parquet(f"{root}/**/reward-v1.parquet")
+        .group_by("episode_id")
+        .agg(pl.col("reward").sum())
+        .sort("episode_id")
+        .collect()
+        .rows()
+    )
+    check(rows, want)
+    # Each row names its episode, the final observation's row (null reward) included.
+    lengths = {r["episode_id"]: r["length"] for r in hbl.Dataset(root).episodes().to_pylist()}
+    counts = duckdb.sql(
+        f"select episode_id, count(*), count(reward) from '{root}/**/reward-v1.parquet' group by 1"
+    ).fetchall()
+    assert {e: (n, k) for e, n, k in counts} == {e: (n + 1, n) for e, n in lengths.items()}
+
+
+def old_layout(root, episode):
+    """Rewrites a loose episode's reward-v1 table as hbl wrote it before format version 3 (no
+    episode_id column), with its commit record's size and digest to match."""
+    import hashlib
+    import json
+
+    import pyarrow.parquet as pq
+
+    ep = root / "episodes" / f"ep-{episode:012}"
+    table = pq.read_table(ep / "reward-v1.parquet")
+    assert table.column_names == ["episode_id", "step_index", "reward"]
+    pq.write_table(table.drop_columns(["episode_id"]), ep / "reward-v1.parquet", compression="zstd")
+    data = (ep / "reward-v1.parquet").read_bytes()
+    record = json.loads((ep / "commit.json").read_text())
+    for f in record["files"]:
+        if f["name"] == "reward-v1.parquet":
+            f["size_bytes"], f["sha256"] = len(data), hashlib.sha256(data).hexdigest()
+    (ep / "commit.json").write_text(json.dumps(record, indent=2))
+
+
+def test_reward_tables_of_both_layouts_read_alike(datasets, tmp_path):
+    # A dataset with an episode whose reward table predates format version 3, beside ones
+    # that have episode_id: hbl reads both, the join and Dataset.sql sum both.
+    root = tmp_path / "mixed"
+    shutil.copytree(datasets["loose"], root)
+    old_layout(root, 1)
+    verified = run_hbl("store", "verify", str(root))
+    assert verified.startswith("ok: 3 of 3 episodes intact"), verified
+    ds = hbl.Dataset(root)
+    want = dataset_returns(root)
+    assert ds.rewards(1).column_names == ["episode_id", "step_index", "reward"]
+    check(duckdb.sql(DUCKDB_RETURNS.format(root=root)).fetchall(), want)
+    check([tuple(r.values()) for r in ds.sql(SQL_RETURNS).to_pylist()], want)
 
 
 @pytest.mark.parametrize("layout", ["loose", "compacted"])

@@ -432,7 +432,7 @@ fn stage_shard(
             } else {
                 vec![None; rows]
             };
-            w.push(&tables::reward_batch(&values).map_err(table_err(file))?)
+            w.push(&tables::reward_batch(id, &values).map_err(table_err(file))?)
                 .map_err(table_err(file))?;
             returns.push(record.returns.get(v.as_str()).copied());
             stats.push(record.stats.get(&format!("reward.{v}")).copied());

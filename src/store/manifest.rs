@@ -21,12 +21,15 @@ use super::stats::FeatureStats;
 use super::video::CodecProfile;
 use crate::spec::{CameraSpec, EnvSpec};
 
-/// The newest on-disk format version this build reads and writes: 2, a dataset with compacted
-/// shards (`shards/`). A dataset that uses nothing of version 2 is written as version 1
-/// (`LOOSE_FORMAT_VERSION`), so older hbl keeps reading it until it is compacted.
-pub const FORMAT_VERSION: u32 = 2;
-/// The version of a manifest or commit record that needs nothing newer: loose episodes only.
-pub const LOOSE_FORMAT_VERSION: u32 = 1;
+/// The newest on-disk format version this build reads and writes: 3, whose reward tables name
+/// each row's episode (`episode_id`). Version 2 added compacted shards (`shards/`); version 1
+/// is loose episodes only. Every older version stays readable, and a dataset's manifest is
+/// raised to 3 before the first table of the new layout is committed into it, so an older hbl
+/// refuses it with a hint instead of misreading it.
+pub const FORMAT_VERSION: u32 = 3;
+/// The version of a loose episode's commit record as this build writes it (its reward tables
+/// have `episode_id`).
+pub const LOOSE_FORMAT_VERSION: u32 = 3;
 pub const MANIFEST_FILE: &str = "manifest.json";
 pub const COMMIT_FILE: &str = "commit.json";
 pub const EPISODES_DIR: &str = "episodes";

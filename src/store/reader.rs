@@ -481,7 +481,7 @@ impl Dataset {
             });
         }
         let (path, batches) = self.table_batches(id, Table::Reward(version), None)?;
-        tables::decode_rewards(&batches, record.length as usize + 1)
+        tables::decode_rewards(&batches, id, record.length as usize + 1)
             .map_err(|e| StoreError::parquet(&path, e))
     }
 

@@ -103,6 +103,11 @@ impl DatasetWriter {
             unchanged += plan.unchanged;
             shard_plans.push(plan);
         }
+        // Every table written now has the current layout: the manifest says so before any of
+        // them can be read.
+        if !loose.is_empty() || shard_plans.iter().any(|p| p.file.is_some()) {
+            self.require_format_version(manifest::FORMAT_VERSION)?;
+        }
         let mut written_shard_members = 0;
         for plan in shard_plans {
             written_shard_members += write_shard_rewards(plan)?;
@@ -180,11 +185,13 @@ impl DatasetWriter {
                 continue;
             }
             let record = manifest::parse_commit(&commit_path, &bytes)?;
-            let bytes = tables::encode_rewards(rewards, &version.name, &version.params_sha256)
+            let bytes = tables::encode_rewards(id, rewards, &version.name, &version.params_sha256)
                 .map_err(|e| StoreError::parquet(ep_dir.join(name), e))?;
             let sha = manifest::sha256_hex(&bytes);
             if let Some(existing) = record.file(name) {
-                if existing.sha256 == sha {
+                if existing.sha256 == sha
+                    || same_rewards(&ep_dir.join(name), existing, id, rewards)?
+                {
                     prepared.unchanged += 1;
                     continue;
                 }
@@ -203,6 +210,20 @@ impl DatasetWriter {
         }
         Ok(prepared)
     }
+}
+
+/// Whether the loose reward table at `path` holds exactly `rewards`: a table of the same values
+/// can have other bytes (one written in an older layout, without `episode_id`).
+fn same_rewards(path: &Path, entry: &FileEntry, id: u64, rewards: &[f64]) -> Result<bool> {
+    let bytes = Bytes::from(manifest::read_checked(path, entry)?);
+    let batches = tables::read_batches(bytes, &tables::reward_schema(), None)
+        .map_err(|e| schema_or_parquet(path, e))?;
+    let stored = tables::decode_rewards(&batches, id, rewards.len() + 1)
+        .map_err(|e| StoreError::parquet(path, e))?;
+    Ok(stored
+        .iter()
+        .map(|r| r.to_bits())
+        .eq(rewards.iter().map(|r| r.to_bits())))
 }
 
 /// Phases 1 to 3 of `write_rewards_batch` for loose episodes: the tables, then the commit
@@ -244,6 +265,7 @@ fn write_loose_rewards(
             sha256: sha.clone(),
         });
         record.files.sort_by(|a, b| a.name.cmp(&b.name));
+        record.format_version = record.format_version.max(manifest::LOOSE_FORMAT_VERSION);
         record
             .returns
             .insert(version.name.clone(), rewards.iter().sum());
@@ -401,7 +423,7 @@ fn plan_shard_rewards(
         for &count in &shard.row_groups {
             for m in &shard.episodes[member..member + count as usize] {
                 let range = m.row_offset as usize..(m.row_offset + m.rows) as usize;
-                w.push(&tables::reward_batch(&values[range]).map_err(err)?)
+                w.push(&tables::reward_batch(m.episode_id, &values[range]).map_err(err)?)
                     .map_err(err)?;
             }
             w.end_row_group().map_err(err)?;

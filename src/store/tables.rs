@@ -6,7 +6,10 @@
 //! action taken from it (null on the last row, which holds the final observation).
 //! `terminated` / `truncated` are set only on the last row, and say how the episode ended.
 //! Reward tables are aligned with the step table: row `k` holds the reward of the transition
-//! `k → k + 1` (null on the last row). This module knows nothing of checksums or directories.
+//! `k → k + 1` (null on the last row), and since format version 3 each row also names its
+//! episode, so a glob over the files sums rewards per episode without a join. Tables of
+//! versions 1 and 2 (no `episode_id` column) are still read. This module knows nothing of
+//! checksums or directories.
 
 use std::sync::Arc;
 
@@ -120,10 +123,21 @@ pub fn steps_schema(env: &EnvSpec) -> SchemaRef {
     ]))
 }
 
-/// The schema of a reward-version table.
+/// The schema of a reward-version table (format version 3): `episode_id` first, as in the step
+/// table.
 pub fn reward_schema() -> SchemaRef {
     Arc::new(Schema::new(vec![
-        Field::new("step_index", DataType::UInt32, false),
+        Field::new(col::EPISODE_ID, DataType::UInt64, false),
+        Field::new(col::STEP_INDEX, DataType::UInt32, false),
+        Field::new("reward", DataType::Float64, true),
+    ]))
+}
+
+/// The schema of a reward-version table written by format versions 1 and 2 (no `episode_id`:
+/// the rows are those of the step table beside it). Readers still accept it.
+pub fn reward_schema_v1() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new(col::STEP_INDEX, DataType::UInt32, false),
         Field::new("reward", DataType::Float64, true),
     ]))
 }
@@ -284,8 +298,25 @@ fn encode_sim_state(env: &EnvSpec, flat: &[f64], rows: usize) -> TResult<StructA
     Ok(StructArray::try_new(sim_fields(env), arrays, None)?)
 }
 
-/// Compares a file's schema with the expected one; names the first difference.
+/// Compares a file's schema with the expected one, or with the older layout of the same table
+/// that readers still accept; names the first difference from the expected one.
 pub fn check_schema(found: &Schema, expected: &Schema) -> TResult<()> {
+    let current = check_fields(found, expected);
+    if current.is_err()
+        && older_layout(expected).is_some_and(|old| check_fields(found, &old).is_ok())
+    {
+        return Ok(());
+    }
+    current
+}
+
+/// The layout a table had before its current one, which readers still accept: a reward table
+/// of format versions 1 and 2 has no `episode_id` column.
+fn older_layout(expected: &Schema) -> Option<SchemaRef> {
+    (*expected == *reward_schema()).then(reward_schema_v1)
+}
+
+fn check_fields(found: &Schema, expected: &Schema) -> TResult<()> {
     if found.fields().len() != expected.fields().len() {
         return Err(TableError(format!(
             "{} columns, expected {} ({})",
@@ -330,9 +361,11 @@ pub fn read_batches(
     let builder = match columns {
         None => builder,
         Some(names) => {
+            // By name in the file's own schema: an older layout has other column positions.
+            let found = builder.schema().clone();
             let indices: Vec<usize> = names
                 .iter()
-                .map(|n| expected.index_of(n).map_err(|e| TableError(e.to_string())))
+                .map(|n| found.index_of(n).map_err(|e| TableError(e.to_string())))
                 .collect::<TResult<_>>()?;
             let mask = ProjectionMask::roots(builder.parquet_schema(), indices);
             builder.with_projection(mask)
@@ -519,9 +552,15 @@ pub fn decode_observations(
     Ok(())
 }
 
-/// Encodes a reward table: `rewards[k]` for rows `0..T`, null on row `T`.
-pub fn encode_rewards(rewards: &[f64], name: &str, params_sha256: &str) -> TResult<Vec<u8>> {
+/// Encodes episode `episode_id`'s reward table: `rewards[k]` for rows `0..T`, null on row `T`.
+pub fn encode_rewards(
+    episode_id: u64,
+    rewards: &[f64],
+    name: &str,
+    params_sha256: &str,
+) -> TResult<Vec<u8>> {
     let batch = reward_batch(
+        episode_id,
         &rewards
             .iter()
             .map(|&r| Some(r))
@@ -539,17 +578,24 @@ fn reward_metadata(name: &str, params_sha256: &str) -> Vec<(&'static str, String
     ]
 }
 
-/// One episode's reward rows (`step_index` 0.., the values as given, null where `None`).
-pub fn reward_batch(values: &[Option<f64>]) -> TResult<RecordBatch> {
+/// Episode `episode_id`'s reward rows (`step_index` 0.., the values as given, null where
+/// `None`).
+pub fn reward_batch(episode_id: u64, values: &[Option<f64>]) -> TResult<RecordBatch> {
     let mut step = UInt32Builder::with_capacity(values.len());
     let mut r = Float64Builder::with_capacity(values.len());
     for (k, v) in values.iter().enumerate() {
-        step.append_value(k as u32);
+        let k =
+            u32::try_from(k).map_err(|_| TableError(format!("{} reward rows", values.len())))?;
+        step.append_value(k);
         r.append_option(*v);
     }
     Ok(RecordBatch::try_new(
         reward_schema(),
-        vec![Arc::new(step.finish()), Arc::new(r.finish())],
+        vec![
+            Arc::new(UInt64Array::from(vec![episode_id; values.len()])),
+            Arc::new(step.finish()),
+            Arc::new(r.finish()),
+        ],
     )?)
 }
 
@@ -563,8 +609,15 @@ pub fn decode_reward_values(batches: &[RecordBatch]) -> TResult<Vec<Option<f64>>
     Ok(out)
 }
 
-/// Decodes a reward table into `T` rewards, checking alignment with a `rows`-row step table.
-pub fn decode_rewards(batches: &[RecordBatch], rows: usize) -> TResult<Vec<f64>> {
+/// Decodes episode `episode_id`'s reward table into `T` rewards, checking alignment with a
+/// `rows`-row step table (and, in a table that has the column, every row's `episode_id`).
+pub fn decode_rewards(batches: &[RecordBatch], episode_id: u64, rows: usize) -> TResult<Vec<f64>> {
+    if batches
+        .first()
+        .is_some_and(|b| b.column_by_name(col::EPISODE_ID).is_some())
+    {
+        check_episode_id(batches, episode_id)?;
+    }
     // `rows` comes from a commit record: reserve what the table holds, not what it claims.
     let held: usize = batches.iter().map(RecordBatch::num_rows).sum();
     let mut out = Vec::with_capacity(rows.min(held));

@@ -640,6 +640,8 @@ assert sim[1]["gate_status"] == [0, 1, 2, -1], sim[1]
 assert sim[1]["in_tissue"] is True
 r = pq.read_table(ep + "/reward-v1.parquet")
 assert r.num_rows == 10 and r.column("reward").to_pylist()[-1] is None
+assert r.column_names == ["episode_id", "step_index", "reward"], r.column_names
+assert r.column("episode_id").to_pylist() == [0] * 10
 i = pq.read_table(ep + "/cam-rgb.index.parquet")
 assert i.num_rows == 10 and i.column("keyframe").to_pylist()[0] is True
 print("pyarrow ok", t.num_rows)

@@ -219,8 +219,8 @@ fn a_compacted_dataset_reads_back_exactly_as_the_loose_one() {
     assert_eq!(report.leftovers, 0);
     assert_eq!(report.episodes_ok, 12);
     let ds = Dataset::open(&packed).unwrap();
-    assert_eq!(ds.manifest().format_version, 2);
-    assert_eq!(Dataset::open(&loose).unwrap().manifest().format_version, 1);
+    assert_eq!(ds.manifest().format_version, 3);
+    assert_eq!(Dataset::open(&loose).unwrap().manifest().format_version, 3);
     assert!(ds.episodes().iter().all(|e| e.compacted.is_some()));
     // Only commit records and videos remain in the episode directories.
     assert_eq!(files_under(&packed.join("episodes")), 12 * 2);
@@ -256,7 +256,7 @@ fn a_compacted_dataset_reads_back_exactly_as_the_loose_one() {
     // info names the shards and the format.
     let (code, out, err) = hbl(&["store", "info", packed.to_str().unwrap()]);
     assert_eq!(code, 0, "{err}");
-    assert!(out.contains("(format v2)"), "{out}");
+    assert!(out.contains("(format v3)"), "{out}");
     assert!(out.contains("12 of 12 episodes compacted"), "{out}");
 }
 
@@ -357,6 +357,8 @@ for name in sorted(os.listdir(root)):
     for v, entry in shard["rewards"].items():
         r = pq.read_table(os.path.join(d, entry["file"]))
         assert r.num_rows == rows
+        assert r.column_names == ["episode_id", "step_index", "reward"], r.column_names
+        assert r.column("episode_id").to_pylist() == ep
         vals = r.column("reward").to_pylist()
         for m, ret in zip(members, entry["returns"]):
             a, n = m["row_offset"], m["rows"]
@@ -723,7 +725,7 @@ fn merge_pack_and_unpack_keep_working_on_a_compacted_dataset() {
     hbl::store::merge(&[dir.clone()], &merged).unwrap();
     assert!(verify(&merged).unwrap().is_ok());
     assert_eq!(snapshots(&merged), reference, "merge writes loose episodes");
-    assert_eq!(Dataset::open(&merged).unwrap().manifest().format_version, 1);
+    assert_eq!(Dataset::open(&merged).unwrap().manifest().format_version, 3);
 
     let tar = tmp.path().join("ds.tar");
     let (code, _, err) = hbl(&[
@@ -774,7 +776,7 @@ fn a_newer_shard_format_is_refused_with_a_hint() {
     );
     let mut m: serde_json::Value =
         serde_json::from_slice(&fs::read(dir.join("manifest.json")).unwrap()).unwrap();
-    m["format_version"] = 3.into();
+    m["format_version"] = (hbl::store::FORMAT_VERSION + 1).into();
     fs::write(dir.join("manifest.json"), serde_json::to_vec(&m).unwrap()).unwrap();
     let e = Dataset::open(&dir).unwrap_err();
     assert!(e.to_string().contains("hint: upgrade hbl"), "{e}");

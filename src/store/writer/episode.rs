@@ -323,7 +323,7 @@ impl EpisodeWriter<'_> {
                 ))
             })?;
         let reward_name = manifest::reward_file(&live.name);
-        let rewards = tables::encode_rewards(&self.rewards, &live.name, &live.params_sha256)
+        let rewards = tables::encode_rewards(id, &self.rewards, &live.name, &live.params_sha256)
             .map_err(|e| StoreError::parquet(self.staging.join(&reward_name), e))?;
         files.push(self.write_file(&reward_name, &rewards)?);
         files.sort_by(|a, b| a.name.cmp(&b.name));
@@ -349,6 +349,8 @@ impl EpisodeWriter<'_> {
         })?;
         manifest::write_synced(&self.staging.join(COMMIT_FILE), &json)?;
         manifest::sync_dir(&self.staging)?;
+        // Before the episode is visible: an older hbl must not meet its tables unwarned.
+        self.ds.require_format_version(LOOSE_FORMAT_VERSION)?;
         let episodes = manifest::episodes_dir(&self.ds.dir);
         let target = episodes.join(manifest::episode_dir_name(id));
         fs::rename(&self.staging, &target)

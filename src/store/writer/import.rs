@@ -41,7 +41,7 @@ impl DatasetWriter {
             let name = manifest::reward_file(v);
             files.push((
                 name.clone(),
-                tables::encode_rewards(&rewards, v, &sha)
+                tables::encode_rewards(id, &rewards, v, &sha)
                     .map_err(|e| StoreError::parquet(src.episode_dir(id).join(&name), e))?,
             ));
         }
@@ -134,6 +134,8 @@ impl DatasetWriter {
             })?;
             manifest::write_synced(&staging.join(COMMIT_FILE), &json)?;
             manifest::sync_dir(&staging)?;
+            // Before the episode is visible: an older hbl must not meet its tables unwarned.
+            self.require_format_version(record.format_version)?;
             let episodes = manifest::episodes_dir(&self.dir);
             let target = episodes.join(manifest::episode_dir_name(id));
             fs::rename(&staging, &target)
