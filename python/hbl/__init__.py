@@ -9,13 +9,14 @@ pyarrow tables and numpy frames.
     ds.episodes(), ds.steps(0), ds.frames(0, "rgb", 0, 10)     # pyarrow, pyarrow, numpy
     for obs, action, reward, next_obs, terminated in ds.transitions(seed=0): ...
     rec = hbl.RecordEpisodes(gymnasium.make("CartPole-v1"), "data/cartpole")  # any env, recorded
+    hbl.Dataset("data/cartpole").reshape("upright", lambda ep: -abs(ep.obs[1:, 2]))  # a reward version
 
 The simulation and decoding run in Rust (the extension module ``hbl._hbl``, built from this
 repository with maturin); this package only shapes their results for Gymnasium and numpy.
 """
 
 from ._hbl import HblError, environments, episode_seed
-from .dataset import Dataset
+from .dataset import Dataset, EpisodeSteps
 from .env import HblEnv, _register, gym_id, make
 from .vector import HblVectorEnv, make_vec
 from .writer import DatasetWriter, Episode, RecordEpisodes, spec_from_env
@@ -26,6 +27,7 @@ __all__ = [
     "Dataset",
     "DatasetWriter",
     "Episode",
+    "EpisodeSteps",
     "HblEnv",
     "HblError",
     "HblVectorEnv",

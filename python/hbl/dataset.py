@@ -4,17 +4,35 @@ Tables arrive as `pyarrow.Table`s through the Arrow C stream interface (the reco
 hbl decoded and checked against their SHA-256, no copy through Python objects); frames are
 decoded by hbl in Rust into one numpy array. Readers take no lock and see committed episodes
 only, loose and compacted alike. `Dataset.sql` runs DuckDB over views of the committed step
-and reward tables, which DuckDB reads from the Parquet files itself.
+and reward tables, which DuckDB reads from the Parquet files itself. `Dataset.reshape` stores
+the rewards of a Python reward function as a new reward version, through hbl's own writer.
 """
 
 from __future__ import annotations
 
 import json
 import os
+from typing import NamedTuple
 
 import numpy as np
 
 from . import _hbl
+
+
+class EpisodeSteps(NamedTuple):
+    """One stored episode of `T` transitions, as `Dataset.reshape` hands it to a reward
+    function: `obs[k]` is observation k (`T + 1` rows), `actions[k]` / `action_index[k]` the
+    action executed from it, `rewards[k]` the stored reward of transition k -> k + 1."""
+
+    episode_id: int
+    seed: int
+    obs: np.ndarray
+    actions: np.ndarray
+    action_index: np.ndarray
+    rewards: np.ndarray
+    terminated: bool
+    truncated: bool
+    success: bool
 
 
 class Dataset:
@@ -182,6 +200,76 @@ class Dataset:
         if result is None:  # a statement, not a query
             return None
         return result.to_arrow_table() if hasattr(result, "to_arrow_table") else result.arrow()
+
+    def reshape(self, name: str, fn, params: dict | None = None, force: bool = False, base: str | None = None) -> dict:
+        """Stores the rewards `fn` computes as reward version `name` of every committed episode:
+        `hbl reshape` for any dataset, with a reward function of your own (for data recorded
+        from Python, whose `gym:` environment hbl cannot recompute rewards for, or to try a
+        shaping on an hbl dataset). `fn(steps)` gets one episode as an `EpisodeSteps` (numpy
+        arrays: `obs` `[T + 1, state_dim]`, `actions` `[T, action_dim]`, `action_index` `[T]`,
+        `rewards` `[T]` of reward version `base`, default the live one; and `episode_id`,
+        `seed`, `terminated`, `truncated`, `success`) and returns its `T` rewards, one per
+        transition, finite.
+
+        The write is hbl's own: taken under the dataset's lock, crash-safe (each episode keeps
+        its old reward tables or gains the complete new one), loose and compacted alike. The
+        version is recorded in the manifest as function `python:<module>.<qualname>` with
+        `params` (a JSON-serialisable dict naming what the function depends on; default `{}`).
+        Running it again with the same rewards changes nothing; other rewards or other params
+        under an existing name raise `ValueError` unless `force=True` (the live version is
+        never replaced). Returns `{"episodes", "written", "unchanged"}`. An episode committed
+        while `fn` runs is left without the version (`hbl store verify` names what lacks it).
+        """
+        import math
+
+        if not callable(fn):
+            raise TypeError(f"Dataset.reshape(fn={fn!r}): fn must be callable")
+        try:
+            params_json = json.dumps({} if params is None else params, sort_keys=True, allow_nan=False)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"Dataset.reshape(params={params!r}): not JSON-serialisable: {e}") from e
+        function = f"python:{getattr(fn, '__module__', None) or '?'}.{getattr(fn, '__qualname__', type(fn).__name__)}"
+        base = self.manifest["live_reward"] if base is None else base
+        if base not in self.reward_versions:
+            raise ValueError(
+                f"Dataset.reshape(base={base!r}): no such reward version "
+                f"(this dataset has: {', '.join(self.reward_versions)})"
+            )
+        d = self.spec["state_dim"]
+        computed = []
+        for row in self.episodes().select(["episode_id", "seed", "terminated", "truncated", "success"]).to_pylist():
+            e = row["episode_id"]
+            steps = self.steps(e)
+            t = steps.num_rows - 1
+            obs = steps.column("observation").combine_chunks().flatten().to_numpy().reshape(t + 1, d)
+            actions = steps.column("action").slice(0, t).combine_chunks().flatten().to_numpy()
+            ep = EpisodeSteps(
+                episode_id=e,
+                seed=row["seed"],
+                obs=obs,
+                actions=actions.reshape(t, -1).astype(np.float64),
+                action_index=steps.column("action_index").slice(0, t).to_numpy().astype(np.int64),
+                rewards=self.rewards(e, base).column("reward").slice(0, t).to_numpy().astype(np.float64),
+                terminated=bool(row["terminated"]),
+                truncated=bool(row["truncated"]),
+                success=bool(row["success"]),
+            )
+            out = np.asarray(fn(ep), dtype=np.float64)
+            if out.shape != (t,):
+                raise ValueError(
+                    f"Dataset.reshape: fn returned shape {out.shape} for episode {e}, which has "
+                    f"{t} transitions (one reward each: shape ({t},))"
+                )
+            bad = next((k for k, r in enumerate(out) if not math.isfinite(r)), None)
+            if bad is not None:
+                raise ValueError(f"Dataset.reshape: fn returned {out[bad]} for step {bad} of episode {e}")
+            computed.append((e, out.tolist()))
+        episodes, written, unchanged = _hbl.write_reward_version(
+            self.path, name, function, params_json, computed, force
+        )
+        self._raw = _hbl.RawDataset(self.path)
+        self.manifest = json.loads(self._raw.manifest_json)
+        return {"episodes": episodes, "written": written, "unchanged": unchanged}
 
     def _table_ranges(self, episodes, version: str) -> dict[str, list]:
         """Per committed episode, where its step rows and its `version` reward rows are:

@@ -8,8 +8,9 @@
 //! C stream interface (`ArrowStream`, read by `pyarrow.table`) and whose frames are decoded
 //! here into `bytearray`s that numpy views without a copy, and `RawDatasetWriter` (`writer`), a
 //! new dataset that episodes of any environment are written into through hbl's own store
-//! writer (`RawEpisodeWriter`, one per episode). Spaces, info dictionaries and numpy
-//! shapes are the Python half's business; nothing here imports numpy or pyarrow. Errors become
+//! writer (`RawEpisodeWriter`, one per episode), and `write_reward_version`, which stores the
+//! rewards a Python reward function computed as a reward version of a dataset. Spaces, info
+//! dictionaries and numpy shapes are the Python half's business; nothing here imports numpy or pyarrow. Errors become
 //! Python exceptions whose message names the argument at fault (`error`).
 
 mod dataset;
@@ -44,5 +45,6 @@ fn _hbl(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<writer::RawEpisodeWriter>()?;
     m.add_function(wrap_pyfunction!(episode_seed, m)?)?;
     m.add_function(wrap_pyfunction!(environments, m)?)?;
+    m.add_function(wrap_pyfunction!(writer::write_reward_version, m)?)?;
     Ok(())
 }

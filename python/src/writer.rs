@@ -1,5 +1,6 @@
 //! `RawDatasetWriter` and `RawEpisodeWriter`: hbl's episode store written from Python, for
-//! episodes of any environment (`hbl.DatasetWriter` and `hbl.RecordEpisodes` wrap them).
+//! episodes of any environment (`hbl.DatasetWriter` and `hbl.RecordEpisodes` wrap them); and
+//! `write_reward_version`, a reward version of a committed dataset (`hbl.Dataset.reshape`).
 //!
 //! They are `hbl::store::DatasetWriter` and `EpisodeWriter` themselves, so a recorded episode
 //! gets exactly the store's checks, staging, video encoding, checksums and atomic commit. An
@@ -413,4 +414,45 @@ fn serve(ds: &DatasetWriter, meta: EpisodeMeta, calls: &Receiver<Call>, answers:
             return;
         }
     }
+}
+
+/// Stores `rewards` (`(episode id, one reward per transition)` each, computed in Python by a
+/// user's reward function) as reward version `name` of the dataset at `path`, under reward
+/// function `function` with parameters `params_json`: `hbl reshape`'s checks and crash-safe
+/// writes (`hbl::record::reshape::store_rewards`), with the GIL released. Returns the episodes
+/// given, those written and those already holding exactly these rewards.
+#[pyfunction]
+pub fn write_reward_version(
+    py: Python<'_>,
+    path: PathBuf,
+    name: &str,
+    function: &str,
+    params_json: &str,
+    rewards: Vec<(u64, Vec<f64>)>,
+    force: bool,
+) -> PyResult<(usize, usize, usize)> {
+    use hbl::record::RecordError;
+    let context = format!("Dataset.reshape(name={name:?})");
+    let params: serde_json::Value = serde_json::from_str(params_json)
+        .map_err(|e| value_error(&context, format!("params: {e}")))?;
+    let version = RewardVersion::new(name, function, params);
+    let summary = py
+        .detach(|| hbl::record::reshape::store_rewards(&path, version, &rewards, force, &|_, _| {}))
+        .map_err(|e| {
+            let message = format!("{context}: {e}");
+            match &e {
+                RecordError::RewardName { .. }
+                | RecordError::RewardParamsDiffer { .. }
+                | RecordError::LiveRewardFixed { .. }
+                | RecordError::Plan(_)
+                | RecordError::Store(
+                    StoreError::RewardsDiffer { .. }
+                    | StoreError::BadEpisode { .. }
+                    | StoreError::BadStep { .. }
+                    | StoreError::NoSuchEpisode { .. },
+                ) => PyValueError::new_err(message),
+                _ => HblError::new_err(message),
+            }
+        })?;
+    Ok((summary.episodes, summary.written, summary.unchanged))
 }

@@ -1,7 +1,8 @@
 """Recording Gymnasium environments hbl did not simulate (`hbl.RecordEpisodes`,
 `hbl.DatasetWriter`) through hbl's store writer, then reading them back with hbl.Dataset and
 the `hbl` CLI (`store verify`, `store info`, `export --format lerobot`, and the refusals of
-`reshape` and `replay-train`, which need an hbl environment)."""
+`reshape` and `replay-train`, which need an hbl environment; `test_reshape.py` stores a reward
+version of such data from Python)."""
 
 from __future__ import annotations
 
@@ -76,7 +77,7 @@ def test_reshape_and_replay_train_refuse_a_foreign_env_naming_it(tmp_path):
     out = tmp_path / "data"
     record("CartPole-v1", out, 2, seed=0)
     for args, why in (
-        (["reshape", "--reward", "v2", str(out)], "has no registered reward function"),
+        (["reshape", "--reward", "v2", str(out)], "has no registered reward function to recompute its rewards from; write your own in Python and store it with hbl.Dataset(DIR).reshape(NAME, fn)"),
         (["replay-train", "--alpha", "1", "--mode", "state", "--data", str(out), "--steps", "500",
           "--out", str(tmp_path / "run")], "explores and evaluates on live hbl environments"),
     ):

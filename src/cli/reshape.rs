@@ -86,7 +86,7 @@ fn with_hint(e: RecordError) -> anyhow::Error {
             Some("pass --force to replace them, or --name to store them under another name")
         }
         RecordError::Env(EnvError::UnknownEnv { name, .. }) if name.starts_with("gym:") => Some(
-            "a gym: dataset (recorded from Python: hbl.RecordEpisodes, hbl.DatasetWriter) has no registered reward function to recompute its rewards from; it keeps the rewards the environment gave (version live)",
+            "a gym: dataset (recorded from Python: hbl.RecordEpisodes, hbl.DatasetWriter) has no registered reward function to recompute its rewards from; write your own in Python and store it with hbl.Dataset(DIR).reshape(NAME, fn)",
         ),
         _ => None,
     };

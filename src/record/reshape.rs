@@ -1,11 +1,14 @@
 //! `reshape`: recomputes rewards from the stored simulator-state records with a reward
 //! function from the task's registry, and stores them as a new reward version beside the steps.
+//! `store_rewards` stores rewards a caller computed (a user's reward function, from Python, for
+//! data of any environment) with the same checks and writes.
 //!
 //! Step tables are never rewritten. The version's name, function, parameters and their hash
 //! are recorded in the manifest; reshaping again with the same function and parameters changes
 //! nothing, and a different parameter set under an existing name is refused unless `force`.
 
-use std::path::PathBuf;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use rayon::prelude::*;
@@ -52,18 +55,8 @@ pub fn reshape(
     plan: &ReshapePlan,
     progress: super::ProgressFn<'_>,
 ) -> Result<ReshapeSummary, RecordError> {
-    let started = Instant::now();
-    // The lock first, then the read: a writer that commits episodes after our snapshot would
-    // leave them without the version registered below.
-    let writer = DatasetWriter::open(&plan.dir)?;
-    let ds = Dataset::open(&plan.dir)?;
-    if let Some((path, why)) = ds.damaged().first() {
-        return Err(RecordError::Plan(format!(
-            "{} has damaged episodes ({}: {why}); hint: run hbl store verify",
-            plan.dir.display(),
-            path.display()
-        )));
-    }
+    let opened = open_checked(&plan.dir)?;
+    let ds = &opened.1;
     let env_name = ds.manifest().env.name.clone();
     let resolved = sim::resolve_reward(&env_name, &plan.version, plan.params.as_ref())?;
     let name = match (&plan.name, &plan.params) {
@@ -74,16 +67,97 @@ pub fn reshape(
             format!("{}-{}", plan.version, &v.params_sha256[..8])
         }
     };
+    let version = RewardVersion::new(&name, &resolved.function, resolved.params.clone());
+    let ids: Vec<u64> = ds.episodes().iter().map(|e| e.episode_id).collect();
+    let compute = |id: u64| -> Result<Vec<f64>, RecordError> {
+        let cols = ds.read_step_columns(id)?;
+        let width = ds.manifest().env.sim_state_len();
+        let a = ds.manifest().env.action.dim();
+        let t = cols.rows() - 1;
+        let mut rewards = Vec::with_capacity(t);
+        for k in 0..t {
+            let prev = &cols.sim_state[k * width..(k + 1) * width];
+            let next = &cols.sim_state[(k + 1) * width..(k + 2) * width];
+            let action = &cols.action[k * a..(k + 1) * a];
+            let r = (resolved.reward)(prev, next, action).map_err(|e| {
+                RecordError::Plan(format!(
+                    "episode {id}, step {k}: cannot compute reward {name}: {e}"
+                ))
+            })?;
+            rewards.push(r);
+        }
+        Ok(rewards)
+    };
+    write_version(&opened, version, &ids, &compute, plan.force, progress)
+}
+
+/// Stores rewards computed elsewhere (by a user's reward function, from Python) as reward
+/// version `version` of the episodes of `dir` they name, `(episode id, one reward per
+/// transition)` each, with `reshape`'s checks and its crash-safe batched writes: the same
+/// rewards again change nothing, other rewards or parameters under an existing name are
+/// refused unless `force`, and the live version is never changed.
+pub fn store_rewards(
+    dir: &Path,
+    version: RewardVersion,
+    items: &[(u64, Vec<f64>)],
+    force: bool,
+    progress: super::ProgressFn<'_>,
+) -> Result<ReshapeSummary, RecordError> {
+    let opened = open_checked(dir)?;
+    let mut by_id: BTreeMap<u64, &[f64]> = BTreeMap::new();
+    for (id, rewards) in items {
+        opened.1.episode(*id)?;
+        if by_id.insert(*id, rewards).is_some() {
+            return Err(RecordError::Plan(format!(
+                "episode {id} is given twice: {}",
+                dir.display()
+            )));
+        }
+    }
+    let ids: Vec<u64> = by_id.keys().copied().collect();
+    let compute = |id: u64| -> Result<Vec<f64>, RecordError> { Ok(by_id[&id].to_vec()) };
+    write_version(&opened, version, &ids, &compute, force, progress)
+}
+
+/// The dataset's writer (its lock taken first, then the read: a writer that commits episodes
+/// after our snapshot would leave them without the version registered) and a snapshot of it
+/// with no damaged episode.
+fn open_checked(dir: &Path) -> Result<(DatasetWriter, Dataset), RecordError> {
+    let writer = DatasetWriter::open(dir)?;
+    let ds = Dataset::open(dir)?;
+    if let Some((path, why)) = ds.damaged().first() {
+        return Err(RecordError::Plan(format!(
+            "{} has damaged episodes ({}: {why}); hint: run hbl store verify",
+            dir.display(),
+            path.display()
+        )));
+    }
+    Ok((writer, ds))
+}
+
+/// Checks `version` against what the dataset holds under its name, then computes and writes
+/// the rewards of `ids` in batches that never split a shard, registers the version and notes
+/// the command in the provenance.
+fn write_version(
+    (writer, ds): &(DatasetWriter, Dataset),
+    version: RewardVersion,
+    ids: &[u64],
+    compute: &(dyn Fn(u64) -> Result<Vec<f64>, RecordError> + Sync),
+    force: bool,
+    progress: super::ProgressFn<'_>,
+) -> Result<ReshapeSummary, RecordError> {
+    let started = Instant::now();
+    let dir = writer.dir();
+    let name = version.name.clone();
     store::manifest::validate_reward_name(&name)
         .map_err(|source| RecordError::RewardName { source })?;
-    let version = RewardVersion::new(&name, &resolved.function, resolved.params.clone());
     if let Some(existing) = ds
         .manifest()
         .reward_versions
         .iter()
         .find(|v| v.name == name)
         && existing.params_sha256 != version.params_sha256
-        && !plan.force
+        && !force
     {
         return Err(RecordError::RewardParamsDiffer {
             name,
@@ -91,10 +165,9 @@ pub fn reshape(
             here: format!("{} {}", version.function, version.params),
         });
     }
-    if name == ds.manifest().live_reward && existing_differs(&ds, &version) {
+    if name == ds.manifest().live_reward && existing_differs(ds, &version) {
         return Err(RecordError::LiveRewardFixed { name });
     }
-    let ids: Vec<u64> = ds.episodes().iter().map(|e| e.episode_id).collect();
     let mut summary = ReshapeSummary {
         name: name.clone(),
         function: version.function.clone(),
@@ -105,38 +178,17 @@ pub fn reshape(
     };
     let mut total_return = 0.0;
     let mut done = 0u64;
-    for chunk in batches_by_shard(&ds, &ids, BATCH_EPISODES) {
-        let chunk = chunk.as_slice();
+    for chunk in batches_by_shard(ds, ids, BATCH_EPISODES) {
         let chunk_started = Instant::now();
-        let computed: Vec<Result<(u64, Vec<f64>), RecordError>> = chunk
-            .par_iter()
-            .map(|&id| {
-                let cols = ds.read_step_columns(id)?;
-                let width = ds.manifest().env.sim_state_len();
-                let a = ds.manifest().env.action.dim();
-                let t = cols.rows() - 1;
-                let mut rewards = Vec::with_capacity(t);
-                for k in 0..t {
-                    let prev = &cols.sim_state[k * width..(k + 1) * width];
-                    let next = &cols.sim_state[(k + 1) * width..(k + 2) * width];
-                    let action = &cols.action[k * a..(k + 1) * a];
-                    let r = (resolved.reward)(prev, next, action).map_err(|e| {
-                        RecordError::Plan(format!(
-                            "episode {id}, step {k}: cannot compute reward {name}: {e}"
-                        ))
-                    })?;
-                    rewards.push(r);
-                }
-                Ok((id, rewards))
-            })
-            .collect();
+        let computed: Vec<Result<(u64, Vec<f64>), RecordError>> =
+            chunk.par_iter().map(|&id| Ok((id, compute(id)?))).collect();
         let items: Vec<(u64, Vec<f64>)> = computed.into_iter().collect::<Result<_, _>>()?;
         for (_, r) in &items {
             summary.steps += r.len() as u64;
             total_return += r.iter().sum::<f64>();
         }
         let computed_s = chunk_started.elapsed().as_secs_f64();
-        let outcome = writer.write_rewards_batch(&version, &items, plan.force)?;
+        let outcome = writer.write_rewards_batch(&version, &items, force)?;
         tracing::debug!(
             episodes = items.len(),
             read_and_compute_s = computed_s,
@@ -152,7 +204,7 @@ pub fn reshape(
     if summary.written > 0 || manifest_changed {
         writer.note_provenance()?;
     }
-    store::write_card(&plan.dir)?;
+    store::write_card(dir)?;
     summary.mean_return = if ids.is_empty() {
         0.0
     } else {

@@ -637,3 +637,42 @@ fn a_checkpoint_policy_of_another_frame_size_is_refused_before_the_dataset_is_ma
         assert!(out.contains("recorded 1 episodes"), "{extra:?}: {out}");
     }
 }
+
+#[test]
+fn stored_rewards_of_a_caller_name_committed_episodes_once_each_or_nothing_is_written() {
+    use hbl::record::reshape::store_rewards;
+    use hbl::store::RewardVersion;
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("data");
+    let (code, _, err) = record(&dir, &["--policy", "random", "--episodes", "2", "-q"]);
+    assert_eq!(code, 0, "{err}");
+    let ds = Dataset::open(&dir).unwrap();
+    let items: Vec<(u64, Vec<f64>)> = ds
+        .episodes()
+        .iter()
+        .map(|e| (e.episode_id, vec![0.5; e.length as usize]))
+        .collect();
+    let version = RewardVersion::new("half", "test/half", serde_json::json!({}));
+    let manifest = std::fs::read(dir.join("manifest.json")).unwrap();
+    let twice = [items.clone(), items[..1].to_vec()].concat();
+    let e = store_rewards(&dir, version.clone(), &twice, false, &|_, _| {}).unwrap_err();
+    assert!(
+        e.to_string().starts_with("episode 0 is given twice: "),
+        "{e}"
+    );
+    let unknown = [items.clone(), vec![(7, vec![0.5])]].concat();
+    let e = store_rewards(&dir, version.clone(), &unknown, false, &|_, _| {}).unwrap_err();
+    assert!(e.to_string().starts_with("episode 7 not found in "), "{e}");
+    assert_eq!(std::fs::read(dir.join("manifest.json")).unwrap(), manifest);
+    let s = store_rewards(&dir, version, &items, false, &|_, _| {}).unwrap();
+    assert_eq!((s.episodes, s.written, s.unchanged), (2, 2, 0));
+    let ds = Dataset::open(&dir).unwrap();
+    for e in ds.episodes() {
+        assert_eq!(
+            ds.read_rewards(e.episode_id, "half").unwrap(),
+            vec![0.5; e.length as usize]
+        );
+        assert_eq!(e.returns["half"], 0.5 * f64::from(e.length));
+    }
+    assert!(verify(&dir).unwrap().is_ok());
+}
