@@ -10,6 +10,7 @@ pyarrow tables and numpy frames.
     for obs, action, reward, next_obs, terminated in ds.transitions(seed=0): ...
     rec = hbl.RecordEpisodes(gymnasium.make("CartPole-v1"), "data/cartpole")  # any env, recorded
     hbl.Dataset("data/cartpole").reshape("upright", lambda ep: -abs(ep.obs[1:, 2]))  # a reward version
+    hbl.Policy("runs/cartpole").act(obs)  # a state run's greedy action (`hbl replay-train --alpha 1`)
 
 The simulation and decoding run in Rust (the extension module ``hbl._hbl``, built from this
 repository with maturin); this package only shapes their results for Gymnasium and numpy.
@@ -18,6 +19,7 @@ repository with maturin); this package only shapes their results for Gymnasium a
 from ._hbl import HblError, environments, episode_seed
 from .dataset import Dataset, EpisodeSteps
 from .env import HblEnv, _register, gym_id, make
+from .policy import Policy
 from .vector import HblVectorEnv, make_vec
 from .writer import DatasetWriter, Episode, RecordEpisodes, spec_from_env
 
@@ -31,6 +33,7 @@ __all__ = [
     "HblEnv",
     "HblError",
     "HblVectorEnv",
+    "Policy",
     "RecordEpisodes",
     "environments",
     "episode_seed",

@@ -1,21 +1,24 @@
 //! `hbl._hbl`: the Rust half of the `hbl` Python package.
 //!
-//! It exposes four raw classes that the Python half (`python/hbl/`) wraps: `RawEnv`, one of
+//! It exposes the raw classes that the Python half (`python/hbl/`) wraps: `RawEnv`, one of
 //! hbl's registered environments (`hbl::sim::make_env_with`) stepped without the GIL,
 //! `RawVecEnv` (`vec_env`), N of them stepped together across rayon threads into batched
 //! numpy arrays through the buffer protocol, `RawDataset`, an open episode store
 //! (`hbl::store::Dataset`) whose tables leave as Arrow record-batch streams through the Arrow
 //! C stream interface (`ArrowStream`, read by `pyarrow.table`) and whose frames are decoded
-//! here into `bytearray`s that numpy views without a copy, and `RawDatasetWriter` (`writer`), a
+//! here into `bytearray`s that numpy views without a copy, `RawDatasetWriter` (`writer`), a
 //! new dataset that episodes of any environment are written into through hbl's own store
-//! writer (`RawEpisodeWriter`, one per episode), and `write_reward_version`, which stores the
+//! writer (`RawEpisodeWriter`, one per episode), and `RawPolicy` (`policy`), a state-mode
+//! run's greedy policy acting on state vectors; and `write_reward_version`, which stores the
 //! rewards a Python reward function computed as a reward version of a dataset. Spaces, info
-//! dictionaries and numpy shapes are the Python half's business; nothing here imports numpy or pyarrow. Errors become
-//! Python exceptions whose message names the argument at fault (`error`).
+//! dictionaries and numpy shapes are the Python half's business; nothing here imports numpy or
+//! pyarrow. Errors become Python exceptions whose message names the argument at fault
+//! (`error`).
 
 mod dataset;
 mod env;
 mod error;
+mod policy;
 mod vec_env;
 mod writer;
 
@@ -43,6 +46,7 @@ fn _hbl(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<dataset::ArrowStream>()?;
     m.add_class::<writer::RawDatasetWriter>()?;
     m.add_class::<writer::RawEpisodeWriter>()?;
+    m.add_class::<policy::RawPolicy>()?;
     m.add_function(wrap_pyfunction!(episode_seed, m)?)?;
     m.add_function(wrap_pyfunction!(environments, m)?)?;
     m.add_function(wrap_pyfunction!(writer::write_reward_version, m)?)?;

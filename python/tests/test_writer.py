@@ -1,8 +1,9 @@
 """Recording Gymnasium environments hbl did not simulate (`hbl.RecordEpisodes`,
 `hbl.DatasetWriter`) through hbl's store writer, then reading them back with hbl.Dataset and
 the `hbl` CLI (`store verify`, `store info`, `export --format lerobot`, and the refusals of
-`reshape` and `replay-train`, which need an hbl environment; `test_reshape.py` stores a reward
-version of such data from Python)."""
+`reshape`, which needs an hbl environment, and of `replay-train` beyond offline learning;
+`test_reshape.py` stores a reward version of such data from Python, `test_offline.py` learns
+from it)."""
 
 from __future__ import annotations
 
@@ -77,13 +78,19 @@ def test_reshape_and_replay_train_refuse_a_foreign_env_naming_it(tmp_path):
     out = tmp_path / "data"
     record("CartPole-v1", out, 2, seed=0)
     for args, why in (
-        (["reshape", "--reward", "v2", str(out)], "has no registered reward function to recompute its rewards from; write your own in Python and store it with hbl.Dataset(DIR).reshape(NAME, fn)"),
-        (["replay-train", "--alpha", "1", "--mode", "state", "--data", str(out), "--steps", "500",
-          "--out", str(tmp_path / "run")], "explores and evaluates on live hbl environments"),
+        (["reshape", "--reward", "v2", str(out)], 'unknown environment "gym:CartPole-v1"'
+         " (known: needle:two-gates, needle:random, needle:file=PATH, surgery:reach, surgery:suture);"
+         " hint: a gym: dataset (recorded from Python: hbl.RecordEpisodes, hbl.DatasetWriter) has no"
+         " registered reward function to recompute its rewards from; write your own in Python and"
+         " store it with hbl.Dataset(DIR).reshape(NAME, fn)"),
+        # At alpha 1 in state mode it learns offline (test_offline.py); anything else is refused.
+        (["replay-train", "--alpha", "0.5", "--mode", "state", "--data", str(out), "--steps", "500",
+          "--out", str(tmp_path / "run")], "cannot train on gym:CartPole-v1 with --alpha 0.5 --mode state:"
+         " replay-train learns from a gym: dataset"),
     ):
         p = subprocess.run([hbl_bin(), *args], capture_output=True, text=True)
         assert p.returncode == 2, (args, p.returncode, p.stdout, p.stderr)
-        assert 'unknown environment "gym:CartPole-v1"' in p.stderr and why in p.stderr, p.stderr
+        assert why in p.stderr, p.stderr
         assert "Traceback" not in p.stderr and "panicked" not in p.stderr, p.stderr
     # The dataset is unchanged by the refusals.
     assert "ok: 2 of 2 episodes intact" in run_hbl("store", "verify", str(out))

@@ -267,7 +267,7 @@ fn demo_settings(
         mode,
         size: 64,
         cameras: ImageInput::Mono,
-        reward: "v1".into(),
+        reward: Some("v1".into()),
         live: 2,
         playback: 4,
         steps,

@@ -46,9 +46,10 @@ pub(crate) struct Args {
     /// mono,depth (RGB + depth, 4); the dataset must store them (hbl record --cameras).
     #[arg(long, default_value = "mono")]
     cameras: ImageInput,
-    /// Reward version of the dataset to train on.
-    #[arg(long, default_value = "v1")]
-    reward: String,
+    /// Reward version of the dataset to train on (default: the one it was recorded with, which
+    /// is v1 for hbl's environments and `live` for a gym: dataset).
+    #[arg(long)]
+    reward: Option<String>,
     /// Live environments, each stepping in its own thread.
     #[arg(long, default_value_t = 2)]
     live: usize,
@@ -160,7 +161,8 @@ pub(crate) struct Settings {
     pub(crate) mode: ObsMode,
     pub(crate) size: u32,
     pub(crate) cameras: ImageInput,
-    pub(crate) reward: String,
+    /// `None`: the dataset's live reward (`v1` without a dataset).
+    pub(crate) reward: Option<String>,
     pub(crate) live: usize,
     pub(crate) playback: usize,
     pub(crate) steps: u64,
@@ -483,57 +485,15 @@ pub(crate) fn run_settings(s: &Settings) -> anyhow::Result<hybrid::ReplayTrainSu
         (None, Some(d)) => d.manifest().env.name.clone(),
         (None, None) => bail!("--env is required without --data"),
     };
-    // Recording renders the dataset's cameras at their stored size; in state mode the live
-    // environments are built at that size (their observations carry no image anyway).
-    let camera_px = data
-        .as_ref()
-        .and_then(|d| d.manifest().cameras.first().map(|c| c.spec.width_px));
-    let live_px = match (s.record, s.mode.has_image(), camera_px) {
-        (true, false, Some(px)) => px,
-        _ => s.size,
+    let reward_version = s.reward.clone().unwrap_or_else(|| {
+        data.as_ref()
+            .map_or_else(|| "v1".into(), |d| d.manifest().live_reward.clone())
+    });
+    let (live_envs, eval_envs, spec) = match offline_spec(s, &env, data.as_deref())? {
+        Some(spec) => (Vec::new(), Vec::new(), spec),
+        None => live_and_eval_envs(s, &env, data.as_deref())?,
     };
-    let live_options = EnvOptions {
-        mode: s.mode,
-        image_size_px: live_px,
-        image_input: s.cameras,
-        sim_latency_ms: s.sim_latency_ms,
-        ..EnvOptions::default()
-    };
-    // Live environments move as the dataset's episodes did (a surgery dataset's step size).
-    let live_options = match &data {
-        Some(d) if d.manifest().env.name == env => {
-            sim::options_for_recorded(&d.manifest().env, live_options)
-        }
-        _ => live_options,
-    };
-    let eval_options = EnvOptions {
-        sim_latency_ms: 0,
-        ..live_options.clone()
-    };
-    let build = |n: usize, o: &EnvOptions| -> anyhow::Result<Vec<Box<dyn Env>>> {
-        (0..n)
-            .map(|_| {
-                sim::make_env_with(&env, o)
-                    .map_err(super::env_error)
-                    .with_context(|| {
-                        if env.starts_with("gym:") {
-                            format!(
-                                "cannot build environment {env} (replay-train explores and evaluates on live hbl environments, which a gym: dataset recorded from Python with hbl.RecordEpisodes or hbl.DatasetWriter has none of: read it with hbl.Dataset(...).transitions() instead)"
-                            )
-                        } else {
-                            format!("cannot build environment {env}")
-                        }
-                    })
-            })
-            .collect()
-    };
-    let live_n = live_count(s);
-    let live_envs = build(live_n, &live_options)?;
-    let eval_envs = build(s.eval_workers.max(1), &eval_options)?;
-    let spec = eval_envs
-        .first()
-        .map(|e| e.spec().clone())
-        .context("no evaluation environment")?;
+    let live_n = live_envs.len();
     let plan = ReplayTrainPlan {
         config: s.config.clone(),
         info: RunInfo {
@@ -552,7 +512,7 @@ pub(crate) fn run_settings(s: &Settings) -> anyhow::Result<hybrid::ReplayTrainSu
         steps: s.steps,
         alpha: s.alpha,
         data,
-        reward_version: s.reward.clone(),
+        reward_version,
         playback_envs: s.playback,
         episodes,
         mix,
@@ -587,4 +547,90 @@ pub(crate) fn run_settings(s: &Settings) -> anyhow::Result<hybrid::ReplayTrainSu
     .with_context(|| format!("replay-train into {} failed", s.out.display()))?;
     bar.finish_and_clear();
     Ok(summary)
+}
+
+/// The live environments (none at α = 1), the evaluation environments and the spec they share,
+/// built for `env` as the settings say (a dataset's step size and camera size followed).
+fn live_and_eval_envs(
+    s: &Settings,
+    env: &str,
+    data: Option<&Dataset>,
+) -> anyhow::Result<(Vec<Box<dyn Env>>, Vec<Box<dyn Env>>, crate::spec::EnvSpec)> {
+    // Recording renders the dataset's cameras at their stored size; in state mode the live
+    // environments are built at that size (their observations carry no image anyway).
+    let camera_px = data
+        .as_ref()
+        .and_then(|d| d.manifest().cameras.first().map(|c| c.spec.width_px));
+    let live_px = match (s.record, s.mode.has_image(), camera_px) {
+        (true, false, Some(px)) => px,
+        _ => s.size,
+    };
+    let live_options = EnvOptions {
+        mode: s.mode,
+        image_size_px: live_px,
+        image_input: s.cameras,
+        sim_latency_ms: s.sim_latency_ms,
+        ..EnvOptions::default()
+    };
+    // Live environments move as the dataset's episodes did (a surgery dataset's step size).
+    let live_options = match &data {
+        Some(d) if d.manifest().env.name == env => {
+            sim::options_for_recorded(&d.manifest().env, live_options)
+        }
+        _ => live_options,
+    };
+    let eval_options = EnvOptions {
+        sim_latency_ms: 0,
+        ..live_options.clone()
+    };
+    let build = |n: usize, o: &EnvOptions| -> anyhow::Result<Vec<Box<dyn Env>>> {
+        (0..n)
+            .map(|_| {
+                sim::make_env_with(env, o)
+                    .map_err(super::env_error)
+                    .with_context(|| format!("cannot build environment {env}"))
+            })
+            .collect()
+    };
+    let live_n = live_count(s);
+    let live_envs = build(live_n, &live_options)?;
+    let eval_envs = build(s.eval_workers.max(1), &eval_options)?;
+    let spec = eval_envs
+        .first()
+        .map(|e| e.spec().clone())
+        .context("no evaluation environment")?;
+    Ok((live_envs, eval_envs, spec))
+}
+
+/// A `gym:` dataset (recorded from Python) has no hbl environment to explore in or evaluate
+/// on: replay-train learns from it offline, α = 1 in state mode, with no evaluation. Returns
+/// its spec then, `None` for an hbl environment; refuses other settings for a `gym:` one.
+fn offline_spec(
+    s: &Settings,
+    env: &str,
+    data: Option<&Dataset>,
+) -> anyhow::Result<Option<crate::spec::EnvSpec>> {
+    if !env.starts_with("gym:") {
+        return Ok(None);
+    }
+    let offline = "replay-train learns from a gym: dataset (recorded from Python with hbl.RecordEpisodes or hbl.DatasetWriter) offline, from its episodes alone: there is no hbl environment to explore in or evaluate on";
+    let Some(d) = data.filter(|d| d.manifest().env.name == env) else {
+        bail!(
+            "{env} is not an hbl environment; {offline}; hint: pass --data DIR of that dataset with --alpha 1 --mode state"
+        );
+    };
+    if s.alpha < 1.0 || s.mode != ObsMode::State || s.record {
+        bail!(
+            "cannot train on {env} with --alpha {} --mode {}{}: {offline}; hint: pass --alpha 1 --mode state{}, and evaluate the checkpoint in your environment with hbl.Policy(RUN) from Python",
+            s.alpha,
+            s.mode,
+            if s.record { " --record" } else { "" },
+            if s.record { " without --record" } else { "" }
+        );
+    }
+    tracing::info!(
+        "{env}: training offline on {} (no live environment, no evaluation; evaluate the checkpoint with hbl.Policy from Python)",
+        d.dir().display()
+    );
+    Ok(Some(d.manifest().env.clone()))
 }

@@ -148,7 +148,7 @@ fn run_recording(args: &Args, dir: &std::path::Path) -> anyhow::Result<Outcome> 
         mode: args.mode,
         size: args.size,
         cameras,
-        reward: "v1".into(),
+        reward: Some("v1".into()),
         live: args.workers,
         playback: 0,
         steps: args.steps,

@@ -800,7 +800,9 @@ impl HybridRun<'_> {
 }
 
 /// Runs Hybrid Batch Learning as `plan` says, with `live_envs` exploring and `eval_envs`
-/// evaluating (both built by the caller as `plan.info` describes).
+/// evaluating (both built by the caller as `plan.info` describes). With no evaluation
+/// environment (a dataset of an environment hbl cannot simulate, learnt from offline at
+/// α = 1) the run evaluates nothing and keeps its last checkpoint.
 pub fn replay_train(
     plan: &ReplayTrainPlan,
     live_envs: Vec<Box<dyn Env>>,
@@ -859,7 +861,7 @@ pub fn replay_train(
         }
         run.count(source);
         run.train()?;
-        if run.driver.evaluation_due() {
+        if !eval_envs.is_empty() && run.driver.evaluation_due() {
             run.evaluate(&mut eval_envs)?;
         }
         progress(run.driver.env_steps(), plan.steps);
