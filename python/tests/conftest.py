@@ -27,6 +27,26 @@ def hbl_bin() -> str:
     return path
 
 
+def record_random(env_id: str, path: Path, episodes: int, action_seed: int = 0) -> Path:
+    """Records `episodes` episodes of Gymnasium env `env_id` with random actions (its action
+    space seeded `action_seed`, reset seeds 0, 1, ...) into a new dataset at `path` through
+    hbl.RecordEpisodes; returns `path`."""
+    import gymnasium as gym
+
+    import hbl
+
+    env = hbl.RecordEpisodes(gym.make(env_id), path, policy="random")
+    env.action_space.seed(action_seed)
+    for seed in range(episodes):
+        env.reset(seed=seed)
+        done = False
+        while not done:
+            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            done = terminated or truncated
+    env.close()
+    return path
+
+
 def run_hbl(*args: str) -> str:
     """Runs `hbl ARGS`; fails the test with its stderr unless it exits 0; returns stdout."""
     out = subprocess.run([hbl_bin(), *args], capture_output=True, text=True)

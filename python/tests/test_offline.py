@@ -18,22 +18,12 @@ import numpy as np
 import pytest
 
 import hbl
-from conftest import hbl_bin, run_hbl
+from conftest import hbl_bin, record_random, run_hbl
 
 
 @pytest.fixture(scope="module")
 def cartpole(tmp_path_factory):
-    out = tmp_path_factory.mktemp("offline") / "cartpole"
-    env = hbl.RecordEpisodes(gym.make("CartPole-v1"), out, policy="random")
-    env.action_space.seed(0)
-    for seed in range(300):
-        env.reset(seed=seed)
-        done = False
-        while not done:
-            _, _, term, trunc, _ = env.step(env.action_space.sample())
-            done = term or trunc
-    env.close()
-    return out
+    return record_random("CartPole-v1", tmp_path_factory.mktemp("offline") / "cartpole", 300)
 
 
 def episode_lengths(act, episodes: int = 20) -> list[int]:

@@ -9,14 +9,13 @@ import json
 import shutil
 
 import duckdb
-import gymnasium as gym
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
 import hbl
-from conftest import run_hbl
+from conftest import record_random, run_hbl
 
 
 def upright(ep: hbl.EpisodeSteps) -> np.ndarray:
@@ -26,17 +25,7 @@ def upright(ep: hbl.EpisodeSteps) -> np.ndarray:
 
 @pytest.fixture
 def cartpole(tmp_path):
-    out = tmp_path / "cartpole"
-    env = hbl.RecordEpisodes(gym.make("CartPole-v1"), out, policy="random")
-    env.action_space.seed(1)
-    for seed in range(3):
-        env.reset(seed=seed)
-        done = False
-        while not done:
-            _, _, term, trunc, _ = env.step(env.action_space.sample())
-            done = term or trunc
-    env.close()
-    return out
+    return record_random("CartPole-v1", tmp_path / "cartpole", 3, action_seed=1)
 
 
 def test_a_python_reward_function_becomes_a_reward_version_of_a_gym_dataset(cartpole, tmp_path):
