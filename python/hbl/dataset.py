@@ -79,8 +79,8 @@ class Dataset:
 
     def rewards(self, episode: int, version: str | None = None):
         """Reward version `version` (default: the live one) of `episode` as a `pyarrow.Table` of
-        `episode_id`, `step_index`, `reward`, aligned with the steps as stored: row k holds the reward of the
-        transition k -> k + 1, the last row (the final observation) null."""
+        `episode_id`, `step_index`, `reward`, aligned with the steps as stored: row k holds the
+        reward of the transition k -> k + 1, the last row (the final observation) null."""
         import pyarrow as pa
 
         version = self.manifest["live_reward"] if version is None else version
@@ -201,7 +201,9 @@ class Dataset:
             return None
         return result.to_arrow_table() if hasattr(result, "to_arrow_table") else result.arrow()
 
-    def reshape(self, name: str, fn, params: dict | None = None, force: bool = False, base: str | None = None) -> dict:
+    def reshape(
+        self, name: str, fn, params: dict | None = None, force: bool = False, base: str | None = None
+    ) -> dict:
         """Stores the rewards `fn` computes as reward version `name` of every committed episode:
         `hbl reshape` for any dataset, with a reward function of your own (for data recorded
         from Python, whose `gym:` environment hbl cannot recompute rewards for, or to try a
@@ -220,49 +222,44 @@ class Dataset:
         never replaced). Returns `{"episodes", "written", "unchanged"}`. An episode committed
         while `fn` runs is left without the version (`hbl store verify` names what lacks it).
         """
-        import math
-
         if not callable(fn):
             raise TypeError(f"Dataset.reshape(fn={fn!r}): fn must be callable")
         try:
             params_json = json.dumps({} if params is None else params, sort_keys=True, allow_nan=False)
         except (TypeError, ValueError) as e:
             raise ValueError(f"Dataset.reshape(params={params!r}): not JSON-serialisable: {e}") from e
-        function = f"python:{getattr(fn, '__module__', None) or '?'}.{getattr(fn, '__qualname__', type(fn).__name__)}"
+        qualname = getattr(fn, "__qualname__", type(fn).__name__)
+        function = f"python:{getattr(fn, '__module__', None) or '?'}.{qualname}"
         base = self.manifest["live_reward"] if base is None else base
         if base not in self.reward_versions:
             raise ValueError(
                 f"Dataset.reshape(base={base!r}): no such reward version "
                 f"(this dataset has: {', '.join(self.reward_versions)})"
             )
-        d = self.spec["state_dim"]
         computed = []
-        for row in self.episodes().select(["episode_id", "seed", "terminated", "truncated", "success"]).to_pylist():
+        rows = self.episodes().select(["episode_id", "seed", "terminated", "truncated", "success"])
+        for row in rows.to_pylist():
             e = row["episode_id"]
-            steps = self.steps(e)
-            t = steps.num_rows - 1
-            obs = steps.column("observation").combine_chunks().flatten().to_numpy().reshape(t + 1, d)
-            actions = steps.column("action").slice(0, t).combine_chunks().flatten().to_numpy()
+            obs, actions, action_index, rewards = _episode_columns(self, e, base)
             ep = EpisodeSteps(
                 episode_id=e,
                 seed=row["seed"],
                 obs=obs,
-                actions=actions.reshape(t, -1).astype(np.float64),
-                action_index=steps.column("action_index").slice(0, t).to_numpy().astype(np.int64),
-                rewards=self.rewards(e, base).column("reward").slice(0, t).to_numpy().astype(np.float64),
+                actions=actions,
+                action_index=action_index,
+                rewards=rewards,
                 terminated=bool(row["terminated"]),
                 truncated=bool(row["truncated"]),
                 success=bool(row["success"]),
             )
             out = np.asarray(fn(ep), dtype=np.float64)
+            t = len(rewards)
             if out.shape != (t,):
                 raise ValueError(
                     f"Dataset.reshape: fn returned shape {out.shape} for episode {e}, which has "
                     f"{t} transitions (one reward each: shape ({t},))"
                 )
-            bad = next((k for k, r in enumerate(out) if not math.isfinite(r)), None)
-            if bad is not None:
-                raise ValueError(f"Dataset.reshape: fn returned {out[bad]} for step {bad} of episode {e}")
+            # Non-finite rewards are refused by hbl's writer, naming the episode and step.
             computed.append((e, out.tolist()))
         episodes, written, unchanged = _hbl.write_reward_version(
             self.path, name, function, params_json, computed, force
@@ -326,17 +323,12 @@ class Transitions:
         for e in ids:
             if e not in ended:
                 raise ValueError(f"Dataset.transitions(episodes): no committed episode {e} in {ds.path}")
-            steps = ds.steps(e)
-            n = steps.num_rows - 1
-            state = steps.column("observation").combine_chunks().flatten().to_numpy().reshape(n + 1, d)
+            state, vectors, indices, rewards = _episode_columns(ds, e, version)
+            n = len(rewards)
             cols["obs"].append(state[:-1])
             cols["next"].append(state[1:])
-            if action == "index":
-                cols["act"].append(steps.column("action_index").slice(0, n).to_numpy().astype(np.int64))
-            else:
-                a = steps.column("action").slice(0, n).combine_chunks().flatten().to_numpy()
-                cols["act"].append(a.reshape(n, -1).astype(np.float64))
-            cols["rew"].append(ds.rewards(e, version).column("reward").slice(0, n).to_numpy().astype(np.float64))
+            cols["act"].append(indices if action == "index" else vectors)
+            cols["rew"].append(rewards)
             term = np.zeros(n, dtype=bool)
             if n > 0:
                 term[-1] = bool(ended[e])
@@ -391,6 +383,20 @@ class Transitions:
 
     def __repr__(self) -> str:
         return f"<hbl.Transitions: {len(self)} transitions>"
+
+
+def _episode_columns(ds: Dataset, episode: int, version: str) -> tuple:
+    """Episode `episode` of `T` transitions as stored, in numpy: observations `float32 [T + 1,
+    state_dim]`, executed actions `float64 [T, action_dim]`, action indices `int64 [T]` and
+    the rewards of reward version `version`, `float64 [T]`."""
+    steps = ds.steps(episode)
+    t = steps.num_rows - 1
+    d = ds.spec["state_dim"]
+    obs = steps.column("observation").combine_chunks().flatten().to_numpy().reshape(t + 1, d)
+    actions = steps.column("action").slice(0, t).combine_chunks().flatten().to_numpy()
+    indices = steps.column("action_index").slice(0, t).to_numpy().astype(np.int64)
+    rewards = ds.rewards(episode, version).column("reward").slice(0, t).to_numpy().astype(np.float64)
+    return obs, actions.reshape(t, -1).astype(np.float64), indices, rewards
 
 
 def _ranged_view(name: str, rows: list, columns: str) -> str:

@@ -122,13 +122,9 @@ impl RawDataset {
         let rewards = py
             .detach(|| self.ds.read_rewards(episode, version))
             .map_err(|e| store_error(&context, &e))?;
-        let values: Vec<Option<f64>> = rewards
-            .iter()
-            .map(|&r| Some(r))
-            .chain(std::iter::once(None))
-            .collect();
-        let batch = hbl::store::tables::reward_batch(episode, &values)
-            .map_err(|e| internal(&context, e))?;
+        let rows = hbl::store::tables::reward_rows(&rewards);
+        let batch =
+            hbl::store::tables::reward_batch(episode, &rows).map_err(|e| internal(&context, e))?;
         Ok(ArrowStream::new(batch.schema(), vec![batch]))
     }
 

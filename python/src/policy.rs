@@ -38,7 +38,7 @@ impl RawPolicy {
             return Err(value_error(
                 &context,
                 format!(
-                    "is a {} run; hbl.Policy acts on state vectors, so only state-mode runs (--mode state)",
+                    "is a run in {} mode; hbl.Policy acts on state vectors, so only on runs in state mode (--mode state)",
                     info.mode
                 ),
             ));

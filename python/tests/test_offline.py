@@ -9,8 +9,10 @@ a random policy gives about 22."""
 
 from __future__ import annotations
 
+import csv
 import json
 import os
+import shutil
 import subprocess
 
 import gymnasium as gym
@@ -50,6 +52,18 @@ def test_replay_train_learns_cartpole_offline_and_the_policy_balances_it(cartpol
     summary = json.loads((run / "summary.json").read_text())
     assert summary["transitions"] == 10000 and summary["playback_pool"] == 300
     assert summary["last"] is None and not summary.get("evaluations") and summary["updates"] > 0
+    # Without an evaluation, the training figures are still logged: a row every eval_every
+    # transitions, the evaluation columns NaN.
+    metrics = list(csv.DictReader((run / "metrics.csv").open()))
+    every = json.loads((run / "config.json").read_text())["eval_every"]
+    assert [int(r["env_steps"]) for r in metrics] == list(range(every, 10001, every)), metrics
+    for r in metrics:
+        assert r["eval_episodes"] == "0" and r["eval_success_rate"] == r["eval_return_mean"] == "NaN", r
+        assert np.isfinite(float(r["loss"])) and np.isfinite(float(r["q_mean"])), r
+    assert int(metrics[-1]["updates"]) == summary["updates"]
+    hybrid = list(csv.DictReader((run / "hybrid.csv").open()))
+    assert [r["transitions"] for r in hybrid] == [r["env_steps"] for r in metrics]
+    assert not (run / "best").exists()
     run_info = json.loads((run / "run.json").read_text())
     assert run_info["env"] == "gym:CartPole-v1" and run_info["workers"] == 0
 
@@ -124,3 +138,14 @@ def test_policy_refusals_name_what_is_wrong(cartpole, tmp_path):
         policy.act([0.0, float("nan"), 0.0, 0.0])
     with pytest.raises(ValueError, match=r"Policy.action_values\(2\): the run has 2 actions"):
         policy.action_values(2)
+    # An offline run never evaluated, so it has no best network.
+    with pytest.raises(hbl.HblError, match=r"Policy\(.*run.*\): .*best"):
+        hbl.Policy(run, best=True)
+    # A run of another mode is refused before its network is read.
+    image = tmp_path / "image-run"
+    shutil.copytree(run, image)
+    info = json.loads((image / "run.json").read_text())
+    info["mode"] = "image"
+    (image / "run.json").write_text(json.dumps(info))
+    with pytest.raises(ValueError, match=r"is a run in image mode; hbl.Policy acts on state vectors, so only on runs in state mode \(--mode state\)"):
+        hbl.Policy(image)

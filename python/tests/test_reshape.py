@@ -62,7 +62,7 @@ def test_a_python_reward_function_becomes_a_reward_version_of_a_gym_dataset(cart
     lr = tmp_path / "lerobot"
     run_hbl("export", "--format", "lerobot", "--reward", "upright", str(cartpole), str(lr))
     data = pa.concat_tables([pq.read_table(p) for p in sorted((lr / "data").glob("*/*.parquet"))])
-    rewards = [r for r in data.column("next.reward").to_pylist()]
+    rewards = data.column("next.reward").to_pylist()
     assert sum(rewards) == pytest.approx(sum(r["return_upright"] for r in table), abs=1e-6)
 
 
@@ -106,7 +106,7 @@ def _steps(ds, e):
     "fn,kwargs,message",
     [
         (lambda ep: upright(ep)[:-1], {}, r"fn returned shape \(\d+,\) for episode 0, which has \d+ transitions"),
-        (lambda ep: np.full(len(ep.rewards), np.nan), {}, "fn returned nan for step 0 of episode 0"),
+        (lambda ep: np.full(len(ep.rewards), np.nan), {}, r'Dataset.reshape\(name="upright"\): episode 0, step 0: reward upright is NaN'),
         (upright, {"base": "v9"}, r"Dataset.reshape\(base='v9'\): no such reward version \(this dataset has: live\)"),
         (upright, {"params": {"f": object()}}, "not JSON-serialisable"),
         (upright, {"name": "live"}, r"reward version \"live\" already exists with other parameters"),

@@ -731,14 +731,22 @@ impl HybridRun<'_> {
     }
 
     /// An evaluation round: greedy episodes, a row of `metrics.csv` and one of `hybrid.csv`.
+    /// With no evaluation environment (an offline run), the rows alone, their evaluation
+    /// columns empty (NaN), so the training figures are still logged.
     fn evaluate(&mut self, eval_envs: &mut [Box<dyn Env>]) -> Result<(), HybridError> {
+        let alpha_window =
+            self.window.iter().filter(|p| **p).count() as f64 / self.window.len().max(1) as f64;
+        let alpha_total = self.mixer.realised();
+        if eval_envs.is_empty() {
+            let row = self.driver.record_training(&self.learner)?;
+            self.csv
+                .append(&row, &self.summary, alpha_window, alpha_total)?;
+            return Ok(());
+        }
         let t = Instant::now();
         let eval = self.driver.evaluate(&mut self.learner, eval_envs)?;
         self.summary.eval_s += t.elapsed().as_secs_f64();
         let row = self.driver.record_evaluation(&self.learner, eval)?;
-        let alpha_window =
-            self.window.iter().filter(|p| **p).count() as f64 / self.window.len().max(1) as f64;
-        let alpha_total = self.mixer.realised();
         self.csv
             .append(&row, &self.summary, alpha_window, alpha_total)?;
         self.summary.evaluations.push(HybridEvaluation {
@@ -802,7 +810,8 @@ impl HybridRun<'_> {
 /// Runs Hybrid Batch Learning as `plan` says, with `live_envs` exploring and `eval_envs`
 /// evaluating (both built by the caller as `plan.info` describes). With no evaluation
 /// environment (a dataset of an environment hbl cannot simulate, learnt from offline at
-/// α = 1) the run evaluates nothing and keeps its last checkpoint.
+/// α = 1) the run evaluates nothing: its metrics rows have no evaluation, and it keeps its last
+/// checkpoint.
 pub fn replay_train(
     plan: &ReplayTrainPlan,
     live_envs: Vec<Box<dyn Env>>,
@@ -861,7 +870,7 @@ pub fn replay_train(
         }
         run.count(source);
         run.train()?;
-        if !eval_envs.is_empty() && run.driver.evaluation_due() {
+        if run.driver.evaluation_due() {
             run.evaluate(&mut eval_envs)?;
         }
         progress(run.driver.env_steps(), plan.steps);

@@ -565,6 +565,33 @@ impl Driver {
     ) -> Result<MetricsRow, RlError> {
         let row = self.row(learner, eval);
         metrics::append(&self.metrics_path, &row)?;
+        self.take_row(learner, &row)?;
+        Ok(row)
+    }
+
+    /// Appends a metrics row without an evaluation, for a run with no environment to evaluate
+    /// on (offline, on a dataset hbl cannot simulate): the training columns as usual, the
+    /// evaluation columns NaN and `eval_episodes` 0. It is never a best or a first success;
+    /// the next row is due `eval_every` steps on, as after an evaluation.
+    pub fn record_training(&mut self, learner: &Ddqn) -> Result<MetricsRow, RlError> {
+        let none = Evaluation {
+            return_mean: f64::NAN,
+            success_rate: f64::NAN,
+        };
+        let mut row = self.row(learner, none);
+        row.eval_episodes = 0;
+        metrics::append(&self.metrics_path, &row)?;
+        let p = &mut self.progress;
+        while p.next_eval_at <= p.env_steps {
+            p.next_eval_at += self.eval_every;
+        }
+        self.take_row(learner, &row)?;
+        Ok(row)
+    }
+
+    /// After a row is written: keeps it as the first at 90% success and the acting network in
+    /// `best/` where it qualifies, and starts the next row's sums.
+    fn take_row(&mut self, learner: &Ddqn, row: &MetricsRow) -> Result<(), RlError> {
         tracing::debug!(
             env_steps = row.env_steps,
             eval_success = row.eval_success_rate,
@@ -574,11 +601,11 @@ impl Driver {
         if self.progress.first_success_90.is_none() && row.eval_success_rate >= SUCCESS_90 {
             self.progress.first_success_90 = Some(row.clone());
         }
-        if self.take_if_best(&row) {
+        if self.take_if_best(row) {
             let best = self.run_dir.join("best");
             std::fs::create_dir_all(&best).map_err(|e| RlError::io(&best, e))?;
             learner.save_acting_net(&best.join("q0.bpk"))?;
-            write_json(&best.join("metrics_row.json"), &row)?;
+            write_json(&best.join("metrics_row.json"), row)?;
         }
         self.progress.accum = UpdateAccum::default();
         self.progress.last_row = Some(row.clone());
@@ -587,7 +614,7 @@ impl Driver {
             env_steps: row.env_steps,
             updates: row.updates,
         };
-        Ok(row)
+        Ok(())
     }
 }
 

@@ -424,11 +424,7 @@ fn stage_shard(
             .map_err(table_err(&steps_name))?;
         for ((v, file, w), (returns, stats)) in rewards.iter_mut().zip(&mut reward_meta) {
             let values: Vec<Option<f64>> = if record.returns.contains_key(v.as_str()) {
-                let r = ds.read_rewards(id, v)?;
-                r.into_iter()
-                    .map(Some)
-                    .chain(std::iter::once(None))
-                    .collect()
+                tables::reward_rows(&ds.read_rewards(id, v)?)
             } else {
                 vec![None; rows]
             };

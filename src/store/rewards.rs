@@ -189,8 +189,11 @@ impl DatasetWriter {
                 .map_err(|e| StoreError::parquet(ep_dir.join(name), e))?;
             let sha = manifest::sha256_hex(&bytes);
             if let Some(existing) = record.file(name) {
+                // Unforced, equal values are enough: a table of an older layout holds them in
+                // other bytes. Forced, other bytes are rewritten (the table's metadata names
+                // the version's parameters, which a forced write may change).
                 if existing.sha256 == sha
-                    || same_rewards(&ep_dir.join(name), existing, id, rewards)?
+                    || (!force && same_rewards(&ep_dir.join(name), existing, id, rewards)?)
                 {
                     prepared.unchanged += 1;
                     continue;
@@ -384,11 +387,7 @@ fn plan_shard_rewards(
             });
         }
         let range = m.row_offset as usize..(m.row_offset + m.rows) as usize;
-        let new: Vec<Option<f64>> = rewards
-            .iter()
-            .map(|&r| Some(r))
-            .chain(std::iter::once(None))
-            .collect();
+        let new = tables::reward_rows(rewards);
         let same = values[range.clone()]
             .iter()
             .zip(&new)

@@ -559,15 +559,18 @@ pub fn encode_rewards(
     name: &str,
     params_sha256: &str,
 ) -> TResult<Vec<u8>> {
-    let batch = reward_batch(
-        episode_id,
-        &rewards
-            .iter()
-            .map(|&r| Some(r))
-            .chain(std::iter::once(None))
-            .collect::<Vec<_>>(),
-    )?;
+    let batch = reward_batch(episode_id, &reward_rows(rewards))?;
     to_parquet(&batch, &reward_metadata(name, params_sha256))
+}
+
+/// An episode's reward rows as stored: one per transition, then null on the final
+/// observation's row.
+pub fn reward_rows(rewards: &[f64]) -> Vec<Option<f64>> {
+    rewards
+        .iter()
+        .map(|&r| Some(r))
+        .chain(std::iter::once(None))
+        .collect()
 }
 
 fn reward_metadata(name: &str, params_sha256: &str) -> Vec<(&'static str, String)> {

@@ -342,6 +342,20 @@ fn a_version_1_dataset_becomes_version_3_only_when_a_table_of_the_new_layout_goe
         assert_eq!(v9, v1.iter().map(|x| 2.0 * x).collect::<Vec<_>>());
     }
     assert_eq!(episode_ids_in(&table(2, "v1")), Some(vec![2; 3]));
+
+    // Forced, the same values in the old layout are rewritten in the new one: a forced write
+    // may change the version's parameters, which the table's metadata names.
+    let w = DatasetWriter::open(&dir).unwrap();
+    let out = w.write_rewards_batch(&v1, &same, true).unwrap();
+    assert_eq!((out.written, out.unchanged), (2, 0));
+    drop(w);
+    let ds = Dataset::open(&dir).unwrap();
+    for (id, rewards) in &same {
+        let rows = rewards.len() + 1;
+        assert_eq!(episode_ids_in(&table(*id, "v1")), Some(vec![*id; rows]));
+        assert_eq!(&ds.read_rewards(*id, "v1").unwrap(), rewards);
+    }
+    assert!(verify(&dir).unwrap().is_ok());
 }
 
 #[test]
