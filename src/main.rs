@@ -9,5 +9,10 @@ use std::process::ExitCode;
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> ExitCode {
+    // Rust ignores SIGPIPE, so a reader that stops early (`hbl store info D | head -3`) made
+    // the next `println!` panic; with the default disposition hbl ends quietly on it, as
+    // other Unix tools do. Nothing of hbl writes to a pipe it must survive losing.
+    // The first statement of main, before any thread starts.
+    sigpipe::reset();
     hbl::cli::main()
 }

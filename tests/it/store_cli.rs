@@ -25,6 +25,23 @@ fn bad_usage_exits_2() {
     assert_eq!(code, 2, "a missing argument is bad usage");
 }
 
+/// A reader that closes its end early (`hbl env list | head -1`) ends hbl by SIGPIPE, as it
+/// ends any Unix tool, not by a panic's message on stderr.
+#[test]
+fn a_closed_stdout_ends_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    let (reader, writer) = std::io::pipe().expect("pipe");
+    drop(reader);
+    let out = std::process::Command::new(hbl_bin())
+        .args(["env", "list"])
+        .stdout(writer)
+        .output()
+        .expect("run hbl");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.is_empty(), "nothing on stderr: {err}");
+    assert_eq!(out.status.signal(), Some(13), "SIGPIPE: {:?}", out.status);
+}
+
 #[test]
 fn a_missing_dataset_is_one_clear_error() {
     let tmp = tempfile::tempdir().unwrap();
