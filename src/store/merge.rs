@@ -6,6 +6,8 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use rayon::prelude::*;
+
 use super::error::{Result, StoreError};
 use super::manifest::{RewardVersion, Shard};
 use super::reader::Dataset;
@@ -109,9 +111,13 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<MergeSummary> {
         ..MergeSummary::default()
     };
     let result = (|| {
+        let episodes: Vec<(&Dataset, u64)> = datasets
+            .iter()
+            .flat_map(|ds| ds.episodes().iter().map(move |e| (ds, e.episode_id)))
+            .collect();
+        import_all(&writer, &episodes)?;
         for ds in &datasets {
             for e in ds.episodes() {
-                writer.import_from(ds, e.episode_id)?;
                 summary.episodes += 1;
                 summary.steps += u64::from(e.length);
             }
@@ -131,4 +137,24 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<MergeSummary> {
     drop(writer);
     super::card::write_card(out)?;
     Ok(summary)
+}
+
+/// Episodes imported at once. A merge's time is mostly the fsyncs of each episode's commit
+/// (its files, its staging directory, the rename): they wait on the disk, not on a core, so
+/// more of them than cores overlap (docs/fan-out.md has the figures).
+const IMPORT_THREADS: usize = 8;
+
+/// Imports every `(dataset, id)` into `writer`, `IMPORT_THREADS` at a time. Each episode
+/// commits on its own (staging, fsync, rename), so the result is the same whatever the order;
+/// the first error stops the rest.
+fn import_all(writer: &DatasetWriter, episodes: &[(&Dataset, u64)]) -> Result<()> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(IMPORT_THREADS)
+        .build()
+        .map_err(|e| StoreError::Config(format!("cannot start the merge's threads: {e}")))?;
+    pool.install(|| {
+        episodes
+            .par_iter()
+            .try_for_each(|&(ds, id)| writer.import_from(ds, id))
+    })
 }

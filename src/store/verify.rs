@@ -13,6 +13,7 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 use bytes::Bytes;
+use rayon::prelude::*;
 use serde::Serialize;
 
 use super::error::Result;
@@ -50,6 +51,19 @@ impl VerifyReport {
         self.problems.is_empty()
     }
 
+    /// Adds `other`'s counts and problems (after this report's) to this report.
+    fn absorb(&mut self, other: VerifyReport) {
+        self.episodes_checked += other.episodes_checked;
+        self.episodes_ok += other.episodes_ok;
+        self.files_checked += other.files_checked;
+        self.bytes_checked += other.bytes_checked;
+        self.leftovers += other.leftovers;
+        for (name, n) in other.rewards_missing {
+            *self.rewards_missing.entry(name).or_default() += n;
+        }
+        self.problems.extend(other.problems);
+    }
+
     fn problem(&mut self, path: PathBuf, message: impl Into<String>) {
         self.problems.push(Problem {
             path,
@@ -84,13 +98,23 @@ pub fn verify(dir: &Path) -> Result<VerifyReport> {
         Err(_) => {}
     }
     let shards = verify_shards(&ds, &mut report);
-    for record in ds.episodes() {
-        report.episodes_checked += 1;
-        let before = report.problems.len();
-        verify_episode(&ds, record, &shards, &mut report);
-        if report.problems.len() == before {
-            report.episodes_ok += 1;
-        }
+    // Episodes are checked in parallel, each into a report of its own, joined in episode
+    // order: the report is the same whatever the thread count.
+    let parts: Vec<VerifyReport> = ds
+        .episodes()
+        .par_iter()
+        .map(|record| {
+            let mut part = VerifyReport {
+                episodes_checked: 1,
+                ..VerifyReport::default()
+            };
+            verify_episode(&ds, record, &shards, &mut part);
+            part.episodes_ok = usize::from(part.problems.is_empty());
+            part
+        })
+        .collect();
+    for part in parts {
+        report.absorb(part);
     }
     Ok(report)
 }
