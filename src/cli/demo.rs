@@ -33,8 +33,8 @@ pub(crate) struct Args {
     #[arg(long, default_value_t = 100_000)]
     record_steps: u64,
     /// Training transitions of the image network (playback and live together; its encoder is
-    /// pre-trained after the first 20,000).
-    #[arg(long, default_value_t = 60_000)]
+    /// pre-trained after the first 60,000).
+    #[arg(long, default_value_t = 100_000)]
     train_steps: u64,
     /// Training transitions of the state network on the same data (α = 0.96).
     #[arg(long, default_value_t = 60_000)]

@@ -201,9 +201,9 @@ pub struct DdqnConfig {
     pub pretrain_halves: bool,
     /// The newest share of the ring's observations that pre-training does not train on but
     /// measures its auxiliary error on at the end (`PretrainStats::holdout_rms`): frames of
-    /// episodes it never saw, so a fit that only memorises shows. 0 (the default) trains on
-    /// all of them; at most 0.5.
-    #[config(default = 0.0)]
+    /// episodes it never saw, so a fit that only memorises shows. 5% by default (0 trains on
+    /// all of them); at most 0.5.
+    #[config(default = 0.05)]
     pub pretrain_holdout: f64,
     /// Pre-training's learning rate at its last update, as a share of `learning_rate`: a
     /// cosine from `learning_rate` down to this share over `pretrain_steps` (1 keeps it
@@ -215,7 +215,10 @@ pub struct DdqnConfig {
     pub pretrain_lr_end: f64,
     /// Environment steps before pre-training (and so before the first Q update, whatever
     /// `learning_starts` says); the replay ring then holds about as many observations.
-    #[config(default = 20000)]
+    /// 60,000 by default: on the demo's Needle Master data, pre-trained on 20,000, the greedy
+    /// image policy ended with the mean of its last three evaluations at 1.00 on 3 of 5 seeds
+    /// (0.67 and 0.33 on the others); on 60,000, on 5 of 5 (docs/experiments.md §2.10).
+    #[config(default = 60000)]
     pub pretrain_after: u64,
     /// Soft target update rate per update: `θ̄ ← (1−τ)θ̄ + τθ` (parameters and BatchNorm
     /// running statistics). Used when `hard_update_period` is 0.
@@ -304,7 +307,7 @@ impl DdqnConfig {
     /// The defaults for a learner that reads images of a 3D surgery scene: the encoder is
     /// pre-trained on 80,000 observations for 24,000 updates (two-core halves, the learning
     /// rate falling to a tenth, 5% of the observations held out to report the error on), twice
-    /// the updates of `Self::default()` on four times the observations. At 64 px the reach
+    /// the updates of `Self::default()` on a third more observations. At 64 px the reach
     /// target is about two pixels wide; with 6,000 updates on 20,000 observations the
     /// curriculum peaks at 45% greedy success on `surgery:reach`, with this one it reaches 90%
     /// on 3 of 3 seeds and holds 0.80–0.97 over the last three evaluations
@@ -315,14 +318,13 @@ impl DdqnConfig {
         self.pretrain_steps = 24_000;
         self.pretrain_halves = true;
         self.pretrain_lr_end = 0.1;
-        self.pretrain_holdout = 0.05;
         self
     }
 
     /// The defaults for a learner that reads environment `env`'s images (image and mixed
     /// modes): the surgery scenes' targets are a millimetre or two, a couple of pixels at
-    /// 64 px, and their encoder needs four times the observations and twice the updates of the
-    /// default pre-training to place them (`fine_pretraining`); Needle Master's gates and
+    /// 64 px, and their encoder needs more observations and twice the updates of the default
+    /// pre-training to place them (`fine_pretraining`); Needle Master's gates and
     /// needle read at the default budget.
     pub fn image_defaults_for(env: &str) -> Self {
         if env.starts_with("surgery:") {

@@ -32,7 +32,8 @@ const ENCODE_CHUNK: usize = 256;
 pub struct PretrainStats {
     /// Minibatch updates made.
     pub steps: u64,
-    /// Observations the rings held, which the minibatches were drawn from.
+    /// Observations the minibatches were drawn from (the rings' observations less those held
+    /// out).
     pub observations: usize,
     /// Mean auxiliary L2 loss (state units) over the first and the last tenth of the updates.
     pub aux_loss_first: f64,

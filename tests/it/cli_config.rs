@@ -277,10 +277,10 @@ fn image_runs_start_from_their_environments_defaults_and_flags_override_them() {
         ),
         (&["--data", &data, "--mode", "image"], 80_000, 24_000, true),
         (&["--data", &data, "--mode", "mixed"], 80_000, 24_000, true),
-        (&["--data", &data, "--mode", "state"], 20_000, 12_000, true),
+        (&["--data", &data, "--mode", "state"], 60_000, 12_000, true),
         (
             &["--env", "needle:two-gates", "--mode", "image"],
-            20_000,
+            60_000,
             12_000,
             true,
         ),

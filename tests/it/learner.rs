@@ -1625,7 +1625,9 @@ fn pretraining_draws_from_the_offline_ring_of_batch_mixing() {
     assert_eq!(d.replay().observations(), 0);
     let held = d.offline_replay().expect("offline ring").observations();
     let stats = d.pretrain().expect("pre-training from the offline ring");
-    assert_eq!(stats.observations, held);
+    // The default holds the newest 5% out, so both counts come from the offline ring.
+    assert!(stats.holdout_observations > 0, "{stats:?}");
+    assert_eq!(stats.observations + stats.holdout_observations, held);
     assert!(d.encoder_fixed());
     let s = d.update().expect("update");
     assert!(s.updates == 2 && s.loss.is_finite(), "{s:?}");
