@@ -257,9 +257,12 @@ fn demo_settings(
 ) -> replay_train::Settings {
     // The learner as `hbl train` and `hbl replay-train` run it by default; only the
     // evaluation schedule differs: every twelfth of the run (at most every 5,000
-    // transitions), a curve of twelve or more points.
+    // transitions), a curve of twelve or more points. And its checkpoints keep the networks
+    // but not the replay ring, which only an exact `--resume` needs: the image run's is
+    // 1.2 GB of frames, written again at every evaluation.
     let mut config = DdqnConfig::default();
     config.eval_every = (steps / 12).clamp(100, 5_000);
+    config.checkpoint_replay = false;
     replay_train::Settings {
         alpha: 0.96,
         data: Some(data.to_path_buf()),

@@ -519,6 +519,10 @@ fn the_demo_runs_end_to_end_at_a_small_scale() {
         );
     }
     assert!(tmp.path().join("demo-run").join("curves.png").is_file());
+    // The runs' checkpoints hold the networks, not the replay ring (nobody resumes a demo).
+    let checkpoint = tmp.path().join("demo-run").join("checkpoint");
+    assert!(checkpoint.join("target0.bpk").is_file());
+    assert!(!checkpoint.join("replay.bin").exists());
     assert!(
         tmp.path()
             .join("demo-run-state")
