@@ -85,14 +85,14 @@ pub struct NetConfig {
     /// state net is s → 100 → 50 → |A|: three layers).
     #[config(default = "vec![100, 50]")]
     pub hidden: Vec<usize>,
-    /// Channels of the first of the 8 convolutions; each next layer doubles them up to
-    /// `cnn_max_width`.
+    /// Channels of the first convolution; each next layer doubles them up to `cnn_max_width`.
     #[config(default = 8)]
     pub cnn_base_width: usize,
     /// Widest convolution (the paper: 2048).
     #[config(default = 32)]
     pub cnn_max_width: usize,
-    /// Strides of the 8 convolutions (3×3, padding 1). The default halves four times early
+    /// Strides of the convolutions (3×3, padding 1), one per layer: 1 to 8 of them (a shorter
+    /// list is a shallower trunk, e.g. `[2, 2, 2]`). The default's eight halve four times early
     /// (64 px → 4, 224 px → 14), which keeps a 64 px update within the CPU budget; the paper's
     /// layout (`DdqnConfig::paper`) halves five times spread out (224 px → 7).
     #[config(default = "vec![2, 2, 2, 1, 2, 1, 1, 1]")]
@@ -505,9 +505,11 @@ impl DdqnConfig {
                 net.hidden
             ));
         }
-        if net.cnn_strides.len() != 8 || net.cnn_strides.iter().any(|&s| s == 0 || s > 4) {
+        if !(1..=8).contains(&net.cnn_strides.len())
+            || net.cnn_strides.iter().any(|&s| s == 0 || s > 4)
+        {
             return bad(format!(
-                "net.cnn_strides {:?} must be 8 strides in 1..=4",
+                "net.cnn_strides {:?} must be 1 to 8 strides (one per convolution) in 1..=4",
                 net.cnn_strides
             ));
         }
@@ -663,6 +665,11 @@ mod tests {
         assert!(DdqnConfig::from_json_str(r#"{"gama": 0.9}"#).is_err());
         assert!(DdqnConfig::from_json_str(r#"{"net": {"widths": [1]}}"#).is_err());
         assert!(DdqnConfig::from_json_str(r#"{"gamma": 1.5}"#).is_err());
+        let shallow = DdqnConfig::from_json_str(r#"{"net": {"cnn_strides": [2, 2, 2]}}"#);
+        assert_eq!(
+            shallow.expect("three convolutions").net.cnn_strides,
+            [2, 2, 2]
+        );
         let round = DdqnConfig::from_json_str(&DdqnConfig::paper().to_json()).expect("round trip");
         let frozen_without_loss = r#"{"net": {"freeze_encoder": true, "aux_weight": 0}}"#;
         let e = DdqnConfig::from_json_str(frozen_without_loss).expect_err("refused");
@@ -687,6 +694,18 @@ mod tests {
             (r#"{"pretrain_after": 0}"#, "pretrain_after is 0"),
             (r#"{"cql_weight": -1}"#, "cql_weight -1 is negative"),
             (r#"{"teacher_weight": -1}"#, "teacher_weight -1 is negative"),
+            (
+                r#"{"net": {"cnn_strides": []}}"#,
+                "net.cnn_strides [] must be 1 to 8 strides",
+            ),
+            (
+                r#"{"net": {"cnn_strides": [1, 1, 1, 1, 1, 1, 1, 1, 1]}}"#,
+                "must be 1 to 8 strides",
+            ),
+            (
+                r#"{"net": {"cnn_strides": [2, 5]}}"#,
+                "net.cnn_strides [2, 5] must be",
+            ),
         ] {
             let e = DdqnConfig::from_json_str(bad).expect_err(bad);
             assert!(e.to_string().contains(field), "{bad}: {e}");

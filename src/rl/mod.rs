@@ -4,9 +4,9 @@
 //! environments where live ones stand:
 //! - `config`: every hyperparameter in one burn `Config` (`DdqnConfig`), saved as
 //!   `config.json` in a run directory;
-//! - `nets`: the Q-networks (`QNet`): a state MLP, an 8-layer CNN with a width cap, and the
-//!   mixed image + state network, with BatchNorm (default) or LayerNorm and an auxiliary head
-//!   that regresses the true state;
+//! - `nets`: the Q-networks (`QNet`): a state MLP, a CNN (8 layers by default) with a width
+//!   cap, and the mixed image + state network, with LayerNorm (default) or BatchNorm and an
+//!   auxiliary head that regresses the true state;
 //! - `replay`: a ring that keeps each observation once (frames as `u8`, no copy for s′), with
 //!   n-step returns and one transition queue per Q-network;
 //! - `explore`: quantized Ornstein–Uhlenbeck noise with nearest-bin snapping, ε-greedy, greedy;

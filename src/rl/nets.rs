@@ -1,8 +1,9 @@
 //! The Q-networks of the paper, one `QNet` type for the three observation modes.
 //!
 //! - `state`: s → hidden… → |A| (fully connected; the reference uses 100, 50).
-//! - `image`: an 8-layer CNN (3×3 convolutions, padding 1, widths `base·2^i` capped at
-//!   `cnn_max_width`, the paper's cap being 2048) → flatten → hidden… → |A|, and an auxiliary
+//! - `image`: a CNN of one 3×3 convolution per `cnn_strides` entry, 8 by default (padding 1,
+//!   widths `base·2^i` capped at `cnn_max_width`, the paper's cap being 2048) → flatten →
+//!   hidden… → |A|, and an auxiliary
 //!   head from the last hidden layer regressing the true state (L2 loss).
 //! - `mixed`: the CNN flattened through one layer of `branch_width`, a state branch of
 //!   `branch_width`, concatenated → hidden… → |A|, with the same auxiliary head.
@@ -432,7 +433,7 @@ fn conv_block(
     }
 }
 
-/// Widths of the 8 convolutions: `base·2^i`, capped at `max`.
+/// Widths of the convolutions, one per stride: `base·2^i`, capped at `max`.
 pub fn cnn_widths(config: &NetConfig) -> Vec<usize> {
     (0..config.cnn_strides.len())
         .map(|i| {
@@ -960,6 +961,12 @@ mod tests {
         assert_eq!(cnn_output_side(224, &c.cnn_strides), 7);
         assert_eq!(cnn_output_side(64, &c.cnn_strides), 2);
         assert_eq!(cnn_output_side(84, &c.cnn_strides), 3);
+        // A shallower trunk: one width per stride.
+        let c = NetConfig::new()
+            .with_cnn_strides(vec![2, 2, 2])
+            .with_cnn_base_width(16);
+        assert_eq!(cnn_widths(&c), vec![16, 32, 32]);
+        assert_eq!(cnn_output_side(64, &c.cnn_strides), 8);
     }
 
     #[test]

@@ -1509,14 +1509,17 @@ fn a_pretrained_encoder_predicts_the_state_of_new_episodes_and_stays_fixed() {
 /// `pretrain_holdout`: the newest share of the ring is measured, not trained on. The last
 /// episodes start at cell 2 (the earlier ones at 0 and 1), so what is held out is frames of
 /// new episodes; their position error stays below the cell spacing, and with no hold-out
-/// nothing is measured.
+/// nothing is measured. A shallow trunk (`net.cnn_strides` of two convolutions instead of
+/// eight) pre-trains as well.
 #[test]
 fn pretraining_measures_its_error_on_the_held_out_newest_observations() {
     let spec = Corridor::new(ObsMode::Image).spec.clone();
     let hw = Some((PX as usize, PX as usize));
-    let pretrain = |holdout: f64| {
+    let deep = pretraining_config(1, 1).net.cnn_strides;
+    let pretrain_with = |holdout: f64, strides: &[usize]| {
         let mut config = pretraining_config(300, 1);
         config.pretrain_holdout = holdout;
+        config.net.cnn_strides = strides.to_vec();
         let mut d = Ddqn::new(&config, &spec, NetKind::Image, hw, 5).expect("learner");
         let mut env = Corridor::new(ObsMode::Image);
         let mut rng = ChaCha8Rng::seed_from_u64(4);
@@ -1533,6 +1536,7 @@ fn pretraining_measures_its_error_on_the_held_out_newest_observations() {
         }
         d.pretrain().expect("pretrain")
     };
+    let pretrain = |holdout: f64| pretrain_with(holdout, &deep);
     let stats = pretrain(0.0);
     assert!(
         stats.holdout_observations == 0 && stats.holdout_rms.is_empty(),
@@ -1547,6 +1551,11 @@ fn pretraining_measures_its_error_on_the_held_out_newest_observations() {
     assert_eq!(stats.holdout_rms.len(), spec.state_dim as usize);
     // Cells are 1/6 = 0.167 apart: an RMS error below 0.07 names the cell.
     assert!(stats.holdout_rms[0] < 0.07, "{stats:?}");
+    let shallow = pretrain_with(0.2, &[2, 2]);
+    assert!(
+        shallow.holdout_rms[0] < 0.07,
+        "two convolutions: {shallow:?}"
+    );
 }
 
 /// The other image path: no pre-training, the encoder learning along with Q
