@@ -9,7 +9,9 @@
 # imports but its extras do not list; numpy and gymnasium (which minari brings already) for
 # hbl's own Python package, maturin, which builds it, pytest, which runs python/tests, and
 # DuckDB and Polars, which read a dataset's Parquet files with SQL, and Ray, on whose local
-# cluster hbl.ray's fan-out of `hbl record` is tested. Every test that runs Python
+# cluster hbl.ray's fan-out of `hbl record` is tested, and moto's S3 server (moto_server), which
+# the s3:// tests start on the loopback interface (boto3, which it brings, is their S3 client).
+# Every test that runs Python
 # runs .venv/bin/python. LeRobot itself is not installed: it needs torch, whose PyPI wheels pull
 # ~3 GB of CUDA packages. Last, it builds hbl's Python package (python/) and installs it into
 # .venv (scripts/python-package.sh).
@@ -32,7 +34,7 @@ apt_pkgs=(gcc libc6-dev pkg-config clang libclang-dev libavcodec-dev libavformat
 # module=package where the import name differs from the PyPI name.
 py_mods=(pyarrow mcap mcap_protobuf=mcap-protobuf-support "minari=minari[arrow,create]==0.5.*"
          PIL=pillow "jax=jax[cpu]" numpy gymnasium "maturin=maturin>=1.16,<2" pytest duckdb polars
-         "ray=ray==2.61.*")
+         "ray=ray==2.61.*" "moto=moto[server]==5.2.*")
 
 # python3 may come from pyenv rather than Debian: any python3 on PATH that makes virtualenvs
 # with pip (venv and ensurepip) will do.

@@ -8,6 +8,7 @@ pub mod env;
 pub mod export;
 pub mod hybrid;
 pub mod record;
+pub mod remote;
 pub mod rl;
 pub mod sim;
 pub mod spec;

@@ -7,6 +7,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
+use super::remote::RemoteArgs;
 use super::{Outcome, hint};
 use crate::export::{
     self, DataFormat, ExportError, LeRobotOptions, McapOptions, MinariOptions, ObservationMode,
@@ -47,7 +48,7 @@ pub(crate) struct Args {
     /// Output format.
     #[arg(long)]
     format: Format,
-    /// The hbl dataset directory.
+    /// The hbl dataset directory (or s3://bucket/prefix, read through its mirror).
     dir: PathBuf,
     /// The output: a new or empty directory (lerobot, minari) or a new file (mcap).
     out: PathBuf,
@@ -88,9 +89,12 @@ pub(crate) struct Args {
     /// Print the summary as JSON.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    remote: RemoteArgs,
 }
 
-pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
+pub(crate) fn run(mut args: Args) -> anyhow::Result<Outcome> {
+    args.dir = args.remote.readable(&args.dir)?;
     let episodes = args
         .episodes
         .as_deref()

@@ -13,6 +13,7 @@ mod import;
 mod plot;
 mod progress;
 mod record;
+mod remote;
 mod replay_train;
 mod reshape;
 mod store;

@@ -6,8 +6,10 @@ use std::sync::atomic::AtomicBool;
 
 use anyhow::Context;
 
+use super::remote::{Location, RemoteArgs};
 use super::{Outcome, hint, progress};
 use crate::record::{self, CameraChoice, RecordError, RecordPlan};
+use crate::remote::Remote;
 use crate::store::StoreError;
 use crate::store::video::VideoCodec;
 
@@ -22,7 +24,8 @@ pub(crate) struct Args {
     /// Number of episodes to record (with --shard: of the whole run, this shard takes its part).
     #[arg(long, default_value_t = 100)]
     episodes: u64,
-    /// Output dataset directory.
+    /// Output dataset directory, or s3://bucket/prefix (recorded into its mirror in the cache
+    /// directory, then uploaded episode by episode).
     #[arg(long)]
     out: PathBuf,
     /// Environments run in parallel.
@@ -56,9 +59,21 @@ pub(crate) struct Args {
     /// Add to an existing dataset (its spec and cameras must match).
     #[arg(long)]
     append: bool,
+    #[command(flatten)]
+    remote: RemoteArgs,
 }
 
 pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
+    let (out, upload) = match Location::parse(&args.out)? {
+        Location::Local(dir) => (dir, None),
+        Location::Remote(url) => {
+            let remote = args.remote.connect(&url)?;
+            (
+                stage_remote(&args.remote, &remote, args.append)?,
+                Some(remote),
+            )
+        }
+    };
     let plan = RecordPlan {
         env: args.env,
         size_px: args.size,
@@ -76,7 +91,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
             None => Default::default(),
         },
         append: args.append,
-        out: args.out,
+        out,
     };
     let stop: &'static AtomicBool = super::stop_flag()?;
     let expected = (plan.episodes / u64::from(plan.shard.count)).max(1);
@@ -112,6 +127,17 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         },
         plan.out.display()
     );
+    if let Some(remote) = upload {
+        // Even after an interrupt: what was committed is kept, here as locally.
+        let s = super::remote::push(&plan.out, &remote)?;
+        println!(
+            "uploaded {} episodes ({} files, {} bytes) to {}",
+            s.episodes_uploaded,
+            s.files_uploaded,
+            s.bytes_uploaded,
+            remote.url()
+        );
+    }
     if summary.interrupted {
         tracing::warn!(
             "interrupted: the {} committed episodes are kept, episodes in flight were discarded",
@@ -120,6 +146,26 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         return Ok(Outcome::Interrupted);
     }
     Ok(Outcome::Ok)
+}
+
+/// The local directory a recording into `remote` is made in: its mirror, brought up to date
+/// for `--append`, else emptied (the remote must hold no dataset yet).
+fn stage_remote(args: &RemoteArgs, remote: &Remote, append: bool) -> anyhow::Result<PathBuf> {
+    let url = remote.url();
+    let mirror = args.mirror(url)?;
+    if append {
+        super::remote::pull(remote, &mirror)
+            .context("hint: --append adds to an existing dataset")?;
+        return Ok(mirror);
+    }
+    if remote.get(crate::store::manifest::MANIFEST_FILE)?.is_some() {
+        anyhow::bail!(
+            "{url} holds a dataset already; hint: pass --append to add to it, or choose a new prefix"
+        );
+    }
+    std::fs::remove_dir_all(&mirror)
+        .with_context(|| format!("cannot clear the stale mirror {}", mirror.display()))?;
+    Ok(mirror)
 }
 
 /// A refusal of `record::record` with what to pass instead.

@@ -9,6 +9,7 @@ use std::sync::Arc;
 
 use anyhow::{Context, anyhow, bail};
 
+use super::remote::RemoteArgs;
 use super::{Outcome, progress};
 use crate::env::{Env, ImageInput, ObsMode};
 use crate::hybrid::{self, ReplayTrainPlan, SettingsError};
@@ -30,9 +31,12 @@ pub(crate) struct Args {
     /// Share of training transitions that come from playback: 0 online only, 1 pure batch.
     #[arg(long)]
     alpha: f64,
-    /// Dataset to play back (needed when --alpha > 0).
+    /// Dataset to play back (needed when --alpha > 0): a directory, or s3://bucket/prefix (read
+    /// through its mirror in the cache directory).
     #[arg(long)]
     data: Option<PathBuf>,
+    #[command(flatten)]
+    remote: RemoteArgs,
     /// Live environment (default: the dataset's).
     #[arg(long)]
     env: Option<String>,
@@ -379,7 +383,13 @@ fn check_settings(s: &Settings) -> anyhow::Result<hybrid::MixMode> {
     })
 }
 
-pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
+pub(crate) fn run(mut args: Args) -> anyhow::Result<Outcome> {
+    if let Some(data) = &args.data {
+        if args.record {
+            super::remote::refuse_remote(data, "hbl replay-train --record")?;
+        }
+        args.data = Some(args.remote.readable(data)?);
+    }
     let settings = args.settings()?;
     let summary = run_settings(&settings)?;
     println!(

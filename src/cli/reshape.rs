@@ -44,6 +44,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
             )
         }
     };
+    super::remote::refuse_remote(&args.dir, "hbl reshape")?;
     let plan = ReshapePlan {
         dir: args.dir,
         version: args.reward,

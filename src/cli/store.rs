@@ -6,6 +6,7 @@ use anyhow::Context;
 use clap::Subcommand;
 use serde_json::json;
 
+use super::remote::{Location, RemoteArgs};
 use super::{Outcome, hint};
 use crate::store::{self, Dataset, StoreError};
 
@@ -13,19 +14,45 @@ use crate::store::{self, Dataset, StoreError};
 pub(crate) enum Command {
     /// Summarise a dataset: environment, cameras, episodes, reward versions.
     Info {
-        /// The dataset directory.
+        /// The dataset directory (or s3://bucket/prefix).
         dir: PathBuf,
         /// Print JSON (the manifest, totals and the episode table) instead of text.
         #[arg(long)]
         json: bool,
+        #[command(flatten)]
+        remote: RemoteArgs,
     },
     /// Re-hash every file, check schemas and frame counts; exit 1 naming each damaged file.
     Verify {
-        /// The dataset directory.
+        /// The dataset directory (or s3://bucket/prefix: every object is downloaded and re-hashed).
         dir: PathBuf,
         /// Print the report as JSON.
         #[arg(long)]
         json: bool,
+        /// s3:// only: remove the leftovers of killed uploads (objects no commit record names).
+        #[arg(long)]
+        clean: bool,
+        #[command(flatten)]
+        remote: RemoteArgs,
+    },
+    /// Upload a dataset's committed episodes to object storage (s3://bucket/prefix): each id
+    /// claimed, its files, then its commit record; rerun to finish a killed upload.
+    Push {
+        /// The local dataset directory.
+        dir: PathBuf,
+        /// The remote dataset: an empty prefix, or the dataset this directory mirrors.
+        url: PathBuf,
+        #[command(flatten)]
+        remote: RemoteArgs,
+    },
+    /// Download a remote dataset's committed episodes into a directory, checking every object.
+    Pull {
+        /// The remote dataset (s3://bucket/prefix).
+        url: PathBuf,
+        /// The new (or empty) directory, or an earlier pull of the same dataset to bring up to date.
+        dir: PathBuf,
+        #[command(flatten)]
+        remote: RemoteArgs,
     },
     /// Join datasets or shards of the same spec into a new dataset (ids kept, never renumbered).
     Merge {
@@ -60,24 +87,62 @@ pub(crate) enum Command {
     },
     /// Per-feature statistics (count, mean, std, min, max) over all episodes.
     Stats {
-        /// The dataset directory.
+        /// The dataset directory (or s3://bucket/prefix).
         dir: PathBuf,
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
+        #[command(flatten)]
+        remote: RemoteArgs,
     },
 }
 
 pub(crate) fn run(cmd: Command) -> anyhow::Result<Outcome> {
     match cmd {
-        Command::Info { dir, json } => info(&dir, json),
-        Command::Verify { dir, json } => verify(&dir, json),
-        Command::Stats { dir, json } => stats(&dir, json),
+        Command::Info { dir, json, remote } => info(&remote.readable(&dir)?, json),
+        Command::Verify {
+            dir,
+            json,
+            clean,
+            remote,
+        } => match Location::parse(&dir)? {
+            Location::Remote(url) => verify_remote(&url, &remote, clean, json),
+            Location::Local(dir) if clean => anyhow::bail!(
+                "--clean applies to s3:// datasets; a local dataset's leftovers are removed by its next writer ({})",
+                dir.display()
+            ),
+            Location::Local(dir) => verify(&dir, json),
+        },
+        Command::Stats { dir, json, remote } => stats(&remote.readable(&dir)?, json),
+        Command::Push { dir, url, remote } => push(&dir, &url, &remote),
+        Command::Pull { url, dir, remote } => {
+            let Location::Remote(url) = Location::parse(&url)? else {
+                anyhow::bail!(
+                    "{} is not an s3:// URL; hint: hbl store pull s3://bucket/prefix DIR",
+                    url.display()
+                );
+            };
+            let s = super::remote::pull(&remote.connect(&url)?, &dir)?;
+            println!(
+                "pulled {} episodes from {url} into {}: {} downloaded ({} files, {} bytes, every checksum verified), {} unchanged, {} removed",
+                s.episodes,
+                dir.display(),
+                s.episodes_downloaded,
+                s.files_downloaded,
+                s.bytes_downloaded,
+                s.episodes_reused,
+                s.episodes_removed
+            );
+            Ok(Outcome::Ok)
+        }
         Command::Compact {
             dir,
             max_shard_mb,
             json,
-        } => compact(&dir, max_shard_mb, json),
+        } => {
+            super::remote::refuse_remote(&dir, "hbl store compact")?;
+            compact(&dir, max_shard_mb, json)
+        }
         Command::Pack { dir, out } => {
             let s = crate::export::pack(&dir, &out)
                 .with_context(|| format!("cannot pack {} into {}", dir.display(), out.display()))?;
@@ -105,6 +170,9 @@ pub(crate) fn run(cmd: Command) -> anyhow::Result<Outcome> {
         }
         Command::Merge { mut dirs } => {
             let out = dirs.pop().context("merge needs inputs and an output")?;
+            for dir in dirs.iter().chain([&out]) {
+                super::remote::refuse_remote(dir, "hbl store merge")?;
+            }
             let summary = store::merge(&dirs, &out)
                 .map_err(merge_hint)
                 .with_context(|| format!("cannot merge into {}", out.display()))?;
@@ -118,6 +186,73 @@ pub(crate) fn run(cmd: Command) -> anyhow::Result<Outcome> {
             Ok(Outcome::Ok)
         }
     }
+}
+
+fn push(
+    dir: &std::path::Path,
+    url: &std::path::Path,
+    remote: &RemoteArgs,
+) -> anyhow::Result<Outcome> {
+    let Location::Remote(url) = Location::parse(url)? else {
+        anyhow::bail!(
+            "{} is not an s3:// URL; hint: hbl store push DIR s3://bucket/prefix",
+            url.display()
+        );
+    };
+    let s = super::remote::push(dir, &remote.connect(&url)?)?;
+    println!(
+        "pushed {} to {url}: {} episodes uploaded ({} files, {} bytes), {} there already",
+        dir.display(),
+        s.episodes_uploaded,
+        s.files_uploaded,
+        s.bytes_uploaded,
+        s.episodes_present
+    );
+    Ok(Outcome::Ok)
+}
+
+fn verify_remote(
+    url: &crate::remote::RemoteUrl,
+    args: &RemoteArgs,
+    clean: bool,
+    as_json: bool,
+) -> anyhow::Result<Outcome> {
+    let remote = args.connect(url)?;
+    let mirror = args.mirror(url)?;
+    let report = crate::remote::verify(&remote, &mirror, clean)
+        .with_context(|| format!("cannot verify {url}"))?;
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        for p in &report.problems {
+            println!("damaged: {}: {}", p.path.display(), p.message);
+        }
+        for l in &report.leftovers {
+            println!("leftover: {l}");
+        }
+        println!(
+            "{}: {} of {} episodes intact, {} objects ({} bytes) verified, {} problems, {} leftovers{}",
+            if report.is_ok() { "ok" } else { "FAILED" },
+            report.episodes_ok,
+            report.episodes_checked,
+            report.files_checked,
+            report.bytes_checked,
+            report.problems.len(),
+            report.leftovers.len(),
+            if clean {
+                format!(" ({} removed)", report.leftovers_removed)
+            } else if report.leftovers.is_empty() {
+                String::new()
+            } else {
+                " (a killed upload's; hint: --clean removes them)".to_string()
+            }
+        );
+    }
+    Ok(if report.is_ok() {
+        Outcome::Ok
+    } else {
+        Outcome::ProblemsFound
+    })
 }
 
 fn compact(dir: &std::path::Path, max_shard_mb: u64, as_json: bool) -> anyhow::Result<Outcome> {

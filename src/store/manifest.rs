@@ -874,7 +874,7 @@ pub fn episodes_dir(dir: &Path) -> PathBuf {
 }
 
 /// The ids in `deleted/` (tombstones of deleted episodes).
-pub(crate) fn read_tombstones(dir: &Path) -> Result<BTreeSet<u64>> {
+pub fn read_tombstones(dir: &Path) -> Result<BTreeSet<u64>> {
     let deleted = dir.join(DELETED_DIR);
     let mut out = BTreeSet::new();
     if !deleted.exists() {

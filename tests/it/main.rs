@@ -15,6 +15,7 @@ mod minari;
 mod needle;
 mod python;
 mod record;
+mod remote;
 mod replay_train;
 mod store;
 mod store_cli;

@@ -1,0 +1,131 @@
+//! Dataset locations on the command line: a directory, `file://DIR`, or `s3://bucket/prefix`
+//! (object storage, through `hbl::remote`). A verb that reads a dataset reads a remote one
+//! through its mirror in the cache directory (pulled first, each object checked); one that
+//! writes in place refuses a remote one, naming what to do instead.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+
+use crate::remote::{self, Remote, RemoteOptions, RemoteUrl};
+
+/// How to reach object storage: shared by every verb that takes a dataset location.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub(crate) struct RemoteArgs {
+    /// S3-compatible endpoint for s3:// datasets (default: AWS, or $AWS_ENDPOINT_URL).
+    #[arg(long, value_name = "URL")]
+    endpoint: Option<String>,
+    /// Where s3:// datasets are mirrored (default: $HBL_CACHE_DIR, else ~/.cache/hbl).
+    #[arg(long, value_name = "DIR")]
+    cache_dir: Option<PathBuf>,
+}
+
+/// A dataset argument, resolved.
+pub(crate) enum Location {
+    Local(PathBuf),
+    Remote(RemoteUrl),
+}
+
+impl Location {
+    pub(crate) fn parse(arg: &Path) -> anyhow::Result<Self> {
+        let text = arg.to_string_lossy();
+        if let Some(path) = text.strip_prefix("file://") {
+            return Ok(Self::Local(PathBuf::from(path)));
+        }
+        match RemoteUrl::parse(&text) {
+            None => Ok(Self::Local(arg.to_path_buf())),
+            Some(url) => Ok(Self::Remote(url?)),
+        }
+    }
+}
+
+impl RemoteArgs {
+    pub(crate) fn connect(&self, url: &RemoteUrl) -> anyhow::Result<Remote> {
+        let options = RemoteOptions {
+            endpoint: self.endpoint.clone(),
+        };
+        Remote::connect(url, &options).with_context(|| {
+            format!("cannot open {url}; hint: credentials come from AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY, a server's address from --endpoint")
+        })
+    }
+
+    fn cache_dir(&self) -> anyhow::Result<PathBuf> {
+        if let Some(dir) = &self.cache_dir {
+            return Ok(dir.clone());
+        }
+        if let Some(dir) = std::env::var_os("HBL_CACHE_DIR") {
+            return Ok(PathBuf::from(dir));
+        }
+        if let Some(dir) = std::env::var_os("XDG_CACHE_HOME") {
+            return Ok(PathBuf::from(dir).join("hbl"));
+        }
+        let home = std::env::var_os("HOME")
+            .context("no cache directory for s3:// datasets; hint: pass --cache-dir")?;
+        Ok(PathBuf::from(home).join(".cache").join("hbl"))
+    }
+
+    /// The local mirror directory of `url`.
+    pub(crate) fn mirror(&self, url: &RemoteUrl) -> anyhow::Result<PathBuf> {
+        let dir = remote::mirror_dir(&self.cache_dir()?, url);
+        std::fs::create_dir_all(&dir)
+            .with_context(|| format!("cannot create the mirror directory {}", dir.display()))?;
+        Ok(dir)
+    }
+
+    /// The directory to read the dataset `arg` from: itself, or a remote's mirror brought up
+    /// to date.
+    pub(crate) fn readable(&self, arg: &Path) -> anyhow::Result<PathBuf> {
+        match Location::parse(arg)? {
+            Location::Local(dir) => Ok(dir),
+            Location::Remote(url) => {
+                let remote = self.connect(&url)?;
+                let dir = self.mirror(&url)?;
+                pull(&remote, &dir)?;
+                Ok(dir)
+            }
+        }
+    }
+}
+
+/// Pulls `remote` into `dir` with a progress bar.
+pub(crate) fn pull(remote: &Remote, dir: &Path) -> anyhow::Result<remote::PullSummary> {
+    let bar = super::progress::bar(0, "episodes");
+    let result = remote::pull(remote, dir, &|| bar.inc(1));
+    bar.finish_and_clear();
+    let s =
+        result.with_context(|| format!("cannot mirror {} into {}", remote.url(), dir.display()))?;
+    tracing::info!(
+        "mirrored {}: {} episodes ({} downloaded, {} bytes; {} unchanged)",
+        remote.url(),
+        s.episodes,
+        s.episodes_downloaded,
+        s.bytes_downloaded,
+        s.episodes_reused
+    );
+    Ok(s)
+}
+
+/// Pushes `dir` to `remote` with a progress bar.
+pub(crate) fn push(dir: &Path, remote: &Remote) -> anyhow::Result<remote::PushSummary> {
+    let bar = super::progress::bar(0, "episodes");
+    let result = remote::push(dir, remote, &|| bar.inc(1));
+    bar.finish_and_clear();
+    result
+        .map_err(|e| match e {
+            remote::RemoteError::IdTaken { .. } => anyhow::Error::new(e).context(
+                "another writer committed to this dataset meanwhile; hint: record again with --append (the mirror is brought up to date first)",
+            ),
+            e => e.into(),
+        })
+        .with_context(|| format!("cannot upload {} to {}", dir.display(), remote.url()))
+}
+
+/// Refuses an `s3://` location for a verb that changes a dataset in place.
+pub(crate) fn refuse_remote(arg: &Path, verb: &str) -> anyhow::Result<()> {
+    if let Location::Remote(url) = Location::parse(arg)? {
+        anyhow::bail!(
+            "{verb} changes a dataset in place, which {url} (object storage) does not allow: remote datasets only gain episodes; hint: hbl store pull {url} DIR, then {verb} DIR and hbl store push DIR to a new prefix"
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,471 @@
+//! `remote`: datasets in S3-compatible object storage (`s3://bucket/prefix`), through the
+//! `object_store` crate.
+//!
+//! A remote dataset has the local layout, one object per file, under its prefix. It is written
+//! by `push` (a local dataset's committed episodes, uploaded file by file) with the commit rule
+//! of object storage, where nothing can be renamed: an episode's id is first claimed with a
+//! conditional put of `claims/ep-<id>` (`If-None-Match: *`), then its files are uploaded under
+//! their final names, then its commit record last, again with a conditional put. A reader lists
+//! commit records only, so an episode is visible whole or not at all; a killed upload leaves
+//! objects that no commit record names (leftovers, which `verify` reports and `--clean`
+//! removes) and a claim that keeps its id from being reused. The claim comes first so that a
+//! writer that loses a race for an id finds out before it has written a byte under that id.
+//!
+//! Reading goes through a local mirror (`pull`): the manifest, the tombstones and every
+//! committed episode, each object checked against its commit record's size and SHA-256 before
+//! it is kept, episodes already mirrored unchanged skipped. Every verb then reads the mirror as
+//! any local dataset. `verify` re-hashes every remote object instead of trusting the mirror.
+//!
+//! Credentials, region and endpoint come from the usual `AWS_*` environment variables
+//! (`AmazonS3Builder::from_env`); an explicit endpoint (an S3-compatible server) overrides
+//! theirs. The calls are blocking: each `Remote` owns a small Tokio runtime.
+
+mod pull;
+mod push;
+mod verify;
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use bytes::Bytes;
+use futures_util::{StreamExt, TryStreamExt};
+use object_store::aws::{AmazonS3Builder, S3ConditionalPut};
+use object_store::path::Path as ObjectPath;
+use object_store::{ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload};
+
+pub use pull::{PullSummary, pull};
+pub use push::{PushSummary, push};
+pub use verify::{RemoteVerifyReport, verify};
+
+use crate::store::StoreError;
+
+/// Requests in flight at once where an operation has several independent ones (an episode's
+/// files).
+pub const CONCURRENT_REQUESTS: usize = 8;
+
+/// The directory of id claims in a remote dataset: `claims/ep-<12 digits>`.
+pub const CLAIMS_DIR: &str = "claims";
+
+/// Errors of remote datasets, in the library's own words; the object's URL comes last.
+#[derive(Debug, thiserror::Error)]
+pub enum RemoteError {
+    #[error("{url:?} is not an object-storage URL: {message}")]
+    BadUrl { url: String, message: String },
+    #[error("cannot reach the object store for {url}: {source}")]
+    Connect {
+        url: String,
+        source: object_store::Error,
+    },
+    #[error("{what} failed: {source}: {url}")]
+    Object {
+        what: &'static str,
+        url: String,
+        source: object_store::Error,
+    },
+    #[error("no dataset here (no manifest.json): {url}")]
+    NotADataset { url: String },
+    #[error(
+        "a dataset is already stored here, and it is not this one (its manifest differs): {url}"
+    )]
+    OtherDataset { url: String },
+    #[error("{dir} holds another dataset than {url} (the manifests differ)")]
+    MirrorOfOther { url: String, dir: PathBuf },
+    #[error(
+        "episode {id} was claimed by another writer; this run's episodes from {id} on were not uploaded: {url}"
+    )]
+    IdTaken { id: u64, url: String },
+    #[error("{message}: {url}")]
+    Corrupt { message: String, url: String },
+    #[error(
+        "episode {id} is compacted; only loose episodes are uploaded (shards are local files that one writer numbers): {path}"
+    )]
+    Compacted { id: u64, path: PathBuf },
+    #[error("the local dataset fails verification ({count} problems, first: {first}): {path}")]
+    LocalDamaged {
+        count: usize,
+        first: String,
+        path: PathBuf,
+    },
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error("{what}: {source}: {path}")]
+    Io {
+        what: &'static str,
+        path: PathBuf,
+        source: std::io::Error,
+    },
+}
+
+pub type Result<T, E = RemoteError> = std::result::Result<T, E>;
+
+impl RemoteError {
+    fn io(what: &'static str, path: &Path, source: std::io::Error) -> Self {
+        Self::Io {
+            what,
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+}
+
+/// `s3://bucket/prefix`, parsed.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RemoteUrl {
+    pub bucket: String,
+    /// Without leading or trailing slashes; may be empty (the bucket's root).
+    pub prefix: String,
+}
+
+impl RemoteUrl {
+    /// `None` when `text` is not an `s3://` URL at all (a local path).
+    pub fn parse(text: &str) -> Option<Result<Self>> {
+        let rest = text.strip_prefix("s3://")?;
+        let bad = |message: &str| {
+            Some(Err(RemoteError::BadUrl {
+                url: text.to_string(),
+                message: message.to_string(),
+            }))
+        };
+        let (bucket, prefix) = rest.split_once('/').unwrap_or((rest, ""));
+        if bucket.is_empty() {
+            return bad("it names no bucket (s3://bucket/prefix)");
+        }
+        let prefix = prefix.trim_matches('/');
+        if prefix
+            .split('/')
+            .any(|part| part == "." || part == ".." || (part.is_empty() && !prefix.is_empty()))
+        {
+            return bad("its prefix has an empty, '.' or '..' part");
+        }
+        Some(Ok(Self {
+            bucket: bucket.to_string(),
+            prefix: prefix.to_string(),
+        }))
+    }
+
+    /// The URL of `rel` (a path inside the dataset).
+    pub fn join(&self, rel: &str) -> String {
+        if self.prefix.is_empty() {
+            format!("s3://{}/{rel}", self.bucket)
+        } else {
+            format!("s3://{}/{}/{rel}", self.bucket, self.prefix)
+        }
+    }
+}
+
+impl fmt::Display for RemoteUrl {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.prefix.is_empty() {
+            write!(f, "s3://{}", self.bucket)
+        } else {
+            write!(f, "s3://{}/{}", self.bucket, self.prefix)
+        }
+    }
+}
+
+/// How to reach the object store, beyond the `AWS_*` environment.
+#[derive(Debug, Clone, Default)]
+pub struct RemoteOptions {
+    /// An S3-compatible server's URL (`http://` allowed), instead of AWS's or `AWS_ENDPOINT`.
+    pub endpoint: Option<String>,
+}
+
+/// A connected remote dataset: blocking calls on objects named relative to its prefix.
+pub struct Remote {
+    url: RemoteUrl,
+    store: Arc<dyn ObjectStore>,
+    runtime: tokio::runtime::Runtime,
+}
+
+/// One object of a listing: its path inside the dataset and its size.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Listed {
+    pub rel: String,
+    pub size_bytes: u64,
+}
+
+impl Remote {
+    /// Connects to `url` with the `AWS_*` environment and `options`.
+    pub fn connect(url: &RemoteUrl, options: &RemoteOptions) -> Result<Self> {
+        // HTTPS through rustls on ring (see Cargo.toml); an error only means a provider is
+        // installed already.
+        #[expect(
+            deprecated,
+            reason = "ring has no post-quantum key exchange; kept for its build time (Cargo.toml)"
+        )]
+        let provider = rustls::crypto::ring::default_provider();
+        let _ = provider.install_default();
+        let mut builder = AmazonS3Builder::from_env()
+            .with_bucket_name(&url.bucket)
+            .with_conditional_put(S3ConditionalPut::ETagMatch);
+        let endpoint = options
+            .endpoint
+            .clone()
+            .or_else(|| std::env::var("AWS_ENDPOINT_URL").ok())
+            .or_else(|| std::env::var("AWS_ENDPOINT").ok());
+        if let Some(endpoint) = endpoint {
+            builder = builder
+                .with_allow_http(endpoint.starts_with("http://"))
+                .with_endpoint(endpoint);
+        }
+        if std::env::var_os("AWS_REGION").is_none()
+            && std::env::var_os("AWS_DEFAULT_REGION").is_none()
+        {
+            builder = builder.with_region("us-east-1");
+        }
+        let store = builder.build().map_err(|source| RemoteError::Connect {
+            url: url.to_string(),
+            source,
+        })?;
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .map_err(|e| RemoteError::io("starting the I/O runtime", Path::new(""), e))?;
+        Ok(Self {
+            url: url.clone(),
+            store: Arc::new(store),
+            runtime,
+        })
+    }
+
+    pub fn url(&self) -> &RemoteUrl {
+        &self.url
+    }
+
+    fn path(&self, rel: &str) -> ObjectPath {
+        if self.url.prefix.is_empty() {
+            ObjectPath::from(rel)
+        } else {
+            ObjectPath::from(format!("{}/{rel}", self.url.prefix))
+        }
+    }
+
+    fn object_error(
+        &self,
+        what: &'static str,
+        rel: &str,
+        source: object_store::Error,
+    ) -> RemoteError {
+        RemoteError::Object {
+            what,
+            url: self.url.join(rel),
+            source,
+        }
+    }
+
+    /// The object's bytes, or `None` when there is none.
+    pub fn get(&self, rel: &str) -> Result<Option<Bytes>> {
+        let path = self.path(rel);
+        let got = self.runtime.block_on(async {
+            match self.store.get(&path).await {
+                Ok(r) => r.bytes().await.map(Some),
+                Err(object_store::Error::NotFound { .. }) => Ok(None),
+                Err(e) => Err(e),
+            }
+        });
+        got.map_err(|e| self.object_error("reading an object", rel, e))
+    }
+
+    /// The bytes of several objects (`None` where there is none), fetched
+    /// `CONCURRENT_REQUESTS` at a time, in the order asked.
+    pub fn get_many(&self, rels: &[String]) -> Result<Vec<Option<Bytes>>> {
+        let fetches = rels.iter().map(|rel| async move {
+            let path = self.path(rel);
+            let got = match self.store.get(&path).await {
+                Ok(r) => r.bytes().await.map(Some),
+                Err(object_store::Error::NotFound { .. }) => Ok(None),
+                Err(e) => Err(e),
+            };
+            got.map_err(|e| self.object_error("reading an object", rel, e))
+        });
+        self.runtime.block_on(
+            futures_util::stream::iter(fetches)
+                .buffered(CONCURRENT_REQUESTS)
+                .try_collect(),
+        )
+    }
+
+    /// Writes (or overwrites) several objects, `CONCURRENT_REQUESTS` at a time.
+    pub fn put_many(&self, objects: Vec<(String, Bytes)>) -> Result<()> {
+        let puts = objects.into_iter().map(|(rel, bytes)| async move {
+            let path = self.path(&rel);
+            self.store
+                .put(&path, PutPayload::from(bytes))
+                .await
+                .map(|_| ())
+                .map_err(|e| self.object_error("writing an object", &rel, e))
+        });
+        self.runtime.block_on(
+            futures_util::stream::iter(puts)
+                .buffer_unordered(CONCURRENT_REQUESTS)
+                .try_collect::<Vec<()>>(),
+        )?;
+        Ok(())
+    }
+
+    /// Writes (or overwrites) an object.
+    pub fn put(&self, rel: &str, bytes: Bytes) -> Result<()> {
+        let path = self.path(rel);
+        self.runtime
+            .block_on(self.store.put(&path, PutPayload::from(bytes)))
+            .map(|_| ())
+            .map_err(|e| self.object_error("writing an object", rel, e))
+    }
+
+    /// Writes an object only if there is none under its name (`If-None-Match: *`); `false` when
+    /// one was there already (this call wrote nothing).
+    pub fn put_new(&self, rel: &str, bytes: Bytes) -> Result<bool> {
+        let path = self.path(rel);
+        let options = PutOptions {
+            mode: PutMode::Create,
+            ..PutOptions::default()
+        };
+        match self
+            .runtime
+            .block_on(self.store.put_opts(&path, PutPayload::from(bytes), options))
+        {
+            Ok(_) => Ok(true),
+            Err(object_store::Error::AlreadyExists { .. }) => Ok(false),
+            Err(e) => Err(self.object_error("writing an object if absent", rel, e)),
+        }
+    }
+
+    /// Writes `bytes` under `rel` unless an object is there; when one is, it must hold the same
+    /// bytes (`Ok(false)`: an earlier try of the same writer), or this is someone else's
+    /// (`Ok(true)` means written now).
+    fn put_new_or_same(&self, rel: &str, bytes: Bytes) -> Result<PutNew> {
+        self.put_new_or(rel, bytes, |there, ours| there == ours)
+    }
+
+    /// As `put_new_or_same`, with `same` deciding whether what is there counts as ours.
+    fn put_new_or(
+        &self,
+        rel: &str,
+        bytes: Bytes,
+        same: impl Fn(&[u8], &[u8]) -> bool,
+    ) -> Result<PutNew> {
+        if self.put_new(rel, bytes.clone())? {
+            return Ok(PutNew::Written);
+        }
+        match self.get(rel)? {
+            Some(there) if same(&there, &bytes) => Ok(PutNew::SameThere),
+            _ => Ok(PutNew::OtherThere),
+        }
+    }
+
+    /// Every object under `rel_dir` (a directory inside the dataset; "" for all), sorted.
+    pub fn list(&self, rel_dir: &str) -> Result<Vec<Listed>> {
+        let base = self.path(rel_dir);
+        let skip = if self.url.prefix.is_empty() {
+            0
+        } else {
+            self.url.prefix.len() + 1
+        };
+        let listed: std::result::Result<Vec<_>, _> = self.runtime.block_on(
+            self.store
+                .list(if rel_dir.is_empty() && self.url.prefix.is_empty() {
+                    None
+                } else {
+                    Some(&base)
+                })
+                .try_collect(),
+        );
+        let listed = listed.map_err(|e| self.object_error("listing objects", rel_dir, e))?;
+        let mut out: Vec<Listed> = listed
+            .into_iter()
+            .filter_map(|meta| {
+                let full = meta.location.to_string();
+                full.get(skip..).map(|rel| Listed {
+                    rel: rel.to_string(),
+                    size_bytes: meta.size,
+                })
+            })
+            .collect();
+        out.sort_by(|a, b| a.rel.cmp(&b.rel));
+        Ok(out)
+    }
+
+    /// Removes an object (no error if it is gone already).
+    pub fn delete(&self, rel: &str) -> Result<()> {
+        let path = self.path(rel);
+        match self.runtime.block_on(self.store.delete(&path)) {
+            Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+            Err(e) => Err(self.object_error("removing an object", rel, e)),
+        }
+    }
+}
+
+/// What a conditional put found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum PutNew {
+    Written,
+    SameThere,
+    OtherThere,
+}
+
+/// The mirror directory of `url` under a cache directory: `<cache>/s3/<bucket>/<prefix>`.
+pub fn mirror_dir(cache_dir: &Path, url: &RemoteUrl) -> PathBuf {
+    let mut dir = cache_dir.join("s3").join(&url.bucket);
+    if url.prefix.is_empty() {
+        dir.push("_root");
+    } else {
+        for part in url.prefix.split('/') {
+            dir.push(part);
+        }
+    }
+    dir
+}
+
+/// Whether two manifests describe the same dataset: equal but for `provenance`, the commands
+/// that changed it (a local append notes itself there; the remote manifest, written once,
+/// keeps the first writer's).
+pub fn same_dataset(a: &[u8], b: &[u8]) -> bool {
+    let parse = |bytes: &[u8]| {
+        serde_json::from_slice::<serde_json::Value>(bytes)
+            .ok()
+            .map(|mut v| {
+                if let Some(m) = v.as_object_mut() {
+                    m.remove("provenance");
+                }
+                v
+            })
+    };
+    match (parse(a), parse(b)) {
+        (Some(a), Some(b)) => a == b,
+        _ => false,
+    }
+}
+
+/// The claim object of an episode id.
+pub fn claim_rel(id: u64) -> String {
+    format!(
+        "{CLAIMS_DIR}/{}",
+        crate::store::manifest::episode_dir_name(id)
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn urls_parse_into_bucket_and_prefix() {
+        let u = RemoteUrl::parse("s3://bkt/a/b/").unwrap().unwrap();
+        assert_eq!((u.bucket.as_str(), u.prefix.as_str()), ("bkt", "a/b"));
+        assert_eq!(u.to_string(), "s3://bkt/a/b");
+        assert_eq!(u.join("manifest.json"), "s3://bkt/a/b/manifest.json");
+        let root = RemoteUrl::parse("s3://bkt").unwrap().unwrap();
+        assert_eq!(root.prefix, "");
+        assert_eq!(root.join("x"), "s3://bkt/x");
+        assert!(RemoteUrl::parse("data/run").is_none());
+        for bad in ["s3://", "s3:///x", "s3://b/a/../c", "s3://b/a//c"] {
+            let err = RemoteUrl::parse(bad).unwrap().unwrap_err();
+            assert!(matches!(err, RemoteError::BadUrl { .. }), "{bad}: {err}");
+        }
+        assert_eq!(
+            mirror_dir(Path::new("/c"), &u),
+            PathBuf::from("/c/s3/bkt/a/b")
+        );
+    }
+}

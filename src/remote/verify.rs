@@ -1,0 +1,177 @@
+//! `verify` of a remote dataset: every object a commit record lists is downloaded and checked
+//! against its size and SHA-256 (the mirror is not trusted: an object may have changed since it
+//! was pulled), objects under `episodes/` that no commit record names are leftovers of killed
+//! uploads (removed with `clean`), and the mirror, brought up to date, then gets the local
+//! `verify` of schemas and frame counts. Problems are named by the object's URL.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use super::pull::{
+    COMMIT_CHUNK, checked_objects, commit_rel, committed_episodes, fetch_commits, remote_commit,
+    remote_tombstones,
+};
+use super::{CLAIMS_DIR, Remote, RemoteError, Result};
+use crate::store::{self, CommitRecord, Problem, manifest};
+
+/// What a remote verify looked at and found.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RemoteVerifyReport {
+    pub url: String,
+    pub episodes_checked: usize,
+    pub episodes_ok: usize,
+    pub files_checked: usize,
+    pub bytes_checked: u64,
+    /// Objects under `episodes/` no commit record names (a killed upload's, or a deleted
+    /// episode's), as URLs.
+    pub leftovers: Vec<String>,
+    /// How many of them this run removed (with `clean`).
+    pub leftovers_removed: usize,
+    /// Ids claimed by a writer that never committed them: never reused, harmless.
+    pub unused_claims: Vec<u64>,
+    pub problems: Vec<Problem>,
+}
+
+impl RemoteVerifyReport {
+    pub fn is_ok(&self) -> bool {
+        self.problems.is_empty()
+    }
+
+    fn problem(&mut self, url: String, message: impl Into<String>) {
+        self.problems.push(Problem {
+            path: PathBuf::from(url),
+            message: message.into(),
+        });
+    }
+}
+
+/// Verifies `remote`, keeping its mirror in `mirror` up to date; with `clean`, removes the
+/// leftovers it found.
+pub fn verify(remote: &Remote, mirror: &Path, clean: bool) -> Result<RemoteVerifyReport> {
+    let url = remote.url().clone();
+    if remote.get(manifest::MANIFEST_FILE)?.is_none() {
+        return Err(RemoteError::NotADataset {
+            url: url.to_string(),
+        });
+    }
+    let mut report = RemoteVerifyReport {
+        url: url.to_string(),
+        ..RemoteVerifyReport::default()
+    };
+    let tombstones = remote_tombstones(remote)?;
+    let committed = committed_episodes(remote)?;
+    // Each live episode's commit record, read once (None: unreadable, reported below).
+    let mut records = BTreeMap::new();
+    let live: Vec<u64> = committed
+        .keys()
+        .copied()
+        .filter(|id| !tombstones.contains(id))
+        .collect();
+    // Commit records a chunk at a time: requests in flight together, memory bounded.
+    for chunk in live.chunks(COMMIT_CHUNK) {
+        let commits = fetch_commits(remote, chunk)?;
+        for (&id, commit) in chunk.iter().zip(commits) {
+            report.episodes_checked += 1;
+            let record = check_episode(remote, id, commit, &mut report);
+            if record.as_ref().is_some_and(|(ok, _)| *ok) {
+                report.episodes_ok += 1;
+            }
+            records.insert(id, record.map(|(_, r)| r));
+        }
+    }
+    for obj in remote.list(manifest::EPISODES_DIR)? {
+        let mut parts = obj.rel.splitn(3, '/');
+        let (_, ep, name) = (parts.next(), parts.next(), parts.next());
+        let id = ep.and_then(manifest::parse_episode_dir_name);
+        let named = match (id.and_then(|id| records.get(&id)), name) {
+            (Some(Some(record)), Some(name)) => {
+                name == manifest::COMMIT_FILE || record.file(name).is_some()
+            }
+            // An unreadable commit record is a problem already; its files are not leftovers.
+            (Some(None), _) => true,
+            _ => false,
+        };
+        if !named {
+            report.leftovers.push(url.join(&obj.rel));
+        }
+    }
+    for obj in remote.list(CLAIMS_DIR)? {
+        let id = obj
+            .rel
+            .rsplit('/')
+            .next()
+            .and_then(manifest::parse_episode_dir_name);
+        if let Some(id) = id.filter(|id| !committed.contains_key(id)) {
+            report.unused_claims.push(id);
+        }
+    }
+    if clean {
+        let prefix = url.join("");
+        for leftover in &report.leftovers {
+            if let Some(rel) = leftover.strip_prefix(&prefix) {
+                remote.delete(rel)?;
+                report.leftovers_removed += 1;
+            }
+        }
+    }
+    if report.is_ok() {
+        super::pull(remote, mirror, &|| {})?;
+        let local = store::verify(mirror)?;
+        for p in local.problems {
+            let rel = p.path.strip_prefix(mirror).unwrap_or(&p.path);
+            report.problem(url.join(&rel.to_string_lossy()), p.message);
+        }
+    }
+    Ok(report)
+}
+
+/// Checks one committed episode's objects: its commit record (None when unreadable) and
+/// whether every object is as the record says.
+fn check_episode(
+    remote: &Remote,
+    id: u64,
+    commit: Option<bytes::Bytes>,
+    report: &mut RemoteVerifyReport,
+) -> Option<(bool, CommitRecord)> {
+    let ep = manifest::episode_dir_name(id);
+    let record = match remote_commit(remote, id, commit) {
+        Ok((_, r)) => r,
+        Err(e) => {
+            report.problem(remote.url().join(&commit_rel(id)), e.to_string());
+            return None;
+        }
+    };
+    let checked = match checked_objects(remote, id, &record) {
+        Ok(c) => c,
+        Err(e) => {
+            report.problem(
+                remote
+                    .url()
+                    .join(&format!("{}/{ep}", manifest::EPISODES_DIR)),
+                e.to_string(),
+            );
+            return Some((false, record));
+        }
+    };
+    let mut ok = true;
+    for (f, result) in record.files.iter().zip(checked) {
+        match result {
+            Ok(bytes) => {
+                report.files_checked += 1;
+                report.bytes_checked += bytes.len() as u64;
+            }
+            Err(RemoteError::Corrupt { message, url }) => {
+                report.problem(url, message);
+                ok = false;
+            }
+            Err(e) => {
+                let rel = format!("{}/{ep}/{}", manifest::EPISODES_DIR, f.name);
+                report.problem(remote.url().join(&rel), e.to_string());
+                ok = false;
+            }
+        }
+    }
+    Some((ok, record))
+}

@@ -1,0 +1,478 @@
+//! s3:// datasets against a real S3-protocol server: moto's (`moto_server`, installed into
+//! `.venv` by scripts/setup.sh), started on the loopback interface by each test and killed at
+//! its end. boto3 (the AWS SDK for Python) is the independent client that looks at, damages and
+//! plants objects.
+
+use std::io::{BufRead, BufReader};
+use std::net::{TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use super::common::{hbl_bin, python_with, repo_root};
+
+const BUCKET: &str = "hbl-test";
+
+struct S3Server {
+    child: Child,
+    endpoint: String,
+    tmp: tempfile::TempDir,
+}
+
+impl S3Server {
+    fn start() -> Self {
+        let port = TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .expect("a free port")
+            .port();
+        let bin = repo_root().join(".venv/bin/moto_server");
+        let child = Command::new(&bin)
+            .args(["-H", "127.0.0.1", "-p", &port.to_string()])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap_or_else(|e| {
+                panic!(
+                    "start {} (scripts/setup.sh installs moto[server]): {e}",
+                    bin.display()
+                )
+            });
+        let start = Instant::now();
+        while TcpStream::connect(("127.0.0.1", port)).is_err() {
+            assert!(
+                start.elapsed() < Duration::from_secs(60),
+                "moto_server did not listen on port {port} within 60 s"
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let server = Self {
+            child,
+            endpoint: format!("http://127.0.0.1:{port}"),
+            tmp: tempfile::tempdir().unwrap(),
+        };
+        server.boto("s3.create_bucket(Bucket=BUCKET)");
+        server
+    }
+
+    fn url(&self, prefix: &str) -> String {
+        format!("s3://{BUCKET}/{prefix}")
+    }
+
+    fn env(&self, cmd: &mut Command) {
+        cmd.env("AWS_ACCESS_KEY_ID", "testing")
+            .env("AWS_SECRET_ACCESS_KEY", "testing")
+            .env("AWS_REGION", "us-east-1")
+            .env("AWS_ENDPOINT_URL", &self.endpoint)
+            .env("HBL_CACHE_DIR", self.tmp.path().join("cache"));
+    }
+
+    fn command(&self, args: &[&str]) -> Command {
+        let mut cmd = Command::new(hbl_bin());
+        cmd.args(args);
+        self.env(&mut cmd);
+        cmd
+    }
+
+    /// Runs hbl against this server; (exit code, stdout, stderr).
+    fn hbl(&self, args: &[&str]) -> (i32, String, String) {
+        let out = self.command(args).output().expect("run hbl");
+        (
+            out.status.code().unwrap_or(-1),
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    }
+
+    fn ok(&self, args: &[&str]) -> String {
+        let (code, out, err) = self.hbl(args);
+        assert_eq!(code, 0, "hbl {args:?}:\n{out}\n{err}");
+        out
+    }
+
+    /// Runs Python with `s3` (a boto3 client of this server) and `BUCKET` defined.
+    fn boto(&self, body: &str) -> String {
+        let script = format!(
+            "import boto3, sys\nBUCKET = {BUCKET:?}\ns3 = boto3.client('s3', endpoint_url={:?}, aws_access_key_id='testing', aws_secret_access_key='testing', region_name='us-east-1')\n{body}\n",
+            self.endpoint
+        );
+        python_with(&[], &script, &[])
+    }
+
+    /// Every key under `prefix`, sorted, relative to it.
+    fn keys(&self, prefix: &str) -> Vec<String> {
+        let out = self.boto(&format!(
+            "p = {:?}\nfor page in s3.get_paginator('list_objects_v2').paginate(Bucket=BUCKET, Prefix=p):\n    for o in page.get('Contents', []): print(o['Key'][len(p):])",
+            format!("{prefix}/")
+        ));
+        let mut keys: Vec<String> = out.lines().map(str::to_string).collect();
+        keys.sort();
+        keys
+    }
+
+    fn dir(&self, name: &str) -> PathBuf {
+        self.tmp.path().join(name)
+    }
+}
+
+impl Drop for S3Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The record arguments of the tests: a few short Needle Master episodes with 32 px video.
+fn record_args<'a>(episodes: &'a str, seed: &'a str, out: &'a str) -> Vec<&'a str> {
+    vec![
+        "record",
+        "--env",
+        "needle:two-gates",
+        "--policy",
+        "random",
+        "--episodes",
+        episodes,
+        "--seed",
+        seed,
+        "--size",
+        "32",
+        "--out",
+        out,
+    ]
+}
+
+/// Asserts that the episode directories of two datasets hold the same files, byte for byte.
+fn assert_same_episodes(a: &Path, b: &Path) {
+    let names = |d: &Path| {
+        let mut v: Vec<String> = std::fs::read_dir(d.join("episodes"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    };
+    let eps = names(a);
+    assert_eq!(eps, names(b), "{} vs {}", a.display(), b.display());
+    assert!(!eps.is_empty());
+    for ep in eps {
+        let (da, db) = (a.join("episodes").join(&ep), b.join("episodes").join(&ep));
+        let mut files: Vec<_> = std::fs::read_dir(&da)
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        files.sort();
+        let mut files_b: Vec<_> = std::fs::read_dir(&db)
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        files_b.sort();
+        assert_eq!(files, files_b, "{ep}");
+        for f in files {
+            assert!(
+                std::fs::read(da.join(&f)).unwrap() == std::fs::read(db.join(&f)).unwrap(),
+                "{ep}/{f:?} differs"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_recording_into_s3_is_the_local_recording_and_every_reader_verb_reads_it() {
+    let s3 = S3Server::start();
+    let local = s3.dir("local");
+    s3.ok(&record_args("4", "5", local.to_str().unwrap()));
+    let url = s3.url("runs/a");
+    let out = s3.ok(&record_args("4", "5", &url));
+    assert!(
+        out.contains(&format!("uploaded 4 episodes")) && out.contains(&url),
+        "{out}"
+    );
+    // What boto3 sees: the dataset's layout, one object per file, a claim per id.
+    let keys = s3.keys("runs/a");
+    assert!(keys.contains(&"manifest.json".to_string()), "{keys:?}");
+    for id in 0..4 {
+        let ep = format!("ep-{id:012}");
+        assert!(keys.contains(&format!("claims/{ep}")), "{keys:?}");
+        assert!(
+            keys.contains(&format!("episodes/{ep}/commit.json")),
+            "{keys:?}"
+        );
+        assert!(
+            keys.contains(&format!("episodes/{ep}/cam-rgb.mp4")),
+            "{keys:?}"
+        );
+    }
+    let pulled = s3.dir("pulled");
+    let out = s3.ok(&["store", "pull", &url, pulled.to_str().unwrap()]);
+    assert!(out.contains("pulled 4 episodes"), "{out}");
+    assert_same_episodes(&local, &pulled);
+    // Pulling again downloads nothing.
+    let out = s3.ok(&["store", "pull", &url, pulled.to_str().unwrap()]);
+    assert!(
+        out.contains("0 downloaded") && out.contains("4 unchanged"),
+        "{out}"
+    );
+
+    let info = s3.ok(&["store", "info", &url]);
+    assert!(info.contains("episodes     4 ("), "{info}");
+    let verify = s3.ok(&["store", "verify", &url]);
+    assert!(verify.starts_with("ok: 4 of 4 episodes intact"), "{verify}");
+    assert!(verify.contains("0 leftovers"), "{verify}");
+    let stats = s3.ok(&["store", "stats", &url, "--json"]);
+    let local_stats = s3.ok(&["store", "stats", local.to_str().unwrap(), "--json"]);
+    assert_eq!(stats, local_stats);
+    // An explicit --endpoint, without the environment's.
+    let mut cmd = s3.command(&["store", "info", &url, "--json", "--endpoint", &s3.endpoint]);
+    cmd.env_remove("AWS_ENDPOINT_URL");
+    let out = cmd.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mcap = s3.dir("a.mcap");
+    s3.ok(&["export", "--format", "mcap", &url, mcap.to_str().unwrap()]);
+    assert!(std::fs::metadata(&mcap).unwrap().len() > 0);
+
+    // Appending records the next ids into the mirror and uploads only them.
+    let out = s3.ok(&[
+        "record",
+        "--env",
+        "needle:two-gates",
+        "--policy",
+        "random",
+        "--episodes",
+        "2",
+        "--seed",
+        "5",
+        "--size",
+        "32",
+        "--append",
+        "--out",
+        &url,
+    ]);
+    assert!(out.contains("uploaded 2 episodes"), "{out}");
+    let verify = s3.ok(&["store", "verify", &url]);
+    assert!(verify.starts_with("ok: 6 of 6 episodes intact"), "{verify}");
+    // A second recording into the same prefix without --append is refused, nothing changed.
+    let (code, _, err) = s3.hbl(&record_args("1", "9", &url));
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("holds a dataset already") && err.contains("--append"),
+        "{err}"
+    );
+    assert_eq!(
+        s3.keys("runs/a").len(),
+        keys.len() + 2 * 6,
+        "two episodes of six objects"
+    );
+}
+
+#[test]
+fn an_upload_killed_midway_leaves_leftovers_that_verify_names_and_a_second_push_finishes() {
+    let s3 = S3Server::start();
+    let local = s3.dir("local");
+    s3.ok(&record_args("8", "3", local.to_str().unwrap()));
+    let url = s3.url("killed");
+    let mut child = s3
+        .command(&["-v", "store", "push", local.to_str().unwrap(), &url])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let mut uploaded = 0;
+    for line in BufReader::new(stderr).lines() {
+        if line.unwrap().contains("uploaded episode") {
+            uploaded += 1;
+            if uploaded == 2 {
+                break;
+            }
+        }
+    }
+    assert_eq!(uploaded, 2, "the push logs each episode it commits");
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    // A killed upload's debris, as a crash between files would leave it, planted by boto3 too:
+    // an episode directory with files and no commit record.
+    s3.boto("s3.put_object(Bucket=BUCKET, Key='killed/episodes/ep-000000000042/steps.parquet', Body=b'half')");
+
+    let (code, out, err) = s3.hbl(&["store", "verify", &url]);
+    assert_eq!(code, 0, "committed episodes stay intact:\n{out}\n{err}");
+    assert!(
+        out.contains(&format!(
+            "leftover: {url}/episodes/ep-000000000042/steps.parquet"
+        )),
+        "{out}"
+    );
+    let committed = s3
+        .keys("killed")
+        .iter()
+        .filter(|k| k.ends_with("/commit.json"))
+        .count();
+    assert!(
+        (2..8).contains(&committed),
+        "{committed} committed when killed"
+    );
+    let out = s3.ok(&["store", "verify", &url, "--clean"]);
+    assert!(out.contains("removed)"), "{out}");
+    let out = s3.ok(&["store", "verify", &url]);
+    assert!(out.contains(", 0 leftovers"), "{out}");
+    assert!(
+        !s3.keys("killed")
+            .iter()
+            .any(|k| k.contains("ep-000000000042"))
+    );
+
+    // The same push again claims its own ids again and finishes.
+    let out = s3.ok(&["store", "push", local.to_str().unwrap(), &url]);
+    assert!(
+        out.contains(&format!("{} there already", committed)),
+        "{out}"
+    );
+    let pulled = s3.dir("pulled");
+    s3.ok(&["store", "pull", &url, pulled.to_str().unwrap()]);
+    assert_same_episodes(&local, &pulled);
+}
+
+#[test]
+fn two_writers_racing_for_the_same_ids_never_share_one() {
+    let s3 = S3Server::start();
+    let url = s3.url("race");
+    s3.ok(&record_args("2", "1", &url));
+    // Two appends with their own caches: each records ids 2..5 from its own seed, then both
+    // upload at once.
+    let spawn = |seed: &str, cache: &str| {
+        s3.command(&[
+            "record",
+            "--env",
+            "needle:two-gates",
+            "--policy",
+            "random",
+            "--episodes",
+            "4",
+            "--seed",
+            seed,
+            "--size",
+            "32",
+            "--append",
+            "--out",
+            &url,
+            "--cache-dir",
+            s3.dir(cache).to_str().unwrap(),
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+    };
+    let (a, b) = (spawn("7", "cache-a"), spawn("8", "cache-b"));
+    let (a, b) = (a.wait_with_output().unwrap(), b.wait_with_output().unwrap());
+    let won: Vec<bool> = [&a, &b].iter().map(|o| o.status.success()).collect();
+    assert_eq!(
+        won.iter().filter(|w| **w).count(),
+        1,
+        "exactly one writer wins:\n{}\n{}",
+        String::from_utf8_lossy(&a.stderr),
+        String::from_utf8_lossy(&b.stderr)
+    );
+    let (winner, loser) = if won[0] {
+        ("cache-a", &b)
+    } else {
+        ("cache-b", &a)
+    };
+    let err = String::from_utf8_lossy(&loser.stderr);
+    assert!(
+        err.contains("was claimed by another writer") && err.contains("--append"),
+        "{err}"
+    );
+    let out = s3.ok(&["store", "verify", &url]);
+    assert!(out.starts_with("ok: 6 of 6 episodes intact"), "{out}");
+    let pulled = s3.dir("pulled");
+    s3.ok(&["store", "pull", &url, pulled.to_str().unwrap()]);
+    let winner_mirror = s3.dir(winner).join("s3").join(BUCKET).join("race");
+    assert_same_episodes(&winner_mirror, &pulled);
+}
+
+#[test]
+fn a_damaged_or_missing_object_is_named_by_verify_and_refused_by_readers() {
+    let s3 = S3Server::start();
+    let url = s3.url("damaged");
+    s3.ok(&record_args("3", "2", &url));
+    s3.boto(
+        "k = 'damaged/episodes/ep-000000000001/steps.parquet'\n\
+         b = bytearray(s3.get_object(Bucket=BUCKET, Key=k)['Body'].read()); b[len(b) // 2] ^= 0x10\n\
+         s3.put_object(Bucket=BUCKET, Key=k, Body=bytes(b))\n\
+         s3.delete_object(Bucket=BUCKET, Key='damaged/episodes/ep-000000000002/cam-rgb.mp4')",
+    );
+    // The mirror made by the recording still holds good copies: verify re-hashes the objects.
+    let (code, out, _) = s3.hbl(&["store", "verify", &url]);
+    assert_eq!(code, 1, "{out}");
+    assert!(
+        out.contains(&format!(
+            "damaged: {url}/episodes/ep-000000000001/steps.parquet: SHA-256 differs"
+        )),
+        "{out}"
+    );
+    assert!(
+        out.contains(&format!(
+            "damaged: {url}/episodes/ep-000000000002/cam-rgb.mp4: missing"
+        )),
+        "{out}"
+    );
+    assert!(out.contains("FAILED: 1 of 3 episodes intact"), "{out}");
+    // A fresh mirror refuses the damaged object, naming it, and keeps nothing of it.
+    let fresh = s3.dir("fresh");
+    let (code, _, err) = s3.hbl(&["store", "pull", &url, fresh.to_str().unwrap()]);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains(&format!("{url}/episodes/ep-000000000001/steps.parquet")),
+        "{err}"
+    );
+    assert!(!fresh.join("episodes/ep-000000000001").exists());
+}
+
+#[test]
+fn hostile_remote_names_and_in_place_verbs_are_refused() {
+    let s3 = S3Server::start();
+    let url = s3.url("hostile");
+    s3.ok(&record_args("1", "2", &url));
+    // A commit record naming a file outside its directory.
+    s3.boto(
+        "import json\n\
+         r = json.loads(s3.get_object(Bucket=BUCKET, Key='hostile/episodes/ep-000000000000/commit.json')['Body'].read())\n\
+         r['episode_id'] = 7; r['files'][0]['name'] = '../../../escaped'\n\
+         s3.put_object(Bucket=BUCKET, Key='hostile/episodes/ep-000000000007/commit.json', Body=json.dumps(r).encode())",
+    );
+    let dir = s3.dir("pulled");
+    let (code, _, err) = s3.hbl(&["store", "pull", &url, dir.to_str().unwrap()]);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("ep-000000000007/commit.json") && err.contains("plain file name"),
+        "{err}"
+    );
+    assert!(!s3.tmp.path().join("escaped").exists());
+
+    for args in [
+        vec!["reshape", &url, "--reward", "v2"],
+        vec!["store", "compact", &url],
+    ] {
+        let (code, _, err) = s3.hbl(&args);
+        assert_eq!(code, 2, "{args:?}");
+        assert!(
+            err.contains("changes a dataset in place") && err.contains("hbl store pull"),
+            "{err}"
+        );
+    }
+    let (code, _, err) = s3.hbl(&["store", "info", "s3:///nobucket"]);
+    assert_eq!(code, 2);
+    assert!(err.contains("names no bucket"), "{err}");
+    let (code, _, err) = s3.hbl(&["store", "info", &s3.url("nothing-here")]);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("no dataset here") && err.contains("nothing-here"),
+        "{err}"
+    );
+    let (code, _, err) = s3.hbl(&["store", "verify", dir.to_str().unwrap(), "--clean"]);
+    assert_eq!(code, 2);
+    assert!(err.contains("--clean applies to s3://"), "{err}");
+}
