@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# s3:// datasets against local ones, side by side in one run: a surgery:suture recording
+# (default ou:expert policy, seed 1) of EPISODES episodes at 64 px (mono) and state only
+# (--cameras none), each recorded into a directory and into s3://, verified, mirrored into an
+# empty directory (store pull) and played back (replay-train --alpha 1, 2,000 transitions, from
+# the directory and from s3://, whose mirror the recording left in the cache: the remote
+# playback's extra is the listing and commit records that bring the mirror up to date). The S3 server is moto's
+# (.venv/bin/moto_server, scripts/setup.sh) on the loopback interface: a Python server, so the
+# figures are hbl's overhead plus moto's, not a network's. Three runs; each line gives the
+# range over them.
+#   scripts/bench-remote.sh [EPISODES]      (default 80; HBL_BIN overrides the binary)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+hbl=${HBL_BIN:-$PWD/target/release/hbl}
+[ -x "$hbl" ] || { echo "bench-remote: no hbl binary at $hbl (cargo build --release)" >&2; exit 2; }
+[ -x .venv/bin/moto_server ] || { echo "bench-remote: no .venv/bin/moto_server (bash scripts/setup.sh)" >&2; exit 2; }
+episodes=${1:-80}
+work=$(mktemp -d)
+port=$(.venv/bin/python -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+.venv/bin/moto_server -H 127.0.0.1 -p "$port" >/dev/null 2>&1 &
+server=$!
+trap 'kill $server 2>/dev/null; rm -rf "$work"' EXIT
+export AWS_ACCESS_KEY_ID=testing AWS_SECRET_ACCESS_KEY=testing AWS_REGION=us-east-1
+export AWS_ENDPOINT_URL=http://127.0.0.1:$port HBL_CACHE_DIR=$work/cache
+for _ in $(seq 100); do
+  .venv/bin/python -c "import boto3; boto3.client('s3', region_name='us-east-1').create_bucket(Bucket='bench')" 2>/dev/null && break
+  sleep 0.2
+done
+
+now() { date +%s.%N; }
+sub() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.2f", a - b }'; }
+range() { printf '%s\n' "$@" | sort -g | awk 'NR == 1 { lo = $1 } { hi = $1 } END { printf "%s-%s", lo, hi }'; }
+timed() { local t0; t0=$(now); "$@" >/dev/null; sub "$(now)" "$t0"; }
+
+printf '%-8s %6s %9s | %-11s %-11s | %-11s %-11s | %-11s %9s | %-11s %-11s\n' cameras steps bytes/step \
+  "record s" "s3 record s" "verify s" "s3 verify s" "pull s" "pulled/stp" "playback s" "s3 playbk s"
+for cameras in mono none; do
+  declare -a rec=() rrec=() ver=() rver=() pul=() play=() rplay=()
+  for run in 1 2 3; do
+    local_dir=$work/local-$cameras-$run
+    url=s3://bench/$cameras-$run
+    args=(-q record --env surgery:suture --episodes "$episodes" --size 64 --seed 1 --cameras "$cameras")
+    rec+=("$(timed "$hbl" "${args[@]}" --out "$local_dir")")
+    rrec+=("$(timed "$hbl" "${args[@]}" --out "$url")")
+    ver+=("$(timed "$hbl" -q store verify "$local_dir")")
+    rver+=("$(timed "$hbl" -q store verify "$url")")
+    rm -rf "$work/pulled"
+    t0=$(now)
+    pulled=$("$hbl" -q store pull "$url" "$work/pulled")
+    pul+=("$(sub "$(now)" "$t0")")
+    train=(-q replay-train --alpha 1 --steps 2000 --all-episodes --config '{"eval_every": 1000000}')
+    play+=("$(timed "$hbl" "${train[@]}" --data "$local_dir" --out "$work/run-l-$cameras-$run")")
+    rplay+=("$(timed "$hbl" "${train[@]}" --data "$url" --out "$work/run-r-$cameras-$run")")
+  done
+  info=$("$hbl" store info --json "$local_dir")
+  read -r steps bytes < <(python3 -c 'import json,sys; d=json.load(sys.stdin); print(d["steps"], d["bytes"])' <<<"$info")
+  pulled_bytes=$(sed -E 's/.*\(([0-9]+) files, ([0-9]+) bytes.*/\2/' <<<"$pulled")
+  printf '%-8s %6s %9.1f | %-11s %-11s | %-11s %-11s | %-11s %9.1f | %-11s %-11s\n' "$cameras" "$steps" \
+    "$(awk -v b="$bytes" -v s="$steps" 'BEGIN { print b / s }')" \
+    "$(range "${rec[@]}")" "$(range "${rrec[@]}")" "$(range "${ver[@]}")" "$(range "${rver[@]}")" \
+    "$(range "${pul[@]}")" "$(awk -v b="$pulled_bytes" -v s="$steps" 'BEGIN { print b / s }')" \
+    "$(range "${play[@]}")" "$(range "${rplay[@]}")"
+  unset rec rrec ver rver pul play rplay
+done
