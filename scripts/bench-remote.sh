@@ -2,9 +2,10 @@
 # s3:// datasets against local ones, side by side in one run: a surgery:suture recording
 # (default ou:expert policy, seed 1) of EPISODES episodes at 64 px (mono) and state only
 # (--cameras none), each recorded into a directory and into s3://, verified, mirrored into an
-# empty directory (store pull) and played back (replay-train --alpha 1, 2,000 transitions, from
-# the directory and from s3://, whose mirror the recording left in the cache: the remote
-# playback's extra is the listing and commit records that bring the mirror up to date). The S3 server is moto's
+# empty directory (store pull) and played back in state mode (replay-train --alpha 1, 2,000
+# transitions) from the directory and from s3:// into an empty cache, which fetches the commit
+# records and then each table the first time it is read, never a video ("fetched/step": the
+# bytes that playback brought into the cache, per step of the dataset). The S3 server is moto's
 # (.venv/bin/moto_server, scripts/setup.sh) on the loopback interface: a Python server, so the
 # figures are hbl's overhead plus moto's, not a network's. Three runs; each line gives the
 # range over them.
@@ -32,8 +33,8 @@ sub() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.2f", a - b }'; }
 range() { printf '%s\n' "$@" | sort -g | awk 'NR == 1 { lo = $1 } { hi = $1 } END { printf "%s-%s", lo, hi }'; }
 timed() { local t0; t0=$(now); "$@" >/dev/null; sub "$(now)" "$t0"; }
 
-printf '%-8s %6s %9s | %-11s %-11s | %-11s %-11s | %-11s %9s | %-11s %-11s\n' cameras steps bytes/step \
-  "record s" "s3 record s" "verify s" "s3 verify s" "pull s" "pulled/stp" "playback s" "s3 playbk s"
+printf '%-8s %6s %9s | %-11s %-11s | %-11s %-11s | %-11s %9s | %-11s %-11s %12s\n' cameras steps bytes/step \
+  "record s" "s3 record s" "verify s" "s3 verify s" "pull s" "pulled/stp" "playback s" "s3 playbk s" "fetched/step"
 for cameras in mono none; do
   declare -a rec=() rrec=() ver=() rver=() pul=() play=() rplay=()
   for run in 1 2 3; do
@@ -50,15 +51,17 @@ for cameras in mono none; do
     pul+=("$(sub "$(now)" "$t0")")
     train=(-q replay-train --alpha 1 --steps 2000 --all-episodes --config '{"eval_every": 1000000}')
     play+=("$(timed "$hbl" "${train[@]}" --data "$local_dir" --out "$work/run-l-$cameras-$run")")
-    rplay+=("$(timed "$hbl" "${train[@]}" --data "$url" --out "$work/run-r-$cameras-$run")")
+    rplay+=("$(timed "$hbl" "${train[@]}" --data "$url" --cache-dir "$work/cold-$cameras-$run" --out "$work/run-r-$cameras-$run")")
   done
   info=$("$hbl" store info --json "$local_dir")
   read -r steps bytes < <(python3 -c 'import json,sys; d=json.load(sys.stdin); print(d["steps"], d["bytes"])' <<<"$info")
   pulled_bytes=$(sed -E 's/.*\(([0-9]+) files, ([0-9]+) bytes.*/\2/' <<<"$pulled")
-  printf '%-8s %6s %9.1f | %-11s %-11s | %-11s %-11s | %-11s %9.1f | %-11s %-11s\n' "$cameras" "$steps" \
+  fetched_bytes=$(find "$work/cold-$cameras-3" -path '*/episodes/*' -type f -printf '%s\n' | awk '{ t += $1 } END { print t + 0 }')
+  printf '%-8s %6s %9.1f | %-11s %-11s | %-11s %-11s | %-11s %9.1f | %-11s %-11s %12.1f\n' "$cameras" "$steps" \
     "$(awk -v b="$bytes" -v s="$steps" 'BEGIN { print b / s }')" \
     "$(range "${rec[@]}")" "$(range "${rrec[@]}")" "$(range "${ver[@]}")" "$(range "${rver[@]}")" \
     "$(range "${pul[@]}")" "$(awk -v b="$pulled_bytes" -v s="$steps" 'BEGIN { print b / s }')" \
-    "$(range "${play[@]}")" "$(range "${rplay[@]}")"
+    "$(range "${play[@]}")" "$(range "${rplay[@]}")" \
+    "$(awk -v b="$fetched_bytes" -v s="$steps" 'BEGIN { print b / s }')"
   unset rec rrec ver rver pul play rplay
 done

@@ -7,10 +7,12 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 
-use crate::remote::{self, Remote, RemoteOptions, RemoteUrl};
+use std::sync::Arc;
+
+use crate::remote::{self, PullFiles, Remote, RemoteOptions, RemoteSource, RemoteUrl};
 
 /// How to reach object storage: shared by every verb that takes a dataset location.
-#[derive(Debug, Clone, Default, clap::Args)]
+#[derive(Debug, Clone, clap::Args)]
 pub(crate) struct RemoteArgs {
     /// S3-compatible endpoint for s3:// datasets (default: AWS, or $AWS_ENDPOINT_URL).
     #[arg(long, value_name = "URL")]
@@ -18,6 +20,10 @@ pub(crate) struct RemoteArgs {
     /// Where s3:// datasets are mirrored (default: $HBL_CACHE_DIR, else ~/.cache/hbl).
     #[arg(long, value_name = "DIR")]
     cache_dir: Option<PathBuf>,
+    /// Bound on the cache's episode files in MiB: least recently used ones are evicted before
+    /// a read (and fetched again when needed).
+    #[arg(long, value_name = "MIB", default_value_t = 10240)]
+    cache_max_mb: u64,
 }
 
 /// A dataset argument, resolved.
@@ -73,24 +79,52 @@ impl RemoteArgs {
     }
 
     /// The directory to read the dataset `arg` from: itself, or a remote's mirror brought up
-    /// to date.
+    /// to date, every file included (for verbs that read files directly: export).
     pub(crate) fn readable(&self, arg: &Path) -> anyhow::Result<PathBuf> {
-        match Location::parse(arg)? {
-            Location::Local(dir) => Ok(dir),
-            Location::Remote(url) => {
-                let remote = self.connect(&url)?;
-                let dir = self.mirror(&url)?;
-                pull(&remote, &dir)?;
-                Ok(dir)
-            }
+        self.readable_with(arg, PullFiles::All)
+    }
+
+    /// As `readable`, but a remote's files are fetched when a reader of the store first needs
+    /// them (info, stats, playback).
+    pub(crate) fn readable_lazily(&self, arg: &Path) -> anyhow::Result<PathBuf> {
+        self.readable_with(arg, PullFiles::CommitRecordsOnly)
+    }
+
+    fn readable_with(&self, arg: &Path, files: PullFiles) -> anyhow::Result<PathBuf> {
+        let url = match Location::parse(arg)? {
+            Location::Local(dir) => return Ok(dir),
+            Location::Remote(url) => url,
+        };
+        let remote = self.connect(&url)?;
+        let cache = self.cache_dir()?;
+        let trimmed = remote::trim_cache(&cache, self.cache_max_mb << 20)
+            .with_context(|| format!("cannot trim the cache {}", cache.display()))?;
+        if trimmed.files_removed > 0 {
+            tracing::info!(
+                "evicted {} cached files ({} of {} bytes kept, --cache-max-mb {})",
+                trimmed.files_removed,
+                trimmed.bytes_after,
+                trimmed.bytes_before,
+                self.cache_max_mb
+            );
         }
+        let dir = self.mirror(&url)?;
+        pull_with(&remote, &dir, files)?;
+        if files == PullFiles::CommitRecordsOnly {
+            crate::store::register_source(&dir, Arc::new(RemoteSource::new(remote)));
+        }
+        Ok(dir)
     }
 }
 
 /// Pulls `remote` into `dir` with a progress bar.
 pub(crate) fn pull(remote: &Remote, dir: &Path) -> anyhow::Result<remote::PullSummary> {
+    pull_with(remote, dir, PullFiles::All)
+}
+
+fn pull_with(remote: &Remote, dir: &Path, files: PullFiles) -> anyhow::Result<remote::PullSummary> {
     let bar = super::progress::bar(0, "episodes");
-    let result = remote::pull(remote, dir, &|| bar.inc(1));
+    let result = remote::pull_with(remote, dir, files, &|| bar.inc(1));
     bar.finish_and_clear();
     let s =
         result.with_context(|| format!("cannot mirror {} into {}", remote.url(), dir.display()))?;

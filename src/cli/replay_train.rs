@@ -388,7 +388,7 @@ pub(crate) fn run(mut args: Args) -> anyhow::Result<Outcome> {
         if args.record {
             super::remote::refuse_remote(data, "hbl replay-train --record")?;
         }
-        args.data = Some(args.remote.readable(data)?);
+        args.data = Some(args.remote.readable_lazily(data)?);
     }
     let settings = args.settings()?;
     let summary = run_settings(&settings)?;

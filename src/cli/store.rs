@@ -99,7 +99,7 @@ pub(crate) enum Command {
 
 pub(crate) fn run(cmd: Command) -> anyhow::Result<Outcome> {
     match cmd {
-        Command::Info { dir, json, remote } => info(&remote.readable(&dir)?, json),
+        Command::Info { dir, json, remote } => info(&remote.readable_lazily(&dir)?, json),
         Command::Verify {
             dir,
             json,
@@ -113,7 +113,7 @@ pub(crate) fn run(cmd: Command) -> anyhow::Result<Outcome> {
             ),
             Location::Local(dir) => verify(&dir, json),
         },
-        Command::Stats { dir, json, remote } => stats(&remote.readable(&dir)?, json),
+        Command::Stats { dir, json, remote } => stats(&remote.readable_lazily(&dir)?, json),
         Command::Push { dir, url, remote } => push(&dir, &url, &remote),
         Command::Pull { url, dir, remote } => {
             let Location::Remote(url) = Location::parse(&url)? else {

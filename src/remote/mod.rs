@@ -12,14 +12,18 @@
 //! writer that loses a race for an id finds out before it has written a byte under that id.
 //!
 //! Reading goes through a local mirror (`pull`): the manifest, the tombstones and every
-//! committed episode, each object checked against its commit record's size and SHA-256 before
-//! it is kept, episodes already mirrored unchanged skipped. Every verb then reads the mirror as
+//! committed episode's commit record, and either every file (`PullFiles::All`) or none, a
+//! reader then fetching each file the first time it needs it (`RemoteSource`, a
+//! `store::FileSource`), so state playback never downloads a video. Each object is checked
+//! against its commit record's size and SHA-256 before it is kept; episodes already mirrored
+//! unchanged are skipped; `trim_cache` bounds the cache. Every verb then reads the mirror as
 //! any local dataset. `verify` re-hashes every remote object instead of trusting the mirror.
 //!
 //! Credentials, region and endpoint come from the usual `AWS_*` environment variables
 //! (`AmazonS3Builder::from_env`); an explicit endpoint (an S3-compatible server) overrides
 //! theirs. The calls are blocking: each `Remote` owns a small Tokio runtime.
 
+mod cache;
 mod pull;
 mod push;
 mod verify;
@@ -34,7 +38,8 @@ use object_store::aws::{AmazonS3Builder, S3ConditionalPut};
 use object_store::path::Path as ObjectPath;
 use object_store::{ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload};
 
-pub use pull::{PullSummary, pull};
+pub use cache::{TrimSummary, trim_cache};
+pub use pull::{PullFiles, PullSummary, RemoteSource, pull, pull_with};
 pub use push::{PushSummary, push};
 pub use verify::{RemoteVerifyReport, verify};
 
@@ -172,10 +177,17 @@ pub struct RemoteOptions {
 }
 
 /// A connected remote dataset: blocking calls on objects named relative to its prefix.
+/// Calls may come from several threads at once (readers fetching files).
 pub struct Remote {
     url: RemoteUrl,
     store: Arc<dyn ObjectStore>,
     runtime: tokio::runtime::Runtime,
+}
+
+impl fmt::Debug for Remote {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Remote").field("url", &self.url).finish()
+    }
 }
 
 /// One object of a listing: its path inside the dataset and its size.

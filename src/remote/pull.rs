@@ -59,8 +59,29 @@ pub(super) fn remote_tombstones(remote: &Remote) -> Result<BTreeSet<u64>> {
         .collect())
 }
 
-/// Mirrors `remote` into `dir` (new, empty, or an earlier mirror of the same dataset).
+/// Which files a pull brings into the mirror.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PullFiles {
+    /// Every listed file: the mirror is a complete dataset.
+    All,
+    /// Commit records only: the files are fetched when a reader first needs them, through
+    /// `RemoteSource` (register it for the mirror).
+    CommitRecordsOnly,
+}
+
+/// Mirrors `remote` into `dir` (new, empty, or an earlier mirror of the same dataset), every
+/// file included.
 pub fn pull(remote: &Remote, dir: &Path, on_episode: &dyn Fn()) -> Result<PullSummary> {
+    pull_with(remote, dir, PullFiles::All, on_episode)
+}
+
+/// Mirrors `remote` into `dir` with the files `files` says.
+pub fn pull_with(
+    remote: &Remote,
+    dir: &Path,
+    files: PullFiles,
+    on_episode: &dyn Fn(),
+) -> Result<PullSummary> {
     let url = remote.url().clone();
     let manifest_bytes =
         remote
@@ -96,7 +117,7 @@ pub fn pull(remote: &Remote, dir: &Path, on_episode: &dyn Fn()) -> Result<PullSu
     for chunk in live.chunks(COMMIT_CHUNK) {
         let commits = fetch_commits(remote, chunk)?;
         for (&id, commit) in chunk.iter().zip(commits) {
-            match fetch_episode(remote, dir, id, commit)? {
+            match fetch_episode(remote, dir, id, commit, files)? {
                 Fetched::Reused => summary.episodes_reused += 1,
                 Fetched::Downloaded { files, bytes } => {
                     summary.episodes_downloaded += 1;
@@ -244,26 +265,29 @@ pub(super) fn remote_commit(
 pub(super) fn checked_objects(
     remote: &Remote,
     id: u64,
-    record: &store::CommitRecord,
+    files: &[&store::FileEntry],
 ) -> Result<Vec<Result<Bytes>>> {
-    let ep = manifest::episode_dir_name(id);
-    let rels: Vec<String> = record
-        .files
-        .iter()
-        .map(|f| format!("{}/{ep}/{}", manifest::EPISODES_DIR, f.name))
-        .collect();
+    let rels: Vec<String> = files.iter().map(|f| file_rel(id, &f.name)).collect();
     let got = remote.get_many(&rels)?;
-    Ok(record
-        .files
+    Ok(files
         .iter()
         .zip(rels.iter().zip(got))
         .map(|(f, (rel, bytes))| checked_object(remote, rel, f, bytes))
         .collect())
 }
 
+/// The path of episode `id`'s file `name` inside the dataset.
+pub(super) fn file_rel(id: u64, name: &str) -> String {
+    format!(
+        "{}/{}/{name}",
+        manifest::EPISODES_DIR,
+        manifest::episode_dir_name(id)
+    )
+}
+
 /// One listed object of an episode (`None`: absent), checked against its commit record's size
 /// and SHA-256.
-fn checked_object(
+pub(super) fn checked_object(
     remote: &Remote,
     rel: &str,
     f: &store::FileEntry,
@@ -293,13 +317,22 @@ fn checked_object(
     Ok(bytes)
 }
 
-fn fetch_episode(remote: &Remote, dir: &Path, id: u64, commit: Option<Bytes>) -> Result<Fetched> {
+fn fetch_episode(
+    remote: &Remote,
+    dir: &Path,
+    id: u64,
+    commit: Option<Bytes>,
+    files: PullFiles,
+) -> Result<Fetched> {
     let (commit, record) = remote_commit(remote, id, commit)?;
     let ep = manifest::episode_dir_name(id);
     let target = manifest::episodes_dir(dir).join(&ep);
     let local_commit = target.join(manifest::COMMIT_FILE);
     if fs::read(&local_commit).is_ok_and(|local| local == commit.as_ref()) {
-        return Ok(Fetched::Reused);
+        return match files {
+            PullFiles::CommitRecordsOnly => Ok(Fetched::Reused),
+            PullFiles::All => complete_episode(remote, &target, id, &record),
+        };
     }
     let staging = dir.join(manifest::STAGING_DIR).join(format!("pull-{ep}"));
     if staging.exists() {
@@ -307,12 +340,12 @@ fn fetch_episode(remote: &Remote, dir: &Path, id: u64, commit: Option<Bytes>) ->
             .map_err(|e| RemoteError::io("clearing a staged download", &staging, e))?;
     }
     fs::create_dir_all(&staging).map_err(|e| RemoteError::io("staging a download", &staging, e))?;
+    let wanted: Vec<&store::FileEntry> = match files {
+        PullFiles::All => record.files.iter().collect(),
+        PullFiles::CommitRecordsOnly => Vec::new(),
+    };
     let mut bytes_total = 0;
-    for (f, bytes) in record
-        .files
-        .iter()
-        .zip(checked_objects(remote, id, &record)?)
-    {
+    for (f, bytes) in wanted.iter().zip(checked_objects(remote, id, &wanted)?) {
         let bytes = bytes?;
         bytes_total += bytes.len() as u64;
         manifest::write_synced(&staging.join(&f.name), &bytes)?;
@@ -327,7 +360,81 @@ fn fetch_episode(remote: &Remote, dir: &Path, id: u64, commit: Option<Bytes>) ->
         .map_err(|e| RemoteError::io("committing a downloaded episode", &target, e))?;
     manifest::sync_dir(&manifest::episodes_dir(dir))?;
     Ok(Fetched::Downloaded {
-        files: record.files.len(),
+        files: wanted.len(),
         bytes: bytes_total,
     })
+}
+
+/// Downloads the files a mirrored episode lacks (fetched lazily so far, or evicted from the
+/// cache), each into place by a rename.
+fn complete_episode(
+    remote: &Remote,
+    target: &Path,
+    id: u64,
+    record: &store::CommitRecord,
+) -> Result<Fetched> {
+    let missing: Vec<&store::FileEntry> = record
+        .files
+        .iter()
+        .filter(|f| fs::metadata(target.join(&f.name)).map_or(true, |m| m.len() != f.size_bytes))
+        .collect();
+    if missing.is_empty() {
+        return Ok(Fetched::Reused);
+    }
+    let mut bytes_total = 0;
+    for (f, bytes) in missing.iter().zip(checked_objects(remote, id, &missing)?) {
+        let bytes = bytes?;
+        bytes_total += bytes.len() as u64;
+        write_into_place(&target.join(&f.name), &bytes)?;
+    }
+    Ok(Fetched::Downloaded {
+        files: missing.len(),
+        bytes: bytes_total,
+    })
+}
+
+/// Writes `bytes` to `path` whole or not at all: a temporary file of this process and thread
+/// beside it, synced, then renamed over it.
+pub(super) fn write_into_place(path: &Path, bytes: &[u8]) -> Result<()> {
+    let name = path
+        .file_name()
+        .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+    let tmp = path.with_file_name(format!(
+        ".{name}.fetch-{}-{:?}",
+        std::process::id(),
+        std::thread::current().id()
+    ));
+    manifest::write_synced(&tmp, bytes)?;
+    fs::rename(&tmp, path).map_err(|e| RemoteError::io("putting a fetched file in place", path, e))
+}
+
+/// A mirror's `FileSource`: fetches a listed file from the remote the first time a reader
+/// needs it, checked against its commit record before it is put in place.
+#[derive(Debug)]
+pub struct RemoteSource {
+    remote: Remote,
+}
+
+impl RemoteSource {
+    pub fn new(remote: Remote) -> Self {
+        Self { remote }
+    }
+}
+
+impl store::FileSource for RemoteSource {
+    fn fetch(
+        &self,
+        id: u64,
+        entry: &store::FileEntry,
+        dest: &Path,
+    ) -> std::result::Result<(), String> {
+        let rel = file_rel(id, &entry.name);
+        let fetched = self
+            .remote
+            .get(&rel)
+            .and_then(|bytes| checked_object(&self.remote, &rel, entry, bytes))
+            .and_then(|bytes| write_into_place(dest, &bytes));
+        tracing::debug!(episode = id, file = %entry.name, ok = fetched.is_ok(), "fetched from {}", self.remote.url());
+        fetched.map_err(|e| e.to_string())
+    }
 }

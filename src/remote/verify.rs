@@ -143,7 +143,8 @@ fn check_episode(
             return None;
         }
     };
-    let checked = match checked_objects(remote, id, &record) {
+    let files: Vec<&store::FileEntry> = record.files.iter().collect();
+    let checked = match checked_objects(remote, id, &files) {
         Ok(c) => c,
         Err(e) => {
             report.problem(

@@ -45,6 +45,8 @@ pub enum StoreError {
     Locked { path: PathBuf, holder: String },
     #[error("episode {episode}: {message}")]
     BadEpisode { episode: u64, message: String },
+    #[error("cannot fetch a file of a remote dataset: {message}: {path}")]
+    Fetch { path: PathBuf, message: String },
     #[error("episode {episode}, step {step}: {field} {message}")]
     BadStep {
         episode: u64,

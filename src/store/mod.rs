@@ -9,7 +9,7 @@
 //! `schemas/README.md`; its version is `manifest::FORMAT_VERSION`.
 //!
 //! Dependencies among the modules run one way: `error`, `stats`, `video`, `tables` and
-//! `manifest` at the bottom; then `shard`, `reader`, `card`, `writer`, `compact`, `rewards`;
+//! `manifest` at the bottom; then `shard`, `source`, `reader`, `card`, `writer`, `compact`, `rewards`;
 //! `verify` and `merge` on top. None of them uses one listed after it.
 
 mod card;
@@ -20,6 +20,7 @@ mod merge;
 mod reader;
 mod rewards;
 mod shard;
+mod source;
 pub mod stats;
 pub mod tables;
 mod verify;
@@ -38,6 +39,7 @@ pub use manifest::{
 pub use merge::{MergeSummary, merge};
 pub use reader::{Dataset, EpisodeData, FrameReader, StepRow, Transition};
 pub use rewards::BatchOutcome;
+pub use source::{FileSource, register_source};
 pub use stats::{FeatureStats, StatsMap};
 pub use tables::StepColumns;
 pub use verify::{Problem, VerifyReport, verify};

@@ -23,6 +23,7 @@ use rayon::prelude::*;
 use super::error::{Result, StoreError, schema_or_parquet};
 use super::manifest::{self, COMMIT_FILE, CameraConfig, CommitRecord, Manifest};
 use super::shard::{ShardCache, ShardHandle};
+use super::source::{self, FileSource};
 use super::stats::{StatsMap, merge_maps};
 use super::tables::{self, StepColumns, col};
 use super::video::{FrameIndexEntry, VideoReader};
@@ -36,6 +37,8 @@ pub struct Dataset {
     damaged: Vec<(PathBuf, String)>,
     /// Shards read so far (shared by clones).
     shards: Arc<ShardCache>,
+    /// Where listed files not on disk come from (a lazily mirrored remote dataset).
+    source: Option<Arc<dyn FileSource>>,
 }
 
 /// A table of an episode, wherever it is stored.
@@ -140,6 +143,7 @@ impl Dataset {
                     episodes: vec![],
                     damaged: vec![],
                     shards: Arc::new(ShardCache::new(dir)),
+                    source: source::source_of(dir),
                 });
             }
             Err(e) => return Err(StoreError::io("listing episodes", &episodes_dir, e)),
@@ -205,6 +209,7 @@ impl Dataset {
             episodes: complete,
             damaged,
             shards,
+            source: source::source_of(dir),
         })
     }
 
@@ -334,6 +339,7 @@ impl Dataset {
                 episode: id,
                 message: format!("commit record lists no file {name}"),
             })?;
+            source::ensure(self.source.as_ref(), id, entry, &path)?;
             let bytes = Bytes::from(manifest::read_checked(&path, entry)?);
             let batches = tables::read_batches(bytes, &schema, columns)
                 .map_err(|e| schema_or_parquet(&path, e))?;
@@ -546,6 +552,7 @@ impl Dataset {
             message: format!("commit record lists no file {name}"),
         })?;
         let path = self.episode_dir(id).join(&name);
+        source::ensure(self.source.as_ref(), id, entry, &path)?;
         manifest::check_file(&path, entry)?;
         let reader = VideoReader::open(&path, &cam.spec)?;
         Ok(FrameReader {

@@ -476,3 +476,96 @@ fn hostile_remote_names_and_in_place_verbs_are_refused() {
     assert_eq!(code, 2);
     assert!(err.contains("--clean applies to s3://"), "{err}");
 }
+
+/// Files of the mirror's episode directories, by name, with their count.
+fn mirrored_files(mirror: &Path) -> std::collections::BTreeMap<String, usize> {
+    let mut names = std::collections::BTreeMap::new();
+    for ep in std::fs::read_dir(mirror.join("episodes")).unwrap() {
+        for f in std::fs::read_dir(ep.unwrap().path()).unwrap() {
+            let name = f.unwrap().file_name().to_string_lossy().into_owned();
+            *names.entry(name).or_insert(0) += 1;
+        }
+    }
+    names
+}
+
+#[test]
+fn state_playback_from_s3_fetches_only_the_tables_it_reads_within_the_cache_bound() {
+    let s3 = S3Server::start();
+    let url = s3.url("lazy");
+    let local = s3.dir("local");
+    s3.ok(&record_args("3", "4", local.to_str().unwrap()));
+    s3.ok(&["store", "push", local.to_str().unwrap(), &url]);
+    let cache = s3.dir("reader-cache");
+    let mirror = cache.join("s3").join(BUCKET).join("lazy");
+    let cache_arg = cache.to_str().unwrap();
+    let out = s3.ok(&["store", "info", &url, "--cache-dir", cache_arg]);
+    assert!(out.contains("episodes     3 ("), "{out}");
+    assert_eq!(
+        mirrored_files(&mirror),
+        [("commit.json".to_string(), 3)].into(),
+        "info reads commit records only"
+    );
+    let train = |run: &str, extra: &[&str]| {
+        let run = s3.dir(run);
+        let mut args = vec![
+            "replay-train",
+            "--alpha",
+            "1",
+            "--steps",
+            "300",
+            "--all-episodes",
+            "--data",
+            &url,
+            "--cache-dir",
+            cache_arg,
+            "--out",
+            run.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        s3.ok(&args)
+    };
+    let out = train("run-1", &[]);
+    assert!(out.contains("300 transitions"), "{out}");
+    let files = mirrored_files(&mirror);
+    assert_eq!(files.get("steps.parquet"), Some(&3), "{files:?}");
+    assert_eq!(files.get("reward-v1.parquet"), Some(&3), "{files:?}");
+    assert!(
+        !files
+            .keys()
+            .any(|n| n.ends_with(".mp4") || n.starts_with('.')),
+        "state playback fetches no video and leaves no partial file: {files:?}"
+    );
+    // A bound of 0 MiB evicts every episode file before the read; playback fetches again.
+    let out = train("run-2", &["--cache-max-mb", "0"]);
+    assert!(out.contains("300 transitions"), "{out}");
+    assert_eq!(mirrored_files(&mirror).get("steps.parquet"), Some(&3));
+    // A damaged object is refused when it is fetched, naming it.
+    s3.boto(
+        "k = 'lazy/episodes/ep-000000000002/steps.parquet'\n\
+         b = bytearray(s3.get_object(Bucket=BUCKET, Key=k)['Body'].read()); b[len(b) // 2] ^= 0x10\n\
+         s3.put_object(Bucket=BUCKET, Key=k, Body=bytes(b))",
+    );
+    let (code, _, err) = s3.hbl(&[
+        "replay-train",
+        "--alpha",
+        "1",
+        "--steps",
+        "300",
+        "--all-episodes",
+        "--data",
+        &url,
+        "--cache-dir",
+        cache_arg,
+        "--cache-max-mb",
+        "0",
+        "--out",
+        s3.dir("run-3").to_str().unwrap(),
+    ]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains(&format!("{url}/episodes/ep-000000000002/steps.parquet"))
+            && err.contains("SHA-256"),
+        "{err}"
+    );
+}
