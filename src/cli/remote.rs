@@ -126,8 +126,9 @@ fn pull_with(remote: &Remote, dir: &Path, files: PullFiles) -> anyhow::Result<re
     let bar = super::progress::bar(0, "episodes");
     let result = remote::pull_with(remote, dir, files, &|| bar.inc(1));
     bar.finish_and_clear();
-    let s =
-        result.with_context(|| format!("cannot mirror {} into {}", remote.url(), dir.display()))?;
+    let s = result
+        .map_err(object_hint)
+        .with_context(|| format!("cannot mirror {} into {}", remote.url(), dir.display()))?;
     tracing::info!(
         "mirrored {}: {} episodes ({} downloaded, {} bytes; {} unchanged)",
         remote.url(),
@@ -149,10 +150,20 @@ pub(crate) fn push(dir: &Path, remote: &Remote) -> anyhow::Result<remote::PushSu
             remote::RemoteError::IdTaken { .. } => anyhow::Error::new(e).context(
                 "another writer committed to this dataset meanwhile; hint: record again with --append (the mirror is brought up to date first)",
             ),
-            e => e.into(),
+            e => object_hint(e),
         })
         .with_context(|| format!("cannot upload {} to {}", dir.display(), remote.url()))
 }
+
+/// A failed request, with where credentials and the server's address come from.
+fn object_hint(e: remote::RemoteError) -> anyhow::Error {
+    match e {
+        remote::RemoteError::Object { .. } => anyhow::Error::new(e).context(CREDENTIALS_HINT),
+        e => e.into(),
+    }
+}
+
+const CREDENTIALS_HINT: &str = "the object store refused or failed a request; hint: credentials come from AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY, the region from AWS_REGION, a server's address from --endpoint or AWS_ENDPOINT_URL";
 
 /// Refuses an `s3://` location for a verb that changes a dataset in place.
 pub(crate) fn refuse_remote(arg: &Path, verb: &str) -> anyhow::Result<()> {

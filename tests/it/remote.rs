@@ -466,6 +466,12 @@ fn hostile_remote_names_and_in_place_verbs_are_refused() {
     let (code, _, err) = s3.hbl(&["store", "info", "s3:///nobucket"]);
     assert_eq!(code, 2);
     assert!(err.contains("names no bucket"), "{err}");
+    let (code, _, err) = s3.hbl(&["store", "info", "s3://no-such-bucket/x"]);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("no dataset here") && err.contains("s3://no-such-bucket/x"),
+        "{err}"
+    );
     let (code, _, err) = s3.hbl(&["store", "info", &s3.url("nothing-here")]);
     assert_eq!(code, 2);
     assert!(
