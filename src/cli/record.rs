@@ -158,14 +158,7 @@ fn stage_remote(args: &RemoteArgs, remote: &Remote, append: bool) -> anyhow::Res
             .context("hint: --append adds to an existing dataset")?;
         return Ok(mirror);
     }
-    if remote.get(crate::store::manifest::MANIFEST_FILE)?.is_some() {
-        anyhow::bail!(
-            "{url} holds a dataset already; hint: pass --append to add to it, or choose a new prefix"
-        );
-    }
-    std::fs::remove_dir_all(&mirror)
-        .with_context(|| format!("cannot clear the stale mirror {}", mirror.display()))?;
-    Ok(mirror)
+    args.stage_new(remote, "pass --append to add to it, or choose a new prefix")
 }
 
 /// A refusal of `record::record` with what to pass instead.

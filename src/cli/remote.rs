@@ -78,6 +78,19 @@ impl RemoteArgs {
         Ok(dir)
     }
 
+    /// The local directory a new remote dataset is made in before its push: its mirror,
+    /// emptied; the remote must hold no dataset yet (else the error says `hint`).
+    pub(crate) fn stage_new(&self, remote: &Remote, hint: &str) -> anyhow::Result<PathBuf> {
+        let url = remote.url();
+        let mirror = self.mirror(url)?;
+        if remote.get(crate::store::manifest::MANIFEST_FILE)?.is_some() {
+            anyhow::bail!("{url} holds a dataset already; hint: {hint}");
+        }
+        std::fs::remove_dir_all(&mirror)
+            .with_context(|| format!("cannot clear the stale mirror {}", mirror.display()))?;
+        Ok(mirror)
+    }
+
     /// The directory to read the dataset `arg` from: itself, or a remote's mirror brought up
     /// to date, every file included (for verbs that read files directly: export).
     pub(crate) fn readable(&self, arg: &Path) -> anyhow::Result<PathBuf> {

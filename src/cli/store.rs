@@ -56,9 +56,12 @@ pub(crate) enum Command {
     },
     /// Join datasets or shards of the same spec into a new dataset (ids kept, never renumbered).
     Merge {
-        /// Input datasets, then the output directory last.
+        /// Input datasets, then the output directory last (any of them s3://bucket/prefix: an
+        /// input is mirrored first, an output is merged into its mirror and uploaded).
         #[arg(required = true, num_args = 2..)]
         dirs: Vec<PathBuf>,
+        #[command(flatten)]
+        remote: RemoteArgs,
     },
     /// Fold loose episodes' tables into size-bounded shards (format v2; crash-safe, rerun to finish).
     Compact {
@@ -168,14 +171,33 @@ pub(crate) fn run(cmd: Command) -> anyhow::Result<Outcome> {
             );
             Ok(Outcome::Ok)
         }
-        Command::Merge { mut dirs } => {
+        Command::Merge { mut dirs, remote } => {
             let out = dirs.pop().context("merge needs inputs and an output")?;
-            for dir in dirs.iter().chain([&out]) {
-                super::remote::refuse_remote(dir, "hbl store merge")?;
-            }
-            let summary = store::merge(&dirs, &out)
+            let inputs = dirs
+                .iter()
+                .map(|d| remote.readable(d))
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let (dir, upload) = match Location::parse(&out)? {
+                Location::Local(dir) => (dir, None),
+                Location::Remote(url) => {
+                    let connected = remote.connect(&url)?;
+                    let dir = remote.stage_new(&connected, "merge into a new prefix")?;
+                    (dir, Some(connected))
+                }
+            };
+            let summary = store::merge(&inputs, &dir)
                 .map_err(merge_hint)
                 .with_context(|| format!("cannot merge into {}", out.display()))?;
+            if let Some(connected) = upload {
+                let s = super::remote::push(&dir, &connected)?;
+                println!(
+                    "uploaded {} episodes ({} files, {} bytes) to {}",
+                    s.episodes_uploaded,
+                    s.files_uploaded,
+                    s.bytes_uploaded,
+                    connected.url()
+                );
+            }
             println!(
                 "merged {} datasets: {} episodes, {} steps into {}",
                 summary.inputs,

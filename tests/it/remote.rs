@@ -575,3 +575,37 @@ fn state_playback_from_s3_fetches_only_the_tables_it_reads_within_the_cache_boun
         "{err}"
     );
 }
+
+#[test]
+fn shards_recorded_into_s3_merge_from_s3_into_s3_as_the_unsharded_run() {
+    let s3 = S3Server::start();
+    let local = s3.dir("unsharded");
+    s3.ok(&record_args("6", "11", local.to_str().unwrap()));
+    let mut shards = Vec::new();
+    for k in 0..3 {
+        let url = s3.url(&format!("run/shard-{k}"));
+        let mut args = record_args("6", "11", &url);
+        let shard = format!("{k}/3");
+        args.extend(["--shard", shard.as_str()]);
+        s3.ok(&args);
+        shards.push(url);
+    }
+    let merged = s3.url("run/merged");
+    let mut args = vec!["store", "merge"];
+    args.extend(shards.iter().map(String::as_str));
+    args.push(&merged);
+    let out = s3.ok(&args);
+    assert!(
+        out.contains("merged 3 datasets: 6 episodes") && out.contains("uploaded 6 episodes"),
+        "{out}"
+    );
+    let pulled = s3.dir("pulled");
+    s3.ok(&["store", "pull", &merged, pulled.to_str().unwrap()]);
+    assert_same_episodes(&local, &pulled);
+    let (code, _, err) = s3.hbl(&args);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("holds a dataset already") && err.contains("new prefix"),
+        "{err}"
+    );
+}
