@@ -188,6 +188,13 @@ pub(crate) fn run(cmd: Command) -> anyhow::Result<Outcome> {
             let summary = store::merge(&inputs, &dir)
                 .map_err(merge_hint)
                 .with_context(|| format!("cannot merge into {}", out.display()))?;
+            println!(
+                "merged {} datasets: {} episodes, {} steps into {}",
+                summary.inputs,
+                summary.episodes,
+                summary.steps,
+                dir.display()
+            );
             if let Some(connected) = upload {
                 let s = super::remote::push(&dir, &connected)?;
                 println!(
@@ -198,13 +205,6 @@ pub(crate) fn run(cmd: Command) -> anyhow::Result<Outcome> {
                     connected.url()
                 );
             }
-            println!(
-                "merged {} datasets: {} episodes, {} steps into {}",
-                summary.inputs,
-                summary.episodes,
-                summary.steps,
-                out.display()
-            );
             Ok(Outcome::Ok)
         }
     }
