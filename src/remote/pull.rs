@@ -91,7 +91,7 @@ pub fn pull_with(
             })?;
     prepare_dir(dir, &manifest_bytes, &url.to_string())?;
     // Checks the remote manifest as any manifest is checked (version, spec, names).
-    let writer = store::DatasetWriter::open(dir)?;
+    let writer = lock_mirror(dir)?;
     let mut summary = PullSummary {
         url: url.to_string(),
         dir: dir.to_path_buf(),
@@ -153,6 +153,28 @@ pub fn pull_with(
     }
     drop(writer);
     Ok(summary)
+}
+
+/// How long a pull waits for another pull (or a recording) of the same mirror to finish.
+const LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(120);
+
+/// Takes the mirror's writer lock, waiting up to `LOCK_WAIT` while another process holds it
+/// (two readers of one remote dataset pull into one mirror, one after the other).
+fn lock_mirror(dir: &Path) -> Result<store::DatasetWriter> {
+    let start = std::time::Instant::now();
+    let mut said = false;
+    loop {
+        match store::DatasetWriter::open(dir) {
+            Err(store::StoreError::Locked { .. }) if start.elapsed() < LOCK_WAIT => {
+                if !said {
+                    tracing::info!(dir = %dir.display(), "waiting for another process using the mirror");
+                    said = true;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(250));
+            }
+            other => return Ok(other?),
+        }
+    }
 }
 
 /// Creates `dir` with the remote's manifest, or checks that it mirrors that manifest already.

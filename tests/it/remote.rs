@@ -512,6 +512,24 @@ fn state_playback_from_s3_fetches_only_the_tables_it_reads_within_the_cache_boun
         [("commit.json".to_string(), 3)].into(),
         "info reads commit records only"
     );
+    // Readers sharing one mirror take turns at its lock instead of failing.
+    let readers: Vec<_> = (0..3)
+        .map(|_| {
+            s3.command(&["store", "stats", &url, "--cache-dir", cache_arg])
+                .stdout(Stdio::null())
+                .stderr(Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    for r in readers {
+        let out = r.wait_with_output().unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
     let train = |run: &str, extra: &[&str]| {
         let run = s3.dir(run);
         let mut args = vec![
