@@ -39,6 +39,9 @@ fn read(path: &Path, what: &'static str) -> Result<Bytes> {
 
 /// Pushes the dataset at `dir` to `remote`; `on_episode` is called after each episode.
 pub fn push(dir: &Path, remote: &Remote, on_episode: &dyn Fn()) -> Result<PushSummary> {
+    // Held to the end: no writer changes the dataset, and no cache trim evicts its files
+    // (a recording staged in a mirror), while it is uploaded.
+    let _lock = store::DatasetWriter::open(dir)?;
     let report = store::verify(dir)?;
     if let Some(first) = report.problems.first() {
         return Err(RemoteError::LocalDamaged {
