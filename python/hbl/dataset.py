@@ -39,8 +39,12 @@ class Dataset:
     """An hbl dataset directory (what `hbl record --out DIR` writes), open for reading."""
 
     def __init__(self, path: str | os.PathLike):
-        self.path = os.fspath(path)
-        self._raw = _hbl.RawDataset(self.path)
+        path = os.fspath(path)
+        self._raw = _hbl.RawDataset(path)
+        # An s3://bucket/prefix dataset (credentials and endpoint from AWS_*) is read from its
+        # mirror in the cache ($HBL_CACHE_DIR, else ~/.cache/hbl; bound $HBL_CACHE_MAX_MB).
+        self.url = path if path.startswith("s3://") else None
+        self.path = os.fspath(self._raw.dir)
         self.manifest = json.loads(self._raw.manifest_json)
 
     @property
@@ -222,6 +226,12 @@ class Dataset:
         never replaced). Returns `{"episodes", "written", "unchanged"}`. An episode committed
         while `fn` runs is left without the version (`hbl store verify` names what lacks it).
         """
+        if self.url is not None:
+            raise ValueError(
+                f"Dataset.reshape: {self.url} is in object storage, where a dataset only gains "
+                "episodes; hint: hbl store pull it into a directory, reshape that, and hbl store "
+                "push it to a new prefix"
+            )
         if not callable(fn):
             raise TypeError(f"Dataset.reshape(fn={fn!r}): fn must be callable")
         try:

@@ -9,6 +9,8 @@
 //! is one version's reward per transition. Frames are decoded in Rust (checked against their
 //! SHA-256 first, as every read of the store is) into one `bytearray` that numpy reshapes to
 //! `[n, h, w, 3]` (`uint8` RGB) or `[n, h, w]` (`float32` millimetres for a depth camera).
+//! An `s3://bucket/prefix` path is mirrored whole into the cache first (`hbl::remote`), so
+//! every reader, SQL over its files included, works on the mirror.
 
 use std::sync::Arc;
 
@@ -68,6 +70,35 @@ impl ArrowStream {
 #[pyclass(module = "hbl._hbl", frozen)]
 pub struct RawDataset {
     ds: Dataset,
+    /// Where it is read from: the path given, or an s3:// dataset's mirror.
+    dir: std::path::PathBuf,
+}
+
+/// The cache bound of s3:// mirrors opened from Python: `$HBL_CACHE_MAX_MB` MiB, else 10 GiB.
+fn cache_max_bytes() -> u64 {
+    std::env::var("HBL_CACHE_MAX_MB")
+        .ok()
+        .and_then(|v| v.parse::<u64>().ok())
+        .unwrap_or(10240)
+        << 20
+}
+
+/// An s3:// dataset mirrored whole into the cache (`$HBL_CACHE_DIR`, else `~/.cache/hbl`),
+/// every object checked: the directory to open.
+fn mirror_remote(url: &hbl::remote::RemoteUrl) -> Result<std::path::PathBuf, String> {
+    let remote = hbl::remote::Remote::connect(url, &hbl::remote::RemoteOptions::default())
+        .map_err(|e| e.to_string())?;
+    let cache = hbl::remote::default_cache_dir()
+        .ok_or("no cache directory for s3:// datasets: set HBL_CACHE_DIR")?;
+    hbl::remote::open_mirror(
+        remote,
+        &cache,
+        cache_max_bytes(),
+        hbl::remote::PullFiles::All,
+        &|| {},
+    )
+    .map(|m| m.dir)
+    .map_err(|e| e.to_string())
 }
 
 /// What `frames` returns: (pixels, n, height, width, channels, numpy dtype name).
@@ -78,10 +109,24 @@ impl RawDataset {
     /// Opens the dataset directory `path` (readers take no lock and see committed episodes).
     #[new]
     fn new(py: Python<'_>, path: std::path::PathBuf) -> PyResult<Self> {
+        let dir = match hbl::remote::RemoteUrl::parse(&path.to_string_lossy()) {
+            None => path,
+            Some(url) => {
+                let url = url.map_err(|e| value_error("Dataset(path=...)", e))?;
+                py.detach(|| mirror_remote(&url))
+                    .map_err(|e| internal("Dataset(path=...)", e))?
+            }
+        };
         let ds = py
-            .detach(|| Dataset::open(&path))
+            .detach(|| Dataset::open(&dir))
             .map_err(|e| store_error("Dataset(path=...)", &e))?;
-        Ok(Self { ds })
+        Ok(Self { ds, dir })
+    }
+
+    /// The directory read: the path given, or an s3:// dataset's mirror in the cache.
+    #[getter]
+    fn dir(&self) -> std::path::PathBuf {
+        self.dir.clone()
     }
 
     /// The manifest (environment spec, cameras, reward versions, provenance), as JSON.

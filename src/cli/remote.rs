@@ -7,9 +7,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 
-use std::sync::Arc;
-
-use crate::remote::{self, PullFiles, Remote, RemoteOptions, RemoteSource, RemoteUrl};
+use crate::remote::{self, PullFiles, Remote, RemoteOptions, RemoteUrl};
 
 /// How to reach object storage: shared by every verb that takes a dataset location.
 #[derive(Debug, Clone, clap::Args)]
@@ -56,18 +54,10 @@ impl RemoteArgs {
     }
 
     fn cache_dir(&self) -> anyhow::Result<PathBuf> {
-        if let Some(dir) = &self.cache_dir {
-            return Ok(dir.clone());
-        }
-        if let Some(dir) = std::env::var_os("HBL_CACHE_DIR") {
-            return Ok(PathBuf::from(dir));
-        }
-        if let Some(dir) = std::env::var_os("XDG_CACHE_HOME") {
-            return Ok(PathBuf::from(dir).join("hbl"));
-        }
-        let home = std::env::var_os("HOME")
-            .context("no cache directory for s3:// datasets; hint: pass --cache-dir")?;
-        Ok(PathBuf::from(home).join(".cache").join("hbl"))
+        self.cache_dir
+            .clone()
+            .or_else(remote::default_cache_dir)
+            .context("no cache directory for s3:// datasets; hint: pass --cache-dir")
     }
 
     /// The local mirror directory of `url`.
@@ -110,23 +100,32 @@ impl RemoteArgs {
         };
         let remote = self.connect(&url)?;
         let cache = self.cache_dir()?;
-        let trimmed = remote::trim_cache(&cache, self.cache_max_mb << 20)
-            .with_context(|| format!("cannot trim the cache {}", cache.display()))?;
-        if trimmed.files_removed > 0 {
+        let bar = super::progress::bar(0, "episodes");
+        let opened = remote::open_mirror(remote, &cache, self.cache_max_mb << 20, files, &|| {
+            bar.inc(1)
+        });
+        bar.finish_and_clear();
+        let opened = opened
+            .map_err(object_hint)
+            .with_context(|| format!("cannot mirror {url} under {}", cache.display()))?;
+        let (t, s) = (&opened.trimmed, &opened.pulled);
+        if t.files_removed > 0 {
             tracing::info!(
                 "evicted {} cached files ({} of {} bytes kept, --cache-max-mb {})",
-                trimmed.files_removed,
-                trimmed.bytes_after,
-                trimmed.bytes_before,
+                t.files_removed,
+                t.bytes_after,
+                t.bytes_before,
                 self.cache_max_mb
             );
         }
-        let dir = self.mirror(&url)?;
-        pull_with(&remote, &dir, files)?;
-        if files == PullFiles::CommitRecordsOnly {
-            crate::store::register_source(&dir, Arc::new(RemoteSource::new(remote)));
-        }
-        Ok(dir)
+        tracing::info!(
+            "mirrored {url}: {} episodes ({} downloaded, {} bytes; {} unchanged)",
+            s.episodes,
+            s.episodes_downloaded,
+            s.bytes_downloaded,
+            s.episodes_reused
+        );
+        Ok(opened.dir)
     }
 }
 

@@ -416,6 +416,52 @@ enum PutNew {
     OtherThere,
 }
 
+/// The cache directory of s3:// mirrors when none is given: `$HBL_CACHE_DIR`, else
+/// `$XDG_CACHE_HOME/hbl`, else `~/.cache/hbl` (`None` without any of them).
+pub fn default_cache_dir() -> Option<PathBuf> {
+    if let Some(dir) = std::env::var_os("HBL_CACHE_DIR") {
+        return Some(PathBuf::from(dir));
+    }
+    if let Some(dir) = std::env::var_os("XDG_CACHE_HOME") {
+        return Some(PathBuf::from(dir).join("hbl"));
+    }
+    std::env::var_os("HOME").map(|home| PathBuf::from(home).join(".cache").join("hbl"))
+}
+
+/// A remote dataset made readable in a local mirror (`open_mirror`).
+#[derive(Debug, Clone)]
+pub struct OpenedMirror {
+    pub dir: PathBuf,
+    pub trimmed: TrimSummary,
+    pub pulled: PullSummary,
+}
+
+/// Makes `remote` readable as a local dataset: trims the cache under `cache_dir` to
+/// `cache_max_bytes`, pulls into the remote's mirror there (`files`), and, when the files are
+/// fetched lazily, registers a `RemoteSource` for the mirror so that `Dataset::open` of it
+/// fetches what its readers read.
+pub fn open_mirror(
+    remote: Remote,
+    cache_dir: &Path,
+    cache_max_bytes: u64,
+    files: PullFiles,
+    on_episode: &dyn Fn(),
+) -> Result<OpenedMirror> {
+    let trimmed = trim_cache(cache_dir, cache_max_bytes)?;
+    let dir = mirror_dir(cache_dir, remote.url());
+    std::fs::create_dir_all(&dir)
+        .map_err(|e| RemoteError::io("creating the mirror directory", &dir, e))?;
+    let pulled = pull_with(&remote, &dir, files, on_episode)?;
+    if files == PullFiles::CommitRecordsOnly {
+        crate::store::register_source(&dir, Arc::new(RemoteSource::new(remote)));
+    }
+    Ok(OpenedMirror {
+        dir,
+        trimmed,
+        pulled,
+    })
+}
+
 /// The mirror directory of `url` under a cache directory: `<cache>/s3/<bucket>/<prefix>`.
 pub fn mirror_dir(cache_dir: &Path, url: &RemoteUrl) -> PathBuf {
     let mut dir = cache_dir.join("s3").join(&url.bucket);

@@ -1,0 +1,103 @@
+"""hbl.Dataset on an s3:// dataset, against moto's S3 server (installed into .venv by
+scripts/setup.sh) started on the loopback interface for this module: the dataset `hbl record
+--out s3://…` uploaded reads as the same recording in a directory, steps, frames and SQL over
+its mirror's files included; a damaged object is refused, naming it; reshape is refused."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import boto3
+import duckdb
+import numpy as np
+import pytest
+
+import hbl
+from conftest import run_hbl
+
+BUCKET = "hbl-py"
+
+
+@pytest.fixture(scope="module")
+def s3(tmp_path_factory, monkeypatch_module):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = subprocess.Popen(
+        [str(Path(sys.executable).parent / "moto_server"), "-H", "127.0.0.1", "-p", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    endpoint = f"http://127.0.0.1:{port}"
+    env = {
+        "AWS_ACCESS_KEY_ID": "testing",
+        "AWS_SECRET_ACCESS_KEY": "testing",
+        "AWS_REGION": "us-east-1",
+        "AWS_ENDPOINT_URL": endpoint,
+        "HBL_CACHE_DIR": str(tmp_path_factory.mktemp("cache")),
+    }
+    for k, v in env.items():
+        monkeypatch_module.setenv(k, v)
+    client = boto3.client("s3", endpoint_url=endpoint, region_name="us-east-1")
+    deadline = time.time() + 60
+    while True:
+        try:
+            client.create_bucket(Bucket=BUCKET)
+            break
+        except Exception:
+            if time.time() > deadline:
+                server.kill()
+                raise
+            time.sleep(0.2)
+    yield client
+    server.kill()
+    server.wait()
+
+
+@pytest.fixture(scope="module")
+def monkeypatch_module():
+    mp = pytest.MonkeyPatch()
+    yield mp
+    mp.undo()
+
+
+def record(out: str) -> None:
+    run_hbl("record", "--env", "needle:two-gates", "--policy", "random", "--episodes", "3",
+            "--seed", "6", "--size", "32", "--out", out)
+
+
+def test_an_s3_dataset_reads_as_the_same_recording_in_a_directory(s3, tmp_path):
+    local = tmp_path / "local"
+    record(str(local))
+    url = f"s3://{BUCKET}/same"
+    record(url)
+    remote, here = hbl.Dataset(url), hbl.Dataset(local)
+    assert remote.url == url and remote.path != url and os.path.isdir(remote.path)
+    assert remote.episode_ids() == here.episode_ids() == [0, 1, 2]
+    for e in here.episode_ids():
+        assert remote.steps(e).equals(here.steps(e))
+        assert np.array_equal(remote.frames(e, "rgb"), here.frames(e, "rgb"))
+    one_line = "select episode_id, sum(reward) from '{root}/**/reward-v1.parquet' group by 1 order by 1"
+    assert (
+        duckdb.sql(one_line.format(root=remote.path)).fetchall()
+        == duckdb.sql(one_line.format(root=local)).fetchall()
+    )
+    with pytest.raises(ValueError, match="object storage.*hbl store pull"):
+        remote.reshape("mine", lambda steps: steps.rewards)
+
+
+def test_a_damaged_object_is_refused_naming_it(s3, tmp_path, monkeypatch):
+    url = f"s3://{BUCKET}/damaged"
+    record(url)
+    key = "damaged/episodes/ep-000000000001/steps.parquet"
+    body = bytearray(s3.get_object(Bucket=BUCKET, Key=key)["Body"].read())
+    body[len(body) // 2] ^= 0x10
+    s3.put_object(Bucket=BUCKET, Key=key, Body=bytes(body))
+    monkeypatch.setenv("HBL_CACHE_DIR", str(tmp_path / "fresh-cache"))
+    with pytest.raises(hbl.HblError, match=f"SHA-256.*s3://{BUCKET}/{key}"):
+        hbl.Dataset(url)
