@@ -108,27 +108,19 @@ pub fn pull_with(
     }
     let committed = committed_episodes(remote)?;
     let episodes_dir = manifest::episodes_dir(dir);
-    let live: Vec<u64> = committed
-        .keys()
-        .copied()
-        .filter(|id| !tombstones.contains(id))
-        .collect();
-    // Commit records a chunk at a time: requests in flight together, memory bounded.
-    for chunk in live.chunks(COMMIT_CHUNK) {
-        let commits = fetch_commits(remote, chunk)?;
-        for (&id, commit) in chunk.iter().zip(commits) {
-            match fetch_episode(remote, dir, id, commit, files)? {
-                Fetched::Reused => summary.episodes_reused += 1,
-                Fetched::Downloaded { files, bytes } => {
-                    summary.episodes_downloaded += 1;
-                    summary.files_downloaded += files;
-                    summary.bytes_downloaded += bytes;
-                }
+    for_each_live_commit(remote, &committed, &tombstones, |id, commit| {
+        match fetch_episode(remote, dir, id, commit, files)? {
+            Fetched::Reused => summary.episodes_reused += 1,
+            Fetched::Downloaded { files, bytes } => {
+                summary.episodes_downloaded += 1;
+                summary.files_downloaded += files;
+                summary.bytes_downloaded += bytes;
             }
-            summary.episodes += 1;
-            on_episode();
         }
-    }
+        summary.episodes += 1;
+        on_episode();
+        Ok(())
+    })?;
     for entry in fs::read_dir(&episodes_dir)
         .map_err(|e| RemoteError::io("listing the mirror's episodes", &episodes_dir, e))?
     {
@@ -226,7 +218,30 @@ enum Fetched {
 }
 
 /// Commit records fetched together (their requests `CONCURRENT_REQUESTS` at a time).
-pub(super) const COMMIT_CHUNK: usize = 64;
+const COMMIT_CHUNK: usize = 64;
+
+/// Calls `f` with each committed, not deleted episode's id and commit record bytes (`None`
+/// where it vanished since the listing), in id order. The records are fetched a chunk at a
+/// time: their requests in flight together, memory bounded.
+pub(super) fn for_each_live_commit(
+    remote: &Remote,
+    committed: &BTreeMap<u64, BTreeSet<String>>,
+    tombstones: &BTreeSet<u64>,
+    mut f: impl FnMut(u64, Option<Bytes>) -> Result<()>,
+) -> Result<()> {
+    let live: Vec<u64> = committed
+        .keys()
+        .copied()
+        .filter(|id| !tombstones.contains(id))
+        .collect();
+    for chunk in live.chunks(COMMIT_CHUNK) {
+        let commits = fetch_commits(remote, chunk)?;
+        for (&id, commit) in chunk.iter().zip(commits) {
+            f(id, commit)?;
+        }
+    }
+    Ok(())
+}
 
 /// The path of episode `id`'s commit record inside the dataset.
 pub(super) fn commit_rel(id: u64) -> String {
@@ -240,7 +255,7 @@ pub(super) fn commit_rel(id: u64) -> String {
 
 /// The commit records of remote episodes `ids`, fetched together (each `None` where it
 /// vanished since the listing), in the order asked.
-pub(super) fn fetch_commits(remote: &Remote, ids: &[u64]) -> Result<Vec<Option<Bytes>>> {
+fn fetch_commits(remote: &Remote, ids: &[u64]) -> Result<Vec<Option<Bytes>>> {
     let rels: Vec<String> = ids.iter().map(|&id| commit_rel(id)).collect();
     remote.get_many(&rels)
 }

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use super::pull::{
-    COMMIT_CHUNK, checked_objects, commit_rel, committed_episodes, fetch_commits, remote_commit,
+    checked_objects, commit_rel, committed_episodes, for_each_live_commit, remote_commit,
     remote_tombstones,
 };
 use super::{CLAIMS_DIR, Remote, RemoteError, Result};
@@ -64,23 +64,15 @@ pub fn verify(remote: &Remote, mirror: &Path, clean: bool) -> Result<RemoteVerif
     let committed = committed_episodes(remote)?;
     // Each live episode's commit record, read once (None: unreadable, reported below).
     let mut records = BTreeMap::new();
-    let live: Vec<u64> = committed
-        .keys()
-        .copied()
-        .filter(|id| !tombstones.contains(id))
-        .collect();
-    // Commit records a chunk at a time: requests in flight together, memory bounded.
-    for chunk in live.chunks(COMMIT_CHUNK) {
-        let commits = fetch_commits(remote, chunk)?;
-        for (&id, commit) in chunk.iter().zip(commits) {
-            report.episodes_checked += 1;
-            let record = check_episode(remote, id, commit, &mut report);
-            if record.as_ref().is_some_and(|(ok, _)| *ok) {
-                report.episodes_ok += 1;
-            }
-            records.insert(id, record.map(|(_, r)| r));
+    for_each_live_commit(remote, &committed, &tombstones, |id, commit| {
+        report.episodes_checked += 1;
+        let record = check_episode(remote, id, commit, &mut report);
+        if record.as_ref().is_some_and(|(ok, _)| *ok) {
+            report.episodes_ok += 1;
         }
-    }
+        records.insert(id, record.map(|(_, r)| r));
+        Ok(())
+    })?;
     for obj in remote.list(manifest::EPISODES_DIR)? {
         let mut parts = obj.rel.splitn(3, '/');
         let (_, ep, name) = (parts.next(), parts.next(), parts.next());
