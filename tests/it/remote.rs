@@ -234,22 +234,9 @@ fn a_recording_into_s3_is_the_local_recording_and_every_reader_verb_reads_it() {
     assert!(std::fs::metadata(&mcap).unwrap().len() > 0);
 
     // Appending records the next ids into the mirror and uploads only them.
-    let out = s3.ok(&[
-        "record",
-        "--env",
-        "needle:two-gates",
-        "--policy",
-        "random",
-        "--episodes",
-        "2",
-        "--seed",
-        "5",
-        "--size",
-        "32",
-        "--append",
-        "--out",
-        &url,
-    ]);
+    let mut append = record_args("2", "5", &url);
+    append.push("--append");
+    let out = s3.ok(&append);
     assert!(out.contains("uploaded 2 episodes"), "{out}");
     let verify = s3.ok(&["store", "verify", &url]);
     assert!(verify.starts_with("ok: 6 of 6 episodes intact"), "{verify}");
@@ -342,28 +329,14 @@ fn two_writers_racing_for_the_same_ids_never_share_one() {
     // Two appends with their own caches: each records ids 2..5 from its own seed, then both
     // upload at once.
     let spawn = |seed: &str, cache: &str| {
-        s3.command(&[
-            "record",
-            "--env",
-            "needle:two-gates",
-            "--policy",
-            "random",
-            "--episodes",
-            "4",
-            "--seed",
-            seed,
-            "--size",
-            "32",
-            "--append",
-            "--out",
-            &url,
-            "--cache-dir",
-            s3.dir(cache).to_str().unwrap(),
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap()
+        let cache = s3.dir(cache);
+        let mut args = record_args("4", seed, &url);
+        args.extend(["--append", "--cache-dir", cache.to_str().unwrap()]);
+        s3.command(&args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
     };
     let (a, b) = (spawn("7", "cache-a"), spawn("8", "cache-b"));
     let (a, b) = (a.wait_with_output().unwrap(), b.wait_with_output().unwrap());
