@@ -32,6 +32,10 @@ pub(crate) enum Command {
         /// s3:// only: remove the leftovers of killed uploads (objects no commit record names).
         #[arg(long)]
         clean: bool,
+        /// With --clean: keep leftovers written less than this many seconds ago (an upload in
+        /// progress writes its files before its commit record; object storage has no lock).
+        #[arg(long, default_value_t = 600, requires = "clean")]
+        min_age_s: u64,
         #[command(flatten)]
         remote: RemoteArgs,
     },
@@ -107,9 +111,15 @@ pub(crate) fn run(cmd: Command) -> anyhow::Result<Outcome> {
             dir,
             json,
             clean,
+            min_age_s,
             remote,
         } => match Location::parse(&dir)? {
-            Location::Remote(url) => verify_remote(&url, &remote, clean, json),
+            Location::Remote(url) => verify_remote(
+                &url,
+                &remote,
+                clean.then(|| std::time::Duration::from_secs(min_age_s)),
+                json,
+            ),
             Location::Local(dir) if clean => anyhow::bail!(
                 "--clean applies to s3:// datasets; a local dataset's leftovers are removed by its next writer ({})",
                 dir.display()
@@ -236,7 +246,7 @@ fn push(
 fn verify_remote(
     url: &crate::remote::RemoteUrl,
     args: &RemoteArgs,
-    clean: bool,
+    clean: Option<std::time::Duration>,
     as_json: bool,
 ) -> anyhow::Result<Outcome> {
     let remote = args.connect(url)?;
@@ -261,8 +271,13 @@ fn verify_remote(
             report.bytes_checked,
             report.problems.len(),
             report.leftovers.len(),
-            if clean {
-                format!(" ({} removed)", report.leftovers_removed)
+            if let Some(min_age) = clean {
+                format!(
+                    " ({} removed, {} younger than {} s kept)",
+                    report.leftovers_removed,
+                    report.leftovers_recent,
+                    min_age.as_secs()
+                )
             } else if report.leftovers.is_empty() {
                 String::new()
             } else {

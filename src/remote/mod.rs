@@ -190,11 +190,12 @@ impl fmt::Debug for Remote {
     }
 }
 
-/// One object of a listing: its path inside the dataset and its size.
+/// One object of a listing: its path inside the dataset, its size and when it was written.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Listed {
     pub rel: String,
     pub size_bytes: u64,
+    pub last_modified: std::time::SystemTime,
 }
 
 impl Remote {
@@ -268,15 +269,7 @@ impl Remote {
 
     /// The object's bytes, or `None` when there is none.
     pub fn get(&self, rel: &str) -> Result<Option<Bytes>> {
-        let path = self.path(rel);
-        let got = self.runtime.block_on(async {
-            match self.store.get(&path).await {
-                Ok(r) => r.bytes().await.map(Some),
-                Err(object_store::Error::NotFound { .. }) => Ok(None),
-                Err(e) => Err(e),
-            }
-        });
-        got.map_err(|e| self.object_error("reading an object", rel, e))
+        Ok(self.get_many(&[rel.to_string()])?.pop().flatten())
     }
 
     /// The bytes of several objects (`None` where there is none), fetched
@@ -343,9 +336,9 @@ impl Remote {
         }
     }
 
-    /// Writes `bytes` under `rel` unless an object is there; when one is, it must hold the same
-    /// bytes (`Ok(false)`: an earlier try of the same writer), or this is someone else's
-    /// (`Ok(true)` means written now).
+    /// Writes `bytes` under `rel` unless an object is there: `Written` now, `SameThere` when
+    /// the object holds the same bytes (an earlier try of the same writer), `OtherThere` when
+    /// it is someone else's.
     fn put_new_or_same(&self, rel: &str, bytes: Bytes) -> Result<PutNew> {
         self.put_new_or(rel, bytes, |there, ours| there == ours)
     }
@@ -391,6 +384,7 @@ impl Remote {
                 full.get(skip..).map(|rel| Listed {
                     rel: rel.to_string(),
                     size_bytes: meta.size,
+                    last_modified: std::time::SystemTime::from(meta.last_modified),
                 })
             })
             .collect();

@@ -29,6 +29,9 @@ pub struct RemoteVerifyReport {
     pub leftovers: Vec<String>,
     /// How many of them this run removed (with `clean`).
     pub leftovers_removed: usize,
+    /// How many `clean` kept because they are younger than its minimum age: an upload may
+    /// still be on its way to their commit record.
+    pub leftovers_recent: usize,
     /// Ids claimed by a writer that never committed them: never reused, harmless.
     pub unused_claims: Vec<u64>,
     pub problems: Vec<Problem>,
@@ -47,9 +50,14 @@ impl RemoteVerifyReport {
     }
 }
 
-/// Verifies `remote`, keeping its mirror in `mirror` up to date; with `clean`, removes the
-/// leftovers it found.
-pub fn verify(remote: &Remote, mirror: &Path, clean: bool) -> Result<RemoteVerifyReport> {
+/// Verifies `remote`, keeping its mirror in `mirror` up to date; with `clean: Some(age)`,
+/// removes the leftovers it found that were written at least `age` ago (a younger one may be
+/// an upload in progress, whose commit record is still to come: object storage has no lock).
+pub fn verify(
+    remote: &Remote,
+    mirror: &Path,
+    clean: Option<std::time::Duration>,
+) -> Result<RemoteVerifyReport> {
     let url = remote.url().clone();
     if remote.get(manifest::MANIFEST_FILE)?.is_none() {
         return Err(RemoteError::NotADataset {
@@ -73,6 +81,7 @@ pub fn verify(remote: &Remote, mirror: &Path, clean: bool) -> Result<RemoteVerif
         records.insert(id, record.map(|(_, r)| r));
         Ok(())
     })?;
+    let mut leftovers = Vec::new();
     for obj in remote.list(manifest::EPISODES_DIR)? {
         let mut parts = obj.rel.splitn(3, '/');
         let (_, ep, name) = (parts.next(), parts.next(), parts.next());
@@ -87,6 +96,7 @@ pub fn verify(remote: &Remote, mirror: &Path, clean: bool) -> Result<RemoteVerif
         };
         if !named {
             report.leftovers.push(url.join(&obj.rel));
+            leftovers.push(obj);
         }
     }
     for obj in remote.list(CLAIMS_DIR)? {
@@ -99,13 +109,16 @@ pub fn verify(remote: &Remote, mirror: &Path, clean: bool) -> Result<RemoteVerif
             report.unused_claims.push(id);
         }
     }
-    if clean {
-        let prefix = url.join("");
-        for leftover in &report.leftovers {
-            if let Some(rel) = leftover.strip_prefix(&prefix) {
-                remote.delete(rel)?;
-                report.leftovers_removed += 1;
+    if let Some(min_age) = clean {
+        let now = std::time::SystemTime::now();
+        for obj in &leftovers {
+            let age = now.duration_since(obj.last_modified).unwrap_or_default();
+            if age < min_age {
+                report.leftovers_recent += 1;
+                continue;
             }
+            remote.delete(&obj.rel)?;
+            report.leftovers_removed += 1;
         }
     }
     if report.is_ok() {

@@ -300,8 +300,15 @@ fn an_upload_killed_midway_leaves_leftovers_that_verify_names_and_a_second_push_
         (2..8).contains(&committed),
         "{committed} committed when killed"
     );
+    // Fresh leftovers may be an upload in progress: --clean keeps them for 10 minutes.
     let out = s3.ok(&["store", "verify", &url, "--clean"]);
-    assert!(out.contains("removed)"), "{out}");
+    assert!(
+        out.contains("(0 removed,") && out.contains("younger than 600 s kept)"),
+        "{out}"
+    );
+    let out = s3.ok(&["store", "verify", &url, "--clean", "--min-age-s", "0"]);
+    assert!(out.contains(" removed, 0 younger than 0 s kept)"), "{out}");
+    assert!(!out.contains("(0 removed"), "{out}");
     let out = s3.ok(&["store", "verify", &url]);
     assert!(out.contains(", 0 leftovers"), "{out}");
     assert!(
