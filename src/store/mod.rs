@@ -9,8 +9,8 @@
 //! `schemas/README.md`; its version is `manifest::FORMAT_VERSION`.
 //!
 //! Dependencies among the modules run one way: `error`, `stats`, `video`, `tables` and
-//! `manifest` at the bottom; then `shard`, `source`, `reader`, `card`, `writer`, `compact`, `rewards`;
-//! `verify` and `merge` on top. None of them uses one listed after it.
+//! `manifest` at the bottom; then `shard`, `source`, `reader`, `card`, `writer`, `compact`,
+//! `rewards`; `verify` and `merge` on top. None of them uses one listed after it.
 
 mod card;
 mod compact;
