@@ -5,7 +5,10 @@
 # empty directory (store pull) and played back in state mode (replay-train --alpha 1, 2,000
 # transitions) from the directory and from s3:// into an empty cache, which fetches the commit
 # records and then each table the first time it is read, never a video ("fetched/step": the
-# bytes that playback brought into the cache, per step of the dataset). The S3 server is moto's
+# bytes that playback brought into the cache, per step of the dataset). With a camera, image
+# playback too: replay-train --mode image --pretrain-steps 0, 2,000 transitions (no update
+# runs before learning starts, so this is playback and frame decoding), from the directory and
+# from s3:// into an empty cache, which fetches the videos of the episodes drawn. The S3 server is moto's
 # (.venv/bin/moto_server, scripts/setup.sh) on the loopback interface: a Python server, so the
 # figures are hbl's overhead plus moto's, not a network's. Three runs; each line gives the
 # range over them.
@@ -36,7 +39,7 @@ timed() { local t0; t0=$(now); "$@" >/dev/null; sub "$(now)" "$t0"; }
 printf '%-8s %6s %9s | %-11s %-11s | %-11s %-11s | %-11s %9s | %-11s %-11s %12s\n' cameras steps bytes/step \
   "record s" "s3 record s" "verify s" "s3 verify s" "pull s" "pulled/stp" "playback s" "s3 playbk s" "fetched/step"
 for cameras in mono none; do
-  declare -a rec=() rrec=() ver=() rver=() pul=() play=() rplay=()
+  declare -a rec=() rrec=() ver=() rver=() pul=() play=() rplay=() iplay=() riplay=()
   for run in 1 2 3; do
     local_dir=$work/local-$cameras-$run
     url=s3://bench/$cameras-$run
@@ -52,6 +55,11 @@ for cameras in mono none; do
     train=(-q replay-train --alpha 1 --steps 2000 --all-episodes --config '{"eval_every": 1000000}')
     play+=("$(timed "$hbl" "${train[@]}" --data "$local_dir" --out "$work/run-l-$cameras-$run")")
     rplay+=("$(timed "$hbl" "${train[@]}" --data "$url" --cache-dir "$work/cold-$cameras-$run" --out "$work/run-r-$cameras-$run")")
+    if [ "$cameras" != none ]; then
+      image=("${train[@]}" --mode image --pretrain-steps 0)
+      iplay+=("$(timed "$hbl" "${image[@]}" --data "$local_dir" --out "$work/run-il-$run")")
+      riplay+=("$(timed "$hbl" "${image[@]}" --data "$url" --cache-dir "$work/cold-image-$run" --out "$work/run-ir-$run")")
+    fi
   done
   info=$("$hbl" store info --json "$local_dir")
   read -r steps bytes < <(python3 -c 'import json,sys; d=json.load(sys.stdin); print(d["steps"], d["bytes"])' <<<"$info")
@@ -63,5 +71,11 @@ for cameras in mono none; do
     "$(range "${pul[@]}")" "$(awk -v b="$pulled_bytes" -v s="$steps" 'BEGIN { print b / s }')" \
     "$(range "${play[@]}")" "$(range "${rplay[@]}")" \
     "$(awk -v b="$fetched_bytes" -v s="$steps" 'BEGIN { print b / s }')"
-  unset rec rrec ver rver pul play rplay
+  if [ "$cameras" != none ]; then
+    image_bytes=$(find "$work/cold-image-3" -path '*/episodes/*' -type f -printf '%s\n' | awk '{ t += $1 } END { print t + 0 }')
+    printf '%-8s image playback of 2,000 transitions: dir %s s, s3 %s s (cold cache), %s bytes fetched (%s videos)\n' \
+      "$cameras" "$(range "${iplay[@]}")" "$(range "${riplay[@]}")" "$image_bytes" \
+      "$(find "$work/cold-image-3" -name 'cam-*' ! -name '*.index.parquet' | wc -l)"
+  fi
+  unset rec rrec ver rver pul play rplay iplay riplay
 done
