@@ -131,12 +131,8 @@ impl RemoteArgs {
 
 /// Pulls `remote` into `dir` with a progress bar.
 pub(crate) fn pull(remote: &Remote, dir: &Path) -> anyhow::Result<remote::PullSummary> {
-    pull_with(remote, dir, PullFiles::All)
-}
-
-fn pull_with(remote: &Remote, dir: &Path, files: PullFiles) -> anyhow::Result<remote::PullSummary> {
     let bar = super::progress::bar(0, "episodes");
-    let result = remote::pull_with(remote, dir, files, &|| bar.inc(1));
+    let result = remote::pull(remote, dir, &|| bar.inc(1));
     bar.finish_and_clear();
     let s = result
         .map_err(object_hint)

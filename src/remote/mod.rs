@@ -190,11 +190,10 @@ impl fmt::Debug for Remote {
     }
 }
 
-/// One object of a listing: its path inside the dataset, its size and when it was written.
+/// One object of a listing: its path inside the dataset and when it was written.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Listed {
     pub rel: String,
-    pub size_bytes: u64,
     pub last_modified: std::time::SystemTime,
 }
 
@@ -383,7 +382,6 @@ impl Remote {
                 let full = meta.location.to_string();
                 full.get(skip..).map(|rel| Listed {
                     rel: rel.to_string(),
-                    size_bytes: meta.size,
                     last_modified: std::time::SystemTime::from(meta.last_modified),
                 })
             })

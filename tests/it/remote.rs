@@ -140,36 +140,30 @@ fn record_args<'a>(episodes: &'a str, seed: &'a str, out: &'a str) -> Vec<&'a st
     ]
 }
 
+/// The names in a directory, sorted.
+fn names(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    v.sort();
+    v
+}
+
 /// Asserts that the episode directories of two datasets hold the same files, byte for byte.
 fn assert_same_episodes(a: &Path, b: &Path) {
-    let names = |d: &Path| {
-        let mut v: Vec<String> = std::fs::read_dir(d.join("episodes"))
-            .unwrap()
-            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-            .collect();
-        v.sort();
-        v
-    };
-    let eps = names(a);
-    assert_eq!(eps, names(b), "{} vs {}", a.display(), b.display());
+    let (a, b) = (a.join("episodes"), b.join("episodes"));
+    let eps = names(&a);
+    assert_eq!(eps, names(&b), "{} vs {}", a.display(), b.display());
     assert!(!eps.is_empty());
     for ep in eps {
-        let (da, db) = (a.join("episodes").join(&ep), b.join("episodes").join(&ep));
-        let mut files: Vec<_> = std::fs::read_dir(&da)
-            .unwrap()
-            .map(|e| e.unwrap().file_name())
-            .collect();
-        files.sort();
-        let mut files_b: Vec<_> = std::fs::read_dir(&db)
-            .unwrap()
-            .map(|e| e.unwrap().file_name())
-            .collect();
-        files_b.sort();
-        assert_eq!(files, files_b, "{ep}");
+        let (da, db) = (a.join(&ep), b.join(&ep));
+        let files = names(&da);
+        assert_eq!(files, names(&db), "{ep}");
         for f in files {
             assert!(
                 std::fs::read(da.join(&f)).unwrap() == std::fs::read(db.join(&f)).unwrap(),
-                "{ep}/{f:?} differs"
+                "{ep}/{f} differs"
             );
         }
     }
@@ -443,6 +437,31 @@ fn hostile_remote_names_and_in_place_verbs_are_refused() {
             "{err}"
         );
     }
+    // A push over a prefix holding another dataset, and of a compacted dataset, write nothing.
+    let other = s3.dir("other");
+    s3.ok(&record_args("1", "3", other.to_str().unwrap()));
+    let keys = s3.keys("hostile");
+    let (code, _, err) = s3.hbl(&["store", "push", other.to_str().unwrap(), &url]);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("is not this one (its manifest differs)"),
+        "{err}"
+    );
+    assert_eq!(s3.keys("hostile"), keys);
+    s3.ok(&["store", "compact", other.to_str().unwrap()]);
+    let (code, _, err) = s3.hbl(&[
+        "store",
+        "push",
+        other.to_str().unwrap(),
+        &s3.url("compacted"),
+    ]);
+    assert_eq!(code, 2);
+    assert!(err.contains("episode 0 is compacted"), "{err}");
+    assert!(s3.keys("compacted").is_empty());
+    // Pulling into a directory that holds another dataset is refused.
+    let (code, _, err) = s3.hbl(&["store", "pull", &url, other.to_str().unwrap()]);
+    assert_eq!(code, 2);
+    assert!(err.contains("holds another dataset than"), "{err}");
     let (code, _, err) = s3.hbl(&["store", "info", "s3:///nobucket"]);
     assert_eq!(code, 2);
     assert!(err.contains("names no bucket"), "{err}");
