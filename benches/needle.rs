@@ -123,8 +123,11 @@ fn main() {
                 return f64::NAN;
             };
             // One shared table read at a different offset per slot keeps the harness's own
-            // memory traffic small.
-            let table = actions(4096, 7);
+            // memory traffic small; its length is a power of two so that the offset is a
+            // mask, not a division (the harness runs on one thread between the steps, so its
+            // cost would count against the scaling).
+            const TABLE_LEN: usize = 4096;
+            let table = actions(TABLE_LEN, 7);
             let mut row = vec![0u32; n_envs];
             let mut steps = 0u64;
             let start = Instant::now();
@@ -132,7 +135,7 @@ fn main() {
             while start.elapsed() < MEASURE {
                 for _ in 0..64 {
                     for (i, slot) in row.iter_mut().enumerate() {
-                        *slot = table[(t + 97 * i) % table.len()];
+                        *slot = table[(t + 97 * i) & (TABLE_LEN - 1)];
                     }
                     t += 1;
                     if venv.step(&row).is_err() {

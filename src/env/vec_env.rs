@@ -49,7 +49,6 @@ impl VecStep {
 
 struct Slot {
     env: Box<dyn Env>,
-    error: Option<EnvError>,
     slot_seed: u64,
     episode_index: u64,
     episode_seed: u64,
@@ -110,7 +109,6 @@ impl VecEnv {
             .enumerate()
             .map(|(i, env)| Slot {
                 env,
-                error: None,
                 slot_seed: slot_seed(run_seed, i),
                 episode_index: 0,
                 episode_seed: 0,
@@ -172,29 +170,35 @@ impl VecEnv {
             )));
         }
         // One contiguous run of slots per thread: env steps are short, so finer splitting
-        // costs more in stealing than it gains in balance. Each slot keeps its own error, so
-        // the one reported is the lowest slot's whatever the scheduling.
+        // costs more in stealing than it gains in balance. Each run returns its lowest
+        // failing slot's error and the lowest of those is kept, so the error reported is the
+        // lowest slot's whatever the scheduling, and a step without error makes no second
+        // pass over the slots.
         let chunk = self
             .slots
             .len()
             .div_ceil(rayon::current_num_threads().max(1))
             .max(1);
-        self.slots
+        let failed = self
+            .slots
             .par_chunks_mut(chunk)
             .zip(actions.par_chunks(chunk))
-            .for_each(|(slots, actions)| {
-                for (slot, &a) in slots.iter_mut().zip(actions) {
-                    slot.error = slot.step(a).err();
+            .enumerate()
+            .filter_map(|(run, (slots, actions))| {
+                let mut first = None;
+                for (k, (slot, &a)) in slots.iter_mut().zip(actions).enumerate() {
+                    if let Err(err) = slot.step(a) {
+                        first.get_or_insert((run * chunk + k, err));
+                    }
                 }
-            });
-        self.results_valid = true;
-        if let Some(err) = self.slots.iter_mut().find_map(|s| s.error.take()) {
+                first
+            })
+            .min_by_key(|(slot, _)| *slot);
+        if let Some((_, err)) = failed {
             self.results_valid = false;
-            for slot in &mut self.slots {
-                slot.error = None;
-            }
             return Err(err);
         }
+        self.results_valid = true;
         Ok(self.slots.iter().map(|s| &s.result).collect())
     }
 }

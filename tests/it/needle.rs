@@ -580,6 +580,39 @@ fn vec_env_slots_match_single_env_runs() {
     }
 }
 
+#[test]
+fn vec_env_reports_the_lowest_failing_slot_for_any_thread_count() {
+    let n_actions = hbl::sim::needle::action_spec().n_actions();
+    for threads in [1, 2] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("pool");
+        pool.install(|| {
+            let envs: Vec<Box<dyn Env>> = (0..6)
+                .map(|_| make_env("needle:random", ObsMode::State).expect("env"))
+                .collect();
+            let mut venv = VecEnv::new(envs, 3).expect("venv");
+            // Slots 2 and 5 fail, with different out-of-range actions, one in each half.
+            let actions = [0, 0, n_actions + 2, 0, 0, n_actions + 5];
+            match venv.step(&actions) {
+                Err(EnvError::ActionOutOfRange { index, .. }) => {
+                    assert_eq!(
+                        index,
+                        n_actions + 2,
+                        "{threads} threads: not slot 2's error"
+                    )
+                }
+                Err(other) => panic!("{threads} threads: another error {other}"),
+                Ok(_) => panic!("{threads} threads: out-of-range actions accepted"),
+            }
+            // A step with valid actions goes on after the error.
+            let steps = venv.step(&[0; 6]).expect("a valid step after an error");
+            assert_eq!(steps.len(), 6);
+        });
+    }
+}
+
 /// Runs a level file as an environment with the expert to the end of an episode, and renders.
 fn run_level_with_the_expert(path: &Path) {
     let name = format!("needle:file={}", path.display());
