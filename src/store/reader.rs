@@ -39,6 +39,9 @@ pub struct Dataset {
     shards: Arc<ShardCache>,
     /// Where listed files not on disk come from (a lazily mirrored remote dataset).
     source: Option<Arc<dyn FileSource>>,
+    /// The step-table schema of the manifest's environment, built once: an episode read
+    /// otherwise spent a fifth of its time building it (many small allocations).
+    steps_schema: SchemaRef,
 }
 
 /// A table of an episode, wherever it is stored.
@@ -139,6 +142,7 @@ impl Dataset {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
                 return Ok(Dataset {
                     dir: dir.to_path_buf(),
+                    steps_schema: tables::steps_schema(&manifest.env),
                     manifest,
                     episodes: vec![],
                     damaged: vec![],
@@ -205,6 +209,7 @@ impl Dataset {
         }
         Ok(Dataset {
             dir: dir.to_path_buf(),
+            steps_schema: tables::steps_schema(&manifest.env),
             manifest,
             episodes: complete,
             damaged,
@@ -326,7 +331,7 @@ impl Dataset {
             let (name, schema) = match table {
                 Table::Steps => (
                     manifest::steps_file().to_string(),
-                    tables::steps_schema(&self.manifest.env),
+                    self.steps_schema.clone(),
                 ),
                 Table::Reward(v) => (manifest::reward_file(v), tables::reward_schema()),
                 Table::FrameIndex(cam) => (
@@ -364,17 +369,15 @@ impl Dataset {
                     c.row_offset, c.rows, c.shard, m.row_offset, m.rows, record.length
                 )));
             }
-            let (name, schema): (String, SchemaRef) = match table {
-                Table::Steps => (
-                    manifest::steps_file().to_string(),
-                    tables::steps_schema(&self.manifest.env),
-                ),
+            let frame_index_file;
+            let (name, schema): (&str, SchemaRef) = match table {
+                Table::Steps => (manifest::steps_file(), self.steps_schema.clone()),
                 Table::Reward(v) => (
                     shard
                         .rewards
                         .get(v)
                         .filter(|_| shard.has_reward(member, v))
-                        .map(|r| r.file.clone())
+                        .map(|r| r.file.as_str())
                         .ok_or_else(|| {
                             bad(format!(
                                 "shard {} holds no reward version {v:?} for it",
@@ -383,12 +386,15 @@ impl Dataset {
                         })?,
                     tables::reward_schema(),
                 ),
-                Table::FrameIndex(cam) => (
-                    manifest::frame_index_file(cam),
-                    tables::shard_frame_index_schema(),
-                ),
+                Table::FrameIndex(cam) => {
+                    frame_index_file = manifest::frame_index_file(cam);
+                    (
+                        frame_index_file.as_str(),
+                        tables::shard_frame_index_schema(),
+                    )
+                }
             };
-            let (path, batches) = handle.read(&name, &schema, member, columns)?;
+            let (path, batches) = handle.read(name, &schema, member, columns)?;
             if let Table::FrameIndex(_) = table {
                 tables::check_episode_id(&batches, id)
                     .map_err(|e| StoreError::parquet(&path, e))?;

@@ -36,7 +36,7 @@ pub(crate) struct ShardCache {
 
 #[derive(Default)]
 struct Inner {
-    map: HashMap<String, (Arc<ShardHandle>, u64)>,
+    map: HashMap<String, (Arc<ShardHandle>, u64), foldhash::fast::RandomState>,
     clock: u64,
 }
 
@@ -119,7 +119,7 @@ pub(crate) struct ShardHandle {
     /// Row group of each member, and the first row of each row group.
     group_of: Vec<usize>,
     group_first_row: Vec<u64>,
-    tables: Mutex<HashMap<String, Arc<OpenTable>>>,
+    tables: Mutex<HashMap<String, Arc<OpenTable>, foldhash::fast::RandomState>>,
     /// Held while a footer loads, so threads reading one shard load it once.
     loading: Mutex<()>,
 }
@@ -165,7 +165,7 @@ impl ShardHandle {
             manifest_bytes,
             group_of,
             group_first_row,
-            tables: Mutex::new(HashMap::new()),
+            tables: Mutex::new(HashMap::default()),
             loading: Mutex::new(()),
         })
     }
@@ -276,13 +276,20 @@ impl ShardHandle {
                 message: format!("no member {member}"),
             })?;
         let g = self.group_of[member];
-        let key = (
-            g,
-            columns.map(|c| c.iter().map(|s| s.to_string()).collect()),
-        );
+        // Compared without building the key: most reads of a scan hit the cache.
+        let is_key = |(group, projection): &DecodedKey| {
+            *group == g
+                && match (projection, columns) {
+                    (None, None) => true,
+                    (Some(have), Some(want)) => {
+                        have.iter().map(String::as_str).eq(want.iter().copied())
+                    }
+                    _ => false,
+                }
+        };
         let cached = {
             let mut decoded = lock(&t.decoded);
-            match decoded.iter().position(|(k, _)| *k == key) {
+            match decoded.iter().position(|(k, _)| is_key(k)) {
                 Some(i) => {
                     let hit = decoded.remove(i);
                     let batch = hit.1.clone();
@@ -325,6 +332,10 @@ impl ShardHandle {
                 if decoded.len() >= DECODED_PER_TABLE {
                     decoded.remove(0);
                 }
+                let key = (
+                    g,
+                    columns.map(|c| c.iter().map(|s| s.to_string()).collect()),
+                );
                 decoded.push((key, batch.clone()));
                 batch
             }
