@@ -261,6 +261,42 @@ fn state_read(dir: &std::path::Path) -> (f64, f64, f64) {
     (open_s, first, steady)
 }
 
+/// pyarrow's and DuckDB's reads of the observation column of the same shard tables
+/// (python/bench/state_read.py, run by the project's `.venv` Python), one line each, or a line
+/// saying why they were not measured.
+fn state_read_peers(dir: &std::path::Path) -> Vec<String> {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let python = root.join(".venv/bin/python");
+    if !python.exists() {
+        return vec![format!(
+            "peers not measured: {} is missing (scripts/setup.sh installs it)",
+            python.display()
+        )];
+    }
+    let out = std::process::Command::new(&python)
+        .arg(root.join("python/bench/state_read.py"))
+        .arg(dir)
+        .output();
+    match out {
+        Ok(o) if o.status.success() => String::from_utf8_lossy(&o.stdout)
+            .lines()
+            .filter_map(|l| l.strip_prefix("peer "))
+            .map(|l| match l.rsplit_once(": ") {
+                Some((name, rates)) => match rates.split_once(' ') {
+                    Some((lo, hi)) => format!("{name} {lo}-{hi} (observation column, no checksum)"),
+                    None => format!("{name}: {rates}"),
+                },
+                None => l.to_string(),
+            })
+            .collect(),
+        Ok(o) => vec![format!(
+            "peers not measured: python/bench/state_read.py failed: {}",
+            String::from_utf8_lossy(&o.stderr).trim()
+        )],
+        Err(e) => vec![format!("peers not measured: {}: {e}", python.display())],
+    }
+}
+
 /// Full step-table reads (every column, decoded and checked) of a fresh `Dataset`, steps/s.
 fn columns_read(dir: &std::path::Path) -> f64 {
     let ds = Dataset::open(dir).expect("open");
@@ -321,6 +357,11 @@ fn compaction(policy: &str) {
     let compact_s = t.elapsed().as_secs_f64();
     let (lo_open, lo_first, lo_steady) = state_read(&loose);
     let (pk_open, pk_first, pk_steady) = state_read(&packed);
+    // Two more fresh first passes over the compacted copy, for a range beside the peers'.
+    let pk_firsts: Vec<f64> = std::iter::once(pk_first)
+        .chain((0..2).map(|_| state_read(&packed).1))
+        .collect();
+    let peers = state_read_peers(&packed);
     let (lo_cols, pk_cols) = (columns_read(&loose), columns_read(&packed));
     // Reshape copies, so both runs start from the same state.
     let (loose_r, packed_r) = (tmp.path().join("loose-r"), tmp.path().join("packed-r"));
@@ -359,6 +400,18 @@ fn compaction(policy: &str) {
         "                      compacted {pk_first:>6.0} steps/s first pass, {pk_steady:>10.0} steps/s repeated (open {:.0} ms)",
         pk_open * 1e3
     );
+    let (lo, hi) = pk_firsts
+        .iter()
+        .fold((f64::INFINITY, 0f64), |(lo, hi), &r| (lo.min(r), hi.max(r)));
+    println!(
+        "  compacted state-only read against peers on the same shard tables (steps/s, min-max of 3):"
+    );
+    println!(
+        "                      hbl {lo:.0}-{hi:.0} (fresh Dataset, one episode at a time, SHA-256 of each row group checked)"
+    );
+    for line in peers {
+        println!("                      {line}");
+    }
     println!(
         "  full step table:    loose {lo_cols:>10.0} steps/s, compacted {pk_cols:>10.0} steps/s (first pass)"
     );
