@@ -89,9 +89,13 @@ pub fn pull_with(
             .ok_or_else(|| RemoteError::NotADataset {
                 url: url.to_string(),
             })?;
-    prepare_dir(dir, &manifest_bytes, &url.to_string())?;
+    let replace_manifest = prepare_dir(dir, &manifest_bytes, &url.to_string())?;
     // Checks the remote manifest as any manifest is checked (version, spec, names).
     let writer = lock_mirror(dir)?;
+    if replace_manifest {
+        // A local append noted itself in the provenance: the remote's manifest wins.
+        manifest::write_atomic(&dir.join(manifest::MANIFEST_FILE), &manifest_bytes)?;
+    }
     let mut summary = PullSummary {
         url: url.to_string(),
         dir: dir.to_path_buf(),
@@ -170,46 +174,97 @@ fn lock_mirror(dir: &Path) -> Result<store::DatasetWriter> {
 }
 
 /// Creates `dir` with the remote's manifest, or checks that it mirrors that manifest already.
-fn prepare_dir(dir: &Path, manifest_bytes: &Bytes, url: &str) -> Result<()> {
+/// True when the mirror's manifest is another version of the remote's (a local append noted
+/// itself in its provenance) and is to be replaced by the remote's, under the mirror's lock.
+fn prepare_dir(dir: &Path, manifest_bytes: &Bytes, url: &str) -> Result<bool> {
     let manifest_path = dir.join(manifest::MANIFEST_FILE);
-    match fs::read(&manifest_path) {
-        Ok(local) if local == manifest_bytes.as_ref() => return Ok(()),
-        Ok(local) if super::same_dataset(&local, manifest_bytes) => {
-            // A local append noted itself in the provenance: the remote's manifest wins.
-            manifest::write_atomic(&manifest_path, manifest_bytes)?;
-            return Ok(());
+    // Twice at most: a mirror created by another process meanwhile is read on the second.
+    for _ in 0..2 {
+        match fs::read(&manifest_path) {
+            Ok(local) if local == manifest_bytes.as_ref() => return Ok(false),
+            Ok(local) if super::same_dataset(&local, manifest_bytes) => return Ok(true),
+            Ok(_) => {
+                return Err(RemoteError::MirrorOfOther {
+                    url: url.to_string(),
+                    dir: dir.to_path_buf(),
+                });
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => {
+                return Err(RemoteError::io(
+                    "reading the mirror's manifest",
+                    &manifest_path,
+                    e,
+                ));
+            }
         }
-        Ok(_) => {
-            return Err(RemoteError::MirrorOfOther {
-                url: url.to_string(),
-                dir: dir.to_path_buf(),
-            });
-        }
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-        Err(e) => {
-            return Err(RemoteError::io(
-                "reading the mirror's manifest",
-                &manifest_path,
-                e,
-            ));
+        if create_mirror(dir, manifest_bytes)? {
+            return Ok(false);
         }
     }
+    Err(RemoteError::io(
+        "reading the mirror's manifest",
+        &manifest_path,
+        std::io::Error::other("another process created and removed the mirror meanwhile"),
+    ))
+}
+
+/// Creates an empty mirror (its directories and the remote's manifest) beside `dir` and renames
+/// it into place, so that another process finds either no mirror or a whole one — never a
+/// directory without its manifest, and it takes the mirror's lock only once the manifest is
+/// there. False when another process's mirror appeared at `dir` first.
+fn create_mirror(dir: &Path, manifest_bytes: &Bytes) -> Result<bool> {
+    let has_manifest = || dir.join(manifest::MANIFEST_FILE).exists();
     let not_empty = fs::read_dir(dir).is_ok_and(|mut entries| entries.next().is_some());
     if not_empty {
+        if has_manifest() {
+            return Ok(false);
+        }
         return Err(RemoteError::Store(store::StoreError::AlreadyExists {
             path: dir.to_path_buf(),
         }));
     }
-    for sub in [
-        manifest::EPISODES_DIR,
-        manifest::DELETED_DIR,
-        manifest::STAGING_DIR,
-    ] {
-        let p = dir.join(sub);
-        fs::create_dir_all(&p).map_err(|e| RemoteError::io("creating the mirror", &p, e))?;
+    let parent = match dir.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => Path::new(".").to_path_buf(),
+    };
+    fs::create_dir_all(&parent)
+        .map_err(|e| RemoteError::io("creating the mirror's parent", &parent, e))?;
+    let name = dir
+        .file_name()
+        .map_or_else(|| "mirror".into(), |n| n.to_string_lossy().into_owned());
+    // Unique to this process and call: threads of one process may create one mirror at once.
+    static CALLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let staged = parent.join(format!(".{name}.creating-{}-{call}", std::process::id()));
+    let built = (|| -> Result<()> {
+        if staged.exists() {
+            fs::remove_dir_all(&staged)
+                .map_err(|e| RemoteError::io("removing a half-created mirror", &staged, e))?;
+        }
+        for sub in [
+            manifest::EPISODES_DIR,
+            manifest::DELETED_DIR,
+            manifest::STAGING_DIR,
+        ] {
+            let p = staged.join(sub);
+            fs::create_dir_all(&p).map_err(|e| RemoteError::io("creating the mirror", &p, e))?;
+        }
+        manifest::write_atomic(&staged.join(manifest::MANIFEST_FILE), manifest_bytes)?;
+        Ok(())
+    })();
+    // Renaming onto an empty directory replaces it; onto another process's mirror it fails.
+    let renamed = built.and_then(|()| {
+        fs::rename(&staged, dir)
+            .map_err(|e| RemoteError::io("moving the new mirror into place", dir, e))
+    });
+    match renamed {
+        Ok(()) => Ok(true),
+        Err(e) => {
+            let _ = fs::remove_dir_all(&staged);
+            if has_manifest() { Ok(false) } else { Err(e) }
+        }
     }
-    manifest::write_atomic(&manifest_path, manifest_bytes)?;
-    Ok(())
 }
 
 enum Fetched {
@@ -473,5 +528,87 @@ impl store::FileSource for RemoteSource {
             .and_then(|bytes| write_into_place(dest, &bytes));
         tracing::debug!(episode = id, file = %entry.name, ok = fetched.is_ok(), "fetched from {}", self.remote.url());
         fetched.map_err(|e| e.to_string())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn manifest_of(name: &str) -> Bytes {
+        Bytes::from(format!("{{\"name\": \"{name}\"}}"))
+    }
+
+    fn leftovers(parent: &Path) -> Vec<String> {
+        fs::read_dir(parent)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.contains(".creating-"))
+            .collect()
+    }
+
+    #[test]
+    fn a_new_mirror_appears_whole_and_leaves_nothing_beside_it() {
+        let tmp = tempfile::tempdir().unwrap();
+        let bytes = manifest_of("a");
+        // An empty directory (as the CLI creates it) and one that does not exist yet.
+        let empty = tmp.path().join("empty");
+        fs::create_dir_all(&empty).unwrap();
+        for dir in [empty, tmp.path().join("absent")] {
+            assert!(!prepare_dir(&dir, &bytes, "s3://b/p").unwrap());
+            assert_eq!(fs::read(dir.join(manifest::MANIFEST_FILE)).unwrap(), bytes);
+            for sub in [
+                manifest::EPISODES_DIR,
+                manifest::DELETED_DIR,
+                manifest::STAGING_DIR,
+            ] {
+                assert!(dir.join(sub).is_dir(), "{sub} missing in {}", dir.display());
+            }
+            // Found again: the same manifest, nothing to replace.
+            assert!(!prepare_dir(&dir, &bytes, "s3://b/p").unwrap());
+        }
+        assert_eq!(leftovers(tmp.path()), Vec::<String>::new());
+    }
+
+    #[test]
+    fn a_mirror_made_by_another_process_first_is_used_and_a_foreign_directory_refused() {
+        let tmp = tempfile::tempdir().unwrap();
+        let bytes = manifest_of("a");
+        let dir = tmp.path().join("m");
+        assert!(create_mirror(&dir, &bytes).unwrap());
+        // The loser of the race finds the winner's mirror and does not touch it.
+        fs::write(dir.join("marker"), b"winner").unwrap();
+        assert!(!create_mirror(&dir, &bytes).unwrap());
+        assert_eq!(fs::read(dir.join("marker")).unwrap(), b"winner");
+        let foreign = tmp.path().join("foreign");
+        fs::create_dir_all(&foreign).unwrap();
+        fs::write(foreign.join("notes.txt"), b"mine").unwrap();
+        match prepare_dir(&foreign, &bytes, "s3://b/p") {
+            Err(RemoteError::Store(store::StoreError::AlreadyExists { path })) => {
+                assert_eq!(path, foreign)
+            }
+            other => panic!("a non-empty directory without a manifest: {other:?}"),
+        }
+        assert_eq!(fs::read(foreign.join("notes.txt")).unwrap(), b"mine");
+        assert_eq!(leftovers(tmp.path()), Vec::<String>::new());
+    }
+
+    #[test]
+    fn readers_creating_one_mirror_at_once_all_find_it_whole() {
+        let tmp = tempfile::tempdir().unwrap();
+        let bytes = manifest_of("a");
+        let dir = tmp.path().join("m");
+        fs::create_dir_all(&dir).unwrap();
+        let results: Vec<Result<bool>> = std::thread::scope(|s| {
+            let handles: Vec<_> = (0..8)
+                .map(|_| s.spawn(|| prepare_dir(&dir, &bytes, "s3://b/p")))
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        for r in results {
+            assert!(!r.unwrap(), "the manifest is the remote's");
+        }
+        assert_eq!(fs::read(dir.join(manifest::MANIFEST_FILE)).unwrap(), bytes);
+        assert_eq!(leftovers(tmp.path()), Vec::<String>::new());
     }
 }
