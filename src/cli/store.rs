@@ -263,7 +263,7 @@ fn verify_remote(
             println!("leftover: {l}");
         }
         println!(
-            "{}: {} of {} episodes intact, {} objects ({} bytes) verified, {} problems, {} leftovers{}",
+            "{}: {} of {} episodes intact, {} objects ({} bytes) verified, {} problems, {} leftovers{}; {} episodes added to the mirror {}",
             if report.is_ok() { "ok" } else { "FAILED" },
             report.episodes_ok,
             report.episodes_checked,
@@ -282,7 +282,9 @@ fn verify_remote(
                 String::new()
             } else {
                 " (a killed upload's; hint: --clean removes them)".to_string()
-            }
+            },
+            report.episodes_mirrored,
+            mirror.display()
         );
     }
     Ok(if report.is_ok() {

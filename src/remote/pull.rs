@@ -82,7 +82,16 @@ pub fn pull_with(
     files: PullFiles,
     on_episode: &dyn Fn(),
 ) -> Result<PullSummary> {
-    let url = remote.url().clone();
+    let writer = lock_for_pull(remote, dir)?;
+    let summary = pull_locked(remote, dir, files, on_episode)?;
+    drop(writer);
+    Ok(summary)
+}
+
+/// Makes `dir` the mirror of `remote` (created, or checked to mirror it) and takes its lock:
+/// what a pull holds while it writes into the mirror.
+pub(super) fn lock_for_pull(remote: &Remote, dir: &Path) -> Result<store::DatasetWriter> {
+    let url = remote.url();
     let manifest_bytes =
         remote
             .get(manifest::MANIFEST_FILE)?
@@ -96,6 +105,17 @@ pub fn pull_with(
         // A local append noted itself in the provenance: the remote's manifest wins.
         manifest::write_atomic(&dir.join(manifest::MANIFEST_FILE), &manifest_bytes)?;
     }
+    Ok(writer)
+}
+
+/// The pull into `dir`, whose lock the caller holds (`lock_for_pull`).
+pub(super) fn pull_locked(
+    remote: &Remote,
+    dir: &Path,
+    files: PullFiles,
+    on_episode: &dyn Fn(),
+) -> Result<PullSummary> {
+    let url = remote.url().clone();
     let mut summary = PullSummary {
         url: url.to_string(),
         dir: dir.to_path_buf(),
@@ -147,7 +167,6 @@ pub fn pull_with(
     if let Some(card) = remote.get(store::CARD_FILE)? {
         manifest::write_atomic(&dir.join(store::CARD_FILE), &card)?;
     }
-    drop(writer);
     Ok(summary)
 }
 
@@ -426,23 +445,44 @@ fn fetch_episode(
             PullFiles::All => complete_episode(remote, &target, id, &record),
         };
     }
+    let wanted: Vec<&store::FileEntry> = match files {
+        PullFiles::All => record.files.iter().collect(),
+        PullFiles::CommitRecordsOnly => Vec::new(),
+    };
+    let checked = wanted
+        .iter()
+        .zip(checked_objects(remote, id, &wanted)?)
+        .map(|(f, bytes)| Ok((*f, bytes?)))
+        .collect::<Result<Vec<_>>>()?;
+    let bytes = checked.iter().map(|(_, b)| b.len() as u64).sum();
+    store_episode(dir, id, &commit, &checked)?;
+    Ok(Fetched::Downloaded {
+        files: wanted.len(),
+        bytes,
+    })
+}
+
+/// Puts episode `id` into the mirror `dir` (whose lock the caller holds) with its commit record
+/// and the files given, already checked against it: staged, synced, then renamed into place over
+/// any stale copy. Files the record lists but `files` lacks are fetched when read.
+pub(super) fn store_episode(
+    dir: &Path,
+    id: u64,
+    commit: &Bytes,
+    files: &[(&store::FileEntry, Bytes)],
+) -> Result<()> {
+    let ep = manifest::episode_dir_name(id);
+    let target = manifest::episodes_dir(dir).join(&ep);
     let staging = dir.join(manifest::STAGING_DIR).join(format!("pull-{ep}"));
     if staging.exists() {
         fs::remove_dir_all(&staging)
             .map_err(|e| RemoteError::io("clearing a staged download", &staging, e))?;
     }
     fs::create_dir_all(&staging).map_err(|e| RemoteError::io("staging a download", &staging, e))?;
-    let wanted: Vec<&store::FileEntry> = match files {
-        PullFiles::All => record.files.iter().collect(),
-        PullFiles::CommitRecordsOnly => Vec::new(),
-    };
-    let mut bytes_total = 0;
-    for (f, bytes) in wanted.iter().zip(checked_objects(remote, id, &wanted)?) {
-        let bytes = bytes?;
-        bytes_total += bytes.len() as u64;
-        manifest::write_synced(&staging.join(&f.name), &bytes)?;
+    for (f, bytes) in files {
+        manifest::write_synced(&staging.join(&f.name), bytes)?;
     }
-    manifest::write_synced(&staging.join(manifest::COMMIT_FILE), &commit)?;
+    manifest::write_synced(&staging.join(manifest::COMMIT_FILE), commit)?;
     manifest::sync_dir(&staging)?;
     if target.exists() {
         fs::remove_dir_all(&target)
@@ -451,10 +491,23 @@ fn fetch_episode(
     fs::rename(&staging, &target)
         .map_err(|e| RemoteError::io("committing a downloaded episode", &target, e))?;
     manifest::sync_dir(&manifest::episodes_dir(dir))?;
-    Ok(Fetched::Downloaded {
-        files: wanted.len(),
-        bytes: bytes_total,
-    })
+    Ok(())
+}
+
+/// Whether the mirror `dir` holds episode `id` with this commit record and every file it lists
+/// at its size.
+pub(super) fn mirrored_whole(
+    dir: &Path,
+    id: u64,
+    commit: &Bytes,
+    record: &store::CommitRecord,
+) -> bool {
+    let target = manifest::episodes_dir(dir).join(manifest::episode_dir_name(id));
+    fs::read(target.join(manifest::COMMIT_FILE)).is_ok_and(|local| local == commit.as_ref())
+        && record
+            .files
+            .iter()
+            .all(|f| fs::metadata(target.join(&f.name)).is_ok_and(|m| m.len() == f.size_bytes))
 }
 
 /// Downloads the files a mirrored episode lacks (fetched lazily so far, or evicted from the

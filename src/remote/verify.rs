@@ -10,8 +10,8 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use super::pull::{
-    checked_objects, commit_rel, committed_episodes, for_each_live_commit, remote_commit,
-    remote_tombstones,
+    checked_objects, commit_rel, committed_episodes, for_each_live_commit, lock_for_pull,
+    mirrored_whole, pull_locked, remote_commit, remote_tombstones, store_episode,
 };
 use super::{CLAIMS_DIR, Remote, RemoteError, Result};
 use crate::store::{self, CommitRecord, Problem, manifest};
@@ -32,6 +32,9 @@ pub struct RemoteVerifyReport {
     /// How many `clean` kept because they are younger than its minimum age: an upload may
     /// still be on its way to their commit record.
     pub leftovers_recent: usize,
+    /// Episodes the mirror lacked, put into it from the bytes just checked (not downloaded
+    /// a second time by the pull that brings the mirror up to date).
+    pub episodes_mirrored: usize,
     /// Ids claimed by a writer that never committed them: never reused, harmless.
     pub unused_claims: Vec<u64>,
     pub problems: Vec<Problem>,
@@ -68,17 +71,33 @@ pub fn verify(
         url: url.to_string(),
         ..RemoteVerifyReport::default()
     };
+    // The mirror is locked throughout: an episode checked whole goes into it from the bytes
+    // just hashed, so the pull at the end downloads none of it again.
+    let writer = lock_for_pull(remote, mirror)?;
     let tombstones = remote_tombstones(remote)?;
     let committed = committed_episodes(remote)?;
     // Each live episode's commit record, read once (None: unreadable, reported below).
     let mut records = BTreeMap::new();
     for_each_live_commit(remote, &committed, &tombstones, |id, commit| {
         report.episodes_checked += 1;
-        let record = check_episode(remote, id, commit, &mut report);
-        if record.as_ref().is_some_and(|(ok, _)| *ok) {
-            report.episodes_ok += 1;
-        }
-        records.insert(id, record.map(|(_, r)| r));
+        let record = match check_episode(remote, id, commit, &mut report) {
+            Some(Checked::Whole {
+                commit,
+                record,
+                files,
+            }) => {
+                report.episodes_ok += 1;
+                if !mirrored_whole(mirror, id, &commit, &record) {
+                    let files: Vec<_> = record.files.iter().zip(files).collect();
+                    store_episode(mirror, id, &commit, &files)?;
+                    report.episodes_mirrored += 1;
+                }
+                Some(record)
+            }
+            Some(Checked::Damaged(record)) => Some(record),
+            None => None,
+        };
+        records.insert(id, record);
         Ok(())
     })?;
     let mut leftovers = Vec::new();
@@ -122,7 +141,8 @@ pub fn verify(
         }
     }
     if report.is_ok() {
-        super::pull(remote, mirror, &|| {})?;
+        pull_locked(remote, mirror, super::PullFiles::All, &|| {})?;
+        drop(writer);
         let local = store::verify(mirror)?;
         for p in local.problems {
             let rel = p.path.strip_prefix(mirror).unwrap_or(&p.path);
@@ -132,17 +152,29 @@ pub fn verify(
     Ok(report)
 }
 
-/// Checks one committed episode's objects: its commit record (None when unreadable) and
-/// whether every object is as the record says.
+/// One committed episode's objects as checked against its commit record.
+enum Checked {
+    /// Every object as the record says: the record's bytes, the record, the objects in its order.
+    Whole {
+        commit: bytes::Bytes,
+        record: CommitRecord,
+        files: Vec<bytes::Bytes>,
+    },
+    /// A readable record with an object missing or damaged (reported).
+    Damaged(CommitRecord),
+}
+
+/// Checks one committed episode's objects (None when its commit record is unreadable); every
+/// problem found goes into `report`.
 fn check_episode(
     remote: &Remote,
     id: u64,
     commit: Option<bytes::Bytes>,
     report: &mut RemoteVerifyReport,
-) -> Option<(bool, CommitRecord)> {
+) -> Option<Checked> {
     let ep = manifest::episode_dir_name(id);
-    let record = match remote_commit(remote, id, commit) {
-        Ok((_, r)) => r,
+    let (commit, record) = match remote_commit(remote, id, commit) {
+        Ok(r) => r,
         Err(e) => {
             report.problem(remote.url().join(&commit_rel(id)), e.to_string());
             return None;
@@ -158,26 +190,31 @@ fn check_episode(
                     .join(&format!("{}/{ep}", manifest::EPISODES_DIR)),
                 e.to_string(),
             );
-            return Some((false, record));
+            return Some(Checked::Damaged(record));
         }
     };
-    let mut ok = true;
+    let mut whole = Vec::with_capacity(checked.len());
     for (f, result) in record.files.iter().zip(checked) {
         match result {
             Ok(bytes) => {
                 report.files_checked += 1;
                 report.bytes_checked += bytes.len() as u64;
+                whole.push(bytes);
             }
-            Err(RemoteError::Corrupt { message, url }) => {
-                report.problem(url, message);
-                ok = false;
-            }
+            Err(RemoteError::Corrupt { message, url }) => report.problem(url, message),
             Err(e) => {
                 let rel = format!("{}/{ep}/{}", manifest::EPISODES_DIR, f.name);
                 report.problem(remote.url().join(&rel), e.to_string());
-                ok = false;
             }
         }
     }
-    Some((ok, record))
+    if whole.len() == record.files.len() {
+        Some(Checked::Whole {
+            commit,
+            record,
+            files: whole,
+        })
+    } else {
+        Some(Checked::Damaged(record))
+    }
 }

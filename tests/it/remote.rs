@@ -211,6 +211,37 @@ fn a_recording_into_s3_is_the_local_recording_and_every_reader_verb_reads_it() {
     let verify = s3.ok(&["store", "verify", &url]);
     assert!(verify.starts_with("ok: 4 of 4 episodes intact"), "{verify}");
     assert!(verify.contains("0 leftovers"), "{verify}");
+    assert!(
+        verify.contains("; 0 episodes added to the mirror"),
+        "{verify}"
+    );
+    // Into a cold cache, every episode goes into the mirror from the bytes verify hashed (the
+    // pull after it downloads none again), and the mirror is the dataset.
+    let cold = s3.dir("cold-cache");
+    let verify = s3.ok(&[
+        "store",
+        "verify",
+        &url,
+        "--cache-dir",
+        cold.to_str().unwrap(),
+    ]);
+    assert!(verify.starts_with("ok: 4 of 4 episodes intact"), "{verify}");
+    assert!(
+        verify.contains("; 4 episodes added to the mirror"),
+        "{verify}"
+    );
+    assert_same_episodes(&local, &cold.join("s3").join(BUCKET).join("runs/a"));
+    let verify = s3.ok(&[
+        "store",
+        "verify",
+        &url,
+        "--cache-dir",
+        cold.to_str().unwrap(),
+    ]);
+    assert!(
+        verify.contains("; 0 episodes added to the mirror"),
+        "{verify}"
+    );
     let stats = s3.ok(&["store", "stats", &url, "--json"]);
     let local_stats = s3.ok(&["store", "stats", local.to_str().unwrap(), "--json"]);
     assert_eq!(stats, local_stats);
