@@ -10,6 +10,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh --system
-echo "demo: building hbl (the first build compiles its dependencies: about 10 minutes on two cores; then seconds)" >&2
+echo "demo: building hbl (the first build compiles its dependencies: about 11 minutes on two cores; then seconds)" >&2
 cargo build --release --locked
 exec ./target/release/hbl demo "$@"

@@ -35,7 +35,7 @@ if [ ! -x "$python" ]; then
   exit 2
 fi
 
-echo "setup: building the python package hbl (python/, maturin --release) and installing it into .venv (a first build compiles hbl and its dependencies, about 10 minutes on two cores, unless scripts/demo.sh built them already)" >&2
+echo "setup: building the python package hbl (python/, maturin --release) and installing it into .venv (a first build compiles hbl and its dependencies, about 11 minutes on two cores, unless scripts/demo.sh built them already)" >&2
 rm -rf "$wheel_dir"
 mkdir -p "$wheel_dir"
 # --auditwheel skip: a wheel for this machine, linking its FFmpeg, not one to publish.

@@ -15,19 +15,8 @@ from __future__ import annotations
 import argparse
 import glob
 import os
-import time
 
-
-def timed(fn, repeats: int) -> list[float]:
-    """Rows per second of `fn()` (which returns how many it read), `repeats` times after one
-    warm-up run."""
-    fn()
-    rates = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        n = fn()
-        rates.append(n / (time.perf_counter() - start))
-    return rates
+from dataset import timed  # python/bench/dataset.py, beside this script
 
 
 def main() -> None:
