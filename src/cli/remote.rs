@@ -177,7 +177,7 @@ const CREDENTIALS_HINT: &str = "the object store refused or failed a request; hi
 pub(crate) fn refuse_remote(arg: &Path, verb: &str) -> anyhow::Result<()> {
     if let Location::Remote(url) = Location::parse(arg)? {
         anyhow::bail!(
-            "{verb} changes a dataset in place, which {url} (object storage) does not allow: remote datasets only gain episodes; hint: hbl store pull {url} DIR, then {verb} DIR and hbl store push DIR to a new prefix"
+            "{verb} changes a dataset in place, which {url} (object storage) does not allow: a remote dataset gains episodes and reward versions only; hint: hbl store pull {url} DIR, then {verb} DIR and hbl store push DIR to a new prefix"
         );
     }
     Ok(())

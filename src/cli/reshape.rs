@@ -1,6 +1,7 @@
 //! `hbl reshape`: recomputes rewards from stored simulator state as a new reward version. The
 //! library's refusals of a version name get hints here in this verb's flags (`--force`,
-//! `--name`).
+//! `--name`). An `s3://` dataset is reshaped in its mirror, under the mirror's lock, and the
+//! new reward tables, commit records and manifest pushed (`remote::update_in_place`).
 
 use std::path::PathBuf;
 
@@ -17,7 +18,7 @@ pub(crate) struct Args {
     /// Reward version of the dataset's task: v1 (the live/paper reward), v2 (potential-based shaping).
     #[arg(long)]
     reward: String,
-    /// The dataset directory.
+    /// The dataset directory, or s3://bucket/prefix (reshaped in its mirror, then pushed).
     dir: PathBuf,
     /// TOML file of named parameters overriding the reward's constants.
     #[arg(long)]
@@ -28,6 +29,8 @@ pub(crate) struct Args {
     /// Replace an existing version of the same name made with other parameters.
     #[arg(long)]
     force: bool,
+    #[command(flatten)]
+    remote: super::remote::RemoteArgs,
 }
 
 pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
@@ -44,7 +47,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
             )
         }
     };
-    super::remote::refuse_remote(&args.dir, "hbl reshape")?;
+    let location = super::remote::Location::parse(&args.dir)?;
     let plan = ReshapePlan {
         dir: args.dir,
         version: args.reward,
@@ -53,9 +56,38 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         force: args.force,
     };
     let bar = progress::bar(0, "episodes");
-    let summary = reshape::reshape(&plan, &|episodes, _steps| bar.set_position(episodes))
-        .map_err(with_hint)
-        .with_context(|| format!("cannot reshape {}", plan.dir.display()))?;
+    let on_episode = |episodes, _steps| bar.set_position(episodes);
+    let (summary, pushed) = match location {
+        super::remote::Location::Local(dir) => (
+            reshape::reshape(
+                &ReshapePlan {
+                    dir,
+                    ..plan.clone()
+                },
+                &on_episode,
+            )
+            .map_err(with_hint)
+            .with_context(|| format!("cannot reshape {}", plan.dir.display()))?,
+            None,
+        ),
+        super::remote::Location::Remote(url) => {
+            if plan.force {
+                anyhow::bail!(
+                    "--force would overwrite reward tables that {url}'s commit records name, and hbl never overwrites an object a commit record names (readers may hold that record); hint: choose another --name"
+                );
+            }
+            let remote = args.remote.connect(&url)?;
+            let mirror = args.remote.mirror(&url)?;
+            let (summary, pushed) = crate::remote::update_in_place(
+                &remote,
+                &mirror,
+                |writer| reshape::reshape_with(writer, &plan, &on_episode).map_err(with_hint),
+                &|| {},
+            )
+            .with_context(|| format!("cannot reshape {url}"))?;
+            (summary, Some(pushed))
+        }
+    };
     bar.finish_and_clear();
     println!(
         "reward {} ({} {}, params sha256 {}): {} episodes, {} steps in {:.3} s ({:.0} steps/s), {} written, {} unchanged, mean return {:.4}",
@@ -71,6 +103,12 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
         summary.unchanged,
         summary.mean_return
     );
+    if let Some(p) = pushed {
+        println!(
+            "uploaded {} episodes' new files ({} files, {} bytes) to {}; {} unchanged there",
+            p.episodes_updated, p.files_uploaded, p.bytes_uploaded, p.url, p.episodes_present
+        );
+    }
     Ok(Outcome::Ok)
 }
 

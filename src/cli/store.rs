@@ -233,9 +233,10 @@ fn push(
     };
     let s = super::remote::push(dir, &remote.connect(&url)?)?;
     println!(
-        "pushed {} to {url}: {} episodes uploaded ({} files, {} bytes), {} there already",
+        "pushed {} to {url}: {} episodes uploaded, {} given new files ({} files, {} bytes), {} there already",
         dir.display(),
         s.episodes_uploaded,
+        s.episodes_updated,
         s.files_uploaded,
         s.bytes_uploaded,
         s.episodes_present

@@ -55,8 +55,18 @@ pub fn reshape(
     plan: &ReshapePlan,
     progress: super::ProgressFn<'_>,
 ) -> Result<ReshapeSummary, RecordError> {
-    let opened = open_checked(&plan.dir)?;
-    let ds = &opened.1;
+    let writer = DatasetWriter::open(&plan.dir)?;
+    reshape_with(&writer, plan, progress)
+}
+
+/// `reshape` of the dataset whose writer the caller holds (`writer.dir()`; `plan.dir` is not
+/// read): a mirror changed under its lock, then pushed (`remote::update_in_place`).
+pub fn reshape_with(
+    writer: &DatasetWriter,
+    plan: &ReshapePlan,
+    progress: super::ProgressFn<'_>,
+) -> Result<ReshapeSummary, RecordError> {
+    let ds = &open_snapshot(writer.dir())?;
     let env_name = ds.manifest().env.name.clone();
     let resolved = sim::resolve_reward(&env_name, &plan.version, plan.params.as_ref())?;
     let name = match (&plan.name, &plan.params) {
@@ -88,7 +98,7 @@ pub fn reshape(
         }
         Ok(rewards)
     };
-    write_version(&opened, version, &ids, &compute, plan.force, progress)
+    write_version(writer, ds, version, &ids, &compute, plan.force, progress)
 }
 
 /// Stores rewards computed elsewhere (by a user's reward function, from Python) as reward
@@ -103,10 +113,11 @@ pub fn store_rewards(
     force: bool,
     progress: super::ProgressFn<'_>,
 ) -> Result<ReshapeSummary, RecordError> {
-    let opened = open_checked(dir)?;
+    let writer = DatasetWriter::open(dir)?;
+    let ds = open_snapshot(dir)?;
     let mut by_id: BTreeMap<u64, &[f64]> = BTreeMap::new();
     for (id, rewards) in items {
-        opened.1.episode(*id)?;
+        ds.episode(*id)?;
         if by_id.insert(*id, rewards).is_some() {
             return Err(RecordError::Plan(format!(
                 "episode {id} is given twice: {}",
@@ -116,14 +127,13 @@ pub fn store_rewards(
     }
     let ids: Vec<u64> = by_id.keys().copied().collect();
     let compute = |id: u64| -> Result<Vec<f64>, RecordError> { Ok(by_id[&id].to_vec()) };
-    write_version(&opened, version, &ids, &compute, force, progress)
+    write_version(&writer, &ds, version, &ids, &compute, force, progress)
 }
 
-/// The dataset's writer (its lock taken first, then the read: a writer that commits episodes
-/// after our snapshot would leave them without the version registered) and a snapshot of it
-/// with no damaged episode.
-fn open_checked(dir: &Path) -> Result<(DatasetWriter, Dataset), RecordError> {
-    let writer = DatasetWriter::open(dir)?;
+/// A snapshot of the dataset at `dir` with no damaged episode, read once its writer's lock is
+/// held (the caller's: a writer that commits episodes after our snapshot would leave them
+/// without the version registered).
+fn open_snapshot(dir: &Path) -> Result<Dataset, RecordError> {
     let ds = Dataset::open(dir)?;
     if let Some((path, why)) = ds.damaged().first() {
         return Err(RecordError::Plan(format!(
@@ -132,14 +142,15 @@ fn open_checked(dir: &Path) -> Result<(DatasetWriter, Dataset), RecordError> {
             path.display()
         )));
     }
-    Ok((writer, ds))
+    Ok(ds)
 }
 
 /// Checks `version` against what the dataset holds under its name, then computes and writes
 /// the rewards of `ids` in batches that never split a shard, registers the version and notes
 /// the command in the provenance.
 fn write_version(
-    (writer, ds): &(DatasetWriter, Dataset),
+    writer: &DatasetWriter,
+    ds: &Dataset,
     version: RewardVersion,
     ids: &[u64],
     compute: &(dyn Fn(u64) -> Result<Vec<f64>, RecordError> + Sync),

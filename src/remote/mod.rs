@@ -36,11 +36,11 @@ use bytes::Bytes;
 use futures_util::{StreamExt, TryStreamExt};
 use object_store::aws::{AmazonS3Builder, S3ConditionalPut};
 use object_store::path::Path as ObjectPath;
-use object_store::{ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload};
+use object_store::{ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload, UpdateVersion};
 
 pub use cache::{TrimSummary, trim_cache};
 pub use pull::{PullFiles, PullSummary, RemoteSource, pull, pull_with};
-pub use push::{PushSummary, push};
+pub use push::{PushSummary, push, update_in_place};
 pub use verify::{RemoteVerifyReport, verify};
 
 use crate::store::StoreError;
@@ -82,6 +82,22 @@ pub enum RemoteError {
     IdTaken { id: u64, url: String },
     #[error("{message}: {url}")]
     Corrupt { message: String, url: String },
+    #[error(
+        "episode {id} differs from the remote's other than by files added ({message}); only what adds to a committed episode is uploaded over it: {url}"
+    )]
+    EpisodeDiffers {
+        id: u64,
+        message: String,
+        url: String,
+    },
+    #[error(
+        "the remote's {what} changed while this command ran (another writer); nothing of it was replaced: {url}"
+    )]
+    Changed { what: &'static str, url: String },
+    #[error(
+        "the remote holds reward versions this copy lacks ({versions}); nothing was written: {url}"
+    )]
+    ManifestBehind { versions: String, url: String },
     #[error(
         "episode {id} is compacted; only loose episodes are uploaded (shards are local files that one writer numbers): {path}"
     )]
@@ -290,6 +306,58 @@ impl Remote {
         )
     }
 
+    /// The object's bytes and its ETag, or `None` when there is none.
+    pub fn get_tagged(&self, rel: &str) -> Result<Option<(Bytes, Option<String>)>> {
+        let path = self.path(rel);
+        let got = self.runtime.block_on(async {
+            match self.store.get(&path).await {
+                Ok(r) => {
+                    let etag = r.meta.e_tag.clone();
+                    r.bytes().await.map(|b| Some((b, etag)))
+                }
+                Err(object_store::Error::NotFound { .. }) => Ok(None),
+                Err(e) => Err(e),
+            }
+        });
+        got.map_err(|e| self.object_error("reading an object", rel, e))
+    }
+
+    /// Replaces an object only while it is still the version `etag` names (`If-Match`);
+    /// `false` when it changed since (this call wrote nothing).
+    pub fn put_if_match(&self, rel: &str, bytes: Bytes, etag: &str) -> Result<bool> {
+        let mode = PutMode::Update(UpdateVersion {
+            e_tag: Some(etag.to_string()),
+            version: None,
+        });
+        self.put_conditional(rel, bytes, mode, "replacing an object if unchanged")
+    }
+
+    /// A conditional put: `false` when its condition failed (this call wrote nothing).
+    fn put_conditional(
+        &self,
+        rel: &str,
+        bytes: Bytes,
+        mode: PutMode,
+        what: &'static str,
+    ) -> Result<bool> {
+        let path = self.path(rel);
+        let options = PutOptions {
+            mode,
+            ..PutOptions::default()
+        };
+        match self
+            .runtime
+            .block_on(self.store.put_opts(&path, PutPayload::from(bytes), options))
+        {
+            Ok(_) => Ok(true),
+            Err(
+                object_store::Error::AlreadyExists { .. }
+                | object_store::Error::Precondition { .. },
+            ) => Ok(false),
+            Err(e) => Err(self.object_error(what, rel, e)),
+        }
+    }
+
     /// Writes (or overwrites) several objects, `CONCURRENT_REQUESTS` at a time.
     pub fn put_many(&self, objects: Vec<(String, Bytes)>) -> Result<()> {
         let puts = objects.into_iter().map(|(rel, bytes)| async move {
@@ -320,19 +388,7 @@ impl Remote {
     /// Writes an object only if there is none under its name (`If-None-Match: *`); `false` when
     /// one was there already (this call wrote nothing).
     pub fn put_new(&self, rel: &str, bytes: Bytes) -> Result<bool> {
-        let path = self.path(rel);
-        let options = PutOptions {
-            mode: PutMode::Create,
-            ..PutOptions::default()
-        };
-        match self
-            .runtime
-            .block_on(self.store.put_opts(&path, PutPayload::from(bytes), options))
-        {
-            Ok(_) => Ok(true),
-            Err(object_store::Error::AlreadyExists { .. }) => Ok(false),
-            Err(e) => Err(self.object_error("writing an object if absent", rel, e)),
-        }
+        self.put_conditional(rel, bytes, PutMode::Create, "writing an object if absent")
     }
 
     /// Writes `bytes` under `rel` unless an object is there: `Written` now, `SameThere` when
@@ -468,8 +524,8 @@ pub fn mirror_dir(cache_dir: &Path, url: &RemoteUrl) -> PathBuf {
 }
 
 /// Whether two manifests describe the same dataset: equal but for `provenance`, the commands
-/// that changed it (a local append notes itself there; the remote manifest, written once,
-/// keeps the first writer's).
+/// that changed it (a local append notes itself there), and `reward_versions`, which grow
+/// when a copy is reshaped (a push then adds the new versions to the remote's, see `push`).
 pub fn same_dataset(a: &[u8], b: &[u8]) -> bool {
     let parse = |bytes: &[u8]| {
         serde_json::from_slice::<serde_json::Value>(bytes)
@@ -477,6 +533,7 @@ pub fn same_dataset(a: &[u8], b: &[u8]) -> bool {
             .map(|mut v| {
                 if let Some(m) = v.as_object_mut() {
                     m.remove("provenance");
+                    m.remove("reward_versions");
                 }
                 v
             })

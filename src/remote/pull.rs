@@ -445,21 +445,39 @@ fn fetch_episode(
             PullFiles::All => complete_episode(remote, &target, id, &record),
         };
     }
-    let wanted: Vec<&store::FileEntry> = match files {
-        PullFiles::All => record.files.iter().collect(),
-        PullFiles::CommitRecordsOnly => Vec::new(),
-    };
-    let checked = wanted
-        .iter()
-        .zip(checked_objects(remote, id, &wanted)?)
-        .map(|(f, bytes)| Ok((*f, bytes?)))
-        .collect::<Result<Vec<_>>>()?;
-    let bytes = checked.iter().map(|(_, b)| b.len() as u64).sum();
+    // A changed commit record (a reward version added to the remote's) lists mostly files the
+    // mirror holds already: those that match it, hashed again, are kept, not downloaded.
+    let mut checked = Vec::with_capacity(record.files.len());
+    let mut wanted = Vec::new();
+    for f in &record.files {
+        match held_copy(&target, f) {
+            Some(bytes) => checked.push((f, bytes)),
+            None if files == PullFiles::All => wanted.push(f),
+            None => {}
+        }
+    }
+    let mut bytes = 0;
+    for (f, got) in wanted.iter().zip(checked_objects(remote, id, &wanted)?) {
+        let got = got?;
+        bytes += got.len() as u64;
+        checked.push((*f, got));
+    }
     store_episode(dir, id, &commit, &checked)?;
     Ok(Fetched::Downloaded {
         files: wanted.len(),
         bytes,
     })
+}
+
+/// The bytes of the mirror's copy of `f` in the episode directory `dir` when it is `f` (its
+/// size and SHA-256).
+fn held_copy(dir: &Path, f: &store::FileEntry) -> Option<Bytes> {
+    let path = dir.join(&f.name);
+    if fs::metadata(&path).ok()?.len() != f.size_bytes {
+        return None;
+    }
+    let bytes = fs::read(&path).ok()?;
+    (manifest::sha256_hex(&bytes) == f.sha256).then(|| Bytes::from(bytes))
 }
 
 /// Puts episode `id` into the mirror `dir` (whose lock the caller holds) with its commit record

@@ -218,26 +218,23 @@ fn a_recording_into_s3_is_the_local_recording_and_every_reader_verb_reads_it() {
     // Into a cold cache, every episode goes into the mirror from the bytes verify hashed (the
     // pull after it downloads none again), and the mirror is the dataset.
     let cold = s3.dir("cold-cache");
-    let verify = s3.ok(&[
-        "store",
-        "verify",
-        &url,
-        "--cache-dir",
-        cold.to_str().unwrap(),
-    ]);
+    let verify_cold = || {
+        s3.ok(&[
+            "store",
+            "verify",
+            &url,
+            "--cache-dir",
+            cold.to_str().unwrap(),
+        ])
+    };
+    let verify = verify_cold();
     assert!(verify.starts_with("ok: 4 of 4 episodes intact"), "{verify}");
     assert!(
         verify.contains("; 4 episodes added to the mirror"),
         "{verify}"
     );
     assert_same_episodes(&local, &cold.join("s3").join(BUCKET).join("runs/a"));
-    let verify = s3.ok(&[
-        "store",
-        "verify",
-        &url,
-        "--cache-dir",
-        cold.to_str().unwrap(),
-    ]);
+    let verify = verify_cold();
     assert!(
         verify.contains("; 0 episodes added to the mirror"),
         "{verify}"
@@ -457,17 +454,17 @@ fn hostile_remote_names_and_in_place_verbs_are_refused() {
     );
     assert!(!s3.tmp.path().join("escaped").exists());
 
-    for args in [
-        vec!["reshape", &url, "--reward", "v2"],
-        vec!["store", "compact", &url],
-    ] {
-        let (code, _, err) = s3.hbl(&args);
-        assert_eq!(code, 2, "{args:?}");
-        assert!(
-            err.contains("changes a dataset in place") && err.contains("hbl store pull"),
-            "{err}"
-        );
-    }
+    let (code, _, err) = s3.hbl(&["store", "compact", &url]);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("changes a dataset in place") && err.contains("hbl store pull"),
+        "{err}"
+    );
+    // reshape pulls first, and the hostile commit record stops it there.
+    let (code, _, err) = s3.hbl(&["reshape", &url, "--reward", "v2"]);
+    assert_eq!(code, 2);
+    assert!(err.contains("ep-000000000007/commit.json"), "{err}");
+    assert!(!s3.tmp.path().join("escaped").exists());
     // A push over a prefix holding another dataset, and of a compacted dataset, write nothing.
     let other = s3.dir("other");
     s3.ok(&record_args("1", "3", other.to_str().unwrap()));
@@ -656,4 +653,98 @@ fn shards_recorded_into_s3_merge_from_s3_into_s3_as_the_unsharded_run() {
         err.contains("holds a dataset already") && err.contains("new prefix"),
         "{err}"
     );
+}
+
+/// The episodes holding reward version `name`, as `store info --json` counts them.
+fn version_episodes(info_json: &str, name: &str) -> Option<u64> {
+    let info: serde_json::Value = serde_json::from_str(info_json).unwrap();
+    info["reward_versions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|v| v["name"] == name)
+        .map(|v| v["episodes"].as_u64().unwrap())
+}
+
+#[test]
+fn reshape_of_an_s3_dataset_adds_the_version_in_place_and_mirrors_follow() {
+    let s3 = S3Server::start();
+    let url = s3.url("shaped");
+    let local = s3.dir("local");
+    s3.ok(&record_args("4", "3", local.to_str().unwrap()));
+    s3.ok(&record_args("4", "3", &url));
+    // A mirror and a pulled copy made before the reshape.
+    let early = s3.dir("early-cache");
+    let early_arg = early.to_str().unwrap();
+    let info = s3.ok(&["store", "info", &url, "--json", "--cache-dir", early_arg]);
+    assert_eq!(version_episodes(&info, "v2"), None, "{info}");
+    let stale = s3.dir("stale");
+    s3.ok(&["store", "pull", &url, stale.to_str().unwrap()]);
+
+    let out = s3.ok(&["reshape", "--reward", "v2", &url]);
+    assert!(out.contains("4 written"), "{out}");
+    assert!(
+        out.contains("uploaded 4 episodes' new files (4 files,"),
+        "{out}"
+    );
+    let keys = s3.keys("shaped");
+    for id in 0..4 {
+        let key = format!("episodes/ep-{id:012}/reward-v2.parquet");
+        assert!(keys.contains(&key), "{key} not in {keys:?}");
+    }
+    // The same as reshaping the same recording in a directory, episode for episode.
+    s3.ok(&["reshape", "--reward", "v2", local.to_str().unwrap()]);
+    let pulled = s3.dir("pulled");
+    s3.ok(&["store", "pull", &url, pulled.to_str().unwrap()]);
+    assert_same_episodes(&local, &pulled);
+    let verify = s3.ok(&["store", "verify", &url]);
+    assert!(verify.starts_with("ok: 4 of 4 episodes intact"), "{verify}");
+    // The mirror made before reads the new version; reshaping again changes nothing.
+    let info = s3.ok(&["store", "info", &url, "--json", "--cache-dir", early_arg]);
+    assert_eq!(version_episodes(&info, "v2"), Some(4), "{info}");
+    let out = s3.ok(&["reshape", "--reward", "v2", &url]);
+    assert!(
+        out.contains("0 written") && out.contains("uploaded 0 episodes'"),
+        "{out}"
+    );
+    // --force would replace committed objects: refused before anything is read.
+    let (code, _, err) = s3.hbl(&["reshape", "--reward", "v2", "--force", &url]);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("never overwrites") && err.contains("--name"),
+        "{err}"
+    );
+
+    // A copy pulled before the reshape is behind the remote: its push writes nothing.
+    let before = s3.keys("shaped");
+    let (code, _, err) = s3.hbl(&["store", "push", stale.to_str().unwrap(), &url]);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("reward versions this copy lacks (v2)"),
+        "{err}"
+    );
+    assert_eq!(s3.keys("shaped"), before);
+    // Pulled again, it downloads the new reward tables only: its files match the new records.
+    let out = s3.ok(&["store", "pull", &url, stale.to_str().unwrap()]);
+    assert!(out.contains(": 4 downloaded (4 files,"), "{out}");
+    assert_same_episodes(&local, &stale);
+    // A copy pulled after it, reshaped under another name, pushes the new version over the
+    // committed episodes: new files and commit records, the manifest last.
+    s3.ok(&[
+        "reshape",
+        "--reward",
+        "v2",
+        "--name",
+        "v2-again",
+        pulled.to_str().unwrap(),
+    ]);
+    let out = s3.ok(&["store", "push", pulled.to_str().unwrap(), &url]);
+    assert!(
+        out.contains("0 episodes uploaded, 4 given new files (4 files,"),
+        "{out}"
+    );
+    let info = s3.ok(&["store", "info", &url, "--json", "--cache-dir", early_arg]);
+    assert_eq!(version_episodes(&info, "v2-again"), Some(4), "{info}");
+    let verify = s3.ok(&["store", "verify", &url]);
+    assert!(verify.starts_with("ok: 4 of 4 episodes intact"), "{verify}");
 }
