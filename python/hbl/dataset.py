@@ -225,13 +225,10 @@ class Dataset:
         under an existing name raise `ValueError` unless `force=True` (the live version is
         never replaced). Returns `{"episodes", "written", "unchanged"}`. An episode committed
         while `fn` runs is left without the version (`hbl store verify` names what lacks it).
+        On an `s3://` dataset the version is written into its mirror under the mirror's lock and
+        pushed as `hbl reshape s3://...` does (the new reward tables, then each commit record
+        replaced only if unchanged since, the manifest last); `force=True` is refused there.
         """
-        if self.url is not None:
-            raise ValueError(
-                f"Dataset.reshape: {self.url} is in object storage, where a dataset only gains "
-                "episodes; hint: hbl store pull it into a directory, reshape that, and hbl store "
-                "push it to a new prefix"
-            )
         if not callable(fn):
             raise TypeError(f"Dataset.reshape(fn={fn!r}): fn must be callable")
         try:
@@ -272,7 +269,7 @@ class Dataset:
             # Non-finite rewards are refused by hbl's writer, naming the episode and step.
             computed.append((e, out.tolist()))
         episodes, written, unchanged = _hbl.write_reward_version(
-            self.path, name, function, params_json, computed, force
+            self.path, name, function, params_json, computed, force, self.url
         )
         self._raw = _hbl.RawDataset(self.path)
         self.manifest = json.loads(self._raw.manifest_json)

@@ -419,9 +419,13 @@ fn serve(ds: &DatasetWriter, meta: EpisodeMeta, calls: &Receiver<Call>, answers:
 /// Stores `rewards` (`(episode id, one reward per transition)` each, computed in Python by a
 /// user's reward function) as reward version `name` of the dataset at `path`, under reward
 /// function `function` with parameters `params_json`: `hbl reshape`'s checks and crash-safe
-/// writes (`hbl::record::reshape::store_rewards`), with the GIL released. Returns the episodes
-/// given, those written and those already holding exactly these rewards.
+/// writes (`hbl::record::reshape::store_rewards`), with the GIL released. With `url` (an
+/// s3:// dataset, `path` its mirror) they are stored in the mirror under its lock and pushed
+/// (`hbl::remote::update_in_place`, as `hbl reshape s3://…`). Returns the episodes given, those
+/// written and those already holding exactly these rewards.
 #[pyfunction]
+#[pyo3(signature = (path, name, function, params_json, rewards, force, url=None))]
+#[allow(clippy::too_many_arguments)] // reason: one Python call's arguments, passed through
 pub fn write_reward_version(
     py: Python<'_>,
     path: PathBuf,
@@ -430,29 +434,85 @@ pub fn write_reward_version(
     params_json: &str,
     rewards: Vec<(u64, Vec<f64>)>,
     force: bool,
+    url: Option<String>,
 ) -> PyResult<(usize, usize, usize)> {
-    use hbl::record::RecordError;
     let context = format!("Dataset.reshape(name={name:?})");
     let params: serde_json::Value = serde_json::from_str(params_json)
         .map_err(|e| value_error(&context, format!("params: {e}")))?;
     let version = RewardVersion::new(name, function, params);
+    if let Some(url) = url {
+        if force {
+            return Err(value_error(
+                &context,
+                format!(
+                    "force=True would overwrite reward tables that {url}'s commit records name, and hbl never overwrites an object a commit record names; choose another name"
+                ),
+            ));
+        }
+        let url = match hbl::remote::RemoteUrl::parse(&url) {
+            Some(Ok(u)) => u,
+            Some(Err(e)) => return Err(value_error(&context, e)),
+            None => return Err(value_error(&context, format!("{url} is not an s3:// URL"))),
+        };
+        let pushed = py.detach(|| -> Result<_, RemoteReshapeError> {
+            let remote =
+                hbl::remote::Remote::connect(&url, &hbl::remote::RemoteOptions::default())?;
+            hbl::remote::update_in_place(
+                &remote,
+                &path,
+                |writer| {
+                    hbl::record::reshape::store_rewards_with(
+                        writer,
+                        version,
+                        &rewards,
+                        false,
+                        &|_, _| {},
+                    )
+                    .map_err(RemoteReshapeError::Record)
+                },
+                &|| {},
+            )
+        });
+        let (summary, _) = pushed.map_err(|e| match e {
+            RemoteReshapeError::Record(e) => reward_error(&context, e),
+            RemoteReshapeError::Remote(e) => HblError::new_err(format!("{context}: {e}")),
+        })?;
+        return Ok((summary.episodes, summary.written, summary.unchanged));
+    }
     let summary = py
         .detach(|| hbl::record::reshape::store_rewards(&path, version, &rewards, force, &|_, _| {}))
-        .map_err(|e| {
-            let message = format!("{context}: {e}");
-            match &e {
-                RecordError::RewardName { .. }
-                | RecordError::RewardParamsDiffer { .. }
-                | RecordError::LiveRewardFixed { .. }
-                | RecordError::Plan(_)
-                | RecordError::Store(
-                    StoreError::RewardsDiffer { .. }
-                    | StoreError::BadEpisode { .. }
-                    | StoreError::BadStep { .. }
-                    | StoreError::NoSuchEpisode { .. },
-                ) => PyValueError::new_err(message),
-                _ => HblError::new_err(message),
-            }
-        })?;
+        .map_err(|e| reward_error(&context, e))?;
     Ok((summary.episodes, summary.written, summary.unchanged))
+}
+
+/// What can stop a reshape of an s3:// dataset: the store's refusal, or object storage's.
+enum RemoteReshapeError {
+    Record(hbl::record::RecordError),
+    Remote(hbl::remote::RemoteError),
+}
+
+impl From<hbl::remote::RemoteError> for RemoteReshapeError {
+    fn from(e: hbl::remote::RemoteError) -> Self {
+        Self::Remote(e)
+    }
+}
+
+/// A refusal of a reward write: `ValueError` where the rewards, name or episodes given are at
+/// fault, else `HblError`.
+fn reward_error(context: &str, e: hbl::record::RecordError) -> PyErr {
+    use hbl::record::RecordError;
+    let message = format!("{context}: {e}");
+    match &e {
+        RecordError::RewardName { .. }
+        | RecordError::RewardParamsDiffer { .. }
+        | RecordError::LiveRewardFixed { .. }
+        | RecordError::Plan(_)
+        | RecordError::Store(
+            StoreError::RewardsDiffer { .. }
+            | StoreError::BadEpisode { .. }
+            | StoreError::BadStep { .. }
+            | StoreError::NoSuchEpisode { .. },
+        ) => PyValueError::new_err(message),
+        _ => HblError::new_err(message),
+    }
 }

@@ -1,7 +1,8 @@
 """hbl.Dataset on an s3:// dataset, against moto's S3 server (installed into .venv by
 scripts/setup.sh) started on the loopback interface for this module: the dataset `hbl record
 --out s3://…` uploaded reads as the same recording in a directory, steps, frames and SQL over
-its mirror's files included; a damaged object is refused, naming it; reshape is refused."""
+its mirror's files included; a damaged object is refused, naming it; a reward version of one's
+own is added to it in place (`Dataset.reshape`) and read by a fresh mirror."""
 
 from __future__ import annotations
 
@@ -87,8 +88,30 @@ def test_an_s3_dataset_reads_as_the_same_recording_in_a_directory(s3, tmp_path):
         duckdb.sql(one_line.format(root=remote.path)).fetchall()
         == duckdb.sql(one_line.format(root=local)).fetchall()
     )
-    with pytest.raises(ValueError, match="object storage.*hbl store pull"):
-        remote.reshape("mine", lambda steps: steps.rewards)
+
+
+def test_a_reward_version_of_ones_own_is_added_to_an_s3_dataset_in_place(s3, tmp_path, monkeypatch):
+    url = f"s3://{BUCKET}/mine"
+    record(url)
+    local = tmp_path / "local"
+    record(str(local))
+    remote = hbl.Dataset(url)
+    double = lambda steps: 2 * steps.rewards  # noqa: E731
+    assert remote.reshape("double", double) == {"episodes": 3, "written": 3, "unchanged": 0}
+    keys = {o["Key"] for o in s3.list_objects_v2(Bucket=BUCKET, Prefix="mine/")["Contents"]}
+    assert all(f"mine/episodes/ep-{e:012d}/reward-double.parquet" in keys for e in range(3))
+    # A fresh mirror reads the version, the same as a reshape of the recording in a directory.
+    here = hbl.Dataset(local)
+    here.reshape("double", double)
+    monkeypatch.setenv("HBL_CACHE_DIR", str(tmp_path / "other-cache"))
+    fresh = hbl.Dataset(url)
+    assert "double" in fresh.reward_versions
+    for e in fresh.episode_ids():
+        assert fresh.rewards(e, "double").equals(here.rewards(e, "double"))
+    # Again: nothing written; force=True would overwrite committed objects, so it is refused.
+    assert fresh.reshape("double", double)["written"] == 0
+    with pytest.raises(ValueError, match="never overwrites an object"):
+        fresh.reshape("double", lambda steps: 3 * steps.rewards, force=True)
 
 
 def test_a_damaged_object_is_refused_naming_it(s3, tmp_path, monkeypatch):

@@ -114,6 +114,19 @@ pub fn store_rewards(
     progress: super::ProgressFn<'_>,
 ) -> Result<ReshapeSummary, RecordError> {
     let writer = DatasetWriter::open(dir)?;
+    store_rewards_with(&writer, version, items, force, progress)
+}
+
+/// `store_rewards` into the dataset whose writer the caller holds (an s3:// dataset's mirror,
+/// under `remote::update_in_place`).
+pub fn store_rewards_with(
+    writer: &DatasetWriter,
+    version: RewardVersion,
+    items: &[(u64, Vec<f64>)],
+    force: bool,
+    progress: super::ProgressFn<'_>,
+) -> Result<ReshapeSummary, RecordError> {
+    let dir = writer.dir();
     let ds = open_snapshot(dir)?;
     let mut by_id: BTreeMap<u64, &[f64]> = BTreeMap::new();
     for (id, rewards) in items {
@@ -127,7 +140,7 @@ pub fn store_rewards(
     }
     let ids: Vec<u64> = by_id.keys().copied().collect();
     let compute = |id: u64| -> Result<Vec<f64>, RecordError> { Ok(by_id[&id].to_vec()) };
-    write_version(&writer, &ds, version, &ids, &compute, force, progress)
+    write_version(writer, &ds, version, &ids, &compute, force, progress)
 }
 
 /// A snapshot of the dataset at `dir` with no damaged episode, read once its writer's lock is
