@@ -95,6 +95,10 @@ pub enum RemoteError {
     )]
     Changed { what: &'static str, url: String },
     #[error(
+        "another object is where a new file goes (another writer's upload, or a killed one's leftover: hbl store verify lists it, --clean removes it); the episode was not replaced: {url}"
+    )]
+    InTheWay { url: String },
+    #[error(
         "the remote holds reward versions this copy lacks ({versions}); nothing was written: {url}"
     )]
     ManifestBehind { versions: String, url: String },

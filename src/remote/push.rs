@@ -170,14 +170,20 @@ fn push_episode(
                     message,
                     url: remote.url().join(&commit_rel),
                 })?;
-            let mut files = Vec::with_capacity(added.len());
+            // No claim guards an id that is committed already: each new file is put only where
+            // there is none (or the same bytes, an earlier try's), so a concurrent writer's file
+            // under the same name is never overwritten after its commit record names it.
             for f in added {
                 let bytes = read(&ep_dir.join(&f.name), "reading an episode file")?;
                 summary.bytes_uploaded += bytes.len() as u64;
-                files.push((format!("{ep_rel}/{}", f.name), bytes));
+                let rel = format!("{ep_rel}/{}", f.name);
+                if remote.put_new_or_same(&rel, bytes)? == PutNew::OtherThere {
+                    return Err(RemoteError::InTheWay {
+                        url: remote.url().join(&rel),
+                    });
+                }
+                summary.files_uploaded += 1;
             }
-            summary.files_uploaded += files.len();
-            remote.put_many(files)?;
             let changed = || RemoteError::Changed {
                 what: "commit record",
                 url: remote.url().join(&commit_rel),

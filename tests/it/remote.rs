@@ -747,4 +747,36 @@ fn reshape_of_an_s3_dataset_adds_the_version_in_place_and_mirrors_follow() {
     assert_eq!(version_episodes(&info, "v2-again"), Some(4), "{info}");
     let verify = s3.ok(&["store", "verify", &url]);
     assert!(verify.starts_with("ok: 4 of 4 episodes intact"), "{verify}");
+
+    // An object already where a new file goes (a killed upload's leftover) is never
+    // overwritten: that episode is not replaced, and once verify --clean has removed the
+    // leftover a second push finishes.
+    s3.boto(
+        "s3.put_object(Bucket=BUCKET, Key='shaped/episodes/ep-000000000001/reward-v2-third.parquet', Body=b'not ours')",
+    );
+    s3.ok(&[
+        "reshape",
+        "--reward",
+        "v2",
+        "--name",
+        "v2-third",
+        pulled.to_str().unwrap(),
+    ]);
+    let (code, _, err) = s3.hbl(&["store", "push", pulled.to_str().unwrap(), &url]);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("another object is where a new file goes")
+            && err.contains("ep-000000000001/reward-v2-third.parquet"),
+        "{err}"
+    );
+    let commit = s3.boto(
+        "print(s3.get_object(Bucket=BUCKET, Key='shaped/episodes/ep-000000000001/commit.json')['Body'].read().decode())",
+    );
+    assert!(!commit.contains("v2-third"), "{commit}");
+    s3.ok(&["store", "verify", &url, "--clean", "--min-age-s", "0"]);
+    let out = s3.ok(&["store", "push", pulled.to_str().unwrap(), &url]);
+    assert!(out.contains("given new files"), "{out}");
+    let verify = s3.ok(&["store", "verify", &url]);
+    assert!(verify.starts_with("ok: 4 of 4 episodes intact"), "{verify}");
+    assert!(verify.contains("0 leftovers"), "{verify}");
 }
