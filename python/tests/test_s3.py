@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import hbl
-from conftest import run_hbl
+from conftest import hbl_bin, run_hbl
 
 BUCKET = "hbl-py"
 
@@ -112,6 +112,18 @@ def test_a_reward_version_of_ones_own_is_added_to_an_s3_dataset_in_place(s3, tmp
     assert fresh.reshape("double", double)["written"] == 0
     with pytest.raises(ValueError, match="never overwrites an object"):
         fresh.reshape("double", lambda steps: 3 * steps.rewards, force=True)
+    # A pulled copy whose tables of that version were replaced locally (force=True, the same
+    # name, function and params) pushes nothing over the committed episodes: they differ from it
+    # by more than files added.
+    pulled = tmp_path / "pulled"
+    run_hbl("store", "pull", url, str(pulled))
+    copy = hbl.Dataset(pulled)
+    copy.reshape("double", lambda steps: 3 * steps.rewards, force=True)
+    before = s3.list_objects_v2(Bucket=BUCKET, Prefix="mine/")["Contents"]
+    out = subprocess.run([hbl_bin(), "store", "push", str(pulled), url], capture_output=True, text=True)
+    assert out.returncode == 2, out.stderr
+    assert "episode 0 differs from the remote's other than by files added (its reward-double.parquet differs)" in out.stderr
+    assert s3.list_objects_v2(Bucket=BUCKET, Prefix="mine/")["Contents"] == before
 
 
 def test_a_damaged_object_is_refused_naming_it(s3, tmp_path, monkeypatch):

@@ -99,7 +99,7 @@ pub enum RemoteError {
     )]
     InTheWay { url: String },
     #[error(
-        "the remote holds reward versions this copy lacks ({versions}); nothing was written: {url}"
+        "the remote holds reward versions this copy lacks or holds otherwise ({versions}); hint: pull it again; nothing was written: {url}"
     )]
     ManifestBehind { versions: String, url: String },
     #[error(

@@ -446,48 +446,52 @@ fn fetch_episode(
         };
     }
     // A changed commit record (a reward version added to the remote's) lists mostly files the
-    // mirror holds already: those that match it, hashed again, are kept, not downloaded.
-    let mut checked = Vec::with_capacity(record.files.len());
+    // mirror holds already: those that match it, hashed again, are kept (linked into the new
+    // copy), not downloaded.
+    let mut kept = Vec::new();
     let mut wanted = Vec::new();
     for f in &record.files {
-        match held_copy(&target, f) {
-            Some(bytes) => checked.push((f, bytes)),
-            None if files == PullFiles::All => wanted.push(f),
-            None => {}
+        if held_whole(&target, f) {
+            kept.push(f);
+        } else if files == PullFiles::All {
+            wanted.push(f);
         }
     }
+    let mut checked = Vec::with_capacity(wanted.len());
     let mut bytes = 0;
     for (f, got) in wanted.iter().zip(checked_objects(remote, id, &wanted)?) {
         let got = got?;
         bytes += got.len() as u64;
         checked.push((*f, got));
     }
-    store_episode(dir, id, &commit, &checked)?;
+    store_episode(dir, id, &commit, &checked, &kept)?;
     Ok(Fetched::Downloaded {
         files: wanted.len(),
         bytes,
     })
 }
 
-/// The bytes of the mirror's copy of `f` in the episode directory `dir` when it is `f` (its
-/// size and SHA-256).
-fn held_copy(dir: &Path, f: &store::FileEntry) -> Option<Bytes> {
-    let path = dir.join(&f.name);
-    if fs::metadata(&path).ok()?.len() != f.size_bytes {
-        return None;
-    }
-    let bytes = fs::read(&path).ok()?;
-    (manifest::sha256_hex(&bytes) == f.sha256).then(|| Bytes::from(bytes))
+/// Whether the episode directory `dir` holds `f` at its size.
+fn held_at_size(dir: &Path, f: &store::FileEntry) -> bool {
+    fs::metadata(dir.join(&f.name)).is_ok_and(|m| m.len() == f.size_bytes)
 }
 
-/// Puts episode `id` into the mirror `dir` (whose lock the caller holds) with its commit record
-/// and the files given, already checked against it: staged, synced, then renamed into place over
-/// any stale copy. Files the record lists but `files` lacks are fetched when read.
+/// Whether the episode directory `dir` holds `f` whole: its size, then its SHA-256.
+fn held_whole(dir: &Path, f: &store::FileEntry) -> bool {
+    held_at_size(dir, f)
+        && fs::read(dir.join(&f.name)).is_ok_and(|bytes| manifest::sha256_hex(&bytes) == f.sha256)
+}
+
+/// Puts episode `id` into the mirror `dir` (whose lock the caller holds) with its commit record,
+/// the files given (already checked against it) and the files `kept` of the copy there now
+/// (checked too: hard-linked, else copied): staged, synced, then renamed into place over any
+/// stale copy. Files the record lists but neither holds are fetched when read.
 pub(super) fn store_episode(
     dir: &Path,
     id: u64,
     commit: &Bytes,
     files: &[(&store::FileEntry, Bytes)],
+    kept: &[&store::FileEntry],
 ) -> Result<()> {
     let ep = manifest::episode_dir_name(id);
     let target = manifest::episodes_dir(dir).join(&ep);
@@ -499,6 +503,13 @@ pub(super) fn store_episode(
     fs::create_dir_all(&staging).map_err(|e| RemoteError::io("staging a download", &staging, e))?;
     for (f, bytes) in files {
         manifest::write_synced(&staging.join(&f.name), bytes)?;
+    }
+    for f in kept {
+        let (from, to) = (target.join(&f.name), staging.join(&f.name));
+        if fs::hard_link(&from, &to).is_err() {
+            fs::copy(&from, &to)
+                .map_err(|e| RemoteError::io("keeping a mirrored file", &from, e))?;
+        }
     }
     manifest::write_synced(&staging.join(manifest::COMMIT_FILE), commit)?;
     manifest::sync_dir(&staging)?;
@@ -522,10 +533,7 @@ pub(super) fn mirrored_whole(
 ) -> bool {
     let target = manifest::episodes_dir(dir).join(manifest::episode_dir_name(id));
     fs::read(target.join(manifest::COMMIT_FILE)).is_ok_and(|local| local == commit.as_ref())
-        && record
-            .files
-            .iter()
-            .all(|f| fs::metadata(target.join(&f.name)).is_ok_and(|m| m.len() == f.size_bytes))
+        && record.files.iter().all(|f| held_at_size(&target, f))
 }
 
 /// Downloads the files a mirrored episode lacks (fetched lazily so far, or evicted from the
@@ -539,7 +547,7 @@ fn complete_episode(
     let missing: Vec<&store::FileEntry> = record
         .files
         .iter()
-        .filter(|f| fs::metadata(target.join(&f.name)).map_or(true, |m| m.len() != f.size_bytes))
+        .filter(|f| !held_at_size(target, f))
         .collect();
     if missing.is_empty() {
         return Ok(Fetched::Reused);

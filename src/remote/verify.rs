@@ -89,7 +89,7 @@ pub fn verify(
                 report.episodes_ok += 1;
                 if !mirrored_whole(mirror, id, &commit, &record) {
                     let files: Vec<_> = record.files.iter().zip(files).collect();
-                    store_episode(mirror, id, &commit, &files)?;
+                    store_episode(mirror, id, &commit, &files, &[])?;
                     report.episodes_mirrored += 1;
                 }
                 Some(record)

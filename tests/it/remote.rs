@@ -720,7 +720,9 @@ fn reshape_of_an_s3_dataset_adds_the_version_in_place_and_mirrors_follow() {
     let (code, _, err) = s3.hbl(&["store", "push", stale.to_str().unwrap(), &url]);
     assert_eq!(code, 2);
     assert!(
-        err.contains("reward versions this copy lacks (v2)"),
+        err.contains(
+            "reward versions this copy lacks or holds otherwise (v2); hint: pull it again"
+        ),
         "{err}"
     );
     assert_eq!(s3.keys("shaped"), before);
