@@ -193,6 +193,85 @@ fn step_tables_are_byte_identical_whatever_the_worker_count() {
     assert_eq!(hashes[0], hashes[2]);
 }
 
+/// (episode id, file name) → SHA-256 of every file of every episode of the dataset at `dir`.
+fn episode_file_hashes(dir: &Path) -> BTreeMap<(u64, String), String> {
+    Dataset::open(dir)
+        .unwrap()
+        .episodes()
+        .iter()
+        .flat_map(|e| {
+            e.files
+                .iter()
+                .map(|f| ((e.episode_id, f.name.clone()), f.sha256.clone()))
+        })
+        .collect()
+}
+
+/// Every file of every episode, videos included, is the same bytes whatever the output path,
+/// the worker count and the cores the process may use (`taskset -c 0`: a one-core machine).
+/// Before: x264's AVX-512 functions read memory they never wrote (an output path one character
+/// longer changed an episode's video), its output followed its thread count, which followed
+/// the cores, and Matroska's UIDs were random (every FFV1 file differed between two runs).
+#[test]
+fn episode_files_are_byte_identical_whatever_the_path_workers_and_cores() {
+    let tmp = tempfile::tempdir().unwrap();
+    for (codec, runs) in [("h264", 8), ("ffv1", 3)] {
+        let mut hashes = Vec::new();
+        for k in 0..runs {
+            let out = tmp
+                .path()
+                .join(format!("{codec}-{}", "r".repeat(1 + 11 * k)));
+            let workers = if k % 2 == 0 { "1" } else { "2" };
+            let one_core = k % 4 >= 2;
+            let mut cmd = if one_core {
+                let mut c = Command::new("taskset");
+                c.args(["-c", "0", crate::common::hbl_bin()]);
+                c
+            } else {
+                Command::new(crate::common::hbl_bin())
+            };
+            let run = cmd
+                .args([
+                    "record",
+                    "--env",
+                    "needle:two-gates",
+                    "--policy",
+                    "ou:expert",
+                ])
+                .args([
+                    "--episodes",
+                    "8",
+                    "--size",
+                    "32",
+                    "--seed",
+                    "5",
+                    "--codec",
+                    codec,
+                ])
+                .args(["--workers", workers, "--out", out.to_str().unwrap()])
+                .output()
+                .expect("run hbl (taskset is util-linux's, on every Debian)");
+            assert!(
+                run.status.success(),
+                "{}",
+                String::from_utf8_lossy(&run.stderr)
+            );
+            hashes.push((out.clone(), one_core, episode_file_hashes(&out)));
+        }
+        let (first, _, want) = &hashes[0];
+        assert_eq!(want.len(), 8 * 4, "{want:?}");
+        for (out, one_core, files) in &hashes[1..] {
+            assert_eq!(
+                files,
+                want,
+                "{codec}: {} (one core: {one_core}) and {}",
+                out.display(),
+                first.display()
+            );
+        }
+    }
+}
+
 #[test]
 fn shards_merge_into_the_unsharded_run() {
     let tmp = tempfile::tempdir().unwrap();

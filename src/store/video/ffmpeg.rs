@@ -48,7 +48,12 @@ pub(super) fn init_for(path: &Path) -> Result<()> {
 
 /// Threads: FFmpeg's automatic count (one per core), with the given threading kind.
 pub(super) fn auto_threads(kind: threading::Type) -> threading::Config {
-    let mut config = threading::Config::count(0);
+    encoder_threads(kind, 0)
+}
+
+/// Threads: `count` of the given kind, or FFmpeg's automatic count for 0.
+pub(super) fn encoder_threads(kind: threading::Type, count: u32) -> threading::Config {
+    let mut config = threading::Config::count(count as usize);
     config.kind = kind;
     config
 }

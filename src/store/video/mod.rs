@@ -28,6 +28,7 @@ use crate::spec::CameraKind;
 mod ffmpeg;
 mod index;
 mod profile;
+mod quirks;
 mod reader;
 mod writer;
 

@@ -524,7 +524,10 @@ impl CodecProfile {
             crf: self.crf,
             preset: self.preset.clone(),
             tune: self.tune.clone(),
-            threads: "auto".to_string(),
+            threads: match self.codec {
+                VideoCodec::H264 => 1,
+                VideoCodec::Av1 | VideoCodec::Ffv1 => 0,
+            },
             options,
             depth_step_mm: self.depth_step_mm,
         })
@@ -560,8 +563,12 @@ pub struct EncoderSettings {
     pub crf: Option<u32>,
     pub preset: Option<String>,
     pub tune: Option<String>,
-    /// Encoder threads (`auto` = FFmpeg picks one per core).
-    pub threads: String,
+    /// Encoder threads; 0 lets FFmpeg pick one per core. libx264 gets 1: its output depends on
+    /// its thread count (1 and 2 cores wrote other bytes of the same frames), and a seed fixes
+    /// a recording's files whatever machine records it. One thread was also as fast (224 px
+    /// frames, `--workers` 1 and 2 on two cores); AV1 and FFV1 (fixed slices) write the same
+    /// bytes for any count.
+    pub threads: u32,
     /// The private options passed to the encoder, in order.
     pub options: Vec<(String, String)>,
     pub depth_step_mm: Option<f64>,

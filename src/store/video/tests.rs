@@ -408,6 +408,30 @@ fn av1_round_trip() {
     assert_eq!(ffprobe_frames(&path), 23);
 }
 
+/// SVT-AV1 keeps process-wide state that its encoders' openings and closings write without a
+/// lock: 8 threads opening and closing AV1 writers at once crashed the process (SIGSEGV) before
+/// their openings and closings took turns. Each file holds its frames afterwards.
+#[test]
+fn av1_writers_opened_and_closed_on_many_threads_at_once_all_finish() {
+    require_av1();
+    let dir = tempfile::tempdir().unwrap();
+    let camera = cam(64, 64);
+    let frames: Vec<_> = (0..3).map(|t| needle_frame(64, 64, t)).collect();
+    std::thread::scope(|s| {
+        for thread in 0..8 {
+            let (dir, camera, frames) = (dir.path(), &camera, &frames);
+            s.spawn(move || {
+                for k in 0..12 {
+                    let path = dir.join(format!("t{thread}-{k}.mp4"));
+                    let index = write_rgb(&path, camera, &CodecProfile::av1(), frames);
+                    assert_eq!(index.len(), 3, "{}", path.display());
+                }
+            });
+        }
+    });
+    assert_eq!(ffprobe_frames(&dir.path().join("t7-11.mp4")), 3);
+}
+
 /// Reads every frame at random (shuffled, backwards, forwards, repeated) and compares with the
 /// sequential decode of the same file.
 fn check_random_access(path: &Path, camera: &CameraSpec, index: &[FrameIndexEntry]) {

@@ -8,9 +8,10 @@ use ffmpeg::format::Pixel;
 use ffmpeg::{Dictionary, Packet, Rational, Rescale, codec, encoder, format, frame};
 use ffmpeg_next as ffmpeg;
 
-use super::ffmpeg::{ScaleKey, auto_threads, init_for, is_again, new_scaler, pixel_of, scale};
+use super::ffmpeg::{ScaleKey, encoder_threads, init_for, is_again, new_scaler, pixel_of, scale};
 use super::index::{FrameIndexEntry, index_file};
 use super::profile::{CodecProfile, EncoderSettings, ProfileError, VideoCodec};
+use super::quirks::{OpenEncoder, SvtAv1Turn, encoder_option};
 use super::{DEFAULT_DEPTH_STEP_MM, DEPTH_STEP_TAG, Result, VideoError, quantize_depth_mm};
 use crate::spec::{CameraKind, CameraSpec};
 
@@ -28,7 +29,7 @@ pub struct VideoWriter {
 
 struct WriterState {
     output: format::context::Output,
-    encoder: encoder::Video,
+    encoder: OpenEncoder,
     stream_index: usize,
     encoder_tb: Rational,
     stream_tb: Rational,
@@ -102,23 +103,28 @@ impl VideoWriter {
         } else {
             threading::Type::Frame
         };
-        enc.set_threading(auto_threads(thread_kind));
+        enc.set_threading(encoder_threads(thread_kind, settings.threads));
         if global_header {
             enc.set_flags(codec::Flags::GLOBAL_HEADER);
         }
         let mut options = Dictionary::new();
         for (k, v) in &settings.options {
-            options.set(k, v);
+            options.set(k, &encoder_option(profile.codec, k, v));
         }
-        let encoder = enc
-            .open_with(options)
-            .map_err(|e| ff(&format!("opening encoder {}", settings.encoder), e))?;
+        let opening = SvtAv1Turn::take(profile.codec);
+        let opened = enc.open_with(options); // a failed opening closes it here too
+        drop(opening);
+        let encoder = OpenEncoder {
+            encoder: opened.map_err(|e| ff(&format!("opening encoder {}", settings.encoder), e))?,
+            codec: profile.codec,
+            closing: None,
+        };
 
         let stream_index = {
             let mut stream = output
                 .add_stream(codec)
                 .map_err(|e| ff("adding the video stream", e))?;
-            stream.set_parameters(&encoder);
+            stream.set_parameters(&encoder.encoder);
             stream.set_time_base(encoder_tb);
             stream.set_avg_frame_rate(frame_rate);
             stream.set_rate(frame_rate);
@@ -129,8 +135,13 @@ impl VideoWriter {
             }
             stream.index()
         };
+        // Bit-exact muxing: Matroska's segment and track UIDs from a fixed seed instead of a
+        // random one (every FFV1 file differed between two identical runs), and no FFmpeg
+        // version string in the header, so a seed fixes the container bytes as well.
+        let mut muxer_options = Dictionary::new();
+        muxer_options.set("fflags", "+bitexact");
         output
-            .write_header()
+            .write_header_with(muxer_options)
             .map_err(|e| ff("writing the container header", e))?;
         let stream_tb = output
             .stream(stream_index)
@@ -303,7 +314,7 @@ impl VideoWriter {
             .state
             .take()
             .ok_or_else(|| VideoError::corrupt(&path, "writer already finished"))?;
-        state.encoder.send_eof().map_err(|e| {
+        state.encoder.encoder.send_eof().map_err(|e| {
             VideoError::ffmpeg(&path, format!("flushing the encoder of camera {camera}"), e)
         })?;
         state.drain(&path, &camera, pushed)?;
@@ -408,6 +419,7 @@ impl VideoWriter {
         let state = self.state_mut()?;
         let result = state
             .encoder
+            .encoder
             .send_frame(&frame)
             .map_err(|e| {
                 VideoError::ffmpeg(&path, format!("encoding frame {n} of camera {camera}"), e)
@@ -431,7 +443,7 @@ impl WriterState {
     fn drain(&mut self, path: &Path, camera: &str, frame: u64) -> Result<()> {
         loop {
             let mut packet = Packet::empty();
-            match self.encoder.receive_packet(&mut packet) {
+            match self.encoder.encoder.receive_packet(&mut packet) {
                 Ok(()) => {}
                 Err(ffmpeg::Error::Eof) => return Ok(()),
                 Err(e) if is_again(&e) => return Ok(()),
