@@ -101,7 +101,14 @@ pub fn main() -> ExitCode {
         Ok(Outcome::ProblemsFound) => ExitCode::from(1),
         Ok(Outcome::Interrupted) => ExitCode::from(130),
         Err(e) => {
-            eprintln!("error: {}", format_chain(&e));
+            let mut text = format_chain(&e);
+            // Any verb can meet an untrusted server: say what to do where no hint did.
+            if !text.contains(remote::CERTIFICATE_HINT)
+                && e.chain().any(remote::certificate_refused)
+            {
+                text = format!("{}: {text}", remote::CERTIFICATE_HINT);
+            }
+            eprintln!("error: {text}");
             ExitCode::from(2)
         }
     }

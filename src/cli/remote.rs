@@ -48,8 +48,16 @@ impl RemoteArgs {
         let options = RemoteOptions {
             endpoint: self.endpoint.clone(),
         };
-        Remote::connect(url, &options).with_context(|| {
-            format!("cannot open {url}; hint: credentials come from AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY, a server's address from --endpoint")
+        Remote::connect(url, &options).map_err(|e| {
+            let hint = match e {
+                remote::RemoteError::CaBundle { .. } => {
+                    "AWS_CA_BUNDLE names a PEM file of the certificates to trust beside the system's (unset it to trust the system's only)"
+                }
+                _ => {
+                    "credentials come from AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY, a server's address from --endpoint"
+                }
+            };
+            anyhow::Error::new(e).context(format!("cannot open {url}; hint: {hint}"))
         })
     }
 
@@ -166,10 +174,22 @@ pub(crate) fn push(dir: &Path, remote: &Remote) -> anyhow::Result<remote::PushSu
 /// A failed request, with where credentials and the server's address come from.
 fn object_hint(e: remote::RemoteError) -> anyhow::Error {
     match e {
+        remote::RemoteError::Object { .. } if certificate_refused(&e) => {
+            anyhow::Error::new(e).context(CERTIFICATE_HINT)
+        }
         remote::RemoteError::Object { .. } => anyhow::Error::new(e).context(CREDENTIALS_HINT),
         e => e.into(),
     }
 }
+
+/// Whether a cause of `e` is a refused TLS certificate (object_store reports one only in the
+/// message of an error deep in its chain: "invalid peer certificate: …").
+pub(crate) fn certificate_refused(e: &(dyn std::error::Error + 'static)) -> bool {
+    std::iter::successors(Some(e), |e| e.source())
+        .any(|cause| cause.to_string().contains("invalid peer certificate"))
+}
+
+pub(crate) const CERTIFICATE_HINT: &str = "the object store's TLS certificate is not trusted; hint: a server with a certificate of its own CA needs AWS_CA_BUNDLE=FILE, a PEM file of that CA's certificate";
 
 const CREDENTIALS_HINT: &str = "the object store refused or failed a request; hint: credentials come from AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY, the region from AWS_REGION, a server's address from --endpoint or AWS_ENDPOINT_URL";
 

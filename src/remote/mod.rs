@@ -21,7 +21,9 @@
 //!
 //! Credentials, region and endpoint come from the usual `AWS_*` environment variables
 //! (`AmazonS3Builder::from_env`); an explicit endpoint (an S3-compatible server) overrides
-//! theirs. The calls are blocking: each `Remote` owns a small Tokio runtime.
+//! theirs. HTTPS trusts the system's certificates and, as the AWS tools do, those of the PEM
+//! bundle `AWS_CA_BUNDLE` names (a server with a certificate of one's own CA). The calls are
+//! blocking: each `Remote` owns a small Tokio runtime.
 
 mod cache;
 mod pull;
@@ -34,8 +36,9 @@ use std::sync::Arc;
 
 use bytes::Bytes;
 use futures_util::{StreamExt, TryStreamExt};
-use object_store::aws::{AmazonS3Builder, S3ConditionalPut};
+use object_store::aws::{AmazonS3Builder, AmazonS3ConfigKey, S3ConditionalPut};
 use object_store::path::Path as ObjectPath;
+use object_store::{Certificate, ClientOptions};
 use object_store::{ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload, UpdateVersion};
 
 pub use cache::{TrimSummary, trim_cache};
@@ -112,6 +115,8 @@ pub enum RemoteError {
         first: String,
         path: PathBuf,
     },
+    #[error("cannot use the certificate bundle AWS_CA_BUNDLE names: {message}: {path}")]
+    CaBundle { message: String, path: PathBuf },
     #[error(transparent)]
     Store(#[from] StoreError),
     #[error("{what}: {source}: {path}")]
@@ -210,6 +215,39 @@ impl fmt::Debug for Remote {
     }
 }
 
+/// The HTTP client's options: those the `AWS_*` environment sets (as `from_env` reads them,
+/// which `with_client_options` would otherwise replace), plus the certificates of the PEM
+/// bundle `AWS_CA_BUNDLE` names as trusted roots beside the system's.
+fn client_options() -> Result<ClientOptions> {
+    let mut options = ClientOptions::new();
+    for (key, value) in std::env::vars() {
+        if !key.starts_with("AWS_") {
+            continue;
+        }
+        if let Ok(AmazonS3ConfigKey::Client(key)) = key.to_ascii_lowercase().parse() {
+            options = options.with_config(key, value);
+        }
+    }
+    let Some(path) = std::env::var_os("AWS_CA_BUNDLE").filter(|p| !p.is_empty()) else {
+        return Ok(options);
+    };
+    let path = PathBuf::from(path);
+    let bad = |message: String| RemoteError::CaBundle {
+        message,
+        path: path.clone(),
+    };
+    let pem = std::fs::read(&path).map_err(|e| bad(format!("cannot read it ({e})")))?;
+    let certificates = Certificate::from_pem_bundle(&pem)
+        .map_err(|e| bad(format!("not PEM certificates ({e})")))?;
+    if certificates.is_empty() {
+        return Err(bad("it holds no PEM certificate".into()));
+    }
+    for certificate in certificates {
+        options = options.with_root_certificate(certificate);
+    }
+    Ok(options)
+}
+
 /// One object of a listing: its path inside the dataset and when it was written.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Listed {
@@ -229,6 +267,7 @@ impl Remote {
         let provider = rustls::crypto::ring::default_provider();
         let _ = provider.install_default();
         let mut builder = AmazonS3Builder::from_env()
+            .with_client_options(client_options()?)
             .with_bucket_name(&url.bucket)
             .with_conditional_put(S3ConditionalPut::ETagMatch);
         let endpoint = options

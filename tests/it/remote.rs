@@ -17,17 +17,84 @@ struct S3Server {
     child: Child,
     endpoint: String,
     tmp: tempfile::TempDir,
+    /// The CA certificate (PEM) of a server started with TLS, which hbl is told to trust
+    /// through `AWS_CA_BUNDLE`.
+    ca: Option<PathBuf>,
+}
+
+/// Writes a CA (`ca.pem`) and a server certificate it signed for 127.0.0.1 (`cert.pem`,
+/// `key.pem`) into `dir`, with the `cryptography` package moto depends on.
+fn make_certificates(dir: &Path) {
+    python_with(
+        &[],
+        r#"
+import datetime, ipaddress, sys
+from pathlib import Path
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import NameOID, ExtendedKeyUsageOID
+d = Path(sys.argv[1])
+now = datetime.datetime.now(datetime.timezone.utc)
+def cert(subject, issuer, key, sign_key, ca):
+    b = (x509.CertificateBuilder().subject_name(subject).issuer_name(issuer)
+         .public_key(key.public_key()).serial_number(x509.random_serial_number())
+         .not_valid_before(now - datetime.timedelta(hours=1))
+         .not_valid_after(now + datetime.timedelta(days=1))
+         .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True))
+    if not ca:
+        b = (b.add_extension(x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]), critical=False)
+             .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False))
+    else:
+        b = b.add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+            content_commitment=False, key_encipherment=False, data_encipherment=False,
+            key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+    return b.sign(sign_key, hashes.SHA256())
+ca_key, key = ec.generate_private_key(ec.SECP256R1()), ec.generate_private_key(ec.SECP256R1())
+ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "hbl test CA")])
+ca = cert(ca_name, ca_name, ca_key, ca_key, True)
+leaf = cert(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "127.0.0.1")]), ca_name, key, ca_key, False)
+(d / "ca.pem").write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+(d / "cert.pem").write_bytes(leaf.public_bytes(serialization.Encoding.PEM))
+(d / "key.pem").write_bytes(key.private_bytes(serialization.Encoding.PEM,
+    serialization.PrivateFormat.TraditionalOpenSSL, serialization.NoEncryption()))
+"#,
+        &[dir.to_str().unwrap()],
+    );
 }
 
 impl S3Server {
     fn start() -> Self {
+        Self::start_with(false)
+    }
+
+    /// A server over HTTPS with a certificate of a CA of the test's own.
+    fn start_tls() -> Self {
+        Self::start_with(true)
+    }
+
+    fn start_with(tls: bool) -> Self {
         let port = TcpListener::bind("127.0.0.1:0")
             .and_then(|l| l.local_addr())
             .expect("a free port")
             .port();
+        let tmp = tempfile::tempdir().unwrap();
+        let mut args = vec![
+            "-H".to_string(),
+            "127.0.0.1".into(),
+            "-p".into(),
+            port.to_string(),
+        ];
+        if tls {
+            make_certificates(tmp.path());
+            for (flag, file) in [("-c", "cert.pem"), ("-k", "key.pem")] {
+                args.push(flag.into());
+                args.push(tmp.path().join(file).to_string_lossy().into_owned());
+            }
+        }
         let bin = repo_root().join(".venv/bin/moto_server");
         let child = Command::new(&bin)
-            .args(["-H", "127.0.0.1", "-p", &port.to_string()])
+            .args(&args)
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
@@ -45,10 +112,13 @@ impl S3Server {
             );
             std::thread::sleep(Duration::from_millis(100));
         }
+        let scheme = if tls { "https" } else { "http" };
+        let ca = tls.then(|| tmp.path().join("ca.pem"));
         let server = Self {
             child,
-            endpoint: format!("http://127.0.0.1:{port}"),
-            tmp: tempfile::tempdir().unwrap(),
+            endpoint: format!("{scheme}://127.0.0.1:{port}"),
+            tmp,
+            ca,
         };
         server.boto("s3.create_bucket(Bucket=BUCKET)");
         server
@@ -64,6 +134,9 @@ impl S3Server {
             .env("AWS_REGION", "us-east-1")
             .env("AWS_ENDPOINT_URL", &self.endpoint)
             .env("HBL_CACHE_DIR", self.tmp.path().join("cache"));
+        if let Some(ca) = &self.ca {
+            cmd.env("AWS_CA_BUNDLE", ca);
+        }
     }
 
     fn command(&self, args: &[&str]) -> Command {
@@ -91,8 +164,12 @@ impl S3Server {
 
     /// Runs Python with `s3` (a boto3 client of this server) and `BUCKET` defined.
     fn boto(&self, body: &str) -> String {
+        let verify = match &self.ca {
+            Some(ca) => format!("{:?}", ca.to_string_lossy()),
+            None => "True".to_string(),
+        };
         let script = format!(
-            "import boto3, sys\nBUCKET = {BUCKET:?}\ns3 = boto3.client('s3', endpoint_url={:?}, aws_access_key_id='testing', aws_secret_access_key='testing', region_name='us-east-1')\n{body}\n",
+            "import boto3, sys\nBUCKET = {BUCKET:?}\ns3 = boto3.client('s3', endpoint_url={:?}, aws_access_key_id='testing', aws_secret_access_key='testing', region_name='us-east-1', verify={verify})\n{body}\n",
             self.endpoint
         );
         python_with(&[], &script, &[])
@@ -781,4 +858,67 @@ fn reshape_of_an_s3_dataset_adds_the_version_in_place_and_mirrors_follow() {
     let verify = s3.ok(&["store", "verify", &url]);
     assert!(verify.starts_with("ok: 4 of 4 episodes intact"), "{verify}");
     assert!(verify.contains("0 leftovers"), "{verify}");
+}
+
+/// A server whose certificate was issued by a CA of one's own (MinIO or Ceph behind a lab's
+/// CA) is reached over HTTPS when `AWS_CA_BUNDLE` names that CA, as the AWS tools do; without it
+/// the refusal says what to set, and a bundle that cannot serve is named before any request.
+#[test]
+fn a_server_with_a_certificate_of_its_own_ca_is_reached_through_aws_ca_bundle() {
+    let s3 = S3Server::start_tls();
+    assert!(s3.endpoint.starts_with("https://"), "{}", s3.endpoint);
+    let url = s3.url("tls");
+    let out = s3.ok(&record_args("3", "1", &url));
+    assert!(out.contains("uploaded 3 episodes"), "{out}");
+    let verify = s3.ok(&["store", "verify", &url]);
+    assert!(verify.starts_with("ok: 3 of 3 episodes intact"), "{verify}");
+    assert_eq!(
+        s3.keys("tls")
+            .iter()
+            .filter(|k| k.ends_with("commit.json"))
+            .count(),
+        3
+    );
+
+    // Without the bundle the server's certificate is refused, with what to do.
+    let fresh_cache = s3.dir("fresh-cache");
+    let out = s3
+        .command(&[
+            "store",
+            "info",
+            &url,
+            "--cache-dir",
+            fresh_cache.to_str().unwrap(),
+        ])
+        .env_remove("AWS_CA_BUNDLE")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("TLS certificate is not trusted") && err.contains("AWS_CA_BUNDLE=FILE"),
+        "{err}"
+    );
+
+    // A bundle that is missing, or holds no certificate, is named before any request.
+    let not_pem = s3.dir("not-pem.txt");
+    std::fs::write(&not_pem, "no certificate here\n").unwrap();
+    for (bundle, says) in [
+        (s3.dir("missing.pem"), "cannot read it"),
+        (not_pem, "it holds no PEM certificate"),
+    ] {
+        let out = s3
+            .command(&["store", "info", &url])
+            .env("AWS_CA_BUNDLE", &bundle)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{err}");
+        assert!(
+            err.contains(says)
+                && err.contains(bundle.to_str().unwrap())
+                && err.contains("hint: AWS_CA_BUNDLE names a PEM file"),
+            "{err}"
+        );
+    }
 }
