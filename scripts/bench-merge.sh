@@ -24,7 +24,7 @@ for episodes in "${sizes[@]}"; do
     t0=$(now)
     for ((k = 0; k < n; k++)); do
       dir="$work/e$episodes-n$n/shard-$k"
-      "$hbl" -q record --env surgery:suture --episodes "$episodes" --size 64 --seed 1 \
+      "$hbl" -q record --env surgery:suture --policy ou:expert --episodes "$episodes" --size 64 --seed 1 \
         --shard "$k/$n" --out "$dir" >/dev/null
       dirs+=("$dir")
     done

@@ -43,7 +43,7 @@ for cameras in mono none; do
   for run in 1 2 3; do
     local_dir=$work/local-$cameras-$run
     url=s3://bench/$cameras-$run
-    args=(-q record --env surgery:suture --episodes "$episodes" --size 64 --seed 1 --cameras "$cameras")
+    args=(-q record --env surgery:suture --policy ou:expert --episodes "$episodes" --size 64 --seed 1 --cameras "$cameras")
     rec+=("$(timed "$hbl" "${args[@]}" --out "$local_dir")")
     rrec+=("$(timed "$hbl" "${args[@]}" --out "$url")")
     ver+=("$(timed "$hbl" -q store verify "$local_dir")")

@@ -18,8 +18,10 @@ pub(crate) struct Args {
     /// Environment: needle:two-gates, needle:random, needle:file=PATH (see `hbl env list`).
     #[arg(long)]
     env: String,
-    /// Behaviour policy: random, straight, expert, ou[:BASE][:theta=T,sigma=S], constant=K.
-    #[arg(long, default_value = "ou:expert")]
+    /// Behaviour policy: noisy-expert (the expert under OU noise at the task's sigma, so that
+    /// episodes succeed and explore around success), random, straight, expert,
+    /// ou[:BASE][:theta=T,sigma=S], constant=K.
+    #[arg(long, default_value = "noisy-expert")]
     policy: String,
     /// Number of episodes to record (with --shard: of the whole run, this shard takes its part).
     #[arg(long, default_value_t = 100)]

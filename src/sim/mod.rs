@@ -124,7 +124,25 @@ pub const POLICIES: &[EnvEntry] = &[
         name: "ou[:BASE][:theta=T,sigma=S]",
         summary: "quantized Ornstein-Uhlenbeck noise around BASE (default straight; theta 0.15, sigma 0.5)",
     },
+    EnvEntry {
+        name: "noisy-expert",
+        summary: "ou:expert at the task's sigma (needle 0.2, surgery:reach 0.5, surgery:suture 0.1), so a recording holds successes to learn from; hbl record's default",
+    },
 ];
+
+/// The OU σ `noisy-expert` puts around the expert of the environment `env_name`: the largest of
+/// 0.5 (the paper's), 0.2 and 0.1 whose recordings still pass the task in a fair share of the
+/// episodes (40 episodes, seed 3: needle:two-gates 0% at 0.5, 28% at 0.2; needle:random 35%,
+/// 75%; surgery:reach 92% at 0.5; surgery:suture 0% at 0.5, 12% at 0.2, 80% at 0.1).
+pub fn noisy_expert_sigma(env_name: &str) -> f64 {
+    if env_name == "surgery:suture" {
+        0.1
+    } else if env_name.starts_with("surgery:") {
+        0.5
+    } else {
+        0.2
+    }
+}
 
 fn known_envs() -> String {
     ENVIRONMENTS
@@ -294,6 +312,10 @@ pub fn make_policy(
         return Ok(Box::new(OuNoisePolicy::new(base, &spec.action, config)?));
     }
     match policy {
+        "noisy-expert" => {
+            let sigma = noisy_expert_sigma(env_name);
+            make_policy(&format!("ou:expert:sigma={sigma}"), env_name, spec)
+        }
         "random" => Ok(Box::new(UniformRandomPolicy::new(&spec.action))),
         "straight" => Ok(Box::new(ConstantPolicy::neutral(&spec.action))),
         "expert" if env_name.starts_with("surgery:") => {
@@ -406,6 +428,29 @@ mod tests {
         assert!(make_env_with("needle:two-gates", &odd).is_err());
     }
 
+    /// `noisy-expert` is `ou:expert` at the task's σ: the same policy, action for action.
+    #[test]
+    fn noisy_expert_is_ou_expert_at_the_tasks_sigma() {
+        for (env, sigma) in [
+            ("needle:two-gates", "0.2"),
+            ("needle:random", "0.2"),
+            ("surgery:reach", "0.5"),
+            ("surgery:suture", "0.1"),
+        ] {
+            let mut e = make_env(env, ObsMode::State).unwrap();
+            let spec = e.spec().clone();
+            let mut noisy = make_policy("noisy-expert", env, &spec).unwrap();
+            let mut ou = make_policy(&format!("ou:expert:sigma={sigma}"), env, &spec).unwrap();
+            assert_eq!(noisy.name(), ou.name(), "{env}");
+            noisy.reset(7);
+            ou.reset(7);
+            let obs = e.reset(3);
+            for _ in 0..20 {
+                assert_eq!(noisy.act(&obs), ou.act(&obs), "{env}");
+            }
+        }
+    }
+
     #[test]
     fn policy_names_parse() {
         let spec = needle::env_spec("needle:two-gates");
@@ -418,6 +463,7 @@ mod tests {
             "ou:expert",
             "ou:random:sigma=0.2",
             "ou:theta=0.3",
+            "noisy-expert",
         ] {
             assert!(make_policy(ok, "needle:two-gates", &spec).is_ok(), "{ok}");
         }
