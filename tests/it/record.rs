@@ -193,6 +193,46 @@ fn step_tables_are_byte_identical_whatever_the_worker_count() {
     assert_eq!(hashes[0], hashes[2]);
 }
 
+/// `hbl record` on its default policy (`noisy-expert`) records successful episodes on every
+/// built-in task, which playback of successful episodes needs; the paper's OU σ 0.5 around the
+/// expert recorded none on needle:two-gates and surgery:suture (0 of 40, seed 3).
+#[test]
+fn the_default_policy_records_successes_on_every_built_in_task() {
+    let tmp = tempfile::tempdir().unwrap();
+    for (env, at_least_pct) in [
+        ("needle:two-gates", 15.0),
+        ("needle:random", 40.0),
+        ("surgery:reach", 60.0),
+        ("surgery:suture", 50.0),
+    ] {
+        let out = tmp.path().join(env.replace(':', "-"));
+        let (code, stdout, err) = hbl(&[
+            "record",
+            "--env",
+            env,
+            "--episodes",
+            "20",
+            "--cameras",
+            "none",
+            "--seed",
+            "3",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert_eq!(code, 0, "{err}");
+        let pct: f64 = stdout
+            .split("success ")
+            .nth(1)
+            .and_then(|rest| rest.split('%').next())
+            .and_then(|p| p.parse().ok())
+            .unwrap_or_else(|| panic!("no success rate in {stdout:?}"));
+        assert!(
+            pct >= at_least_pct,
+            "{env}: {pct}% successful on the default policy"
+        );
+    }
+}
+
 /// (episode id, file name) → SHA-256 of every file of every episode of the dataset at `dir`.
 fn episode_file_hashes(dir: &Path) -> BTreeMap<(u64, String), String> {
     Dataset::open(dir)
