@@ -80,6 +80,20 @@ pub enum RemoteError {
     #[error("{dir} holds another dataset than {url} (the manifests differ)")]
     MirrorOfOther { url: String, dir: PathBuf },
     #[error(
+        "the mirror is in use by another process{holder} and still was after {waited_s} s of waiting; hint: run again once it has finished, set HBL_MIRROR_WAIT_S to wait longer, or pass --cache-dir DIR for a mirror of this command's own: {dir}"
+    )]
+    MirrorBusy {
+        dir: PathBuf,
+        holder: String,
+        waited_s: u64,
+    },
+    #[error("{name}={value:?} is not {expected}")]
+    BadSetting {
+        name: &'static str,
+        value: String,
+        expected: &'static str,
+    },
+    #[error(
         "episode {id} was claimed by another writer; this run's episodes from {id} on were not uploaded: {url}"
     )]
     IdTaken { id: u64, url: String },

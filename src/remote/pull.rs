@@ -170,19 +170,44 @@ pub(super) fn pull_locked(
     Ok(summary)
 }
 
-/// How long a pull waits for another pull (or a recording) of the same mirror to finish.
-const LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(120);
+/// How long a pull waits for another pull (or a recording, a verify, a reshape) of the same
+/// mirror to finish, unless `HBL_MIRROR_WAIT_S` says otherwise: a full pull or verify of a large
+/// dataset can hold the mirror longer.
+const LOCK_WAIT_S: u64 = 120;
 
-/// Takes the mirror's writer lock, waiting up to `LOCK_WAIT` while another process holds it
-/// (two readers of one remote dataset pull into one mirror, one after the other).
+/// `HBL_MIRROR_WAIT_S`, else `LOCK_WAIT_S`.
+fn lock_wait() -> Result<std::time::Duration> {
+    let Some(value) = std::env::var_os("HBL_MIRROR_WAIT_S") else {
+        return Ok(std::time::Duration::from_secs(LOCK_WAIT_S));
+    };
+    let value = value.to_string_lossy().into_owned();
+    let seconds: u64 = value.trim().parse().map_err(|_| RemoteError::BadSetting {
+        name: "HBL_MIRROR_WAIT_S",
+        value: value.clone(),
+        expected: "a whole number of seconds",
+    })?;
+    Ok(std::time::Duration::from_secs(seconds))
+}
+
+/// Takes the mirror's writer lock, waiting up to `lock_wait()` while another process holds it
+/// (two readers of one remote dataset pull into one mirror, one after the other); past that,
+/// a `MirrorBusy` naming the holder and the ways out (a longer wait, a mirror of one's own).
 fn lock_mirror(dir: &Path) -> Result<store::DatasetWriter> {
+    let wait = lock_wait()?;
     let start = std::time::Instant::now();
     let mut said = false;
     loop {
         match store::DatasetWriter::open(dir) {
-            Err(store::StoreError::Locked { .. }) if start.elapsed() < LOCK_WAIT => {
+            Err(store::StoreError::Locked { holder, .. }) => {
+                if start.elapsed() >= wait {
+                    return Err(RemoteError::MirrorBusy {
+                        dir: dir.to_path_buf(),
+                        holder,
+                        waited_s: start.elapsed().as_secs(),
+                    });
+                }
                 if !said {
-                    tracing::info!(dir = %dir.display(), "waiting for another process using the mirror");
+                    tracing::info!(dir = %dir.display(), "waiting up to {} s (HBL_MIRROR_WAIT_S) for another process using the mirror{holder}", wait.as_secs());
                     said = true;
                 }
                 std::thread::sleep(std::time::Duration::from_millis(250));

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use super::common::{hbl_bin, python_with, repo_root};
+use super::common::{hbl_bin, python_bin, python_with, repo_root};
 
 const BUCKET: &str = "hbl-test";
 
@@ -921,4 +921,95 @@ fn a_server_with_a_certificate_of_its_own_ca_is_reached_through_aws_ca_bundle() 
             "{err}"
         );
     }
+}
+
+/// Another process holding `lock` (a dataset's `.lock`, as hbl's own writers do: flock) for
+/// `seconds`, started and holding it when this returns.
+fn hold_lock(lock: &Path, seconds: f64) -> Child {
+    let mut child = Command::new(python_bin())
+        .args([
+            "-c",
+            "import fcntl, sys, time\nf = open(sys.argv[1], 'r+')\nfcntl.flock(f, fcntl.LOCK_EX)\nprint('held', flush=True)\ntime.sleep(float(sys.argv[2]))",
+            lock.to_str().unwrap(),
+            &seconds.to_string(),
+        ])
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("run .venv/bin/python");
+    let mut line = String::new();
+    BufReader::new(child.stdout.as_mut().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    assert_eq!(line.trim(), "held");
+    child
+}
+
+/// A reader finds the mirror in use by another process (a long pull, verify or recording): it
+/// waits for it, up to `HBL_MIRROR_WAIT_S` (120 s by default), and past that stops naming the
+/// holder and the ways out; a mirror of its own (`--cache-dir`) reads at once.
+#[test]
+fn a_reader_of_a_mirror_in_use_waits_for_it_then_says_how_to_go_on() {
+    let s3 = S3Server::start();
+    let url = s3.url("busy");
+    s3.ok(&record_args("2", "1", &url));
+    let lock = s3
+        .tmp
+        .path()
+        .join(format!("cache/s3/{BUCKET}/busy"))
+        .join(".lock");
+    assert!(lock.exists(), "{}", lock.display());
+
+    // Released within the wait: the reader waits and reads.
+    let mut holder = hold_lock(&lock, 1.5);
+    let start = Instant::now();
+    let out = s3
+        .command(&["store", "info", &url])
+        .env("HBL_MIRROR_WAIT_S", "30")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        start.elapsed() >= Duration::from_millis(800),
+        "{:?}",
+        start.elapsed()
+    );
+    holder.wait().unwrap();
+
+    // Held past the wait: exit 2, naming the mirror and the ways out.
+    let mut holder = hold_lock(&lock, 60.0);
+    let out = s3
+        .command(&["store", "info", &url])
+        .env("HBL_MIRROR_WAIT_S", "1")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("the mirror is in use by another process")
+            && err.contains("after 1 s of waiting")
+            && err.contains("HBL_MIRROR_WAIT_S")
+            && err.contains("--cache-dir DIR")
+            && err.contains(lock.parent().unwrap().to_str().unwrap()),
+        "{err}"
+    );
+    let out = s3
+        .command(&["store", "info", &url])
+        .env("HBL_MIRROR_WAIT_S", "soon")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("HBL_MIRROR_WAIT_S=\"soon\" is not a whole number of seconds"),
+        "{err}"
+    );
+    let own = s3.dir("own-cache");
+    let info = s3.ok(&["store", "info", &url, "--cache-dir", own.to_str().unwrap()]);
+    assert!(info.contains("needle:two-gates"), "{info}");
+    let _ = holder.kill();
+    let _ = holder.wait();
 }
