@@ -22,6 +22,14 @@ struct S3Server {
     ca: Option<PathBuf>,
 }
 
+/// Runs `cmd`, which must exit 2 (a refusal); its stderr.
+fn refused(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("run hbl");
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    err
+}
+
 /// Writes a CA (`ca.pem`) and a server certificate it signed for 127.0.0.1 (`cert.pem`,
 /// `key.pem`) into `dir`, with the `cryptography` package moto depends on.
 fn make_certificates(dir: &Path) {
@@ -882,38 +890,42 @@ fn a_server_with_a_certificate_of_its_own_ca_is_reached_through_aws_ca_bundle() 
 
     // Without the bundle the server's certificate is refused, with what to do.
     let fresh_cache = s3.dir("fresh-cache");
-    let out = s3
-        .command(&[
-            "store",
-            "info",
-            &url,
-            "--cache-dir",
-            fresh_cache.to_str().unwrap(),
-        ])
-        .env_remove("AWS_CA_BUNDLE")
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{err}");
-    assert!(
-        err.contains("TLS certificate is not trusted") && err.contains("AWS_CA_BUNDLE=FILE"),
-        "{err}"
-    );
+    // Both where a request fails under a hint of its own (a pull) and where none is given
+    // (a recording's check that the prefix is free).
+    let fresh = fresh_cache.to_str().unwrap();
+    let other = s3.url("tls-other");
+    for args in [
+        vec!["store", "info", &url, "--cache-dir", fresh],
+        record_args("1", "1", &other),
+    ] {
+        let err = refused(s3.command(&args).env_remove("AWS_CA_BUNDLE"));
+        assert!(
+            err.contains("TLS certificate is not trusted")
+                && err.contains("AWS_CA_BUNDLE=FILE")
+                && !err.contains("credentials come from"),
+            "{err}"
+        );
+    }
 
-    // A bundle that is missing, or holds no certificate, is named before any request.
+    // A bundle that is missing, holds no certificate or a damaged one is named before any
+    // request.
     let not_pem = s3.dir("not-pem.txt");
     std::fs::write(&not_pem, "no certificate here\n").unwrap();
+    let damaged = s3.dir("damaged.pem");
+    std::fs::write(
+        &damaged,
+        "-----BEGIN CERTIFICATE-----\nnot base64 at all!!\n-----END CERTIFICATE-----\n",
+    )
+    .unwrap();
     for (bundle, says) in [
         (s3.dir("missing.pem"), "cannot read it"),
         (not_pem, "it holds no PEM certificate"),
+        (damaged, "not PEM certificates"),
     ] {
-        let out = s3
-            .command(&["store", "info", &url])
-            .env("AWS_CA_BUNDLE", &bundle)
-            .output()
-            .unwrap();
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert_eq!(out.status.code(), Some(2), "{err}");
+        let err = refused(
+            s3.command(&["store", "info", &url])
+                .env("AWS_CA_BUNDLE", &bundle),
+        );
         assert!(
             err.contains(says)
                 && err.contains(bundle.to_str().unwrap())
@@ -981,13 +993,10 @@ fn a_reader_of_a_mirror_in_use_waits_for_it_then_says_how_to_go_on() {
 
     // Held past the wait: exit 2, naming the mirror and the ways out.
     let mut holder = hold_lock(&lock, 60.0);
-    let out = s3
-        .command(&["store", "info", &url])
-        .env("HBL_MIRROR_WAIT_S", "1")
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{err}");
+    let err = refused(
+        s3.command(&["store", "info", &url])
+            .env("HBL_MIRROR_WAIT_S", "1"),
+    );
     assert!(
         err.contains("the mirror is in use by another process")
             && err.contains("after 1 s of waiting")
@@ -996,13 +1005,10 @@ fn a_reader_of_a_mirror_in_use_waits_for_it_then_says_how_to_go_on() {
             && err.contains(lock.parent().unwrap().to_str().unwrap()),
         "{err}"
     );
-    let out = s3
-        .command(&["store", "info", &url])
-        .env("HBL_MIRROR_WAIT_S", "soon")
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{err}");
+    let err = refused(
+        s3.command(&["store", "info", &url])
+            .env("HBL_MIRROR_WAIT_S", "soon"),
+    );
     assert!(
         err.contains("HBL_MIRROR_WAIT_S=\"soon\" is not a whole number of seconds"),
         "{err}"

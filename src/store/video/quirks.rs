@@ -19,7 +19,7 @@
 use std::borrow::Cow;
 use std::sync::{Condvar, Mutex, PoisonError};
 
-use ffmpeg_next::encoder;
+use ffmpeg_next::{Dictionary, encoder};
 
 use super::profile::VideoCodec;
 
@@ -30,11 +30,11 @@ static SVT_AV1_FREED: Condvar = Condvar::new();
 /// One turn at opening or closing a libsvtav1 encoder, held until dropped. (A flag under a
 /// mutex rather than the mutex's guard, so that a writer holding its closing turn stays
 /// `Send`.)
-pub(super) struct SvtAv1Turn;
+struct SvtAv1Turn;
 
 impl SvtAv1Turn {
     /// Waits for the turn when `codec` is AV1; `None` for the other codecs, which need none.
-    pub(super) fn take(codec: VideoCodec) -> Option<Self> {
+    fn take(codec: VideoCodec) -> Option<Self> {
         if codec != VideoCodec::Av1 {
             return None;
         }
@@ -57,13 +57,32 @@ impl Drop for SvtAv1Turn {
     }
 }
 
-/// An opened encoder whose closing, for the codecs that need it, takes an [`SvtAv1Turn`]:
-/// `drop` takes the turn into `closing`, and the fields are then dropped in order, the encoder
-/// (closing it) before the turn.
+/// An opened encoder whose opening and closing, for the codecs that need it, take an
+/// [`SvtAv1Turn`]: `drop` takes the turn into `closing`, and the fields are then dropped in
+/// order, the encoder (closing it) before the turn.
 pub(super) struct OpenEncoder {
     pub(super) encoder: encoder::Video,
-    pub(super) codec: VideoCodec,
-    pub(super) closing: Option<SvtAv1Turn>,
+    codec: VideoCodec,
+    closing: Option<SvtAv1Turn>,
+}
+
+impl OpenEncoder {
+    /// Opens `encoder` (of `codec`) with `options`, on its turn where the codec needs one; a
+    /// failed opening closes it again within the same turn.
+    pub(super) fn open(
+        encoder: encoder::video::Video,
+        codec: VideoCodec,
+        options: Dictionary,
+    ) -> Result<Self, ffmpeg_next::Error> {
+        let turn = SvtAv1Turn::take(codec);
+        let opened = encoder.open_with(options);
+        drop(turn);
+        Ok(Self {
+            encoder: opened?,
+            codec,
+            closing: None,
+        })
+    }
 }
 
 impl Drop for OpenEncoder {

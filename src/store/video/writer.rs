@@ -11,7 +11,7 @@ use ffmpeg_next as ffmpeg;
 use super::ffmpeg::{ScaleKey, encoder_threads, init_for, is_again, new_scaler, pixel_of, scale};
 use super::index::{FrameIndexEntry, index_file};
 use super::profile::{CodecProfile, EncoderSettings, ProfileError, VideoCodec};
-use super::quirks::{OpenEncoder, SvtAv1Turn, encoder_option};
+use super::quirks::{OpenEncoder, encoder_option};
 use super::{DEFAULT_DEPTH_STEP_MM, DEPTH_STEP_TAG, Result, VideoError, quantize_depth_mm};
 use crate::spec::{CameraKind, CameraSpec};
 
@@ -111,14 +111,8 @@ impl VideoWriter {
         for (k, v) in &settings.options {
             options.set(k, &encoder_option(profile.codec, k, v));
         }
-        let opening = SvtAv1Turn::take(profile.codec);
-        let opened = enc.open_with(options); // a failed opening closes it here too
-        drop(opening);
-        let encoder = OpenEncoder {
-            encoder: opened.map_err(|e| ff(&format!("opening encoder {}", settings.encoder), e))?,
-            codec: profile.codec,
-            closing: None,
-        };
+        let encoder = OpenEncoder::open(enc, profile.codec, options)
+            .map_err(|e| ff(&format!("opening encoder {}", settings.encoder), e))?;
 
         let stream_index = {
             let mut stream = output
