@@ -47,6 +47,10 @@ pub(crate) struct Args {
     /// (its greedy policy first succeeds at 140,000; docs/experiments.md §2.2).
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Where the three learners train: cpu (the default), or cuda / cuda:N in a binary built
+    /// with the `cuda` feature (README, "Training on a GPU").
+    #[arg(long, default_value = "cpu")]
+    device: crate::rl::backend::DeviceChoice,
 }
 
 fn free_dir() -> PathBuf {
@@ -60,6 +64,7 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
     if args.workers == 0 {
         bail!("--workers must be at least 1");
     }
+    super::select_device(args.device)?;
     let out = args.out.clone().unwrap_or_else(free_dir);
     let learner = sibling(&out, "learner");
     let (recorded, record_summary) = record_learner(&args, &out, &learner)?;
@@ -286,6 +291,8 @@ fn demo_settings(
         teacher: None,
         encoder: None,
         verb: "replay-train",
+        // The device `run` selected for the process (the CPU unless --device says otherwise).
+        device: crate::rl::backend::selected(),
     }
 }
 

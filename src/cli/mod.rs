@@ -219,6 +219,21 @@ pub(crate) fn print_json<T: serde::Serialize>(json: bool, summary: &T) -> anyhow
     Ok(json)
 }
 
+/// `--device`: puts this process's learner on the device (`rl::backend::select`); a refusal
+/// says what would make it work.
+pub(crate) fn select_device(device: crate::rl::backend::DeviceChoice) -> anyhow::Result<()> {
+    use crate::rl::backend;
+    backend::select(device).map_err(|e| {
+        let hint = if backend::has_cuda() {
+            "--device cpu (the default) trains on this machine's CPU"
+        } else {
+            "build hbl with `cargo build --release --features cuda` against a CUDA build of \
+             PyTorch 2.9.0 (README, \"Training on a GPU\"), or leave --device at cpu"
+        };
+        hint::with_hint(e, Some(hint)).context(format!("--device {device}"))
+    })
+}
+
 /// `--teacher checkpoint:RUN`: the run directory.
 pub(crate) fn teacher_arg(text: &str) -> Result<std::path::PathBuf, String> {
     checkpoint_arg(text, "a state-mode run directory")

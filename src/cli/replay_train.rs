@@ -118,6 +118,10 @@ pub(crate) struct Args {
     /// `pretrain_steps` (default 12000; 24000 for the surgery environments).
     #[arg(long)]
     pretrain_steps: Option<u64>,
+    /// Where the learner trains and acts: cpu (the default), or cuda / cuda:N for an NVIDIA
+    /// GPU (a binary built with the `cuda` feature). Results on a GPU differ from the CPU's.
+    #[arg(long, default_value = "cpu")]
+    device: crate::rl::backend::DeviceChoice,
 }
 
 /// Which stored episodes are played back (`--only-success`, `--all-episodes`,
@@ -185,6 +189,8 @@ pub(crate) struct Settings {
     pub(crate) encoder: Option<PathBuf>,
     /// The verb whose run records (`--record`): recorded episodes' policy is `VERB:RUN`.
     pub(crate) verb: &'static str,
+    /// `--device`: where the learner runs.
+    pub(crate) device: crate::rl::backend::DeviceChoice,
 }
 
 /// `--episode-range FIRST..END`.
@@ -257,6 +263,7 @@ impl Args {
             teacher: self.teacher.clone(),
             encoder: self.encoder.clone(),
             verb: "replay-train",
+            device: self.device,
         })
     }
 }
@@ -355,6 +362,7 @@ fn live_count(s: &Settings) -> usize {
 /// Everything that can be refused from the settings alone, checked before the dataset is
 /// opened, locked or a directory created; returns the minibatch mix.
 fn check_settings(s: &Settings) -> anyhow::Result<hybrid::MixMode> {
+    super::select_device(s.device)?;
     ReplayTrainPlan::validate_settings(s.alpha, live_count(s), s.data.is_some())
         .map_err(with_hint)?;
     if s.env.is_none() && s.data.is_none() {

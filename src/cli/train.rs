@@ -82,6 +82,10 @@ pub(crate) struct Args {
     /// `pretrain_steps` (default 12000; 24000 for the surgery environments).
     #[arg(long, conflicts_with = "resume")]
     pretrain_steps: Option<u64>,
+    /// Where the learner trains and acts: cpu (the default), or cuda / cuda:N for an NVIDIA
+    /// GPU (a binary built with the `cuda` feature). Results on a GPU differ from the CPU's.
+    #[arg(long, default_value = "cpu")]
+    device: crate::rl::backend::DeviceChoice,
 }
 
 impl Args {
@@ -166,6 +170,7 @@ fn run_recording(args: &Args, dir: &std::path::Path) -> anyhow::Result<Outcome> 
         teacher: args.teacher.clone(),
         encoder: args.encoder.clone(),
         verb: "train",
+        device: args.device,
     };
     let summary = super::replay_train::run_settings(&settings).inspect_err(|_| {
         discard_unused_dataset(dir, existed);
@@ -240,6 +245,7 @@ fn print_trained(
 }
 
 pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
+    super::select_device(args.device)?;
     if let Some(dir) = &args.record {
         return run_recording(&args, dir);
     }

@@ -20,8 +20,10 @@
 //! - `policy`: a checkpoint as an `env::Policy` (`CheckpointPolicy::load(run_dir, &spec)`).
 //!
 //! The module uses `spec` and `env` only; environments come in as `Box<dyn Env>`. The compute
-//! backend is chosen in one place, [`backend`].
+//! backend and device are chosen in one place, [`backend`] (the CPU, or a CUDA GPU with the
+//! `cuda` feature).
 
+pub mod backend;
 pub mod config;
 pub mod ddqn;
 pub mod driver;
@@ -45,56 +47,6 @@ pub use nets::{NetKind, QNet};
 pub use policy::CheckpointPolicy;
 pub use replay::ReplayBuffer;
 pub use train::{RunInfo, TrainPlan, TrainProgress, TrainSummary, train};
-
-/// The compute backend, chosen by measurement (see `benches/learner.rs`): burn's Flex CPU
-/// backend by default. The optional Cargo features `ndarray` and `tch` (never built in CI)
-/// select burn's NdArray or LibTorch CPU backend instead, for measuring against Flex; with
-/// both on, `tch` wins. Changing backend is a change to this module only.
-pub mod backend {
-    use burn::tensor::Device;
-
-    /// The backend's name: `"flex"`, `"ndarray"` or `"tch"`.
-    pub fn name() -> &'static str {
-        if cfg!(feature = "tch") {
-            "tch"
-        } else if cfg!(feature = "ndarray") {
-            "ndarray"
-        } else {
-            "flex"
-        }
-    }
-
-    /// Device for inference forwards (acting, targets): no autodiff, BatchNorm in inference mode.
-    #[cfg(feature = "tch")]
-    #[allow(
-        deprecated,
-        reason = "burn 0.22 deprecates LibTorch; kept only to measure it"
-    )]
-    pub fn inference_device() -> Device {
-        Device::libtorch()
-    }
-
-    /// Device for inference forwards (acting, targets): no autodiff, BatchNorm in inference mode.
-    #[cfg(all(feature = "ndarray", not(feature = "tch")))]
-    #[allow(
-        deprecated,
-        reason = "burn 0.22 deprecates NdArray; kept only to measure it"
-    )]
-    pub fn inference_device() -> Device {
-        Device::ndarray()
-    }
-
-    /// Device for inference forwards (acting, targets): no autodiff, BatchNorm in inference mode.
-    #[cfg(not(any(feature = "ndarray", feature = "tch")))]
-    pub fn inference_device() -> Device {
-        Device::flex()
-    }
-
-    /// Device the online networks train on (autodiff over `inference_device`).
-    pub fn train_device() -> Device {
-        inference_device().autodiff()
-    }
-}
 
 /// Errors of the learner; messages name the file, field or value at fault.
 #[derive(Debug, thiserror::Error)]
@@ -127,6 +79,9 @@ pub enum RlError {
         path: std::path::PathBuf,
         message: String,
     },
+    /// The compute device asked for cannot be used (`backend::select`).
+    #[error("device: {0}")]
+    Device(String),
     #[error(transparent)]
     Env(#[from] crate::env::EnvError),
 }

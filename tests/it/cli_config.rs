@@ -1,5 +1,6 @@
 //! `--config` of `hbl train` and `hbl replay-train`: inline JSON (an argument that starts with
-//! `{`) or the path of a JSON file, and errors that name the flag and the file.
+//! `{`) or the path of a JSON file, and errors that name the flag and the file; their other
+//! run-shaping flags (`--teacher`, `--encoder`, `--pretrain-steps`, `--device`).
 
 use crate::common::hbl;
 
@@ -347,4 +348,73 @@ fn image_runs_start_from_their_environments_defaults_and_flags_override_them() {
     assert_eq!(code, 0, "{err}");
     assert_eq!(config_json(&run)["pretrain_steps"], 24_000);
     assert_eq!(config_json(&run)["pretrain_lr_end"], 0.1);
+}
+
+/// `--device` of `hbl train`, `hbl replay-train` and `hbl demo`: `cpu` trains; in a binary built without
+/// the `cuda` feature (the tests' build), `cuda` and `cuda:N` are refused before anything is
+/// written, naming the flag and the build that has it; a word that is no device is a usage
+/// error naming the flag and the accepted forms.
+#[test]
+fn device_flag_trains_on_the_cpu_and_refuses_cuda_without_the_feature() {
+    let tmp = tempfile::tempdir().unwrap();
+    // A 200-step run of `verb` into `run`, with `extra` flags.
+    let run_with = |verb: &str, run: &std::path::Path, extra: &[&str]| {
+        let mut args = vec![
+            verb,
+            "--env",
+            "needle:two-gates",
+            "--steps",
+            "200",
+            "--config",
+            r#"{"eval_every": 100, "learning_starts": 50}"#,
+            "--out",
+            run.to_str().unwrap(),
+        ];
+        args.extend(if verb == "replay-train" {
+            ["--alpha", "0"]
+        } else {
+            ["--workers", "2"]
+        });
+        args.extend(extra);
+        hbl(&args)
+    };
+    for verb in ["train", "replay-train"] {
+        let run = tmp.path().join(format!("{verb}-cpu"));
+        let (code, _, err) = run_with(verb, &run, &["--device", "cpu"]);
+        assert_eq!(code, 0, "{verb} --device cpu: {err}");
+        assert!(run.join("metrics.csv").is_file(), "{verb}: no metrics");
+
+        for device in ["cuda", "cuda:1"] {
+            let run = tmp.path().join(format!("{verb}-{device}"));
+            let data = tmp.path().join(format!("{verb}-{device}-data"));
+            let mut extra = vec!["--device", device];
+            if verb == "train" {
+                extra.extend(["--record", data.to_str().unwrap()]);
+            }
+            let (code, out, err) = run_with(verb, &run, &extra);
+            assert_eq!(code, 2, "{verb} --device {device}: {out}{err}");
+            assert!(
+                err.contains(&format!("--device {device}"))
+                    && err.contains("built without CUDA support")
+                    && err.contains("cargo build --release --features cuda"),
+                "{verb} --device {device}: {err}"
+            );
+            assert!(!run.exists(), "{verb} --device {device} made {}", run.display());
+            assert!(!data.exists(), "{verb} --device {device} made {}", data.display());
+        }
+
+        let run = tmp.path().join(format!("{verb}-gpu"));
+        let (code, _, err) = run_with(verb, &run, &["--device", "gpu"]);
+        assert_eq!(code, 2, "{verb} --device gpu: {err}");
+        assert!(
+            err.contains("--device") && err.contains("'gpu' is not a device: cpu, cuda or cuda:N"),
+            "{verb} --device gpu: {err}"
+        );
+        assert!(!run.exists(), "{verb} --device gpu made {}", run.display());
+    }
+    let demo = tmp.path().join("demo");
+    let (code, _, err) = hbl(&["demo", "--device", "cuda", "--out", demo.to_str().unwrap()]);
+    assert_eq!(code, 2, "demo --device cuda: {err}");
+    assert!(err.contains("built without CUDA support"), "demo: {err}");
+    assert!(!demo.exists() && !tmp.path().join("demo-learner").exists());
 }
