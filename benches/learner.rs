@@ -10,6 +10,8 @@
 //! and soft target update; a training call of the paper's DDQN (`Ddqn::update`) is two of them,
 //! one per network, which for image networks run at once on two threads. updates/s counts the
 //! updates of training calls; "one net alone" is the time of one `update_net` call.
+//! `HBL_BENCH_DEVICE=cuda[:N]` with `--features cuda` runs it on a GPU (`scripts/bench-gpu.sh`);
+//! every timed call ends by waiting for the GPU's queued work, so that work is inside its time.
 
 /// The allocator of the `hbl` binary (`src/main.rs`), so that the figures are the binary's.
 #[global_allocator]
@@ -120,13 +122,21 @@ fn filled_c(
     d
 }
 
-/// Runs `f` until `budget` has passed (at least `min_iters` times) and returns calls/s.
+/// Runs `f` until `budget` has passed (at least `min_iters` times) and returns calls/s. On a
+/// GPU each call ends by waiting for the device's queued work, so that work is inside its time.
 fn rate(budget: Duration, min_iters: u32, mut f: impl FnMut()) -> f64 {
-    f();
+    let on_gpu = backend::selected() != backend::DeviceChoice::Cpu;
+    let mut call = || {
+        f();
+        if on_gpu {
+            backend::inference_device().sync().expect("GPU sync");
+        }
+    };
+    call();
     let start = Instant::now();
     let mut n = 0u32;
     while n < min_iters || start.elapsed() < budget {
-        f();
+        call();
         n += 1;
     }
     f64::from(n) / start.elapsed().as_secs_f64()
@@ -311,9 +321,15 @@ fn main() {
     let filter: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with('-'));
     let want = |g: &str| filter.as_deref().is_none_or(|f| g.contains(f));
     let budget = Duration::from_secs(3);
+    // HBL_BENCH_DEVICE=cuda[:N] (a build with the `cuda` feature): the learner on a GPU.
+    if let Ok(text) = std::env::var("HBL_BENCH_DEVICE") {
+        let device: backend::DeviceChoice = text.parse().expect("HBL_BENCH_DEVICE");
+        backend::select(device).expect("HBL_BENCH_DEVICE");
+    }
     println!(
-        "burn {} backend, {} rayon threads",
+        "burn {} backend on {}, {} rayon threads",
         backend::name(),
+        backend::selected(),
         rayon::current_num_threads()
     );
 

@@ -274,7 +274,9 @@ class Learner:
         torch.manual_seed(seed)
         self.cfg, self.kind, self.opts = cfg, kind, opts
         self.image = (channels, px, px) if px else None
-        self.online = QNet(kind, cfg.net, STATE_DIM, N_ACTIONS, self.image)
+        # The replay stays in CPU memory, as hbl's ring does; minibatches move to the device.
+        self.dev = torch.device(opts.device)
+        self.online = QNet(kind, cfg.net, STATE_DIM, N_ACTIONS, self.image).to(self.dev)
         if opts.channels_last and px:
             self.online = self.online.to(memory_format=torch.channels_last)
         self.online.train()
@@ -328,11 +330,12 @@ class Learner:
         # sample_batch + fill_batch
         i = torch.randint(0, len(self.t_obs), (b,), generator=self.gen)
         o, nx = self.t_obs[i], self.t_next[i]
-        s, s2 = self.states[o], self.states[nx]
+        dev = self.dev
+        s, s2 = self.states[o].to(dev), self.states[nx].to(dev)
         img = img2 = None
         if self.frames is not None:
-            img, img2 = self.to_input(self.frames[o]), self.to_input(self.frames[nx])
-        actions, rewards, boots = self.t_action[i], self.t_reward[i], self.t_boot[i]
+            img, img2 = self.to_input(self.frames[o].to(dev)), self.to_input(self.frames[nx].to(dev))
+        actions, rewards, boots = self.t_action[i].to(dev), self.t_reward[i].to(dev), self.t_boot[i].to(dev)
         # targets: van Hasselt, online (running statistics) chooses, its target values.
         with torch.no_grad():
             self.online.eval()
@@ -384,8 +387,8 @@ class Learner:
         """`Ddqn::act`: greedy actions of online network 0 for a list of (state, frame)."""
         with torch.inference_mode():
             self.online.eval()
-            state = torch.stack([st for st, _ in obs]) if self.kind != "image" else None
-            img = self.to_input(torch.stack([fr for _, fr in obs])) if self.image else None
+            state = torch.stack([st for st, _ in obs]).to(self.dev) if self.kind != "image" else None
+            img = self.to_input(torch.stack([fr for _, fr in obs]).to(self.dev)) if self.image else None
             q, _ = self.online(state, img)
             actions = q.argmax(1).tolist()
             self.online.train()
@@ -399,16 +402,20 @@ def rate(budget, min_iters, f):
     """`rate` of benches/learner.rs: one warm-up call, then calls until `budget` seconds have
     passed and at least `min_iters` ran; returns (calls/s over the loop, median call in s)."""
     f()
+    SYNC()
     times = []
     start = time.perf_counter()
     while len(times) < min_iters or time.perf_counter() - start < budget:
         t0 = time.perf_counter()
         f()
+        SYNC()
         times.append(time.perf_counter() - t0)
     return len(times) / (time.perf_counter() - start), statistics.median(times)
 
 
 PARAMS = []  # (name, torch, rust)
+# Called after each timed call: on a GPU it waits for the queued kernels (set in main).
+SYNC = lambda: None  # noqa: E731
 
 
 def record_params(name, learner, cfg, kind, px):
@@ -453,9 +460,15 @@ def main():
                    help="per-tensor: each gradient clipped to norm 10 on its own (burn); global: clip_grad_norm_")
     p.add_argument("--adam", choices=["default", "foreach", "fused"], default="default", help="torch.optim.Adam implementation")
     p.add_argument("--channels-last", action="store_true", help="run the CNN in channels_last (NHWC) memory format")
+    p.add_argument("--device", default="cpu",
+                   help="cpu (default) or cuda[:N]: where the networks run (every timed call waits for the GPU's queued work)")
     opts = p.parse_args()
 
     torch.set_num_threads(opts.threads)
+    if opts.device.startswith("cuda"):
+        global SYNC
+        dev = torch.device(opts.device)
+        SYNC = lambda: torch.cuda.synchronize(dev)  # noqa: E731
     torch.manual_seed(opts.seed)
     if opts.quick:
         opts.scale = lambda b: 0.3 if opts.budget is None else opts.budget
@@ -466,7 +479,7 @@ def main():
     want = lambda g: opts.filter is None or opts.filter in g  # noqa: E731
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
-        f"PyTorch {torch.__version__} CPU, {torch.get_num_threads()} intra-op threads"
+        f"PyTorch {torch.__version__} {opts.device}, {torch.get_num_threads()} intra-op threads"
         f" (clip {opts.clip}, Adam {opts.adam}, {'channels_last' if opts.channels_last else 'NCHW'};"
         f" OMP_WAIT_POLICY {os.environ.get('OMP_WAIT_POLICY', 'unset')}, load average {load:.2f})",
         flush=True,
