@@ -234,6 +234,15 @@ pub(crate) fn select_device(device: crate::rl::backend::DeviceChoice) -> anyhow:
     })
 }
 
+/// What the start-of-run line adds about the device: nothing on the CPU, `, learner on
+/// cuda:N` on a GPU.
+pub(crate) fn device_note() -> String {
+    match crate::rl::backend::selected() {
+        crate::rl::backend::DeviceChoice::Cpu => String::new(),
+        gpu => format!(", learner on {gpu}"),
+    }
+}
+
 /// `--teacher checkpoint:RUN`: the run directory.
 pub(crate) fn teacher_arg(text: &str) -> Result<std::path::PathBuf, String> {
     checkpoint_arg(text, "a state-mode run directory")

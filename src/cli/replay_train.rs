@@ -537,13 +537,14 @@ pub(crate) fn run_settings(s: &Settings) -> anyhow::Result<hybrid::ReplayTrainSu
         record,
     };
     tracing::info!(
-        "replay-train {} in {} mode: alpha {}, {} live + {} playback environments, {} transitions",
+        "replay-train {} in {} mode: alpha {}, {} live + {} playback environments, {} transitions{}",
         env,
         s.mode,
         s.alpha,
         live_n,
         if s.alpha > 0.0 { s.playback } else { 0 },
-        s.steps
+        s.steps,
+        super::device_note()
     );
     let stop = super::stop_flag()?;
     let bar = progress::bar(s.steps, "transitions");

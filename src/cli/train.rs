@@ -334,14 +334,15 @@ pub(crate) fn run(args: Args) -> anyhow::Result<Outcome> {
     let envs = build_envs(&plan.info, workers)?;
     let eval_envs = build_envs(&plan.info, eval_workers)?;
     tracing::info!(
-        "{} {} on {} in {} mode: {} training and {} evaluation environments, up to {} env steps",
+        "{} {} on {} in {} mode: {} training and {} evaluation environments, up to {} env steps{}",
         if resumed { "resuming" } else { "training" },
         plan.run_dir.display(),
         plan.info.env,
         plan.info.mode,
         workers,
         eval_workers,
-        plan.steps
+        plan.steps,
+        super::device_note()
     );
     let stop: &'static AtomicBool = super::stop_flag()?;
     let bar = progress::bar(plan.steps, "steps");

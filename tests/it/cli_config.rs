@@ -4,6 +4,34 @@
 
 use crate::common::hbl;
 
+/// A 200-step `hbl VERB` (train on two workers, or replay-train at α 0) on needle:two-gates
+/// with `--config CONFIG` into `run`, and `extra` flags.
+fn short_run(
+    verb: &str,
+    config: &str,
+    run: &std::path::Path,
+    extra: &[&str],
+) -> (i32, String, String) {
+    let mut args = vec![
+        verb,
+        "--env",
+        "needle:two-gates",
+        "--steps",
+        "200",
+        "--config",
+        config,
+        "--out",
+        run.to_str().unwrap(),
+    ];
+    args.extend(if verb == "replay-train" {
+        ["--alpha", "0"]
+    } else {
+        ["--workers", "2"]
+    });
+    args.extend(extra);
+    hbl(&args)
+}
+
 fn config_json(run: &std::path::Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(run.join("config.json")).unwrap()).unwrap()
 }
@@ -29,23 +57,7 @@ fn inline_json_and_files_both_configure_a_run() {
     ];
     for (i, (verb, config, every)) in cases.into_iter().enumerate() {
         let run = tmp.path().join(format!("run{i}"));
-        let mut args = vec![
-            verb,
-            "--env",
-            "needle:two-gates",
-            "--steps",
-            "200",
-            "--config",
-            config,
-            "--out",
-            run.to_str().unwrap(),
-        ];
-        if verb == "replay-train" {
-            args.extend(["--alpha", "0"]);
-        } else {
-            args.extend(["--workers", "2"]);
-        }
-        let (code, _, err) = hbl(&args);
+        let (code, _, err) = short_run(verb, config, &run, &[]);
         assert_eq!(code, 0, "{verb} {config}: {err}");
         assert_eq!(config_json(&run)["eval_every"], every, "{verb} {config}");
     }
@@ -357,26 +369,8 @@ fn image_runs_start_from_their_environments_defaults_and_flags_override_them() {
 #[test]
 fn device_flag_trains_on_the_cpu_and_refuses_cuda_without_the_feature() {
     let tmp = tempfile::tempdir().unwrap();
-    // A 200-step run of `verb` into `run`, with `extra` flags.
     let run_with = |verb: &str, run: &std::path::Path, extra: &[&str]| {
-        let mut args = vec![
-            verb,
-            "--env",
-            "needle:two-gates",
-            "--steps",
-            "200",
-            "--config",
-            r#"{"eval_every": 100, "learning_starts": 50}"#,
-            "--out",
-            run.to_str().unwrap(),
-        ];
-        args.extend(if verb == "replay-train" {
-            ["--alpha", "0"]
-        } else {
-            ["--workers", "2"]
-        });
-        args.extend(extra);
-        hbl(&args)
+        short_run(verb, r#"{"eval_every": 100, "learning_starts": 50}"#, run, extra)
     };
     for verb in ["train", "replay-train"] {
         let run = tmp.path().join(format!("{verb}-cpu"));
