@@ -34,12 +34,13 @@ log="$out/bench-gpu.log"
 say() { echo "$@" | tee -a "$log"; }
 
 say "bench-gpu: $(date -u '+%Y-%m-%d %H:%M UTC'), $(nvidia-smi -L | head -1), torch $("$python" -c 'import torch; print(torch.__version__)')"
-cargo build --release --locked --features cuda 2>&1 | tail -1 | tee -a "$log"
-hbl=target/release/hbl
+# A target directory of its own, so the default build in target/ stays as it is (README).
+cargo build --release --locked --features cuda --target-dir target/cuda 2>&1 | tail -1 | tee -a "$log"
+hbl=target/cuda/release/hbl
 
 say "--- learner bench on the GPU (HBL_BENCH_DEVICE=cuda)"
 for group in image224 image64 act; do
-  HBL_BENCH_DEVICE=cuda cargo bench --locked --features cuda --bench learner -- "$group" 2>/dev/null | tee -a "$log"
+  HBL_BENCH_DEVICE=cuda cargo bench --locked --features cuda --target-dir target/cuda --bench learner -- "$group" 2>/dev/null | tee -a "$log"
 done
 say "--- PyTorch on the same GPU"
 for group in image224 image64 act; do
