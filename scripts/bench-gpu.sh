@@ -25,9 +25,9 @@ if [ -z "$python" ] || ! "$python" -c 'import sys, torch; sys.exit(not (torch.__
   echo "bench-gpu: set HBL_TORCH_PYTHON to a Python whose torch is 2.9.0 with CUDA available (e.g. python3 -m venv venv && venv/bin/pip install torch==2.9.0 numpy)" >&2
   exit 2
 fi
-# torch-sys builds against that Python's torch, and the binary loads its libraries.
-torch_dir=$("$python" -c 'import os, torch; print(os.path.dirname(torch.__file__))')
-export LIBTORCH_USE_PYTORCH=1 PATH="$(dirname "$python"):$PATH" LD_LIBRARY_PATH="$torch_dir/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+# torch-sys builds against that Python's torch, and the binaries load its libraries from there
+# (build.rs writes the directory into their run path).
+export LIBTORCH_USE_PYTORCH=1 PATH="$(dirname "$python"):$PATH"
 mkdir -p "$out"
 log="$out/bench-gpu.log"
 : >"$log"
