@@ -227,8 +227,9 @@ pub(crate) fn select_device(device: crate::rl::backend::DeviceChoice) -> anyhow:
         let hint = if backend::has_cuda() {
             "--device cpu (the default) trains on this machine's CPU"
         } else {
-            "build hbl with `cargo build --release --features cuda` against a CUDA build of \
-             PyTorch 2.9.0 (README, \"Training on a GPU\"), or leave --device at cpu"
+            "build hbl with `cargo build --release --locked --features cuda --target-dir \
+             target/cuda` against a CUDA build of PyTorch 2.9.0 (README, \"Training on a \
+             GPU\"), or leave --device at cpu"
         };
         hint::with_hint(e, Some(hint)).context(format!("--device {device}"))
     })

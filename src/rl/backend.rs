@@ -10,6 +10,7 @@
 //! Changing backend is a change to this module only.
 
 use std::fmt;
+use std::path::Path;
 use std::str::FromStr;
 use std::sync::OnceLock;
 
@@ -38,7 +39,9 @@ impl FromStr for DeviceChoice {
                 .strip_prefix("cuda:")
                 .and_then(|n| n.parse::<usize>().ok())
                 .map(DeviceChoice::Cuda)
-                .ok_or_else(|| format!("'{s}' is not a device: cpu, cuda or cuda:N (N a GPU index)")),
+                .ok_or_else(|| {
+                    format!("'{s}' is not a device: cpu, cuda or cuda:N (N a GPU index)")
+                }),
         }
     }
 }
@@ -66,26 +69,23 @@ pub fn has_cuda() -> bool {
 /// `cuda` feature, when no NVIDIA driver is loaded, when the index is past the GPUs present,
 /// or when CUDA cannot run a first operation there (its libraries missing, say).
 pub fn select(choice: DeviceChoice) -> Result<(), RlError> {
-    if let Some(&current) = SELECTED.get() {
-        return if current == choice {
-            Ok(())
-        } else {
-            Err(RlError::Device(format!(
-                "this process already runs its learner on {current}; it cannot move to {choice}"
-            )))
-        };
-    }
-    if let DeviceChoice::Cuda(index) = choice {
-        check_cuda(index)?;
-    }
-    // A concurrent first call with another choice wins the race and this one is refused.
-    let set = *SELECTED.get_or_init(|| choice);
-    if set != choice {
-        return Err(RlError::Device(format!(
+    let set = match SELECTED.get() {
+        Some(&set) => set,
+        None => {
+            if let DeviceChoice::Cuda(index) = choice {
+                check_cuda(index)?;
+            }
+            // A concurrent first call with another choice may win; this one is then refused.
+            *SELECTED.get_or_init(|| choice)
+        }
+    };
+    if set == choice {
+        Ok(())
+    } else {
+        Err(RlError::Device(format!(
             "this process already runs its learner on {set}; it cannot move to {choice}"
-        )));
+        )))
     }
-    Ok(())
 }
 
 /// The device [`select`] chose (the CPU when it was never called).
@@ -166,7 +166,8 @@ fn check_cuda(index: usize) -> Result<(), RlError> {
         ));
     }
     let renumbered = std::env::var_os("CUDA_VISIBLE_DEVICES").is_some();
-    check_gpu(index, nvidia_gpus(), renumbered, || {
+    let gpus = nvidia_gpus(Path::new("/proc/driver/nvidia/gpus"), Path::new("/dev"));
+    check_gpu(index, gpus, renumbered, || {
         let device = cuda_device(index);
         burn::tensor::Tensor::<1>::ones([4], &device)
             .sum()
@@ -174,10 +175,11 @@ fn check_cuda(index: usize) -> Result<(), RlError> {
     })
 }
 
-/// The GPUs the NVIDIA driver reports (`/proc/driver/nvidia/gpus`, one directory each), or
-/// the `/dev/nvidiaN` device files where that is absent; 0 without the driver.
-fn nvidia_gpus() -> usize {
-    let count = |dir: &str, keep: &dyn Fn(&str) -> bool| {
+/// The GPUs the NVIDIA driver reports: one directory each in `proc_gpus`
+/// (`/proc/driver/nvidia/gpus`), or where that lists none, the `nvidiaN` device files in `dev`
+/// (`/dev`; not `nvidiactl`, `nvidia-uvm` and the like); 0 without the driver.
+fn nvidia_gpus(proc_gpus: &Path, dev: &Path) -> usize {
+    let count = |dir: &Path, keep: &dyn Fn(&str) -> bool| {
         std::fs::read_dir(dir).map_or(0, |entries| {
             entries
                 .filter_map(|e| e.ok())
@@ -185,14 +187,13 @@ fn nvidia_gpus() -> usize {
                 .count()
         })
     };
-    let listed = count("/proc/driver/nvidia/gpus", &|_| true);
-    if listed > 0 {
-        return listed;
+    match count(proc_gpus, &|_| true) {
+        0 => count(dev, &|name| {
+            name.strip_prefix("nvidia")
+                .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
+        }),
+        listed => listed,
     }
-    count("/dev", &|name| {
-        name.strip_prefix("nvidia")
-            .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
-    })
 }
 
 /// GPU `index` of the `gpus` the driver reports is usable when `first_op` (four ones summed
@@ -271,9 +272,16 @@ mod tests {
         assert_eq!("cuda:3".parse(), Ok(DeviceChoice::Cuda(3)));
         for bad in ["", "gpu", "cuda:", "cuda:-1", "cuda:x", "CPU", "cuda:0:1"] {
             let e = bad.parse::<DeviceChoice>().unwrap_err();
-            assert!(e.contains(&format!("'{bad}'")) && e.contains("cuda:N"), "{bad}: {e}");
+            assert!(
+                e.contains(&format!("'{bad}'")) && e.contains("cuda:N"),
+                "{bad}: {e}"
+            );
         }
-        for d in [DeviceChoice::Cpu, DeviceChoice::Cuda(0), DeviceChoice::Cuda(7)] {
+        for d in [
+            DeviceChoice::Cpu,
+            DeviceChoice::Cuda(0),
+            DeviceChoice::Cuda(7),
+        ] {
             assert_eq!(d.to_string().parse(), Ok(d));
         }
     }
@@ -283,7 +291,10 @@ mod tests {
         let e = check_gpu(0, 0, false, || 4.0).unwrap_err().to_string();
         assert!(e.contains("no NVIDIA GPU found"), "{e}");
         let e = check_gpu(2, 2, false, || 4.0).unwrap_err().to_string();
-        assert!(e.contains("cuda:2 asked for") && e.contains("2 NVIDIA GPUs: cuda:0 to cuda:1"), "{e}");
+        assert!(
+            e.contains("cuda:2 asked for") && e.contains("2 NVIDIA GPUs: cuda:0 to cuda:1"),
+            "{e}"
+        );
         let e = check_gpu(1, 1, false, || 4.0).unwrap_err().to_string();
         assert!(e.ends_with("this machine has 1 NVIDIA GPU: cuda:0"), "{e}");
         check_gpu(1, 2, false, || 4.0).unwrap();
@@ -303,22 +314,66 @@ mod tests {
         // LibTorch's panic, as burn's backend raises it where no driver answers: its words
         // are kept, the C++ backtrace after them is not.
         let torch = r#"called `Result::unwrap()` on an `Err` value: Torch("Found no NVIDIA driver on your system.\nException raised from device_count_impl at /pytorch/c10/cuda/CUDAFunctions.cpp:40 (most recent call first):\nframe #0: c10::Error::Error")"#;
-        let e = check_gpu(0, 1, false, || panic!("{torch}")).unwrap_err().to_string();
-        assert!(e.ends_with("CUDA cannot start on GPU 0: Found no NVIDIA driver on your system."), "{e}");
-        assert_eq!(torch_message(r#"x: Torch("out of memory")"#), "out of memory");
+        let e = check_gpu(0, 1, false, || panic!("{torch}"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.ends_with("CUDA cannot start on GPU 0: Found no NVIDIA driver on your system."),
+            "{e}"
+        );
+        assert_eq!(
+            torch_message(r#"x: Torch("out of memory")"#),
+            "out of memory"
+        );
         let e = check_gpu(0, 1, false, || f32::NAN).unwrap_err().to_string();
         assert!(e.contains("summed four ones to NaN"), "{e}");
+    }
+
+    #[test]
+    fn gpus_are_counted_from_the_driver_else_from_the_device_files() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (proc_gpus, dev) = (tmp.path().join("gpus"), tmp.path().join("dev"));
+        assert_eq!(nvidia_gpus(&proc_gpus, &dev), 0, "neither directory exists");
+        std::fs::create_dir_all(&dev).unwrap();
+        for name in [
+            "nvidiactl",
+            "nvidia-uvm",
+            "nvidia-modeset",
+            "nvidia",
+            "null",
+            "nvidia0",
+        ] {
+            std::fs::write(dev.join(name), "").unwrap();
+        }
+        assert_eq!(nvidia_gpus(&proc_gpus, &dev), 1, "only nvidia0 is a GPU");
+        std::fs::write(dev.join("nvidia12"), "").unwrap();
+        assert_eq!(nvidia_gpus(&proc_gpus, &dev), 2);
+        // The driver's own list wins where it lists any.
+        std::fs::create_dir_all(&proc_gpus).unwrap();
+        assert_eq!(nvidia_gpus(&proc_gpus, &dev), 2, "an empty list falls back");
+        for bus in ["0000:01:00.0", "0000:02:00.0", "0000:03:00.0"] {
+            std::fs::create_dir(proc_gpus.join(bus)).unwrap();
+        }
+        assert_eq!(nvidia_gpus(&proc_gpus, &dev), 3);
     }
 
     #[cfg(not(feature = "cuda"))]
     #[test]
     fn cuda_is_refused_without_the_feature_and_the_cpu_stays_selected() {
         let e = select(DeviceChoice::Cuda(0)).unwrap_err().to_string();
-        assert!(e.contains("without CUDA support") && e.contains("`cuda` cargo feature"), "{e}");
+        assert!(
+            e.contains("without CUDA support") && e.contains("`cuda` cargo feature"),
+            "{e}"
+        );
+        select(DeviceChoice::Cpu).unwrap();
+        // The same choice again (train --record, demo: the verb, then its replay-train) is kept.
         select(DeviceChoice::Cpu).unwrap();
         assert_eq!(selected(), DeviceChoice::Cpu);
         assert_eq!(inference_device(), cpu_device());
         let e = select(DeviceChoice::Cuda(1)).unwrap_err().to_string();
-        assert!(e.contains("already runs its learner on cpu") && e.contains("cuda:1"), "{e}");
+        assert!(
+            e.contains("already runs its learner on cpu") && e.contains("cuda:1"),
+            "{e}"
+        );
     }
 }

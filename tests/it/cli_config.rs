@@ -370,7 +370,12 @@ fn image_runs_start_from_their_environments_defaults_and_flags_override_them() {
 fn device_flag_trains_on_the_cpu_and_refuses_cuda_without_the_feature() {
     let tmp = tempfile::tempdir().unwrap();
     let run_with = |verb: &str, run: &std::path::Path, extra: &[&str]| {
-        short_run(verb, r#"{"eval_every": 100, "learning_starts": 50}"#, run, extra)
+        short_run(
+            verb,
+            r#"{"eval_every": 100, "learning_starts": 50}"#,
+            run,
+            extra,
+        )
     };
     for verb in ["train", "replay-train"] {
         let run = tmp.path().join(format!("{verb}-cpu"));
@@ -390,11 +395,21 @@ fn device_flag_trains_on_the_cpu_and_refuses_cuda_without_the_feature() {
             assert!(
                 err.contains(&format!("--device {device}"))
                     && err.contains("built without CUDA support")
-                    && err.contains("cargo build --release --features cuda"),
+                    && err.contains(
+                        "cargo build --release --locked --features cuda --target-dir target/cuda"
+                    ),
                 "{verb} --device {device}: {err}"
             );
-            assert!(!run.exists(), "{verb} --device {device} made {}", run.display());
-            assert!(!data.exists(), "{verb} --device {device} made {}", data.display());
+            assert!(
+                !run.exists(),
+                "{verb} --device {device} made {}",
+                run.display()
+            );
+            assert!(
+                !data.exists(),
+                "{verb} --device {device} made {}",
+                data.display()
+            );
         }
 
         let run = tmp.path().join(format!("{verb}-gpu"));
