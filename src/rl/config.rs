@@ -220,6 +220,14 @@ pub struct DdqnConfig {
     /// (0.67 and 0.33 on the others); on 60,000, on 5 of 5 (docs/experiments.md §2.10).
     #[config(default = 60000)]
     pub pretrain_after: u64,
+    /// DrQ's random shifts (Kostrikov et al. 2020): every frame a minibatch reads is padded by
+    /// this many pixels (edge pixels repeated) and cropped back at a random offset, a fresh
+    /// one per observation, in encoder pre-training and, where the encoder learns along with
+    /// Q (no pre-trained, fixed encoder), on s and s′ of every Q update. Acting, evaluation and
+    /// the fixed encoder's feature cache read the frames as stored. 0 (off) by default
+    /// (docs/experiments.md §2.12); at most `augment::MAX_SHIFT_PX`.
+    #[config(default = 0)]
+    pub augment_shift_px: usize,
     /// Soft target update rate per update: `θ̄ ← (1−τ)θ̄ + τθ` (parameters and BatchNorm
     /// running statistics). Used when `hard_update_period` is 0.
     #[config(default = 0.005)]
@@ -546,6 +554,13 @@ impl DdqnConfig {
             return bad(format!(
                 "pretrain_lr_end {} is not a share in (0, 1]",
                 self.pretrain_lr_end
+            ));
+        }
+        if self.augment_shift_px > super::augment::MAX_SHIFT_PX {
+            return bad(format!(
+                "augment_shift_px {} is outside 0..={}",
+                self.augment_shift_px,
+                super::augment::MAX_SHIFT_PX
             ));
         }
         if self.pretrain_steps > 0 && self.pretrain_after == 0 {

@@ -38,6 +38,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::RlError;
+use super::augment;
 use super::backend;
 use super::config::{DdqnConfig, GreedyNet, LossKind, OptimizerKind, TargetKind};
 use super::encoder::{self, FeatureCache, PretrainShape, PretrainStats};
@@ -248,17 +249,31 @@ impl FixedEncoder {
     }
 }
 
-/// Fills `out` with the transitions `ts` of `ring`: states, scalars and either the frames or,
-/// with a fixed encoder, the cached features of s and s′.
+/// Fills `out` with the transitions `ts` of `ring`: states, scalars and either the frames
+/// (moved by DrQ's random shifts of `shift_px` pixels from `rng`, s and s′ each their own, when
+/// it is above 0) or, with a fixed encoder, the cached features of s and s′.
 fn fill(
     ring: &ReplayBuffer,
     fixed: Option<(&QNet, &mut FeatureCache)>,
     ts: &[super::replay::Transition],
+    (shift_px, rng): (usize, &mut ChaCha8Rng),
     out: &mut Batch,
     device: &Device,
 ) -> Result<(), RlError> {
     let Some((encoder, cache)) = fixed else {
-        ring.fill_batch(ts, out);
+        if shift_px == 0 || ring.frame_bytes_held() == 0 {
+            ring.fill_batch(ts, out);
+            return Ok(());
+        }
+        ring.fill_scalars(ts, out);
+        let s: Vec<u64> = ts.iter().map(|t| t.obs).collect();
+        let n: Vec<u64> = ts.iter().map(|t| t.next_obs).collect();
+        let (shifts_s, shifts_n) = (
+            augment::draw(s.len(), shift_px, rng),
+            augment::draw(n.len(), shift_px, rng),
+        );
+        ring.frames_of_shifted(&s, &shifts_s, &mut out.frames);
+        ring.frames_of_shifted(&n, &shifts_n, &mut out.next_frames);
         return Ok(());
     };
     ring.fill_scalars(ts, out);
@@ -757,6 +772,7 @@ impl Ddqn {
         let mut batch = std::mem::take(&mut self.batches[net]);
         let device = &self.infer_device;
         let mut fixed = self.fixed.as_mut();
+        let shift_px = self.config.augment_shift_px;
         let filled = match self.offline.as_mut() {
             None => match self.replay.sample(net, size, &mut self.rng) {
                 Some(ts) => {
@@ -764,6 +780,7 @@ impl Ddqn {
                         &self.replay,
                         fixed.map(|f| f.cache(0)),
                         &ts,
+                        (shift_px, &mut self.rng),
                         &mut batch,
                         device,
                     )?;
@@ -792,12 +809,13 @@ impl Ddqn {
                 for (ring, ts, which) in [(&*offline, off, 1), (&self.replay, on, 0)] {
                     let Some(ts) = ts else { continue };
                     let cache = fixed.as_mut().map(|f| f.cache(which));
+                    let shifts = (shift_px, &mut self.rng);
                     if first {
-                        fill(ring, cache, &ts, &mut batch, device)?;
+                        fill(ring, cache, &ts, shifts, &mut batch, device)?;
                         first = false;
                     } else {
                         let mut second = Batch::default();
-                        fill(ring, cache, &ts, &mut second, device)?;
+                        fill(ring, cache, &ts, shifts, &mut second, device)?;
                         batch.append(&second);
                     }
                 }
@@ -841,6 +859,7 @@ impl Ddqn {
             halves: self.config.pretrain_halves,
             holdout: self.config.pretrain_holdout,
             lr_end: self.config.pretrain_lr_end,
+            shift_px: self.config.augment_shift_px,
         };
         let mut rings = vec![&self.replay];
         rings.extend(self.offline.as_ref().map(|(ring, _)| ring));

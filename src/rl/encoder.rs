@@ -21,6 +21,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::RlError;
+use super::augment::{self, Shift};
 use super::nets::{ImageShape, NetInput, QNet};
 use super::replay::ReplayBuffer;
 
@@ -61,6 +62,8 @@ pub struct PretrainSettings {
     /// The learning rate at the last update as a share of `learning_rate` (cosine; 1:
     /// constant).
     pub lr_end: f64,
+    /// DrQ's random shift of every frame, in pixels (`DdqnConfig::augment_shift_px`; 0: off).
+    pub shift_px: usize,
 }
 
 impl PretrainSettings {
@@ -169,7 +172,11 @@ pub fn pretrain(
             .unwrap_or(0);
         let ring = rings[ring_index];
         let seqs = ring.sample_oldest_observations(batch_size, held[ring_index], rng);
-        let part = |net: &QNet, seqs: &[u64]| part_step(net, ring, seqs, batch_size, shape, device);
+        // Drawn here, before the halves split the work, so a seed fixes them.
+        let shifts = augment::draw(seqs.len(), settings.shift_px, rng);
+        let part = |net: &QNet, (seqs, shifts): (&[u64], &[Shift])| {
+            part_step(net, ring, (seqs, shifts), batch_size, shape, device)
+        };
         let (ha, hb) = if halves {
             // Two halves of the minibatch on the two cores: each half's loss is weighted by
             // its share of the minibatch, so the halves' gradients sum to the minibatch's (the
@@ -177,10 +184,11 @@ pub fn pretrain(
             // halves, in this order, whatever the thread count, so a seed fixes the result.
             // The second half runs on a twin of the network (`QNet::aux_twin`).
             let (a, b) = seqs.split_at(seqs.len() / 2);
+            let (sa, sb) = shifts.split_at(shifts.len().min(a.len()));
             let twin = model.aux_twin(device);
-            rayon::join(|| part(&model, a), || part(&twin, b))
+            rayon::join(|| part(&model, (a, sa)), || part(&twin, (b, sb)))
         } else {
-            (part(&model, &seqs), Ok(None))
+            (part(&model, (&seqs, &shifts)), Ok(None))
         };
         let mut accumulated = GradientsAccumulator::<QNet>::new();
         let mut value = 0.0;
@@ -274,12 +282,13 @@ struct PartStep {
     truth: Tensor<2>,
 }
 
-/// The auxiliary loss of `model` on the held observations `seqs` of `ring`, weighted by
+/// The auxiliary loss of `model` on the held observations `seqs` of `ring` (their frames moved
+/// by `shifts`, one each, or as stored when there are none), weighted by
 /// `seqs.len() / batch_size`, and its gradients; none for an empty half.
 fn part_step(
     model: &QNet,
     ring: &ReplayBuffer,
-    seqs: &[u64],
+    (seqs, shifts): (&[u64], &[Shift]),
     batch_size: usize,
     shape: &PretrainShape,
     device: &Device,
@@ -293,7 +302,7 @@ fn part_step(
         states.extend_from_slice(ring.state_of(seq).unwrap_or_default());
     }
     let mut frames = Vec::new();
-    ring.frames_of(seqs, &mut frames);
+    ring.frames_of_shifted(seqs, shifts, &mut frames);
     let input = patches_input(&shape.image, frames, device);
     // Only the auxiliary path: an unused Q output would leave orphaned autodiff nodes
     // that every later step pays to clean up.
@@ -449,6 +458,7 @@ mod tests {
                 halves: false,
                 holdout: 0.0,
                 lr_end,
+                shift_px: 0,
             }
             .learning_rate_at(step)
         };

@@ -9,6 +9,8 @@
 //!   auxiliary head that regresses the true state;
 //! - `replay`: a ring that keeps each observation once (frames as `u8`, no copy for s′), with
 //!   n-step returns and one transition queue per Q-network;
+//! - `augment`: DrQ's random shifts of frames (`augment_shift_px`), for encoder pre-training
+//!   and end-to-end image Q-learning;
 //! - `explore`: quantized Ornstein–Uhlenbeck noise with nearest-bin snapping, ε-greedy, greedy;
 //! - `ddqn`: two online Q-networks, their two targets and optimisers (`Ddqn`): `act` (one
 //!   batched greedy forward), `add_transition`, `update`, checkpoints;
@@ -23,6 +25,7 @@
 //! backend and device are chosen in one place, [`backend`] (the CPU, or a CUDA GPU with the
 //! `cuda` feature).
 
+pub mod augment;
 pub mod backend;
 pub mod config;
 pub mod ddqn;

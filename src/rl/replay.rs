@@ -20,6 +20,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::RlError;
+use super::augment::{Shift, shift_replicate};
 use super::nets::{ImageShape, frames_to_chw, frames_to_patches};
 use crate::env::{Observation, Step};
 
@@ -638,20 +639,37 @@ impl ReplayBuffer {
     /// them (first-layer patches after `set_patch_stride`, else CHW in [0, 1]); nothing
     /// without frames.
     pub fn frames_of(&self, seqs: &[u64], out: &mut Vec<f32>) {
+        self.frames_of_shifted(seqs, &[], out);
+    }
+
+    /// `frames_of`, each frame first moved by its offset in `shifts` (DrQ's random shift,
+    /// `augment::shift_replicate`; one per sequence number, or none to leave them as stored).
+    pub fn frames_of_shifted(&self, seqs: &[u64], shifts: &[Shift], out: &mut Vec<f32>) {
         out.clear();
         if self.frame_bytes == 0 {
             return;
         }
         let fb = self.frame_bytes;
-        let frames: Vec<&[u8]> = seqs
-            .iter()
-            .map(|&seq| {
-                let i = self.slot(seq);
-                &self.frames[i * fb..(i + 1) * fb]
-            })
-            .collect();
         let (h, w) = self.frame_hw;
         let c = self.frame_channels;
+        let stored = |seq: u64| {
+            let i = self.slot(seq);
+            &self.frames[i * fb..(i + 1) * fb]
+        };
+        let moved: Vec<Vec<u8>> = seqs
+            .iter()
+            .zip(shifts)
+            .map(|(&seq, &shift)| {
+                let mut m = Vec::new();
+                shift_replicate(stored(seq), c, (h, w), shift, &mut m);
+                m
+            })
+            .collect();
+        let frames: Vec<&[u8]> = if moved.is_empty() {
+            seqs.iter().map(|&seq| stored(seq)).collect()
+        } else {
+            moved.iter().map(Vec::as_slice).collect()
+        };
         match self.patch_stride {
             Some(stride) => {
                 frames_to_patches(&frames, c, h, w, stride, out);
@@ -861,6 +879,67 @@ mod tests {
                 channels: channels as u32,
                 pixels: vec![(v as i64 % 251) as u8; n * n * channels],
             }),
+        }
+    }
+
+    /// DrQ's shifts move each frame by its own offset before it becomes network input, in
+    /// both layouts; no shifts read the frames as stored.
+    #[test]
+    fn shifted_frames_are_the_stored_frames_moved() {
+        let px = 6;
+        let frame = |t: u8| Observation {
+            state: vec![f32::from(t), 0.0],
+            image: Some(Frame {
+                width_px: px as u32,
+                height_px: px as u32,
+                channels: 3,
+                pixels: (0..px * px * 3)
+                    .map(|i| (i as u8).wrapping_mul(7).wrapping_add(t))
+                    .collect(),
+            }),
+        };
+        let mut rb = ReplayBuffer::new(10, 2, Some((px, px)), 0.9, 1).expect("rb");
+        rb.add_transition(
+            0,
+            0,
+            StepRecord {
+                obs: &frame(1),
+                action: 0,
+                reward: 0.0,
+                next_obs: &frame(2),
+                terminated: true,
+                truncated: false,
+            },
+        )
+        .expect("add");
+        let seqs = [0u64, 1];
+        let shifts = [Shift { dy: 2, dx: -1 }, Shift { dy: -3, dx: 3 }];
+        for stride in [None, Some(2)] {
+            rb.set_patch_stride(stride);
+            let (mut plain, mut shifted, mut expected) = (Vec::new(), Vec::new(), Vec::new());
+            rb.frames_of(&seqs, &mut plain);
+            rb.frames_of_shifted(&seqs, &[], &mut shifted);
+            assert_eq!(plain, shifted, "no shifts: as stored");
+            rb.frames_of_shifted(&seqs, &shifts, &mut shifted);
+            let moved: Vec<Vec<u8>> = [frame(1), frame(2)]
+                .iter()
+                .zip(shifts)
+                .map(|(o, shift)| {
+                    let mut m = Vec::new();
+                    let pixels = &o.image.as_ref().expect("frame").pixels;
+                    shift_replicate(pixels, 3, (px, px), shift, &mut m);
+                    m
+                })
+                .collect();
+            let refs: Vec<&[u8]> = moved.iter().map(Vec::as_slice).collect();
+            match stride {
+                Some(s) => {
+                    frames_to_patches(&refs, 3, px, px, s, &mut expected);
+                }
+                None => frames_to_chw(&refs, 3, px, px, &mut expected),
+            }
+            assert_eq!(shifted, expected, "stride {stride:?}");
+            assert_ne!(shifted, plain);
         }
     }
 

@@ -1685,3 +1685,48 @@ fn distillation_pulls_the_q_values_to_the_teachers() {
         .expect_err("an image teacher");
     assert!(e.to_string().contains("must be a state-mode one"), "{e}");
 }
+
+/// DrQ's random shifts (`augment_shift_px`): encoder pre-training and end-to-end Q updates
+/// read the frames moved (the networks come out other than with the same seed unshifted), and
+/// a seed fixes the shifts bit for bit on one thread and two.
+#[test]
+fn random_shifts_reach_pretraining_and_joint_updates_and_a_seed_fixes_them() {
+    let pretrained = |shift_px: usize| {
+        let mut config = pretraining_config(40, 1);
+        config.augment_shift_px = shift_px;
+        let mut d = filled_image_learner(&config);
+        let stats = d.pretrain().expect("pretrain");
+        assert!(stats.aux_loss_last.is_finite(), "{stats:?}");
+        (d.online(0).encoder_values(), stats.aux_loss_last)
+    };
+    let plain = in_threads(2, || pretrained(0));
+    let one = in_threads(1, || pretrained(2));
+    let two = in_threads(2, || pretrained(2));
+    assert!(
+        one == two,
+        "pre-training: 1 and 2 threads must agree bit for bit"
+    );
+    assert_ne!(one.0, plain.0, "pre-training read shifted frames");
+    let joint = |shift_px: usize| {
+        let mut config = pretraining_config(0, 1);
+        config.net.freeze_encoder = false;
+        config.batch_size = 8;
+        config.augment_shift_px = shift_px;
+        let mut d = filled_image_learner(&config);
+        for _ in 0..3 {
+            let s = d.update().expect("update");
+            assert!(s.loss.is_finite() && s.aux_loss.is_finite(), "{s:?}");
+        }
+        (0..2)
+            .flat_map(|i| [module_values(d.online(i)), module_values(d.target(i))])
+            .collect::<Vec<_>>()
+    };
+    let plain = in_threads(2, || joint(0));
+    let one = in_threads(1, || joint(2));
+    let two = in_threads(2, || joint(2));
+    assert!(
+        one == two,
+        "joint updates: 1 and 2 threads must agree bit for bit"
+    );
+    assert_ne!(one, plain, "the joint updates read shifted frames");
+}
