@@ -360,9 +360,9 @@ fn main() {
             20,
         );
         let mut l = state.clone();
-        l.net.norm = hbl::rl::NormKind::Layer;
+        l.net.norm = hbl::rl::NormKind::Batch;
         updates_per_s(
-            "state net (default, LayerNorm, batch 64)",
+            "state net (BatchNorm, batch 64)",
             &l,
             NetKind::State,
             None,
@@ -398,10 +398,7 @@ fn main() {
             5,
         );
         for (label, norm) in [
-            (
-                "image net 64px (default, LayerNorm)",
-                hbl::rl::NormKind::Layer,
-            ),
+            ("image net 64px (BatchNorm)", hbl::rl::NormKind::Batch),
             ("image net 64px (default, no norm)", hbl::rl::NormKind::None),
         ] {
             let mut c = image.clone();

@@ -9,8 +9,9 @@ put side by side and divided:
   base·2^i capped (default base 8, cap 32, strides 2,2,2,1,2,1,1,1; the paper's base 16, cap
   2048, strides 2,1,2,1,2,1,2,2) → flatten (c, y, x) → 100 → 50 → 51 plus the auxiliary head
   50 → 6; the mixed net (CNN → 64 and state → 64, concatenated → 100 → 50 → 51, aux head).
-  Every hidden block is Linear/Conv → ReLU → norm (BatchNorm by default; LayerNorm, or
-  GroupNorm with one group on convolutions; or none); the heads are bare Linear layers.
+  Every hidden block is Linear/Conv → ReLU → norm (LayerNorm by default, as hbl's: GroupNorm
+  with one group on convolutions; or BatchNorm, the paper's; or none); the heads are bare
+  Linear layers.
   Weights use PyTorch's default init, which is the rule nets.rs copies (U(±1/√fan_in)).
   BatchNorm eps 1e-5 and momentum 0.1, as burn's.
 - one "update" as `Ddqn::update_net` (src/rl/ddqn.rs): sample a minibatch of network 0's
@@ -88,7 +89,7 @@ class NetConfig:
     cnn_max_width: int = 32
     cnn_strides: list = field(default_factory=lambda: [2, 2, 2, 1, 2, 1, 1, 1])
     branch_width: int = 64
-    norm: str = "batch"  # batch | layer | none
+    norm: str = "layer"  # layer (hbl's default) | batch (the paper's) | none
     aux_weight: float = 1.0
 
 
@@ -115,6 +116,7 @@ def paper_config():
             cnn_max_width=2048,
             cnn_strides=[2, 1, 2, 1, 2, 1, 2, 2],
             branch_width=50,
+            norm="batch",
         ),
         loss="mse",
         learning_rate=5e-5,
@@ -492,14 +494,14 @@ def main():
     if want("state"):
         updates_per_s("state net (default 100-50, batch 64)", state, "state", None, 3, 20, opts)
         updates_per_s("state net (paper config, batch 64)", replace(paper_config(), batch_size=64), "state", None, 3, 20, opts)
-        layer = replace(state, net=replace(state.net, norm="layer"))
-        updates_per_s("state net (default, LayerNorm, batch 64)", layer, "state", None, 3, 20, opts)
+        batch = replace(state, net=replace(state.net, norm="batch"))
+        updates_per_s("state net (BatchNorm, batch 64)", batch, "state", None, 3, 20, opts)
         wide = replace(state, net=replace(state.net, hidden=[256, 256]))
         updates_per_s("state net (256-256, batch 64)", wide, "state", None, 3, 20, opts)
     if want("image64"):
         updates_per_s("image net 64px (default: base 8, cap 32, batch 32)", image, "image", 64, 3, 5, opts)
         updates_per_s("mixed net 64px (default, batch 32)", image, "mixed", 64, 3, 5, opts)
-        for label, norm in [("image net 64px (default, LayerNorm)", "layer"), ("image net 64px (default, no norm)", "none")]:
+        for label, norm in [("image net 64px (BatchNorm)", "batch"), ("image net 64px (default, no norm)", "none")]:
             updates_per_s(label, replace(image, net=replace(image.net, norm=norm)), "image", 64, 3, 5, opts)
         wide = replace(image, net=replace(image.net, cnn_base_width=16, cnn_max_width=64, cnn_strides=[2, 1, 2, 1, 2, 1, 2, 2]))
         updates_per_s("image net 64px (base 16, cap 64, paper strides)", wide, "image", 64, 3, 3, opts)
