@@ -656,15 +656,20 @@ impl ReplayBuffer {
             let i = self.slot(seq);
             &self.frames[i * fb..(i + 1) * fb]
         };
-        let moved: Vec<Vec<u8>> = seqs
-            .iter()
-            .zip(shifts)
-            .map(|(&seq, &shift)| {
-                let mut m = Vec::new();
-                shift_replicate(stored(seq), c, (h, w), shift, &mut m);
-                m
-            })
-            .collect();
+        // (A frame past the end of `shifts` stays where it is.)
+        let moved: Vec<Vec<u8>> = if shifts.is_empty() {
+            Vec::new()
+        } else {
+            seqs.iter()
+                .enumerate()
+                .map(|(i, &seq)| {
+                    let mut m = Vec::new();
+                    let shift = shifts.get(i).copied().unwrap_or_default();
+                    shift_replicate(stored(seq), c, (h, w), shift, &mut m);
+                    m
+                })
+                .collect()
+        };
         let frames: Vec<&[u8]> = if moved.is_empty() {
             seqs.iter().map(|&seq| stored(seq)).collect()
         } else {
