@@ -13,8 +13,8 @@
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-/// The largest shift the config takes: a quarter of the smallest image side hbl trains on
-/// (16 px) would already move a frame by a quarter of itself.
+/// The largest shift the config takes: 8 px is an eighth of a 64 px frame and half of a 16 px
+/// one (DrQ's 4 px was chosen for 84 px frames).
 pub const MAX_SHIFT_PX: usize = 8;
 
 /// A frame's offset in pixels (rows down, columns right): the output's pixel (y, x) is the
