@@ -469,6 +469,12 @@ impl DdqnConfig {
             ),
             ("eval_episodes", self.eval_episodes, 0, MAX_EVAL_EPISODES),
             (
+                "augment_shift_px",
+                self.augment_shift_px,
+                0,
+                super::augment::MAX_SHIFT_PX,
+            ),
+            (
                 "train_stats_window",
                 self.train_stats_window,
                 0,
@@ -554,13 +560,6 @@ impl DdqnConfig {
             return bad(format!(
                 "pretrain_lr_end {} is not a share in (0, 1]",
                 self.pretrain_lr_end
-            ));
-        }
-        if self.augment_shift_px > super::augment::MAX_SHIFT_PX {
-            return bad(format!(
-                "augment_shift_px {} is outside 0..={}",
-                self.augment_shift_px,
-                super::augment::MAX_SHIFT_PX
             ));
         }
         if self.pretrain_steps > 0 && self.pretrain_after == 0 {
@@ -735,6 +734,10 @@ mod tests {
                 "batch_size 1000000000000 is outside 1..=65536",
             ),
             (r#"{"n_step": 65}"#, "n_step 65 is outside 1..=64"),
+            (
+                r#"{"augment_shift_px": 9}"#,
+                "augment_shift_px 9 is outside 0..=8",
+            ),
             (
                 r#"{"updates_per_train": 100000}"#,
                 "updates_per_train 100000 is outside 0..=1024",

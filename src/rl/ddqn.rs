@@ -250,8 +250,8 @@ impl FixedEncoder {
 }
 
 /// Fills `out` with the transitions `ts` of `ring`: states, scalars and either the frames
-/// (moved by DrQ's random shifts of `shift_px` pixels from `rng`, s and s′ each their own, when
-/// it is above 0) or, with a fixed encoder, the cached features of s and s′.
+/// (moved by DrQ's random shifts of `shift_px` pixels from `rng`, s and s′ each their own;
+/// none drawn at 0) or, with a fixed encoder, the cached features of s and s′.
 fn fill(
     ring: &ReplayBuffer,
     fixed: Option<(&QNet, &mut FeatureCache)>,
@@ -261,19 +261,7 @@ fn fill(
     device: &Device,
 ) -> Result<(), RlError> {
     let Some((encoder, cache)) = fixed else {
-        if shift_px == 0 || ring.frame_bytes_held() == 0 {
-            ring.fill_batch(ts, out);
-            return Ok(());
-        }
-        ring.fill_scalars(ts, out);
-        let s: Vec<u64> = ts.iter().map(|t| t.obs).collect();
-        let n: Vec<u64> = ts.iter().map(|t| t.next_obs).collect();
-        let (shifts_s, shifts_n) = (
-            augment::draw(s.len(), shift_px, rng),
-            augment::draw(n.len(), shift_px, rng),
-        );
-        ring.frames_of_shifted(&s, &shifts_s, &mut out.frames);
-        ring.frames_of_shifted(&n, &shifts_n, &mut out.next_frames);
+        ring.fill_batch_shifted(ts, &mut |n| augment::draw(n, shift_px, rng), out);
         return Ok(());
     };
     ring.fill_scalars(ts, out);

@@ -590,12 +590,23 @@ impl ReplayBuffer {
 
     /// Fills `out` with the states, frames and scalars of `transitions`.
     pub fn fill_batch(&self, transitions: &[Transition], out: &mut Batch) {
+        self.fill_batch_shifted(transitions, &mut |_| Vec::new(), out);
+    }
+
+    /// `fill_batch`, the frames of s and then of s′ each moved by the shifts `shifts(n)` gives
+    /// for their `n` observations (`frames_of_shifted`; called only where there are frames).
+    pub fn fill_batch_shifted(
+        &self,
+        transitions: &[Transition],
+        shifts: &mut dyn FnMut(usize) -> Vec<Shift>,
+        out: &mut Batch,
+    ) {
         self.fill_scalars(transitions, out);
         if self.frame_bytes > 0 {
             let s: Vec<u64> = transitions.iter().map(|t| t.obs).collect();
             let n: Vec<u64> = transitions.iter().map(|t| t.next_obs).collect();
-            self.frames_of(&s, &mut out.frames);
-            self.frames_of(&n, &mut out.next_frames);
+            self.frames_of_shifted(&s, &shifts(s.len()), &mut out.frames);
+            self.frames_of_shifted(&n, &shifts(n.len()), &mut out.next_frames);
         } else {
             out.frames.clear();
             out.next_frames.clear();

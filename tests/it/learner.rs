@@ -1699,14 +1699,7 @@ fn random_shifts_reach_pretraining_and_joint_updates_and_a_seed_fixes_them() {
         assert!(stats.aux_loss_last.is_finite(), "{stats:?}");
         (d.online(0).encoder_values(), stats.aux_loss_last)
     };
-    let plain = in_threads(2, || pretrained(0));
-    let one = in_threads(1, || pretrained(2));
-    let two = in_threads(2, || pretrained(2));
-    assert!(
-        one == two,
-        "pre-training: 1 and 2 threads must agree bit for bit"
-    );
-    assert_ne!(one.0, plain.0, "pre-training read shifted frames");
+    assert_shifts_seeded_and_applied("pre-training", pretrained);
     let joint = |shift_px: usize| {
         let mut config = pretraining_config(0, 1);
         config.net.freeze_encoder = false;
@@ -1721,12 +1714,18 @@ fn random_shifts_reach_pretraining_and_joint_updates_and_a_seed_fixes_them() {
             .flat_map(|i| [module_values(d.online(i)), module_values(d.target(i))])
             .collect::<Vec<_>>()
     };
-    let plain = in_threads(2, || joint(0));
-    let one = in_threads(1, || joint(2));
-    let two = in_threads(2, || joint(2));
-    assert!(
-        one == two,
-        "joint updates: 1 and 2 threads must agree bit for bit"
-    );
-    assert_ne!(one, plain, "the joint updates read shifted frames");
+    assert_shifts_seeded_and_applied("joint updates", |px| (joint(px), ()));
+}
+
+/// With 2 px shifts, `learn(shift_px)` gives the same on 1 and 2 threads, and its networks
+/// (the first part) are not those of the same seed without shifts.
+fn assert_shifts_seeded_and_applied<A: PartialEq + Send, B: PartialEq + Send>(
+    what: &str,
+    learn: impl Fn(usize) -> (A, B) + Sync,
+) {
+    let plain = in_threads(2, || learn(0));
+    let one = in_threads(1, || learn(2));
+    let two = in_threads(2, || learn(2));
+    assert!(one == two, "{what}: 1 and 2 threads must agree bit for bit");
+    assert!(one.0 != plain.0, "{what} read shifted frames");
 }
