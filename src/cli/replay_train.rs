@@ -108,9 +108,10 @@ pub(crate) struct Args {
     /// `checkpoint:RUN`.
     #[arg(long, value_parser = super::teacher_arg)]
     teacher: Option<PathBuf>,
-    /// An image or mixed run whose pre-trained encoder this run starts from, fixed, instead
-    /// of pre-training its own: `checkpoint:RUN` (the same mode, image size, cameras and
-    /// encoder layout). Q-learning then starts at `learning_starts`.
+    /// An image or mixed run whose pre-trained encoder this run starts from, fixed (or, with
+    /// `finetune_encoder` in the config, learning on with Q), instead of pre-training its
+    /// own: `checkpoint:RUN` (the same mode, image size, cameras and encoder layout).
+    /// Q-learning then starts at `learning_starts`.
     #[arg(long, value_parser = super::encoder_arg)]
     encoder: Option<PathBuf>,
     /// Minibatches of encoder pre-training on the auxiliary state loss (image and mixed

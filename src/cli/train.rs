@@ -71,9 +71,10 @@ pub(crate) struct Args {
     /// `checkpoint:RUN`. A resumed run keeps its teacher.
     #[arg(long, value_parser = super::teacher_arg, conflicts_with = "resume")]
     teacher: Option<PathBuf>,
-    /// An image or mixed run whose pre-trained encoder this run starts from, fixed, instead
-    /// of pre-training its own: `checkpoint:RUN` (the same mode, image size, cameras and
-    /// encoder layout). Q-learning then starts at `learning_starts`. A resumed run keeps it
+    /// An image or mixed run whose pre-trained encoder this run starts from, fixed (or, with
+    /// `finetune_encoder` in the config, learning on with Q), instead of pre-training its
+    /// own: `checkpoint:RUN` (the same mode, image size, cameras and encoder layout).
+    /// Q-learning then starts at `learning_starts`. A resumed run keeps it
     /// (its checkpoints hold the encoder).
     #[arg(long, value_parser = super::encoder_arg, conflicts_with = "resume")]
     encoder: Option<PathBuf>,

@@ -220,6 +220,15 @@ pub struct DdqnConfig {
     /// (0.67 and 0.33 on the others); on 60,000, on 5 of 5 (docs/experiments.md §2.10).
     #[config(default = 60000)]
     pub pretrain_after: u64,
+    /// Image and mixed networks with a pre-trained encoder (`pretrain_steps`, or another run's
+    /// with `--encoder`): the encoder is not fixed after pre-training but goes on learning,
+    /// from the Q loss as well as the auxiliary loss, starting from its pre-trained weights,
+    /// so that Q-learning can sharpen what pre-training placed. Every update then runs the
+    /// CNN, as an encoder that learns with Q from the start does (about three times the time
+    /// a transition, docs/experiments.md §2.12). Off by default: Q-learning runs on the fixed
+    /// encoder's cached features. Needs `net.freeze_encoder` (the pre-trained layout).
+    #[config(default = false)]
+    pub finetune_encoder: bool,
     /// DrQ's random shifts (Kostrikov et al. 2020): every frame a minibatch reads is padded by
     /// this many pixels (edge pixels repeated) and cropped back at a random offset, a fresh
     /// one per observation, in encoder pre-training and, where the encoder learns along with
@@ -549,6 +558,12 @@ impl DdqnConfig {
                 "pretrain_steps {} needs net.freeze_encoder (a pre-trained encoder is fixed)",
                 self.pretrain_steps
             ));
+        }
+        if self.finetune_encoder && !net.freeze_encoder {
+            return bad(
+                "finetune_encoder needs net.freeze_encoder (the layout of a pre-trained encoder)"
+                    .into(),
+            );
         }
         if !(0.0..=0.5).contains(&self.pretrain_holdout) {
             return bad(format!(

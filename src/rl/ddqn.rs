@@ -201,6 +201,10 @@ struct LearnerState {
     /// The encoder was pre-trained and fixed (`Ddqn::pretrain`); absent in older checkpoints.
     #[serde(default)]
     encoder_fixed: bool,
+    /// The encoder was pre-trained (or another run's installed) and goes on learning
+    /// (`DdqnConfig::finetune_encoder`); absent in older checkpoints.
+    #[serde(default)]
+    encoder_finetuned: bool,
 }
 
 /// Two online Q-networks, two targets, two optimisers and the replay ring.
@@ -231,6 +235,9 @@ pub struct Ddqn {
     /// After `pretrain`: the fixed encoder (inference device) and the features it gave the
     /// observations of the main ring and of the offline ring.
     fixed: Option<FixedEncoder>,
+    /// After `pretrain` (or `use_encoder`) with `finetune_encoder`: the encoder is pre-trained
+    /// and learns on with Q, so it is neither pre-trained again nor fixed.
+    finetuned: bool,
     /// A state-mode network whose Q-values of each transition's state the online networks
     /// also learn (`set_teacher`, weight `teacher_weight`); inference device.
     teacher: Option<QNet>,
@@ -537,15 +544,18 @@ impl Ddqn {
         let mut init = ChaCha8Rng::seed_from_u64(derive_seed(seed, 0x11));
         let mut online = Vec::new();
         for _ in 0..2 {
-            online.push(QNet::new(
-                kind,
-                &config.net,
-                state_dim,
-                n_actions,
-                image,
-                &mut init,
-                &train_device,
-            )?);
+            online.push(
+                QNet::new(
+                    kind,
+                    &config.net,
+                    state_dim,
+                    n_actions,
+                    image,
+                    &mut init,
+                    &train_device,
+                )?
+                .with_q_training_encoder(config.finetune_encoder),
+            );
         }
         let online_valid: Vec<QNet> = online.iter().map(Module::valid).collect();
         let target: Vec<QNet> = online.iter().map(Module::valid).collect();
@@ -579,6 +589,7 @@ impl Ddqn {
             scratch: Vec::new(),
             periodic: encoder::periodic_fields(&spec.state_names, state_dim),
             fixed: None,
+            finetuned: false,
             teacher: None,
         })
     }
@@ -815,9 +826,9 @@ impl Ddqn {
     }
 
     /// Whether the encoder is still to be pre-trained: an image or mixed learner with
-    /// `pretrain_steps > 0` whose encoder is not fixed yet.
+    /// `pretrain_steps > 0` that has no pre-trained encoder yet.
     pub fn needs_pretraining(&self) -> bool {
-        self.kind.has_image() && self.config.pretrain_steps > 0 && self.fixed.is_none()
+        self.kind.has_image() && self.config.pretrain_steps > 0 && !self.encoder_pretrained()
     }
 
     /// Whether the encoder is pre-trained and fixed (Q-learning runs on cached features).
@@ -825,10 +836,17 @@ impl Ddqn {
         self.fixed.is_some()
     }
 
+    /// Whether the encoder is pre-trained (or another run's), fixed or fine-tuned.
+    pub fn encoder_pretrained(&self) -> bool {
+        self.fixed.is_some() || self.finetuned
+    }
+
     /// Pre-trains online network 0's encoder and auxiliary head on the auxiliary loss alone
-    /// (`pretrain_steps` minibatches of the observations of the ring and of the offline ring), copies them into the other
-    /// online network and both targets, and fixes the encoder: from now on minibatches carry
-    /// cached features and the updates train the layers after the encoder only.
+    /// (`pretrain_steps` minibatches of the observations of the ring and of the offline ring),
+    /// copies them into the other online network and both targets, and fixes the encoder: from
+    /// now on minibatches carry cached features and the updates train the layers after the
+    /// encoder only. With `finetune_encoder` the encoder is not fixed: the updates go on
+    /// training it, from the Q loss too.
     pub fn pretrain(&mut self) -> Result<PretrainStats, RlError> {
         let (Some(image), Some(width)) = (self.image, self.online[0].encoded_width()) else {
             return Err(RlError::Config(
@@ -879,8 +897,8 @@ impl Ddqn {
                     .into(),
             ));
         };
-        if self.fixed.is_some() {
-            return Err(RlError::Config("the encoder is fixed already".into()));
+        if self.encoder_pretrained() {
+            return Err(RlError::Config("the encoder is pre-trained already".into()));
         }
         if source.kind() != self.kind || source.encoded_width() != Some(width) {
             return Err(RlError::Config(format!(
@@ -896,8 +914,9 @@ impl Ddqn {
     }
 
     /// Copies the encoder and auxiliary head of `source` into the online networks from
-    /// `first_online` on and into both targets, then fixes it (`pretrain` trained online network
-    /// 0's in place; `use_encoder` brings another run's).
+    /// `first_online` on and into both targets, then fixes it, or with `finetune_encoder` leaves
+    /// it to learn on (`pretrain` trained online network 0's in place; `use_encoder` brings
+    /// another run's).
     fn install_encoder(&mut self, source: &QNet, first_online: usize, width: usize) {
         for i in first_online..self.online.len() {
             self.online[i] = self.online[i].clone().with_encoder_of(source);
@@ -906,7 +925,11 @@ impl Ddqn {
         for t in &mut self.target {
             *t = t.clone().with_encoder_of(source);
         }
-        self.fix_encoder(width);
+        if self.config.finetune_encoder {
+            self.finetuned = true;
+        } else {
+            self.fix_encoder(width);
+        }
     }
 
     /// Fixes the encoder of online network 0 (the same in all four networks) with empty caches.
@@ -1093,6 +1116,7 @@ impl Ddqn {
             n_actions: self.n_actions,
             image: self.image,
             encoder_fixed: self.fixed.is_some(),
+            encoder_finetuned: self.finetuned,
         };
         let p = dir.join("learner.json");
         let json = serde_json::to_string_pretty(&state).map_err(|e| RlError::Format {
@@ -1174,6 +1198,7 @@ impl Ddqn {
                 })?;
             me.fix_encoder(width);
         }
+        me.finetuned = state.encoder_finetuned;
         Ok(me)
     }
 }

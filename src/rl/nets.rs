@@ -11,7 +11,7 @@
 //!   `branch_width` (the image branch, in image mode too) is the encoder; the auxiliary head
 //!   reads its output and the Q path (every hidden layer, as deep as the state network's) a
 //!   detached copy, so the encoder learns from the state loss alone (the reference's
-//!   `--freeze`). `encode` and `q_from_encoded` are the two halves, for a fixed encoder's
+//!   `--freeze`); a fine-tuned one (`with_q_training_encoder`) lets the Q loss train it too. `encode` and `q_from_encoded` are the two halves, for a fixed encoder's
 //!   cached features.
 //!
 //! Every hidden block is Linear/Conv → ReLU → norm (LayerNorm by default, or GroupNorm with
@@ -370,6 +370,10 @@ pub struct QNet {
     /// (`NetConfig::freeze_encoder`).
     #[module(skip)]
     freeze_encoder: bool,
+    /// A frozen encoder's Q path reads its output itself, not a detached copy, so the Q loss
+    /// trains it too (`DdqnConfig::finetune_encoder`, once the encoder is pre-trained).
+    #[module(skip)]
+    q_trains_encoder: bool,
 }
 
 /// PyTorch's default initialisation of a layer with `fan_in` inputs.
@@ -533,11 +537,20 @@ impl QNet {
             image: if kind.has_image() { image } else { None },
             first_stride: config.cnn_strides.first().copied().unwrap_or(1),
             freeze_encoder,
+            q_trains_encoder: false,
         })
     }
 
     pub fn kind(&self) -> NetKind {
         self.kind
+    }
+
+    /// The network with its frozen encoder trained by the Q loss as well (`on`), as a
+    /// fine-tuned pre-trained encoder is (`DdqnConfig::finetune_encoder`); nothing changes
+    /// in a network without a frozen encoder, whose Q loss trains the CNN anyway.
+    pub fn with_q_training_encoder(mut self, on: bool) -> Self {
+        self.q_trains_encoder = on;
+        self
     }
 
     /// Stride of the first convolution (what `frames_to_patches` needs).
@@ -663,10 +676,15 @@ impl QNet {
         let missing = |what: &str| self.missing(what);
         if self.freeze_encoder {
             // The auxiliary prediction of the encoder's output, which the Q path then reads
-            // detached.
+            // detached (or, fine-tuned, as it is).
             let encoded = self.encoder_block(image_features.ok_or_else(|| missing("an image"))?)?;
             let aux = self.aux_head.as_ref().map(|h| h.forward(encoded.clone()));
-            return Ok((self.q_from_encoded(encoded.detach(), state)?, aux));
+            let q_in = if self.q_trains_encoder {
+                encoded
+            } else {
+                encoded.detach()
+            };
+            return Ok((self.q_from_encoded(q_in, state)?, aux));
         }
         let mut x = match self.kind {
             NetKind::State => state.ok_or_else(|| missing("a state"))?,

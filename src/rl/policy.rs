@@ -102,15 +102,20 @@ pub fn load_encoder(run_dir: &Path, info: &RunInfo, net: &NetConfig) -> Result<Q
     Ok(CheckpointPolicy::from_run(run_dir, &checkpoint, &info.spec, false, source, config)?.net)
 }
 
-/// Gives `learner` the pre-trained encoder its run names (`RunInfo::encoder`), unless its
-/// encoder is fixed already (a resumed run's).
+/// Gives `learner` the pre-trained encoder its run names (`RunInfo::encoder`), unless it has
+/// a pre-trained encoder already (a resumed run's, fixed or fine-tuned).
 pub fn attach_encoder(learner: &mut Ddqn, info: &RunInfo) -> Result<(), RlError> {
     match &info.encoder {
-        Some(dir) if !learner.encoder_fixed() => {
+        Some(dir) if !learner.encoder_pretrained() => {
             let encoder = load_encoder(dir, info, &learner.config().net)?;
             learner.use_encoder(&encoder)?;
+            let how = if learner.config().finetune_encoder {
+                "fine-tuned with Q"
+            } else {
+                "fixed"
+            };
             tracing::info!(
-                "Q-learning on the pre-trained encoder of {} (no pre-training)",
+                "Q-learning on the pre-trained encoder of {} ({how}; no pre-training)",
                 dir.display()
             );
             Ok(())

@@ -1188,7 +1188,8 @@ fn a_run_starts_from_another_runs_pretrained_encoder() {
         encoder,
         "the source's encoder, fixed"
     );
-    // `Ddqn::use_encoder` itself refuses a fixed encoder and a learner without one.
+    // `Ddqn::use_encoder` itself refuses a learner with a pre-trained encoder already and one
+    // without a frozen encoder; with `finetune_encoder` it installs the encoder unfixed.
     let hw = Some((PX as usize, PX as usize));
     let mut learner = Ddqn::new(&config, &spec, NetKind::Image, hw, 3).expect("learner");
     let source_net = CheckpointPolicy::load(&source, &spec).expect("source");
@@ -1200,7 +1201,18 @@ fn a_run_starts_from_another_runs_pretrained_encoder() {
         .use_encoder(source_net.net())
         .unwrap_err()
         .to_string();
-    assert!(err.contains("the encoder is fixed already"), "{err}");
+    assert!(err.contains("the encoder is pre-trained already"), "{err}");
+    let mut finetuned = config.clone();
+    finetuned.finetune_encoder = true;
+    let mut learner = Ddqn::new(&finetuned, &spec, NetKind::Image, hw, 3).expect("learner");
+    learner
+        .use_encoder(source_net.net())
+        .expect("use the encoder");
+    assert!(learner.encoder_pretrained() && !learner.encoder_fixed());
+    assert_eq!(
+        learner.online(0).encoder_values(),
+        source_net.net().encoder_values()
+    );
     let state_spec = Corridor::new(ObsMode::State).spec.clone();
     let mut state = Ddqn::new(&tiny_config(), &state_spec, NetKind::State, None, 3).expect("state");
     let err = state.use_encoder(source_net.net()).unwrap_err().to_string();
@@ -1640,6 +1652,81 @@ fn pretraining_draws_from_the_offline_ring_of_batch_mixing() {
     assert!(d.encoder_fixed());
     let s = d.update().expect("update");
     assert!(s.updates == 2 && s.loss.is_finite(), "{s:?}");
+}
+
+/// `finetune_encoder`: a pre-trained encoder is not fixed but learns on with Q — the learner
+/// neither pre-trains again nor caches features, its updates change the encoder and report an
+/// auxiliary loss, and a checkpoint keeps it so. And the Q loss itself reaches the encoder:
+/// from the same weights and minibatches, fine-tuned updates move the encoder otherwise than
+/// updates whose Q path reads it detached (which train it on the auxiliary loss alone).
+#[test]
+fn a_finetuned_encoder_learns_on_with_q_and_a_checkpoint_keeps_it_so() {
+    let spec = Corridor::new(ObsMode::Image).spec.clone();
+    let hw = Some((PX as usize, PX as usize));
+    let mut config = pretraining_config(50, 1);
+    config.finetune_encoder = true;
+    let mut d = Ddqn::new(&config, &spec, NetKind::Image, hw, 5).expect("learner");
+    add_random_steps(&mut d, &mut Corridor::new(ObsMode::Image), 10, 3, false);
+    d.pretrain().expect("pre-training");
+    assert!(d.encoder_pretrained() && !d.encoder_fixed() && !d.needs_pretraining());
+    let pretrained = d.online(0).encoder_values();
+    for net in 0..2 {
+        assert_eq!(d.online(net).encoder_values(), pretrained, "online {net}");
+        assert_eq!(d.target(net).encoder_values(), pretrained, "target {net}");
+    }
+    for _ in 0..5 {
+        let s = d.update().expect("update");
+        assert!(s.loss.is_finite() && s.aux_loss > 0.0, "{s:?}");
+    }
+    assert_ne!(
+        d.online(0).encoder_values(),
+        pretrained,
+        "the encoder learns on"
+    );
+    let dir = tempfile::tempdir().expect("tmp");
+    d.save(dir.path()).expect("save");
+    let shape = hbl::rl::nets::ImageShape {
+        channels: 3,
+        height_px: PX as usize,
+        width_px: PX as usize,
+    };
+    let back = Ddqn::load(dir.path(), &config, &spec, NetKind::Image, Some(shape)).expect("load");
+    assert!(back.encoder_pretrained() && !back.encoder_fixed() && !back.needs_pretraining());
+    assert_eq!(
+        back.online(0).encoder_values(),
+        d.online(0).encoder_values()
+    );
+
+    let encoder_after_updates = |finetune: bool| {
+        let mut config = pretraining_config(0, 1);
+        config.finetune_encoder = finetune;
+        let mut d = Ddqn::new(&config, &spec, NetKind::Image, hw, 5).expect("learner");
+        add_random_steps(&mut d, &mut Corridor::new(ObsMode::Image), 10, 3, false);
+        for _ in 0..5 {
+            d.update().expect("update");
+        }
+        d.online(0).encoder_values()
+    };
+    let untouched = Ddqn::new(&pretraining_config(0, 1), &spec, NetKind::Image, hw, 5)
+        .expect("learner")
+        .online(0)
+        .encoder_values();
+    let (aux_only, with_q) = (encoder_after_updates(false), encoder_after_updates(true));
+    assert_ne!(
+        aux_only, untouched,
+        "the auxiliary loss trains a frozen encoder"
+    );
+    assert_ne!(with_q, aux_only, "the Q loss trains a fine-tuned one too");
+    let refused = DdqnConfig::from_json_str(
+        r#"{"finetune_encoder": true, "pretrain_steps": 0, "net": {"freeze_encoder": false}}"#,
+    )
+    .expect_err("fine-tuning without the pre-trained layout");
+    assert!(
+        refused
+            .to_string()
+            .contains("finetune_encoder needs net.freeze_encoder"),
+        "{refused}"
+    );
 }
 
 /// `--teacher`: the distillation term pulls the online Q-values to a state-mode teacher's on
