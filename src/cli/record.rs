@@ -20,7 +20,9 @@ pub(crate) struct Args {
     env: String,
     /// Behaviour policy: noisy-expert (the expert under OU noise at the task's sigma, so that
     /// episodes succeed and explore around success), random, straight, expert,
-    /// ou[:BASE][:theta=T,sigma=S], constant=K.
+    /// ou[:BASE][:theta=T,sigma=S], constant=K; or a trained run: checkpoint:RUN (greedy),
+    /// ou:checkpoint:RUN (OU noise), epsilon=E:checkpoint:RUN (a random action with
+    /// probability E; DQN is evaluated at 0.05).
     #[arg(long, default_value = "noisy-expert")]
     policy: String,
     /// Number of episodes to record (with --shard: of the whole run, this shard takes its part).

@@ -705,35 +705,42 @@ struct PolicyInput {
 }
 
 /// A behaviour policy by name: the simulators' registry, plus `checkpoint:RUN` (a trained
-/// network acting greedily) and `ou:checkpoint:RUN` (with the paper's OU noise). For a
+/// network acting greedily), `ou:checkpoint:RUN` (with the paper's OU noise) and
+/// `epsilon=E:checkpoint:RUN` (ε-greedy: a random action with probability E). For a
 /// checkpoint, also what it must be fed.
 fn make_policy(
     name: &str,
     env: &str,
     spec: &crate::spec::EnvSpec,
 ) -> Result<(Box<dyn Policy>, Option<PolicyInput>), RecordError> {
-    let (noisy, run) = match (
-        name.strip_prefix("ou:checkpoint:"),
-        name.strip_prefix("checkpoint:"),
-    ) {
-        (Some(run), _) => (true, Some(run)),
-        (None, Some(run)) => (false, Some(run)),
-        _ => (false, None),
-    };
-    let Some(run) = run else {
-        return Ok((sim::make_policy(name, env, spec)?, None));
-    };
     let bad = |source| RecordError::Policy {
         policy: name.to_string(),
         source,
     };
-    let policy = crate::rl::CheckpointPolicy::load(std::path::Path::new(run), spec).map_err(bad)?;
-    let policy = if noisy {
-        policy
-            .with_ou(crate::env::OuConfig::default())
-            .map_err(bad)?
+    let (noise, run) = if let Some(run) = name.strip_prefix("ou:checkpoint:") {
+        (CheckpointNoise::Ou, run)
+    } else if let Some(run) = name.strip_prefix("checkpoint:") {
+        (CheckpointNoise::None, run)
+    } else if let Some((eps, run)) = name
+        .strip_prefix("epsilon=")
+        .and_then(|rest| rest.split_once(":checkpoint:"))
+    {
+        let epsilon = eps.parse::<f64>().map_err(|_| {
+            bad(crate::rl::RlError::Config(format!(
+                "epsilon `{eps}` is not a number"
+            )))
+        })?;
+        (CheckpointNoise::Epsilon(epsilon), run)
     } else {
-        policy
+        return Ok((sim::make_policy(name, env, spec)?, None));
+    };
+    let policy = crate::rl::CheckpointPolicy::load(std::path::Path::new(run), spec).map_err(bad)?;
+    let policy = match noise {
+        CheckpointNoise::None => policy,
+        CheckpointNoise::Ou => policy
+            .with_ou(crate::env::OuConfig::default())
+            .map_err(bad)?,
+        CheckpointNoise::Epsilon(epsilon) => policy.with_epsilon(epsilon).map_err(bad)?,
     };
     let fed = PolicyInput {
         mode: policy.mode(),
@@ -741,6 +748,13 @@ fn make_policy(
         image_input: policy.image_input(),
     };
     Ok((Box::new(policy), Some(fed)))
+}
+
+/// What `make_policy` adds to a checkpoint's greedy action.
+enum CheckpointNoise {
+    None,
+    Ou,
+    Epsilon(f64),
 }
 
 /// Parses `K/N` (0-based K < N).

@@ -3,8 +3,9 @@
 //!
 //! `CheckpointPolicy::load(run_dir, &spec)` reads the run's `config.json` and `run.json` and
 //! online network 0 of its checkpoint (the network the learner acts with), and refuses a spec
-//! with other states or actions. It acts greedily (BatchNorm in inference mode), or with the
-//! paper's quantized OU noise around the greedy action (`with_ou`). The observations it is given
+//! with other states or actions. It acts greedily (BatchNorm in inference mode), with the
+//! paper's quantized OU noise around the greedy action (`with_ou`), or ε-greedily (`with_epsilon`,
+//! a uniformly random action with probability ε, from a stream each episode's seed fixes). The observations it is given
 //! must be of the run's mode, image size and camera stack (`mode()`, `image_size_px()`,
 //! `image_input()` say which). `load_teacher` reads a state-mode run's network as the teacher
 //! of distillation (`Ddqn::set_teacher`), and `load_encoder` an image run's pre-trained encoder
@@ -13,6 +14,8 @@
 use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 use super::RlError;
 use super::backend;
@@ -124,7 +127,18 @@ pub fn attach_encoder(learner: &mut Ddqn, info: &RunInfo) -> Result<(), RlError>
     }
 }
 
-/// Greedy (or OU-noised) actions of a trained Q-network.
+/// What a checkpoint policy adds to its greedy action.
+enum Noise {
+    Ou(OuConfig, OuNoise),
+    /// A uniformly random action with probability `epsilon`, drawn from `rng` (reseeded by
+    /// each episode's seed).
+    Epsilon {
+        epsilon: f64,
+        rng: ChaCha8Rng,
+    },
+}
+
+/// Greedy (OU-noised, or ε-greedy) actions of a trained Q-network.
 pub struct CheckpointPolicy {
     net: QNet,
     info: RunInfo,
@@ -132,7 +146,7 @@ pub struct CheckpointPolicy {
     action: ActionSpec,
     image: Option<ImageShape>,
     device: Device,
-    noise: Option<(OuConfig, OuNoise)>,
+    noise: Option<Noise>,
     scratch: Vec<f32>,
     warned: bool,
 }
@@ -207,10 +221,25 @@ impl CheckpointPolicy {
     /// Adds quantized OU noise (θ, σ) around the greedy action, reset at each episode.
     pub fn with_ou(mut self, config: OuConfig) -> Result<Self, RlError> {
         config.validate()?;
-        self.noise = Some((
+        self.noise = Some(Noise::Ou(
             config,
             OuNoise::new(&self.action, config.theta, config.sigma),
         ));
+        Ok(self)
+    }
+
+    /// Acts ε-greedily: a uniformly random action with probability `epsilon` (in [0, 1]), the
+    /// greedy one otherwise — how DQN is evaluated (ε = 0.05, Mnih et al. 2015).
+    pub fn with_epsilon(mut self, epsilon: f64) -> Result<Self, RlError> {
+        if !(epsilon.is_finite() && (0.0..=1.0).contains(&epsilon)) {
+            return Err(RlError::Config(format!(
+                "epsilon {epsilon} is outside [0, 1]"
+            )));
+        }
+        self.noise = Some(Noise::Epsilon {
+            epsilon,
+            rng: ChaCha8Rng::seed_from_u64(0),
+        });
         Ok(self)
     }
 
@@ -266,14 +295,19 @@ impl Policy for CheckpointPolicy {
     fn name(&self) -> String {
         let base = format!("checkpoint:{}", self.run_dir.display());
         match &self.noise {
-            Some((c, _)) => format!("ou(theta={},sigma={}):{base}", c.theta, c.sigma),
+            Some(Noise::Ou(c, _)) => format!("ou(theta={},sigma={}):{base}", c.theta, c.sigma),
+            Some(Noise::Epsilon { epsilon, .. }) => format!("epsilon={epsilon}:{base}"),
             None => base,
         }
     }
 
     fn reset(&mut self, seed: u64) {
-        if let Some((_, ou)) = &mut self.noise {
-            ou.reset(seed);
+        match &mut self.noise {
+            Some(Noise::Ou(_, ou)) => ou.reset(seed),
+            Some(Noise::Epsilon { rng, .. }) => {
+                *rng = ChaCha8Rng::seed_from_u64(crate::env::derive_seed(seed, 0xe9))
+            }
+            None => {}
         }
     }
 
@@ -292,7 +326,14 @@ impl Policy for CheckpointPolicy {
             }
         };
         match &mut self.noise {
-            Some((_, ou)) => ou.apply(&self.action, greedy),
+            Some(Noise::Ou(_, ou)) => ou.apply(&self.action, greedy),
+            Some(Noise::Epsilon { epsilon, rng }) => {
+                if rng.random::<f64>() < *epsilon {
+                    rng.random_range(0..self.action.n_actions().max(1))
+                } else {
+                    greedy
+                }
+            }
             None => greedy,
         }
     }

@@ -757,6 +757,72 @@ fn a_checkpoint_policy_of_another_frame_size_is_refused_before_the_dataset_is_ma
     }
 }
 
+/// `hbl record --policy epsilon=E:checkpoint:RUN`: at 0 it records the greedy policy's
+/// episodes exactly; at 1 other ones, the same again for the same seed; an E outside [0, 1] or
+/// not a number is refused, naming it, before the dataset is made.
+#[test]
+fn an_epsilon_greedy_checkpoint_policy_is_greedy_at_0_seeded_and_checks_its_epsilon() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = |name: &str| tmp.path().join(name).to_str().unwrap().to_string();
+    let run = path("state-run");
+    let (code, _, err) = hbl(&[
+        "train",
+        "--env",
+        "needle:two-gates",
+        "--mode",
+        "state",
+        "--steps",
+        "200",
+        "--out",
+        &run,
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let record = |policy: &str, name: &str| {
+        let out = path(name);
+        let result = hbl(&[
+            "record",
+            "--env",
+            "needle:two-gates",
+            "--policy",
+            policy,
+            "--episodes",
+            "3",
+            "--seed",
+            "4",
+            "--cameras",
+            "none",
+            "--out",
+            &out,
+        ]);
+        (result, out)
+    };
+    let recorded = |policy: &str, name: &str| {
+        let ((code, _, err), out) = record(policy, name);
+        assert_eq!(code, 0, "{policy}: {err}");
+        step_hashes(Path::new(&out))
+    };
+    let greedy = recorded(&format!("checkpoint:{run}"), "greedy");
+    assert_eq!(
+        recorded(&format!("epsilon=0:checkpoint:{run}"), "eps0"),
+        greedy
+    );
+    let random = recorded(&format!("epsilon=1:checkpoint:{run}"), "eps1");
+    assert_ne!(random, greedy);
+    assert_eq!(
+        recorded(&format!("epsilon=1:checkpoint:{run}"), "eps1-again"),
+        random
+    );
+    for (eps, says) in [
+        ("2", "epsilon 2 is outside [0, 1]"),
+        ("x", "epsilon `x` is not a number"),
+    ] {
+        let ((code, _, err), out) = record(&format!("epsilon={eps}:checkpoint:{run}"), eps);
+        assert_eq!(code, 2, "{err}");
+        assert!(err.contains(says), "{err}");
+        assert!(!Path::new(&out).exists(), "{out} was made");
+    }
+}
+
 #[test]
 fn stored_rewards_of_a_caller_name_committed_episodes_once_each_or_nothing_is_written() {
     use hbl::record::reshape::store_rewards;
