@@ -11,8 +11,9 @@
 //!   `branch_width` (the image branch, in image mode too) is the encoder; the auxiliary head
 //!   reads its output and the Q path (every hidden layer, as deep as the state network's) a
 //!   detached copy, so the encoder learns from the state loss alone (the reference's
-//!   `--freeze`); a fine-tuned one (`with_q_training_encoder`) lets the Q loss train it too. `encode` and `q_from_encoded` are the two halves, for a fixed encoder's
-//!   cached features.
+//!   `--freeze`); a fine-tuned one (`with_q_training_encoder`) lets the Q loss train it
+//!   too. `encode` and `q_from_encoded` are the two halves, for a fixed encoder's cached
+//!   features.
 //!
 //! Every hidden block is Linear/Conv → ReLU → norm (LayerNorm by default, or GroupNorm with
 //! one group on convolutions; BatchNorm, which the reference orders the same way, as the

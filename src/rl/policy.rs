@@ -4,10 +4,10 @@
 //! `CheckpointPolicy::load(run_dir, &spec)` reads the run's `config.json` and `run.json` and
 //! online network 0 of its checkpoint (the network the learner acts with), and refuses a spec
 //! with other states or actions. It acts greedily (BatchNorm in inference mode), with the
-//! paper's quantized OU noise around the greedy action (`with_ou`), or ε-greedily (`with_epsilon`,
-//! a uniformly random action with probability ε, from a stream each episode's seed fixes). The observations it is given
-//! must be of the run's mode, image size and camera stack (`mode()`, `image_size_px()`,
-//! `image_input()` say which). `load_teacher` reads a state-mode run's network as the teacher
+//! paper's quantized OU noise around the greedy action (`with_ou`), or ε-greedily
+//! (`with_epsilon`: a uniformly random action with probability ε, from a stream each
+//! episode's seed fixes). The observations it is given must be of the run's mode, image size
+//! and camera stack (`mode()`, `image_size_px()`, `image_input()` say which). `load_teacher` reads a state-mode run's network as the teacher
 //! of distillation (`Ddqn::set_teacher`), and `load_encoder` an image run's pre-trained encoder
 //! for another run to start from (`Ddqn::use_encoder`).
 
