@@ -6,22 +6,23 @@
 //! with other states or actions. It acts greedily (BatchNorm in inference mode), with the
 //! paper's quantized OU noise around the greedy action (`with_ou`), or ε-greedily
 //! (`with_epsilon`: a uniformly random action with probability ε, from a stream each
-//! episode's seed fixes). The observations it is given must be of the run's mode, image size
-//! and camera stack (`mode()`, `image_size_px()`, `image_input()` say which). `load_teacher` reads a state-mode run's network as the teacher
+//! episode's seed fixes; both through the training loop's `Explorer`). The observations it is
+//! given must be of the run's mode, image size and camera stack (`mode()`, `image_size_px()`,
+//! `image_input()` say which). `load_teacher` reads a state-mode run's network as the teacher
 //! of distillation (`Ddqn::set_teacher`), and `load_encoder` an image run's pre-trained encoder
 //! for another run to start from (`Ddqn::use_encoder`).
 
 use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::RlError;
 use super::backend;
 use super::config::{DdqnConfig, GreedyNet, NetConfig};
 use super::ddqn::{Ddqn, argmax_rows, checkpoint_encoder_fixed, load_acting_net};
-use super::explore::OuNoise;
+use super::explore::{Explorer, OuNoise};
 use super::nets::{ImageShape, NetKind, QNet, observation_input};
 use super::train::{RunInfo, checkpoint_dir, load_run};
 use crate::env::{ImageInput, ObsMode, Observation, OuConfig, Policy};
@@ -127,17 +128,6 @@ pub fn attach_encoder(learner: &mut Ddqn, info: &RunInfo) -> Result<(), RlError>
     }
 }
 
-/// What a checkpoint policy adds to its greedy action.
-enum Noise {
-    Ou(OuConfig, OuNoise),
-    /// A uniformly random action with probability `epsilon`, drawn from `rng` (reseeded by
-    /// each episode's seed).
-    Epsilon {
-        epsilon: f64,
-        rng: ChaCha8Rng,
-    },
-}
-
 /// Greedy (OU-noised, or ε-greedy) actions of a trained Q-network.
 pub struct CheckpointPolicy {
     net: QNet,
@@ -146,7 +136,10 @@ pub struct CheckpointPolicy {
     action: ActionSpec,
     image: Option<ImageShape>,
     device: Device,
-    noise: Option<Noise>,
+    /// What acting adds to the greedy action (the training loop's `Explorer`: none, OU
+    /// noise, or ε-greedy at a constant ε), and its prefix of `Policy::name`.
+    noise: Explorer,
+    noise_name: Option<String>,
     scratch: Vec<f32>,
     warned: bool,
 }
@@ -212,7 +205,8 @@ impl CheckpointPolicy {
             run_dir: run_dir.to_path_buf(),
             action: spec.action.clone(),
             device: backend::inference_device(),
-            noise: None,
+            noise: Explorer::Greedy,
+            noise_name: None,
             scratch: Vec::new(),
             warned: false,
         })
@@ -221,10 +215,8 @@ impl CheckpointPolicy {
     /// Adds quantized OU noise (θ, σ) around the greedy action, reset at each episode.
     pub fn with_ou(mut self, config: OuConfig) -> Result<Self, RlError> {
         config.validate()?;
-        self.noise = Some(Noise::Ou(
-            config,
-            OuNoise::new(&self.action, config.theta, config.sigma),
-        ));
+        self.noise = Explorer::Ou(OuNoise::new(&self.action, config.theta, config.sigma));
+        self.noise_name = Some(format!("ou(theta={},sigma={})", config.theta, config.sigma));
         Ok(self)
     }
 
@@ -236,10 +228,14 @@ impl CheckpointPolicy {
                 "epsilon {epsilon} is outside [0, 1]"
             )));
         }
-        self.noise = Some(Noise::Epsilon {
-            epsilon,
+        self.noise = Explorer::EpsilonGreedy {
+            n_actions: self.action.n_actions(),
+            start: epsilon,
+            end: epsilon,
+            decay_steps: 0,
             rng: ChaCha8Rng::seed_from_u64(0),
-        });
+        };
+        self.noise_name = Some(format!("epsilon={epsilon}"));
         Ok(self)
     }
 
@@ -294,21 +290,14 @@ impl CheckpointPolicy {
 impl Policy for CheckpointPolicy {
     fn name(&self) -> String {
         let base = format!("checkpoint:{}", self.run_dir.display());
-        match &self.noise {
-            Some(Noise::Ou(c, _)) => format!("ou(theta={},sigma={}):{base}", c.theta, c.sigma),
-            Some(Noise::Epsilon { epsilon, .. }) => format!("epsilon={epsilon}:{base}"),
+        match &self.noise_name {
+            Some(noise) => format!("{noise}:{base}"),
             None => base,
         }
     }
 
     fn reset(&mut self, seed: u64) {
-        match &mut self.noise {
-            Some(Noise::Ou(_, ou)) => ou.reset(seed),
-            Some(Noise::Epsilon { rng, .. }) => {
-                *rng = ChaCha8Rng::seed_from_u64(crate::env::derive_seed(seed, 0xe9))
-            }
-            None => {}
-        }
+        self.noise.reset(seed);
     }
 
     fn act(&mut self, observation: &Observation) -> u32 {
@@ -325,16 +314,7 @@ impl Policy for CheckpointPolicy {
                 0
             }
         };
-        match &mut self.noise {
-            Some(Noise::Ou(_, ou)) => ou.apply(&self.action, greedy),
-            Some(Noise::Epsilon { epsilon, rng }) => {
-                if rng.random::<f64>() < *epsilon {
-                    rng.random_range(0..self.action.n_actions().max(1))
-                } else {
-                    greedy
-                }
-            }
-            None => greedy,
-        }
+        // A constant ε: the step count is not read.
+        self.noise.explore(&self.action, greedy, 0)
     }
 }

@@ -779,10 +779,7 @@ fn an_epsilon_greedy_checkpoint_policy_is_greedy_at_0_seeded_and_checks_its_epsi
     assert_eq!(code, 0, "{err}");
     let record = |policy: &str, name: &str| {
         let out = path(name);
-        let result = hbl(&[
-            "record",
-            "--env",
-            "needle:two-gates",
+        let args = [
             "--policy",
             policy,
             "--episodes",
@@ -791,10 +788,8 @@ fn an_epsilon_greedy_checkpoint_policy_is_greedy_at_0_seeded_and_checks_its_epsi
             "4",
             "--cameras",
             "none",
-            "--out",
-            &out,
-        ]);
-        (result, out)
+        ];
+        (record(Path::new(&out), &args), out)
     };
     let recorded = |policy: &str, name: &str| {
         let ((code, _, err), out) = record(policy, name);
