@@ -434,11 +434,16 @@ pub(crate) fn run(mut args: Args) -> anyhow::Result<Outcome> {
             summary.recorded_joined
         );
     }
-    Ok(if summary.interrupted {
-        Outcome::Interrupted
-    } else {
-        Outcome::Ok
-    })
+    if summary.interrupted {
+        tracing::warn!(
+            "interrupted after {} of {} transitions: the checkpoint in {} holds the networks as they were then (a replay-train run does not resume; start it again to train on)",
+            summary.transitions,
+            settings.steps,
+            settings.out.display()
+        );
+        return Ok(Outcome::Interrupted);
+    }
+    Ok(Outcome::Ok)
 }
 
 /// `--record`: the dataset's writer (its lock taken) and which recorded episodes join

@@ -33,7 +33,7 @@ use crate::env::{
 };
 use crate::record::{LiveRecorder, RecordError};
 use crate::rl::config::DdqnConfig;
-use crate::rl::driver::{Driver, RunInfo, checkpoint_dir, create_run_dir, explorer};
+use crate::rl::driver::{Driver, RunInfo, Trained, checkpoint_dir, create_run_dir, explorer};
 use crate::rl::{Ddqn, Explorer, MetricsRow, NetKind, RlError};
 use crate::store::{CommitRecord, Dataset, DatasetWriter, EpisodeWriter, StoreError};
 
@@ -722,12 +722,13 @@ impl HybridRun<'_> {
         self.driver.advance(1);
     }
 
-    /// The training calls due (one every `train_freq` transitions, as in online training).
-    fn train(&mut self) -> Result<(), HybridError> {
+    /// The training calls due (one every `train_freq` transitions, as in online training);
+    /// `Trained::Stopped` when `stop` was set during pre-training.
+    fn train(&mut self, stop: &AtomicBool) -> Result<Trained, HybridError> {
         let t = Instant::now();
-        self.driver.train(&mut self.learner)?;
+        let trained = self.driver.train(&mut self.learner, stop)?;
         self.summary.update_s += t.elapsed().as_secs_f64();
-        Ok(())
+        Ok(trained)
     }
 
     /// An evaluation round: greedy episodes, a row of `metrics.csv` and one of `hybrid.csv`.
@@ -869,7 +870,10 @@ pub fn replay_train(
             Source::Live => run.live_step()?,
         }
         run.count(source);
-        run.train()?;
+        if run.train(stop)? == Trained::Stopped {
+            run.summary.interrupted = true;
+            break;
+        }
         if run.driver.evaluation_due() {
             run.evaluate(&mut eval_envs)?;
         }

@@ -27,6 +27,7 @@
 
 use std::borrow::Borrow;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
 
 use burn::grad_clipping::GradientClippingConfig;
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
@@ -846,8 +847,10 @@ impl Ddqn {
     /// copies them into the other online network and both targets, and fixes the encoder: from
     /// now on minibatches carry cached features and the updates train the layers after the
     /// encoder only. With `finetune_encoder` the encoder is not fixed: the updates go on
-    /// training it, from the Q loss too.
-    pub fn pretrain(&mut self) -> Result<PretrainStats, RlError> {
+    /// training it, from the Q loss too. `None` when `stop` was set before it finished: the
+    /// learner is then as it was before (its random stream included), so pre-training can be
+    /// made again from the start, as if it had never begun.
+    pub fn pretrain(&mut self, stop: &AtomicBool) -> Result<Option<PretrainStats>, RlError> {
         let (Some(image), Some(width)) = (self.image, self.online[0].encoded_width()) else {
             return Err(RlError::Config(
                 "pre-training needs an image network with a frozen encoder".into(),
@@ -869,19 +872,25 @@ impl Ddqn {
         };
         let mut rings = vec![&self.replay];
         rings.extend(self.offline.as_ref().map(|(ring, _)| ring));
-        let (model, stats) = encoder::pretrain(
+        let rng_before = self.rng.clone();
+        let Some((model, stats)) = encoder::pretrain(
             self.online[0].clone(),
             &rings,
             &shape,
             settings,
             &mut self.rng,
             &self.train_device,
-        )?;
+            stop,
+        )?
+        else {
+            self.rng = rng_before;
+            return Ok(None);
+        };
         self.online[0] = model;
         self.online_valid[0] = self.online[0].valid();
         let source = self.online_valid[0].clone();
         self.install_encoder(&source, 1, width);
-        Ok(stats)
+        Ok(Some(stats))
     }
 
     /// Installs the encoder and auxiliary head of `source` — another run's pre-trained, fixed

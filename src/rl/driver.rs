@@ -13,6 +13,7 @@
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
 use rayon::prelude::*;
@@ -293,6 +294,10 @@ pub struct DriverProgress {
     /// (success rate, return) of the best evaluation so far, whose network 0 is in `best/`.
     #[serde(default)]
     pub best: Option<(f64, f64)>,
+    /// The run was stopped during the training of its last environment step (pre-training):
+    /// that step's training calls are still to be made.
+    #[serde(default)]
+    pub training_stopped: bool,
 }
 
 impl DriverProgress {
@@ -310,8 +315,19 @@ impl DriverProgress {
             first_success_90: None,
             last_row: None,
             best: None,
+            training_stopped: false,
         }
     }
+}
+
+/// How `Driver::train` ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[must_use]
+pub enum Trained {
+    /// The training calls due were made.
+    Done,
+    /// The stop flag was set during pre-training; nothing was trained.
+    Stopped,
 }
 
 /// One evaluation round's result.
@@ -437,14 +453,23 @@ impl Driver {
 
     /// Makes the training calls due now, accumulating their statistics. A learner that is to
     /// pre-train its encoder (`Ddqn::needs_pretraining`) makes none before `pretrain_after`
-    /// steps (they are not made up), then pre-trains first.
-    pub fn train(&mut self, learner: &mut Ddqn) -> Result<(), RlError> {
+    /// steps (they are not made up), then pre-trains first. Pre-training checks `stop` between
+    /// its updates: when it is set, `Trained::Stopped` is returned with the learner and the due
+    /// calls as they were before (`Driver::training_stopped` says so: a resumed run makes them
+    /// first, so it goes on exactly as the uninterrupted run).
+    pub fn train(&mut self, learner: &mut Ddqn, stop: &AtomicBool) -> Result<Trained, RlError> {
+        let calls_before = self.progress.train_calls;
         let due = self.take_due_train_calls();
+        self.progress.training_stopped = false;
         if learner.needs_pretraining() {
             if self.progress.env_steps < learner.config().pretrain_after {
-                return Ok(());
+                return Ok(Trained::Done);
             }
-            let s = learner.pretrain()?;
+            let Some(s) = learner.pretrain(stop)? else {
+                self.progress.train_calls = calls_before;
+                self.progress.training_stopped = true;
+                return Ok(Trained::Stopped);
+            };
             tracing::info!(
                 "pre-trained the encoder: {} updates over {} observations in {:.1} s, auxiliary L2 {:.5} → {:.5}; RMS error per state field {:.3?}",
                 s.steps,
@@ -466,7 +491,13 @@ impl Driver {
             let s = learner.update()?;
             self.progress.accum.add(&s);
         }
-        Ok(())
+        Ok(Trained::Done)
+    }
+
+    /// Whether the run was stopped inside `train` (during pre-training), so that a resumed run
+    /// makes that training before its next environment step, as the uninterrupted run did.
+    pub fn training_stopped(&self) -> bool {
+        self.progress.training_stopped
     }
 
     /// Whether an evaluation round is due (every `eval_every` steps, and at the end).

@@ -11,6 +11,7 @@
 //! the ring overwrites the observation. Q-learning then runs the networks after the encoder only
 //! (`QNet::q_from_encoded`), at the cost of a fully connected network.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use burn::module::Module;
@@ -117,7 +118,8 @@ pub fn aux_l2(pred: Tensor<2>, truth: Tensor<2>, periodic: &[bool]) -> Tensor<1>
 /// Trains `model`'s encoder and auxiliary head (online network, autodiff device) on the
 /// auxiliary loss alone for `steps` minibatches of `batch_size` observations drawn from
 /// `rings` with `rng`, with a fresh Adam at `settings.learning_rate_at` each update; returns
-/// the trained network.
+/// the trained network, or `None` when `stop` was set before the last update (a stopped run:
+/// the network is dropped, and `rng` is left part-way).
 pub fn pretrain(
     mut model: QNet,
     rings: &[&ReplayBuffer],
@@ -125,7 +127,8 @@ pub fn pretrain(
     settings: PretrainSettings,
     rng: &mut ChaCha8Rng,
     device: &Device,
-) -> Result<(QNet, PretrainStats), RlError> {
+    stop: &AtomicBool,
+) -> Result<Option<(QNet, PretrainStats)>, RlError> {
     let PretrainSettings {
         steps,
         batch_size,
@@ -151,7 +154,20 @@ pub fn pretrain(
             "pre-training needs observations in the replay ring".into(),
         ));
     }
+    tracing::info!(
+        "pre-training the encoder: {steps} updates over {total} observations (Ctrl-C stops the run)"
+    );
     for step in 0..steps {
+        if stop.load(Ordering::Relaxed) {
+            tracing::info!("pre-training stopped after {step} of {steps} updates");
+            return Ok(None);
+        }
+        if step > 0 && step.is_multiple_of(tenth) {
+            tracing::info!(
+                "pre-training: {step} of {steps} updates, {:.0} s",
+                start.elapsed().as_secs_f64()
+            );
+        }
         // Each minibatch from one ring, drawn in proportion to the observations it holds
         // (`--mix batch` keeps playback in a ring of its own).
         // (One ring with observations: no draw, so a run without one is unchanged.)
@@ -217,7 +233,7 @@ pub fn pretrain(
         })
         .collect();
     let holdout_rms = holdout_errors(&model, rings, &holdout_seqs, shape)?;
-    Ok((
+    Ok(Some((
         model,
         PretrainStats {
             steps,
@@ -232,7 +248,7 @@ pub fn pretrain(
                 .collect(),
             wall_s: start.elapsed().as_secs_f64(),
         },
-    ))
+    )))
 }
 
 /// Each field's RMS error (wrapped as in `aux_l2`) of `model`'s state prediction on the held-out

@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 use super::RlError;
 use super::config::DdqnConfig;
 use super::ddqn::Ddqn;
-use super::driver::{Driver, DriverProgress, create_run_dir, run_err, write_json};
+use super::driver::{Driver, DriverProgress, Trained, create_run_dir, run_err, write_json};
 pub use super::driver::{
     EVAL_STREAM, RUN_FORMAT_VERSION, RunInfo, checkpoint_dir, evaluate, explorer, load_run,
 };
@@ -406,19 +406,27 @@ pub fn train(
         }
     }
     let mut interrupted = false;
-    while !driver.finished() {
-        if stop.load(Ordering::Relaxed) {
+    // A run stopped during its last step's training (pre-training) makes that training first.
+    let mut step_made = driver.training_stopped();
+    while !driver.finished() || step_made {
+        if !step_made {
+            if stop.load(Ordering::Relaxed) {
+                interrupted = true;
+                break;
+            }
+            lockstep(
+                &mut learner,
+                &mut slots,
+                &spec,
+                &mut driver,
+                &mut next_episode_id,
+            )?;
+        }
+        step_made = false;
+        if driver.train(&mut learner, stop)? == Trained::Stopped {
             interrupted = true;
             break;
         }
-        lockstep(
-            &mut learner,
-            &mut slots,
-            &spec,
-            &mut driver,
-            &mut next_episode_id,
-        )?;
-        driver.train(&mut learner)?;
         if driver.evaluation_due() {
             let eval = driver.evaluate(&mut learner, &mut eval_envs)?;
             driver.record_evaluation(&learner, eval)?;

@@ -1428,7 +1428,10 @@ fn a_pretrained_encoder_predicts_the_state_of_new_episodes_and_stays_fixed() {
             }
         }
         assert!(d.needs_pretraining() && !d.encoder_fixed());
-        let stats = d.pretrain().expect("pretrain");
+        let stats = d
+            .pretrain(&AtomicBool::new(false))
+            .expect("pretrain")
+            .expect("not stopped");
         assert!(d.encoder_fixed() && !d.needs_pretraining());
         (d, stats)
     };
@@ -1546,7 +1549,9 @@ fn pretraining_measures_its_error_on_the_held_out_newest_observations() {
                 obs = step.observation;
             }
         }
-        d.pretrain().expect("pretrain")
+        d.pretrain(&AtomicBool::new(false))
+            .expect("pretrain")
+            .expect("not stopped")
     };
     let pretrain = |holdout: f64| pretrain_with(holdout, &deep);
     let stats = pretrain(0.0);
@@ -1645,7 +1650,10 @@ fn pretraining_draws_from_the_offline_ring_of_batch_mixing() {
     add_random_steps(&mut d, &mut Corridor::new(ObsMode::Image), 10, 3, true);
     assert_eq!(d.replay().observations(), 0);
     let held = d.offline_replay().expect("offline ring").observations();
-    let stats = d.pretrain().expect("pre-training from the offline ring");
+    let stats = d
+        .pretrain(&AtomicBool::new(false))
+        .expect("pre-training from the offline ring")
+        .expect("not stopped");
     // The default holds the newest 5% out, so both counts come from the offline ring.
     assert!(stats.holdout_observations > 0, "{stats:?}");
     assert_eq!(stats.observations + stats.holdout_observations, held);
@@ -1667,7 +1675,9 @@ fn a_finetuned_encoder_learns_on_with_q_and_a_checkpoint_keeps_it_so() {
     config.finetune_encoder = true;
     let mut d = Ddqn::new(&config, &spec, NetKind::Image, hw, 5).expect("learner");
     add_random_steps(&mut d, &mut Corridor::new(ObsMode::Image), 10, 3, false);
-    d.pretrain().expect("pre-training");
+    d.pretrain(&AtomicBool::new(false))
+        .expect("pre-training")
+        .expect("not stopped");
     assert!(d.encoder_pretrained() && !d.encoder_fixed() && !d.needs_pretraining());
     let pretrained = d.online(0).encoder_values();
     for net in 0..2 {
@@ -1782,7 +1792,10 @@ fn random_shifts_reach_pretraining_and_joint_updates_and_a_seed_fixes_them() {
         let mut config = pretraining_config(40, 1);
         config.augment_shift_px = shift_px;
         let mut d = filled_image_learner(&config);
-        let stats = d.pretrain().expect("pretrain");
+        let stats = d
+            .pretrain(&AtomicBool::new(false))
+            .expect("pretrain")
+            .expect("not stopped");
         assert!(stats.aux_loss_last.is_finite(), "{stats:?}");
         (d.online(0).encoder_values(), stats.aux_loss_last)
     };
@@ -1815,4 +1828,187 @@ fn assert_shifts_seeded_and_applied<A: PartialEq + Send, B: PartialEq + Send>(
     let two = in_threads(2, || learn(2));
     assert!(one == two, "{what}: 1 and 2 threads must agree bit for bit");
     assert!(one.0 != plain.0, "{what} read shifted frames");
+}
+
+/// Every file of `dir` (relative path, bytes), sorted.
+fn files_of(dir: &Path) -> Vec<(std::path::PathBuf, Vec<u8>)> {
+    let mut files = Vec::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for entry in std::fs::read_dir(&d).expect("read dir") {
+            let path = entry.expect("entry").path();
+            if path.is_dir() {
+                todo.push(path);
+            } else {
+                let bytes = std::fs::read(&path).expect("read");
+                files.push((path.strip_prefix(dir).expect("under").to_path_buf(), bytes));
+            }
+        }
+    }
+    files.sort();
+    files
+}
+
+/// Ctrl-C during pre-training (`pretrain_steps` can be many minutes of work): `pretrain`
+/// stops between two updates and leaves the learner exactly as it was before — networks,
+/// replay ring and random stream (its saved checkpoint is the same byte for byte) — still
+/// to be pre-trained, so that pre-training can be made again from the start.
+#[test]
+fn pretraining_stops_when_asked_and_leaves_the_learner_as_it_was() {
+    // More updates than run in the time before the stop below: it lands part-way.
+    let config = pretraining_config(100_000_000, 1);
+    let spec = Corridor::new(ObsMode::Image).spec.clone();
+    let hw = Some((PX as usize, PX as usize));
+    let mut d = Ddqn::new(&config, &spec, NetKind::Image, hw, 5).expect("learner");
+    add_random_steps(&mut d, &mut Corridor::new(ObsMode::Image), 10, 3, false);
+    let dir = tempfile::tempdir().expect("tmp");
+    d.save(&dir.path().join("before")).expect("save");
+    let stop = AtomicBool::new(false);
+    let started = std::time::Instant::now();
+    let stats = std::thread::scope(|s| {
+        s.spawn(|| {
+            std::thread::sleep(std::time::Duration::from_millis(300));
+            stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        });
+        d.pretrain(&stop).expect("pretrain")
+    });
+    assert!(stats.is_none(), "pre-training stopped: {stats:?}");
+    assert!(started.elapsed().as_secs() < 60, "it stopped promptly");
+    assert!(d.needs_pretraining() && !d.encoder_fixed());
+    d.save(&dir.path().join("after")).expect("save");
+    let (before, after) = (
+        files_of(&dir.path().join("before")),
+        files_of(&dir.path().join("after")),
+    );
+    assert!(before.len() >= 4, "{:?}", before.iter().map(|f| &f.0));
+    assert!(
+        before == after,
+        "a stopped pre-training changed the learner's checkpoint"
+    );
+}
+
+/// An environment that sets `stop` as the run makes its `at`-th step (counted over all the
+/// environments that share `made`): a Ctrl-C that lands at a chosen step.
+struct StopAt {
+    inner: Corridor,
+    made: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    at: u64,
+    stop: std::sync::Arc<AtomicBool>,
+}
+
+impl Env for StopAt {
+    fn spec(&self) -> &EnvSpec {
+        self.inner.spec()
+    }
+    fn cameras(&self) -> &[CameraSpec] {
+        self.inner.cameras()
+    }
+    fn mode(&self) -> ObsMode {
+        self.inner.mode()
+    }
+    fn reward_version(&self) -> &str {
+        self.inner.reward_version()
+    }
+    fn reset_into(&mut self, seed: u64, observation: &mut Observation) {
+        self.inner.reset_into(seed, observation);
+    }
+    fn step_into(&mut self, action_index: u32, out: &mut Step) -> Result<(), EnvError> {
+        self.inner.step_into(action_index, out)?;
+        let made = self.made.fetch_add(1, std::sync::atomic::Ordering::SeqCst) + 1;
+        if made == self.at {
+            self.stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        }
+        Ok(())
+    }
+    fn sim_state(&self, out: &mut Vec<f64>) {
+        self.inner.sim_state(out);
+    }
+    fn render(&mut self, camera: &str, out: &mut [u8]) -> Result<(), EnvError> {
+        self.inner.render(camera, out)
+    }
+}
+
+/// `hbl train` stopped during pre-training (the step that starts it sets the stop flag) writes
+/// a checkpoint at once, its learner still to be pre-trained and that step's training calls
+/// still due; resumed, it pre-trains, makes them and evaluates before its next step, so it ends
+/// exactly as the uninterrupted run: the same metrics and the same networks.
+#[test]
+fn a_run_stopped_during_pretraining_resumes_exactly() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let mut config = pretraining_config(200, 100);
+    config.learning_starts = 50;
+    config.eval_every = 100;
+    config.eval_episodes = 2;
+    let whole = dir.path().join("whole");
+    let parts = dir.path().join("parts");
+    run(&config, ObsMode::Image, &whole, 300, false);
+    let made = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let stop = std::sync::Arc::new(AtomicBool::new(false));
+    let stopping: Vec<Box<dyn Env>> = (0..2)
+        .map(|_| {
+            Box::new(StopAt {
+                inner: Corridor::new(ObsMode::Image),
+                made: made.clone(),
+                at: 100,
+                stop: stop.clone(),
+            }) as Box<dyn Env>
+        })
+        .collect();
+    let plan = TrainPlan {
+        config: config.clone(),
+        info: info(ObsMode::Image, 7, 2),
+        run_dir: parts.clone(),
+        steps: 300,
+        resume: false,
+    };
+    let summary = hbl::rl::train(&plan, stopping, envs(3, ObsMode::Image), &stop, &mut |_| {})
+        .expect("train");
+    assert!(
+        summary.interrupted && summary.env_steps == 100,
+        "{summary:?}"
+    );
+    assert_eq!(summary.updates, 0, "nothing was trained before the stop");
+    let spec = Corridor::new(ObsMode::Image).spec.clone();
+    let shape = hbl::rl::nets::ImageShape {
+        channels: 3,
+        height_px: PX as usize,
+        width_px: PX as usize,
+    };
+    let load = |p: &Path| {
+        Ddqn::load(
+            &p.join("checkpoint"),
+            &config,
+            &spec,
+            NetKind::Image,
+            Some(shape),
+        )
+        .expect("load")
+    };
+    assert!(load(&parts).needs_pretraining());
+    run(&config, ObsMode::Image, &parts, 300, true);
+    let strip = |p: &Path| -> Vec<metrics::MetricsRow> {
+        metrics::read(&p.join(metrics::FILE_NAME))
+            .expect("metrics")
+            .iter()
+            .map(metrics::MetricsRow::without_timing)
+            .collect()
+    };
+    let (a, b) = (strip(&whole), strip(&parts));
+    assert_eq!(a.len(), 3);
+    assert_eq!(a[0].env_steps, 100);
+    assert_eq!(
+        format!("{a:?}"),
+        format!("{b:?}"),
+        "metrics of the resumed run differ"
+    );
+    let (la, lb) = (load(&whole), load(&parts));
+    assert!(la.encoder_fixed() && lb.encoder_fixed());
+    for i in 0..2 {
+        assert_eq!(
+            module_values(la.online(i)),
+            module_values(lb.online(i)),
+            "online {i}"
+        );
+    }
+    assert_eq!(la.updates(), lb.updates());
 }

@@ -1038,3 +1038,76 @@ fn a_surgery_datasets_step_size_is_kept_by_append_and_live_environments() {
         serde_json::from_slice(&std::fs::read(run.join("run.json")).unwrap()).unwrap();
     assert_eq!(info["spec"]["action"]["dims"][0]["high"], 0.5, "{info}");
 }
+
+/// Ctrl-C while `hbl replay-train` pre-trains its encoder (many minutes on surgery data) stops
+/// the run at once, with exit 130, its checkpoint written and a line that says so.
+#[test]
+fn sigint_during_pretraining_stops_the_run_at_once() {
+    use std::io::{BufRead, BufReader};
+    use std::process::{Command, Stdio};
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("nm");
+    record(&data, &["--cameras", "mono", "--size", "32"]);
+    let cfg = tmp.path().join("long.json");
+    // Far more updates than the test waits for: only a stop ends this pre-training.
+    std::fs::write(
+        &cfg,
+        r#"{"pretrain_steps": 100000000, "pretrain_after": 200, "eval_every": 500, "eval_episodes": 2}"#,
+    )
+    .unwrap();
+    let run = tmp.path().join("run");
+    let mut child = Command::new(crate::common::hbl_bin())
+        .args(["replay-train", "--alpha", "0.96", "--data"])
+        .arg(&data)
+        .args(["--mode", "image", "--size", "32", "--steps", "5000"])
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&run)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stderr = BufReader::new(child.stderr.take().unwrap());
+    let mut seen = String::new();
+    loop {
+        let mut line = String::new();
+        assert!(
+            stderr.read_line(&mut line).unwrap() > 0,
+            "the run ended before pre-training: {seen}"
+        );
+        seen.push_str(&line);
+        if line.contains("pre-training the encoder") {
+            break;
+        }
+    }
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    let code = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status.code();
+        }
+        if std::time::Instant::now() > deadline {
+            child.kill().unwrap();
+            panic!("replay-train went on pre-training for 60 s after SIGINT: {seen}");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    let mut rest = String::new();
+    std::io::Read::read_to_string(&mut stderr, &mut rest).unwrap();
+    seen.push_str(&rest);
+    assert_eq!(code, Some(130), "{seen}");
+    assert!(seen.contains("pre-training stopped after"), "{seen}");
+    assert!(
+        seen.contains("interrupted after 200 of 5000 transitions"),
+        "{seen}"
+    );
+    let mut stdout = String::new();
+    std::io::Read::read_to_string(&mut child.stdout.take().unwrap(), &mut stdout).unwrap();
+    assert!(stdout.contains("replay-train: 200 transitions"), "{stdout}");
+    assert!(run.join("checkpoint").join("learner.json").is_file());
+}
