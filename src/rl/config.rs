@@ -76,6 +76,12 @@ pub enum GreedyNet {
     /// Target network 0: the online network's Polyak average (`tau`), which moves less from
     /// one update to the next.
     Target,
+    /// The mean of the Q-values of both target networks. The two are trained on disjoint
+    /// halves of the episodes (`assign_net`), so where one network's greedy path stalls (the
+    /// reach image networks' cycles a few millimetres from the target, docs/experiments.md
+    /// §2.8) the other's values rarely agree with it, and the mean acts on.
+    #[serde(rename = "target_mean")]
+    TargetMean,
 }
 
 /// Shape of the Q-networks.
@@ -245,10 +251,11 @@ pub struct DdqnConfig {
     /// (0: soft updates with `tau`).
     #[config(default = 0)]
     pub hard_update_period: u64,
-    /// The network the greedy policy reads: the Polyak-averaged target by default — on
-    /// needle:two-gates 10 of 10 seeds reach 90% and 6 of 10 end with the last three
-    /// evaluations at ≥ 80%, against 9 and 5 with the online network (docs/experiments.md §2.0).
-    #[config(default = "GreedyNet::Target")]
+    /// The network the greedy policy reads: the mean of the two Polyak-averaged targets by
+    /// default (MEASUREMENTS TO COME). With target network 0 alone, on needle:two-gates 10 of
+    /// 10 seeds reach 90% and 6 of 10 end with the last three evaluations at ≥ 80%, against 9
+    /// and 5 with the online network (docs/experiments.md §2.0).
+    #[config(default = "GreedyNet::TargetMean")]
     pub greedy_net: GreedyNet,
     /// ε-greedy by default: the paper's OU noise (σ 0.5, stationary spread ≈ 0.95 of the
     /// half-range) swamps the greedy action, so a learner almost never sees its own policy

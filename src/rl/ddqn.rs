@@ -646,23 +646,33 @@ impl Ddqn {
         )
     }
 
-    /// Q-values of the acting network (`acting_net`, inference mode), `[B × A]` row-major.
+    /// Q-values of the greedy policy (`acting_nets`, inference mode: one network's, or the
+    /// mean of two), `[B × A]` row-major.
     pub fn q_values<O: Borrow<Observation>>(&mut self, obs: &[O]) -> Result<Vec<f32>, RlError> {
         if obs.is_empty() {
             return Ok(Vec::new());
         }
         let input = self.observation_input(obs)?;
-        let (q, _) = self.acting_net().forward(input)?;
+        // A fixed encoder is the same in every network: its features are computed once.
+        let q = mean_q(&self.acting_nets(), input, self.encoder_fixed())?;
         q.into_data()
             .try_into_vec::<f32>()
             .map_err(|e| RlError::Observation(format!("{e:?}")))
     }
 
-    /// The network the greedy policy reads (`DdqnConfig::greedy_net`), in inference mode.
+    /// The network the greedy policy reads (`DdqnConfig::greedy_net`), in inference mode; the
+    /// first of the two with `target_mean`.
     pub fn acting_net(&self) -> &QNet {
+        self.acting_nets()[0]
+    }
+
+    /// The networks whose mean Q-values the greedy policy acts on (`DdqnConfig::greedy_net`),
+    /// in inference mode: one, or both targets.
+    pub fn acting_nets(&self) -> Vec<&QNet> {
         match self.config.greedy_net {
-            GreedyNet::Online => &self.online_valid[0],
-            GreedyNet::Target => &self.target[0],
+            GreedyNet::Online => vec![&self.online_valid[0]],
+            GreedyNet::Target => vec![&self.target[0]],
+            GreedyNet::TargetMean => vec![&self.target[0], &self.target[1]],
         }
     }
 
@@ -1078,16 +1088,20 @@ impl Ddqn {
         })
     }
 
-    /// Writes the acting network (`acting_net`) alone to `path` (a burnpack file).
-    pub fn save_acting_net(&self, path: &Path) -> Result<(), RlError> {
-        self.acting_net()
-            .clone()
-            .into_record()
-            .save(path)
-            .map_err(|e| RlError::Record {
-                path: path.to_path_buf(),
-                message: e.to_string(),
-            })
+    /// Writes the acting networks (`acting_nets`) alone into `dir`, as `q0.bpk` (and `q1.bpk`
+    /// with `target_mean`), burnpack files.
+    pub fn save_acting_nets(&self, dir: &Path) -> Result<(), RlError> {
+        for (i, net) in self.acting_nets().into_iter().enumerate() {
+            let path = dir.join(format!("q{i}.bpk"));
+            net.clone()
+                .into_record()
+                .save(&path)
+                .map_err(|e| RlError::Record {
+                    path: path.clone(),
+                    message: e.to_string(),
+                })?;
+        }
+        Ok(())
     }
 
     /// Writes networks, targets, optimiser states, the sampling stream and (when the config
@@ -1227,6 +1241,33 @@ fn read_learner_state(dir: &Path) -> Result<(PathBuf, LearnerState), RlError> {
         message: e.to_string(),
     })?;
     Ok((p, state))
+}
+
+/// The mean Q-values `[B, |A|]` of `nets` (one or more networks of one structure) on `input`;
+/// with `shared_encoder` (a fixed encoder, the same in every network) the image features are
+/// computed once, by the first.
+pub fn mean_q(nets: &[&QNet], input: NetInput, shared_encoder: bool) -> Result<Tensor<2>, RlError> {
+    let Some((first, rest)) = nets.split_first() else {
+        return Err(RlError::Config("no acting network".into()));
+    };
+    if rest.is_empty() {
+        return Ok(first.forward(input)?.0);
+    }
+    let n = nets.len() as f64;
+    if shared_encoder && first.encoded_width().is_some() {
+        let state = input.state.clone();
+        let encoded = first.encode(input)?;
+        let mut sum = first.q_from_encoded(encoded.clone(), state.clone())?;
+        for net in rest {
+            sum = sum.add(net.q_from_encoded(encoded.clone(), state.clone())?);
+        }
+        return Ok(sum.div_scalar(n));
+    }
+    let mut sum = first.forward(input.clone())?.0;
+    for net in rest {
+        sum = sum.add(net.forward(input.clone())?.0);
+    }
+    Ok(sum.div_scalar(n))
 }
 
 /// Loads the acting network `file` (`q0.bpk`, or `target0.bpk` of a checkpoint whose greedy

@@ -5,8 +5,8 @@
 //! reached), the evaluation schedule (a round every `eval_every` steps and at the end, greedy
 //! episodes seeded from `EVAL_STREAM` round after round), the window of recent finished
 //! training episodes, the mean of the update statistics between metrics rows, building and
-//! appending the `MetricsRow`, the first row at 90% greedy success, and the acting network
-//! (`Ddqn::acting_net`) of the best evaluation so far (highest success rate, then return) in
+//! appending the `MetricsRow`, the first row at 90% greedy success, and the acting networks
+//! (`Ddqn::acting_nets`) of the best evaluation so far (highest success rate, then return) in
 //! `best/`. `Driver` holds it all;
 //! its counters (`DriverProgress`) are what a checkpoint keeps. The loops keep only how they
 //! step their environments.
@@ -635,7 +635,7 @@ impl Driver {
         if self.take_if_best(row) {
             let best = self.run_dir.join("best");
             std::fs::create_dir_all(&best).map_err(|e| RlError::io(&best, e))?;
-            learner.save_acting_net(&best.join("q0.bpk"))?;
+            learner.save_acting_nets(&best)?;
             write_json(&best.join("metrics_row.json"), row)?;
         }
         self.progress.accum = UpdateAccum::default();

@@ -21,18 +21,19 @@ use rand_chacha::ChaCha8Rng;
 use super::RlError;
 use super::backend;
 use super::config::{DdqnConfig, GreedyNet, NetConfig};
-use super::ddqn::{Ddqn, argmax_rows, checkpoint_encoder_fixed, load_acting_net};
+use super::ddqn::{Ddqn, argmax_rows, checkpoint_encoder_fixed, load_acting_net, mean_q};
 use super::explore::{Explorer, OuNoise};
 use super::nets::{ImageShape, NetKind, QNet, observation_input};
 use super::train::{RunInfo, checkpoint_dir, load_run};
 use crate::env::{ImageInput, ObsMode, Observation, OuConfig, Policy};
 use crate::spec::{ActionSpec, EnvSpec};
 
-/// The acting network of the state-mode run in `run_dir` (its last checkpoint), as the teacher
+/// The acting network of the state-mode run in `run_dir` (its last checkpoint; the first of the
+/// two with `greedy_net: target_mean`), as the teacher
 /// of a learner for environments of `spec` (`Ddqn::set_teacher`); refuses a run of another
 /// mode or spec, naming the run.
 pub fn load_teacher(run_dir: &Path, spec: &EnvSpec) -> Result<QNet, RlError> {
-    let policy = CheckpointPolicy::load(run_dir, spec)?;
+    let mut policy = CheckpointPolicy::load(run_dir, spec)?;
     if policy.mode() != ObsMode::State {
         return Err(RlError::Run {
             path: run_dir.to_path_buf(),
@@ -42,7 +43,7 @@ pub fn load_teacher(run_dir: &Path, spec: &EnvSpec) -> Result<QNet, RlError> {
             ),
         });
     }
-    Ok(policy.net)
+    Ok(policy.nets.swap_remove(0))
 }
 
 /// Gives `learner` the teacher its run names (`RunInfo::teacher`), if any.
@@ -103,7 +104,9 @@ pub fn load_encoder(run_dir: &Path, info: &RunInfo, net: &NetConfig) -> Result<Q
         ));
     }
     let checkpoint = checkpoint_dir(run_dir);
-    Ok(CheckpointPolicy::from_run(run_dir, &checkpoint, &info.spec, false, source, config)?.net)
+    let mut policy =
+        CheckpointPolicy::from_run(run_dir, &checkpoint, &info.spec, false, source, config)?;
+    Ok(policy.nets.swap_remove(0))
 }
 
 /// Gives `learner` the pre-trained encoder its run names (`RunInfo::encoder`), unless it has
@@ -130,7 +133,10 @@ pub fn attach_encoder(learner: &mut Ddqn, info: &RunInfo) -> Result<(), RlError>
 
 /// Greedy (OU-noised, or ε-greedy) actions of a trained Q-network.
 pub struct CheckpointPolicy {
-    net: QNet,
+    /// The networks whose mean Q-values it acts on (`DdqnConfig::greedy_net`): one, or two.
+    nets: Vec<QNet>,
+    /// The encoder is fixed, the same in every network (`mean_q`).
+    shared_encoder: bool,
     info: RunInfo,
     run_dir: PathBuf,
     action: ActionSpec,
@@ -192,14 +198,27 @@ impl CheckpointPolicy {
         }
         let kind = NetKind::from_mode(info.mode);
         let image = info.image_shape();
-        // A checkpoint keeps online and target networks; `best/` the acting one alone.
-        let file = match config.greedy_net {
-            GreedyNet::Target if !acting_only => "target0.bpk",
-            _ => "q0.bpk",
+        // A checkpoint keeps online and target networks; `best/` the acting ones alone.
+        let files: &[&str] = match (config.greedy_net, acting_only) {
+            (GreedyNet::Online, _) | (GreedyNet::Target, true) => &["q0.bpk"],
+            (GreedyNet::Target, false) => &["target0.bpk"],
+            (GreedyNet::TargetMean, true) => &["q0.bpk", "q1.bpk"],
+            (GreedyNet::TargetMean, false) => &["target0.bpk", "target1.bpk"],
         };
-        let net = load_acting_net(net_dir, file, &config, spec, kind, image)?;
+        let nets = files
+            .iter()
+            .map(|file| load_acting_net(net_dir, file, &config, spec, kind, image))
+            .collect::<Result<Vec<_>, _>>()?;
+        // A fixed encoder is bit for bit the same in every network; compared here, as `best/`
+        // may hold networks from before pre-training fixed it.
+        let shared_encoder = nets.len() > 1
+            && nets[0].encoded_width().is_some()
+            && nets[1..]
+                .iter()
+                .all(|n| n.encoder_values() == nets[0].encoder_values());
         Ok(Self {
-            net,
+            nets,
+            shared_encoder,
             image,
             info,
             run_dir: run_dir.to_path_buf(),
@@ -262,23 +281,24 @@ impl CheckpointPolicy {
         &self.info
     }
 
-    /// The network the policy acts with.
+    /// The network the policy acts with (the first of two with `target_mean`).
     pub fn net(&self) -> &QNet {
-        &self.net
+        &self.nets[0]
     }
 
-    /// Greedy actions for a batch of observations (one forward pass, no noise).
+    /// Greedy actions for a batch of observations (one forward pass a network, no noise).
     pub fn act_greedy(&mut self, obs: &[&Observation]) -> Result<Vec<u32>, RlError> {
         let input = observation_input(
-            self.net.kind(),
+            self.nets[0].kind(),
             self.info.spec.state_dim as usize,
             self.image,
-            self.net.first_stride(),
+            self.nets[0].first_stride(),
             obs,
             &self.device,
             &mut self.scratch,
         )?;
-        let (q, _) = self.net.forward(input)?;
+        let nets: Vec<&QNet> = self.nets.iter().collect();
+        let q = mean_q(&nets, input, self.shared_encoder)?;
         let q = q
             .into_data()
             .try_into_vec::<f32>()

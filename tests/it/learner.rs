@@ -1352,30 +1352,128 @@ fn a_frozen_encoder_learns_from_the_state_loss_alone() {
     }
 }
 
-/// `greedy_net: target` (the default): the greedy policy is the Polyak-averaged target network
-/// 0 — in evaluation, in `best/` and in the checkpoint policy (which then loads `target0.bpk`).
+/// `greedy_net: target_mean` (the default): the greedy policy acts on the mean Q-values of
+/// both Polyak-averaged target networks — in evaluation, in `best/` (which keeps both) and in
+/// the checkpoint policy (which loads `target0.bpk` and `target1.bpk`); `target` reads target
+/// network 0 alone.
 #[test]
-fn the_target_network_is_the_greedy_policy() {
+fn the_mean_of_the_target_networks_is_the_greedy_policy() {
     let dir = tempfile::tempdir().expect("tmp");
-    let run_dir = dir.path().join("run");
-    let config = tiny_config();
-    assert_eq!(config.greedy_net, hbl::rl::GreedyNet::Target);
-    let summary = run(&config, ObsMode::State, &run_dir, 4000, false);
-    assert!(summary.first_success_90.is_some());
     let spec = Corridor::new(ObsMode::State).spec.clone();
+    let mut config = tiny_config();
+    assert_eq!(config.greedy_net, hbl::rl::GreedyNet::TargetMean);
+    let mean_dir = dir.path().join("mean");
+    let summary = run(&config, ObsMode::State, &mean_dir, 4000, false);
+    assert!(summary.first_success_90.is_some());
     for mut policy in [
-        CheckpointPolicy::load(&run_dir, &spec).expect("policy"),
-        CheckpointPolicy::load_best(&run_dir, &spec).expect("best"),
+        CheckpointPolicy::load(&mean_dir, &spec).expect("policy"),
+        CheckpointPolicy::load_best(&mean_dir, &spec).expect("best"),
+    ] {
+        assert_solves_every_start(&mut policy, ObsMode::State, "the targets' mean");
+    }
+    assert!(mean_dir.join("best/q0.bpk").is_file() && mean_dir.join("best/q1.bpk").is_file());
+    // The checkpoint policy's actions are the argmax of the two targets' mean Q-values, and
+    // the learner acts so too.
+    let mut learner = Ddqn::load(
+        &mean_dir.join("checkpoint"),
+        &config,
+        &spec,
+        NetKind::State,
+        None,
+    )
+    .expect("load");
+    let mut policy = CheckpointPolicy::load(&mean_dir, &spec).expect("policy");
+    let mut env = Corridor::new(ObsMode::State);
+    let mut observations = vec![env.reset(0)];
+    for a in [2, 2, 0, 1, 2, 2] {
+        observations.push(env.step(a).expect("step").observation);
+    }
+    let refs: Vec<&Observation> = observations.iter().collect();
+    let actions = policy.act_greedy(&refs).expect("act");
+    let inputs: Vec<_> = observations
+        .iter()
+        .map(|o| {
+            learner
+                .observation_input(std::slice::from_ref(o))
+                .expect("input")
+        })
+        .collect();
+    let mut mean = Vec::new();
+    let mut disagree = 0;
+    for input in inputs {
+        let q = |net: &hbl::rl::QNet| -> Vec<f32> {
+            let q = net.forward(input.clone()).expect("forward").0;
+            q.into_data().try_into_vec::<f32>().expect("q")
+        };
+        let (q0, q1) = (q(learner.target(0)), q(learner.target(1)));
+        let m: Vec<f32> = q0.iter().zip(&q1).map(|(a, b)| (a + b) / 2.0).collect();
+        let argmax = |v: &[f32]| {
+            (0..v.len())
+                .max_by(|&i, &j| v[i].total_cmp(&v[j]))
+                .expect("actions") as u32
+        };
+        disagree += usize::from(argmax(&q0) != argmax(&q1));
+        mean.push(argmax(&m));
+    }
+    assert_eq!(
+        actions, mean,
+        "the policy argmaxes the mean (targets disagree on {disagree})"
+    );
+    assert_eq!(learner.act(&observations).expect("act"), mean);
+
+    // `target`: target network 0 alone, not online network 0.
+    config.greedy_net = hbl::rl::GreedyNet::Target;
+    let one_dir = dir.path().join("target");
+    run(&config, ObsMode::State, &one_dir, 4000, false);
+    for mut policy in [
+        CheckpointPolicy::load(&one_dir, &spec).expect("policy"),
+        CheckpointPolicy::load_best(&one_dir, &spec).expect("best"),
     ] {
         assert_solves_every_start(&mut policy, ObsMode::State, "the target network");
     }
-    // The checkpoint's acting network is target network 0, not online network 0.
-    let ckpt = run_dir.join("checkpoint");
+    assert!(!one_dir.join("best/q1.bpk").exists());
+    let ckpt = one_dir.join("checkpoint");
     let (q0, t0) = (
         std::fs::read(ckpt.join("q0.bpk")).expect("q0"),
         std::fs::read(ckpt.join("target0.bpk")).expect("target0"),
     );
     assert_ne!(q0, t0);
+}
+
+/// With a fixed, pre-trained encoder the two targets' mean is computed from one pass of the
+/// encoder (`mean_q` with a shared encoder): the same Q-values as two whole passes.
+#[test]
+fn the_targets_mean_reads_a_fixed_encoder_once_with_the_same_values() {
+    let mut config = pretraining_config(50, 1);
+    config.net.norm = NormKind::Layer;
+    let mut d = filled_image_learner(&config);
+    d.pretrain(&AtomicBool::new(false))
+        .expect("pretrain")
+        .expect("not stopped");
+    for _ in 0..5 {
+        d.update().expect("update");
+    }
+    assert!(d.encoder_fixed());
+    let mut env = Corridor::new(ObsMode::Image);
+    let observations = vec![env.reset(0), env.reset(1), env.reset(2)];
+    let input = d.observation_input(&observations).expect("input");
+    let nets = d.acting_nets();
+    assert_eq!(nets.len(), 2);
+    let values = |shared: bool| -> Vec<f32> {
+        hbl::rl::ddqn::mean_q(&nets, input.clone(), shared)
+            .expect("q")
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("values")
+    };
+    let (once, twice) = (values(true), values(false));
+    assert_eq!(once.len(), 9);
+    for (a, b) in once.iter().zip(&twice) {
+        assert!(
+            (a - b).abs() <= 1e-5 * b.abs().max(1.0),
+            "{once:?} against {twice:?}"
+        );
+    }
 }
 
 /// `f` run in a rayon pool of `threads` threads.
@@ -1745,7 +1843,11 @@ fn a_finetuned_encoder_learns_on_with_q_and_a_checkpoint_keeps_it_so() {
 #[test]
 fn distillation_pulls_the_q_values_to_the_teachers() {
     let spec = Corridor::new(ObsMode::State).spec.clone();
-    let mut teacher = Ddqn::new(&tiny_config(), &spec, NetKind::State, None, 9).expect("teacher");
+    // A teacher is one network (`load_teacher` takes a run's first acting network): its
+    // Q-values are that network's.
+    let mut teacher_config = tiny_config();
+    teacher_config.greedy_net = hbl::rl::GreedyNet::Target;
+    let mut teacher = Ddqn::new(&teacher_config, &spec, NetKind::State, None, 9).expect("teacher");
     let cells: Vec<Observation> = (0..3)
         .map(|s| Corridor::new(ObsMode::State).reset(s))
         .collect();
