@@ -23,6 +23,9 @@ use crate::rl::{DdqnConfig, MetricsRow};
 use crate::store::video::VideoCodec;
 use crate::store::{self, Dataset};
 
+/// The task the demo records and learns.
+const DEMO_ENV: &str = "needle:two-gates";
+
 #[derive(Debug, clap::Args)]
 pub(crate) struct Args {
     /// Where to write the dataset (a new directory; default: the first free out/demo-N).
@@ -128,7 +131,7 @@ fn record_learner(
     learner: &Path,
 ) -> anyhow::Result<(Vec<store::CommitRecord>, ReplayTrainSummary)> {
     let plan = RecordPlan::for_learner(
-        "needle:two-gates",
+        DEMO_ENV,
         (crate::record::CameraChoice::MONO, 64),
         VideoCodec::Ffv1,
         out,
@@ -265,7 +268,11 @@ fn demo_settings(
     // transitions), a curve of twelve or more points. And its checkpoints keep the networks
     // but not the replay ring, which only an exact `--resume` needs: the image run's is
     // 1.2 GB of frames, written again at every evaluation.
-    let mut config = DdqnConfig::default();
+    let mut config = if mode.has_image() {
+        DdqnConfig::image_defaults_for(DEMO_ENV)
+    } else {
+        DdqnConfig::default()
+    };
     config.eval_every = (steps / 12).clamp(100, 5_000);
     config.checkpoint_replay = false;
     replay_train::Settings {

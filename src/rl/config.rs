@@ -251,11 +251,12 @@ pub struct DdqnConfig {
     /// (0: soft updates with `tau`).
     #[config(default = 0)]
     pub hard_update_period: u64,
-    /// The network the greedy policy reads: the mean of the two Polyak-averaged targets by
-    /// default (MEASUREMENTS TO COME). With target network 0 alone, on needle:two-gates 10 of
-    /// 10 seeds reach 90% and 6 of 10 end with the last three evaluations at ≥ 80%, against 9
-    /// and 5 with the online network (docs/experiments.md §2.0).
-    #[config(default = "GreedyNet::TargetMean")]
+    /// The network the greedy policy reads: the Polyak-averaged target network 0 by default —
+    /// on needle:two-gates 10 of 10 seeds reach 90% and 6 of 10 end with the last three
+    /// evaluations at ≥ 80%, against 9 and 5 with the online network (docs/experiments.md
+    /// §2.0), and 9 and 4 with `target_mean` (§2.14). Image and mixed networks act on the mean
+    /// of both targets by default (`image_defaults_for`).
+    #[config(default = "GreedyNet::Target")]
     pub greedy_net: GreedyNet,
     /// ε-greedy by default: the paper's OU noise (σ 0.5, stationary spread ≈ 0.95 of the
     /// half-range) swamps the greedy action, so a learner almost never sees its own policy
@@ -346,15 +347,22 @@ impl DdqnConfig {
     }
 
     /// The defaults for a learner that reads environment `env`'s images (image and mixed
-    /// modes): the surgery scenes' targets are a millimetre or two, a couple of pixels at
-    /// 64 px, and their encoder needs more observations and twice the updates of the default
-    /// pre-training to place them (`fine_pretraining`); Needle Master's gates and
-    /// needle read at the default budget.
+    /// modes). The greedy policy acts on the mean of both target networks (`target_mean`):
+    /// on four reach image networks it succeeds 92–96% of 400 episodes where target network 0
+    /// alone succeeds 81–93%, by breaking the cycles in which one network stalls near the
+    /// target (docs/experiments.md §2.14). The surgery scenes' targets are a millimetre or two,
+    /// a couple of pixels at 64 px, and their encoder needs more observations and twice the
+    /// updates of the default pre-training to place them (`fine_pretraining`); Needle
+    /// Master's gates and needle read at the default budget.
     pub fn image_defaults_for(env: &str) -> Self {
+        let base = Self {
+            greedy_net: GreedyNet::TargetMean,
+            ..Self::default()
+        };
         if env.starts_with("surgery:") {
-            Self::default().fine_pretraining()
+            base.fine_pretraining()
         } else {
-            Self::default()
+            base
         }
     }
 

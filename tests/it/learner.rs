@@ -1120,6 +1120,8 @@ fn an_image_network_learns_the_corridor_from_frames() {
     let mut config = tiny_config();
     config.net.cnn_strides = vec![2, 1, 2, 1, 1, 1, 1, 1];
     config.net.cnn_max_width = 16;
+    // The image learners' greedy policy (`DdqnConfig::image_defaults_for`).
+    config.greedy_net = hbl::rl::GreedyNet::TargetMean;
     let summary = run(&config, ObsMode::Image, &run_dir, 2000, false);
     let rows = metrics::read(&run_dir.join(metrics::FILE_NAME)).expect("metrics");
     assert!(summary.first_success_90.is_some(), "{rows:?}");
@@ -1352,16 +1354,25 @@ fn a_frozen_encoder_learns_from_the_state_loss_alone() {
     }
 }
 
-/// `greedy_net: target_mean` (the default): the greedy policy acts on the mean Q-values of
-/// both Polyak-averaged target networks — in evaluation, in `best/` (which keeps both) and in
-/// the checkpoint policy (which loads `target0.bpk` and `target1.bpk`); `target` reads target
-/// network 0 alone.
+/// `greedy_net: target_mean` (image and mixed networks' default): the greedy policy acts on
+/// the mean Q-values of both Polyak-averaged target networks — in evaluation, in `best/`
+/// (which keeps both) and in the checkpoint policy (which loads `target0.bpk` and
+/// `target1.bpk`); `target` (state networks' default) reads target network 0 alone.
 #[test]
 fn the_mean_of_the_target_networks_is_the_greedy_policy() {
+    use hbl::rl::GreedyNet;
+    assert_eq!(DdqnConfig::default().greedy_net, GreedyNet::Target);
+    for env in ["needle:two-gates", "surgery:reach"] {
+        assert_eq!(
+            DdqnConfig::image_defaults_for(env).greedy_net,
+            GreedyNet::TargetMean,
+            "{env}"
+        );
+    }
     let dir = tempfile::tempdir().expect("tmp");
     let spec = Corridor::new(ObsMode::State).spec.clone();
     let mut config = tiny_config();
-    assert_eq!(config.greedy_net, hbl::rl::GreedyNet::TargetMean);
+    config.greedy_net = GreedyNet::TargetMean;
     let mean_dir = dir.path().join("mean");
     let summary = run(&config, ObsMode::State, &mean_dir, 4000, false);
     assert!(summary.first_success_90.is_some());
@@ -1422,7 +1433,7 @@ fn the_mean_of_the_target_networks_is_the_greedy_policy() {
     assert_eq!(learner.act(&observations).expect("act"), mean);
 
     // `target`: target network 0 alone, not online network 0.
-    config.greedy_net = hbl::rl::GreedyNet::Target;
+    config.greedy_net = GreedyNet::Target;
     let one_dir = dir.path().join("target");
     run(&config, ObsMode::State, &one_dir, 4000, false);
     for mut policy in [
@@ -1494,6 +1505,8 @@ fn pretraining_config(steps: u64, after: u64) -> DdqnConfig {
     config.net.freeze_encoder = true;
     config.pretrain_steps = steps;
     config.pretrain_after = after;
+    // The image learners' greedy policy (`DdqnConfig::image_defaults_for`).
+    config.greedy_net = hbl::rl::GreedyNet::TargetMean;
     config
 }
 
