@@ -291,7 +291,8 @@ pub struct DriverProgress {
     pub accum: UpdateAccum,
     pub first_success_90: Option<MetricsRow>,
     pub last_row: Option<MetricsRow>,
-    /// (success rate, return) of the best evaluation so far, whose network 0 is in `best/`.
+    /// (success rate, return) of the best evaluation so far, whose acting networks are in
+    /// `best/`.
     #[serde(default)]
     pub best: Option<(f64, f64)>,
     /// The run was stopped during the training of its last environment step (pre-training):

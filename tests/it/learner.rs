@@ -292,17 +292,9 @@ fn learns_the_corridor_in_seconds_and_the_checkpoint_acts_greedily() {
     );
 }
 
-#[test]
-fn a_resumed_run_equals_an_uninterrupted_one() {
-    let dir = tempfile::tempdir().expect("tmp");
-    let mut config = tiny_config();
-    config.eval_every = 200;
-    config.n_step = 3;
-    let whole = dir.path().join("whole");
-    let parts = dir.path().join("parts");
-    run(&config, ObsMode::State, &whole, 1000, false);
-    run(&config, ObsMode::State, &parts, 600, false);
-    run(&config, ObsMode::State, &parts, 1000, true);
+/// Two runs' `metrics.csv` rows, timing columns cleared, are the same, and so are their
+/// checkpoints' learners `la`, `lb` (networks, targets, update counts, replay rings).
+fn assert_same_runs(whole: &Path, parts: &Path, la: &Ddqn, lb: &Ddqn) -> usize {
     let strip = |p: &Path| -> Vec<metrics::MetricsRow> {
         metrics::read(&p.join(metrics::FILE_NAME))
             .expect("metrics")
@@ -310,8 +302,7 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
             .map(metrics::MetricsRow::without_timing)
             .collect()
     };
-    let (a, b) = (strip(&whole), strip(&parts));
-    assert_eq!(a.len(), 5);
+    let (a, b) = (strip(whole), strip(parts));
     // Compared as text: a state network's aux_loss is NaN, which `==` never equals, and
     // `{:?}` prints every f64 exactly.
     assert_eq!(
@@ -319,11 +310,6 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
         format!("{b:?}"),
         "metrics of the resumed run differ"
     );
-    let spec = Corridor::new(ObsMode::State).spec.clone();
-    let load = |p: &Path| {
-        Ddqn::load(&p.join("checkpoint"), &config, &spec, NetKind::State, None).expect("load")
-    };
-    let (la, lb) = (load(&whole), load(&parts));
     for i in 0..2 {
         assert_eq!(
             module_values(la.online(i)),
@@ -338,6 +324,26 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
     }
     assert_eq!(la.updates(), lb.updates());
     assert!(la.replay().same_contents(lb.replay()));
+    a.len()
+}
+
+#[test]
+fn a_resumed_run_equals_an_uninterrupted_one() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let mut config = tiny_config();
+    config.eval_every = 200;
+    config.n_step = 3;
+    let whole = dir.path().join("whole");
+    let parts = dir.path().join("parts");
+    run(&config, ObsMode::State, &whole, 1000, false);
+    run(&config, ObsMode::State, &parts, 600, false);
+    run(&config, ObsMode::State, &parts, 1000, true);
+    let spec = Corridor::new(ObsMode::State).spec.clone();
+    let load = |p: &Path| {
+        Ddqn::load(&p.join("checkpoint"), &config, &spec, NetKind::State, None).expect("load")
+    };
+    let rows = assert_same_runs(&whole, &parts, &load(&whole), &load(&parts));
+    assert_eq!(rows, 5);
     // Resuming needs the same number of environments.
     let plan = TrainPlan {
         config: config.clone(),
@@ -2101,29 +2107,10 @@ fn a_run_stopped_during_pretraining_resumes_exactly() {
     };
     assert!(load(&parts).needs_pretraining());
     run(&config, ObsMode::Image, &parts, 300, true);
-    let strip = |p: &Path| -> Vec<metrics::MetricsRow> {
-        metrics::read(&p.join(metrics::FILE_NAME))
-            .expect("metrics")
-            .iter()
-            .map(metrics::MetricsRow::without_timing)
-            .collect()
-    };
-    let (a, b) = (strip(&whole), strip(&parts));
-    assert_eq!(a.len(), 3);
-    assert_eq!(a[0].env_steps, 100);
-    assert_eq!(
-        format!("{a:?}"),
-        format!("{b:?}"),
-        "metrics of the resumed run differ"
-    );
     let (la, lb) = (load(&whole), load(&parts));
     assert!(la.encoder_fixed() && lb.encoder_fixed());
-    for i in 0..2 {
-        assert_eq!(
-            module_values(la.online(i)),
-            module_values(lb.online(i)),
-            "online {i}"
-        );
-    }
-    assert_eq!(la.updates(), lb.updates());
+    assert_eq!(assert_same_runs(&whole, &parts, &la, &lb), 3);
+    // The first evaluation is the one due at the stopped step, made after pre-training.
+    let first = &metrics::read(&parts.join(metrics::FILE_NAME)).expect("metrics")[0];
+    assert_eq!(first.env_steps, 100);
 }
