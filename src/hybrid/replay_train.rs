@@ -33,7 +33,7 @@ use crate::env::{
 };
 use crate::record::{LiveRecorder, RecordError};
 use crate::rl::config::DdqnConfig;
-use crate::rl::driver::{Driver, RunInfo, Trained, checkpoint_dir, create_run_dir, explorer};
+use crate::rl::driver::{Driver, RunInfo, checkpoint_dir, create_run_dir, explorer};
 use crate::rl::{Ddqn, Explorer, MetricsRow, NetKind, RlError};
 use crate::store::{CommitRecord, Dataset, DatasetWriter, EpisodeWriter, StoreError};
 
@@ -723,12 +723,12 @@ impl HybridRun<'_> {
     }
 
     /// The training calls due (one every `train_freq` transitions, as in online training);
-    /// `Trained::Stopped` when `stop` was set during pre-training.
-    fn train(&mut self, stop: &AtomicBool) -> Result<Trained, HybridError> {
+    /// stopped when `stop` is set during pre-training (`Driver::training_stopped`).
+    fn train(&mut self, stop: &AtomicBool) -> Result<(), HybridError> {
         let t = Instant::now();
-        let trained = self.driver.train(&mut self.learner, stop)?;
+        self.driver.train(&mut self.learner, stop)?;
         self.summary.update_s += t.elapsed().as_secs_f64();
-        Ok(trained)
+        Ok(())
     }
 
     /// An evaluation round: greedy episodes, a row of `metrics.csv` and one of `hybrid.csv`.
@@ -870,7 +870,8 @@ pub fn replay_train(
             Source::Live => run.live_step()?,
         }
         run.count(source);
-        if run.train(stop)? == Trained::Stopped {
+        run.train(stop)?;
+        if run.driver.training_stopped() {
             run.summary.interrupted = true;
             break;
         }

@@ -321,16 +321,6 @@ impl DriverProgress {
     }
 }
 
-/// How `Driver::train` ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[must_use]
-pub enum Trained {
-    /// The training calls due were made.
-    Done,
-    /// The stop flag was set during pre-training; nothing was trained.
-    Stopped,
-}
-
 /// One evaluation round's result.
 #[derive(Debug, Clone, Copy)]
 pub struct Evaluation {
@@ -455,21 +445,21 @@ impl Driver {
     /// Makes the training calls due now, accumulating their statistics. A learner that is to
     /// pre-train its encoder (`Ddqn::needs_pretraining`) makes none before `pretrain_after`
     /// steps (they are not made up), then pre-trains first. Pre-training checks `stop` between
-    /// its updates: when it is set, `Trained::Stopped` is returned with the learner and the due
-    /// calls as they were before (`Driver::training_stopped` says so: a resumed run makes them
-    /// first, so it goes on exactly as the uninterrupted run).
-    pub fn train(&mut self, learner: &mut Ddqn, stop: &AtomicBool) -> Result<Trained, RlError> {
+    /// its updates: when it is set, it returns with the learner and the due calls as they were
+    /// before, and `training_stopped` says so (the loop stops; a resumed run makes them first,
+    /// so it goes on exactly as the uninterrupted run).
+    pub fn train(&mut self, learner: &mut Ddqn, stop: &AtomicBool) -> Result<(), RlError> {
         let calls_before = self.progress.train_calls;
         let due = self.take_due_train_calls();
         self.progress.training_stopped = false;
         if learner.needs_pretraining() {
             if self.progress.env_steps < learner.config().pretrain_after {
-                return Ok(Trained::Done);
+                return Ok(());
             }
             let Some(s) = learner.pretrain(stop)? else {
                 self.progress.train_calls = calls_before;
                 self.progress.training_stopped = true;
-                return Ok(Trained::Stopped);
+                return Ok(());
             };
             tracing::info!(
                 "pre-trained the encoder: {} updates over {} observations in {:.1} s, auxiliary L2 {:.5} → {:.5}; RMS error per state field {:.3?}",
@@ -492,11 +482,12 @@ impl Driver {
             let s = learner.update()?;
             self.progress.accum.add(&s);
         }
-        Ok(Trained::Done)
+        Ok(())
     }
 
-    /// Whether the run was stopped inside `train` (during pre-training), so that a resumed run
-    /// makes that training before its next environment step, as the uninterrupted run did.
+    /// Whether the last `train` was stopped (during pre-training): the loop stops, and a
+    /// resumed run makes that training before its next environment step, as the
+    /// uninterrupted run did.
     pub fn training_stopped(&self) -> bool {
         self.progress.training_stopped
     }

@@ -2,7 +2,8 @@
 //! checkpoint:RUN` and anything else that drives environments with a `Policy`.
 //!
 //! `CheckpointPolicy::load(run_dir, &spec)` reads the run's `config.json` and `run.json` and
-//! online network 0 of its checkpoint (the network the learner acts with), and refuses a spec
+//! the networks of its checkpoint the learner acts with (`greedy_net`: target network 0, both
+//! targets, whose mean Q-values it acts on, or online network 0), and refuses a spec
 //! with other states or actions. It acts greedily (BatchNorm in inference mode), with the
 //! paper's quantized OU noise around the greedy action (`with_ou`), or ε-greedily
 //! (`with_epsilon`: a uniformly random action with probability ε, from a stream each
@@ -211,11 +212,10 @@ impl CheckpointPolicy {
             .collect::<Result<Vec<_>, _>>()?;
         // A fixed encoder is bit for bit the same in every network; compared here, as `best/`
         // may hold networks from before pre-training fixed it.
-        let shared_encoder = nets.len() > 1
-            && nets[0].encoded_width().is_some()
-            && nets[1..]
-                .iter()
-                .all(|n| n.encoder_values() == nets[0].encoder_values());
+        let shared_encoder = nets.len() > 1 && nets[0].encoded_width().is_some() && {
+            let first = nets[0].encoder_values();
+            nets[1..].iter().all(|n| n.encoder_values() == first)
+        };
         Ok(Self {
             nets,
             shared_encoder,

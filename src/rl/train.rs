@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 use super::RlError;
 use super::config::DdqnConfig;
 use super::ddqn::Ddqn;
-use super::driver::{Driver, DriverProgress, Trained, create_run_dir, run_err, write_json};
+use super::driver::{Driver, DriverProgress, create_run_dir, run_err, write_json};
 pub use super::driver::{
     EVAL_STREAM, RUN_FORMAT_VERSION, RunInfo, checkpoint_dir, evaluate, explorer, load_run,
 };
@@ -423,7 +423,8 @@ pub fn train(
             )?;
         }
         step_made = false;
-        if driver.train(&mut learner, stop)? == Trained::Stopped {
+        driver.train(&mut learner, stop)?;
+        if driver.training_stopped() {
             interrupted = true;
             break;
         }

@@ -1416,6 +1416,7 @@ fn the_mean_of_the_target_networks_is_the_greedy_policy() {
         })
         .collect();
     let mut mean = Vec::new();
+    let mut mean_values = Vec::new();
     let mut disagree = 0;
     for input in inputs {
         let q = |net: &hbl::rl::QNet| -> Vec<f32> {
@@ -1431,6 +1432,17 @@ fn the_mean_of_the_target_networks_is_the_greedy_policy() {
         };
         disagree += usize::from(argmax(&q0) != argmax(&q1));
         mean.push(argmax(&m));
+        mean_values.extend(m);
+    }
+    // The learner's Q-values are the mean itself, not one network's (whether or not the two
+    // networks' greedy actions differ on these cells).
+    let values = learner.q_values(&observations).expect("q");
+    assert_eq!(values.len(), mean_values.len());
+    for (v, m) in values.iter().zip(&mean_values) {
+        assert!(
+            (v - m).abs() <= 1e-6 * m.abs().max(1.0),
+            "{values:?} against {mean_values:?}"
+        );
     }
     assert_eq!(
         actions, mean,
@@ -1484,6 +1496,8 @@ fn the_targets_mean_reads_a_fixed_encoder_once_with_the_same_values() {
             .expect("values")
     };
     let (once, twice) = (values(true), values(false));
+    let e = hbl::rl::ddqn::mean_q(&[], input.clone(), false).expect_err("no networks");
+    assert!(e.to_string().contains("no acting network"), "{e}");
     assert_eq!(once.len(), 9);
     for (a, b) in once.iter().zip(&twice) {
         assert!(
