@@ -38,14 +38,24 @@ class EpisodeSteps(NamedTuple):
 class Dataset:
     """An hbl dataset directory (what `hbl record --out DIR` writes), open for reading."""
 
-    def __init__(self, path: str | os.PathLike):
+    def __init__(self, path: str | os.PathLike, fetch: str = "all"):
         path = os.fspath(path)
-        self._raw = _hbl.RawDataset(path)
+        self._raw = _hbl.RawDataset(path, fetch)
         # An s3://bucket/prefix dataset (credentials and endpoint from AWS_*) is read from its
-        # mirror in the cache ($HBL_CACHE_DIR, else ~/.cache/hbl; bound $HBL_CACHE_MAX_MB).
+        # mirror in the cache ($HBL_CACHE_DIR, else ~/.cache/hbl; bound $HBL_CACHE_MAX_MB):
+        # every file fetched here (fetch="all"), or each file when first read (fetch="lazy"),
+        # `frames(episode, camera, start, stop)` then fetching only the part of the video those
+        # frames need (their GOPs, by range requests, each 16 KiB or more checked against its
+        # SHA-256). SQL over the mirror's files needs fetch="all".
         self.url = path if path.startswith("s3://") else None
         self.path = os.fspath(self._raw.dir)
         self.manifest = json.loads(self._raw.manifest_json)
+
+    @property
+    def fetched(self) -> dict | None:
+        """What a lazy mirror (`fetch="lazy"`) fetched so far: `file_requests`, `file_bytes`,
+        `range_requests`, `range_bytes`; None for a directory or a whole mirror."""
+        return self._raw.fetched
 
     @property
     def spec(self) -> dict:

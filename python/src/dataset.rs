@@ -10,7 +10,9 @@
 //! SHA-256 first, as every read of the store is) into one `bytearray` that numpy reshapes to
 //! `[n, h, w, 3]` (`uint8` RGB) or `[n, h, w]` (`float32` millimetres for a depth camera).
 //! An `s3://bucket/prefix` path is mirrored whole into the cache first (`hbl::remote`), so
-//! every reader, SQL over its files included, works on the mirror.
+//! every reader, SQL over its files included, works on the mirror; with `fetch="lazy"` only its
+//! commit records are, each file fetched when first read and a frame read by number fetching
+//! its part of the video.
 
 use std::sync::Arc;
 
@@ -20,6 +22,7 @@ use arrow_array::builder::{
 use arrow_array::ffi_stream::FFI_ArrowArrayStream;
 use arrow_array::{ArrayRef, RecordBatch, RecordBatchIterator};
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
+use hbl::remote::RemoteSource;
 use hbl::spec::CameraKind;
 use hbl::store::{Dataset, StoreError};
 use pyo3::prelude::*;
@@ -72,6 +75,8 @@ pub struct RawDataset {
     ds: Dataset,
     /// Where it is read from: the path given, or an s3:// dataset's mirror.
     dir: std::path::PathBuf,
+    /// What fetches a lazy mirror's files (`fetch="lazy"`).
+    source: Option<Arc<RemoteSource>>,
 }
 
 /// The cache bound of s3:// mirrors opened from Python: `$HBL_CACHE_MAX_MB` MiB, else 10 GiB.
@@ -83,22 +88,20 @@ fn cache_max_bytes() -> u64 {
         << 20
 }
 
-/// An s3:// dataset mirrored whole into the cache (`$HBL_CACHE_DIR`, else `~/.cache/hbl`),
-/// every object checked: the directory to open.
-fn mirror_remote(url: &hbl::remote::RemoteUrl) -> Result<std::path::PathBuf, String> {
+/// An s3:// dataset mirrored into the cache (`$HBL_CACHE_DIR`, else `~/.cache/hbl`), whole or
+/// (`files`) its commit records only, every object checked: the directory to open, and the
+/// source of a lazy mirror's files.
+fn mirror_remote(
+    url: &hbl::remote::RemoteUrl,
+    files: hbl::remote::PullFiles,
+) -> Result<(std::path::PathBuf, Option<Arc<RemoteSource>>), String> {
     let remote = hbl::remote::Remote::connect(url, &hbl::remote::RemoteOptions::default())
         .map_err(|e| e.to_string())?;
     let cache = hbl::remote::default_cache_dir()
         .ok_or("no cache directory for s3:// datasets: set HBL_CACHE_DIR")?;
-    hbl::remote::open_mirror(
-        remote,
-        &cache,
-        cache_max_bytes(),
-        hbl::remote::PullFiles::All,
-        &|| {},
-    )
-    .map(|m| m.dir)
-    .map_err(|e| e.to_string())
+    hbl::remote::open_mirror(remote, &cache, cache_max_bytes(), files, &|| {})
+        .map(|m| (m.dir, m.source))
+        .map_err(|e| e.to_string())
 }
 
 /// What `frames` returns: (pixels, n, height, width, channels, numpy dtype name).
@@ -106,21 +109,51 @@ type FramesOut<'py> = (Bound<'py, PyByteArray>, usize, u32, u32, u32, &'static s
 
 #[pymethods]
 impl RawDataset {
-    /// Opens the dataset directory `path` (readers take no lock and see committed episodes).
+    /// Opens the dataset directory `path` (readers take no lock and see committed episodes);
+    /// an s3:// one through its mirror, every file fetched first (`fetch="all"`) or each when
+    /// first read (`"lazy"`: a frame read by number fetches its part of the video).
     #[new]
-    fn new(py: Python<'_>, path: std::path::PathBuf) -> PyResult<Self> {
-        let dir = match hbl::remote::RemoteUrl::parse(&path.to_string_lossy()) {
-            None => path,
+    #[pyo3(signature = (path, fetch = "all"))]
+    fn new(py: Python<'_>, path: std::path::PathBuf, fetch: &str) -> PyResult<Self> {
+        let files = match fetch {
+            "all" => hbl::remote::PullFiles::All,
+            "lazy" => hbl::remote::PullFiles::CommitRecordsOnly,
+            other => {
+                return Err(value_error(
+                    "Dataset(fetch=...)",
+                    format!("{other:?} is not \"all\" or \"lazy\""),
+                ));
+            }
+        };
+        let (dir, source) = match hbl::remote::RemoteUrl::parse(&path.to_string_lossy()) {
+            None => (path, None),
             Some(url) => {
                 let url = url.map_err(|e| value_error("Dataset(path=...)", e))?;
-                py.detach(|| mirror_remote(&url))
+                py.detach(|| mirror_remote(&url, files))
                     .map_err(|e| internal("Dataset(path=...)", e))?
             }
         };
         let ds = py
             .detach(|| Dataset::open(&dir))
             .map_err(|e| store_error("Dataset(path=...)", &e))?;
-        Ok(Self { ds, dir })
+        Ok(Self { ds, dir, source })
+    }
+
+    /// What a lazy mirror fetched so far: requests and bytes of whole files and of ranges
+    /// (`None` where nothing is fetched lazily).
+    #[getter]
+    fn fetched(&self) -> Option<std::collections::BTreeMap<&'static str, u64>> {
+        let counts = self.source.as_ref()?.fetched();
+        let get = |c: &std::sync::atomic::AtomicU64| c.load(std::sync::atomic::Ordering::Relaxed);
+        Some(
+            [
+                ("file_requests", get(&counts.file_requests)),
+                ("file_bytes", get(&counts.file_bytes)),
+                ("range_requests", get(&counts.range_requests)),
+                ("range_bytes", get(&counts.range_bytes)),
+            ]
+            .into(),
+        )
     }
 
     /// The directory read: the path given, or an s3:// dataset's mirror in the cache.
@@ -239,6 +272,8 @@ fn decode_frames(
             "frames {start}..{stop} are not within the episode's 0..{len}"
         )));
     }
+    // A video read in parts fetches what these frames need in one go.
+    reader.prefetch(start..stop)?;
     let spec = reader.camera().spec.clone();
     let px = spec.width_px as usize * spec.height_px as usize;
     let n = (stop - start) as usize;

@@ -136,3 +136,43 @@ def test_a_damaged_object_is_refused_naming_it(s3, tmp_path, monkeypatch):
     monkeypatch.setenv("HBL_CACHE_DIR", str(tmp_path / "fresh-cache"))
     with pytest.raises(hbl.HblError, match=f"SHA-256.*s3://{BUCKET}/{key}"):
         hbl.Dataset(url)
+
+
+def test_a_lazy_s3_dataset_reads_a_frame_by_fetching_its_part_of_the_video(s3, tmp_path, monkeypatch):
+    import pyarrow.parquet as pq
+
+    url = f"s3://{BUCKET}/lazy"
+    args = ("record", "--env", "surgery:reach", "--policy", "random", "--episodes", "2", "--seed", "3",
+            "--cameras", "mono,depth")
+    run_hbl(*args, "--out", url)
+    local = tmp_path / "local"
+    run_hbl(*args, "--out", str(local))
+    here = hbl.Dataset(local)
+    with pytest.raises(ValueError, match='"sometimes" is not "all" or "lazy"'):
+        hbl.Dataset(url, fetch="sometimes")
+    monkeypatch.setenv("HBL_CACHE_DIR", str(tmp_path / "lazy-cache"))
+    lazy = hbl.Dataset(url, fetch="lazy")
+    assert here.fetched is None
+    assert lazy.fetched == {"file_requests": 0, "file_bytes": 0, "range_requests": 0, "range_bytes": 0}
+    video = local / "episodes" / "ep-000000000000" / "cam-depth.mkv"
+    size = video.stat().st_size
+    n = here.episodes()["frames_depth"][0].as_py()
+    k = n // 2
+    assert np.array_equal(lazy.frames(0, "depth", k, k + 1), here.frames(0, "depth", k, k + 1))
+    one = lazy.fetched
+    # The frame index came whole; of the video, its head, tail and frame k's GOP, by range.
+    assert one["file_requests"] == 1, one
+    assert 1 <= one["range_requests"] <= 3 and 0 < one["range_bytes"] * 2 < size, (one, size)
+    # The rest of the episode fetches the rest of the video, each byte once.
+    assert np.array_equal(lazy.frames(0, "depth"), here.frames(0, "depth"))
+    assert lazy.fetched["range_bytes"] == size, (lazy.fetched, size)
+    assert os.path.exists(os.path.join(lazy.path, "episodes", "ep-000000000000", "cam-depth.mkv"))
+    # A chunk damaged in the bucket is refused when frame k needs it, naming the object.
+    index = pq.read_table(local / "episodes" / "ep-000000000001" / "cam-depth.index.parquet")
+    at = index["byte_offset"][k].as_py() + 10
+    key = "lazy/episodes/ep-000000000001/cam-depth.mkv"
+    body = bytearray(s3.get_object(Bucket=BUCKET, Key=key)["Body"].read())
+    body[at] ^= 0x10
+    s3.put_object(Bucket=BUCKET, Key=key, Body=bytes(body))
+    with pytest.raises(hbl.HblError, match=rf"chunk {at // 16384} \(bytes .*SHA-256.*s3://{BUCKET}/{key}"):
+        lazy.frames(1, "depth", k, k + 1)

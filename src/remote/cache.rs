@@ -1,7 +1,8 @@
 //! The cache's size bound: the mirrors under a cache directory keep their commit records, and
 //! their episode files — the part that grows — are evicted least recently used first until
-//! the files total at most the bound; a mirror another process has locked (a recording staged
-//! there, not yet uploaded) is not touched. An evicted file is fetched again when a reader needs it
+//! the files total at most the bound (a partial copy of a video counted by the bytes it holds);
+//! a mirror another process has locked (a recording staged there, not yet uploaded) is not
+//! touched. An evicted file is fetched again when a reader needs it
 //! (`RemoteSource`) or a full pull completes the episode, so eviction loses nothing.
 
 use std::fs;
@@ -130,7 +131,14 @@ fn collect_episode_files(episodes: &Path, out: &mut Vec<(PathBuf, SystemTime, u6
                     .accessed()
                     .or_else(|_| meta.modified())
                     .unwrap_or(SystemTime::UNIX_EPOCH);
-                out.push((f.path(), used, meta.len()));
+                // A partial copy of a video (`.partial-*`) is sparse: what it holds on disk.
+                let size = if f.file_name().to_string_lossy().starts_with(".partial-") {
+                    let on_disk = std::os::unix::fs::MetadataExt::blocks(&meta).saturating_mul(512);
+                    meta.len().min(on_disk)
+                } else {
+                    meta.len()
+                };
+                out.push((f.path(), used, size));
             }
         }
     }

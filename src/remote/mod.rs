@@ -42,7 +42,7 @@ use object_store::{Certificate, ClientOptions};
 use object_store::{ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload, UpdateVersion};
 
 pub use cache::{TrimSummary, trim_cache};
-pub use pull::{PullFiles, PullSummary, RemoteSource, pull, pull_with};
+pub use pull::{FetchCounts, PullFiles, PullSummary, RemoteSource, pull, pull_with};
 pub use push::{PushSummary, push, update_in_place};
 pub use verify::{RemoteVerifyReport, verify};
 
@@ -344,6 +344,15 @@ impl Remote {
         Ok(self.get_many(&[rel.to_string()])?.pop().flatten())
     }
 
+    /// Bytes `ranges` of an object (range requests, concurrent; ranges close together are
+    /// fetched in one).
+    pub fn get_ranges(&self, rel: &str, ranges: &[std::ops::Range<u64>]) -> Result<Vec<Bytes>> {
+        let path = self.path(rel);
+        self.runtime
+            .block_on(self.store.get_ranges(&path, ranges))
+            .map_err(|e| self.object_error("reading parts of an object", rel, e))
+    }
+
     /// The bytes of several objects (`None` where there is none), fetched
     /// `CONCURRENT_REQUESTS` at a time, in the order asked.
     pub fn get_many(&self, rels: &[String]) -> Result<Vec<Option<Bytes>>> {
@@ -539,6 +548,8 @@ pub struct OpenedMirror {
     pub dir: PathBuf,
     pub trimmed: TrimSummary,
     pub pulled: PullSummary,
+    /// The source registered for a mirror whose files are fetched lazily: what it fetched.
+    pub source: Option<Arc<RemoteSource>>,
 }
 
 /// Makes `remote` readable as a local dataset: trims the cache under `cache_dir` to
@@ -557,13 +568,16 @@ pub fn open_mirror(
     std::fs::create_dir_all(&dir)
         .map_err(|e| RemoteError::io("creating the mirror directory", &dir, e))?;
     let pulled = pull_with(&remote, &dir, files, on_episode)?;
-    if files == PullFiles::CommitRecordsOnly {
-        crate::store::register_source(&dir, Arc::new(RemoteSource::new(remote)));
-    }
+    let source = (files == PullFiles::CommitRecordsOnly).then(|| {
+        let source = Arc::new(RemoteSource::new(remote));
+        crate::store::register_source(&dir, source.clone());
+        source
+    });
     Ok(OpenedMirror {
         dir,
         trimmed,
         pulled,
+        source,
     })
 }
 

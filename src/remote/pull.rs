@@ -11,6 +11,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::fs;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use bytes::Bytes;
 use serde::Serialize;
@@ -450,6 +451,22 @@ pub(super) fn checked_object(
             url,
         });
     }
+    if let Some(chunks) = &f.chunks {
+        // The digests a ranged reader checks parts against must describe these bytes too.
+        let wrong = (0..chunks.len()).find(|&c| {
+            let r = chunks.range(c, f.size_bytes);
+            manifest::sha256_hex(&bytes[r.start as usize..r.end as usize]) != chunks.sha256[c]
+        });
+        if !chunks.fit(f.size_bytes) || wrong.is_some() {
+            return Err(RemoteError::Corrupt {
+                message: format!(
+                    "its commit record's chunk digests do not describe it (chunk {})",
+                    wrong.unwrap_or(chunks.len())
+                ),
+                url,
+            });
+        }
+    }
     Ok(bytes)
 }
 
@@ -605,15 +622,95 @@ pub(super) fn write_into_place(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 /// A mirror's `FileSource`: fetches a listed file from the remote the first time a reader
-/// needs it, checked against its commit record before it is put in place.
+/// needs it, checked against its commit record before it is put in place, or the chunks of a
+/// video a random frame read needs (a range request), each checked against its digest.
 #[derive(Debug)]
 pub struct RemoteSource {
     remote: Remote,
+    fetched: FetchCounts,
+}
+
+/// Requests a `RemoteSource` made and the bytes they brought, whole files and ranges apart.
+#[derive(Debug, Default)]
+pub struct FetchCounts {
+    pub file_requests: AtomicU64,
+    pub file_bytes: AtomicU64,
+    pub range_requests: AtomicU64,
+    pub range_bytes: AtomicU64,
 }
 
 impl RemoteSource {
     pub fn new(remote: Remote) -> Self {
-        Self { remote }
+        Self {
+            remote,
+            fetched: FetchCounts::default(),
+        }
+    }
+
+    /// What it fetched so far.
+    pub fn fetched(&self) -> &FetchCounts {
+        &self.fetched
+    }
+
+    /// The bytes of each run of chunks of a video (concurrent range requests), each chunk
+    /// checked against its digest.
+    fn chunks(
+        &self,
+        id: u64,
+        entry: &store::FileEntry,
+        runs: &[std::ops::Range<usize>],
+    ) -> Result<Vec<Bytes>> {
+        let rel = file_rel(id, &entry.name);
+        let url = self.remote.url().join(&rel);
+        let corrupt = |message: String| RemoteError::Corrupt {
+            message,
+            url: url.clone(),
+        };
+        let digests = entry
+            .chunks
+            .as_ref()
+            .ok_or_else(|| corrupt("its commit record lists no chunk digests".into()))?;
+        let mut ranges = Vec::with_capacity(runs.len());
+        for run in runs {
+            if run.start >= run.end || run.end > digests.len() {
+                return Err(corrupt(format!(
+                    "chunks {run:?} of {} asked for",
+                    digests.len()
+                )));
+            }
+            let start = digests.range(run.start, entry.size_bytes).start;
+            ranges.push(start..digests.range(run.end - 1, entry.size_bytes).end);
+        }
+        let fetched = self.remote.get_ranges(&rel, &ranges)?;
+        self.fetched
+            .range_requests
+            .fetch_add(ranges.len() as u64, Ordering::Relaxed);
+        let n: usize = fetched.iter().map(Bytes::len).sum();
+        self.fetched
+            .range_bytes
+            .fetch_add(n as u64, Ordering::Relaxed);
+        for ((run, range), bytes) in runs.iter().zip(&ranges).zip(&fetched) {
+            if bytes.len() as u64 != range.end - range.start {
+                return Err(corrupt(format!(
+                    "bytes {}..{} came back as {} bytes",
+                    range.start,
+                    range.end,
+                    bytes.len()
+                )));
+            }
+            for c in run.clone() {
+                let r = digests.range(c, entry.size_bytes);
+                let chunk =
+                    &bytes[(r.start - range.start) as usize..(r.end - range.start) as usize];
+                if manifest::sha256_hex(chunk) != digests.sha256[c] {
+                    return Err(corrupt(format!(
+                        "chunk {c} (bytes {}..{}): SHA-256 differs from its commit record's",
+                        r.start, r.end
+                    )));
+                }
+            }
+        }
+        Ok(fetched)
     }
 }
 
@@ -628,10 +725,30 @@ impl store::FileSource for RemoteSource {
         let fetched = self
             .remote
             .get(&rel)
+            .inspect(|bytes| {
+                self.fetched.file_requests.fetch_add(1, Ordering::Relaxed);
+                let n = bytes.as_ref().map_or(0, |b| b.len() as u64);
+                self.fetched.file_bytes.fetch_add(n, Ordering::Relaxed);
+            })
             .and_then(|bytes| checked_object(&self.remote, &rel, entry, bytes))
             .and_then(|bytes| write_into_place(dest, &bytes));
         tracing::debug!(episode = id, file = %entry.name, ok = fetched.is_ok(), "fetched from {}", self.remote.url());
         fetched.map_err(|e| e.to_string())
+    }
+
+    fn fetch_chunks(
+        &self,
+        id: u64,
+        entry: &store::FileEntry,
+        runs: &[std::ops::Range<usize>],
+    ) -> Option<std::result::Result<Vec<Bytes>, String>> {
+        let fetched = self.chunks(id, entry, runs);
+        tracing::debug!(episode = id, file = %entry.name, ?runs, ok = fetched.is_ok(), "fetched parts from {}", self.remote.url());
+        Some(fetched.map_err(|e| e.to_string()))
+    }
+
+    fn reads_ranges(&self) -> bool {
+        true
     }
 }
 

@@ -81,10 +81,12 @@ pub enum StoreError {
         expected: String,
         actual: String,
     },
-    #[error("checksum mismatch: {what} of {path} has sha256 {actual}, shard.json says {expected}")]
+    #[error("checksum mismatch: {what} of {path} has sha256 {actual}, {listed_in} says {expected}")]
     RangeChecksum {
         path: PathBuf,
         what: String,
+        /// Where the expected digest is written: `shard.json` or the commit record.
+        listed_in: &'static str,
         expected: String,
         actual: String,
     },

@@ -141,6 +141,66 @@ pub struct FileEntry {
     pub name: String,
     pub size_bytes: u64,
     pub sha256: String,
+    /// SHA-256 of each fixed-size chunk, for a video of more than one chunk (absent in records
+    /// written before hbl kept them): what lets a reader check a part of the file it fetched
+    /// alone, such as one GOP of a remote video.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chunks: Option<ChunkDigests>,
+}
+
+impl FileEntry {
+    /// The entry of `bytes` named `name`, without chunk digests (tables, read whole).
+    pub fn of_bytes(name: &str, bytes: &[u8]) -> Self {
+        Self {
+            name: name.to_string(),
+            size_bytes: bytes.len() as u64,
+            sha256: sha256_hex(bytes),
+            chunks: None,
+        }
+    }
+}
+
+/// The SHA-256 of each `chunk_bytes` bytes of a file (the last chunk shorter).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ChunkDigests {
+    pub chunk_bytes: u64,
+    pub sha256: Vec<String>,
+}
+
+/// The smallest chunk of a video's digests: 16 KiB, a few frames of a 64 px episode.
+pub const MIN_CHUNK_BYTES: u64 = 16 << 10;
+/// The most chunks a file is cut into (their digests take 67 bytes each in its commit record).
+pub const MAX_CHUNKS: u64 = 256;
+
+impl ChunkDigests {
+    /// The chunk size of a file of `size_bytes`: a power of two of at least `MIN_CHUNK_BYTES`,
+    /// large enough for at most `MAX_CHUNKS` chunks.
+    pub fn chunk_bytes_for(size_bytes: u64) -> u64 {
+        size_bytes
+            .div_ceil(MAX_CHUNKS)
+            .max(MIN_CHUNK_BYTES)
+            .next_power_of_two()
+    }
+
+    /// How many chunks the file has.
+    pub fn len(&self) -> usize {
+        self.sha256.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.sha256.is_empty()
+    }
+
+    /// The bytes of chunk `c` of a file of `size_bytes`.
+    pub fn range(&self, c: usize, size_bytes: u64) -> std::ops::Range<u64> {
+        let start = c as u64 * self.chunk_bytes;
+        start.min(size_bytes)..(start + self.chunk_bytes).min(size_bytes)
+    }
+
+    /// Whether they describe a file of `size_bytes` (their count matches its size).
+    pub fn fit(&self, size_bytes: u64) -> bool {
+        self.chunk_bytes > 0 && self.len() as u64 == size_bytes.div_ceil(self.chunk_bytes)
+    }
 }
 
 /// One row of the episode table, plus the files that hold the episode.
@@ -754,12 +814,7 @@ pub fn sync_dir(dir: &Path) -> Result<()> {
 }
 
 pub fn sha256_hex(bytes: &[u8]) -> String {
-    let digest = Sha256::digest(bytes);
-    let mut s = String::with_capacity(64);
-    for b in digest {
-        s.push_str(&format!("{b:02x}"));
-    }
-    s
+    hex(&Sha256::digest(bytes))
 }
 
 /// Size and SHA-256 of a file, streamed so memory stays bounded.
@@ -767,6 +822,68 @@ pub fn hash_file(path: &Path) -> Result<(u64, String)> {
     let f =
         fs::File::open(path).map_err(|e| StoreError::io("opening a file to hash it", path, e))?;
     hash_reader(path, f)
+}
+
+/// The entry of the file at `path` named `name`, with the digests of its chunks when it has
+/// more than one (`ChunkDigests::chunk_bytes_for`): one pass over the file.
+pub fn chunked_entry(path: &Path, name: &str) -> Result<FileEntry> {
+    use std::io::Read;
+    let mut f =
+        fs::File::open(path).map_err(|e| StoreError::io("opening a file to hash it", path, e))?;
+    let size_bytes = f
+        .metadata()
+        .map_err(|e| StoreError::io("reading a file's size", path, e))?
+        .len();
+    let chunk_bytes = ChunkDigests::chunk_bytes_for(size_bytes);
+    let mut whole = Sha256::new();
+    let mut digests = Vec::new();
+    let mut buf = vec![0u8; chunk_bytes as usize];
+    let mut read = 0u64;
+    loop {
+        let mut filled = 0;
+        while filled < buf.len() {
+            let n = f
+                .read(&mut buf[filled..])
+                .map_err(|e| StoreError::io("reading a file to hash it", path, e))?;
+            if n == 0 {
+                break;
+            }
+            filled += n;
+        }
+        if filled == 0 {
+            break;
+        }
+        whole.update(&buf[..filled]);
+        digests.push(sha256_hex(&buf[..filled]));
+        read += filled as u64;
+        if filled < buf.len() {
+            break;
+        }
+    }
+    if read != size_bytes {
+        return Err(StoreError::Size {
+            path: path.to_path_buf(),
+            expected: size_bytes,
+            actual: read,
+        });
+    }
+    Ok(FileEntry {
+        name: name.to_string(),
+        size_bytes,
+        sha256: hex(&whole.finalize()),
+        chunks: (digests.len() > 1).then_some(ChunkDigests {
+            chunk_bytes,
+            sha256: digests,
+        }),
+    })
+}
+
+fn hex(digest: &[u8]) -> String {
+    let mut s = String::with_capacity(64);
+    for b in digest {
+        s.push_str(&format!("{b:02x}"));
+    }
+    s
 }
 
 fn hash_reader(path: &Path, mut f: impl std::io::Read) -> Result<(u64, String)> {
@@ -783,12 +900,7 @@ fn hash_reader(path: &Path, mut f: impl std::io::Read) -> Result<(u64, String)> 
         size += n as u64;
         hasher.update(&buf[..n]);
     }
-    let digest = hasher.finalize();
-    let mut s = String::with_capacity(64);
-    for b in digest {
-        s.push_str(&format!("{b:02x}"));
-    }
-    Ok((size, s))
+    Ok((size, hex(&hasher.finalize())))
 }
 
 /// Reads a whole (small) episode file and checks it against its commit-record entry. Its size
@@ -847,9 +959,12 @@ pub fn check_bytes(path: &Path, entry: &FileEntry, bytes: &[u8]) -> Result<()> {
 }
 
 /// Checks a file on disk against its entry without holding it in memory, reading no more than
-/// one byte past its listed size.
+/// one byte past its listed size; its chunk digests too, where it lists them.
 pub fn check_file(path: &Path, entry: &FileEntry) -> Result<()> {
     use std::io::Read;
+    if let Some(chunks) = &entry.chunks {
+        return check_chunked_file(path, entry, chunks);
+    }
     let f = open_listed(path, entry.size_bytes)?;
     let (size, sha) = hash_reader(path, f.take(entry.size_bytes.saturating_add(1)))?;
     if size != entry.size_bytes {
@@ -867,6 +982,71 @@ pub fn check_file(path: &Path, entry: &FileEntry) -> Result<()> {
         });
     }
     Ok(())
+}
+
+/// `check_file` of an entry with chunk digests: the whole file's SHA-256 and each chunk's.
+fn check_chunked_file(path: &Path, entry: &FileEntry, chunks: &ChunkDigests) -> Result<()> {
+    check_chunk_layout(path, entry, chunks)?;
+    drop(open_listed(path, entry.size_bytes)?);
+    let actual = chunked_entry(path, &entry.name)?;
+    if actual.size_bytes != entry.size_bytes {
+        return Err(StoreError::Size {
+            path: path.to_path_buf(),
+            expected: entry.size_bytes,
+            actual: actual.size_bytes,
+        });
+    }
+    if actual.sha256 != entry.sha256 {
+        return Err(StoreError::Checksum {
+            path: path.to_path_buf(),
+            expected: entry.sha256.clone(),
+            actual: actual.sha256,
+        });
+    }
+    let digests = actual.chunks.map(|c| c.sha256).unwrap_or_default();
+    for (c, (want, got)) in chunks.sha256.iter().zip(&digests).enumerate() {
+        if want != got {
+            return Err(chunk_mismatch(path, entry, chunks, c, got));
+        }
+    }
+    Ok(())
+}
+
+/// Refuses chunk digests whose size or count do not fit the file they describe, or whose size is
+/// not the one this build writes for the file (`ChunkDigests::chunk_bytes_for`).
+pub fn check_chunk_layout(path: &Path, entry: &FileEntry, chunks: &ChunkDigests) -> Result<()> {
+    if chunks.fit(entry.size_bytes)
+        && chunks.chunk_bytes == ChunkDigests::chunk_bytes_for(entry.size_bytes)
+    {
+        return Ok(());
+    }
+    Err(StoreError::BadManifest {
+        path: path.to_path_buf(),
+        message: format!(
+            "the commit record lists {} chunk digests of {} bytes for a file of {} bytes",
+            chunks.len(),
+            chunks.chunk_bytes,
+            entry.size_bytes
+        ),
+    })
+}
+
+/// The error of chunk `c` of the file at `path` hashing to `actual`.
+pub fn chunk_mismatch(
+    path: &Path,
+    entry: &FileEntry,
+    chunks: &ChunkDigests,
+    c: usize,
+    actual: &str,
+) -> StoreError {
+    let range = chunks.range(c, entry.size_bytes);
+    StoreError::RangeChecksum {
+        path: path.to_path_buf(),
+        what: format!("chunk {c} (bytes {}..{})", range.start, range.end),
+        listed_in: "the commit record",
+        expected: chunks.sha256.get(c).cloned().unwrap_or_default(),
+        actual: actual.to_string(),
+    }
 }
 
 pub fn episodes_dir(dir: &Path) -> PathBuf {

@@ -17,6 +17,7 @@ mod compact;
 mod error;
 pub mod manifest;
 mod merge;
+mod ranged;
 mod reader;
 mod rewards;
 mod shard;
@@ -33,8 +34,9 @@ pub use compact::{
 };
 pub use error::{Result, StoreError};
 pub use manifest::{
-    CameraConfig, CommitRecord, CompactedRef, FORMAT_VERSION, FileEntry, LOOSE_FORMAT_VERSION,
-    Manifest, Provenance, RewardVersion, Shard, ShardFile, ShardManifest, ShardMember,
+    CameraConfig, ChunkDigests, CommitRecord, CompactedRef, FORMAT_VERSION, FileEntry,
+    LOOSE_FORMAT_VERSION, Manifest, Provenance, RewardVersion, Shard, ShardFile, ShardManifest,
+    ShardMember,
 };
 pub use merge::{MergeSummary, merge};
 pub use reader::{Dataset, EpisodeData, FrameReader, StepRow, Transition};

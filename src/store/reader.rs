@@ -22,6 +22,7 @@ use rayon::prelude::*;
 
 use super::error::{Result, StoreError, schema_or_parquet};
 use super::manifest::{self, COMMIT_FILE, CameraConfig, CommitRecord, Manifest};
+use super::ranged::{self, PartialFile};
 use super::shard::{ShardCache, ShardHandle};
 use super::source::{self, FileSource};
 use super::stats::{StatsMap, merge_maps};
@@ -558,15 +559,17 @@ impl Dataset {
             message: format!("commit record lists no file {name}"),
         })?;
         let path = self.episode_dir(id).join(&name);
+        if let Some(source) = self.source.as_ref().filter(|_| !path.exists())
+            && let Some(partial) = PartialFile::open(source, id, entry, &path)?
+        {
+            let mut reader = FrameReader::new(None, index, cam);
+            reader.partial = Some(partial);
+            return Ok(reader);
+        }
         source::ensure(self.source.as_ref(), id, entry, &path)?;
         manifest::check_file(&path, entry)?;
         let reader = VideoReader::open(&path, &cam.spec)?;
-        Ok(FrameReader {
-            reader,
-            index,
-            camera: cam,
-            next: 0,
-        })
+        Ok(FrameReader::new(Some(reader), index, cam))
     }
 
     /// Statistics of every feature over all episodes, merged in id order.
@@ -610,14 +613,33 @@ fn fill_from_shard(shards: &ShardCache, record: &mut CommitRecord) -> Result<()>
 }
 
 /// Decodes one camera of one episode: sequentially (the playback path) or frame `k` directly.
+///
+/// A video of a lazily mirrored dataset that is not on disk yet is read in parts where it can be
+/// (`ranged`): a frame read by number fetches the container's head and tail and its GOP,
+/// `prefetch` the frames about to be read in one request, and a sequential read from the start
+/// the whole file in one.
 pub struct FrameReader {
-    reader: VideoReader,
+    /// `None` until the first read of a video read in parts.
+    reader: Option<VideoReader>,
     index: Vec<FrameIndexEntry>,
     camera: CameraConfig,
-    next: u32,
+    /// The partial copy being read, until it is complete.
+    partial: Option<PartialFile>,
+    /// The last frame returned.
+    last: Option<u32>,
 }
 
 impl FrameReader {
+    fn new(reader: Option<VideoReader>, index: Vec<FrameIndexEntry>, camera: CameraConfig) -> Self {
+        Self {
+            reader,
+            index,
+            camera,
+            partial: None,
+            last: None,
+        }
+    }
+
     pub fn len(&self) -> usize {
         self.index.len()
     }
@@ -634,31 +656,151 @@ impl FrameReader {
         &self.index
     }
 
+    /// Fetches, in one request where the video is read in parts, what reading frames `frames`
+    /// needs (nothing otherwise).
+    pub fn prefetch(&mut self, frames: std::ops::Range<u32>) -> Result<()> {
+        self.make_present(frames.start as usize..frames.end as usize)
+    }
+
     /// Decodes the next frame as RGB24 into `out`; false after the last frame.
     pub fn next_rgb(&mut self, out: &mut [u8]) -> Result<bool> {
-        let got = self.reader.next_rgb(out)?;
-        if got {
-            self.next += 1;
+        if self.partial.is_some() {
+            return self.next_in_parts(|r, k| r.read_rgb(k, out));
         }
+        let got = self.reader()?.next_rgb(out)?;
+        self.advance(got);
         Ok(got)
     }
 
     /// Decodes the next depth frame (millimetres) into `out`; false after the last frame.
     pub fn next_depth(&mut self, out: &mut [f32]) -> Result<bool> {
-        let got = self.reader.next_depth(out)?;
-        if got {
-            self.next += 1;
+        if self.partial.is_some() {
+            return self.next_in_parts(|r, k| r.read_depth(k, out));
         }
+        let got = self.reader()?.next_depth(out)?;
+        self.advance(got);
         Ok(got)
     }
 
     /// Decodes frame `k` as RGB24 into `out`.
     pub fn read_rgb(&mut self, k: u32, out: &mut [u8]) -> Result<()> {
-        Ok(self.reader.read_frame_rgb(&self.index, k, out)?)
+        self.read_with(k, |r, index| r.read_frame_rgb(index, k, out))
     }
 
     /// Decodes depth frame `k` (millimetres) into `out`.
     pub fn read_depth(&mut self, k: u32, out: &mut [f32]) -> Result<()> {
-        Ok(self.reader.read_frame_depth(&self.index, k, out)?)
+        self.read_with(k, |r, index| r.read_frame_depth(index, k, out))
+    }
+
+    /// The decoder: of the whole file, or of the partial copy once `make_present` opened it.
+    fn reader(&mut self) -> Result<&mut VideoReader> {
+        if self.reader.is_none() {
+            // Only a video read in parts starts without a decoder; its head comes first.
+            self.make_present(0..1)?;
+        }
+        self.reader.as_mut().ok_or_else(|| StoreError::BadEpisode {
+            episode: 0,
+            message: format!("camera {}: no decoder was opened", self.camera.spec.name),
+        })
+    }
+
+    fn advance(&mut self, got: bool) {
+        if got {
+            self.last = Some(self.last.map_or(0, |k| k + 1));
+        }
+    }
+
+    /// The next frame of a video read in parts: the whole file first when nothing was read yet
+    /// (a sequential read of the episode), else the frame after the last one read.
+    fn next_in_parts(&mut self, read: impl FnOnce(&mut Self, u32) -> Result<()>) -> Result<bool> {
+        let k = self.last.map_or(0, |k| k + 1);
+        if k as usize >= self.index.len() {
+            return Ok(false);
+        }
+        if k == 0 {
+            self.make_present(0..self.index.len())?;
+        }
+        read(self, k)?;
+        Ok(true)
+    }
+
+    /// Decodes frame `k` with `decode`, the bytes it needs fetched first where the video is
+    /// read in parts. Should decoding a partial copy fail, the rest of the file is fetched and
+    /// the frame decoded from the whole, checked file.
+    fn read_with(
+        &mut self,
+        k: u32,
+        mut decode: impl FnMut(
+            &mut VideoReader,
+            &[FrameIndexEntry],
+        ) -> std::result::Result<(), super::video::VideoError>,
+    ) -> Result<()> {
+        if self.partial.is_some() {
+            self.make_present(k as usize..k as usize + 1)?;
+            if self.partial.is_some() {
+                match self.decode(&mut decode)? {
+                    Ok(()) => {
+                        self.last = Some(k);
+                        return Ok(());
+                    }
+                    Err(e) => {
+                        tracing::debug!(k, error = %e, "decoding a partial copy failed; fetching the whole file");
+                        self.make_present(0..self.index.len())?;
+                    }
+                }
+            }
+        }
+        self.decode(&mut decode)??;
+        self.last = Some(k);
+        Ok(())
+    }
+
+    /// Runs `decode` on the decoder and the index: the decoder's own error inside.
+    fn decode(
+        &mut self,
+        decode: &mut impl FnMut(
+            &mut VideoReader,
+            &[FrameIndexEntry],
+        ) -> std::result::Result<(), super::video::VideoError>,
+    ) -> Result<std::result::Result<(), super::video::VideoError>> {
+        // Opened first: opening a video read in parts reads the index.
+        self.reader()?;
+        let index = std::mem::take(&mut self.index);
+        let decoded = self.reader().map(|r| decode(r, &index));
+        self.index = index;
+        decoded
+    }
+
+    /// Fetches what frames `frames` need into the partial copy, reopening the decoder on it when
+    /// anything arrived. Every frame (a sequential read) brings the whole file, in one request
+    /// where nothing was fetched yet; once complete, the copy is put in place and the decoder
+    /// reads the whole, checked file. Every caller then decodes a frame by number, which
+    /// positions a new decoder.
+    fn make_present(&mut self, frames: std::ops::Range<usize>) -> Result<()> {
+        let Some(partial) = &mut self.partial else {
+            return Ok(());
+        };
+        let n = self.index.len();
+        let frames = frames.start..frames.end.min(n);
+        let ranges = if frames == (0..n) {
+            None
+        } else {
+            ranged::frame_ranges(&self.index, frames, partial.size_bytes())
+        };
+        let fetched = match &ranges {
+            Some(ranges) => partial.ensure(ranges)?,
+            None => true,
+        };
+        if ranges.is_none() || partial.is_complete() {
+            let Some(partial) = self.partial.take() else {
+                return Ok(());
+            };
+            let path = partial.complete()?;
+            self.reader = Some(VideoReader::open(&path, &self.camera.spec)?);
+        } else if fetched || self.reader.is_none() {
+            let reader = VideoReader::open_single_threaded(partial.path(), &self.camera.spec)?;
+            self.reader = Some(reader);
+        }
+        Ok(())
     }
 }

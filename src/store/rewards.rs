@@ -266,6 +266,7 @@ fn write_loose_rewards(
             name: name.to_string(),
             size_bytes: bytes.len() as u64,
             sha256: sha.clone(),
+            chunks: None,
         });
         record.files.sort_by(|a, b| a.name.cmp(&b.name));
         record.format_version = record.format_version.max(manifest::LOOSE_FORMAT_VERSION);

@@ -394,6 +394,7 @@ fn check_range(path: &Path, what: &str, expected: &str, bytes: &[u8]) -> Result<
     if actual != expected {
         return Err(StoreError::RangeChecksum {
             path: path.to_path_buf(),
+            listed_in: "shard.json",
             what: what.to_string(),
             expected: expected.to_string(),
             actual,
@@ -457,6 +458,7 @@ pub(crate) fn check_table(
             name: entry.name.clone(),
             size_bytes: entry.size_bytes,
             sha256: entry.sha256.clone(),
+            chunks: None,
         },
         bytes,
     )?;

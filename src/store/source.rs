@@ -5,8 +5,10 @@
 //! A source is registered for a dataset directory (`register_source`) by whoever made the
 //! mirror, and `Dataset::open` of that directory picks it up, so that every reader of the store
 //! (playback, the state and frame readers) fetches a file the first time it needs it, and only
-//! then. The store checks a fetched file against its commit record as it checks any file. The
-//! store knows nothing of where the bytes come from.
+//! then. The store checks a fetched file against its commit record as it checks any file. A
+//! source that reads ranges (`FileSource::fetch_chunks`) also serves parts of a video whose
+//! commit record lists chunk digests, for random frame reads (`ranged`). The store knows
+//! nothing of where the bytes come from.
 
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
@@ -18,6 +20,25 @@ use super::manifest::FileEntry;
 pub trait FileSource: Send + Sync + std::fmt::Debug {
     /// Writes episode `id`'s file `entry` to `dest` (complete, or not at all), or says why not.
     fn fetch(&self, id: u64, entry: &FileEntry, dest: &Path) -> std::result::Result<(), String>;
+
+    /// The bytes of each run of chunks in `runs` of episode `id`'s file `entry` (which lists
+    /// chunk digests), a run's chunks back to back and checked against their digests, or why
+    /// not; `None` where this source fetches whole files only. The store checks them again
+    /// before it uses them.
+    fn fetch_chunks(
+        &self,
+        id: u64,
+        entry: &FileEntry,
+        runs: &[std::ops::Range<usize>],
+    ) -> Option<std::result::Result<Vec<bytes::Bytes>, String>> {
+        let _ = (id, entry, runs);
+        None
+    }
+
+    /// Whether `fetch_chunks` fetches parts of files.
+    fn reads_ranges(&self) -> bool {
+        false
+    }
 }
 
 type Sources = Vec<(PathBuf, Arc<dyn FileSource>)>;

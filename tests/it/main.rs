@@ -14,6 +14,7 @@ mod learner;
 mod minari;
 mod needle;
 mod python;
+mod ranged;
 mod record;
 mod remote;
 mod replay_train;

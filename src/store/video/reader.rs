@@ -52,6 +52,17 @@ impl VideoReader {
     /// Opens `path` for `camera`: checks that the file's video stream has the camera's size and
     /// kind (a depth camera needs a `gray16le` stream with a recorded quantisation step).
     pub fn open(path: &Path, camera: &CameraSpec) -> Result<Self> {
+        Self::open_with(path, camera, auto_threads(threading::Type::Frame))
+    }
+
+    /// Opens `path` as `open` does with a single-threaded decoder, which reads no packet past
+    /// the one of the frame it returns (frame threads read one more per thread): for a file of
+    /// which only some parts are present (`store::ranged`).
+    pub fn open_single_threaded(path: &Path, camera: &CameraSpec) -> Result<Self> {
+        Self::open_with(path, camera, threading::Config::count(1))
+    }
+
+    fn open_with(path: &Path, camera: &CameraSpec, threads: threading::Config) -> Result<Self> {
         let input = open_input(path)?;
         let stream = video_stream(path, &input)?;
         let mismatch = |reason: String| VideoError::Mismatch {
@@ -70,7 +81,7 @@ impl VideoReader {
         };
         let mut ctx = codec::context::Context::from_parameters(parameters)
             .map_err(|e| VideoError::ffmpeg(path, "reading the stream's codec parameters", e))?;
-        ctx.set_threading(auto_threads(threading::Type::Frame));
+        ctx.set_threading(threads);
         let mut dec = ctx.decoder();
         dec.set_packet_time_base(stream.time_base);
         let decoder = dec

@@ -295,12 +295,7 @@ impl EpisodeWriter<'_> {
                 });
             }
             let video_path = self.staging.join(&video_name);
-            let (size_bytes, sha256) = manifest::hash_file(&video_path)?;
-            files.push(FileEntry {
-                name: video_name,
-                size_bytes,
-                sha256,
-            });
+            files.push(manifest::chunked_entry(&video_path, &video_name)?);
             let index_name = manifest::frame_index_file(&cam.spec.name);
             let bytes = tables::encode_frame_index(&index)
                 .map_err(|e| StoreError::parquet(self.staging.join(&index_name), e))?;
@@ -368,11 +363,7 @@ impl EpisodeWriter<'_> {
 
     fn write_file(&self, name: &str, bytes: &[u8]) -> Result<FileEntry> {
         manifest::write_synced(&self.staging.join(name), bytes)?;
-        Ok(FileEntry {
-            name: name.to_string(),
-            size_bytes: bytes.len() as u64,
-            sha256: manifest::sha256_hex(bytes),
-        })
+        Ok(FileEntry::of_bytes(name, bytes))
     }
 }
 

@@ -58,11 +58,7 @@ impl DatasetWriter {
         loose.compacted = None;
         loose.files.retain(|f| !manifest::is_table_file(&f.name));
         for (name, bytes) in &files {
-            loose.files.push(FileEntry {
-                name: name.clone(),
-                size_bytes: bytes.len() as u64,
-                sha256: manifest::sha256_hex(bytes),
-            });
+            loose.files.push(FileEntry::of_bytes(name, bytes));
         }
         loose.files.sort_by(|a, b| a.name.cmp(&b.name));
         self.import_with(&src.episode_dir(id), &loose, &files)
