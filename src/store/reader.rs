@@ -27,7 +27,7 @@ use super::shard::{ShardCache, ShardHandle};
 use super::source::{self, FileSource};
 use super::stats::{StatsMap, merge_maps};
 use super::tables::{self, StepColumns, col};
-use super::video::{FrameIndexEntry, VideoReader};
+use super::video::{FrameIndexEntry, VideoError, VideoReader};
 
 /// An open dataset.
 #[derive(Debug, Clone)]
@@ -562,14 +562,14 @@ impl Dataset {
         if let Some(source) = self.source.as_ref().filter(|_| !path.exists())
             && let Some(partial) = PartialFile::open(source, id, entry, &path)?
         {
-            let mut reader = FrameReader::new(None, index, cam);
+            let mut reader = FrameReader::new(id, None, index, cam);
             reader.partial = Some(partial);
             return Ok(reader);
         }
         source::ensure(self.source.as_ref(), id, entry, &path)?;
         manifest::check_file(&path, entry)?;
         let reader = VideoReader::open(&path, &cam.spec)?;
-        Ok(FrameReader::new(Some(reader), index, cam))
+        Ok(FrameReader::new(id, Some(reader), index, cam))
     }
 
     /// Statistics of every feature over all episodes, merged in id order.
@@ -619,6 +619,7 @@ fn fill_from_shard(shards: &ShardCache, record: &mut CommitRecord) -> Result<()>
 /// `prefetch` the frames about to be read in one request, and a sequential read from the start
 /// the whole file in one.
 pub struct FrameReader {
+    episode: u64,
     /// `None` until the first read of a video read in parts.
     reader: Option<VideoReader>,
     index: Vec<FrameIndexEntry>,
@@ -630,8 +631,14 @@ pub struct FrameReader {
 }
 
 impl FrameReader {
-    fn new(reader: Option<VideoReader>, index: Vec<FrameIndexEntry>, camera: CameraConfig) -> Self {
+    fn new(
+        episode: u64,
+        reader: Option<VideoReader>,
+        index: Vec<FrameIndexEntry>,
+        camera: CameraConfig,
+    ) -> Self {
         Self {
+            episode,
             reader,
             index,
             camera,
@@ -699,7 +706,7 @@ impl FrameReader {
             self.make_present(0..1)?;
         }
         self.reader.as_mut().ok_or_else(|| StoreError::BadEpisode {
-            episode: 0,
+            episode: self.episode,
             message: format!("camera {}: no decoder was opened", self.camera.spec.name),
         })
     }
@@ -733,7 +740,7 @@ impl FrameReader {
         mut decode: impl FnMut(
             &mut VideoReader,
             &[FrameIndexEntry],
-        ) -> std::result::Result<(), super::video::VideoError>,
+        ) -> std::result::Result<(), VideoError>,
     ) -> Result<()> {
         if self.partial.is_some() {
             self.make_present(k as usize..k as usize + 1)?;
@@ -743,10 +750,13 @@ impl FrameReader {
                         self.last = Some(k);
                         return Ok(());
                     }
-                    Err(e) => {
+                    // What the bytes of a partial copy can cause; a wrong frame number, kind or
+                    // buffer is the caller's, and says so without fetching anything.
+                    Err(e @ (VideoError::Ffmpeg { .. } | VideoError::Corrupt { .. })) => {
                         tracing::debug!(k, error = %e, "decoding a partial copy failed; fetching the whole file");
                         self.make_present(0..self.index.len())?;
                     }
+                    Err(e) => return Err(e.into()),
                 }
             }
         }
@@ -761,8 +771,8 @@ impl FrameReader {
         decode: &mut impl FnMut(
             &mut VideoReader,
             &[FrameIndexEntry],
-        ) -> std::result::Result<(), super::video::VideoError>,
-    ) -> Result<std::result::Result<(), super::video::VideoError>> {
+        ) -> std::result::Result<(), VideoError>,
+    ) -> Result<std::result::Result<(), VideoError>> {
         // Opened first: opening a video read in parts reads the index.
         self.reader()?;
         let index = std::mem::take(&mut self.index);
@@ -782,6 +792,10 @@ impl FrameReader {
         };
         let n = self.index.len();
         let frames = frames.start..frames.end.min(n);
+        if frames.is_empty() {
+            // Frames the video does not have: the read that follows names them.
+            return Ok(());
+        }
         let ranges = if frames == (0..n) {
             None
         } else {

@@ -287,6 +287,21 @@ fn a_damaged_chunk_is_refused_on_the_wire_and_fetched_again_from_disk() {
     let source = lazy_mirror(&full, &lazy);
     let ds = Dataset::open(&lazy).unwrap();
     let mut buf = vec![0u8; (PX * PX * 3) as usize];
+    let size = ds
+        .episode(id)
+        .unwrap()
+        .file("cam-ffv1.mkv")
+        .unwrap()
+        .size_bytes;
+    // A frame the video does not have is refused without fetching more than its head.
+    let mut reader = ds.frames(id, "ffv1").unwrap();
+    let err = reader.read_rgb(500, &mut buf).unwrap_err().to_string();
+    assert!(
+        err.contains("frame 500 requested") && err.contains("80 frames"),
+        "{err}"
+    );
+    let (_, head) = source.take_counts();
+    assert!(head * 4 < size, "{head} of {size} bytes");
     // A chunk that arrives damaged is refused, naming the chunk and the file.
     source.corrupt.store(true, Ordering::SeqCst);
     let mut reader = ds.frames(id, "ffv1").unwrap();
@@ -295,7 +310,7 @@ fn a_damaged_chunk_is_refused_on_the_wire_and_fetched_again_from_disk() {
         .expect_err("a damaged chunk is refused");
     let text = err.to_string();
     assert!(
-        text.contains("chunk 0 (bytes 0..") && text.contains("cam-ffv1.mkv"),
+        text.contains("checksum mismatch: chunk ") && text.contains("cam-ffv1.mkv"),
         "{text}"
     );
     source.corrupt.store(false, Ordering::SeqCst);

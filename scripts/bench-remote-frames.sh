@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# Random frame reads of an s3:// dataset against a local copy, in one run: a surgery:reach
+# recording (random policy, seed 3) of EPISODES episodes with an RGB (H.264, 224 px) and a depth
+# camera (FFV1), recorded into a directory and into s3://, then READS random frames per camera
+# read one at a time from Python (python/bench/remote_frames.py): from the directory, from s3://
+# mirrored whole first (fetch="all", an empty cache each run) and from s3:// read in parts
+# (fetch="lazy": each read fetches its GOP by range requests). The S3 server is moto's
+# (.venv/bin/moto_server, scripts/setup.sh) on the loopback interface: a Python server, so the
+# times are hbl's overhead plus moto's, not a network's; the bytes are what a network would
+# carry. Three runs; each time is the range over them.
+#   scripts/bench-remote-frames.sh [EPISODES] [READS]      (default 40 and 200; HBL_BIN overrides the binary)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+hbl=${HBL_BIN:-$PWD/target/release/hbl}
+[ -x "$hbl" ] || { echo "bench-remote-frames: no hbl binary at $hbl (cargo build --release)" >&2; exit 2; }
+[ -x .venv/bin/moto_server ] || { echo "bench-remote-frames: no .venv/bin/moto_server (bash scripts/setup.sh)" >&2; exit 2; }
+episodes=${1:-40}
+reads=${2:-200}
+work=$(mktemp -d)
+port=$(.venv/bin/python -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+.venv/bin/moto_server -H 127.0.0.1 -p "$port" >/dev/null 2>&1 &
+server=$!
+trap 'kill $server 2>/dev/null; rm -rf "$work"' EXIT
+export AWS_ACCESS_KEY_ID=testing AWS_SECRET_ACCESS_KEY=testing AWS_REGION=us-east-1
+export AWS_ENDPOINT_URL=http://127.0.0.1:$port HBL_CACHE_DIR=$work/cache
+for _ in $(seq 100); do
+  .venv/bin/python -c "import boto3; boto3.client('s3', region_name='us-east-1').create_bucket(Bucket='bench')" 2>/dev/null && break
+  sleep 0.2
+done
+args=(-q record --env surgery:reach --policy random --episodes "$episodes" --seed 3 --cameras mono,depth)
+"$hbl" "${args[@]}" --out "$work/local" >/dev/null
+"$hbl" "${args[@]}" --out s3://bench/reach >/dev/null
+.venv/bin/python python/bench/remote_frames.py "$work/local" s3://bench/reach "$work/caches" "$reads" 3
