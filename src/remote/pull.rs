@@ -618,7 +618,16 @@ pub(super) fn write_into_place(path: &Path, bytes: &[u8]) -> Result<()> {
         std::thread::current().id()
     ));
     manifest::write_synced(&tmp, bytes)?;
-    fs::rename(&tmp, path).map_err(|e| RemoteError::io("putting a fetched file in place", path, e))
+    fs::rename(&tmp, path)
+        .map_err(|e| RemoteError::io("putting a fetched file in place", path, e))?;
+    // A partial copy a frame reader left (`store::ranged`) is of no use beside the whole file.
+    match fs::remove_file(path.with_file_name(format!(".partial-{name}"))) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            tracing::debug!(path = %path.display(), error = %e, "a partial copy beside it stays");
+        }
+        _ => {}
+    }
+    Ok(())
 }
 
 /// A mirror's `FileSource`: fetches a listed file from the remote the first time a reader
