@@ -17,16 +17,10 @@ hbl=${HBL_BIN:-$PWD/target/release/hbl}
 episodes=${1:-40}
 reads=${2:-200}
 work=$(mktemp -d)
-port=$(.venv/bin/python -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-.venv/bin/moto_server -H 127.0.0.1 -p "$port" >/dev/null 2>&1 &
-server=$!
-trap 'kill $server 2>/dev/null; rm -rf "$work"' EXIT
-export AWS_ACCESS_KEY_ID=testing AWS_SECRET_ACCESS_KEY=testing AWS_REGION=us-east-1
-export AWS_ENDPOINT_URL=http://127.0.0.1:$port HBL_CACHE_DIR=$work/cache
-for _ in $(seq 100); do
-  .venv/bin/python -c "import boto3; boto3.client('s3', region_name='us-east-1').create_bucket(Bucket='bench')" 2>/dev/null && break
-  sleep 0.2
-done
+moto_pid=
+trap 'kill $moto_pid 2>/dev/null; rm -rf "$work"' EXIT
+source scripts/moto-server.sh
+moto_start "$work"
 args=(-q record --env surgery:reach --policy random --episodes "$episodes" --seed 3 --cameras mono,depth)
 "$hbl" "${args[@]}" --out "$work/local" >/dev/null
 "$hbl" "${args[@]}" --out s3://bench/reach >/dev/null

@@ -203,14 +203,40 @@ fn read(ds: &Dataset, reader: &mut hbl::store::FrameReader, camera: &str, k: u32
     }
 }
 
+/// The full dataset (`full`) and its lazy mirror (`lazy`) under a new directory.
+struct Mirrored {
+    tmp: tempfile::TempDir,
+    id: u64,
+    source: Arc<CountingSource>,
+    ds: Dataset,
+}
+
+impl Mirrored {
+    fn new() -> Self {
+        let tmp = tempfile::tempdir().unwrap();
+        let (full, lazy) = (tmp.path().join("full"), tmp.path().join("lazy"));
+        let id = full_dataset(&full);
+        let source = lazy_mirror(&full, &lazy);
+        let ds = Dataset::open(&lazy).unwrap();
+        Self {
+            tmp,
+            id,
+            source,
+            ds,
+        }
+    }
+}
+
 #[test]
 fn a_random_frame_of_a_lazy_mirror_fetches_its_gop_and_decodes_as_the_whole_file() {
-    let tmp = tempfile::tempdir().unwrap();
-    let (full, lazy) = (tmp.path().join("full"), tmp.path().join("lazy"));
-    let id = full_dataset(&full);
-    let source = lazy_mirror(&full, &lazy);
-    let whole = Dataset::open(&full).unwrap();
-    let ds = Dataset::open(&lazy).unwrap();
+    let Mirrored {
+        tmp,
+        id,
+        source,
+        ds,
+    } = Mirrored::new();
+    let lazy = tmp.path().join("lazy");
+    let whole = Dataset::open(&tmp.path().join("full")).unwrap();
     let record = ds.episode(id).unwrap().clone();
     for camera in ["h264", "av1", "ffv1", "depth"] {
         let ext = ds.camera(camera).unwrap().profile.file_extension();
@@ -281,11 +307,12 @@ fn a_random_frame_of_a_lazy_mirror_fetches_its_gop_and_decodes_as_the_whole_file
 
 #[test]
 fn a_damaged_chunk_is_refused_on_the_wire_and_fetched_again_from_disk() {
-    let tmp = tempfile::tempdir().unwrap();
-    let (full, lazy) = (tmp.path().join("full"), tmp.path().join("lazy"));
-    let id = full_dataset(&full);
-    let source = lazy_mirror(&full, &lazy);
-    let ds = Dataset::open(&lazy).unwrap();
+    let Mirrored {
+        tmp: _tmp,
+        id,
+        source,
+        ds,
+    } = Mirrored::new();
     let mut buf = vec![0u8; (PX * PX * 3) as usize];
     let size = ds
         .episode(id)
