@@ -6,8 +6,8 @@
 # transitions) from the directory and from s3:// into an empty cache, which fetches the commit
 # records and then each table the first time it is read, never a video ("fetched/step": the
 # bytes that playback brought into the cache, per step of the dataset). With a camera, image
-# playback too: replay-train --mode image --pretrain-steps 0, 2,000 transitions (no update
-# runs before learning starts, so this is playback and frame decoding), from the directory and
+# playback too: replay-train --mode image --pretrain-steps 0, 2,000 transitions, no
+# evaluation (two updates run, so this is playback and frame decoding), from the directory and
 # from s3:// into an empty cache, which fetches the videos of the episodes drawn. The S3 server is moto's
 # (.venv/bin/moto_server, scripts/setup.sh) on the loopback interface: a Python server, so the
 # figures are hbl's overhead plus moto's, not a network's. Three runs; each line gives the
@@ -50,7 +50,9 @@ for cameras in mono none; do
     play+=("$(timed "$hbl" "${train[@]}" --data "$local_dir" --out "$work/run-l-$cameras-$run")")
     rplay+=("$(timed "$hbl" "${train[@]}" --data "$url" --cache-dir "$work/cold-$cameras-$run" --out "$work/run-r-$cameras-$run")")
     if [ "$cameras" != none ]; then
-      image=("${train[@]}" --mode image --pretrain-steps 0)
+      # No evaluation either (the run's closing one is seconds of image-network episodes).
+      image=(-q replay-train --alpha 1 --steps 2000 --all-episodes --config '{"eval_every": 1000000, "eval_episodes": 0}'
+        --mode image --pretrain-steps 0)
       iplay+=("$(timed "$hbl" "${image[@]}" --data "$local_dir" --out "$work/run-il-$run")")
       riplay+=("$(timed "$hbl" "${image[@]}" --data "$url" --cache-dir "$work/cold-image-$run" --out "$work/run-ir-$run")")
     fi
