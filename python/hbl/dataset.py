@@ -46,7 +46,8 @@ class Dataset:
         # every file fetched here (fetch="all"), or each file when first read (fetch="lazy"),
         # `frames(episode, camera, start, stop)` then fetching only the part of the video those
         # frames need (their GOPs, by range requests, each 16 KiB or more checked against its
-        # SHA-256). SQL over the mirror's files needs fetch="all".
+        # SHA-256). `sql` on a lazy mirror fetches every step table and that reward version's
+        # tables first, never a video.
         self.url = path if path.startswith("s3://") else None
         self.path = os.fspath(self._raw.dir)
         self.manifest = json.loads(self._raw.manifest_json)
@@ -182,6 +183,9 @@ class Dataset:
                 f"Dataset.sql(reward={version!r}): no such reward version "
                 f"(this dataset has: {', '.join(self.reward_versions)})"
             )
+        if self.fetched is not None:
+            # A lazy mirror: the tables the views read come first (checked), never a video.
+            self._raw.fetch_tables(version)
         episodes = self.episodes()
         ranges = self._table_ranges(episodes, version)
         if not ranges["steps"]:

@@ -139,6 +139,13 @@ impl RawDataset {
         Ok(Self { ds, dir, source })
     }
 
+    /// Fetches the step tables and reward tables `version` a lazy mirror lacks (checked), for
+    /// SQL over its files; how many.
+    fn fetch_tables(&self, py: Python<'_>, version: &str) -> PyResult<usize> {
+        py.detach(|| self.ds.fetch_tables(version))
+            .map_err(|e| store_error("Dataset.sql", &e))
+    }
+
     /// What a lazy mirror fetched so far: requests and bytes of whole files and of ranges
     /// (`None` where nothing is fetched lazily).
     #[getter]

@@ -167,6 +167,13 @@ def test_a_lazy_s3_dataset_reads_a_frame_by_fetching_its_part_of_the_video(s3, t
     assert np.array_equal(lazy.frames(0, "depth"), here.frames(0, "depth"))
     assert lazy.fetched["range_bytes"] == size, (lazy.fetched, size)
     assert os.path.exists(os.path.join(lazy.path, "episodes", "ep-000000000000", "cam-depth.mkv"))
+    # SQL over a lazy mirror fetches the tables it reads first, and no video.
+    query = "select episode_id, count(*), sum(reward) from steps join rewards using (episode_id, step_index) group by 1 order by 1"
+    before = lazy.fetched
+    assert lazy.sql(query).equals(here.sql(query))
+    after = lazy.fetched
+    assert after["file_requests"] - before["file_requests"] == 4, (before, after)  # 2 episodes × 2 tables
+    assert after["range_bytes"] == before["range_bytes"]
     # A chunk damaged in the bucket is refused when frame k needs it, naming the object.
     index = pq.read_table(local / "episodes" / "ep-000000000001" / "cam-depth.index.parquet")
     at = index["byte_offset"][k].as_py() + 10

@@ -414,6 +414,34 @@ impl Dataset {
         }
     }
 
+    /// Brings every loose episode's step table and its reward table `version` (where it has
+    /// one) onto disk, checked, where the dataset's source fetches files (a lazy mirror), so
+    /// that readers of the files themselves (SQL) find them; videos stay where they are. The
+    /// number of files fetched.
+    pub fn fetch_tables(&self, version: &str) -> Result<usize> {
+        let Some(source) = self.source.as_ref() else {
+            return Ok(0);
+        };
+        let reward = manifest::reward_file(version);
+        let wanted: Vec<(u64, &manifest::FileEntry)> = self
+            .episodes
+            .iter()
+            .filter(|r| r.compacted.is_none())
+            .flat_map(|r| {
+                [manifest::steps_file(), reward.as_str()]
+                    .into_iter()
+                    .filter_map(|name| r.file(name).map(|f| (r.episode_id, f)))
+            })
+            .filter(|(id, f)| !self.episode_dir(*id).join(&f.name).exists())
+            .collect();
+        wanted.par_iter().try_for_each(|&(id, entry)| {
+            let path = self.episode_dir(id).join(&entry.name);
+            source::ensure(Some(source), id, entry, &path)?;
+            manifest::check_file(&path, entry)
+        })?;
+        Ok(wanted.len())
+    }
+
     /// The episode's step table as Arrow record batches.
     pub fn read_steps(&self, id: u64) -> Result<Vec<RecordBatch>> {
         Ok(self.table_batches(id, Table::Steps, None)?.1)
