@@ -401,6 +401,11 @@ pub(crate) fn run(mut args: Args) -> anyhow::Result<Outcome> {
     }
     let settings = args.settings()?;
     let summary = run_settings(&settings)?;
+    // An evaluation of no episodes (`eval_episodes: 0`) has no success rate to print.
+    let last = summary
+        .last
+        .as_ref()
+        .filter(|r| r.eval_success_rate.is_finite());
     println!(
         "replay-train: {} transitions ({} playback, {} live, alpha {:.3}), {} updates in {:.1} s (updates {:.1} s, live wait {:.1} s, playback {:.1} s, eval {:.1} s); last eval success {}, return {}; run in {}",
         summary.transitions,
@@ -413,14 +418,11 @@ pub(crate) fn run(mut args: Args) -> anyhow::Result<Outcome> {
         summary.live_wait_s,
         summary.playback_s,
         summary.eval_s,
-        summary.last.as_ref().map_or("-".into(), |r| format!(
+        last.map_or("-".into(), |r| format!(
             "{:.0}%",
             100.0 * r.eval_success_rate
         )),
-        summary
-            .last
-            .as_ref()
-            .map_or("-".into(), |r| format!("{:.3}", r.eval_return_mean)),
+        last.map_or("-".into(), |r| format!("{:.3}", r.eval_return_mean)),
         settings.out.display()
     );
     if settings.record {
