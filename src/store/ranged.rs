@@ -6,8 +6,8 @@
 //! final name (`.partial-<name>`: the file's full size, chunks not fetched yet left as zeros).
 //! Which bytes a frame needs comes from the frame index: the container's head (everything before
 //! the first packets) and tail (from the last packet on: an MP4's `moov`, a Matroska file's cues)
-//! once, then for frame `k` every byte from the end of the packet before its keyframe to the
-//! start of the packet `LOOKAHEAD_PACKETS` after it. Each chunk is hashed against its digest
+//! once, then for frame `k` every byte from the end of the packet before its keyframe through
+//! the packet `LOOKAHEAD_PACKETS` after it. Each chunk is hashed against its digest
 //! before it is used — one already on disk as much as one just fetched — so a chunk of zeros, or
 //! one a crash left half-written, is fetched again rather than trusted. Once every chunk is
 //! there the whole file is checked as any listed file is and renamed to its final name.
@@ -56,7 +56,8 @@ impl PartialFile {
         entry: &FileEntry,
         final_path: &Path,
     ) -> Result<Option<Self>> {
-        let Some(chunks) = entry.chunks.clone() else {
+        // A file of one chunk (hbl lists no digests for it) is as well fetched whole.
+        let Some(chunks) = entry.chunks.clone().filter(|c| c.len() > 1) else {
             return Ok(None);
         };
         if !source.reads_ranges() {
@@ -134,18 +135,31 @@ impl PartialFile {
     pub(crate) fn complete(mut self) -> Result<PathBuf> {
         let whole = 0..self.entry.size_bytes;
         self.ensure(std::slice::from_ref(&whole))?;
-        manifest::check_file(&self.path, &self.entry)?;
-        match fs::rename(&self.path, &self.final_path) {
-            Ok(()) => {}
+        if self.final_path.exists() {
             // Another reader of the mirror completed it first.
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound && self.final_path.exists() => {}
-            Err(e) => {
-                return Err(StoreError::io(
-                    "putting a fetched video in place",
-                    &self.final_path,
-                    e,
-                ));
-            }
+            manifest::check_file(&self.final_path, &self.entry)?;
+        } else if self.path.exists() {
+            manifest::check_file(&self.path, &self.entry)?;
+            fs::rename(&self.path, &self.final_path).map_err(|e| {
+                StoreError::io("putting a fetched video in place", &self.final_path, e)
+            })?;
+        } else {
+            // The cache's bound evicted the copy while it was read: what the open file holds
+            // goes in place.
+            let mut bytes = vec![0u8; self.entry.size_bytes as usize];
+            self.file.read_exact_at(&mut bytes, 0).map_err(|e| {
+                StoreError::io("reading a partial copy of a remote video", &self.path, e)
+            })?;
+            manifest::check_bytes(&self.final_path, &self.entry, &bytes)?;
+            let tmp = self.final_path.with_file_name(format!(
+                ".{}.fetch-{}",
+                self.entry.name,
+                std::process::id()
+            ));
+            manifest::write_synced(&tmp, &bytes)?;
+            fs::rename(&tmp, &self.final_path).map_err(|e| {
+                StoreError::io("putting a fetched video in place", &self.final_path, e)
+            })?;
         }
         tracing::debug!(episode = self.id, file = %self.entry.name, "every chunk fetched: the file is in place");
         Ok(self.final_path)

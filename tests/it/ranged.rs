@@ -362,6 +362,14 @@ fn a_damaged_chunk_is_refused_on_the_wire_and_fetched_again_from_disk() {
         again <= chunk_bytes.chunks.as_ref().unwrap().chunk_bytes,
         "{again}"
     );
+    // The cache's bound evicting the partial copy while it is read loses nothing: what the
+    // open copy holds, completed, goes in place.
+    fs::remove_file(&partial).unwrap();
+    reader.prefetch(0..80).unwrap();
+    let whole = ds.episode_dir(id).join("cam-ffv1.mkv");
+    hbl::store::manifest::check_file(&whole, chunk_bytes).unwrap();
+    reader.read_rgb(61, &mut buf).unwrap();
+    assert_eq!(buf, rgb(61));
 }
 
 #[test]
