@@ -344,12 +344,21 @@ impl Remote {
         Ok(self.get_many(&[rel.to_string()])?.pop().flatten())
     }
 
-    /// Bytes `ranges` of an object (range requests, concurrent; ranges close together are
-    /// fetched in one).
+    /// Bytes `ranges` of an object: one range request each, `CONCURRENT_REQUESTS` at a time, in
+    /// the order asked. (Not `ObjectStore::get_ranges`, which fetches ranges less than 1 MiB
+    /// apart in one request, the bytes between them included: for a video of a few MiB, most
+    /// of the file.)
     pub fn get_ranges(&self, rel: &str, ranges: &[std::ops::Range<u64>]) -> Result<Vec<Bytes>> {
         let path = self.path(rel);
+        let fetches = ranges
+            .iter()
+            .map(|range| self.store.get_range(&path, range.clone()));
         self.runtime
-            .block_on(self.store.get_ranges(&path, ranges))
+            .block_on(
+                futures_util::stream::iter(fetches)
+                    .buffered(CONCURRENT_REQUESTS)
+                    .try_collect(),
+            )
             .map_err(|e| self.object_error("reading parts of an object", rel, e))
     }
 

@@ -453,15 +453,14 @@ pub(super) fn checked_object(
     }
     if let Some(chunks) = &f.chunks {
         // The digests a ranged reader checks parts against must describe these bytes too.
-        let wrong = (0..chunks.len()).find(|&c| {
-            let r = chunks.range(c, f.size_bytes);
-            manifest::sha256_hex(&bytes[r.start as usize..r.end as usize]) != chunks.sha256[c]
-        });
-        if !chunks.fit(f.size_bytes) || wrong.is_some() {
+        let wrong = match chunks.fit(f.size_bytes) && !chunks.is_empty() {
+            true => chunks.first_mismatch(&(0..chunks.len()), &bytes, f.size_bytes),
+            false => Some((chunks.len(), String::new())),
+        };
+        if let Some((c, _)) = wrong {
             return Err(RemoteError::Corrupt {
                 message: format!(
-                    "its commit record's chunk digests do not describe it (chunk {})",
-                    wrong.unwrap_or(chunks.len())
+                    "its commit record's chunk digests do not describe it (chunk {c})"
                 ),
                 url,
             });
@@ -687,8 +686,7 @@ impl RemoteSource {
                     digests.len()
                 )));
             }
-            let start = digests.range(run.start, entry.size_bytes).start;
-            ranges.push(start..digests.range(run.end - 1, entry.size_bytes).end);
+            ranges.push(digests.run_range(run, entry.size_bytes));
         }
         let fetched = self.remote.get_ranges(&rel, &ranges)?;
         self.fetched
@@ -707,16 +705,12 @@ impl RemoteSource {
                     bytes.len()
                 )));
             }
-            for c in run.clone() {
+            if let Some((c, _)) = digests.first_mismatch(run, bytes, entry.size_bytes) {
                 let r = digests.range(c, entry.size_bytes);
-                let chunk =
-                    &bytes[(r.start - range.start) as usize..(r.end - range.start) as usize];
-                if manifest::sha256_hex(chunk) != digests.sha256[c] {
-                    return Err(corrupt(format!(
-                        "chunk {c} (bytes {}..{}): SHA-256 differs from its commit record's",
-                        r.start, r.end
-                    )));
-                }
+                return Err(corrupt(format!(
+                    "chunk {c} (bytes {}..{}): SHA-256 differs from its commit record's",
+                    r.start, r.end
+                )));
             }
         }
         Ok(fetched)

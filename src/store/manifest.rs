@@ -197,6 +197,28 @@ impl ChunkDigests {
         start.min(size_bytes)..(start + self.chunk_bytes).min(size_bytes)
     }
 
+    /// The bytes of chunks `run` of a file of `size_bytes`.
+    pub fn run_range(&self, run: &std::ops::Range<usize>, size_bytes: u64) -> std::ops::Range<u64> {
+        self.range(run.start, size_bytes).start..self.range(run.end - 1, size_bytes).end
+    }
+
+    /// The first chunk of `run` whose bytes, in `bytes` (the run's, back to back), do not hash to
+    /// its digest, with the digest they hash to; `None` when all do.
+    pub fn first_mismatch(
+        &self,
+        run: &std::ops::Range<usize>,
+        bytes: &[u8],
+        size_bytes: u64,
+    ) -> Option<(usize, String)> {
+        let start = self.run_range(run, size_bytes).start;
+        run.clone().find_map(|c| {
+            let r = self.range(c, size_bytes);
+            let chunk = bytes.get((r.start - start) as usize..(r.end - start) as usize)?;
+            let actual = sha256_hex(chunk);
+            (actual != self.sha256[c]).then_some((c, actual))
+        })
+    }
+
     /// Whether they describe a file of `size_bytes` (their count matches its size).
     pub fn fit(&self, size_bytes: u64) -> bool {
         self.chunk_bytes > 0 && self.len() as u64 == size_bytes.div_ceil(self.chunk_bytes)
@@ -1099,5 +1121,42 @@ mod tests {
         let b = RewardVersion::new("v2", "needle/v2", serde_json::json!({"alpha": 11.0}));
         assert_ne!(a.params_sha256, b.params_sha256);
         assert_eq!(a.params_sha256.len(), 64);
+    }
+
+    #[test]
+    fn a_file_of_several_chunks_lists_their_digests_and_one_chunk_lists_none() {
+        assert_eq!(ChunkDigests::chunk_bytes_for(0), MIN_CHUNK_BYTES);
+        assert_eq!(ChunkDigests::chunk_bytes_for(100 << 20), 512 << 10);
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("cam-rgb.mp4");
+        let bytes: Vec<u8> = (0..40_000u32).map(|i| (i * 7 % 251) as u8).collect();
+        fs::write(&path, &bytes).unwrap();
+        let entry = chunked_entry(&path, "cam-rgb.mp4").unwrap();
+        assert_eq!(entry.sha256, sha256_hex(&bytes));
+        let chunks = entry.chunks.clone().unwrap();
+        assert_eq!((chunks.chunk_bytes, chunks.len()), (16384, 3));
+        assert_eq!(chunks.range(2, 40_000), 32768..40_000);
+        assert_eq!(chunks.sha256[2], sha256_hex(&bytes[32768..]));
+        assert!(chunks.fit(40_000) && !chunks.fit(50_000));
+        check_file(&path, &entry).unwrap();
+        let run = 1..3;
+        let part = &bytes[16384..];
+        assert_eq!(chunks.run_range(&run, 40_000), 16384..40_000);
+        assert_eq!(chunks.first_mismatch(&run, part, 40_000), None);
+        let mut damaged = part.to_vec();
+        damaged[20_000] ^= 1;
+        assert_eq!(
+            chunks.first_mismatch(&run, &damaged, 40_000).map(|m| m.0),
+            Some(2)
+        );
+        // A digest that disagrees with the file is named by its chunk.
+        let mut wrong = entry.clone();
+        if let Some(c) = wrong.chunks.as_mut() {
+            c.sha256[1] = "0".repeat(64);
+        }
+        let err = check_file(&path, &wrong).unwrap_err().to_string();
+        assert!(err.contains("chunk 1 (bytes 16384..32768)"), "{err}");
+        fs::write(&path, &bytes[..1000]).unwrap();
+        assert!(chunked_entry(&path, "x").unwrap().chunks.is_none());
     }
 }

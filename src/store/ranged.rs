@@ -200,27 +200,21 @@ impl PartialFile {
         }
         let size = self.entry.size_bytes;
         for (run, bytes) in runs.iter().zip(&fetched) {
-            let start = self.chunks.range(run.start, size).start;
-            let end = self.chunks.range(run.end - 1, size).end;
+            let Range { start, end } = self.chunks.run_range(run, size);
             if bytes.len() as u64 != end - start {
                 return Err(fetch_error(format!(
                     "bytes {start}..{end} came back as {} bytes",
                     bytes.len()
                 )));
             }
-            for c in run.clone() {
-                let r = self.chunks.range(c, size);
-                let chunk = &bytes[(r.start - start) as usize..(r.end - start) as usize];
-                let actual = manifest::sha256_hex(chunk);
-                if actual != self.chunks.sha256[c] {
-                    return Err(manifest::chunk_mismatch(
-                        &self.final_path,
-                        &self.entry,
-                        &self.chunks,
-                        c,
-                        &actual,
-                    ));
-                }
+            if let Some((c, actual)) = self.chunks.first_mismatch(run, bytes, size) {
+                return Err(manifest::chunk_mismatch(
+                    &self.final_path,
+                    &self.entry,
+                    &self.chunks,
+                    c,
+                    &actual,
+                ));
             }
             self.file.write_all_at(bytes, start).map_err(|e| {
                 StoreError::io("writing a partial copy of a remote video", &self.path, e)
