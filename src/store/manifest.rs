@@ -193,8 +193,8 @@ impl ChunkDigests {
 
     /// The bytes of chunk `c` of a file of `size_bytes`.
     pub fn range(&self, c: usize, size_bytes: u64) -> std::ops::Range<u64> {
-        let start = c as u64 * self.chunk_bytes;
-        start.min(size_bytes)..(start + self.chunk_bytes).min(size_bytes)
+        let start = (c as u64).saturating_mul(self.chunk_bytes);
+        start.min(size_bytes)..start.saturating_add(self.chunk_bytes).min(size_bytes)
     }
 
     /// The bytes of chunks `run` of a file of `size_bytes`.

@@ -399,4 +399,27 @@ fn verify_names_a_chunk_digest_that_disagrees_with_the_file() {
         problems.contains("chunk 2 (bytes") && problems.contains("cam-h264.mp4"),
         "{problems}"
     );
+    // Digests of another chunk size than the file's are refused, by verify and by a reader
+    // in parts, before any part is fetched.
+    let files = record["files"].as_array_mut().unwrap();
+    let video = files
+        .iter_mut()
+        .find(|f| f["name"] == "cam-h264.mp4")
+        .unwrap();
+    video["chunks"]["chunk_bytes"] = serde_json::json!(1u64 << 62);
+    fs::write(&commit, serde_json::to_vec_pretty(&record).unwrap()).unwrap();
+    let problems = format!("{:?}", verify(&full).unwrap().problems);
+    assert!(
+        problems.contains("chunk digests of 4611686018427387904 bytes for a file of"),
+        "{problems}"
+    );
+    let lazy = tmp.path().join("lazy");
+    let source = lazy_mirror(&full, &lazy);
+    let ds = Dataset::open(&lazy).unwrap();
+    let err = ds.frames(id, "h264").err().unwrap().to_string();
+    assert!(
+        err.contains("chunk digests of 4611686018427387904 bytes"),
+        "{err}"
+    );
+    assert_eq!(source.take_counts(), (0, 0));
 }
