@@ -203,4 +203,24 @@ mod tests {
         let s = trim_cache(tmp.path(), 0).unwrap();
         assert_eq!((s.files_removed, s.bytes_after), (1, 0));
     }
+
+    #[test]
+    fn a_partial_copy_counts_the_bytes_it_holds_not_its_length() {
+        let tmp = tempfile::tempdir().unwrap();
+        let ep = tmp.path().join("s3/b/p/episodes/ep-000000000000");
+        fs::create_dir_all(&ep).unwrap();
+        fs::write(tmp.path().join("s3/b/p/manifest.json"), b"{}").unwrap();
+        let partial = fs::File::create(ep.join(".partial-cam-rgb.mp4")).unwrap();
+        partial.set_len(64 << 20).unwrap();
+        std::os::unix::fs::FileExt::write_all_at(&partial, &[7u8; 4096], 1 << 20).unwrap();
+        partial.sync_all().unwrap();
+        let s = trim_cache(tmp.path(), 1 << 20).unwrap();
+        assert_eq!(s.files, 1);
+        assert!(
+            s.bytes_before <= 64 << 10,
+            "a 64 MiB partial copy holding 4 KiB counts {} bytes",
+            s.bytes_before
+        );
+        assert_eq!(s.files_removed, 0);
+    }
 }
