@@ -125,6 +125,11 @@ impl PartialFile {
         Ok(!missing.is_empty())
     }
 
+    /// Whether the whole file is in its final place already (another reader completed it).
+    pub(crate) fn completed_elsewhere(&self) -> bool {
+        self.final_path.exists()
+    }
+
     /// Whether every chunk is present.
     pub(crate) fn is_complete(&self) -> bool {
         self.present.iter().all(|&p| p)
@@ -133,10 +138,16 @@ impl PartialFile {
     /// Fetches every chunk not present yet, checks the whole file as any listed file is checked
     /// and puts it in its final place: the path to read it at.
     pub(crate) fn complete(mut self) -> Result<PathBuf> {
+        if self.completed_elsewhere() {
+            // Another reader of the mirror (or a pull) put the whole file in place: this copy
+            // is of no use, and another reader of it opens the whole file too.
+            manifest::check_file(&self.final_path, &self.entry)?;
+            let _ = fs::remove_file(&self.path);
+            return Ok(self.final_path);
+        }
         let whole = 0..self.entry.size_bytes;
         self.ensure(std::slice::from_ref(&whole))?;
-        if self.final_path.exists() {
-            // Another reader of the mirror completed it first.
+        if self.completed_elsewhere() {
             manifest::check_file(&self.final_path, &self.entry)?;
         } else if self.path.exists() {
             manifest::check_file(&self.path, &self.entry)?;

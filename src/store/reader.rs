@@ -824,7 +824,7 @@ impl FrameReader {
             // Frames the video does not have: the read that follows names them.
             return Ok(());
         }
-        let ranges = if frames == (0..n) {
+        let ranges = if frames == (0..n) || partial.completed_elsewhere() {
             None
         } else {
             ranged::frame_ranges(&self.index, frames, partial.size_bytes())
@@ -834,15 +834,26 @@ impl FrameReader {
             None => true,
         };
         if ranges.is_none() || partial.is_complete() {
-            let Some(partial) = self.partial.take() else {
-                return Ok(());
-            };
-            let path = partial.complete()?;
-            self.reader = Some(VideoReader::open(&path, &self.camera.spec)?);
-        } else if fetched || self.reader.is_none() {
-            let reader = VideoReader::open_single_threaded(partial.path(), &self.camera.spec)?;
-            self.reader = Some(reader);
+            return self.open_whole();
         }
+        if fetched || self.reader.is_none() {
+            match VideoReader::open_single_threaded(partial.path(), &self.camera.spec) {
+                Ok(reader) => self.reader = Some(reader),
+                // Another reader completed the copy and renamed it meanwhile.
+                Err(_) if partial.completed_elsewhere() => return self.open_whole(),
+                Err(e) => return Err(e.into()),
+            }
+        }
+        Ok(())
+    }
+
+    /// Completes the partial copy (or finds it completed) and opens the whole, checked file.
+    fn open_whole(&mut self) -> Result<()> {
+        let Some(partial) = self.partial.take() else {
+            return Ok(());
+        };
+        let path = partial.complete()?;
+        self.reader = Some(VideoReader::open(&path, &self.camera.spec)?);
         Ok(())
     }
 }

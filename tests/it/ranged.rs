@@ -423,3 +423,47 @@ fn verify_names_a_chunk_digest_that_disagrees_with_the_file() {
     );
     assert_eq!(source.take_counts(), (0, 0));
 }
+
+#[test]
+fn a_reader_whose_partial_copy_another_completed_reads_the_whole_file() {
+    let Mirrored {
+        tmp,
+        id,
+        source,
+        ds,
+    } = Mirrored::new();
+    let whole = Dataset::open(&tmp.path().join("full")).unwrap();
+    let mut buf = vec![0u8; (PX * PX * 3) as usize];
+    let mut expected = whole.frames(id, "h264").unwrap();
+    let mut want = vec![0u8; buf.len()];
+    // Two readers share one partial copy; the first reads the episode through and completes it.
+    let mut second = ds.frames(id, "h264").unwrap();
+    second.read_rgb(10, &mut buf).unwrap();
+    let mut first = ds.frames(id, "h264").unwrap();
+    first.read_rgb(43, &mut buf).unwrap();
+    first.prefetch(0..80).unwrap();
+    let dir = ds.episode_dir(id);
+    assert!(dir.join("cam-h264.mp4").exists() && !dir.join(".partial-cam-h264.mp4").exists());
+    source.take_counts();
+    // The second finds the file in place and reads it, fetching nothing more.
+    second.read_rgb(70, &mut buf).unwrap();
+    expected.read_rgb(70, &mut want).unwrap();
+    assert_eq!(buf, want);
+    assert_eq!(source.take_counts(), (0, 0));
+    // A reader whose copy another process replaced by the whole file (as a pull does: the
+    // file put in place, the partial copy removed) reads that file instead of its own copy.
+    let mut third = ds.frames(id, "av1").unwrap();
+    third.read_rgb(5, &mut buf).unwrap();
+    let full_video = tmp.path().join("full").join("episodes");
+    let full_video = full_video
+        .join(hbl::store::manifest::episode_dir_name(id))
+        .join("cam-av1.mp4");
+    fs::copy(&full_video, dir.join("cam-av1.mp4")).unwrap();
+    fs::remove_file(dir.join(".partial-cam-av1.mp4")).unwrap();
+    source.take_counts();
+    third.read_rgb(60, &mut buf).unwrap();
+    let mut expected = whole.frames(id, "av1").unwrap();
+    expected.read_rgb(60, &mut want).unwrap();
+    assert_eq!(buf, want);
+    assert_eq!(source.take_counts(), (0, 0));
+}
