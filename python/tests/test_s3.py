@@ -183,3 +183,35 @@ def test_a_lazy_s3_dataset_reads_a_frame_by_fetching_its_part_of_the_video(s3, t
     s3.put_object(Bucket=BUCKET, Key=key, Body=bytes(body))
     with pytest.raises(hbl.HblError, match=rf"chunk {at // 16384} \(bytes .*SHA-256.*s3://{BUCKET}/{key}"):
         lazy.frames(1, "depth", k, k + 1)
+
+
+def test_readers_in_several_processes_share_one_lazy_mirror(s3, tmp_path, monkeypatch):
+    url = f"s3://{BUCKET}/shared"
+    args = ("record", "--env", "surgery:reach", "--policy", "random", "--episodes", "3", "--seed", "4",
+            "--cameras", "mono,depth")
+    run_hbl(*args, "--out", url)
+    local = tmp_path / "local"
+    run_hbl(*args, "--out", str(local))
+    cache = tmp_path / "shared-cache"
+    monkeypatch.setenv("HBL_CACHE_DIR", str(cache))
+    # Each process reads random frames of every camera, then one episode whole, and compares
+    # them with the local recording; they race for the same partial copies.
+    reader = (
+        "import random, sys, numpy as np, hbl\n"
+        "here, ds = hbl.Dataset(sys.argv[1]), hbl.Dataset(sys.argv[2], fetch='lazy')\n"
+        "rng = random.Random(int(sys.argv[3]))\n"
+        "for _ in range(40):\n"
+        "    e = rng.choice(here.episode_ids()); k = rng.randrange(here.episodes()['frames_depth'][e].as_py())\n"
+        "    for cam in ('depth', 'rgb'):\n"
+        "        assert np.array_equal(ds.frames(e, cam, k, k + 1), here.frames(e, cam, k, k + 1)), (e, cam, k)\n"
+        "e = int(sys.argv[3]) % 3\n"
+        "assert np.array_equal(ds.frames(e, 'depth'), here.frames(e, 'depth'))\n"
+    )
+    procs = [subprocess.Popen([sys.executable, "-c", reader, str(local), url, str(seed)], stderr=subprocess.PIPE,
+                              text=True) for seed in range(4)]
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+    mirror = cache / "s3" / BUCKET / "shared" / "episodes"
+    assert sorted(p.name for p in mirror.glob("*/cam-depth.mkv")) == ["cam-depth.mkv"] * 3
+    assert not list(mirror.glob("*/.partial-cam-depth.mkv"))
