@@ -644,8 +644,8 @@ fn fill_from_shard(shards: &ShardCache, record: &mut CommitRecord) -> Result<()>
 ///
 /// A video of a lazily mirrored dataset that is not on disk yet is read in parts where it can be
 /// (`ranged`): a frame read by number fetches the container's head and tail and its GOP,
-/// `prefetch` the frames about to be read in one request, and a sequential read from the start
-/// the whole file in one.
+/// `prefetch` what the frames about to be read need in one go (a range request per run of
+/// missing chunks, at once), and a sequential read from the start the rest of the file.
 pub struct FrameReader {
     episode: u64,
     /// `None` until the first read of a video read in parts.
@@ -691,8 +691,8 @@ impl FrameReader {
         &self.index
     }
 
-    /// Fetches, in one request where the video is read in parts, what reading frames `frames`
-    /// needs (nothing otherwise).
+    /// Fetches in one go, where the video is read in parts, what reading frames `frames` needs
+    /// (nothing otherwise).
     pub fn prefetch(&mut self, frames: std::ops::Range<u32>) -> Result<()> {
         self.make_present(frames.start as usize..frames.end as usize)
     }
@@ -810,8 +810,8 @@ impl FrameReader {
     }
 
     /// Fetches what frames `frames` need into the partial copy, reopening the decoder on it when
-    /// anything arrived. Every frame (a sequential read) brings the whole file, in one request
-    /// where nothing was fetched yet; once complete, the copy is put in place and the decoder
+    /// anything arrived. Every frame (a sequential read) brings the rest of the file, in one
+    /// request where nothing was fetched yet; once complete, the copy is put in place and the decoder
     /// reads the whole, checked file. Every caller then decodes a frame by number, which
     /// positions a new decoder.
     fn make_present(&mut self, frames: std::ops::Range<usize>) -> Result<()> {
