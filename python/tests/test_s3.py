@@ -138,15 +138,21 @@ def test_a_damaged_object_is_refused_naming_it(s3, tmp_path, monkeypatch):
         hbl.Dataset(url)
 
 
+def record_reach(url: str, local: Path, episodes: int, seed: int) -> None:
+    """The same reach recording (224 px H.264 and FFV1 depth: videos of several chunks) into
+    `url` and into `local`."""
+    args = ("record", "--env", "surgery:reach", "--policy", "random", "--episodes", str(episodes),
+            "--seed", str(seed), "--cameras", "mono,depth")
+    run_hbl(*args, "--out", url)
+    run_hbl(*args, "--out", str(local))
+
+
 def test_a_lazy_s3_dataset_reads_a_frame_by_fetching_its_part_of_the_video(s3, tmp_path, monkeypatch):
     import pyarrow.parquet as pq
 
     url = f"s3://{BUCKET}/lazy"
-    args = ("record", "--env", "surgery:reach", "--policy", "random", "--episodes", "2", "--seed", "3",
-            "--cameras", "mono,depth")
-    run_hbl(*args, "--out", url)
     local = tmp_path / "local"
-    run_hbl(*args, "--out", str(local))
+    record_reach(url, local, episodes=2, seed=3)
     here = hbl.Dataset(local)
     with pytest.raises(ValueError, match='"sometimes" is not "all" or "lazy"'):
         hbl.Dataset(url, fetch="sometimes")
@@ -187,11 +193,8 @@ def test_a_lazy_s3_dataset_reads_a_frame_by_fetching_its_part_of_the_video(s3, t
 
 def test_readers_in_several_processes_share_one_lazy_mirror(s3, tmp_path, monkeypatch):
     url = f"s3://{BUCKET}/shared"
-    args = ("record", "--env", "surgery:reach", "--policy", "random", "--episodes", "3", "--seed", "4",
-            "--cameras", "mono,depth")
-    run_hbl(*args, "--out", url)
     local = tmp_path / "local"
-    run_hbl(*args, "--out", str(local))
+    record_reach(url, local, episodes=3, seed=4)
     cache = tmp_path / "shared-cache"
     monkeypatch.setenv("HBL_CACHE_DIR", str(cache))
     # Each process reads random frames of every camera, then one episode whole, and compares
