@@ -11,16 +11,10 @@
 #   scripts/bench-remote-frames.sh [EPISODES] [READS]      (default 40 and 200; HBL_BIN overrides the binary)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-hbl=${HBL_BIN:-$PWD/target/release/hbl}
-[ -x "$hbl" ] || { echo "bench-remote-frames: no hbl binary at $hbl (cargo build --release)" >&2; exit 2; }
-[ -x .venv/bin/moto_server ] || { echo "bench-remote-frames: no .venv/bin/moto_server (bash scripts/setup.sh)" >&2; exit 2; }
+source scripts/moto-server.sh
+s3_bench_setup bench-remote-frames
 episodes=${1:-40}
 reads=${2:-200}
-work=$(mktemp -d)
-moto_pid=
-trap 'kill $moto_pid 2>/dev/null; rm -rf "$work"' EXIT
-source scripts/moto-server.sh
-moto_start "$work"
 args=(-q record --env surgery:reach --policy random --episodes "$episodes" --seed 3 --cameras mono,depth)
 "$hbl" "${args[@]}" --out "$work/local" >/dev/null
 "$hbl" "${args[@]}" --out s3://bench/reach >/dev/null

@@ -15,15 +15,9 @@
 #   scripts/bench-remote.sh [EPISODES]      (default 80; HBL_BIN overrides the binary)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-hbl=${HBL_BIN:-$PWD/target/release/hbl}
-[ -x "$hbl" ] || { echo "bench-remote: no hbl binary at $hbl (cargo build --release)" >&2; exit 2; }
-[ -x .venv/bin/moto_server ] || { echo "bench-remote: no .venv/bin/moto_server (bash scripts/setup.sh)" >&2; exit 2; }
-episodes=${1:-80}
-work=$(mktemp -d)
-moto_pid=
-trap 'kill $moto_pid 2>/dev/null; rm -rf "$work"' EXIT
 source scripts/moto-server.sh
-moto_start "$work"
+s3_bench_setup bench-remote
+episodes=${1:-80}
 
 now() { date +%s.%N; }
 sub() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.2f", a - b }'; }

@@ -132,7 +132,11 @@ fn collect_episode_files(episodes: &Path, out: &mut Vec<(PathBuf, SystemTime, u6
                     .or_else(|_| meta.modified())
                     .unwrap_or(SystemTime::UNIX_EPOCH);
                 // A partial copy of a video (`.partial-*`) is sparse: what it holds on disk.
-                let size = if f.file_name().to_string_lossy().starts_with(".partial-") {
+                let size = if f
+                    .file_name()
+                    .to_string_lossy()
+                    .starts_with(crate::store::PARTIAL_PREFIX)
+                {
                     let on_disk = std::os::unix::fs::MetadataExt::blocks(&meta).saturating_mul(512);
                     meta.len().min(on_disk)
                 } else {

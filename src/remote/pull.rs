@@ -620,7 +620,7 @@ pub(super) fn write_into_place(path: &Path, bytes: &[u8]) -> Result<()> {
     fs::rename(&tmp, path)
         .map_err(|e| RemoteError::io("putting a fetched file in place", path, e))?;
     // A partial copy a frame reader left (`store::ranged`) is of no use beside the whole file.
-    match fs::remove_file(path.with_file_name(format!(".partial-{name}"))) {
+    match fs::remove_file(store::partial_path(path)) {
         Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
             tracing::debug!(path = %path.display(), error = %e, "a partial copy beside it stays");
         }

@@ -849,9 +849,14 @@ pub fn hash_file(path: &Path) -> Result<(u64, String)> {
 /// The entry of the file at `path` named `name`, with the digests of its chunks when it has
 /// more than one (`ChunkDigests::chunk_bytes_for`): one pass over the file.
 pub fn chunked_entry(path: &Path, name: &str) -> Result<FileEntry> {
-    use std::io::Read;
-    let mut f =
+    let f =
         fs::File::open(path).map_err(|e| StoreError::io("opening a file to hash it", path, e))?;
+    chunked_entry_of(path, name, f)
+}
+
+/// `chunked_entry` of the file `f`, open at `path`.
+fn chunked_entry_of(path: &Path, name: &str, mut f: fs::File) -> Result<FileEntry> {
+    use std::io::Read;
     let size_bytes = f
         .metadata()
         .map_err(|e| StoreError::io("reading a file's size", path, e))?
@@ -1009,8 +1014,7 @@ pub fn check_file(path: &Path, entry: &FileEntry) -> Result<()> {
 /// `check_file` of an entry with chunk digests: the whole file's SHA-256 and each chunk's.
 fn check_chunked_file(path: &Path, entry: &FileEntry, chunks: &ChunkDigests) -> Result<()> {
     check_chunk_layout(path, entry, chunks)?;
-    drop(open_listed(path, entry.size_bytes)?);
-    let actual = chunked_entry(path, &entry.name)?;
+    let actual = chunked_entry_of(path, &entry.name, open_listed(path, entry.size_bytes)?)?;
     if actual.size_bytes != entry.size_bytes {
         return Err(StoreError::Size {
             path: path.to_path_buf(),

@@ -39,6 +39,7 @@ pub use manifest::{
     ShardMember,
 };
 pub use merge::{MergeSummary, merge};
+pub use ranged::{PARTIAL_PREFIX, partial_path};
 pub use reader::{Dataset, EpisodeData, FrameReader, StepRow, Transition};
 pub use rewards::BatchOutcome;
 pub use source::{FileSource, register_source};

@@ -23,6 +23,17 @@ use super::manifest::{self, ChunkDigests, FileEntry};
 use super::source::FileSource;
 use super::video::FrameIndexEntry;
 
+/// The name of a partial copy: this, then the file's name, beside it.
+pub const PARTIAL_PREFIX: &str = ".partial-";
+
+/// Where the partial copy of the file at `final_path` is kept.
+pub fn partial_path(final_path: &Path) -> PathBuf {
+    let name = final_path
+        .file_name()
+        .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+    final_path.with_file_name(format!("{PARTIAL_PREFIX}{name}"))
+}
+
 /// Packets past the one asked for that a frame read also fetches: a single-threaded decoder
 /// reads at most one more before it returns a frame, and the demuxer looks at the next packet's
 /// header.
@@ -64,7 +75,7 @@ impl PartialFile {
             return Ok(None);
         }
         manifest::check_chunk_layout(final_path, entry, &chunks)?;
-        let path = final_path.with_file_name(format!(".partial-{}", entry.name));
+        let path = partial_path(final_path);
         let file = fs::OpenOptions::new()
             .read(true)
             .write(true)

@@ -640,6 +640,14 @@ fn fill_from_shard(shards: &ShardCache, record: &mut CommitRecord) -> Result<()>
     Ok(())
 }
 
+/// A `FrameReader` without a decoder, which opening one always gives it.
+fn no_decoder(episode: u64, camera: &str) -> StoreError {
+    StoreError::BadEpisode {
+        episode,
+        message: format!("camera {camera}: no decoder was opened"),
+    }
+}
+
 /// Decodes one camera of one episode: sequentially (the playback path) or frame `k` directly.
 ///
 /// A video of a lazily mirrored dataset that is not on disk yet is read in parts where it can be
@@ -729,14 +737,20 @@ impl FrameReader {
 
     /// The decoder: of the whole file, or of the partial copy once `make_present` opened it.
     fn reader(&mut self) -> Result<&mut VideoReader> {
+        self.open_reader()?;
+        let (episode, camera) = (self.episode, &self.camera.spec.name);
+        self.reader
+            .as_mut()
+            .ok_or_else(|| no_decoder(episode, camera))
+    }
+
+    /// Opens the decoder where it is not open yet: only a video read in parts starts without
+    /// one, and its head is fetched first.
+    fn open_reader(&mut self) -> Result<()> {
         if self.reader.is_none() {
-            // Only a video read in parts starts without a decoder; its head comes first.
             self.make_present(0..1)?;
         }
-        self.reader.as_mut().ok_or_else(|| StoreError::BadEpisode {
-            episode: self.episode,
-            message: format!("camera {}: no decoder was opened", self.camera.spec.name),
-        })
+        Ok(())
     }
 
     fn advance(&mut self, got: bool) {
@@ -801,12 +815,11 @@ impl FrameReader {
             &[FrameIndexEntry],
         ) -> std::result::Result<(), VideoError>,
     ) -> Result<std::result::Result<(), VideoError>> {
-        // Opened first: opening a video read in parts reads the index.
-        self.reader()?;
-        let index = std::mem::take(&mut self.index);
-        let decoded = self.reader().map(|r| decode(r, &index));
-        self.index = index;
-        decoded
+        self.open_reader()?;
+        match self.reader.as_mut() {
+            Some(reader) => Ok(decode(reader, &self.index)),
+            None => Err(no_decoder(self.episode, &self.camera.spec.name)),
+        }
     }
 
     /// Fetches what frames `frames` need into the partial copy, reopening the decoder on it when
@@ -824,16 +837,16 @@ impl FrameReader {
             // Frames the video does not have: the read that follows names them.
             return Ok(());
         }
-        let ranges = if frames == (0..n) || partial.completed_elsewhere() {
-            None
-        } else {
-            ranged::frame_ranges(&self.index, frames, partial.size_bytes())
+        // Every frame, or a layout the index cannot split, or a copy completed elsewhere: the
+        // whole file.
+        let ranges = (frames != (0..n) && !partial.completed_elsewhere())
+            .then(|| ranged::frame_ranges(&self.index, frames, partial.size_bytes()))
+            .flatten();
+        let Some(ranges) = ranges else {
+            return self.open_whole();
         };
-        let fetched = match &ranges {
-            Some(ranges) => partial.ensure(ranges)?,
-            None => true,
-        };
-        if ranges.is_none() || partial.is_complete() {
+        let fetched = partial.ensure(&ranges)?;
+        if partial.is_complete() {
             return self.open_whole();
         }
         if fetched || self.reader.is_none() {

@@ -28,6 +28,8 @@ struct CountingSource {
     chunk_requests: AtomicU64,
     /// Flips a bit of the next chunks it serves.
     corrupt: AtomicBool,
+    /// Serves the next runs one byte short.
+    short: AtomicBool,
 }
 
 impl CountingSource {
@@ -69,6 +71,9 @@ impl FileSource for CountingSource {
             let mut bytes = file[start..end].to_vec();
             if self.corrupt.load(Ordering::SeqCst) {
                 bytes[0] ^= 0x20;
+            }
+            if self.short.load(Ordering::SeqCst) {
+                bytes.pop();
             }
             self.chunk_bytes
                 .fetch_add(bytes.len() as u64, Ordering::SeqCst);
@@ -182,6 +187,7 @@ fn lazy_mirror(full: &Path, lazy: &Path) -> Arc<CountingSource> {
         chunk_bytes: AtomicU64::new(0),
         chunk_requests: AtomicU64::new(0),
         corrupt: AtomicBool::new(false),
+        short: AtomicBool::new(false),
     });
     register_source(lazy, source.clone());
     source
@@ -203,38 +209,20 @@ fn read(ds: &Dataset, reader: &mut hbl::store::FrameReader, camera: &str, k: u32
     }
 }
 
-/// The full dataset (`full`) and its lazy mirror (`lazy`) under a new directory.
-struct Mirrored {
-    tmp: tempfile::TempDir,
-    id: u64,
-    source: Arc<CountingSource>,
-    ds: Dataset,
-}
-
-impl Mirrored {
-    fn new() -> Self {
-        let tmp = tempfile::tempdir().unwrap();
-        let (full, lazy) = (tmp.path().join("full"), tmp.path().join("lazy"));
-        let id = full_dataset(&full);
-        let source = lazy_mirror(&full, &lazy);
-        let ds = Dataset::open(&lazy).unwrap();
-        Self {
-            tmp,
-            id,
-            source,
-            ds,
-        }
-    }
+/// The full dataset (`full`) and its lazy mirror (`lazy`) under a new directory: the
+/// directory, the episode's id, the mirror's source and the mirror opened.
+fn mirrored() -> (tempfile::TempDir, u64, Arc<CountingSource>, Dataset) {
+    let tmp = tempfile::tempdir().unwrap();
+    let (full, lazy) = (tmp.path().join("full"), tmp.path().join("lazy"));
+    let id = full_dataset(&full);
+    let source = lazy_mirror(&full, &lazy);
+    let ds = Dataset::open(&lazy).unwrap();
+    (tmp, id, source, ds)
 }
 
 #[test]
 fn a_random_frame_of_a_lazy_mirror_fetches_its_gop_and_decodes_as_the_whole_file() {
-    let Mirrored {
-        tmp,
-        id,
-        source,
-        ds,
-    } = Mirrored::new();
+    let (tmp, id, source, ds) = mirrored();
     let lazy = tmp.path().join("lazy");
     let whole = Dataset::open(&tmp.path().join("full")).unwrap();
     let record = ds.episode(id).unwrap().clone();
@@ -307,12 +295,7 @@ fn a_random_frame_of_a_lazy_mirror_fetches_its_gop_and_decodes_as_the_whole_file
 
 #[test]
 fn a_damaged_chunk_is_refused_on_the_wire_and_fetched_again_from_disk() {
-    let Mirrored {
-        tmp: _tmp,
-        id,
-        source,
-        ds,
-    } = Mirrored::new();
+    let (_tmp, id, source, ds) = mirrored();
     let mut buf = vec![0u8; (PX * PX * 3) as usize];
     let size = ds
         .episode(id)
@@ -341,6 +324,21 @@ fn a_damaged_chunk_is_refused_on_the_wire_and_fetched_again_from_disk() {
         "{text}"
     );
     source.corrupt.store(false, Ordering::SeqCst);
+    // A reply shorter than the bytes asked for is refused too, naming the file.
+    source.short.store(true, Ordering::SeqCst);
+    let err = ds
+        .frames(id, "ffv1")
+        .unwrap()
+        .read_rgb(20, &mut buf)
+        .expect_err("a short reply is refused")
+        .to_string();
+    assert!(
+        err.contains("cannot fetch a file of a remote dataset: bytes ")
+            && err.contains("came back as")
+            && err.contains("cam-ffv1.mkv"),
+        "{err}"
+    );
+    source.short.store(false, Ordering::SeqCst);
     let mut reader = ds.frames(id, "ffv1").unwrap();
     reader.read_rgb(20, &mut buf).unwrap();
     assert_eq!(buf, rgb(20), "FFV1 is lossless");
@@ -426,12 +424,7 @@ fn verify_names_a_chunk_digest_that_disagrees_with_the_file() {
 
 #[test]
 fn a_reader_whose_partial_copy_another_completed_reads_the_whole_file() {
-    let Mirrored {
-        tmp,
-        id,
-        source,
-        ds,
-    } = Mirrored::new();
+    let (tmp, id, source, ds) = mirrored();
     let whole = Dataset::open(&tmp.path().join("full")).unwrap();
     let mut buf = vec![0u8; (PX * PX * 3) as usize];
     let mut expected = whole.frames(id, "h264").unwrap();
